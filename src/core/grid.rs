@@ -1,0 +1,277 @@
+//! The occupancy grid `M` (nav_msgs/OccupancyGrid semantics) and the
+//! traversable-cell mask the A* searches run on.
+
+use crate::core::Point2;
+
+/// Value of an unknown cell in the int8 encoding (-1 as a byte).
+pub const UNKNOWN: u8 = 0xFF;
+
+/// An occupancy grid. Cells are kept as the bytes the client sent (int8 in
+/// two's complement: 0xFF unknown, 0..=100 percent), so the map is never
+/// copied on the way in.
+#[derive(Clone, Debug)]
+pub struct OccupancyGrid {
+    /// Cell edge length, metres.
+    pub resolution: f64,
+    /// Map-frame position of the corner of cell (0, 0), metres.
+    pub origin_x: f64,
+    /// Map-frame position of the corner of cell (0, 0), metres.
+    pub origin_y: f64,
+    /// Heading of the grid x axis in the map frame, radians.
+    pub origin_yaw: f64,
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+    /// `width * height` cells, row-major from cell (0, 0).
+    pub cells: Vec<u8>,
+}
+
+/// Which cells the robot may cross.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Traversability {
+    /// Cells with occupancy >= this, percent, are obstacles.
+    pub occupied_threshold: u8,
+    /// Whether unknown cells may be crossed.
+    pub allow_unknown: bool,
+    /// Obstacles are inflated by this radius, metres.
+    pub robot_radius: f64,
+    /// Blocked start and goal cells snap to a free cell within this
+    /// distance, metres.
+    pub snap_radius: f64,
+}
+
+impl Default for Traversability {
+    fn default() -> Self {
+        Self { occupied_threshold: 65, allow_unknown: false, robot_radius: 0.2, snap_radius: 0.5 }
+    }
+}
+
+impl OccupancyGrid {
+    /// Continuous grid coordinates (in cells, cell (i, j) spans
+    /// `[i, i+1) × [j, j+1)`) of a map-frame point.
+    pub fn to_grid(&self, p: Point2) -> (f64, f64) {
+        let (s, c) = self.origin_yaw.sin_cos();
+        let dx = p.x - self.origin_x;
+        let dy = p.y - self.origin_y;
+        ((c * dx + s * dy) / self.resolution, (-s * dx + c * dy) / self.resolution)
+    }
+
+    /// Map-frame point of continuous grid coordinates.
+    pub fn to_world(&self, gx: f64, gy: f64) -> Point2 {
+        let (s, c) = self.origin_yaw.sin_cos();
+        let (lx, ly) = (gx * self.resolution, gy * self.resolution);
+        Point2::new(self.origin_x + c * lx - s * ly, self.origin_y + s * lx + c * ly)
+    }
+
+    /// Map-frame centre of the cell with linear index `idx`.
+    pub fn cell_centre(&self, idx: usize) -> Point2 {
+        let (i, j) = (idx % self.width, idx / self.width);
+        self.to_world(i as f64 + 0.5, j as f64 + 0.5)
+    }
+}
+
+/// The grid reduced to what A* needs: which cells are blocked after
+/// inflation. Built once per request.
+#[derive(Clone, Debug)]
+pub struct TraversableGrid {
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+    /// Cell edge length, metres.
+    pub resolution: f64,
+    blocked: Vec<bool>,
+}
+
+impl TraversableGrid {
+    /// Marks obstacles (`occupancy >= occupied_threshold`), unknown cells
+    /// unless allowed, and every cell whose centre lies within
+    /// `robot_radius` of an obstacle cell's centre.
+    pub fn new(grid: &OccupancyGrid, t: &Traversability) -> Self {
+        let obstacle: Vec<bool> =
+            grid.cells.iter().map(|&c| c != UNKNOWN && c >= t.occupied_threshold).collect();
+        let radius_cells = t.robot_radius / grid.resolution;
+        // Distinct cell centres are at least one cell apart, so a radius
+        // below one cell inflates nothing.
+        let inflated = if radius_cells >= 1.0 {
+            let d2 = squared_distance_transform(&obstacle, grid.width, grid.height);
+            // A small tolerance keeps cells at exactly the radius blocked
+            // despite rounding in radius / resolution.
+            let limit = radius_cells * radius_cells * (1.0 + 1e-9);
+            d2.into_iter().map(|d| d <= limit).collect()
+        } else {
+            obstacle
+        };
+        let blocked = inflated
+            .into_iter()
+            .zip(&grid.cells)
+            .map(|(b, &c)| b || (c == UNKNOWN && !t.allow_unknown))
+            .collect();
+        Self { width: grid.width, height: grid.height, resolution: grid.resolution, blocked }
+    }
+
+    /// Whether the cell with linear index `idx` is blocked.
+    #[inline]
+    pub fn is_blocked(&self, idx: usize) -> bool {
+        self.blocked[idx]
+    }
+
+    /// Whether column `i`, row `j` is inside the grid and free.
+    #[inline]
+    pub fn is_free(&self, i: i64, j: i64) -> bool {
+        i >= 0
+            && j >= 0
+            && (i as usize) < self.width
+            && (j as usize) < self.height
+            && !self.blocked[j as usize * self.width + i as usize]
+    }
+}
+
+/// Exact squared Euclidean distance transform, in cells², from every cell's
+/// centre to the nearest cell with `seed == true` (infinity where there is
+/// none). Linear time: Felzenszwalb & Huttenlocher's lower envelope of
+/// parabolas, run along columns and then along rows.
+pub fn squared_distance_transform(seed: &[bool], width: usize, height: usize) -> Vec<f64> {
+    let mut out: Vec<f64> =
+        seed.iter().map(|&s| if s { 0.0 } else { f64::INFINITY }).collect();
+    let n = width.max(height);
+    let mut f = vec![0.0; n];
+    let mut d = vec![0.0; n];
+    let mut v = vec![0usize; n];
+    let mut z = vec![0.0; n + 1];
+    for i in 0..width {
+        for j in 0..height {
+            f[j] = out[j * width + i];
+        }
+        dt_1d(&f[..height], &mut d[..height], &mut v, &mut z);
+        for j in 0..height {
+            out[j * width + i] = d[j];
+        }
+    }
+    for j in 0..height {
+        let row = &mut out[j * width..(j + 1) * width];
+        f[..width].copy_from_slice(row);
+        dt_1d(&f[..width], &mut d[..width], &mut v, &mut z);
+        row.copy_from_slice(&d[..width]);
+    }
+    out
+}
+
+/// One-dimensional squared distance transform `d[q] = min_p (q - p)² + f[p]`.
+fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
+    let n = f.len();
+    // Parabolas rooted at infinite samples never win; skip them.
+    let mut k: isize = -1;
+    for q in 0..n {
+        if !f[q].is_finite() {
+            continue;
+        }
+        loop {
+            if k < 0 {
+                k = 0;
+                v[0] = q;
+                z[0] = f64::NEG_INFINITY;
+                z[1] = f64::INFINITY;
+                break;
+            }
+            let p = v[k as usize];
+            let s = ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * (q as f64 - p as f64));
+            if s <= z[k as usize] {
+                k -= 1;
+                continue;
+            }
+            k += 1;
+            v[k as usize] = q;
+            z[k as usize] = s;
+            z[k as usize + 1] = f64::INFINITY;
+            break;
+        }
+    }
+    if k < 0 {
+        d.iter_mut().for_each(|x| *x = f64::INFINITY);
+        return;
+    }
+    let mut k = 0usize;
+    for (q, dq) in d.iter_mut().enumerate() {
+        while z[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = v[k];
+        let diff = q as f64 - p as f64;
+        *dq = diff * diff + f[p];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute_force(seed: &[bool], w: usize, h: usize) -> Vec<f64> {
+        (0..w * h)
+            .map(|c| {
+                let (ci, cj) = ((c % w) as f64, (c / w) as f64);
+                (0..w * h)
+                    .filter(|&s| seed[s])
+                    .map(|s| {
+                        let (si, sj) = ((s % w) as f64, (s / w) as f64);
+                        (ci - si).powi(2) + (cj - sj).powi(2)
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn distance_transform_matches_brute_force() {
+        let (w, h) = (13, 7);
+        let mut state = 12345u64;
+        for _ in 0..20 {
+            let seed: Vec<bool> = (0..w * h)
+                .map(|_| {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (state >> 60) == 0
+                })
+                .collect();
+            assert_eq!(squared_distance_transform(&seed, w, h), brute_force(&seed, w, h));
+        }
+        assert!(squared_distance_transform(&[false; 6], 3, 2).iter().all(|d| d.is_infinite()));
+    }
+
+    fn grid(width: usize, height: usize, cells: Vec<u8>) -> OccupancyGrid {
+        OccupancyGrid { resolution: 0.1, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width, height, cells }
+    }
+
+    #[test]
+    fn inflation_blocks_cells_within_robot_radius() {
+        // One obstacle in the middle of a 7x7 grid, radius 0.2 m = 2 cells:
+        // blocked cells are those with (di² + dj²) <= 4, i.e. 13 cells.
+        let mut cells = vec![0u8; 49];
+        cells[3 * 7 + 3] = 100;
+        let t = TraversableGrid::new(&grid(7, 7, cells), &Traversability { robot_radius: 0.2, ..Default::default() });
+        let blocked = (0..49).filter(|&c| t.is_blocked(c)).count();
+        assert_eq!(blocked, 13);
+        assert!(t.is_blocked(3 * 7 + 1) && !t.is_blocked(2 * 7 + 1));
+    }
+
+    #[test]
+    fn thresholds_and_unknown_cells() {
+        let cells = vec![64, 65, UNKNOWN, 0];
+        let g = grid(4, 1, cells);
+        let strict = TraversableGrid::new(&g, &Traversability { robot_radius: 0.0, ..Default::default() });
+        assert_eq!((0..4).map(|c| strict.is_blocked(c)).collect::<Vec<_>>(), [false, true, true, false]);
+        let lenient = TraversableGrid::new(&g, &Traversability { robot_radius: 0.0, allow_unknown: true, ..Default::default() });
+        assert!(!lenient.is_blocked(2));
+    }
+
+    #[test]
+    fn world_grid_round_trip_with_rotated_origin() {
+        let g = OccupancyGrid { resolution: 0.05, origin_x: 1.0, origin_y: -2.0, origin_yaw: std::f64::consts::FRAC_PI_2, width: 10, height: 10, cells: vec![0; 100] };
+        // With the grid rotated +90°, grid +x points along map +y.
+        let p = g.to_world(2.0, 0.0);
+        assert!((p.x - 1.0).abs() < 1e-12 && (p.y - -1.9).abs() < 1e-12);
+        let (gx, gy) = g.to_grid(Point2::new(0.7, -1.5));
+        let back = g.to_world(gx, gy);
+        assert!((back.x - 0.7).abs() < 1e-12 && (back.y - -1.5).abs() < 1e-12);
+    }
+}

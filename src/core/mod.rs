@@ -1,0 +1,39 @@
+//! The planning core: plain synchronous Rust, no protobuf, no async runtime.
+//!
+//! Each paper concept lives in the file named after it:
+//!
+//! | concept | paper | file |
+//! | --- | --- | --- |
+//! | pose graph, graph distance `l(v_r, ·, G)` | Sec. III | [`graph`] |
+//! | occupancy grid, obstacle inflation | Sec. III | [`grid`] |
+//! | map distance `l(p_r, p_τ, M)` by A* | Sec. III | [`map_distance`] |
+//! | candidate construction | Alg. 1 | [`candidates`] |
+//! | loop closure probability `P_LC` | Sec. V-B, Eq. 9 | [`probability`] |
+//! | uncertainty reduction `ΔU` | Eq. 8 | [`uncertainty`] |
+//! | reward `R` and its bound `R_ub` | Eq. 10, Sec. V-D.1 | [`reward`] |
+//! | branch and bound, exhaustive search | Alg. 2 | [`selection`] |
+//! | overall target computation | Alg. 3 | [`planner`] |
+//! | trigger threshold | Sec. VI-A | [`trigger`] |
+
+pub mod candidates;
+pub mod graph;
+pub mod grid;
+pub mod map_distance;
+pub mod params;
+pub mod planner;
+pub mod probability;
+pub mod reward;
+pub mod selection;
+pub mod trigger;
+pub mod uncertainty;
+
+pub use candidates::{Candidate, CandidateSource, Lighthouse};
+pub use graph::{EdgeKind, GraphEdge, Keyframe, Pose, PoseGraph};
+pub use grid::{OccupancyGrid, Traversability};
+pub use params::PlannerParams;
+pub use planner::{Decision, NoTargetReason, PlanningProblem, compute_target, should_trigger};
+pub use selection::{CandidateOutcome, SelectionStrategy};
+pub use trigger::{ThresholdSchedule, ThresholdShape};
+
+/// A point on the grid plane, map frame, metres.
+pub type Point2 = nalgebra::Point2<f64>;

@@ -1,0 +1,207 @@
+//! Alg. 3: the overall target computation, and the trigger decision of
+//! Sec. VI-A built on it.
+
+use crate::core::Point2;
+use crate::core::candidates::{Candidate, Lighthouse, construct_candidates};
+use crate::core::graph::PoseGraph;
+use crate::core::grid::{OccupancyGrid, TraversableGrid, Traversability};
+use crate::core::map_distance::MapDistance;
+use crate::core::params::PlannerParams;
+use crate::core::probability::{LoopClosureModel, TanhExpModel};
+use crate::core::reward::{Score, Scorer};
+use crate::core::selection::{CandidateOutcome, Evaluation, select};
+use crate::core::trigger;
+use crate::core::uncertainty::{DistanceMetric, UncertaintyMetric};
+use std::time::Instant;
+
+/// Everything one planning request carries, validated.
+#[derive(Clone, Debug)]
+pub struct PlanningProblem {
+    /// The pose graph with `v_r`.
+    pub graph: PoseGraph,
+    /// The occupancy grid `M`.
+    pub grid: OccupancyGrid,
+    /// Which cells can be crossed.
+    pub traversability: Traversability,
+    /// The lighthouses `L`.
+    pub lighthouses: Vec<Lighthouse>,
+    /// Planner parameters.
+    pub params: PlannerParams,
+}
+
+/// Why no target was chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NoTargetReason {
+    /// Alg. 1 built no candidate.
+    NoCandidates,
+    /// No candidate is reachable on the map.
+    NoneReachable,
+    /// The robot stands on no free cell (and none is within the snap
+    /// radius), so no search can start.
+    RobotBlocked,
+}
+
+/// A candidate's evaluation at its map distance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Evaluated {
+    /// `l(p_r, p_τ, M)`, metres.
+    pub map_distance: f64,
+    /// `P_LC`, `ΔU` and `R` at `l_M`.
+    pub score: Score,
+}
+
+/// A candidate with what the planner found about it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CandidateReport {
+    /// The candidate of Alg. 1.
+    pub candidate: Candidate,
+    /// Its score at `d`: `R_ub` (Sec. V-D.1).
+    pub upper_bound: Score,
+    /// What selection did with it.
+    pub outcome: CandidateOutcome<Evaluated>,
+}
+
+/// Work counters of one request.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Statistics {
+    /// `N_τ`.
+    pub candidate_count: usize,
+    /// A* searches (`N_bnb` for branch and bound).
+    pub astar_calls: u32,
+    /// Grid cells expanded by all searches.
+    pub cells_expanded: u64,
+    /// Wall time of the computation, seconds.
+    pub compute_seconds: f64,
+}
+
+/// The answer of Alg. 3.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    /// Every candidate, in construction order.
+    pub candidates: Vec<CandidateReport>,
+    /// Index of τ* in `candidates`, or why there is none.
+    pub target: Result<usize, NoTargetReason>,
+    /// Map-frame waypoints from `p_r` to `p_τ*`; empty without a target.
+    pub path: Vec<Point2>,
+    /// Work done.
+    pub statistics: Statistics,
+    /// Indices of keyframes with no graph path to `v_r`.
+    pub disconnected_keyframes: Vec<usize>,
+    /// Ids of lighthouses none of whose keyframes is connected to `v_r`.
+    pub disconnected_lighthouses: Vec<u64>,
+}
+
+impl Decision {
+    /// The chosen candidate τ* and its evaluation.
+    pub fn target(&self) -> Option<(&CandidateReport, &Evaluated)> {
+        let report = &self.candidates[*self.target.as_ref().ok()?];
+        match &report.outcome {
+            CandidateOutcome::Evaluated(e) => Some((report, e)),
+            _ => None,
+        }
+    }
+}
+
+/// The trigger answer of Sec. VI-A.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TriggerDecision {
+    /// Whether `ΔU(τ*)` exceeds the threshold.
+    pub trigger: bool,
+    /// `θ(t)` in force.
+    pub threshold: f64,
+    /// `ΔU(τ*)`, when there is a target.
+    pub reduction: Option<f64>,
+    /// The target computation.
+    pub decision: Decision,
+}
+
+/// Alg. 3 with the paper's distance metric (Eq. 8) and probability model
+/// (Sec. V-B).
+pub fn compute_target(problem: &PlanningProblem) -> Decision {
+    let model = TanhExpModel {
+        view_score_gain: problem.params.view_score_gain,
+        length_scale: problem.params.loop_closure_length_scale,
+    };
+    compute_target_with(problem, &DistanceMetric, &model)
+}
+
+/// Alg. 3 with any uncertainty metric and probability model.
+pub fn compute_target_with(
+    problem: &PlanningProblem,
+    metric: &dyn UncertaintyMetric,
+    model: &dyn LoopClosureModel,
+) -> Decision {
+    let started = Instant::now();
+    let params = &problem.params;
+    let graph_distance = problem.graph.distances_from_robot();
+    let disconnected_keyframes =
+        graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
+    // Alg. 3 line 1 (Alg. 1).
+    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, params);
+    let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
+    // Alg. 3 line 2: R_ub for every candidate.
+    let upper: Vec<Score> = set.candidates.iter().map(|c| scorer.upper_bound(c)).collect();
+    let mut statistics = Statistics { candidate_count: set.candidates.len(), ..Default::default() };
+    let finish = |candidates: Vec<Candidate>,
+                  outcomes: Vec<CandidateOutcome<Evaluated>>,
+                  target,
+                  path,
+                  mut statistics: Statistics| {
+        statistics.compute_seconds = started.elapsed().as_secs_f64();
+        Decision {
+            candidates: candidates
+                .into_iter()
+                .zip(upper.iter())
+                .zip(outcomes)
+                .map(|((candidate, &upper_bound), outcome)| CandidateReport { candidate, upper_bound, outcome })
+                .collect(),
+            target,
+            path,
+            statistics,
+            disconnected_keyframes,
+            disconnected_lighthouses: set.disconnected_lighthouses,
+        }
+    };
+    if set.candidates.is_empty() {
+        return finish(set.candidates, Vec::new(), Err(NoTargetReason::NoCandidates), Vec::new(), statistics);
+    }
+
+    // The grid is prepared only once candidates exist.
+    let free = TraversableGrid::new(&problem.grid, &problem.traversability);
+    let mut search = MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius);
+    let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
+    let Some(start) = search.anchor(robot_point) else {
+        let outcomes = set.candidates.iter().map(|_| CandidateOutcome::Unreachable).collect();
+        return finish(set.candidates, outcomes, Err(NoTargetReason::RobotBlocked), Vec::new(), statistics);
+    };
+
+    // Alg. 3 line 3 (Alg. 2 or the exhaustive reference).
+    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+    let selection = select(params.strategy, &bounds, |i| {
+        let candidate = &set.candidates[i];
+        let goal = search.anchor(candidate.position)?;
+        let path = search.shortest_path(&start, &goal)?;
+        // Rounding aside, a path is never shorter than the straight line;
+        // clamp so that R <= R_ub holds exactly.
+        let map_distance = path.length.max(candidate.euclidean_distance);
+        let score = scorer.score(candidate, map_distance);
+        Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
+    });
+    statistics.astar_calls = search.astar_calls();
+    statistics.cells_expanded = search.cells_expanded();
+    let (target, path) = match selection.best {
+        Some((i, path)) => (Ok(i), search.waypoints(robot_point, &path, set.candidates[i].position)),
+        None => (Err(NoTargetReason::NoneReachable), Vec::new()),
+    };
+    finish(set.candidates, selection.outcomes, target, path, statistics)
+}
+
+/// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
+/// threshold at `seconds_since_last_loop_closure`.
+pub fn should_trigger(problem: &PlanningProblem, seconds_since_last_loop_closure: f64) -> TriggerDecision {
+    let decision = compute_target(problem);
+    let threshold = problem.params.trigger_schedule.threshold(seconds_since_last_loop_closure);
+    let reduction = decision.target().map(|(_, e)| e.score.reduction);
+    let trigger = reduction.is_some_and(|du| trigger::should_trigger(du, threshold));
+    TriggerDecision { trigger, threshold, reduction, decision }
+}

@@ -1,0 +1,100 @@
+//! The probability of getting a loop closure, `P_LC` (Sec. V-B, Eq. 9).
+
+/// A model of the probability of closing a loop at one keyframe.
+///
+/// Branch and bound relies on two properties, which every implementation
+/// must keep: the value lies in [0, 1], and it does not increase with
+/// `l_minus` (more uncertainty never makes a loop closure likelier).
+pub trait LoopClosureModel: Send + Sync {
+    /// `P_LC` for a keyframe with view score `view_score` whose relative
+    /// uncertainty to the robot's future pose is `l_minus` metres.
+    fn keyframe_probability(&self, view_score: f64, l_minus: f64) -> f64;
+}
+
+/// The paper's model (Sec. V-B, the formula before Eq. 9):
+/// `P_LC(p_v) = tanh(c_v s_v) · exp(-l_-² / c_l²)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TanhExpModel {
+    /// `c_v`, dimensionless, > 0.
+    pub view_score_gain: f64,
+    /// `c_l`, metres, > 0.
+    pub length_scale: f64,
+}
+
+impl LoopClosureModel for TanhExpModel {
+    fn keyframe_probability(&self, view_score: f64, l_minus: f64) -> f64 {
+        // Sec. V-B: tanh(c_v s_v) × exp(-l_-² / c_l²).
+        let p = (self.view_score_gain * view_score).tanh()
+            * (-(l_minus / self.length_scale).powi(2)).exp();
+        p.clamp(0.0, 1.0)
+    }
+}
+
+/// `l_-(p'_r, p_v, G') = l(p_r, p_v, G) + l(p_r, p'_r, M)` (Sec. V-B): the
+/// uncertainty between the robot's future pose `p'_r` (at the candidate,
+/// after travelling `travel` metres) and keyframe `v`, before the loop
+/// closure: out along the graph, back along the map.
+pub fn l_minus(graph_distance: f64, travel: f64) -> f64 {
+    graph_distance + travel
+}
+
+/// Eq. 9: `P_LC(p_τ) = 1 - Π_i (1 - P_LC(p_{v_i}))` over the cluster's
+/// keyframes, given as `(view score s_v, graph distance l(p_r, p_v, G))`.
+pub fn cluster_probability(
+    model: &dyn LoopClosureModel,
+    members: impl IntoIterator<Item = (f64, f64)>,
+    travel: f64,
+) -> f64 {
+    let miss: f64 = members
+        .into_iter()
+        .map(|(s, l_g)| 1.0 - model.keyframe_probability(s, l_minus(l_g, travel)))
+        .product();
+    (1.0 - miss).clamp(0.0, 1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MODEL: TanhExpModel = TanhExpModel { view_score_gain: 2.0, length_scale: 10.0 };
+
+    #[test]
+    fn keyframe_probability_by_hand() {
+        // s_v = 0.5, c_v = 2: tanh(1) = 0.7615941559557649.
+        // l_G = 4, travel 2: l_- = 6, c_l = 10: exp(-0.36) = 0.6976763260710310.
+        // Product: 0.5313462126843859.
+        let p = MODEL.keyframe_probability(0.5, l_minus(4.0, 2.0));
+        assert!((p - 0.7615941559557649 * 0.6976763260710310).abs() < 1e-15);
+        assert!((p - 0.5313462126843859).abs() < 1e-15);
+    }
+
+    #[test]
+    fn cluster_probability_eq9_by_hand() {
+        // Two keyframes: s = 1 with l_G = 0 and s = 0.25 with l_G = 10;
+        // travel 0. P_1 = tanh(2) · 1 = 0.9640275800758169;
+        // P_2 = tanh(0.5) · exp(-1) = 0.46211715726000974 · 0.36787944117144233
+        //     = 0.17000340...
+        // Eq. 9: 1 - (1 - P_1)(1 - P_2) = 1 - 0.0359724199 · 0.8299966 = 0.970143...
+        let p = cluster_probability(&MODEL, [(1.0, 0.0), (0.25, 10.0)], 0.0);
+        let p1 = 2.0f64.tanh();
+        let p2 = 0.5f64.tanh() * (-1.0f64).exp();
+        assert!((p - (1.0 - (1.0 - p1) * (1.0 - p2))).abs() < 1e-15);
+        assert!((p - 0.970143).abs() < 1e-6);
+    }
+
+    #[test]
+    fn empty_cluster_and_zero_view_score_give_zero() {
+        assert_eq!(cluster_probability(&MODEL, [], 1.0), 0.0);
+        assert_eq!(MODEL.keyframe_probability(0.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn probability_falls_with_travel() {
+        let mut last = 1.0;
+        for k in 0..50 {
+            let p = cluster_probability(&MODEL, [(0.9, 3.0), (0.4, 7.0)], k as f64);
+            assert!((0.0..=1.0).contains(&p) && p <= last);
+            last = p;
+        }
+    }
+}

@@ -1,0 +1,19 @@
+//! alc: probabilistic active loop closure planning as a gRPC service.
+//!
+//! * [`core`] — the planning core of the paper, plain synchronous Rust.
+//! * [`api`] — the protobuf adapter: validation, conversion, the tonic
+//!   service.
+//! * [`server`] — the server: reflection, health, shutdown.
+
+pub mod api;
+pub mod core;
+pub mod server;
+
+/// Generated protobuf messages and gRPC stubs of `proto/alc/v1/alc.proto`.
+pub mod proto {
+    #![allow(missing_docs, clippy::all)]
+    tonic::include_proto!("alc.v1");
+
+    /// Encoded descriptor set of the proto, served by gRPC reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("alc_descriptor");
+}
