@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod core;
+pub mod scenarios;
 pub mod server;
 
 /// Generated protobuf messages and gRPC stubs of `proto/alc/v1/alc.proto`.

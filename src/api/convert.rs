@@ -1,0 +1,342 @@
+//! Requests to planning problems: every field checked, every rejection
+//! naming its field path. Nothing below this module sees a proto type.
+
+use crate::api::error::{Checked, FieldError, finite, param};
+use crate::core::{
+    self, EdgeKind, GraphEdge, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
+    PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
+};
+use crate::proto;
+use nalgebra::{DMatrix, Isometry2, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
+use std::collections::HashMap;
+use std::collections::hash_map::Entry;
+
+/// How far from 1 a quaternion's norm may be.
+pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-5;
+
+/// The parts shared by both requests.
+struct Parts {
+    graph: Option<proto::PoseGraph>,
+    map: Option<proto::OccupancyGrid>,
+    traversability: Option<proto::Traversability>,
+    lighthouses: Vec<proto::Lighthouse>,
+    parameters: Option<proto::PlannerParameters>,
+}
+
+/// Validates a ComputeTarget request. The map cells are moved, not copied.
+pub fn compute_target_problem(r: proto::ComputeTargetRequest) -> Checked<PlanningProblem> {
+    problem(Parts {
+        graph: r.graph,
+        map: r.map,
+        traversability: r.traversability,
+        lighthouses: r.lighthouses,
+        parameters: r.parameters,
+    })
+}
+
+/// Validates a ShouldTrigger request; also returns the seconds since the last
+/// active loop closure.
+pub fn should_trigger_problem(r: proto::ShouldTriggerRequest) -> Checked<(PlanningProblem, f64)> {
+    let seconds = finite("seconds_since_last_loop_closure", r.seconds_since_last_loop_closure)?;
+    if seconds < 0.0 {
+        return Err(FieldError::new("seconds_since_last_loop_closure", format!("must be >= 0, got {seconds}")));
+    }
+    let p = problem(Parts {
+        graph: r.graph,
+        map: r.map,
+        traversability: r.traversability,
+        lighthouses: r.lighthouses,
+        parameters: r.parameters,
+    })?;
+    Ok((p, seconds))
+}
+
+fn problem(parts: Parts) -> Checked<PlanningProblem> {
+    let graph = parts.graph.ok_or_else(|| FieldError::new("graph", "required"))?;
+    let (graph, ids) = pose_graph(graph).map_err(|e| e.within("graph"))?;
+    let map = parts.map.ok_or_else(|| FieldError::new("map", "required"))?;
+    let grid = occupancy_grid(map).map_err(|e| e.within("map"))?;
+    let traversability =
+        traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
+    let lighthouses = lighthouses(&parts.lighthouses, &ids)?;
+    let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
+    Ok(PlanningProblem { graph, grid, traversability, lighthouses, params })
+}
+
+/// Keyframe ids to their indices.
+type IdIndex = HashMap<u64, usize>;
+
+fn pose_graph(g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
+    let mut ids: IdIndex = HashMap::with_capacity(g.keyframes.len());
+    let mut keyframes = Vec::with_capacity(g.keyframes.len());
+    let mut spatial_graph: Option<bool> = None;
+    for (i, kf) in g.keyframes.iter().enumerate() {
+        let at = |e: FieldError| e.within(format_args!("keyframes[{i}]"));
+        match ids.entry(kf.id) {
+            Entry::Occupied(o) => {
+                return Err(at(FieldError::new("id", format!("duplicate id {} (also keyframes[{}])", kf.id, o.get()))));
+            }
+            Entry::Vacant(v) => {
+                v.insert(i);
+            }
+        }
+        let pose = match &kf.pose {
+            None => return Err(at(FieldError::new("pose", "required: set planar or spatial"))),
+            Some(proto::keyframe::Pose::Planar(p)) => Pose::Planar(pose2(p).map_err(|e| at(e.within("planar")))?),
+            Some(proto::keyframe::Pose::Spatial(p)) => Pose::Spatial(pose3(p).map_err(|e| at(e.within("spatial")))?),
+        };
+        let spatial = matches!(pose, Pose::Spatial(_));
+        match spatial_graph {
+            None => spatial_graph = Some(spatial),
+            Some(s) if s != spatial => {
+                let (this, first) = if spatial { ("spatial", "planar") } else { ("planar", "spatial") };
+                return Err(at(FieldError::new(this, format!("all keyframes must use the same pose kind; keyframes[0] is {first}"))));
+            }
+            Some(_) => {}
+        }
+        let s = finite("view_score", kf.view_score).map_err(at)?;
+        if !(0.0..=1.0).contains(&s) {
+            return Err(at(FieldError::new("view_score", format!("must be in [0, 1], got {s}"))));
+        }
+        keyframes.push(Keyframe { id: kf.id, pose, view_score: s });
+    }
+    let spatial_graph = spatial_graph.unwrap_or(false);
+
+    let mut edges = Vec::with_capacity(g.edges.len());
+    for (i, e) in g.edges.iter().enumerate() {
+        edges.push(edge(e, &ids, spatial_graph).map_err(|err| err.within(format_args!("edges[{i}]")))?);
+    }
+    let robot_id = g.robot_keyframe_id.ok_or_else(|| FieldError::new("robot_keyframe_id", "required"))?;
+    let robot = *ids
+        .get(&robot_id)
+        .ok_or_else(|| FieldError::new("robot_keyframe_id", format!("unknown keyframe {robot_id}")))?;
+    let graph = PoseGraph::new(keyframes, edges, robot)
+        .map_err(|e| FieldError::new("", format!("inconsistent graph: {e}")))?;
+    Ok((graph, ids))
+}
+
+fn keyframe_index(field: &str, id: u64, ids: &IdIndex) -> Checked<usize> {
+    ids.get(&id).copied().ok_or_else(|| FieldError::new(field, format!("unknown keyframe {id}")))
+}
+
+fn edge(e: &proto::Edge, ids: &IdIndex, spatial_graph: bool) -> Checked<GraphEdge> {
+    let from = keyframe_index("from_id", e.from_id, ids)?;
+    let to = keyframe_index("to_id", e.to_id, ids)?;
+    let kind = match proto::EdgeKind::try_from(e.kind) {
+        Ok(proto::EdgeKind::Odometry) => EdgeKind::Odometry,
+        Ok(proto::EdgeKind::LoopClosure) => EdgeKind::LoopClosure,
+        Ok(proto::EdgeKind::Prior) => EdgeKind::Prior,
+        Ok(proto::EdgeKind::Unspecified) => {
+            return Err(FieldError::new("kind", "required: EDGE_KIND_ODOMETRY, EDGE_KIND_LOOP_CLOSURE or EDGE_KIND_PRIOR"));
+        }
+        Err(_) => return Err(FieldError::new("kind", format!("unknown value {}", e.kind))),
+    };
+    match (kind, from == to) {
+        (EdgeKind::Prior, false) => {
+            return Err(FieldError::new("to_id", format!("a prior must have to_id == from_id ({}), got {}", e.from_id, e.to_id)));
+        }
+        (EdgeKind::Odometry | EdgeKind::LoopClosure, true) => {
+            return Err(FieldError::new("to_id", format!("equals from_id ({}); only a prior may join a keyframe to itself", e.from_id)));
+        }
+        _ => {}
+    }
+    match &e.measurement {
+        None => {}
+        Some(proto::edge::Measurement::PlanarMeasurement(p)) => {
+            if spatial_graph {
+                return Err(FieldError::new("planar_measurement", "the graph's keyframes are 3D; use spatial_measurement"));
+            }
+            pose2(p).map_err(|err| err.within("planar_measurement"))?;
+        }
+        Some(proto::edge::Measurement::SpatialMeasurement(p)) => {
+            if !spatial_graph {
+                return Err(FieldError::new("spatial_measurement", "the graph's keyframes are planar; use planar_measurement"));
+            }
+            pose3(p).map_err(|err| err.within("spatial_measurement"))?;
+        }
+    }
+    if !e.information.is_empty() {
+        information(&e.information, spatial_graph).map_err(|err| err.within("information"))?;
+    }
+    Ok(GraphEdge { from, to, kind })
+}
+
+/// The information matrix from its upper triangle in g2o order (row by row),
+/// checked for finiteness and positive definiteness.
+pub fn information(upper: &[f64], spatial: bool) -> Checked<DMatrix<f64>> {
+    let n = if spatial { 6 } else { 3 };
+    let expected = n * (n + 1) / 2;
+    if upper.len() != expected {
+        let kind = if spatial { "SE(3)" } else { "SE(2)" };
+        return Err(FieldError::new("", format!("must hold {expected} values (upper triangle of {n}x{n} for {kind}), got {}", upper.len())));
+    }
+    let mut m = DMatrix::zeros(n, n);
+    let mut k = 0;
+    for r in 0..n {
+        for c in r..n {
+            let v = finite("", upper[k]).map_err(|e| FieldError::new(format!("[{k}]"), e.problem))?;
+            m[(r, c)] = v;
+            m[(c, r)] = v;
+            k += 1;
+        }
+    }
+    if m.clone().cholesky().is_none() {
+        return Err(FieldError::new("", "must be symmetric positive definite"));
+    }
+    Ok(m)
+}
+
+fn pose2(p: &proto::Pose2D) -> Checked<Isometry2<f64>> {
+    let x = finite("x", p.x)?;
+    let y = finite("y", p.y)?;
+    let yaw = finite("yaw", p.yaw)?;
+    Ok(Isometry2::new(Vector2::new(x, y), yaw))
+}
+
+fn pose3(p: &proto::Pose3D) -> Checked<Isometry3<f64>> {
+    let t = p.position.as_ref().ok_or_else(|| FieldError::new("position", "required"))?;
+    let t = Translation3::new(
+        finite("position.x", t.x)?,
+        finite("position.y", t.y)?,
+        finite("position.z", t.z)?,
+    );
+    let q = p.orientation.as_ref().ok_or_else(|| FieldError::new("orientation", "required"))?;
+    let q = Quaternion::new(
+        finite("orientation.w", q.w)?,
+        finite("orientation.x", q.x)?,
+        finite("orientation.y", q.y)?,
+        finite("orientation.z", q.z)?,
+    );
+    let norm = q.norm();
+    if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+        return Err(FieldError::new("orientation", format!("must be a unit quaternion, norm is {norm}")));
+    }
+    Ok(Isometry3::from_parts(t, UnitQuaternion::from_quaternion(q)))
+}
+
+fn occupancy_grid(mut m: proto::OccupancyGrid) -> Checked<OccupancyGrid> {
+    let resolution = finite("resolution", m.resolution)?;
+    if resolution <= 0.0 {
+        return Err(FieldError::new("resolution", format!("must be > 0, got {resolution}")));
+    }
+    let origin = m.origin.unwrap_or_default();
+    let origin_x = finite("origin.x", origin.x)?;
+    let origin_y = finite("origin.y", origin.y)?;
+    let origin_yaw = finite("origin.yaw", origin.yaw)?;
+    if m.width == 0 {
+        return Err(FieldError::new("width", "must be > 0"));
+    }
+    if m.height == 0 {
+        return Err(FieldError::new("height", "must be > 0"));
+    }
+    let cells = u64::from(m.width) * u64::from(m.height);
+    if m.data.len() as u64 != cells {
+        return Err(FieldError::new(
+            "data",
+            format!("must hold width * height = {} * {} = {cells} cells, got {}", m.width, m.height, m.data.len()),
+        ));
+    }
+    if let Some(k) = m.data.iter().position(|&c| c > 100 && c != core::grid::UNKNOWN) {
+        return Err(FieldError::new(
+            format!("data[{k}]"),
+            format!("must be -1 (unknown) or 0..100, got {}", m.data[k] as i8),
+        ));
+    }
+    Ok(OccupancyGrid {
+        resolution,
+        origin_x,
+        origin_y,
+        origin_yaw,
+        width: m.width as usize,
+        height: m.height as usize,
+        cells: std::mem::take(&mut m.data),
+    })
+}
+
+fn traversability(t: proto::Traversability) -> Checked<Traversability> {
+    let d = Traversability::default();
+    let occupied_threshold = match t.occupied_threshold {
+        None => d.occupied_threshold,
+        Some(v @ 1..=100) => v as u8,
+        Some(v) => return Err(FieldError::new("occupied_threshold", format!("must be in 1..100, got {v}"))),
+    };
+    Ok(Traversability {
+        occupied_threshold,
+        allow_unknown: t.allow_unknown.unwrap_or(d.allow_unknown),
+        robot_radius: param("robot_radius", t.robot_radius, d.robot_radius, ">= 0", |v| v >= 0.0)?,
+        snap_radius: param("snap_radius", t.snap_radius, d.snap_radius, ">= 0", |v| v >= 0.0)?,
+    })
+}
+
+fn lighthouses(ls: &[proto::Lighthouse], ids: &IdIndex) -> Checked<Vec<Lighthouse>> {
+    let mut seen: HashMap<u64, usize> = HashMap::with_capacity(ls.len());
+    let mut out = Vec::with_capacity(ls.len());
+    for (i, l) in ls.iter().enumerate() {
+        let at = |e: FieldError| e.within(format_args!("lighthouses[{i}]"));
+        if let Some(j) = seen.insert(l.id, i) {
+            return Err(at(FieldError::new("id", format!("duplicate id {} (also lighthouses[{j}])", l.id))));
+        }
+        if l.keyframe_ids.is_empty() {
+            return Err(at(FieldError::new("keyframe_ids", "must name at least one keyframe")));
+        }
+        let keyframes = l
+            .keyframe_ids
+            .iter()
+            .enumerate()
+            .map(|(k, &id)| keyframe_index(&format!("keyframe_ids[{k}]"), id, ids))
+            .collect::<Checked<Vec<usize>>>()
+            .map_err(at)?;
+        out.push(Lighthouse { id: l.id, keyframes });
+    }
+    Ok(out)
+}
+
+fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
+    let d = PlannerParams::default();
+    let strategy = match proto::SelectionStrategy::try_from(p.strategy) {
+        Ok(proto::SelectionStrategy::Unspecified | proto::SelectionStrategy::BranchAndBound) => {
+            SelectionStrategy::BranchAndBound
+        }
+        Ok(proto::SelectionStrategy::Exhaustive) => SelectionStrategy::Exhaustive,
+        Err(_) => return Err(FieldError::new("strategy", format!("unknown value {}", p.strategy))),
+    };
+    let downsample_stride = match p.downsample_stride {
+        None => d.downsample_stride,
+        Some(0) => return Err(FieldError::new("downsample_stride", "must be >= 1, got 0")),
+        Some(v) => v as usize,
+    };
+    let max_cluster = PlannerParams::MAX_CLUSTER_RADIUS;
+    Ok(PlannerParams {
+        max_euclidean_range: param("max_euclidean_range", p.max_euclidean_range, d.max_euclidean_range, "> 0", |v| v > 0.0)?,
+        min_graph_distance: param("min_graph_distance", p.min_graph_distance, d.min_graph_distance, ">= 0", |v| v >= 0.0)?,
+        min_view_score: param("min_view_score", p.min_view_score, d.min_view_score, "in [0, 1]", |v| (0.0..=1.0).contains(&v))?,
+        downsample_stride,
+        cluster_radius: param("cluster_radius", p.cluster_radius, d.cluster_radius, &format!("in [0, {max_cluster}]"), |v| {
+            (0.0..=max_cluster).contains(&v)
+        })?,
+        view_score_gain: param("view_score_gain", p.view_score_gain, d.view_score_gain, "> 0", |v| v > 0.0)?,
+        loop_closure_length_scale: param(
+            "loop_closure_length_scale",
+            p.loop_closure_length_scale,
+            d.loop_closure_length_scale,
+            "> 0",
+            |v| v > 0.0,
+        )?,
+        travel_cost_weight: param("travel_cost_weight", p.travel_cost_weight, d.travel_cost_weight, ">= 0", |v| v >= 0.0)?,
+        strategy,
+        trigger_schedule: schedule(p.trigger_schedule.unwrap_or_default()).map_err(|e| e.within("trigger_schedule"))?,
+    })
+}
+
+fn schedule(s: proto::ThresholdSchedule) -> Checked<ThresholdSchedule> {
+    let d = ThresholdSchedule::default();
+    let shape = match proto::ThresholdShape::try_from(s.shape) {
+        Ok(proto::ThresholdShape::Unspecified | proto::ThresholdShape::Exponential) => ThresholdShape::Exponential,
+        Ok(proto::ThresholdShape::Linear) => ThresholdShape::Linear,
+        Err(_) => return Err(FieldError::new("shape", format!("unknown value {}", s.shape))),
+    };
+    let floor = param("floor", s.floor, d.floor, ">= 0", |v| v >= 0.0)?;
+    let initial = param("initial", s.initial, d.initial.max(floor), &format!(">= floor ({floor})"), |v| v >= floor)?;
+    let time_constant = param("time_constant", s.time_constant, d.time_constant, "> 0", |v| v > 0.0)?;
+    Ok(ThresholdSchedule { shape, initial, floor, time_constant })
+}

@@ -1,0 +1,52 @@
+//! The tonic service: validation and planning run on the blocking pool, off
+//! the async runtime's worker threads.
+
+use crate::api::{convert, response};
+use crate::core;
+use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
+use tonic::{Request, Response, Status};
+
+/// The `alc.v1.ActiveLoopClosure` service. Stateless: every request carries
+/// all it needs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct AlcService;
+
+/// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
+/// bad input) becomes INTERNAL for this request; the server keeps serving.
+async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + Send + 'static) -> Result<T, Status> {
+    tokio::task::spawn_blocking(work).await.map_err(|e| {
+        tracing::error!(error = %e, "planning task failed");
+        Status::internal("planning failed unexpectedly")
+    })?
+}
+
+#[tonic::async_trait]
+impl ActiveLoopClosure for AlcService {
+    async fn compute_target(
+        &self,
+        request: Request<proto::ComputeTargetRequest>,
+    ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
+        let request = request.into_inner();
+        let reply = blocking(move || {
+            let problem = convert::compute_target_problem(request)?;
+            let decision = core::compute_target(&problem);
+            Ok(response::compute_target_response(&problem.graph, &decision))
+        })
+        .await?;
+        Ok(Response::new(reply))
+    }
+
+    async fn should_trigger(
+        &self,
+        request: Request<proto::ShouldTriggerRequest>,
+    ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
+        let request = request.into_inner();
+        let reply = blocking(move || {
+            let (problem, seconds) = convert::should_trigger_problem(request)?;
+            let decision = core::should_trigger(&problem, seconds);
+            Ok(response::should_trigger_response(&problem.graph, &decision))
+        })
+        .await?;
+        Ok(Response::new(reply))
+    }
+}

@@ -1,0 +1,976 @@
+//! Property tests of the planning core over randomized planning scenarios.
+//!
+//! Every scenario is a small occupancy grid (random rectangles of occupied,
+//! free-but-noisy and unknown cells, plus scattered unknown cells), a random
+//! walk of keyframes with odometry edges, a few loop closures and priors,
+//! sometimes disconnected keyframes, 0-3 lighthouses and random planner and
+//! traversability parameters within their valid ranges.
+//!
+//! Besides the core's own invariants, the properties compare the core with
+//! independent brute-force references written here from the documented
+//! semantics: graph distances (Dijkstra over an adjacency matrix), Alg. 1
+//! (no bucketing), the traversable mask (no distance transform), anchoring
+//! (scan of the whole grid) and map distances (one Dijkstra over the grid
+//! from the robot's cell), and Eq. 9 / Eq. 10 evaluated from scratch.
+
+use alc::core::planner::{CandidateReport, Decision, Evaluated};
+use alc::core::reward::Score;
+use alc::core::*;
+use nalgebra::{Isometry2, Isometry3, Translation3, UnitQuaternion, Vector2};
+use proptest::prelude::*;
+use proptest::sample::Index;
+use proptest::test_runner::TestCaseError;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+use std::f64::consts::{PI, SQRT_2};
+
+// ---------------------------------------------------------------------------
+// Scenario generation
+// ---------------------------------------------------------------------------
+
+/// A rectangle of cells, position and size as fractions of the grid.
+#[derive(Clone, Debug)]
+struct Rect {
+    x: f64,
+    y: f64,
+    w: f64,
+    h: f64,
+    value: u8,
+}
+
+/// One random-walk step: heading change, length (m), view score, id key,
+/// z fraction (for spatial poses).
+type Step = (f64, f64, f64, u16, f64);
+
+#[derive(Clone, Debug)]
+struct Spec {
+    width: usize,
+    height: usize,
+    resolution: f64,
+    origin: (f64, f64, f64),
+    rects: Vec<Rect>,
+    unknown: Vec<(f64, f64)>,
+    start: (f64, f64),
+    steps: Vec<Step>,
+    through_free: bool,
+    spatial: Option<f64>,
+    ascending_ids: bool,
+    loops: Vec<(Index, Index)>,
+    /// Keyframes with no edge to the trajectory: position fractions, view
+    /// score, id key.
+    detached: Vec<(f64, f64, f64, u16)>,
+    /// Link the first two detached keyframes with an odometry edge.
+    link_detached: bool,
+    priors: bool,
+    /// `None`: the robot is the last keyframe of the walk.
+    robot: Option<Index>,
+    lighthouses: Vec<(u64, Vec<Index>)>,
+    params: PlannerParams,
+    traversability: Traversability,
+}
+
+fn score_strategy() -> impl Strategy<Value = f64> {
+    prop_oneof![1 => Just(0.0), 1 => Just(1.0), 6 => 0.0f64..=1.0]
+}
+
+fn rect_strategy() -> impl Strategy<Value = Rect> {
+    (
+        0.0f64..1.0,
+        0.0f64..1.0,
+        0.0f64..0.4,
+        0.0f64..0.4,
+        prop_oneof![5 => Just(100u8), 2 => 0u8..=100, 1 => Just(0xFFu8)],
+    )
+        .prop_map(|(x, y, w, h, value)| Rect { x, y, w, h, value })
+}
+
+fn params_strategy() -> impl Strategy<Value = (PlannerParams, Traversability)> {
+    let planner = (
+        1.0001f64..30.0,
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=10.0],
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=1.0],
+        1usize..=6,
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=2.0],
+        0.1001f64..5.0,
+        1.0001f64..50.0,
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=1.0],
+    );
+    let trav = (
+        prop_oneof![3 => Just(65u8), 1 => 1u8..=100],
+        any::<bool>(),
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=0.4],
+        prop_oneof![1 => Just(0.0), 4 => 0.0f64..=1.0],
+    );
+    (planner, trav).prop_map(|((c_e, c_g, c_s, stride, radius, c_v, c_l, c_t), (thr, unk, rr, snap))| {
+        (
+            PlannerParams {
+                max_euclidean_range: c_e,
+                min_graph_distance: c_g,
+                min_view_score: c_s,
+                downsample_stride: stride,
+                cluster_radius: radius,
+                view_score_gain: c_v,
+                loop_closure_length_scale: c_l,
+                travel_cost_weight: c_t,
+                ..PlannerParams::default()
+            },
+            Traversability { occupied_threshold: thr, allow_unknown: unk, robot_radius: rr, snap_radius: snap },
+        )
+    })
+}
+
+fn spec_strategy() -> impl Strategy<Value = Spec> {
+    let grid = (
+        5usize..=60,
+        5usize..=60,
+        0.1f64..=0.25,
+        (-3.0f64..3.0, -3.0f64..3.0, prop_oneof![3 => Just(0.0), 1 => -PI..PI]),
+        prop::collection::vec(rect_strategy(), 0..6),
+        prop::collection::vec((0.0f64..1.0, 0.0f64..1.0), 0..10),
+    );
+    let walk = (
+        (-0.1f64..1.1, -0.1f64..1.1),
+        prop::collection::vec((-1.5f64..1.5, 0.0f64..0.5, score_strategy(), 0u16..8, 0.0f64..1.0), 9..150),
+        any::<bool>(),
+        prop_oneof![3 => Just(None), 1 => (0.0f64..2.0).prop_map(Some)],
+        any::<bool>(),
+    );
+    let topology = (
+        prop::collection::vec((any::<Index>(), any::<Index>()), 0..5),
+        prop::collection::vec((-0.1f64..1.1, -0.1f64..1.1, score_strategy(), 0u16..8), 0..3),
+        any::<bool>(),
+        any::<bool>(),
+        prop_oneof![3 => Just(None), 1 => any::<Index>().prop_map(Some)],
+        prop::collection::vec((0u64..100, prop::collection::vec(any::<Index>(), 1..6)), 0..=3),
+    );
+    (grid, walk, topology, params_strategy()).prop_map(
+        |(
+            (width, height, resolution, origin, rects, unknown),
+            (start, steps, through_free, spatial, ascending_ids),
+            (loops, detached, link_detached, priors, robot, lighthouses),
+            (params, traversability),
+        )| Spec {
+            width,
+            height,
+            resolution,
+            origin,
+            rects,
+            unknown,
+            start,
+            steps,
+            through_free,
+            spatial,
+            ascending_ids,
+            loops,
+            detached,
+            link_detached,
+            priors,
+            robot,
+            lighthouses,
+            params,
+            traversability,
+        },
+    )
+}
+
+fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
+    let (w, h, res) = (spec.width, spec.height, spec.resolution);
+    let mut cells = vec![0u8; w * h];
+    for r in &spec.rects {
+        let x0 = (r.x * w as f64) as usize;
+        let y0 = (r.y * h as f64) as usize;
+        let x1 = (x0 + (r.w * w as f64).ceil() as usize).min(w);
+        let y1 = (y0 + (r.h * h as f64).ceil() as usize).min(h);
+        for j in y0..y1 {
+            for i in x0..x1 {
+                cells[j * w + i] = r.value;
+            }
+        }
+    }
+    for &(fx, fy) in &spec.unknown {
+        let (i, j) = ((fx * w as f64) as usize, (fy * h as f64) as usize);
+        cells[j * w + i] = 0xFF;
+    }
+    let grid = OccupancyGrid {
+        resolution: res,
+        origin_x: spec.origin.0,
+        origin_y: spec.origin.1,
+        origin_yaw: spec.origin.2,
+        width: w,
+        height: h,
+        cells,
+    };
+
+    // The walk runs in the grid's metric frame and is mapped to the world.
+    let (ext_x, ext_y) = (w as f64 * res, h as f64 * res);
+    let raw_free = |x: f64, y: f64| {
+        let (i, j) = ((x / res).floor(), (y / res).floor());
+        if i < 0.0 || j < 0.0 || i >= w as f64 || j >= h as f64 {
+            return false;
+        }
+        let c = grid.cells[j as usize * w + i as usize];
+        c != 0xFF && c < spec.traversability.occupied_threshold
+    };
+    let clamp = |x: f64, y: f64| (x.clamp(-0.3, ext_x + 0.3), y.clamp(-0.3, ext_y + 0.3));
+    let mut p = (spec.start.0 * ext_x, spec.start.1 * ext_y);
+    let mut heading = 0.0f64;
+    let mut local: Vec<(f64, f64)> = vec![p];
+    for &(turn, len, ..) in &spec.steps {
+        heading += turn;
+        let mut next = p;
+        for k in 0..4 {
+            let a = heading + k as f64 * PI / 2.0;
+            let q = clamp(p.0 + len * a.cos(), p.1 + len * a.sin());
+            if !spec.through_free || raw_free(q.0, q.1) {
+                next = q;
+                heading = a;
+                break;
+            }
+        }
+        p = next;
+        local.push(p);
+    }
+    let n = local.len();
+    let key_of = |k: usize| if k == 0 { 0 } else { spec.steps[k - 1].3 };
+    let score_of = |k: usize| if k == 0 { 0.7 } else { spec.steps[k - 1].2 };
+    let z_of = |k: usize| if k == 0 { 0.0 } else { spec.steps[k - 1].4 };
+    let id = |k: usize, key: u16| if spec.ascending_ids { 100 + k as u64 } else { key as u64 * 1000 + k as u64 };
+    let pose = |x: f64, y: f64, yaw: f64, zf: f64| {
+        let wp = grid.to_world(x / res, y / res);
+        match spec.spatial {
+            None => Pose::Planar(Isometry2::new(Vector2::new(wp.x, wp.y), yaw)),
+            Some(amp) => Pose::Spatial(Isometry3::from_parts(
+                Translation3::new(wp.x, wp.y, amp * zf),
+                UnitQuaternion::from_euler_angles(0.2 * zf, -0.1 * zf, yaw),
+            )),
+        }
+    };
+    let mut keyframes: Vec<Keyframe> = (0..n)
+        .map(|k| Keyframe {
+            id: id(k, key_of(k)),
+            pose: pose(local[k].0, local[k].1, 0.3 * k as f64, z_of(k)),
+            view_score: score_of(k),
+        })
+        .collect();
+    for (d, &(fx, fy, s, key)) in spec.detached.iter().enumerate() {
+        keyframes.push(Keyframe {
+            id: id(n + d, key),
+            pose: pose(fx * ext_x, fy * ext_y, 1.0, 0.5),
+            view_score: s,
+        });
+    }
+    let total = keyframes.len();
+    let mut edges: Vec<GraphEdge> =
+        (1..n).map(|k| GraphEdge { from: k - 1, to: k, kind: EdgeKind::Odometry }).collect();
+    for (a, b) in &spec.loops {
+        edges.push(GraphEdge { from: a.index(n), to: b.index(n), kind: EdgeKind::LoopClosure });
+    }
+    if spec.priors {
+        edges.push(GraphEdge { from: 0, to: 0, kind: EdgeKind::Prior });
+        edges.push(GraphEdge { from: n - 1, to: 0, kind: EdgeKind::Prior });
+    }
+    if spec.link_detached && spec.detached.len() >= 2 {
+        edges.push(GraphEdge { from: n, to: n + 1, kind: EdgeKind::Odometry });
+    }
+    let robot = spec.robot.as_ref().map_or(n - 1, |i| i.index(total));
+    let lighthouses = spec
+        .lighthouses
+        .iter()
+        .map(|(lid, kfs)| Lighthouse { id: *lid, keyframes: kfs.iter().map(|i| i.index(total)).collect() })
+        .collect();
+    let graph = PoseGraph::new(keyframes, edges, robot).expect("indices are in range");
+    PlanningProblem {
+        graph,
+        grid,
+        traversability: spec.traversability,
+        lighthouses,
+        params: PlannerParams { strategy, ..spec.params },
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Independent references
+// ---------------------------------------------------------------------------
+
+#[derive(Clone, Copy, PartialEq)]
+struct Key(f64, usize);
+impl Eq for Key {}
+impl Ord for Key {
+    fn cmp(&self, other: &Self) -> Ordering {
+        // Min-heap on the distance.
+        other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
+    }
+}
+impl PartialOrd for Key {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+/// `l(v_r, v, G)` by O(V²) Dijkstra over the non-prior edges, lengths
+/// between 3D positions.
+fn reference_graph_distances(g: &PoseGraph) -> Vec<f64> {
+    let kfs = g.keyframes();
+    let n = kfs.len();
+    let mut adj = vec![vec![f64::INFINITY; n]; n];
+    for e in g.edges() {
+        if e.kind == EdgeKind::Prior || e.from == e.to {
+            continue;
+        }
+        let l = (kfs[e.from].pose.position() - kfs[e.to].pose.position()).norm();
+        adj[e.from][e.to] = adj[e.from][e.to].min(l);
+        adj[e.to][e.from] = adj[e.to][e.from].min(l);
+    }
+    let mut dist = vec![f64::INFINITY; n];
+    let mut done = vec![false; n];
+    dist[g.robot()] = 0.0;
+    loop {
+        let Some(u) = (0..n).filter(|&i| !done[i] && dist[i].is_finite()).min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+        else {
+            break;
+        };
+        done[u] = true;
+        for v in 0..n {
+            if adj[u][v].is_finite() && dist[u] + adj[u][v] < dist[v] {
+                dist[v] = dist[u] + adj[u][v];
+            }
+        }
+    }
+    dist
+}
+
+/// A candidate as Alg. 1 defines it: source, representative, member indices.
+#[derive(Clone, Debug, PartialEq)]
+struct RefCandidate {
+    source: CandidateSource,
+    representative: usize,
+    members: Vec<usize>,
+}
+
+/// Alg. 1 by brute force: lighthouses (connected keyframes, deduplicated, in
+/// order), then every stride-th keyframe in id order that passes line 7,
+/// with all connected keyframes within the cluster radius, in id order.
+fn reference_candidates(p: &PlanningProblem, dist: &[f64]) -> (Vec<RefCandidate>, Vec<u64>) {
+    let kfs = p.graph.keyframes();
+    let robot = kfs[p.graph.robot()].pose.planar_position();
+    let mut out = Vec::new();
+    let mut disconnected = Vec::new();
+    for lh in &p.lighthouses {
+        let mut members: Vec<usize> = Vec::new();
+        for &k in &lh.keyframes {
+            if dist[k].is_finite() && !members.contains(&k) {
+                members.push(k);
+            }
+        }
+        if members.is_empty() {
+            disconnected.push(lh.id);
+        } else {
+            out.push(RefCandidate { source: CandidateSource::Lighthouse(lh.id), representative: members[0], members });
+        }
+    }
+    let mut order: Vec<usize> = (0..kfs.len()).collect();
+    order.sort_by_key(|&i| kfs[i].id);
+    let pr = &p.params;
+    for (rank, &i) in order.iter().enumerate() {
+        if rank % pr.downsample_stride != 0 {
+            continue;
+        }
+        let pi = kfs[i].pose.planar_position();
+        if !(dist[i].is_finite()
+            && (pi - robot).norm() <= pr.max_euclidean_range
+            && kfs[i].view_score >= pr.min_view_score
+            && dist[i] >= pr.min_graph_distance)
+        {
+            continue;
+        }
+        let members: Vec<usize> = order
+            .iter()
+            .copied()
+            .filter(|&m| dist[m].is_finite() && (kfs[m].pose.planar_position() - pi).norm() <= pr.cluster_radius)
+            .collect();
+        out.push(RefCandidate { source: CandidateSource::Cluster { seed: i }, representative: i, members });
+    }
+    (out, disconnected)
+}
+
+/// The traversable mask by brute force: obstacles, inflated (when the
+/// radius is at least one cell) by every obstacle whose centre is within the
+/// radius, and unknown cells unless allowed.
+fn reference_blocked(grid: &OccupancyGrid, t: &Traversability) -> Vec<bool> {
+    let (w, h) = (grid.width as i64, grid.height as i64);
+    let obstacle: Vec<bool> = grid.cells.iter().map(|&c| c != 0xFF && c >= t.occupied_threshold).collect();
+    let rc = t.robot_radius / grid.resolution;
+    let limit = rc * rc * (1.0 + 1e-9);
+    let reach = rc.ceil() as i64 + 1;
+    (0..w * h)
+        .map(|c| {
+            let (i, j) = (c % w, c / w);
+            let inflated = if rc >= 1.0 {
+                let mut hit = false;
+                for dj in -reach..=reach {
+                    for di in -reach..=reach {
+                        let (a, b) = (i + di, j + dj);
+                        if a >= 0 && b >= 0 && a < w && b < h && obstacle[(b * w + a) as usize] {
+                            hit |= ((di * di + dj * dj) as f64) <= limit;
+                        }
+                    }
+                }
+                hit
+            } else {
+                obstacle[c as usize]
+            };
+            inflated || (grid.cells[c as usize] == 0xFF && !t.allow_unknown)
+        })
+        .collect()
+}
+
+/// The anchor by scanning the whole grid: `(cell, offset)`.
+fn reference_anchor(grid: &OccupancyGrid, blocked: &[bool], snap: f64, p: Point2) -> Option<(usize, f64)> {
+    let (gx, gy) = grid.to_grid(p);
+    let (ci, cj) = (gx.floor(), gy.floor());
+    if ci >= 0.0 && cj >= 0.0 && ci < grid.width as f64 && cj < grid.height as f64 {
+        let c = cj as usize * grid.width + ci as usize;
+        if !blocked[c] {
+            return Some((c, (grid.cell_centre(c) - p).norm()));
+        }
+    }
+    let r = snap / grid.resolution;
+    let mut best: Option<(f64, usize)> = None;
+    for c in 0..blocked.len() {
+        if blocked[c] {
+            continue;
+        }
+        let (i, j) = ((c % grid.width) as f64, (c / grid.width) as f64);
+        let d2 = (i + 0.5 - gx).powi(2) + (j + 0.5 - gy).powi(2);
+        if d2 <= r * r && best.is_none_or(|(b, _)| d2 < b) {
+            best = Some((d2, c));
+        }
+    }
+    best.map(|(d2, c)| (c, d2.sqrt() * grid.resolution))
+}
+
+const MOVES: [(i64, i64); 8] = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
+
+fn free_at(grid: &OccupancyGrid, blocked: &[bool], i: i64, j: i64) -> bool {
+    i >= 0
+        && j >= 0
+        && (i as usize) < grid.width
+        && (j as usize) < grid.height
+        && !blocked[j as usize * grid.width + i as usize]
+}
+
+/// Cell-centre distances from `start` over the 8-connected free cells, no
+/// corner cutting, by Dijkstra.
+fn reference_grid_distances(grid: &OccupancyGrid, blocked: &[bool], start: usize) -> Vec<f64> {
+    let w = grid.width;
+    let res = grid.resolution;
+    let mut dist = vec![f64::INFINITY; blocked.len()];
+    let mut heap = BinaryHeap::new();
+    dist[start] = 0.0;
+    heap.push(Key(0.0, start));
+    while let Some(Key(d, u)) = heap.pop() {
+        if d > dist[u] {
+            continue;
+        }
+        let (i, j) = ((u % w) as i64, (u / w) as i64);
+        for (di, dj) in MOVES {
+            let (a, b) = (i + di, j + dj);
+            if !free_at(grid, blocked, a, b) {
+                continue;
+            }
+            let diagonal = di != 0 && dj != 0;
+            if diagonal && !(free_at(grid, blocked, i + di, j) && free_at(grid, blocked, i, j + dj)) {
+                continue;
+            }
+            let nd = d + if diagonal { SQRT_2 * res } else { res };
+            let v = b as usize * w + a as usize;
+            if nd < dist[v] {
+                dist[v] = nd;
+                heap.push(Key(nd, v));
+            }
+        }
+    }
+    dist
+}
+
+/// What the references say about one problem.
+struct Reference {
+    graph_distance: Vec<f64>,
+    candidates: Vec<RefCandidate>,
+    disconnected_lighthouses: Vec<u64>,
+    blocked: Vec<bool>,
+    /// `None` when the robot cannot be anchored.
+    robot_anchor: Option<(usize, f64)>,
+    /// Per candidate: goal anchor, and the unclamped map distance when a
+    /// path exists.
+    goal_anchor: Vec<Option<(usize, f64)>>,
+    map_length: Vec<Option<f64>>,
+}
+
+fn reference(p: &PlanningProblem) -> Reference {
+    let graph_distance = reference_graph_distances(&p.graph);
+    let (candidates, disconnected_lighthouses) = reference_candidates(p, &graph_distance);
+    let blocked = reference_blocked(&p.grid, &p.traversability);
+    let snap = p.traversability.snap_radius;
+    let kfs = p.graph.keyframes();
+    let robot_anchor = reference_anchor(&p.grid, &blocked, snap, kfs[p.graph.robot()].pose.planar_position());
+    let grid_distance = robot_anchor.map(|(c, _)| reference_grid_distances(&p.grid, &blocked, c));
+    let goal_anchor: Vec<_> = candidates
+        .iter()
+        .map(|c| reference_anchor(&p.grid, &blocked, snap, kfs[c.representative].pose.planar_position()))
+        .collect();
+    let map_length = goal_anchor
+        .iter()
+        .map(|g| {
+            let (_, s_off) = robot_anchor?;
+            let (g_cell, g_off) = (*g)?;
+            let d = grid_distance.as_ref()?[g_cell];
+            d.is_finite().then_some(s_off + d + g_off)
+        })
+        .collect();
+    Reference { graph_distance, candidates, disconnected_lighthouses, blocked, robot_anchor, goal_anchor, map_length }
+}
+
+// ---------------------------------------------------------------------------
+// Helpers
+// ---------------------------------------------------------------------------
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()))
+}
+
+fn score_bits(s: &Score) -> [u64; 4] {
+    [s.travel.to_bits(), s.probability.to_bits(), s.reduction.to_bits(), s.reward.to_bits()]
+}
+
+fn evaluated_bits(e: &Evaluated) -> ([u64; 4], u64) {
+    (score_bits(&e.score), e.map_distance.to_bits())
+}
+
+fn evaluated(r: &CandidateReport) -> Option<&Evaluated> {
+    match &r.outcome {
+        CandidateOutcome::Evaluated(e) => Some(e),
+        _ => None,
+    }
+}
+
+/// Eq. 9 and Eq. 10 from scratch for a candidate at travel `t`:
+/// `(P_LC, ΔU, R)`.
+fn reference_score(p: &PlanningProblem, c: &Candidate, t: f64) -> (f64, f64, f64) {
+    let pr = &p.params;
+    let miss: f64 = c
+        .members
+        .iter()
+        .map(|m| {
+            let l = m.graph_distance + t;
+            1.0 - (pr.view_score_gain * m.view_score).tanh() * (-(l * l) / (pr.loop_closure_length_scale.powi(2))).exp()
+        })
+        .product();
+    let prob = 1.0 - miss;
+    let du = (c.graph_distance - t).max(0.0);
+    (prob, du, -pr.travel_cost_weight * t + prob * du)
+}
+
+fn run(spec: &Spec, strategy: SelectionStrategy) -> (PlanningProblem, Decision) {
+    let p = build(spec, strategy);
+    let d = compute_target(&p);
+    (p, d)
+}
+
+fn config(cases: u32) -> ProptestConfig {
+    // No regression files: this suite owns only this one source file.
+    ProptestConfig { cases, failure_persistence: None, max_shrink_iters: 4096, ..ProptestConfig::default() }
+}
+
+// ---------------------------------------------------------------------------
+// Properties
+// ---------------------------------------------------------------------------
+
+/// Property 1: branch and bound and exhaustive search agree.
+fn check_strategies_agree(spec: &Spec) -> Result<(), TestCaseError> {
+    let (problem, bnb) = run(spec, SelectionStrategy::BranchAndBound);
+    let (_, exh) = run(spec, SelectionStrategy::Exhaustive);
+    let reference = reference(&problem);
+
+    prop_assert_eq!(bnb.target, exh.target, "different targets");
+    prop_assert_eq!(bnb.candidates.len(), exh.candidates.len());
+    for (b, e) in bnb.candidates.iter().zip(&exh.candidates) {
+        prop_assert_eq!(&b.candidate, &e.candidate);
+        prop_assert_eq!(score_bits(&b.upper_bound), score_bits(&e.upper_bound));
+    }
+    prop_assert_eq!(&bnb.path, &exh.path);
+    prop_assert_eq!(&bnb.disconnected_keyframes, &exh.disconnected_keyframes);
+    prop_assert_eq!(&bnb.disconnected_lighthouses, &exh.disconnected_lighthouses);
+    prop_assert_eq!(bnb.statistics.candidate_count, exh.candidates.len());
+    prop_assert_eq!(exh.statistics.candidate_count, exh.candidates.len());
+
+    // The target's reward and map distance are bit-identical.
+    match (bnb.target(), exh.target()) {
+        (Some((_, b)), Some((_, e))) => prop_assert_eq!(evaluated_bits(b), evaluated_bits(e)),
+        (None, None) => prop_assert!(bnb.target.is_err(), "a target index without an evaluation"),
+        _ => prop_assert!(false, "one strategy has an evaluated target, the other not"),
+    }
+
+    // Outcome by outcome: what branch and bound evaluated equals the
+    // exhaustive evaluation; what it pruned could not have won.
+    let best = exh.target().map(|(_, e)| e.score.reward);
+    for (i, (b, e)) in bnb.candidates.iter().zip(&exh.candidates).enumerate() {
+        match &b.outcome {
+            CandidateOutcome::Evaluated(be) => {
+                let ee = evaluated(e);
+                prop_assert!(ee.is_some(), "candidate {} evaluated only by branch and bound", i);
+                prop_assert_eq!(evaluated_bits(be), evaluated_bits(ee.unwrap()));
+            }
+            CandidateOutcome::Unreachable => {
+                prop_assert_eq!(&e.outcome, &CandidateOutcome::Unreachable, "candidate {}", i);
+            }
+            CandidateOutcome::Pruned => {
+                let r = best.expect("pruning needs a best reward");
+                prop_assert!(b.upper_bound.reward < r, "candidate {} pruned with R_ub {} >= R* {}", i, b.upper_bound.reward, r);
+            }
+        }
+        if let Some(r) = best {
+            if b.upper_bound.reward >= r {
+                prop_assert!(b.outcome != CandidateOutcome::Pruned, "candidate {} could tie but was pruned", i);
+            }
+        }
+    }
+
+    // A* calls: one per visited candidate whose goal anchors, none when the
+    // robot itself cannot be anchored.
+    let expected_calls = |d: &Decision| -> u32 {
+        if reference.robot_anchor.is_none() {
+            return 0;
+        }
+        d.candidates
+            .iter()
+            .zip(&reference.goal_anchor)
+            .filter(|(c, g)| c.outcome != CandidateOutcome::Pruned && g.is_some())
+            .count() as u32
+    };
+    prop_assert_eq!(exh.statistics.astar_calls, expected_calls(&exh), "exhaustive A* calls");
+    prop_assert_eq!(bnb.statistics.astar_calls, expected_calls(&bnb), "branch and bound A* calls");
+    prop_assert!(bnb.statistics.astar_calls <= exh.statistics.astar_calls);
+    prop_assert!(bnb.statistics.cells_expanded <= exh.statistics.cells_expanded);
+    Ok(())
+}
+
+/// Property 2: every evaluated candidate obeys the bound and the ranges, and
+/// its numbers are those of Eq. 9 / Eq. 10 at the reference map distance.
+fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
+    let (problem, exh) = run(spec, SelectionStrategy::Exhaustive);
+    let reference = reference(&problem);
+    prop_assert_eq!(exh.candidates.len(), reference.candidates.len());
+
+    match exh.target {
+        Err(NoTargetReason::NoCandidates) => prop_assert!(exh.candidates.is_empty()),
+        Err(NoTargetReason::RobotBlocked) => {
+            prop_assert!(!exh.candidates.is_empty());
+            prop_assert!(reference.robot_anchor.is_none(), "robot reported blocked but anchors");
+        }
+        _ => {
+            prop_assert!(!exh.candidates.is_empty());
+            prop_assert!(reference.robot_anchor.is_some(), "robot cannot be anchored, yet searches ran");
+        }
+    }
+
+    let mut best: Option<(usize, f64)> = None;
+    for (i, report) in exh.candidates.iter().enumerate() {
+        let c = &report.candidate;
+        let ub = &report.upper_bound;
+        for x in [ub.travel, ub.probability, ub.reduction, ub.reward, c.euclidean_distance, c.graph_distance] {
+            prop_assert!(x.is_finite(), "candidate {}: non-finite bound {:?}", i, ub);
+        }
+        prop_assert_eq!(ub.travel.to_bits(), c.euclidean_distance.to_bits());
+        prop_assert!((0.0..=1.0).contains(&ub.probability), "candidate {}: P_LC(d) = {}", i, ub.probability);
+        prop_assert!(ub.reduction >= 0.0, "candidate {}: ΔU(d) = {}", i, ub.reduction);
+        let (p_ub, du_ub, r_ub) = reference_score(&problem, c, c.euclidean_distance);
+        prop_assert!(close(ub.probability, p_ub) && close(ub.reduction, du_ub) && close(ub.reward, r_ub),
+            "candidate {}: R_ub {:?} vs Eq. 9/10 ({}, {}, {})", i, ub, p_ub, du_ub, r_ub);
+
+        match (&report.outcome, reference.map_length[i]) {
+            (CandidateOutcome::Pruned, _) => prop_assert!(false, "exhaustive search pruned candidate {}", i),
+            (CandidateOutcome::Unreachable, None) => {}
+            (CandidateOutcome::Unreachable, Some(l)) => {
+                prop_assert!(false, "candidate {} unreachable, reference path of {} m", i, l)
+            }
+            (CandidateOutcome::Evaluated(e), None) => {
+                prop_assert!(false, "candidate {} evaluated at {} m, reference has no path", i, e.map_distance)
+            }
+            (CandidateOutcome::Evaluated(e), Some(l)) => {
+                let s = &e.score;
+                for x in [e.map_distance, s.travel, s.probability, s.reduction, s.reward] {
+                    prop_assert!(x.is_finite(), "candidate {}: non-finite evaluation {:?}", i, e);
+                }
+                prop_assert!(ub.reward >= s.reward, "candidate {}: R_ub {} < R {}", i, ub.reward, s.reward);
+                prop_assert!(e.map_distance >= c.euclidean_distance, "candidate {}: l_M < d", i);
+                // The unclamped path is never shorter than the straight line
+                // (beyond rounding), so the clamp only absorbs rounding.
+                prop_assert!(l >= c.euclidean_distance * (1.0 - 1e-12) - 1e-12,
+                    "candidate {}: reference path {} shorter than d {}", i, l, c.euclidean_distance);
+                prop_assert!(close(e.map_distance, l.max(c.euclidean_distance)),
+                    "candidate {}: l_M {} vs reference {}", i, e.map_distance, l);
+                prop_assert_eq!(s.travel.to_bits(), e.map_distance.to_bits());
+                prop_assert!((0.0..=1.0).contains(&s.probability), "candidate {}: P_LC(l_M) = {}", i, s.probability);
+                prop_assert!(s.reduction >= 0.0, "candidate {}: ΔU(l_M) = {}", i, s.reduction);
+                prop_assert!(s.probability <= ub.probability && s.reduction <= ub.reduction);
+                let (p, du, r) = reference_score(&problem, c, e.map_distance);
+                prop_assert!(close(s.probability, p) && close(s.reduction, du) && close(s.reward, r),
+                    "candidate {}: R {:?} vs Eq. 9/10 ({}, {}, {})", i, s, p, du, r);
+                if best.is_none_or(|(_, b)| s.reward > b) {
+                    best = Some((i, s.reward));
+                }
+            }
+        }
+    }
+    // τ* is the arg max of R, ties to the lowest index.
+    match best {
+        Some((i, _)) => prop_assert_eq!(exh.target, Ok(i)),
+        None => prop_assert!(exh.target.is_err()),
+    }
+    if exh.target == Err(NoTargetReason::NoneReachable) {
+        prop_assert!(best.is_none());
+    }
+    Ok(())
+}
+
+/// Property 3: candidates are Alg. 1's, their members are connected, and no
+/// disconnected keyframe takes part.
+fn check_candidates(spec: &Spec) -> Result<(), TestCaseError> {
+    let (problem, d) = run(spec, SelectionStrategy::BranchAndBound);
+    let reference = reference(&problem);
+    let kfs = problem.graph.keyframes();
+    let robot = kfs[problem.graph.robot()].pose.planar_position();
+    let disconnected: Vec<usize> =
+        (0..kfs.len()).filter(|&i| reference.graph_distance[i].is_infinite()).collect();
+    prop_assert_eq!(&d.disconnected_keyframes, &disconnected);
+    prop_assert_eq!(&d.disconnected_lighthouses, &reference.disconnected_lighthouses);
+
+    let got: Vec<RefCandidate> = d
+        .candidates
+        .iter()
+        .map(|r| RefCandidate {
+            source: r.candidate.source,
+            representative: r.candidate.representative,
+            members: r.candidate.members.iter().map(|m| m.keyframe).collect(),
+        })
+        .collect();
+    prop_assert_eq!(&got, &reference.candidates, "Alg. 1 differs from the brute-force reference");
+
+    for (i, r) in d.candidates.iter().enumerate() {
+        let c = &r.candidate;
+        let rep = c.representative;
+        prop_assert!(rep < kfs.len());
+        prop_assert!(!disconnected.contains(&rep), "candidate {}: disconnected representative {}", i, rep);
+        prop_assert!(c.graph_distance.is_finite());
+        prop_assert!(close(c.graph_distance, reference.graph_distance[rep]),
+            "candidate {}: l_G {} vs reference {}", i, c.graph_distance, reference.graph_distance[rep]);
+        prop_assert_eq!(c.position, kfs[rep].pose.planar_position());
+        prop_assert_eq!(c.yaw.to_bits(), kfs[rep].pose.yaw().to_bits());
+        prop_assert!(close(c.euclidean_distance, (c.position - robot).norm()));
+        prop_assert!(!c.members.is_empty(), "candidate {} has no members", i);
+        prop_assert!(c.members.iter().any(|m| m.keyframe == rep), "candidate {}: representative not a member", i);
+        for m in &c.members {
+            prop_assert!(m.graph_distance.is_finite(), "candidate {}: member {} not connected", i, m.keyframe);
+            prop_assert!(!disconnected.contains(&m.keyframe));
+            prop_assert!(close(m.graph_distance, reference.graph_distance[m.keyframe]),
+                "member {}: l_G {} vs reference {}", m.keyframe, m.graph_distance, reference.graph_distance[m.keyframe]);
+            prop_assert_eq!(m.view_score.to_bits(), kfs[m.keyframe].view_score.to_bits());
+        }
+        if let CandidateSource::Cluster { seed } = c.source {
+            prop_assert_eq!(seed, rep);
+            for m in &c.members {
+                let dm = (kfs[m.keyframe].pose.planar_position() - c.position).norm();
+                prop_assert!(dm <= problem.params.cluster_radius);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Property 4: the path runs from the robot to the target along free cells,
+/// and its length is the target's map distance.
+fn check_path(spec: &Spec) -> Result<(), TestCaseError> {
+    let (problem, d) = run(spec, SelectionStrategy::BranchAndBound);
+    let reference = reference(&problem);
+    let Some((report, e)) = d.target() else {
+        prop_assert!(d.path.is_empty(), "a path without a target");
+        prop_assert!(d.target.is_err());
+        return Ok(());
+    };
+    let grid = &problem.grid;
+    let robot = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
+    let path = &d.path;
+    prop_assert!(path.len() >= 2 || (path.len() == 1 && robot == report.candidate.position));
+    prop_assert_eq!(path[0], robot, "path does not start at the robot");
+    prop_assert_eq!(*path.last().unwrap(), report.candidate.position, "path does not end at the target");
+    prop_assert!(path.windows(2).all(|w| w[0] != w[1]), "repeated waypoint");
+    if path.len() == 1 {
+        // Robot and target at the same point: nothing to travel.
+        prop_assert!(close(e.map_distance, 0.0), "single waypoint but l_M = {}", e.map_distance);
+        return Ok(());
+    }
+
+    let length: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    prop_assert!(length <= e.map_distance + 1e-9, "polyline {} m longer than l_M {} m", length, e.map_distance);
+    prop_assert!(close(length, e.map_distance), "polyline {} m vs l_M {} m", length, e.map_distance);
+
+    // The first and last segments join the exact points to their anchor
+    // cells; everything between is cell centres joined by straight or
+    // diagonal runs through free cells, never cutting a blocked corner.
+    let (s_cell, _) = reference.robot_anchor.expect("a target implies an anchored robot");
+    let target_index = d.target.unwrap();
+    let (g_cell, _) = reference.goal_anchor[target_index].expect("a target implies an anchored goal");
+    let inner = &path[1..path.len() - 1];
+    let mut cells: Vec<(i64, i64)> = Vec::new();
+    for q in inner {
+        let (gx, gy) = grid.to_grid(*q);
+        let (i, j) = ((gx - 0.5).round(), (gy - 0.5).round());
+        prop_assert!((gx - 0.5 - i).abs() < 1e-6 && (gy - 0.5 - j).abs() < 1e-6, "waypoint {:?} is no cell centre", q);
+        cells.push((i as i64, j as i64));
+    }
+    // The robot or the goal point may coincide with its anchor's centre and
+    // then be deduplicated away.
+    let centre = |c: usize| ((c % grid.width) as i64, (c / grid.width) as i64);
+    let mut chain = cells.clone();
+    if chain.first() != Some(&centre(s_cell)) {
+        prop_assert_eq!(grid.cell_centre(s_cell), path[0], "first cell is not the robot's anchor");
+        chain.insert(0, centre(s_cell));
+    }
+    if chain.last() != Some(&centre(g_cell)) {
+        prop_assert_eq!(grid.cell_centre(g_cell), *path.last().unwrap(), "last cell is not the goal's anchor");
+        chain.push(centre(g_cell));
+    }
+    for w in chain.windows(2) {
+        let ((i0, j0), (i1, j1)) = (w[0], w[1]);
+        let (di, dj) = (i1 - i0, j1 - j0);
+        prop_assert!(di == 0 || dj == 0 || di.abs() == dj.abs(), "segment {:?} is not a grid run", w);
+        let steps = di.abs().max(dj.abs());
+        let (si, sj) = (di.signum(), dj.signum());
+        for k in 0..=steps {
+            let (i, j) = (i0 + k * si, j0 + k * sj);
+            prop_assert!(free_at(grid, &reference.blocked, i, j), "path crosses blocked cell ({}, {})", i, j);
+            if k < steps && si != 0 && sj != 0 {
+                prop_assert!(
+                    free_at(grid, &reference.blocked, i + si, j) && free_at(grid, &reference.blocked, i, j + sj),
+                    "path cuts a corner at ({}, {})",
+                    i,
+                    j
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(config(96))]
+
+    #[test]
+    fn branch_and_bound_agrees_with_exhaustive(spec in spec_strategy()) {
+        check_strategies_agree(&spec)?;
+    }
+
+    #[test]
+    fn candidate_scores_are_bounded_and_match_the_paper(spec in spec_strategy()) {
+        check_candidate_scores(&spec)?;
+    }
+
+    #[test]
+    fn candidates_follow_alg1_and_are_connected(spec in spec_strategy()) {
+        check_candidates(&spec)?;
+    }
+
+    #[test]
+    fn path_runs_from_robot_to_target_with_the_map_distance(spec in spec_strategy()) {
+        check_path(&spec)?;
+    }
+}
+
+// ---------------------------------------------------------------------------
+// A deterministic case
+// ---------------------------------------------------------------------------
+
+fn planar(id: u64, x: f64, y: f64, s: f64) -> Keyframe {
+    Keyframe { id, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: s }
+}
+
+/// A square loop of keyframes in a free 10 m room with a wall in the
+/// middle; the robot is back near the start. Three lighthouses: one at the
+/// start (large graph distance, 1 m away), one just behind the robot (ΔU = 0
+/// at d) and one in the far corner (small ΔU). Branch and bound evaluates the
+/// first, whose reward beats both other bounds, and prunes the rest.
+fn square_loop(strategy: SelectionStrategy) -> PlanningProblem {
+    let (w, h, res) = (40, 40, 0.25);
+    let mut cells = vec![0u8; w * h];
+    for j in 10..30 {
+        for i in 19..21 {
+            cells[j * w + i] = 100;
+        }
+    }
+    let grid = OccupancyGrid { resolution: res, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: w, height: h, cells };
+    let mut pts = Vec::new();
+    let mut push_line = |from: (f64, f64), to: (f64, f64)| {
+        let n = 16;
+        for k in 0..n {
+            let t = k as f64 / n as f64;
+            pts.push((from.0 + t * (to.0 - from.0), from.1 + t * (to.1 - from.1)));
+        }
+    };
+    push_line((1.0, 1.0), (9.0, 1.0));
+    push_line((9.0, 1.0), (9.0, 9.0));
+    push_line((9.0, 9.0), (1.0, 9.0));
+    push_line((1.0, 9.0), (1.0, 2.0));
+    pts.push((1.0, 2.0));
+    let n = pts.len();
+    let kfs: Vec<Keyframe> = pts.iter().enumerate().map(|(k, &(x, y))| planar(k as u64, x, y, 0.5)).collect();
+    let edges = (1..n).map(|k| GraphEdge { from: k - 1, to: k, kind: EdgeKind::Odometry }).collect();
+    let graph = PoseGraph::new(kfs, edges, n - 1).unwrap();
+    PlanningProblem {
+        graph,
+        grid,
+        traversability: Traversability { robot_radius: 0.2, snap_radius: 0.3, ..Default::default() },
+        lighthouses: vec![
+            Lighthouse { id: 1, keyframes: vec![n - 3] },
+            Lighthouse { id: 2, keyframes: vec![32] },
+            Lighthouse { id: 3, keyframes: vec![0, 1] },
+        ],
+        params: PlannerParams {
+            // View scores 0.5 < c_s: no keyframe clusters, only lighthouses.
+            min_view_score: 0.9,
+            view_score_gain: 2.0,
+            loop_closure_length_scale: 50.0,
+            travel_cost_weight: 0.1,
+            strategy,
+            ..Default::default()
+        },
+    }
+}
+
+#[test]
+fn exhaustive_search_makes_more_astar_calls_than_branch_and_bound() {
+    let bnb = compute_target(&square_loop(SelectionStrategy::BranchAndBound));
+    let exh = compute_target(&square_loop(SelectionStrategy::Exhaustive));
+    assert_eq!(bnb.candidates.len(), 3);
+    assert!(bnb.candidates.iter().all(|c| matches!(c.candidate.source, CandidateSource::Lighthouse(_))));
+    assert_eq!(bnb.target, Ok(2), "the lighthouse at the start of the loop");
+    assert_eq!(exh.target, bnb.target);
+    let (_, b) = bnb.target().unwrap();
+    let (_, e) = exh.target().unwrap();
+    assert_eq!(evaluated_bits(b), evaluated_bits(e));
+    assert_eq!(bnb.statistics.astar_calls, 1);
+    assert_eq!(exh.statistics.astar_calls, 3);
+    assert!(bnb.statistics.astar_calls < exh.statistics.astar_calls);
+    assert_eq!(bnb.candidates[0].outcome, CandidateOutcome::Pruned);
+    assert_eq!(bnb.candidates[1].outcome, CandidateOutcome::Pruned);
+    for c in &exh.candidates {
+        assert!(matches!(c.outcome, CandidateOutcome::Evaluated(_)));
+    }
+    // The pruned bounds are below the target's reward, which is what made
+    // pruning sound.
+    assert!(bnb.candidates[0].upper_bound.reward < b.score.reward);
+    assert!(bnb.candidates[1].upper_bound.reward < b.score.reward);
+    assert_eq!(bnb.path, exh.path);
+    assert_eq!(bnb.path.first().copied(), Some(Point2::new(1.0, 2.0)));
+    assert_eq!(bnb.path.last().copied(), Some(Point2::new(1.0, 1.0)));
+}
