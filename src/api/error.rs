@@ -23,7 +23,13 @@ impl FieldError {
     /// is put in front of the path. Only called on the error path, so valid
     /// requests build no path strings.
     pub fn within(mut self, prefix: impl fmt::Display) -> Self {
-        self.path = if self.path.is_empty() { prefix.to_string() } else { format!("{prefix}.{}", self.path) };
+        self.path = if self.path.is_empty() {
+            prefix.to_string()
+        } else if self.path.starts_with('[') {
+            format!("{prefix}{}", self.path)
+        } else {
+            format!("{prefix}.{}", self.path)
+        };
         self
     }
 }
@@ -63,6 +69,7 @@ mod tests {
         let e = FieldError::new("x", "must be a finite number, got NaN").within("planar").within("graph.keyframes[3]");
         assert_eq!(e.to_string(), "graph.keyframes[3].planar.x: must be a finite number, got NaN");
         assert_eq!(FieldError::new("", "required").within("map").path, "map");
+        assert_eq!(FieldError::new("[3]", "bad").within("information").path, "information[3]");
     }
 
     #[test]

@@ -3,6 +3,7 @@
 use clap::Parser;
 use std::net::SocketAddr;
 use std::process::ExitCode;
+use std::time::Duration;
 
 /// Serves alc.v1.ActiveLoopClosure (ComputeTarget, ShouldTrigger) with gRPC
 /// health checking and reflection.
@@ -12,6 +13,18 @@ struct Args {
     /// Address to listen on; port 0 picks a free port.
     #[arg(long, env = "ALC_LISTEN", default_value = "[::]:50051")]
     listen: SocketAddr,
+
+    /// Seconds to let in-flight requests finish after SIGINT/SIGTERM before
+    /// exiting anyway.
+    #[arg(long, env = "ALC_GRACE_PERIOD", default_value_t = 10.0, value_parser = parse_seconds)]
+    grace_period: f64,
+}
+
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("expected a number of seconds >= 0, got {s:?}")),
+    }
 }
 
 #[tokio::main]
@@ -31,13 +44,38 @@ async fn main() -> ExitCode {
         }
     };
     tracing::info!("alc-server listening on {addr}");
-    match alc::server::serve(listener, alc::server::shutdown_signal()).await {
-        Ok(()) => {
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let mut server = tokio::spawn(alc::server::serve(listener, async {
+        let _ = stopped.await;
+    }));
+    let finished = tokio::select! {
+        r = &mut server => Some(r),
+        () = alc::server::shutdown_signal() => None,
+    };
+    let result = match finished {
+        Some(r) => r,
+        None => {
+            let _ = stop.send(());
+            match tokio::time::timeout(Duration::from_secs_f64(args.grace_period), &mut server).await {
+                Ok(r) => r,
+                Err(_) => {
+                    tracing::warn!("grace period of {} s over; exiting with requests still open", args.grace_period);
+                    return ExitCode::SUCCESS;
+                }
+            }
+        }
+    };
+    match result {
+        Ok(Ok(())) => {
             tracing::info!("alc-server stopped");
             ExitCode::SUCCESS
         }
-        Err(e) => {
+        Ok(Err(e)) => {
             tracing::error!("alc-server failed: {e}");
+            ExitCode::FAILURE
+        }
+        Err(e) => {
+            tracing::error!("alc-server task failed: {e}");
             ExitCode::FAILURE
         }
     }
