@@ -76,7 +76,12 @@ pub fn trajectory(
 /// every 0.5 m, ids from 1; the start (id 1) is at (1.5, 1.5) and the robot
 /// at (1.5, 4.0).
 pub fn fig1_loop() -> proto::ComputeTargetRequest {
-    let map = walled_grid(20.0, 12.0, 0.1, &[(3.0, 3.0, 17.0, 9.0)]);
+    fig1_loop_at(0.1)
+}
+
+/// [`fig1_loop`] on a grid of the given resolution, metres per cell.
+pub fn fig1_loop_at(resolution: f64) -> proto::ComputeTargetRequest {
+    let map = walled_grid(20.0, 12.0, resolution, &[(3.0, 3.0, 17.0, 9.0)]);
     let route = [(1.5, 1.5), (18.5, 1.5), (18.5, 10.5), (1.5, 10.5), (1.5, 4.0)];
     let graph = trajectory(&route, 0.5, 1, |k| 0.5 + 0.4 * ((k as f64) * 0.7).sin().abs());
     proto::ComputeTargetRequest {

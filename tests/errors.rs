@@ -94,8 +94,11 @@ fn cases() -> Vec<(&'static str, Mutation)> {
                 ..Default::default()
             }))
         })),
-        ("map.resolution: must be > 0, got 0", Box::new(|r| map(r).resolution = 0.0)),
-        ("map.resolution: must be > 0, got -0.05", Box::new(|r| map(r).resolution = -0.05)),
+        ("map.resolution: must be > 0 and <= 100, got 0", Box::new(|r| map(r).resolution = 0.0)),
+        ("map.resolution: must be > 0 and <= 100, got -0.05", Box::new(|r| map(r).resolution = -0.05)),
+        ("map.resolution: must be > 0 and <= 100, got 1000", Box::new(|r| map(r).resolution = 1000.0)),
+        ("graph.keyframes[9].planar.y: must be within ±1e9 m, got 1e300", Box::new(|r| planar(r, 9).y = 1e300)),
+        ("map.origin.x: must be within ±1e9 m", Box::new(|r| map(r).origin.as_mut().unwrap().x = -2e9)),
         ("map.resolution: must be a finite number", Box::new(|r| map(r).resolution = f64::NAN)),
         ("map.origin.yaw: must be a finite number", Box::new(|r| map(r).origin.as_mut().unwrap().yaw = f64::NAN)),
         ("map.width: must be > 0", Box::new(|r| map(r).width = 0)),

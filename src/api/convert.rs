@@ -1,7 +1,7 @@
 //! Requests to planning problems: every field checked, every rejection
 //! naming its field path. Nothing below this module sees a proto type.
 
-use crate::api::error::{Checked, FieldError, finite, param};
+use crate::api::error::{Checked, FieldError, finite, num, param};
 use crate::core::{
     self, EdgeKind, GraphEdge, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
@@ -13,6 +13,23 @@ use std::collections::hash_map::Entry;
 
 /// How far from 1 a quaternion's norm may be.
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-5;
+
+/// Largest accepted magnitude of a position coordinate, metres. Far beyond
+/// any building, and small enough that no distance computed from positions
+/// can overflow.
+pub const MAX_COORDINATE: f64 = 1e9;
+
+/// Largest accepted cell size, metres per cell.
+pub const MAX_RESOLUTION: f64 = 100.0;
+
+/// A finite coordinate within ±[`MAX_COORDINATE`].
+fn coordinate(field: &str, v: f64) -> Checked<f64> {
+    let v = finite(field, v)?;
+    if v.abs() > MAX_COORDINATE {
+        return Err(FieldError::new(field, format!("must be within ±{MAX_COORDINATE:e} m, got {}", num(v))));
+    }
+    Ok(v)
+}
 
 /// The parts shared by both requests.
 struct Parts {
@@ -39,7 +56,7 @@ pub fn compute_target_problem(r: proto::ComputeTargetRequest) -> Checked<Plannin
 pub fn should_trigger_problem(r: proto::ShouldTriggerRequest) -> Checked<(PlanningProblem, f64)> {
     let seconds = finite("seconds_since_last_loop_closure", r.seconds_since_last_loop_closure)?;
     if seconds < 0.0 {
-        return Err(FieldError::new("seconds_since_last_loop_closure", format!("must be >= 0, got {seconds}")));
+        return Err(FieldError::new("seconds_since_last_loop_closure", format!("must be >= 0, got {}", num(seconds))));
     }
     let p = problem(Parts {
         graph: r.graph,
@@ -96,7 +113,7 @@ fn pose_graph(g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
         }
         let s = finite("view_score", kf.view_score).map_err(at)?;
         if !(0.0..=1.0).contains(&s) {
-            return Err(at(FieldError::new("view_score", format!("must be in [0, 1], got {s}"))));
+            return Err(at(FieldError::new("view_score", format!("must be in [0, 1], got {}", num(s)))));
         }
         keyframes.push(Keyframe { id: kf.id, pose, view_score: s });
     }
@@ -187,8 +204,8 @@ pub fn information(upper: &[f64], spatial: bool) -> Checked<DMatrix<f64>> {
 }
 
 fn pose2(p: &proto::Pose2D) -> Checked<Isometry2<f64>> {
-    let x = finite("x", p.x)?;
-    let y = finite("y", p.y)?;
+    let x = coordinate("x", p.x)?;
+    let y = coordinate("y", p.y)?;
     let yaw = finite("yaw", p.yaw)?;
     Ok(Isometry2::new(Vector2::new(x, y), yaw))
 }
@@ -196,9 +213,9 @@ fn pose2(p: &proto::Pose2D) -> Checked<Isometry2<f64>> {
 fn pose3(p: &proto::Pose3D) -> Checked<Isometry3<f64>> {
     let t = p.position.as_ref().ok_or_else(|| FieldError::new("position", "required"))?;
     let t = Translation3::new(
-        finite("position.x", t.x)?,
-        finite("position.y", t.y)?,
-        finite("position.z", t.z)?,
+        coordinate("position.x", t.x)?,
+        coordinate("position.y", t.y)?,
+        coordinate("position.z", t.z)?,
     );
     let q = p.orientation.as_ref().ok_or_else(|| FieldError::new("orientation", "required"))?;
     let q = Quaternion::new(
@@ -216,12 +233,12 @@ fn pose3(p: &proto::Pose3D) -> Checked<Isometry3<f64>> {
 
 fn occupancy_grid(mut m: proto::OccupancyGrid) -> Checked<OccupancyGrid> {
     let resolution = finite("resolution", m.resolution)?;
-    if resolution <= 0.0 {
-        return Err(FieldError::new("resolution", format!("must be > 0, got {resolution}")));
+    if resolution <= 0.0 || resolution > MAX_RESOLUTION {
+        return Err(FieldError::new("resolution", format!("must be > 0 and <= {MAX_RESOLUTION}, got {}", num(resolution))));
     }
     let origin = m.origin.unwrap_or_default();
-    let origin_x = finite("origin.x", origin.x)?;
-    let origin_y = finite("origin.y", origin.y)?;
+    let origin_x = coordinate("origin.x", origin.x)?;
+    let origin_y = coordinate("origin.y", origin.y)?;
     let origin_yaw = finite("origin.yaw", origin.yaw)?;
     if m.width == 0 {
         return Err(FieldError::new("width", "must be > 0"));

@@ -42,12 +42,19 @@ impl From<FieldError> for tonic::Status {
     }
 }
 
+/// A number as messages show it: plain when it reads well, in exponent
+/// notation when it is huge or tiny (`1e300`, not 301 digits).
+pub fn num(v: f64) -> String {
+    let a = v.abs();
+    if v.is_finite() && a != 0.0 && !(1e-4..1e9).contains(&a) { format!("{v:e}") } else { format!("{v}") }
+}
+
 /// Shorthand for validation results.
 pub type Checked<T> = Result<T, FieldError>;
 
 /// A finite number at `field`.
 pub fn finite(field: &str, v: f64) -> Checked<f64> {
-    if v.is_finite() { Ok(v) } else { Err(FieldError::new(field, format!("must be a finite number, got {v}"))) }
+    if v.is_finite() { Ok(v) } else { Err(FieldError::new(field, format!("must be a finite number, got {}", num(v)))) }
 }
 
 /// An optional parameter: the default when unset, else a finite value for
@@ -56,7 +63,7 @@ pub fn param(field: &str, v: Option<f64>, default: f64, expect: &str, ok: impl F
     match v {
         None => Ok(default),
         Some(v) if v.is_finite() && ok(v) => Ok(v),
-        Some(v) => Err(FieldError::new(field, format!("must be {expect}, got {v}"))),
+        Some(v) => Err(FieldError::new(field, format!("must be {expect}, got {}", num(v)))),
     }
 }
 
@@ -69,6 +76,7 @@ mod tests {
         let e = FieldError::new("x", "must be a finite number, got NaN").within("planar").within("graph.keyframes[3]");
         assert_eq!(e.to_string(), "graph.keyframes[3].planar.x: must be a finite number, got NaN");
         assert_eq!(FieldError::new("", "required").within("map").path, "map");
+        assert_eq!((num(1e300), num(-0.05), num(2.0), num(f64::NAN)), ("1e300".into(), "-0.05".into(), "2".into(), "NaN".into()));
         assert_eq!(FieldError::new("[3]", "bad").within("information").path, "information[3]");
     }
 

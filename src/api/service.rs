@@ -20,6 +20,25 @@ async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + 
     })?
 }
 
+fn rejected(method: &'static str, e: &crate::api::FieldError) {
+    tracing::info!(method, error = %e, "rejected: invalid argument");
+}
+
+fn planned(method: &'static str, p: &core::PlanningProblem, d: &core::Decision) {
+    tracing::info!(
+        method,
+        keyframes = p.graph.keyframes().len(),
+        edges = p.graph.edges().len(),
+        cells = p.grid.cells.len(),
+        candidates = d.statistics.candidate_count,
+        astar_calls = d.statistics.astar_calls,
+        cells_expanded = d.statistics.cells_expanded,
+        seconds = d.statistics.compute_seconds,
+        target = d.target.is_ok(),
+        "planned"
+    );
+}
+
 #[tonic::async_trait]
 impl ActiveLoopClosure for AlcService {
     async fn compute_target(
@@ -28,8 +47,9 @@ impl ActiveLoopClosure for AlcService {
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         let request = request.into_inner();
         let reply = blocking(move || {
-            let problem = convert::compute_target_problem(request)?;
+            let problem = convert::compute_target_problem(request).inspect_err(|e| rejected("ComputeTarget", e))?;
             let decision = core::compute_target(&problem);
+            planned("ComputeTarget", &problem, &decision);
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
         .await?;
@@ -42,8 +62,11 @@ impl ActiveLoopClosure for AlcService {
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         let request = request.into_inner();
         let reply = blocking(move || {
-            let (problem, seconds) = convert::should_trigger_problem(request)?;
+            let (problem, seconds) =
+                convert::should_trigger_problem(request).inspect_err(|e| rejected("ShouldTrigger", e))?;
             let decision = core::should_trigger(&problem, seconds);
+            planned("ShouldTrigger", &problem, &decision.decision);
+            tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
             Ok(response::should_trigger_response(&problem.graph, &decision))
         })
         .await?;

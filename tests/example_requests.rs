@@ -1,0 +1,47 @@
+//! The committed JSON requests (what the README's grpcurl example sends)
+//! decode under the proto3 JSON mapping and get a sensible answer.
+
+mod common;
+
+use alc::proto::{self, compute_target_response::Outcome};
+use common::TestServer;
+use prost_reflect::{DescriptorPool, DynamicMessage};
+
+fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
+    let pool = DescriptorPool::decode(proto::FILE_DESCRIPTOR_SET).unwrap();
+    let descriptor = pool.get_message_by_name(name).unwrap();
+    let text = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap();
+    let mut de = serde_json::Deserializer::from_str(&text);
+    let dynamic = DynamicMessage::deserialize(descriptor, &mut de).unwrap_or_else(|e| panic!("{path}: {e}"));
+    de.end().unwrap();
+    dynamic.transcode_to().unwrap()
+}
+
+#[tokio::test]
+async fn committed_compute_target_json_gets_the_fig1_target() {
+    let request: proto::ComputeTargetRequest =
+        from_json("alc.v1.ComputeTargetRequest", "examples/requests/compute_target.json");
+    // It is the Fig. 1 scenario on a 0.25 m grid.
+    let expected = alc::scenarios::fig1_loop_at(0.25);
+    assert_eq!(request.graph, expected.graph);
+    assert_eq!(request.map, expected.map);
+    let server = TestServer::start().await;
+    let response = server.client().await.compute_target(request).await.unwrap().into_inner();
+    let Some(Outcome::Target(t)) = response.outcome else { panic!("{:?}", response.outcome) };
+    let p = t.representative_pose.unwrap();
+    assert!(p.x < 5.0 && p.y < 3.0, "target near the loop's start, got ({}, {})", p.x, p.y);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn committed_should_trigger_json_triggers() {
+    let request: proto::ShouldTriggerRequest =
+        from_json("alc.v1.ShouldTriggerRequest", "examples/requests/should_trigger.json");
+    assert_eq!(request.seconds_since_last_loop_closure, 90.0);
+    let server = TestServer::start().await;
+    let response = server.client().await.should_trigger(request).await.unwrap().into_inner();
+    // Default schedule at 90 s: 2 + 8 exp(-0.75) = 5.78; ΔU(τ*) is ~45 m.
+    assert!((response.threshold - (2.0 + 8.0 * (-0.75f64).exp())).abs() < 1e-9);
+    assert!(response.trigger, "{response:?}");
+    server.stop().await;
+}
