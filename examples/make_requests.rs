@@ -36,14 +36,7 @@ fn main() {
     });
     std::fs::write(dir.join("compute_target.json"), to_json(&pool, "alc.v1.ComputeTargetRequest", &target)).unwrap();
 
-    let trigger = proto::ShouldTriggerRequest {
-        graph: target.graph.clone(),
-        map: target.map.clone(),
-        traversability: target.traversability,
-        lighthouses: target.lighthouses.clone(),
-        parameters: target.parameters,
-        seconds_since_last_loop_closure: 90.0,
-    };
+    let trigger = alc::scenarios::should_trigger_request(&target, 90.0);
     std::fs::write(dir.join("should_trigger.json"), to_json(&pool, "alc.v1.ShouldTriggerRequest", &trigger)).unwrap();
     println!("wrote {}", dir.display());
 }

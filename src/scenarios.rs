@@ -137,3 +137,16 @@ pub fn lawnmower_room() -> proto::ComputeTargetRequest {
         }),
     }
 }
+
+/// A ShouldTrigger request with the inputs of `base` and the given seconds
+/// since the last active loop closure.
+pub fn should_trigger_request(base: &proto::ComputeTargetRequest, seconds: f64) -> proto::ShouldTriggerRequest {
+    proto::ShouldTriggerRequest {
+        graph: base.graph.clone(),
+        map: base.map.clone(),
+        traversability: base.traversability,
+        lighthouses: base.lighthouses.clone(),
+        parameters: base.parameters,
+        seconds_since_last_loop_closure: seconds,
+    }
+}

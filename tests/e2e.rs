@@ -63,7 +63,7 @@ async fn fig1_loop_returns_to_where_map_is_short_and_graph_is_long() {
 async fn branch_and_bound_needs_fewer_astar_calls_than_exhaustive_for_the_same_target() {
     let server = TestServer::start().await;
     let mut client = server.client().await;
-    let mut request = scenarios::lawnmower_room();
+    let request = scenarios::lawnmower_room();
     let run = |strategy: proto::SelectionStrategy| {
         let mut r = request.clone();
         r.parameters.as_mut().unwrap().strategy = strategy.into();
@@ -92,7 +92,6 @@ async fn branch_and_bound_needs_fewer_astar_calls_than_exhaustive_for_the_same_t
         assert!(c.reward_upper_bound < tb.reward.unwrap());
         assert!(c.reward.is_none() && c.map_distance.is_none());
     }
-    request.parameters = None;
     server.stop().await;
 }
 
@@ -100,23 +99,17 @@ async fn branch_and_bound_needs_fewer_astar_calls_than_exhaustive_for_the_same_t
 async fn trigger_fires_only_once_enough_time_has_passed() {
     let server = TestServer::start().await;
     let mut client = server.client().await;
-    let base = scenarios::fig1_loop();
-    let ask = |seconds: f64| proto::ShouldTriggerRequest {
-        graph: base.graph.clone(),
-        map: base.map.clone(),
-        traversability: None,
-        lighthouses: vec![],
-        parameters: Some(proto::PlannerParameters {
-            trigger_schedule: Some(proto::ThresholdSchedule {
-                shape: proto::ThresholdShape::Linear.into(),
-                initial: Some(100.0),
-                floor: Some(5.0),
-                time_constant: Some(100.0),
-            }),
-            ..Default::default()
+    let mut base = scenarios::fig1_loop();
+    base.parameters = Some(proto::PlannerParameters {
+        trigger_schedule: Some(proto::ThresholdSchedule {
+            shape: proto::ThresholdShape::Linear.into(),
+            initial: Some(100.0),
+            floor: Some(5.0),
+            time_constant: Some(100.0),
         }),
-        seconds_since_last_loop_closure: seconds,
-    };
+        ..Default::default()
+    });
+    let ask = |seconds: f64| scenarios::should_trigger_request(&base, seconds);
     let mut answers = Vec::new();
     for seconds in [0.0, 30.0, 60.0, 90.0, 200.0] {
         let r = client.should_trigger(ask(seconds)).await.unwrap().into_inner();

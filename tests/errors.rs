@@ -183,14 +183,7 @@ async fn should_trigger_validates_its_inputs_and_its_time() {
     let mut client = server.client().await;
     let base = scenarios::fig1_loop();
     let request = |seconds: f64, edit: &dyn Fn(&mut proto::ShouldTriggerRequest)| {
-        let mut r = proto::ShouldTriggerRequest {
-            graph: base.graph.clone(),
-            map: base.map.clone(),
-            traversability: None,
-            lighthouses: vec![],
-            parameters: None,
-            seconds_since_last_loop_closure: seconds,
-        };
+        let mut r = scenarios::should_trigger_request(&base, seconds);
         edit(&mut r);
         r
     };
