@@ -25,7 +25,11 @@ fn start(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
         }
     });
     loop {
-        let line = rx.recv_timeout(Duration::from_secs(30)).expect("alc-server logs its address");
+        let Ok(line) = rx.recv_timeout(Duration::from_secs(30)) else {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("alc-server did not log its address within 30 s");
+        };
         if let Some((_, addr)) = line.split_once("listening on ") {
             let addr = addr.trim().to_string();
             // Keep draining stderr so the child never blocks on a full pipe.

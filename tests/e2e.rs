@@ -179,7 +179,7 @@ async fn spatial_graph_is_projected_on_the_grid_plane() {
     let planar = scenarios::fig1_loop();
     let mut spatial = planar.clone();
     for kf in &mut spatial.graph.as_mut().unwrap().keyframes {
-        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose.clone() else { unreachable!() };
+        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose else { unreachable!() };
         let (s, c) = (p.yaw / 2.0).sin_cos();
         kf.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
             position: Some(proto::Vector3 { x: p.x, y: p.y, z: 0.0 }),
