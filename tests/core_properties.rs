@@ -1,20 +1,48 @@
 //! Property tests of the planning core over randomized planning scenarios.
 //!
-//! Every scenario is a small occupancy grid (random rectangles of occupied,
-//! free-but-noisy and unknown cells, plus scattered unknown cells), a random
-//! walk of keyframes with odometry edges, a few loop closures and priors,
-//! sometimes disconnected keyframes, 0-3 lighthouses and random planner and
-//! traversability parameters within their valid ranges.
+//! Every scenario is a small occupancy grid (5-60 cells a side, 0.1-0.25 m;
+//! mostly free, sometimes unknown or occupied background; random rectangles
+//! of occupied, noisy, unknown and free cells; scattered unknown cells), a
+//! random walk of 10-150 keyframes (anywhere or through free cells only,
+//! sometimes on cell centres, sometimes SE(3) with z) with odometry edges,
+//! a few loop closures and priors, sometimes disconnected keyframes, 0-3
+//! lighthouses (sometimes a duplicate) and random planner and traversability
+//! parameters within their valid ranges.
 //!
-//! Besides the core's own invariants, the properties compare the core with
-//! independent brute-force references written here from the documented
-//! semantics: graph distances (Dijkstra over an adjacency matrix), Alg. 1
-//! (no bucketing), the traversable mask (no distance transform), anchoring
-//! (scan of the whole grid) and map distances (one Dijkstra over the grid
-//! from the robot's cell), and Eq. 9 / Eq. 10 evaluated from scratch.
+//! Properties (96 cases each, a few seconds in a debug build; set
+//! `PROPTEST_CASES` for a longer soak):
+//!
+//! 1. Branch and bound and exhaustive search agree: same candidates and
+//!    bounds, same target or reason, bit-identical target evaluation and
+//!    path, every branch-and-bound evaluation equal to the exhaustive one,
+//!    pruned only when `R_ub < R(τ*)`, and A* calls exactly one per visited
+//!    candidate with an anchored goal (so never more than exhaustive). Alg. 2
+//!    alone is also checked on tie-heavy random bounds and rewards.
+//! 2. For every candidate: `R_ub >= R`, `l_M >= d`, `P_LC` in [0, 1] and
+//!    `ΔU >= 0` at `d` and at `l_M`, all finite, the numbers equal to Eq. 9
+//!    and Eq. 10 evaluated from scratch, `l_M` equal to a brute-force grid
+//!    Dijkstra, reachability as the reference says, τ* the arg max of `R`.
+//! 3. Candidates are those of a brute-force Alg. 1; members connected with
+//!    the reference graph distances; no disconnected keyframe is a member or
+//!    representative.
+//! 4. The path starts at the robot, ends at the target, has the length
+//!    `l_M` (to rounding), and runs through free cells without cutting
+//!    corners between its anchors.
+//! 5. The traversable mask and anchoring match brute-force references.
+//!
+//! Plus a hand-built case where branch and bound saves A* calls.
+//!
+//! The references are written here from the documented semantics: graph
+//! distances (Dijkstra over an adjacency matrix), Alg. 1 (no bucketing),
+//! the traversable mask (no distance transform), anchoring (scan of the
+//! whole grid) and map distances (one Dijkstra over the grid from the
+//! robot's cell).
 
 use alc::core::planner::{CandidateReport, Decision, Evaluated};
+use alc::core::grid::TraversableGrid;
+use alc::core::map_distance::MapDistance;
 use alc::core::reward::Score;
+use alc::core::selection::{Evaluation, select};
 use alc::core::*;
 use nalgebra::{Isometry2, Isometry3, Translation3, UnitQuaternion, Vector2};
 use proptest::prelude::*;
@@ -48,11 +76,19 @@ struct Spec {
     height: usize,
     resolution: f64,
     origin: (f64, f64, f64),
+    /// Value of the cells no rectangle covers: mostly free; sometimes
+    /// unknown or occupied, with free rectangles carved in (many snapped
+    /// anchors and unreachable candidates).
+    background: u8,
     rects: Vec<Rect>,
     unknown: Vec<(f64, f64)>,
     start: (f64, f64),
     steps: Vec<Step>,
     through_free: bool,
+    /// Move every keyframe of the walk to the centre of its cell: exact
+    /// straight-line map distances (`R = R_ub`), repeated positions and
+    /// waypoints that coincide with cell centres.
+    quantize: bool,
     spatial: Option<f64>,
     ascending_ids: bool,
     loops: Vec<(Index, Index)>,
@@ -65,6 +101,9 @@ struct Spec {
     /// `None`: the robot is the last keyframe of the walk.
     robot: Option<Index>,
     lighthouses: Vec<(u64, Vec<Index>)>,
+    /// Append a copy (new id) of the first lighthouse: two identical
+    /// candidates, so an exact tie with `R(τ*)`.
+    duplicate_lighthouse: bool,
     params: PlannerParams,
     traversability: Traversability,
 }
@@ -79,7 +118,7 @@ fn rect_strategy() -> impl Strategy<Value = Rect> {
         0.0f64..1.0,
         0.0f64..0.4,
         0.0f64..0.4,
-        prop_oneof![5 => Just(100u8), 2 => 0u8..=100, 1 => Just(0xFFu8)],
+        prop_oneof![5 => Just(100u8), 2 => 0u8..=100, 1 => Just(0xFFu8), 2 => Just(0u8)],
     )
         .prop_map(|(x, y, w, h, value)| Rect { x, y, w, h, value })
 }
@@ -123,15 +162,23 @@ fn spec_strategy() -> impl Strategy<Value = Spec> {
     let grid = (
         5usize..=60,
         5usize..=60,
-        0.1f64..=0.25,
-        (-3.0f64..3.0, -3.0f64..3.0, prop_oneof![3 => Just(0.0), 1 => -PI..PI]),
-        prop::collection::vec(rect_strategy(), 0..6),
+        // Dyadic resolutions and origins make cell centres exact, so that
+        // exact ties (snapping, R = R_ub) occur.
+        prop_oneof![1 => Just(0.125), 1 => Just(0.25), 3 => 0.1f64..=0.25],
+        prop_oneof![
+            1 => Just((0.0, 0.0, 0.0)),
+            1 => (-8i32..8, -8i32..8).prop_map(|(x, y)| (x as f64 * 0.25, y as f64 * 0.25, 0.0)),
+            3 => (-3.0f64..3.0, -3.0f64..3.0, prop_oneof![3 => Just(0.0), 1 => -PI..PI]),
+        ],
+        prop_oneof![6 => Just(0u8), 1 => Just(0xFFu8), 1 => Just(100u8)],
+        prop::collection::vec(rect_strategy(), 0..8),
         prop::collection::vec((0.0f64..1.0, 0.0f64..1.0), 0..10),
     );
     let walk = (
         (-0.1f64..1.1, -0.1f64..1.1),
         prop::collection::vec((-1.5f64..1.5, 0.0f64..0.5, score_strategy(), 0u16..8, 0.0f64..1.0), 9..150),
         any::<bool>(),
+        prop::bool::weighted(0.25),
         prop_oneof![3 => Just(None), 1 => (0.0f64..2.0).prop_map(Some)],
         any::<bool>(),
     );
@@ -142,23 +189,26 @@ fn spec_strategy() -> impl Strategy<Value = Spec> {
         any::<bool>(),
         prop_oneof![3 => Just(None), 1 => any::<Index>().prop_map(Some)],
         prop::collection::vec((0u64..100, prop::collection::vec(any::<Index>(), 1..6)), 0..=3),
+        prop::bool::weighted(0.3),
     );
     (grid, walk, topology, params_strategy()).prop_map(
         |(
-            (width, height, resolution, origin, rects, unknown),
-            (start, steps, through_free, spatial, ascending_ids),
-            (loops, detached, link_detached, priors, robot, lighthouses),
+            (width, height, resolution, origin, background, rects, unknown),
+            (start, steps, through_free, quantize, spatial, ascending_ids),
+            (loops, detached, link_detached, priors, robot, lighthouses, duplicate_lighthouse),
             (params, traversability),
         )| Spec {
             width,
             height,
             resolution,
             origin,
+            background,
             rects,
             unknown,
             start,
             steps,
             through_free,
+            quantize,
             spatial,
             ascending_ids,
             loops,
@@ -167,6 +217,7 @@ fn spec_strategy() -> impl Strategy<Value = Spec> {
             priors,
             robot,
             lighthouses,
+            duplicate_lighthouse,
             params,
             traversability,
         },
@@ -175,7 +226,7 @@ fn spec_strategy() -> impl Strategy<Value = Spec> {
 
 fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
     let (w, h, res) = (spec.width, spec.height, spec.resolution);
-    let mut cells = vec![0u8; w * h];
+    let mut cells = vec![spec.background; w * h];
     for r in &spec.rects {
         let x0 = (r.x * w as f64) as usize;
         let y0 = (r.y * h as f64) as usize;
@@ -235,8 +286,9 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
     let score_of = |k: usize| if k == 0 { 0.7 } else { spec.steps[k - 1].2 };
     let z_of = |k: usize| if k == 0 { 0.0 } else { spec.steps[k - 1].4 };
     let id = |k: usize, key: u16| if spec.ascending_ids { 100 + k as u64 } else { key as u64 * 1000 + k as u64 };
-    let pose = |x: f64, y: f64, yaw: f64, zf: f64| {
-        let wp = grid.to_world(x / res, y / res);
+    // Positions are passed in grid coordinates (cells).
+    let pose = |gx: f64, gy: f64, yaw: f64, zf: f64| {
+        let wp = grid.to_world(gx, gy);
         match spec.spatial {
             None => Pose::Planar(Isometry2::new(Vector2::new(wp.x, wp.y), yaw)),
             Some(amp) => Pose::Spatial(Isometry3::from_parts(
@@ -248,14 +300,18 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
     let mut keyframes: Vec<Keyframe> = (0..n)
         .map(|k| Keyframe {
             id: id(k, key_of(k)),
-            pose: pose(local[k].0, local[k].1, 0.3 * k as f64, z_of(k)),
+            pose: {
+                let (gx, gy) = (local[k].0 / res, local[k].1 / res);
+                let (gx, gy) = if spec.quantize { (gx.floor() + 0.5, gy.floor() + 0.5) } else { (gx, gy) };
+                pose(gx, gy, 0.3 * k as f64, z_of(k))
+            },
             view_score: score_of(k),
         })
         .collect();
     for (d, &(fx, fy, s, key)) in spec.detached.iter().enumerate() {
         keyframes.push(Keyframe {
             id: id(n + d, key),
-            pose: pose(fx * ext_x, fy * ext_y, 1.0, 0.5),
+            pose: pose(fx * w as f64, fy * h as f64, 1.0, 0.5),
             view_score: s,
         });
     }
@@ -273,11 +329,14 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
         edges.push(GraphEdge { from: n, to: n + 1, kind: EdgeKind::Odometry });
     }
     let robot = spec.robot.as_ref().map_or(n - 1, |i| i.index(total));
-    let lighthouses = spec
+    let mut lighthouses: Vec<Lighthouse> = spec
         .lighthouses
         .iter()
         .map(|(lid, kfs)| Lighthouse { id: *lid, keyframes: kfs.iter().map(|i| i.index(total)).collect() })
         .collect();
+    if spec.duplicate_lighthouse && !lighthouses.is_empty() {
+        lighthouses.push(Lighthouse { id: lighthouses[0].id + 1000, ..lighthouses[0].clone() });
+    }
     let graph = PoseGraph::new(keyframes, edges, robot).expect("indices are in range");
     PlanningProblem {
         graph,
@@ -324,11 +383,9 @@ fn reference_graph_distances(g: &PoseGraph) -> Vec<f64> {
     let mut dist = vec![f64::INFINITY; n];
     let mut done = vec![false; n];
     dist[g.robot()] = 0.0;
-    loop {
-        let Some(u) = (0..n).filter(|&i| !done[i] && dist[i].is_finite()).min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
-        else {
-            break;
-        };
+    while let Some(u) =
+        (0..n).filter(|&i| !done[i] && dist[i].is_finite()).min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+    {
         done[u] = true;
         for v in 0..n {
             if adj[u][v].is_finite() && dist[u] + adj[u][v] < dist[v] {
@@ -436,10 +493,7 @@ fn reference_anchor(grid: &OccupancyGrid, blocked: &[bool], snap: f64, p: Point2
     }
     let r = snap / grid.resolution;
     let mut best: Option<(f64, usize)> = None;
-    for c in 0..blocked.len() {
-        if blocked[c] {
-            continue;
-        }
+    for (c, _) in blocked.iter().enumerate().filter(|(_, b)| !**b) {
         let (i, j) = ((c % grid.width) as f64, (c / grid.width) as f64);
         let d2 = (i + 0.5 - gx).powi(2) + (j + 0.5 - gy).powi(2);
         if d2 <= r * r && best.is_none_or(|(b, _)| d2 < b) {
@@ -577,9 +631,12 @@ fn run(spec: &Spec, strategy: SelectionStrategy) -> (PlanningProblem, Decision) 
     (p, d)
 }
 
+/// `cases` per property unless `PROPTEST_CASES` is set (for longer soaks).
 fn config(cases: u32) -> ProptestConfig {
+    let base = ProptestConfig::default();
+    let cases = if std::env::var_os("PROPTEST_CASES").is_some() { base.cases } else { cases };
     // No regression files: this suite owns only this one source file.
-    ProptestConfig { cases, failure_persistence: None, max_shrink_iters: 4096, ..ProptestConfig::default() }
+    ProptestConfig { cases, failure_persistence: None, max_shrink_iters: 4096, ..base }
 }
 
 // ---------------------------------------------------------------------------
@@ -821,26 +878,27 @@ fn check_path(spec: &Spec) -> Result<(), TestCaseError> {
     let (s_cell, _) = reference.robot_anchor.expect("a target implies an anchored robot");
     let target_index = d.target.unwrap();
     let (g_cell, _) = reference.goal_anchor[target_index].expect("a target implies an anchored goal");
-    let inner = &path[1..path.len() - 1];
-    let mut cells: Vec<(i64, i64)> = Vec::new();
+    // The robot or goal point is dropped from the cell chain unless it
+    // coincides with its anchor's centre (then the waypoints were
+    // deduplicated and the point stands for the centre).
+    let centre = |c: usize| ((c % grid.width) as i64, (c / grid.width) as i64);
+    let mut inner: &[Point2] = path;
+    if inner[0] != grid.cell_centre(s_cell) {
+        inner = &inner[1..];
+    }
+    if inner.last() != Some(&grid.cell_centre(g_cell)) {
+        prop_assert!(!inner.is_empty());
+        inner = &inner[..inner.len() - 1];
+    }
+    let mut chain: Vec<(i64, i64)> = Vec::new();
     for q in inner {
         let (gx, gy) = grid.to_grid(*q);
         let (i, j) = ((gx - 0.5).round(), (gy - 0.5).round());
         prop_assert!((gx - 0.5 - i).abs() < 1e-6 && (gy - 0.5 - j).abs() < 1e-6, "waypoint {:?} is no cell centre", q);
-        cells.push((i as i64, j as i64));
+        chain.push((i as i64, j as i64));
     }
-    // The robot or the goal point may coincide with its anchor's centre and
-    // then be deduplicated away.
-    let centre = |c: usize| ((c % grid.width) as i64, (c / grid.width) as i64);
-    let mut chain = cells.clone();
-    if chain.first() != Some(&centre(s_cell)) {
-        prop_assert_eq!(grid.cell_centre(s_cell), path[0], "first cell is not the robot's anchor");
-        chain.insert(0, centre(s_cell));
-    }
-    if chain.last() != Some(&centre(g_cell)) {
-        prop_assert_eq!(grid.cell_centre(g_cell), *path.last().unwrap(), "last cell is not the goal's anchor");
-        chain.push(centre(g_cell));
-    }
+    prop_assert_eq!(chain.first().copied(), Some(centre(s_cell)), "first cell is not the robot's anchor");
+    prop_assert_eq!(chain.last().copied(), Some(centre(g_cell)), "last cell is not the goal's anchor");
     for w in chain.windows(2) {
         let ((i0, j0), (i1, j1)) = (w[0], w[1]);
         let (di, dj) = (i1 - i0, j1 - j0);
@@ -863,8 +921,120 @@ fn check_path(spec: &Spec) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// Property 1, on Alg. 2 alone: random bounds and rewards from a small set
+/// of values, so that ties (between rewards, and between a bound and the
+/// best reward) are common.
+fn check_select(ub: &[i8], gap: &[Option<u8>]) -> Result<(), TestCaseError> {
+    let bounds: Vec<f64> = ub.iter().map(|&u| u as f64 * 0.5).collect();
+    let rewards: Vec<Option<f64>> = bounds.iter().zip(gap).map(|(&u, g)| g.map(|g| u - g as f64 * 0.5)).collect();
+    let mut runs = Vec::new();
+    for strategy in [SelectionStrategy::BranchAndBound, SelectionStrategy::Exhaustive] {
+        let mut visited = Vec::new();
+        let sel = select(strategy, &bounds, |i| {
+            visited.push(i);
+            rewards[i].map(|reward| Evaluation { reward, summary: reward, payload: i })
+        });
+        let mut once = visited.clone();
+        once.sort_unstable();
+        once.dedup();
+        prop_assert_eq!(once.len(), visited.len(), "a candidate evaluated twice");
+        if let Some((i, payload)) = &sel.best {
+            prop_assert_eq!(i, payload, "payload of another candidate");
+        }
+        runs.push((sel, visited));
+    }
+    let (bnb, bnb_visited) = &runs[0];
+    let (exh, exh_visited) = &runs[1];
+    prop_assert_eq!(exh_visited, &(0..bounds.len()).collect::<Vec<_>>());
+    prop_assert!(bnb_visited.len() <= exh_visited.len());
+    let mut expected: Option<(usize, f64)> = None;
+    for (i, r) in rewards.iter().enumerate() {
+        if let Some(r) = *r {
+            if expected.is_none_or(|(_, b)| r > b) {
+                expected = Some((i, r));
+            }
+        }
+    }
+    prop_assert_eq!(bnb.best.as_ref().map(|b| b.0), expected.map(|e| e.0));
+    prop_assert_eq!(exh.best.as_ref().map(|b| b.0), expected.map(|e| e.0));
+    for i in 0..bounds.len() {
+        let want = match rewards[i] {
+            Some(r) => CandidateOutcome::Evaluated(r),
+            None => CandidateOutcome::Unreachable,
+        };
+        prop_assert_eq!(&exh.outcomes[i], &want);
+        match &bnb.outcomes[i] {
+            CandidateOutcome::Pruned => {
+                prop_assert!(!bnb_visited.contains(&i));
+                let best = expected.expect("pruning needs a best reward").1;
+                prop_assert!(bounds[i] < best, "pruned {} with R_ub {} >= R* {}", i, bounds[i], best);
+            }
+            other => {
+                prop_assert!(bnb_visited.contains(&i));
+                prop_assert_eq!(other, &want);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Property 5: the traversable mask and the anchors of random points (on
+/// and off the grid) match the brute-force references.
+fn check_mask_and_anchors(spec: &Spec, points: &[(f64, f64)]) -> Result<(), TestCaseError> {
+    let problem = build(spec, SelectionStrategy::BranchAndBound);
+    let (grid, t) = (&problem.grid, &problem.traversability);
+    let blocked = reference_blocked(grid, t);
+    let free = TraversableGrid::new(grid, t);
+    for (c, &b) in blocked.iter().enumerate() {
+        prop_assert_eq!(free.is_blocked(c), b, "cell ({}, {})", c % grid.width, c / grid.width);
+    }
+    let search = MapDistance::new(grid, &free, t.snap_radius);
+    let mut queries: Vec<Point2> =
+        points.iter().map(|&(fx, fy)| grid.to_world(fx * grid.width as f64, fy * grid.height as f64)).collect();
+    // Cell centres and corners are where ties and boundaries are exact.
+    queries.extend(points.iter().flat_map(|&(fx, fy)| {
+        let (i, j) = ((fx * grid.width as f64).floor(), (fy * grid.height as f64).floor());
+        [grid.to_world(i + 0.5, j + 0.5), grid.to_world(i, j)]
+    }));
+    for q in queries {
+        let got = search.anchor(q).map(|a| (a.cell, a.offset));
+        let want = reference_anchor(grid, &blocked, t.snap_radius, q);
+        match (got, want) {
+            (Some((gc, go)), Some((wc, wo))) => {
+                prop_assert_eq!(gc, wc, "anchor cell of {:?}", q);
+                prop_assert!(close(go, wo), "anchor offset of {:?}: {} vs {}", q, go, wo);
+                prop_assert!(!blocked[gc], "anchored to a blocked cell");
+                // Its own cell (offset at most half a cell diagonal) or a
+                // free cell within the snap radius.
+                prop_assert!(go <= t.snap_radius.max(grid.resolution * SQRT_2 / 2.0) + 1e-9);
+            }
+            (None, None) => {}
+            _ => prop_assert!(false, "anchor of {:?}: {:?} vs reference {:?}", q, got, want),
+        }
+    }
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(config(96))]
+
+    #[test]
+    fn alg2_agrees_with_exhaustive_under_ties(
+        (ub, gap) in (0usize..12).prop_flat_map(|n| (
+            prop::collection::vec(-3i8..=3, n),
+            prop::collection::vec(prop_oneof![3 => Just(Some(0u8)), 2 => (1u8..4).prop_map(Some), 1 => Just(None)], n),
+        ))
+    ) {
+        check_select(&ub, &gap)?;
+    }
+
+    #[test]
+    fn traversable_mask_and_anchors_match_brute_force(
+        spec in spec_strategy(),
+        points in prop::collection::vec((-0.2f64..1.2, -0.2f64..1.2), 1..40),
+    ) {
+        check_mask_and_anchors(&spec, &points)?;
+    }
 
     #[test]
     fn branch_and_bound_agrees_with_exhaustive(spec in spec_strategy()) {
