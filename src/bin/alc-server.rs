@@ -35,6 +35,7 @@ async fn main() -> ExitCode {
             tracing_subscriber::EnvFilter::try_from_env("ALC_LOG").unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let (listener, addr) = match alc::server::bind(args.listen).await {
         Ok(bound) => bound,
