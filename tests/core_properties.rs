@@ -317,16 +317,16 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
     }
     let total = keyframes.len();
     let mut edges: Vec<GraphEdge> =
-        (1..n).map(|k| GraphEdge { from: k - 1, to: k, kind: EdgeKind::Odometry }).collect();
+        (1..n).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
     for (a, b) in &spec.loops {
-        edges.push(GraphEdge { from: a.index(n), to: b.index(n), kind: EdgeKind::LoopClosure });
+        edges.push(GraphEdge::new(a.index(n), b.index(n), EdgeKind::LoopClosure));
     }
     if spec.priors {
-        edges.push(GraphEdge { from: 0, to: 0, kind: EdgeKind::Prior });
-        edges.push(GraphEdge { from: n - 1, to: 0, kind: EdgeKind::Prior });
+        edges.push(GraphEdge::new(0, 0, EdgeKind::Prior));
+        edges.push(GraphEdge::new(n - 1, 0, EdgeKind::Prior));
     }
     if spec.link_detached && spec.detached.len() >= 2 {
-        edges.push(GraphEdge { from: n, to: n + 1, kind: EdgeKind::Odometry });
+        edges.push(GraphEdge::new(n, n + 1, EdgeKind::Odometry));
     }
     let robot = spec.robot.as_ref().map_or(n - 1, |i| i.index(total));
     let mut lighthouses: Vec<Lighthouse> = spec
@@ -1094,7 +1094,7 @@ fn square_loop(strategy: SelectionStrategy) -> PlanningProblem {
     pts.push((1.0, 2.0));
     let n = pts.len();
     let kfs: Vec<Keyframe> = pts.iter().enumerate().map(|(k, &(x, y))| planar(k as u64, x, y, 0.5)).collect();
-    let edges = (1..n).map(|k| GraphEdge { from: k - 1, to: k, kind: EdgeKind::Odometry }).collect();
+    let edges = (1..n).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
     let graph = PoseGraph::new(kfs, edges, n - 1).unwrap();
     PlanningProblem {
         graph,

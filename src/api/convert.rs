@@ -3,7 +3,7 @@
 
 use crate::api::error::{Checked, FieldError, finite, num, param};
 use crate::core::{
-    self, EdgeKind, GraphEdge, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
+    self, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
 use crate::proto;
@@ -157,25 +157,32 @@ fn edge(e: &proto::Edge, ids: &IdIndex, spatial_graph: bool) -> Checked<GraphEdg
         }
         _ => {}
     }
-    match &e.measurement {
-        None => {}
+    let measurement = match &e.measurement {
+        None => None,
         Some(proto::edge::Measurement::PlanarMeasurement(p)) => {
             if spatial_graph {
                 return Err(FieldError::new("planar_measurement", "the graph's keyframes are 3D; use spatial_measurement"));
             }
-            pose2(p).map_err(|err| err.within("planar_measurement"))?;
+            Some(Pose::Planar(pose2(p).map_err(|err| err.within("planar_measurement"))?))
         }
         Some(proto::edge::Measurement::SpatialMeasurement(p)) => {
             if !spatial_graph {
                 return Err(FieldError::new("spatial_measurement", "the graph's keyframes are planar; use planar_measurement"));
             }
-            pose3(p).map_err(|err| err.within("spatial_measurement"))?;
+            Some(Pose::Spatial(pose3(p).map_err(|err| err.within("spatial_measurement"))?))
         }
-    }
-    if !e.information.is_empty() {
-        information(&e.information, spatial_graph).map_err(|err| err.within("information"))?;
-    }
-    Ok(GraphEdge { from, to, kind })
+    };
+    let information = if e.information.is_empty() {
+        None
+    } else {
+        let m = information(&e.information, spatial_graph).map_err(|err| err.within("information"))?;
+        Some(if spatial_graph {
+            Information::Spatial(nalgebra::Matrix6::from_iterator(m.iter().copied()))
+        } else {
+            Information::Planar(nalgebra::Matrix3::from_iterator(m.iter().copied()))
+        })
+    };
+    Ok(GraphEdge { from, to, kind, measurement, information })
 }
 
 /// The information matrix from its upper triangle in g2o order (row by row),

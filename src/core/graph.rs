@@ -2,7 +2,7 @@
 //! (Sec. III).
 
 use crate::core::Point2;
-use nalgebra::{Isometry2, Isometry3, Point3};
+use nalgebra::{Isometry2, Isometry3, Matrix3, Matrix6, Point3};
 use ordered_float::OrderedFloat;
 
 /// A keyframe pose `p_v` in the map frame.
@@ -65,8 +65,20 @@ pub enum EdgeKind {
     Prior,
 }
 
+/// The information matrix of an edge, over the coordinates of g2o's error:
+/// `(x, y, θ)` for SE(2), `(x, y, z, qx, qy, qz)` for SE(3) (the vector part
+/// of the error quaternion, which is half the rotation vector to first
+/// order).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Information {
+    /// 3×3, SE(2).
+    Planar(Matrix3<f64>),
+    /// 6×6, SE(3).
+    Spatial(Matrix6<f64>),
+}
+
 /// An edge between two keyframes, by their indices in [`PoseGraph::keyframes`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GraphEdge {
     /// Index of the first keyframe.
     pub from: usize,
@@ -74,6 +86,18 @@ pub struct GraphEdge {
     pub to: usize,
     /// What the edge stands for.
     pub kind: EdgeKind,
+    /// Measured pose of `to` in the frame of `from` (for a prior: the
+    /// absolute pose); `None` means "as the current estimate says".
+    pub measurement: Option<Pose>,
+    /// Information of the measurement; `None` when the client sent none.
+    pub information: Option<Information>,
+}
+
+impl GraphEdge {
+    /// An edge without measurement or information.
+    pub fn new(from: usize, to: usize, kind: EdgeKind) -> Self {
+        Self { from, to, kind, measurement: None, information: None }
+    }
 }
 
 /// Errors in building a [`PoseGraph`] from indices.
@@ -186,7 +210,7 @@ pub(crate) mod tests {
     }
 
     pub(crate) fn odom(from: usize, to: usize) -> GraphEdge {
-        GraphEdge { from, to, kind: EdgeKind::Odometry }
+        GraphEdge::new(from, to, EdgeKind::Odometry)
     }
 
     #[test]
@@ -195,7 +219,7 @@ pub(crate) mod tests {
         // 2 (3,4), 3 (0,4). Edges 0-1 (3 m), 1-2 (4 m), 0-3 (4 m), 3-2 (3 m),
         // and a prior on 0 that must not count.
         let kfs = vec![planar(10, 0., 0., 1.), planar(11, 3., 0., 1.), planar(12, 3., 4., 1.), planar(13, 0., 4., 1.), planar(14, 9., 9., 1.)];
-        let edges = vec![odom(0, 1), odom(1, 2), odom(0, 3), odom(3, 2), GraphEdge { from: 0, to: 0, kind: EdgeKind::Prior }];
+        let edges = vec![odom(0, 1), odom(1, 2), odom(0, 3), odom(3, 2), GraphEdge::new(0, 0, EdgeKind::Prior)];
         let g = PoseGraph::new(kfs, edges, 2).unwrap();
         let d = g.distances_from_robot();
         assert_eq!(d[2], 0.0);

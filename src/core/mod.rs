@@ -16,6 +16,7 @@
 //! | trigger threshold | Sec. VI-A | [`trigger`] |
 
 pub mod candidates;
+pub mod covariance;
 pub mod graph;
 pub mod grid;
 pub mod map_distance;
@@ -28,7 +29,7 @@ pub mod trigger;
 pub mod uncertainty;
 
 pub use candidates::{Candidate, CandidateSource, Lighthouse};
-pub use graph::{EdgeKind, GraphEdge, Keyframe, Pose, PoseGraph};
+pub use graph::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
 pub use grid::{OccupancyGrid, Traversability};
 pub use params::PlannerParams;
 pub use planner::{Decision, NoTargetReason, PlanningProblem, compute_target, should_trigger};

@@ -1,0 +1,803 @@
+//! Covariance recovery from the pose graph (Sec. IV-A): the graph is
+//! linearized at the client's current estimate, its information matrix
+//! `Λ = Σ Jᵀ Ω J` is factored by a sparse Cholesky with a fill-reducing
+//! (AMD) ordering from `faer`, and exactly the marginal blocks the metric
+//! needs are recovered: `Σ_rr`, `Σ_vv` and `Σ_rv` for the robot `r` and each
+//! candidate `v`, and from them the covariance `Σ_-` of the relative pose
+//! `p_r⁻¹ p_v`.
+//!
+//! Tangent coordinates are `(ρ, φ)`: translation first, then rotation
+//! (`φ = θ` in 2D, a rotation vector in 3D), with right perturbations
+//! `X ⊕ (ρ, φ) = (R Exp(φ), t + R ρ)`, to first order the same as
+//! `X · Exp(ρ, φ)`.
+//!
+//! Residuals follow g2o: `e = (t_E, Log R_E)` of `E = Z⁻¹ X_i⁻¹ X_j`, whose
+//! translation and rotation parts are taken separately. g2o writes the 3D
+//! rotation error as the quaternion's vector part, half the rotation vector,
+//! so its information is mapped onto `Log R_E` by `Ω = S Ω_g2o S`,
+//! `S = diag(1, 1, 1, ½, ½, ½)`.
+
+use crate::core::graph::{EdgeKind, Information, Pose, PoseGraph};
+use faer::sparse::linalg::cholesky::{
+    self as sp_cholesky, LltRef, SymbolicCholesky, SymbolicCholeskyRaw, simplicial, supernodal,
+};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Conj, MatMut, Par, Side};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use nalgebra::{DMatrix, Matrix2, Matrix3, UnitQuaternion, Vector3};
+
+/// Why covariances could not be recovered.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CovarianceError {
+    /// An edge inside the robot's connected component has no information
+    /// matrix.
+    #[error("edge {edge} carries no information matrix, which the covariance metric needs")]
+    MissingInformation {
+        /// Index of the edge.
+        edge: usize,
+    },
+    /// The information matrix is not positive definite: these keyframes are
+    /// not constrained (numerically).
+    #[error("the information matrix is singular at keyframes {keyframes:?}")]
+    Singular {
+        /// Indices of the keyframes whose block failed to factor.
+        keyframes: Vec<usize>,
+    },
+    /// The sparse factorization failed for a reason other than the values
+    /// (memory).
+    #[error("sparse factorization failed: {0}")]
+    Factorization(String),
+}
+
+/// Dimension of the tangent space of a pose kind.
+fn tangent_dim(pose: &Pose) -> usize {
+    match pose {
+        Pose::Planar(_) => 3,
+        Pose::Spatial(_) => 6,
+    }
+}
+
+/// `[v]×`, the cross-product matrix.
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Inverse right Jacobian of SO(3) at `θ`:
+/// `J_r⁻¹(θ) = I + ½[θ]× + (1/|θ|² − (1 + cos|θ|)/(2|θ| sin|θ|)) [θ]×²`.
+pub fn so3_right_jacobian_inverse(theta: &Vector3<f64>) -> Matrix3<f64> {
+    let a = theta.norm();
+    let k = skew(theta);
+    let c = if a < 1e-5 {
+        // Series: 1/12 + a²/720 + …
+        1.0 / 12.0 + a * a / 720.0
+    } else {
+        1.0 / (a * a) - (1.0 + a.cos()) / (2.0 * a * a.sin())
+    };
+    Matrix3::identity() + 0.5 * k + c * k * k
+}
+
+/// A linearized relative-pose residual: `∂e/∂δ_i` and `∂e/∂δ_j`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BetweenJacobians {
+    /// `∂e/∂δ_i`.
+    pub from: DMatrix<f64>,
+    /// `∂e/∂δ_j`.
+    pub to: DMatrix<f64>,
+}
+
+/// Jacobians of the between-factor residual `e = split(Z⁻¹ X_i⁻¹ X_j)` with
+/// respect to right perturbations of `X_i` and `X_j`, at the current
+/// estimate. `measurement = None` means `Z = X_i⁻¹ X_j` (zero residual).
+pub fn between_jacobians(xi: &Pose, xj: &Pose, measurement: Option<&Pose>) -> BetweenJacobians {
+    match (xi, xj) {
+        (Pose::Planar(a), Pose::Planar(b)) => {
+            let ri = a.rotation.to_rotation_matrix().into_inner();
+            let rj = b.rotation.to_rotation_matrix().into_inner();
+            let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
+            let rz = match measurement {
+                Some(Pose::Planar(z)) => z.rotation.to_rotation_matrix().into_inner(),
+                _ => ri.transpose() * rj,
+            };
+            let rzt = rz.transpose();
+            // J = [[0, -1], [1, 0]]: ∂(R(φ)ᵀ v)/∂φ = -J v.
+            let jdt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * dt;
+            let mut from = DMatrix::zeros(3, 3);
+            from.view_mut((0, 0), (2, 2)).copy_from(&(-rzt));
+            from.view_mut((0, 2), (2, 1)).copy_from(&(-rzt * jdt));
+            from[(2, 2)] = -1.0;
+            let mut to = DMatrix::zeros(3, 3);
+            to.view_mut((0, 0), (2, 2)).copy_from(&(rzt * ri.transpose() * rj));
+            to[(2, 2)] = 1.0;
+            BetweenJacobians { from, to }
+        }
+        (Pose::Spatial(a), Pose::Spatial(b)) => {
+            let ri = a.rotation.to_rotation_matrix().into_inner();
+            let rj = b.rotation.to_rotation_matrix().into_inner();
+            let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
+            let qz = match measurement {
+                Some(Pose::Spatial(z)) => z.rotation,
+                _ => a.rotation.inverse() * b.rotation,
+            };
+            let rzt = qz.to_rotation_matrix().into_inner().transpose();
+            let re: UnitQuaternion<f64> = qz.inverse() * a.rotation.inverse() * b.rotation;
+            let jinv = so3_right_jacobian_inverse(&re.scaled_axis());
+            let mut from = DMatrix::zeros(6, 6);
+            from.view_mut((0, 0), (3, 3)).copy_from(&(-rzt));
+            from.view_mut((0, 3), (3, 3)).copy_from(&(rzt * skew(&dt)));
+            from.view_mut((3, 3), (3, 3)).copy_from(&(-jinv * rj.transpose() * ri));
+            let mut to = DMatrix::zeros(6, 6);
+            to.view_mut((0, 0), (3, 3)).copy_from(&(rzt * ri.transpose() * rj));
+            to.view_mut((3, 3), (3, 3)).copy_from(&jinv);
+            BetweenJacobians { from, to }
+        }
+        // Validated graphs never mix kinds; answer something harmless.
+        _ => BetweenJacobians { from: DMatrix::zeros(3, 3), to: DMatrix::zeros(3, 3) },
+    }
+}
+
+/// Jacobian of a prior's residual `e = split(Z⁻¹ X_i)` with respect to a
+/// right perturbation of `X_i`.
+pub fn prior_jacobian(xi: &Pose, measurement: Option<&Pose>) -> DMatrix<f64> {
+    match xi {
+        Pose::Planar(a) => {
+            let ri = a.rotation.to_rotation_matrix().into_inner();
+            let rz = match measurement {
+                Some(Pose::Planar(z)) => z.rotation.to_rotation_matrix().into_inner(),
+                _ => ri,
+            };
+            let mut j = DMatrix::zeros(3, 3);
+            j.view_mut((0, 0), (2, 2)).copy_from(&(rz.transpose() * ri));
+            j[(2, 2)] = 1.0;
+            j
+        }
+        Pose::Spatial(a) => {
+            let qz = match measurement {
+                Some(Pose::Spatial(z)) => z.rotation,
+                _ => a.rotation,
+            };
+            let ri = a.rotation.to_rotation_matrix().into_inner();
+            let re = qz.inverse() * a.rotation;
+            let mut j = DMatrix::zeros(6, 6);
+            j.view_mut((0, 0), (3, 3)).copy_from(&(qz.to_rotation_matrix().into_inner().transpose() * ri));
+            j.view_mut((3, 3), (3, 3)).copy_from(&so3_right_jacobian_inverse(&re.scaled_axis()));
+            j
+        }
+    }
+}
+
+/// The information matrix over this module's tangent coordinates: as is in
+/// 2D; in 3D the g2o quaternion-vector rows and columns are halved.
+pub fn tangent_information(info: &Information) -> DMatrix<f64> {
+    match info {
+        Information::Planar(m) => DMatrix::from_column_slice(3, 3, m.as_slice()),
+        Information::Spatial(m) => {
+            let mut d = DMatrix::from_column_slice(6, 6, m.as_slice());
+            for k in 3..6 {
+                d.row_mut(k).scale_mut(0.5);
+                d.column_mut(k).scale_mut(0.5);
+            }
+            d
+        }
+    }
+}
+
+/// `J` of the relative pose `T = X_r⁻¹ X_v` with respect to `δ_r`
+/// (`∂T/∂δ_v = I`): `-Ad(T⁻¹)` in `(ρ, φ)` coordinates,
+/// `[[-R_Tᵀ, R_Tᵀ [t_T]×], [0, -R_Tᵀ]]` (2D: `[t]×φ` becomes `-φ J t`).
+pub fn relative_jacobian(xr: &Pose, xv: &Pose) -> DMatrix<f64> {
+    match (xr, xv) {
+        (Pose::Planar(a), Pose::Planar(b)) => {
+            let t = a.inverse() * b;
+            let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
+            let jt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * t.translation.vector;
+            let mut j = DMatrix::zeros(3, 3);
+            j.view_mut((0, 0), (2, 2)).copy_from(&(-rt));
+            j.view_mut((0, 2), (2, 1)).copy_from(&(-rt * jt));
+            j[(2, 2)] = -1.0;
+            j
+        }
+        (Pose::Spatial(a), Pose::Spatial(b)) => {
+            let t = a.inverse() * b;
+            let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
+            let mut j = DMatrix::zeros(6, 6);
+            j.view_mut((0, 0), (3, 3)).copy_from(&(-rt));
+            j.view_mut((0, 3), (3, 3)).copy_from(&(rt * skew(&t.translation.vector)));
+            j.view_mut((3, 3), (3, 3)).copy_from(&(-rt));
+            j
+        }
+        _ => DMatrix::zeros(3, 3),
+    }
+}
+
+/// A sparse symmetric positive definite matrix factored as `P Λ Pᵀ = L Lᵀ`
+/// by faer (AMD ordering, simplicial or supernodal as faer chooses).
+pub struct SparseCholesky {
+    symbolic: SymbolicCholesky<usize>,
+    values: Vec<f64>,
+}
+
+impl SparseCholesky {
+    /// Factors `upper`, the upper triangle of a symmetric matrix. On a
+    /// non-positive pivot, returns the index of the failing column in the
+    /// original (unpermuted) numbering.
+    pub fn factor(upper: &SparseColMat<usize, f64>) -> Result<Self, FactorError> {
+        let symbolic = sp_cholesky::factorize_symbolic_cholesky(
+            upper.symbolic(),
+            Side::Upper,
+            Default::default(),
+            Default::default(),
+        )
+        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let mut values = vec![0.0; symbolic.len_val()];
+        let par = Par::Seq;
+        let mut mem = MemBuffer::try_new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()))
+            .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let result = symbolic.factorize_numeric_llt::<f64>(
+            &mut values,
+            upper.as_ref(),
+            Side::Upper,
+            Default::default(),
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        match result {
+            Ok(_) => {}
+            Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => {
+                let original = symbolic.perm().map(|p| p.arrays().0[index]).unwrap_or(index);
+                return Err(FactorError::NotPositiveDefinite { column: original });
+            }
+        }
+        Ok(Self { symbolic, values })
+    }
+
+    /// Solves `Λ X = B` in place for every column of `rhs`.
+    pub fn solve_in_place(&self, rhs: MatMut<'_, f64>) {
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(rhs.ncols(), par));
+        LltRef::<'_, usize, f64>::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+            Conj::No,
+            rhs,
+            par,
+            MemStack::new(&mut mem),
+        );
+    }
+
+    /// `log det Λ = 2 Σ log L_kk`.
+    pub fn log_det(&self) -> f64 {
+        let mut sum = 0.0;
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
+                let (col_ptr, row_idx) = (s.col_ptr(), s.row_idx());
+                for j in 0..s.ncols() {
+                    for k in col_ptr[j]..col_ptr[j + 1] {
+                        if row_idx[k] == j {
+                            sum += l.values()[k].ln();
+                        }
+                    }
+                }
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let l = supernodal::SupernodalLltRef::<'_, usize, f64>::new(s, &self.values);
+                for k in 0..s.n_supernodes() {
+                    let m = l.supernode(k).val();
+                    for d in 0..m.ncols() {
+                        sum += m[(d, d)].ln();
+                    }
+                }
+            }
+        }
+        2.0 * sum
+    }
+}
+
+/// Why a factorization failed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FactorError {
+    /// A pivot was not positive at this (original) column.
+    NotPositiveDefinite {
+        /// Column of the matrix.
+        column: usize,
+    },
+    /// Anything else (memory).
+    Other(String),
+}
+
+/// The linearized pose graph restricted to the robot's connected component,
+/// with the gauge fixed.
+pub struct Linearization {
+    /// Tangent dimension, 3 or 6.
+    pub dim: usize,
+    /// Variable block of each keyframe; `None` for keyframes outside the
+    /// robot's component and for the anchored ones (zero covariance).
+    pub variable: Vec<Option<usize>>,
+    /// Number of variable blocks.
+    pub blocks: usize,
+    /// Upper triangle of `Λ`.
+    pub upper: SparseColMat<usize, f64>,
+}
+
+impl Linearization {
+    /// Linearizes every edge with both ends in the component of the robot
+    /// (`in_component[i]`) at the current poses. The gauge is fixed by the
+    /// component's priors: one with an information matrix is a factor, one
+    /// without anchors its keyframe exactly; with no prior at all, the
+    /// keyframe with the lowest id is anchored.
+    pub fn new(graph: &PoseGraph, in_component: &[bool]) -> Result<Self, CovarianceError> {
+        let kfs = graph.keyframes();
+        let dim = tangent_dim(&kfs[graph.robot()].pose);
+        let mut anchored = vec![false; kfs.len()];
+        let mut has_prior = false;
+        for e in graph.edges() {
+            if e.kind == EdgeKind::Prior && in_component[e.from] {
+                has_prior = true;
+                if e.information.is_none() {
+                    anchored[e.from] = true;
+                }
+            }
+        }
+        if !has_prior {
+            let oldest = (0..kfs.len()).filter(|&i| in_component[i]).min_by_key(|&i| kfs[i].id);
+            if let Some(i) = oldest {
+                anchored[i] = true;
+            }
+        }
+        let mut variable = vec![None; kfs.len()];
+        let mut blocks = 0;
+        for i in 0..kfs.len() {
+            if in_component[i] && !anchored[i] {
+                variable[i] = Some(blocks);
+                blocks += 1;
+            }
+        }
+        let n = blocks * dim;
+        let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::new();
+        // Adds the block Jaᵀ Ω Jb at (a, b), keeping the upper triangle.
+        let mut add = |a: usize, b: usize, m: &DMatrix<f64>| {
+            for r in 0..dim {
+                for c in 0..dim {
+                    let (gr, gc) = (a * dim + r, b * dim + c);
+                    if gr <= gc {
+                        triplets.push(Triplet::new(gr, gc, m[(r, c)]));
+                    } else if a == b {
+                        continue;
+                    } else {
+                        triplets.push(Triplet::new(gc, gr, m[(r, c)]));
+                    }
+                }
+            }
+        };
+        for (k, e) in graph.edges().iter().enumerate() {
+            if !in_component[e.from] || !in_component[e.to] {
+                continue;
+            }
+            let Some(info) = &e.information else {
+                if e.kind == EdgeKind::Prior {
+                    continue;
+                }
+                return Err(CovarianceError::MissingInformation { edge: k });
+            };
+            let omega = tangent_information(info);
+            if e.kind == EdgeKind::Prior {
+                if let Some(a) = variable[e.from] {
+                    let j = prior_jacobian(&kfs[e.from].pose, e.measurement.as_ref());
+                    add(a, a, &(j.transpose() * &omega * &j));
+                }
+                continue;
+            }
+            let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
+            let (vi, vj) = (variable[e.from], variable[e.to]);
+            if let Some(a) = vi {
+                add(a, a, &(jac.from.transpose() * &omega * &jac.from));
+            }
+            if let Some(b) = vj {
+                add(b, b, &(jac.to.transpose() * &omega * &jac.to));
+            }
+            if let (Some(a), Some(b)) = (vi, vj) {
+                if a <= b {
+                    add(a, b, &(jac.from.transpose() * &omega * &jac.to));
+                } else {
+                    add(b, a, &(jac.to.transpose() * &omega * &jac.from));
+                }
+            }
+        }
+        let upper = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
+            .map_err(|e| CovarianceError::Factorization(format!("{e:?}")))?;
+        Ok(Self { dim, variable, blocks, upper })
+    }
+
+    /// Factors `Λ`, naming the keyframe whose block is singular on failure.
+    pub fn factor(&self) -> Result<SparseCholesky, CovarianceError> {
+        SparseCholesky::factor(&self.upper).map_err(|e| match e {
+            FactorError::NotPositiveDefinite { column } => {
+                let block = column / self.dim;
+                let keyframes = self
+                    .variable
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| **v == Some(block))
+                    .map(|(i, _)| i)
+                    .collect();
+                CovarianceError::Singular { keyframes }
+            }
+            FactorError::Other(s) => CovarianceError::Factorization(s),
+        })
+    }
+}
+
+/// How many candidates' columns are solved for at once: bounds the dense
+/// right-hand side to `n × dim × CHUNK`.
+const CHUNK: usize = 64;
+
+/// `Σ_-` for each target keyframe: the covariance of the relative pose
+/// `p_r⁻¹ p_v` (Sec. IV-A.2),
+/// `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv` with `J = ∂T/∂δ_r`
+/// ([`relative_jacobian`]). Only the columns of `Λ⁻¹` belonging to `r` and
+/// to the targets are computed (one sparse solve per column), never the
+/// whole covariance. Targets must be in the robot's component.
+pub fn relative_covariances(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    factor: &SparseCholesky,
+    targets: &[usize],
+) -> Vec<DMatrix<f64>> {
+    let d = lin.dim;
+    let n = lin.blocks * d;
+    let kfs = graph.keyframes();
+    let r = graph.robot();
+    // Columns of Λ⁻¹ for the robot: Σ_{·r} for every keyframe.
+    let robot_cols = lin.variable[r].map(|b| {
+        let mut x = faer::Mat::<f64>::zeros(n, d);
+        for k in 0..d {
+            x[(b * d + k, k)] = 1.0;
+        }
+        factor.solve_in_place(x.as_mut());
+        x
+    });
+    let block_of = |x: &faer::Mat<f64>, row_block: usize, col0: usize| {
+        DMatrix::from_fn(d, d, |a, b| x[(row_block * d + a, col0 + b)])
+    };
+    let zero = DMatrix::<f64>::zeros(d, d);
+    let sigma_rr = match (&robot_cols, lin.variable[r]) {
+        (Some(x), Some(b)) => block_of(x, b, 0),
+        _ => zero.clone(),
+    };
+    let mut out = Vec::with_capacity(targets.len());
+    for chunk in targets.chunks(CHUNK) {
+        let vars: Vec<Option<usize>> = chunk.iter().map(|&v| lin.variable[v]).collect();
+        let cols = vars.iter().flatten().count();
+        let mut x = faer::Mat::<f64>::zeros(n, cols * d);
+        let mut col_of = vec![None; chunk.len()];
+        let mut next = 0;
+        for (k, v) in vars.iter().enumerate() {
+            if let Some(b) = v {
+                for a in 0..d {
+                    x[(b * d + a, next * d + a)] = 1.0;
+                }
+                col_of[k] = Some(next);
+                next += 1;
+            }
+        }
+        if cols > 0 {
+            factor.solve_in_place(x.as_mut());
+        }
+        for (k, &v) in chunk.iter().enumerate() {
+            let sigma_vv = match (col_of[k], vars[k]) {
+                (Some(c), Some(b)) => block_of(&x, b, c * d),
+                _ => zero.clone(),
+            };
+            // Σ_vr: rows of v in the robot's columns.
+            let sigma_vr = match (&robot_cols, vars[k]) {
+                (Some(xr), Some(b)) => block_of(xr, b, 0),
+                _ => zero.clone(),
+            };
+            let j = relative_jacobian(&kfs[r].pose, &kfs[v].pose);
+            let jt = j.transpose();
+            let s = &j * &sigma_rr * &jt + &j * sigma_vr.transpose() + &sigma_vr * &jt + sigma_vv;
+            // Symmetrize against rounding.
+            out.push((&s + s.transpose()) * 0.5);
+        }
+    }
+    out
+}
+
+/// The noise `Σ_{r,v}(l)` of a hypothetical loop closure reached after a
+/// travel of `l` metres (Eq. 4): the closure's own measurement noise plus
+/// odometry drift growing linearly with `l`, diagonal over `(ρ, φ)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClosureNoise {
+    /// Translation variance of the closure itself, m² per axis.
+    pub translation_variance: f64,
+    /// Rotation variance of the closure itself, rad² per axis.
+    pub rotation_variance: f64,
+    /// Translation variance added per metre travelled, m²/m per axis.
+    pub translation_variance_per_metre: f64,
+    /// Rotation variance added per metre travelled, rad²/m per axis.
+    pub rotation_variance_per_metre: f64,
+}
+
+impl Default for ClosureNoise {
+    fn default() -> Self {
+        // σ = 5 cm and ≈1.1° for the closure; odometry drifting by σ = 5 cm
+        // and ≈1° per √metre.
+        Self {
+            translation_variance: 0.0025,
+            rotation_variance: 4e-4,
+            translation_variance_per_metre: 0.0025,
+            rotation_variance_per_metre: 3e-4,
+        }
+    }
+}
+
+impl ClosureNoise {
+    /// The diagonal of `Σ_{r,v}(l)` for tangent dimension `dim` (3 or 6).
+    pub fn diagonal(&self, dim: usize, travel: f64) -> Vec<f64> {
+        let t = self.translation_variance + self.translation_variance_per_metre * travel;
+        let r = self.rotation_variance + self.rotation_variance_per_metre * travel;
+        let translation_axes = if dim == 3 { 2 } else { 3 };
+        (0..dim).map(|k| if k < translation_axes { t } else { r }).collect()
+    }
+}
+
+/// `log ΔU` for Neighbor D-optimality (Eqs. 5-6):
+/// `ΔU = det Σ_- / det Σ_+` with `Σ_+⁻¹ = Σ_-⁻¹ + Σ_{r,v}(l)⁻¹`, so
+/// `ΔU = det Σ_- · det(Σ_-⁻¹ + Σ_l⁻¹) = det(Σ_- + Σ_l) / det Σ_l`,
+/// which needs no inverse of `Σ_-` (it may be singular, e.g. for an
+/// anchored keyframe) and is computed from two log-determinants.
+pub fn log_reduction(sigma_minus: &DMatrix<f64>, noise: &[f64]) -> f64 {
+    let mut sum = sigma_minus.clone();
+    let mut log_det_noise = 0.0;
+    for (k, &s) in noise.iter().enumerate() {
+        sum[(k, k)] += s;
+        log_det_noise += s.ln();
+    }
+    let log_det_sum = match sum.cholesky() {
+        Some(c) => 2.0 * c.l().diagonal().iter().map(|x| x.ln()).sum::<f64>(),
+        // Σ_- is PSD and Σ_l PD, so this only happens through rounding on
+        // a vanishing Σ_-: no reduction.
+        None => return 0.0,
+    };
+    (log_det_sum - log_det_noise).max(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::graph::{GraphEdge, Keyframe};
+    use nalgebra::{Isometry2, Isometry3, Matrix6, Translation3, Vector2};
+
+    fn planar(id: u64, x: f64, y: f64, yaw: f64) -> Keyframe {
+        Keyframe { id, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), yaw)), view_score: 1.0 }
+    }
+
+    fn spatial(id: u64, t: [f64; 3], rpy: [f64; 3]) -> Keyframe {
+        let q = UnitQuaternion::from_euler_angles(rpy[0], rpy[1], rpy[2]);
+        Keyframe { id, pose: Pose::Spatial(Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), q)), view_score: 1.0 }
+    }
+
+    /// The split residual of `Z⁻¹ X_i⁻¹ X_j`, for finite differences.
+    fn residual(xi: &Pose, xj: &Pose, z: &Pose) -> Vec<f64> {
+        match (xi, xj, z) {
+            (Pose::Planar(a), Pose::Planar(b), Pose::Planar(z)) => {
+                let e = z.inverse() * a.inverse() * b;
+                vec![e.translation.x, e.translation.y, e.rotation.angle()]
+            }
+            (Pose::Spatial(a), Pose::Spatial(b), Pose::Spatial(z)) => {
+                let e = z.inverse() * a.inverse() * b;
+                let r = e.rotation.scaled_axis();
+                vec![e.translation.x, e.translation.y, e.translation.z, r.x, r.y, r.z]
+            }
+            _ => unreachable!(),
+        }
+    }
+
+    fn perturb(x: &Pose, delta: &[f64]) -> Pose {
+        match x {
+            Pose::Planar(p) => {
+                let d = Isometry2::new(Vector2::new(delta[0], delta[1]), delta[2]);
+                // (R Exp(φ), t + R ρ) = X · (Exp(φ), ρ).
+                Pose::Planar(p * d)
+            }
+            Pose::Spatial(p) => {
+                let d = Isometry3::from_parts(
+                    Translation3::new(delta[0], delta[1], delta[2]),
+                    UnitQuaternion::from_scaled_axis(Vector3::new(delta[3], delta[4], delta[5])),
+                );
+                Pose::Spatial(p * d)
+            }
+        }
+    }
+
+    fn numeric_jacobian(f: impl Fn(&[f64]) -> Vec<f64>, dim: usize) -> DMatrix<f64> {
+        let h = 1e-6;
+        let mut j = DMatrix::zeros(dim, dim);
+        for c in 0..dim {
+            let mut plus = vec![0.0; dim];
+            let mut minus = vec![0.0; dim];
+            plus[c] = h;
+            minus[c] = -h;
+            let (fp, fm) = (f(&plus), f(&minus));
+            for r in 0..dim {
+                j[(r, c)] = (fp[r] - fm[r]) / (2.0 * h);
+            }
+        }
+        j
+    }
+
+    #[test]
+    fn between_jacobians_match_finite_differences_in_2d_and_3d() {
+        let cases = [
+            (planar(0, 1.0, 2.0, 0.3).pose, planar(1, 2.5, 1.0, -1.2).pose, planar(9, 1.4, -1.3, -1.4).pose),
+            (
+                spatial(0, [1.0, 2.0, 0.5], [0.1, -0.2, 0.3]).pose,
+                spatial(1, [2.0, 0.0, 1.0], [-0.3, 0.2, 1.1]).pose,
+                spatial(9, [0.9, -2.1, 0.4], [-0.35, 0.5, 0.7]).pose,
+            ),
+        ];
+        for (xi, xj, z) in cases {
+            let dim = tangent_dim(&xi);
+            let jac = between_jacobians(&xi, &xj, Some(&z));
+            let ni = numeric_jacobian(|d| residual(&perturb(&xi, d), &xj, &z), dim);
+            let nj = numeric_jacobian(|d| residual(&xi, &perturb(&xj, d), &z), dim);
+            assert!((&jac.from - &ni).abs().max() < 1e-6, "∂e/∂δ_i\n{}\n{}", jac.from, ni);
+            assert!((&jac.to - &nj).abs().max() < 1e-6, "∂e/∂δ_j\n{}\n{}", jac.to, nj);
+            let jp = prior_jacobian(&xi, Some(&z));
+            let np = numeric_jacobian(
+                |d| {
+                    let identity = match &xi {
+                        Pose::Planar(_) => Pose::Planar(Isometry2::identity()),
+                        Pose::Spatial(_) => Pose::Spatial(Isometry3::identity()),
+                    };
+                    residual(&identity, &perturb(&xi, d), &z)
+                },
+                dim,
+            );
+            assert!((&jp - &np).abs().max() < 1e-6, "prior\n{jp}\n{np}");
+        }
+    }
+
+    #[test]
+    fn relative_jacobian_matches_finite_differences() {
+        for (xr, xv) in [
+            (planar(0, 1.0, 2.0, 0.3).pose, planar(1, -2.5, 1.0, 2.2).pose),
+            (spatial(0, [1.0, 2.0, 0.5], [0.1, -0.2, 0.3]).pose, spatial(1, [-2.0, 0.0, 1.0], [-0.3, 0.2, 2.1]).pose),
+        ] {
+            let dim = tangent_dim(&xr);
+            let identity = match &xr {
+                Pose::Planar(_) => Pose::Planar(Isometry2::identity()),
+                Pose::Spatial(_) => Pose::Spatial(Isometry3::identity()),
+            };
+            // The relative pose's perturbation: split(T₀⁻¹ T(δ_r)), with
+            // T = X_r⁻¹ X_v.
+            let rel = |a: &Pose, b: &Pose| match (a, b) {
+                (Pose::Planar(a), Pose::Planar(b)) => Pose::Planar(a.inverse() * b),
+                (Pose::Spatial(a), Pose::Spatial(b)) => Pose::Spatial(a.inverse() * b),
+                _ => unreachable!(),
+            };
+            let t0 = rel(&xr, &xv);
+            let n = numeric_jacobian(|d| residual(&identity, &rel(&perturb(&xr, d), &xv), &t0), dim);
+            let j = relative_jacobian(&xr, &xv);
+            assert!((&j - &n).abs().max() < 1e-6, "\n{j}\n{n}");
+        }
+    }
+
+    #[test]
+    fn so3_right_jacobian_inverse_small_and_large_angles() {
+        // At zero it is the identity; it inverts the right Jacobian
+        // J_r(θ) = I - (1 - cos a)/a² [θ]× + (a - sin a)/a³ [θ]×².
+        assert!((so3_right_jacobian_inverse(&Vector3::zeros()) - Matrix3::identity()).norm() < 1e-15);
+        for theta in [Vector3::new(1e-7, 0.0, 2e-7), Vector3::new(0.3, -1.2, 0.8), Vector3::new(0.0, 0.0, 3.0)] {
+            let a = theta.norm();
+            let k = skew(&theta);
+            let jr = Matrix3::identity() - (1.0 - a.cos()) / (a * a) * k + (a - a.sin()) / (a * a * a) * k * k;
+            let prod = so3_right_jacobian_inverse(&theta) * jr;
+            assert!((prod - Matrix3::identity()).norm() < 1e-8, "{theta}");
+        }
+    }
+
+    /// A small 2D graph: a square of 4 keyframes with odometry and one loop
+    /// closure, prior-free (so the oldest keyframe is anchored).
+    fn square() -> PoseGraph {
+        let kfs = vec![planar(10, 0.0, 0.0, 0.0), planar(11, 2.0, 0.1, 1.5), planar(12, 2.1, 2.0, 3.1), planar(13, 0.1, 2.1, -1.6)];
+        let info = |a: f64, b: f64| Information::Planar(Matrix3::new(a, 0.1, 0.0, 0.1, a, 0.0, 0.0, 0.0, b));
+        let mut edges = Vec::new();
+        for (k, (i, j)) in [(0, 1), (1, 2), (2, 3), (3, 0)].into_iter().enumerate() {
+            let mut e = GraphEdge::new(i, j, if k == 3 { EdgeKind::LoopClosure } else { EdgeKind::Odometry });
+            e.information = Some(info(100.0 + 10.0 * k as f64, 400.0));
+            // A measurement slightly off the estimate, so residuals are not 0.
+            e.measurement = Some(Pose::Planar(Isometry2::new(Vector2::new(2.0, 0.05 * k as f64), 1.55)));
+            edges.push(e);
+        }
+        PoseGraph::new(kfs, edges, 2).unwrap()
+    }
+
+    /// The dense Λ of a linearization.
+    fn dense(lin: &Linearization) -> DMatrix<f64> {
+        let n = lin.blocks * lin.dim;
+        let mut m = DMatrix::zeros(n, n);
+        for (c, col) in (0..n).map(|c| (c, lin.upper.col_range(c))) {
+            let rows = lin.upper.row_idx_of_col_raw(c);
+            let vals = lin.upper.val_of_col(c);
+            let _ = col;
+            for (&r, &v) in rows.iter().zip(vals) {
+                m[(r, c)] += v;
+                if r != c {
+                    m[(c, r)] += v;
+                }
+            }
+        }
+        m
+    }
+
+    #[test]
+    fn marginals_match_a_dense_inverse() {
+        let g = square();
+        let lin = Linearization::new(&g, &[true; 4]).unwrap();
+        assert_eq!(lin.variable, [None, Some(0), Some(1), Some(2)], "keyframe 10 (oldest) anchored");
+        let lambda = dense(&lin);
+        let cov = lambda.clone().try_inverse().unwrap();
+        let f = lin.factor().unwrap();
+        assert!((f.log_det() - lambda.determinant().ln()).abs() < 1e-9);
+        let targets = [0, 1, 3];
+        let sig = relative_covariances(&g, &lin, &f, &targets);
+        let block = |a: Option<usize>, b: Option<usize>| match (a, b) {
+            (Some(a), Some(b)) => cov.view((a * 3, b * 3), (3, 3)).into_owned(),
+            _ => DMatrix::zeros(3, 3),
+        };
+        let r = g.robot();
+        for (k, &v) in targets.iter().enumerate() {
+            let (vr, vv) = (lin.variable[r], lin.variable[v]);
+            let j = relative_jacobian(&g.keyframes()[r].pose, &g.keyframes()[v].pose);
+            // The relative pose's covariance by the full stacked Jacobian
+            // [J, I] over (δ_r, δ_v).
+            let mut stacked = DMatrix::zeros(3, 6);
+            stacked.view_mut((0, 0), (3, 3)).copy_from(&j);
+            stacked.view_mut((0, 3), (3, 3)).copy_from(&DMatrix::identity(3, 3));
+            let mut joint = DMatrix::zeros(6, 6);
+            joint.view_mut((0, 0), (3, 3)).copy_from(&block(vr, vr));
+            joint.view_mut((0, 3), (3, 3)).copy_from(&block(vr, vv));
+            joint.view_mut((3, 0), (3, 3)).copy_from(&block(vv, vr));
+            joint.view_mut((3, 3), (3, 3)).copy_from(&block(vv, vv));
+            let expected = &stacked * joint * stacked.transpose();
+            assert!((&sig[k] - &expected).abs().max() < 1e-9, "target {v}:\n{}\n{expected}", sig[k]);
+        }
+        // The anchored keyframe's relative covariance is the robot's own.
+        assert!((&sig[0] - block(lin.variable[r], lin.variable[r])).abs().max() > 0.0);
+    }
+
+    #[test]
+    fn spatial_information_is_mapped_to_rotation_vectors() {
+        let m = Matrix6::from_diagonal(&nalgebra::Vector6::new(1.0, 2.0, 3.0, 400.0, 400.0, 100.0));
+        let t = tangent_information(&Information::Spatial(m));
+        assert_eq!(t.diagonal().as_slice(), [1.0, 2.0, 3.0, 100.0, 100.0, 25.0]);
+    }
+
+    #[test]
+    fn eq5_eq6_reduction_by_hand() {
+        // Σ_- = diag(4, 1, 0.25), Σ_l = diag(1, 1, 0.25):
+        // ΔU = det(Σ_- + Σ_l) / det Σ_l = (5 · 2 · 0.5) / (1 · 1 · 0.25) = 20.
+        // Cross-check with Eq. 5: Σ_+ = (Σ_-⁻¹ + Σ_l⁻¹)⁻¹ = diag(0.8, 0.5, 0.125),
+        // det Σ_- / det Σ_+ = 1 / 0.05 = 20.
+        let s = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![4.0, 1.0, 0.25]));
+        let lr = log_reduction(&s, &[1.0, 1.0, 0.25]);
+        assert!((lr.exp() - 20.0).abs() < 1e-12);
+        // A vanishing Σ_- removes nothing.
+        assert_eq!(log_reduction(&DMatrix::zeros(3, 3), &[1.0, 1.0, 1.0]), 0.0);
+    }
+
+    #[test]
+    fn closure_noise_grows_linearly() {
+        // 0.25 + 0.5 · 2 = 1.25 m²; 0.125 + 0.0625 · 2 = 0.25 rad².
+        let n = ClosureNoise { translation_variance: 0.25, rotation_variance: 0.125, translation_variance_per_metre: 0.5, rotation_variance_per_metre: 0.0625 };
+        assert_eq!(n.diagonal(3, 2.0), [1.25, 1.25, 0.25]);
+        assert_eq!(n.diagonal(6, 0.0), [0.25, 0.25, 0.25, 0.125, 0.125, 0.125]);
+    }
+
+    #[test]
+    fn missing_information_is_reported() {
+        let kfs = vec![planar(1, 0.0, 0.0, 0.0), planar(2, 1.0, 0.0, 0.0)];
+        let g = PoseGraph::new(kfs, vec![GraphEdge::new(0, 1, EdgeKind::Odometry)], 1).unwrap();
+        assert_eq!(Linearization::new(&g, &[true, true]).err(), Some(CovarianceError::MissingInformation { edge: 0 }));
+    }
+}
