@@ -627,7 +627,7 @@ fn reference_score(p: &PlanningProblem, c: &Candidate, t: f64) -> (f64, f64, f64
 
 fn run(spec: &Spec, strategy: SelectionStrategy) -> (PlanningProblem, Decision) {
     let p = build(spec, strategy);
-    let d = compute_target(&p);
+    let d = compute_target(&p).expect("planning");
     (p, d)
 }
 
@@ -1119,8 +1119,8 @@ fn square_loop(strategy: SelectionStrategy) -> PlanningProblem {
 
 #[test]
 fn exhaustive_search_makes_more_astar_calls_than_branch_and_bound() {
-    let bnb = compute_target(&square_loop(SelectionStrategy::BranchAndBound));
-    let exh = compute_target(&square_loop(SelectionStrategy::Exhaustive));
+    let bnb = compute_target(&square_loop(SelectionStrategy::BranchAndBound)).unwrap();
+    let exh = compute_target(&square_loop(SelectionStrategy::Exhaustive)).unwrap();
     assert_eq!(bnb.candidates.len(), 3);
     assert!(bnb.candidates.iter().all(|c| matches!(c.candidate.source, CandidateSource::Lighthouse(_))));
     assert_eq!(bnb.target, Ok(2), "the lighthouse at the start of the loop");

@@ -6,6 +6,8 @@ use crate::core::{
     self, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
+use crate::core::covariance::ClosureNoise;
+use crate::core::uncertainty::MetricKind;
 use crate::proto;
 use nalgebra::{DMatrix, Isometry2, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
 use std::collections::HashMap;
@@ -77,6 +79,14 @@ fn problem(parts: Parts) -> Checked<PlanningProblem> {
         traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
     let lighthouses = lighthouses(&parts.lighthouses, &ids)?;
     let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
+    if params.metric == MetricKind::NeighborDOptimality {
+        if let Some(k) = graph.edges().iter().position(|e| e.kind != EdgeKind::Prior && e.information.is_none()) {
+            return Err(FieldError::new(
+                format!("graph.edges[{k}].information"),
+                "required when parameters.metric is UNCERTAINTY_METRIC_NEIGHBOR_D_OPT",
+            ));
+        }
+    }
     Ok(PlanningProblem { graph, grid, traversability, lighthouses, params })
 }
 
@@ -324,6 +334,11 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
         Ok(proto::SelectionStrategy::Exhaustive) => SelectionStrategy::Exhaustive,
         Err(_) => return Err(FieldError::new("strategy", format!("unknown value {}", p.strategy))),
     };
+    let metric = match proto::UncertaintyMetric::try_from(p.metric) {
+        Ok(proto::UncertaintyMetric::Unspecified | proto::UncertaintyMetric::Distance) => MetricKind::Distance,
+        Ok(proto::UncertaintyMetric::NeighborDOpt) => MetricKind::NeighborDOptimality,
+        Err(_) => return Err(FieldError::new("metric", format!("unknown value {}", p.metric))),
+    };
     let downsample_stride = match p.downsample_stride {
         None => d.downsample_stride,
         Some(0) => return Err(FieldError::new("downsample_stride", "must be >= 1, got 0")),
@@ -349,6 +364,30 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
         travel_cost_weight: param("travel_cost_weight", p.travel_cost_weight, d.travel_cost_weight, ">= 0", |v| v >= 0.0)?,
         strategy,
         trigger_schedule: schedule(p.trigger_schedule.unwrap_or_default()).map_err(|e| e.within("trigger_schedule"))?,
+        metric,
+        closure_noise: closure_noise(p.closure_noise.unwrap_or_default()).map_err(|e| e.within("closure_noise"))?,
+    })
+}
+
+fn closure_noise(n: proto::ClosureNoise) -> Checked<ClosureNoise> {
+    let d = ClosureNoise::default();
+    Ok(ClosureNoise {
+        translation_variance: param("translation_variance", n.translation_variance, d.translation_variance, "> 0", |v| v > 0.0)?,
+        rotation_variance: param("rotation_variance", n.rotation_variance, d.rotation_variance, "> 0", |v| v > 0.0)?,
+        translation_variance_per_metre: param(
+            "translation_variance_per_metre",
+            n.translation_variance_per_metre,
+            d.translation_variance_per_metre,
+            ">= 0",
+            |v| v >= 0.0,
+        )?,
+        rotation_variance_per_metre: param(
+            "rotation_variance_per_metre",
+            n.rotation_variance_per_metre,
+            d.rotation_variance_per_metre,
+            ">= 0",
+            |v| v >= 0.0,
+        )?,
     })
 }
 

@@ -24,6 +24,33 @@ fn rejected(method: &'static str, e: &crate::api::FieldError) {
     tracing::info!(method, error = %e, "rejected: invalid argument");
 }
 
+/// A planning error as a status. The only one today comes from covariance
+/// recovery on a graph whose information the client sent: bad input.
+fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner::PlanError) -> Status {
+    use core::covariance::CovarianceError;
+    let core::planner::PlanError::Covariance(e) = e;
+    let kfs = p.graph.keyframes();
+    let field: crate::api::FieldError = match e {
+        CovarianceError::MissingInformation { edge } => crate::api::FieldError::new(
+            format!("graph.edges[{edge}].information"),
+            "required when parameters.metric is UNCERTAINTY_METRIC_NEIGHBOR_D_OPT",
+        ),
+        CovarianceError::Singular { keyframes } => {
+            let ids: Vec<u64> = keyframes.iter().map(|&i| kfs[i].id).collect();
+            crate::api::FieldError::new(
+                "graph",
+                format!("the information matrix is singular: keyframes {ids:?} are not constrained by the edges' information"),
+            )
+        }
+        CovarianceError::Factorization(s) => {
+            tracing::error!(method, error = %s, "covariance recovery failed");
+            return Status::internal(format!("covariance recovery failed: {s}"));
+        }
+    };
+    rejected(method, &field);
+    field.into()
+}
+
 fn planned(method: &'static str, p: &core::PlanningProblem, d: &core::Decision) {
     tracing::info!(
         method,
@@ -48,7 +75,7 @@ impl ActiveLoopClosure for AlcService {
         let request = request.into_inner();
         let reply = blocking(move || {
             let problem = convert::compute_target_problem(request).inspect_err(|e| rejected("ComputeTarget", e))?;
-            let decision = core::compute_target(&problem);
+            let decision = core::compute_target(&problem).map_err(|e| plan_failed("ComputeTarget", &problem, e))?;
             planned("ComputeTarget", &problem, &decision);
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
@@ -64,7 +91,8 @@ impl ActiveLoopClosure for AlcService {
         let reply = blocking(move || {
             let (problem, seconds) =
                 convert::should_trigger_problem(request).inspect_err(|e| rejected("ShouldTrigger", e))?;
-            let decision = core::should_trigger(&problem, seconds);
+            let decision =
+                core::should_trigger(&problem, seconds).map_err(|e| plan_failed("ShouldTrigger", &problem, e))?;
             planned("ShouldTrigger", &problem, &decision.decision);
             tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
             Ok(response::should_trigger_response(&problem.graph, &decision))

@@ -1,7 +1,9 @@
 //! Planner parameters and their defaults. The proto comments and the README
 //! table document the same values; they are defined only here.
 
+use crate::core::covariance::ClosureNoise;
 use crate::core::selection::SelectionStrategy;
+use crate::core::uncertainty::MetricKind;
 use crate::core::trigger::ThresholdSchedule;
 
 /// Parameters of candidate construction (Alg. 1), `P_LC` (Sec. V-B), the
@@ -28,6 +30,10 @@ pub struct PlannerParams {
     pub strategy: SelectionStrategy,
     /// Trigger threshold schedule.
     pub trigger_schedule: ThresholdSchedule,
+    /// The uncertainty metric giving `ΔU`.
+    pub metric: MetricKind,
+    /// Noise model of a hypothetical loop closure (Neighbor D-optimality).
+    pub closure_noise: ClosureNoise,
 }
 
 impl PlannerParams {
@@ -49,6 +55,8 @@ impl Default for PlannerParams {
             travel_cost_weight: 0.1,
             strategy: SelectionStrategy::BranchAndBound,
             trigger_schedule: ThresholdSchedule::default(),
+            metric: MetricKind::Distance,
+            closure_noise: ClosureNoise::default(),
         }
     }
 }

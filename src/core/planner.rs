@@ -2,7 +2,8 @@
 //! Sec. VI-A built on it.
 
 use crate::core::Point2;
-use crate::core::candidates::{Candidate, Lighthouse, construct_candidates};
+use crate::core::candidates::{Candidate, CandidateSet, Lighthouse, construct_candidates};
+use crate::core::covariance::CovarianceError;
 use crate::core::graph::PoseGraph;
 use crate::core::grid::{OccupancyGrid, TraversableGrid, Traversability};
 use crate::core::map_distance::MapDistance;
@@ -11,7 +12,7 @@ use crate::core::probability::{LoopClosureModel, TanhExpModel};
 use crate::core::reward::{Score, Scorer};
 use crate::core::selection::{CandidateOutcome, Evaluation, select};
 use crate::core::trigger;
-use crate::core::uncertainty::{DistanceMetric, UncertaintyMetric};
+use crate::core::uncertainty::{DistanceMetric, MetricKind, NeighborDOptimality, UncertaintyMetric};
 use std::time::Instant;
 
 /// Everything one planning request carries, validated.
@@ -115,14 +116,40 @@ pub struct TriggerDecision {
     pub decision: Decision,
 }
 
-/// Alg. 3 with the paper's distance metric (Eq. 8) and probability model
-/// (Sec. V-B).
-pub fn compute_target(problem: &PlanningProblem) -> Decision {
+/// Why a target could not be computed at all.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlanError {
+    /// The covariance metric could not recover `Σ_-`.
+    #[error(transparent)]
+    Covariance(#[from] CovarianceError),
+}
+
+/// Alg. 3 with the metric the parameters choose (Eq. 8 or Eqs. 5-6) and the
+/// paper's probability model (Sec. V-B).
+pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> {
+    let started = Instant::now();
+    let params = &problem.params;
     let model = TanhExpModel {
-        view_score_gain: problem.params.view_score_gain,
-        length_scale: problem.params.loop_closure_length_scale,
+        view_score_gain: params.view_score_gain,
+        length_scale: params.loop_closure_length_scale,
     };
-    compute_target_with(problem, &DistanceMetric, &model)
+    let graph_distance = problem.graph.distances_from_robot();
+    // Alg. 3 line 1 (Alg. 1).
+    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, params);
+    let decision = match params.metric {
+        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, &model),
+        MetricKind::NeighborDOptimality => {
+            let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
+            let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
+            if reps.is_empty() {
+                plan(problem, started, &graph_distance, set, &DistanceMetric, &model)
+            } else {
+                let metric = NeighborDOptimality::new(&problem.graph, &in_component, &reps, params.closure_noise)?;
+                plan(problem, started, &graph_distance, set, &metric, &model)
+            }
+        }
+    };
+    Ok(decision)
 }
 
 /// Alg. 3 with any uncertainty metric and probability model.
@@ -132,12 +159,23 @@ pub fn compute_target_with(
     model: &dyn LoopClosureModel,
 ) -> Decision {
     let started = Instant::now();
-    let params = &problem.params;
     let graph_distance = problem.graph.distances_from_robot();
+    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params);
+    plan(problem, started, &graph_distance, set, metric, model)
+}
+
+/// Alg. 3 lines 2-3 on the candidates of line 1.
+fn plan(
+    problem: &PlanningProblem,
+    started: Instant,
+    graph_distance: &[f64],
+    set: CandidateSet,
+    metric: &dyn UncertaintyMetric,
+    model: &dyn LoopClosureModel,
+) -> Decision {
+    let params = &problem.params;
     let disconnected_keyframes =
         graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
-    // Alg. 3 line 1 (Alg. 1).
-    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, params);
     let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
     // Alg. 3 line 2: R_ub for every candidate.
     let upper: Vec<Score> = set.candidates.iter().map(|c| scorer.upper_bound(c)).collect();
@@ -198,10 +236,13 @@ pub fn compute_target_with(
 
 /// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
 /// threshold at `seconds_since_last_loop_closure`.
-pub fn should_trigger(problem: &PlanningProblem, seconds_since_last_loop_closure: f64) -> TriggerDecision {
-    let decision = compute_target(problem);
+pub fn should_trigger(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+) -> Result<TriggerDecision, PlanError> {
+    let decision = compute_target(problem)?;
     let threshold = problem.params.trigger_schedule.threshold(seconds_since_last_loop_closure);
     let reduction = decision.target().map(|(_, e)| e.score.reduction);
     let trigger = reduction.is_some_and(|du| trigger::should_trigger(du, threshold));
-    TriggerDecision { trigger, threshold, reduction, decision }
+    Ok(TriggerDecision { trigger, threshold, reduction, decision })
 }
