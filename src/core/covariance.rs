@@ -304,6 +304,15 @@ pub enum FactorError {
     Other(String),
 }
 
+/// One linearized, whitened factor: its residual is `Σ_k A_k δ_k` over the
+/// variable blocks it touches, and it adds `Aᵀ A` to `Λ`. `A_k = Cᵀ J_k`
+/// with `Ω = C Cᵀ`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LinearFactor {
+    /// `(variable block, A_k)` for each block the factor touches.
+    pub blocks: Vec<(usize, DMatrix<f64>)>,
+}
+
 /// The linearized pose graph restricted to the robot's connected component,
 /// with the gauge fixed.
 pub struct Linearization {
@@ -314,8 +323,20 @@ pub struct Linearization {
     pub variable: Vec<Option<usize>>,
     /// Number of variable blocks.
     pub blocks: usize,
-    /// Upper triangle of `Λ`.
+    /// The whitened factors, one per edge that touches a variable.
+    pub factors: Vec<LinearFactor>,
+    /// Upper triangle of `Λ = Σ Aᵀ A`.
     pub upper: SparseColMat<usize, f64>,
+}
+
+/// `Cᵀ` with `Ω = C Cᵀ`: whitens a residual with information `Ω`.
+fn whitener(omega: &DMatrix<f64>) -> DMatrix<f64> {
+    match omega.clone().cholesky() {
+        Some(c) => c.l().transpose(),
+        // Validated information is positive definite; keep the factor out
+        // rather than fail if rounding says otherwise.
+        None => DMatrix::zeros(omega.nrows(), omega.ncols()),
+    }
 }
 
 impl Linearization {
@@ -351,23 +372,7 @@ impl Linearization {
                 blocks += 1;
             }
         }
-        let n = blocks * dim;
-        let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::new();
-        // Adds the block Jaᵀ Ω Jb at (a, b), keeping the upper triangle.
-        let mut add = |a: usize, b: usize, m: &DMatrix<f64>| {
-            for r in 0..dim {
-                for c in 0..dim {
-                    let (gr, gc) = (a * dim + r, b * dim + c);
-                    if gr <= gc {
-                        triplets.push(Triplet::new(gr, gc, m[(r, c)]));
-                    } else if a == b {
-                        continue;
-                    } else {
-                        triplets.push(Triplet::new(gc, gr, m[(r, c)]));
-                    }
-                }
-            }
-        };
+        let mut factors = Vec::with_capacity(graph.edges().len());
         for (k, e) in graph.edges().iter().enumerate() {
             if !in_component[e.from] || !in_component[e.to] {
                 continue;
@@ -378,33 +383,27 @@ impl Linearization {
                 }
                 return Err(CovarianceError::MissingInformation { edge: k });
             };
-            let omega = tangent_information(info);
+            let white = whitener(&tangent_information(info));
+            let mut touched = Vec::with_capacity(2);
             if e.kind == EdgeKind::Prior {
                 if let Some(a) = variable[e.from] {
-                    let j = prior_jacobian(&kfs[e.from].pose, e.measurement.as_ref());
-                    add(a, a, &(j.transpose() * &omega * &j));
+                    touched.push((a, &white * prior_jacobian(&kfs[e.from].pose, e.measurement.as_ref())));
                 }
-                continue;
-            }
-            let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
-            let (vi, vj) = (variable[e.from], variable[e.to]);
-            if let Some(a) = vi {
-                add(a, a, &(jac.from.transpose() * &omega * &jac.from));
-            }
-            if let Some(b) = vj {
-                add(b, b, &(jac.to.transpose() * &omega * &jac.to));
-            }
-            if let (Some(a), Some(b)) = (vi, vj) {
-                if a <= b {
-                    add(a, b, &(jac.from.transpose() * &omega * &jac.to));
-                } else {
-                    add(b, a, &(jac.to.transpose() * &omega * &jac.from));
+            } else {
+                let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
+                if let Some(a) = variable[e.from] {
+                    touched.push((a, &white * jac.from));
                 }
+                if let Some(b) = variable[e.to] {
+                    touched.push((b, &white * jac.to));
+                }
+            }
+            if !touched.is_empty() {
+                factors.push(LinearFactor { blocks: touched });
             }
         }
-        let upper = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
-            .map_err(|e| CovarianceError::Factorization(format!("{e:?}")))?;
-        Ok(Self { dim, variable, blocks, upper })
+        let upper = assemble(dim, blocks, &factors)?;
+        Ok(Self { dim, variable, blocks, factors, upper })
     }
 
     /// Factors `Λ`, naming the keyframe whose block is singular on failure.
@@ -424,6 +423,34 @@ impl Linearization {
             FactorError::Other(s) => CovarianceError::Factorization(s),
         })
     }
+}
+
+/// The upper triangle of `Σ Aᵀ A` over `blocks` variable blocks of size
+/// `dim`, as a sparse matrix (duplicate entries are summed).
+pub fn assemble(dim: usize, blocks: usize, factors: &[LinearFactor]) -> Result<SparseColMat<usize, f64>, CovarianceError> {
+    let n = blocks * dim;
+    let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::new();
+    for f in factors {
+        for (x, (a, ja)) in f.blocks.iter().enumerate() {
+            for (b, jb) in &f.blocks[x..] {
+                // Keep the upper triangle: the block at (min, max).
+                let (lo, hi, m) = if a <= b {
+                    (*a, *b, ja.transpose() * jb)
+                } else {
+                    (*b, *a, jb.transpose() * ja)
+                };
+                for r in 0..dim {
+                    for c in 0..dim {
+                        if lo != hi || r <= c {
+                            triplets.push(Triplet::new(lo * dim + r, hi * dim + c, m[(r, c)]));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
+        .map_err(|e| CovarianceError::Factorization(format!("{e:?}")))
 }
 
 /// How many candidates' columns are solved for at once: bounds the dense

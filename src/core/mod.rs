@@ -17,6 +17,7 @@
 
 pub mod candidates;
 pub mod covariance;
+pub mod d_optimality;
 pub mod graph;
 pub mod grid;
 pub mod map_distance;
