@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod core;
+pub mod experiments;
 pub mod io;
 pub mod scenarios;
 pub mod server;

@@ -90,6 +90,11 @@ fn problem(parts: Parts) -> Checked<PlanningProblem> {
     Ok(PlanningProblem { graph, grid, traversability, lighthouses, params })
 }
 
+/// Validates a pose graph on its own (as `graph` of a request).
+pub fn pose_graph_from_proto(g: proto::PoseGraph) -> Checked<PoseGraph> {
+    pose_graph(g).map(|(graph, _)| graph).map_err(|e| e.within("graph"))
+}
+
 /// Keyframe ids to their indices.
 type IdIndex = HashMap<u64, usize>;
 

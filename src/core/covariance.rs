@@ -520,13 +520,25 @@ pub fn relative_covariances(
                 _ => zero.clone(),
             };
             let j = relative_jacobian(&kfs[r].pose, &kfs[v].pose);
-            let jt = j.transpose();
-            let s = &j * &sigma_rr * &jt + &j * sigma_vr.transpose() + &sigma_vr * &jt + sigma_vv;
-            // Symmetrize against rounding.
-            out.push((&s + s.transpose()) * 0.5);
+            out.push(relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv));
         }
     }
     out
+}
+
+/// `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv`: the covariance of the
+/// relative pose `p_r⁻¹ p_v` from the joint marginal of `r` and `v`, with
+/// `J = ∂T/∂δ_r` and `∂T/∂δ_v = I`.
+pub fn relative_from_blocks(
+    j: &DMatrix<f64>,
+    sigma_rr: &DMatrix<f64>,
+    sigma_vr: &DMatrix<f64>,
+    sigma_vv: &DMatrix<f64>,
+) -> DMatrix<f64> {
+    let jt = j.transpose();
+    let s = j * sigma_rr * &jt + j * sigma_vr.transpose() + sigma_vr * &jt + sigma_vv;
+    // Symmetrize against rounding.
+    (&s + s.transpose()) * 0.5
 }
 
 /// The noise `Σ_{r,v}(l)` of a hypothetical loop closure reached after a
