@@ -1,0 +1,180 @@
+//! End-to-end with the Neighbor D-optimality metric (Eqs. 5-6) on 2D and
+//! 3D graphs, over the wire.
+
+mod common;
+
+use alc::proto::{self, compute_target_response::Outcome};
+use alc::scenarios;
+use common::TestServer;
+use std::path::Path;
+
+fn neighbor_params() -> proto::PlannerParameters {
+    proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt.into(), ..Default::default() }
+}
+
+/// Gives every edge of the Fig. 1 loop an information matrix (odometry
+/// σ = 5 cm, 0.01 rad per edge) and a measurement equal to the estimate.
+fn with_information(mut r: proto::ComputeTargetRequest, spatial: bool) -> proto::ComputeTargetRequest {
+    let g = r.graph.as_mut().unwrap();
+    for e in &mut g.edges {
+        e.information = if spatial {
+            // Upper triangle of diag(400, 400, 400, 4e4, 4e4, 4e4) over
+            // (x, y, z, qx, qy, qz): rotation σ = 0.01 rad is qvec σ = 0.005.
+            let mut v = Vec::new();
+            for row in 0..6 {
+                for col in row..6 {
+                    v.push(if row != col { 0.0 } else if row < 3 { 400.0 } else { 4e4 });
+                }
+            }
+            v
+        } else {
+            vec![400.0, 0.0, 0.0, 400.0, 0.0, 1e4]
+        };
+    }
+    r
+}
+
+fn to_spatial(mut r: proto::ComputeTargetRequest) -> proto::ComputeTargetRequest {
+    for kf in &mut r.graph.as_mut().unwrap().keyframes {
+        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose else { unreachable!() };
+        let (s, c) = (p.yaw / 2.0).sin_cos();
+        kf.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+            position: Some(proto::Vector3 { x: p.x, y: p.y, z: 0.3 }),
+            orientation: Some(proto::Quaternion { x: 0.0, y: 0.0, z: s, w: c }),
+        }));
+    }
+    r
+}
+
+fn target(r: &proto::ComputeTargetResponse) -> &proto::Candidate {
+    match r.outcome.as_ref().unwrap() {
+        Outcome::Target(t) => t,
+        Outcome::NoTargetReason(x) => panic!("no target: {x}"),
+    }
+}
+
+fn check_candidates(r: &proto::ComputeTargetResponse) {
+    for c in &r.candidates {
+        if let Some(du) = c.uncertainty_reduction {
+            assert!(du.is_finite() && du >= 1.0, "ΔU is a ratio >= 1 (Eq. 6): {du}");
+            assert!(c.reward.unwrap() <= c.reward_upper_bound);
+        }
+    }
+}
+
+#[tokio::test]
+async fn neighbor_d_opt_on_the_fig1_loop_in_2d_and_3d() {
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    for spatial in [false, true] {
+        let base = scenarios::fig1_loop();
+        let base = if spatial { to_spatial(base) } else { base };
+        let mut request = with_information(base, spatial);
+        request.parameters = Some(neighbor_params());
+        let response = client.compute_target(request.clone()).await.unwrap().into_inner();
+        check_candidates(&response);
+        let t = target(&response);
+        let p = t.representative_pose.unwrap();
+        // The relative uncertainty grows along the odometry chain, so the
+        // largest reduction is where the loop started, as with Eq. 8.
+        assert!(p.x < 5.0 && p.y < 3.0, "spatial = {spatial}: target at ({}, {})", p.x, p.y);
+        assert!(t.uncertainty_reduction.unwrap() > 10.0, "{:?}", t.uncertainty_reduction);
+
+        // Branch and bound and exhaustive search agree on this metric too.
+        request.parameters.as_mut().unwrap().strategy = proto::SelectionStrategy::Exhaustive.into();
+        let exhaustive = client.compute_target(request.clone()).await.unwrap().into_inner();
+        assert_eq!(target(&exhaustive).index, t.index);
+        assert_eq!(target(&exhaustive).reward, t.reward);
+        assert!(exhaustive.statistics.unwrap().astar_calls >= response.statistics.unwrap().astar_calls);
+
+        // ShouldTrigger: a threshold above ΔU(τ*) holds, one below fires.
+        let du = t.uncertainty_reduction.unwrap();
+        for (initial, fires) in [(du * 2.0, false), (du / 2.0, true)] {
+            request.parameters = Some(proto::PlannerParameters {
+                trigger_schedule: Some(proto::ThresholdSchedule {
+                    initial: Some(initial),
+                    floor: Some(initial),
+                    ..Default::default()
+                }),
+                ..neighbor_params()
+            });
+            let r = client.should_trigger(scenarios::should_trigger_request(&request, 5.0)).await.unwrap().into_inner();
+            assert_eq!(r.trigger, fires, "threshold {initial}, ΔU {du}");
+            assert_eq!(r.uncertainty_reduction, Some(du));
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn neighbor_d_opt_needs_information_on_every_edge() {
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    let mut request = scenarios::fig1_loop();
+    request.parameters = Some(neighbor_params());
+    let status = client.compute_target(request).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(
+        status.message().starts_with("graph.edges[0].information: required when parameters.metric is UNCERTAINTY_METRIC_NEIGHBOR_D_OPT"),
+        "{}",
+        status.message()
+    );
+    let mut bad_noise = with_information(scenarios::fig1_loop(), false);
+    bad_noise.parameters = Some(proto::PlannerParameters {
+        closure_noise: Some(proto::ClosureNoise { rotation_variance: Some(0.0), ..Default::default() }),
+        ..neighbor_params()
+    });
+    let status = client.compute_target(bad_noise).await.unwrap_err();
+    assert!(status.message().starts_with("parameters.closure_noise.rotation_variance: must be > 0, got 0"), "{}", status.message());
+    server.stop().await;
+}
+
+/// A real graph from `data/graphs/` in an all-free map around it.
+fn real_graph_request(file: &str) -> proto::ComputeTargetRequest {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/graphs").join(file);
+    let graph_file = alc::io::read_graph(&path).unwrap();
+    let last = graph_file.vertices.last().unwrap().id;
+    let graph = graph_file.to_proto_graph(last, |id| 0.4 + 0.5 * ((id * 7919 % 101) as f64 / 100.0));
+    let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+    for v in &graph_file.vertices {
+        let p = v.pose.planar_position();
+        lo = (lo.0.min(p.x), lo.1.min(p.y));
+        hi = (hi.0.max(p.x), hi.1.max(p.y));
+    }
+    let resolution = 0.25;
+    let (width, height) = ((((hi.0 - lo.0) + 4.0) / resolution) as u32, (((hi.1 - lo.1) + 4.0) / resolution) as u32);
+    let map = proto::OccupancyGrid {
+        resolution,
+        origin: Some(proto::Pose2D { x: lo.0 - 2.0, y: lo.1 - 2.0, yaw: 0.0 }),
+        width,
+        height,
+        data: vec![0; (width * height) as usize],
+    };
+    proto::ComputeTargetRequest {
+        graph: Some(graph),
+        map: Some(map),
+        traversability: None,
+        lighthouses: vec![],
+        parameters: Some(neighbor_params()),
+    }
+}
+
+#[tokio::test]
+async fn neighbor_d_opt_on_real_2d_and_3d_graphs() {
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    for file in ["intel.g2o", "sphere2500.g2o"] {
+        let request = real_graph_request(file);
+        let response = client.compute_target(request).await.unwrap_or_else(|e| panic!("{file}: {e}")).into_inner();
+        check_candidates(&response);
+        let stats = response.statistics.unwrap();
+        println!(
+            "{file}: N_tau = {}, A* calls = {}, compute {:.3} s",
+            stats.candidate_count, stats.astar_calls, stats.compute_seconds
+        );
+        assert!(stats.candidate_count > 0, "{file}");
+        let t = target(&response);
+        assert!(t.uncertainty_reduction.unwrap() >= 1.0);
+    }
+    server.stop().await;
+}
