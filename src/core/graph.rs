@@ -69,6 +69,9 @@ pub enum EdgeKind {
 /// `(x, y, θ)` for SE(2), `(x, y, z, qx, qy, qz)` for SE(3) (the vector part
 /// of the error quaternion, which is half the rotation vector to first
 /// order).
+// Kept inline (not boxed): edges are copied by value and a graph holds one
+// kind only, so the size difference costs less than an allocation per edge.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Information {
     /// 3×3, SE(2).

@@ -44,21 +44,6 @@ impl UncertaintyMetric for DistanceMetric {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::core::candidates::tests::candidate;
-
-    #[test]
-    fn eq8_by_hand() {
-        // l_G = 12.5 m, l_M = 4.25 m: ΔU = 8.25 m.
-        let c = candidate(12.5, 3.0, &[(1.0, 12.5)]);
-        assert_eq!(DistanceMetric.reduction(&c, 4.25), 8.25);
-        // A path longer than the graph distance removes nothing.
-        assert_eq!(DistanceMetric.reduction(&c, 20.0), 0.0);
-    }
-}
-
 /// Neighbor D-optimality (Sec. IV-A, Eqs. 5-6): `ΔU = det Σ_- / det Σ_+`
 /// with `Σ_+⁻¹ = Σ_-⁻¹ + Σ_{r,v}(l)⁻¹`, where `Σ_-` is the covariance of
 /// the relative pose between the robot and the candidate, recovered from
@@ -128,5 +113,20 @@ impl UncertaintyMetric for NeighborDOptimality {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
         // Eq. 6, from log space; saturates instead of overflowing.
         self.log_reduction(candidate.representative, travel).exp().min(f64::MAX)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::candidates::tests::candidate;
+
+    #[test]
+    fn eq8_by_hand() {
+        // l_G = 12.5 m, l_M = 4.25 m: ΔU = 8.25 m.
+        let c = candidate(12.5, 3.0, &[(1.0, 12.5)]);
+        assert_eq!(DistanceMetric.reduction(&c, 4.25), 8.25);
+        // A path longer than the graph distance removes nothing.
+        assert_eq!(DistanceMetric.reduction(&c, 20.0), 0.0);
     }
 }
