@@ -24,7 +24,7 @@ use faer::sparse::linalg::cholesky::{
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Conj, MatMut, Par, Side};
 use faer::dyn_stack::{MemBuffer, MemStack};
-use nalgebra::{DMatrix, Matrix2, Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, Isometry2, Isometry3, Matrix2, Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
 
 /// Why covariances could not be recovered.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -187,26 +187,38 @@ pub fn tangent_information(info: &Information) -> DMatrix<f64> {
 pub fn relative_jacobian(xr: &Pose, xv: &Pose) -> DMatrix<f64> {
     match (xr, xv) {
         (Pose::Planar(a), Pose::Planar(b)) => {
-            let t = a.inverse() * b;
-            let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
-            let jt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * t.translation.vector;
-            let mut j = DMatrix::zeros(3, 3);
-            j.view_mut((0, 0), (2, 2)).copy_from(&(-rt));
-            j.view_mut((0, 2), (2, 1)).copy_from(&(-rt * jt));
-            j[(2, 2)] = -1.0;
-            j
+            let j = relative_jacobian_planar(a, b);
+            DMatrix::from_column_slice(3, 3, j.as_slice())
         }
         (Pose::Spatial(a), Pose::Spatial(b)) => {
-            let t = a.inverse() * b;
-            let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
-            let mut j = DMatrix::zeros(6, 6);
-            j.view_mut((0, 0), (3, 3)).copy_from(&(-rt));
-            j.view_mut((0, 3), (3, 3)).copy_from(&(rt * skew(&t.translation.vector)));
-            j.view_mut((3, 3), (3, 3)).copy_from(&(-rt));
-            j
+            let j = relative_jacobian_spatial(a, b);
+            DMatrix::from_column_slice(6, 6, j.as_slice())
         }
         _ => DMatrix::zeros(3, 3),
     }
+}
+
+/// [`relative_jacobian`] for planar poses, as a fixed-size matrix.
+pub fn relative_jacobian_planar(a: &Isometry2<f64>, b: &Isometry2<f64>) -> Matrix3<f64> {
+    let t = a.inverse() * b;
+    let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
+    let jt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * t.translation.vector;
+    let mut j = Matrix3::zeros();
+    j.fixed_view_mut::<2, 2>(0, 0).copy_from(&(-rt));
+    j.fixed_view_mut::<2, 1>(0, 2).copy_from(&(-rt * jt));
+    j[(2, 2)] = -1.0;
+    j
+}
+
+/// [`relative_jacobian`] for spatial poses, as a fixed-size matrix.
+pub fn relative_jacobian_spatial(a: &Isometry3<f64>, b: &Isometry3<f64>) -> Matrix6<f64> {
+    let t = a.inverse() * b;
+    let rt = t.rotation.to_rotation_matrix().into_inner().transpose();
+    let mut j = Matrix6::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rt));
+    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(rt * skew(&t.translation.vector)));
+    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-rt));
+    j
 }
 
 /// A sparse symmetric positive definite matrix factored as `P Λ Pᵀ = L Lᵀ`
@@ -261,6 +273,69 @@ impl SparseCholesky {
             par,
             MemStack::new(&mut mem),
         );
+    }
+
+    /// The whole covariance `Λ⁻¹`, dense, in the original ordering.
+    ///
+    /// For a simplicial factor it runs the recurrence of `Lᵀ Z = L⁻¹`
+    /// (`Z = (P Λ Pᵀ)⁻¹`, upper triangular right side with diagonal
+    /// `1/L_jj`) from the last column to the first:
+    /// `Z_ij = −(1/L_jj) Σ_{k>j} L_kj Z_ki` for `i > j` and
+    /// `Z_jj = (1/L_jj − Σ_{k>j} L_kj Z_kj) / L_jj`, one contiguous axpy of
+    /// a column of `Z` per non-zero of `L`: `nnz(L) · n` multiply-adds,
+    /// against `4 nnz(L) · n` for solving `Λ X = I`. A supernodal factor
+    /// solves `Λ X = I` (dense blocks, BLAS-3).
+    pub fn inverse(&self) -> faer::Mat<f64> {
+        let n = self.symbolic.nrows();
+        let SymbolicCholeskyRaw::Simplicial(s) = self.symbolic.raw() else {
+            let mut x = faer::Mat::<f64>::identity(n, n);
+            self.solve_in_place(x.as_mut());
+            return x;
+        };
+        let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
+        let (col_ptr, row_idx, values) = (s.col_ptr(), s.row_idx(), l.values());
+        // Z, column-major, kept symmetric in full.
+        let mut z = vec![0.0; n * n];
+        let mut acc = vec![0.0; n];
+        for j in (0..n).rev() {
+            let mut ljj = 1.0;
+            acc[j + 1..].fill(0.0);
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                let k = row_idx[p];
+                if k == j {
+                    ljj = values[p];
+                } else if k > j {
+                    let lkj = values[p];
+                    let zk = &z[k * n + j + 1..(k + 1) * n];
+                    for (a, &zi) in acc[j + 1..].iter_mut().zip(zk) {
+                        *a += lkj * zi;
+                    }
+                }
+            }
+            let inv = 1.0 / ljj;
+            // Column j below the diagonal, and by symmetry row j.
+            let mut diag = inv;
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                let k = row_idx[p];
+                if k > j {
+                    diag -= values[p] * (-inv * acc[k]);
+                }
+            }
+            for i in j + 1..n {
+                let zij = -inv * acc[i];
+                z[j * n + i] = zij;
+                z[i * n + j] = zij;
+            }
+            z[j * n + j] = diag * inv;
+        }
+        match self.symbolic.perm() {
+            // Σ_ab = Z_{inv[a], inv[b]}.
+            Some(p) => {
+                let inv = p.arrays().1;
+                faer::Mat::from_fn(n, n, |a, b| z[inv[b] * n + inv[a]])
+            }
+            None => faer::Mat::from_fn(n, n, |a, b| z[b * n + a]),
+        }
     }
 
     /// `log det Λ = 2 Σ log L_kk`.
@@ -453,16 +528,20 @@ pub fn assemble(dim: usize, blocks: usize, factors: &[LinearFactor]) -> Result<S
         .map_err(|e| CovarianceError::Factorization(format!("{e:?}")))
 }
 
-/// How many candidates' columns are solved for at once: bounds the dense
-/// right-hand side to `n × dim × CHUNK`.
-const CHUNK: usize = 64;
-
 /// `Σ_-` for each target keyframe: the covariance of the relative pose
 /// `p_r⁻¹ p_v` (Sec. IV-A.2),
 /// `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv` with `J = ∂T/∂δ_r`
-/// ([`relative_jacobian`]). Only the columns of `Λ⁻¹` belonging to `r` and
-/// to the targets are computed (one sparse solve per column), never the
-/// whole covariance. Targets must be in the robot's component.
+/// ([`relative_jacobian`]). Targets must be in the robot's component.
+///
+/// Never the whole covariance, nor even whole columns of it: with
+/// `P Λ Pᵀ = L Lᵀ`, `Λ⁻¹ = Yᵀ Y` for `Y = L⁻¹ P`, so
+/// `Σ_ab = Y_aᵀ Y_b` where `Y_a` are the columns of keyframe `a`. Each
+/// `Y_a = L⁻¹ P E_a` is one forward solve only (no backward solve), and its
+/// non-zeros lie on the path from `a`'s columns to the root of the
+/// elimination tree ([`SparseCholesky::forward_columns`]), so only the
+/// (super)nodes on that path are touched: on sphere2500, about a fifth of
+/// `L`. The three blocks per target are then small dot products over that
+/// path.
 pub fn relative_covariances(
     graph: &PoseGraph,
     lin: &Linearization,
@@ -473,57 +552,230 @@ pub fn relative_covariances(
     let n = lin.blocks * d;
     let kfs = graph.keyframes();
     let r = graph.robot();
-    // Columns of Λ⁻¹ for the robot: Σ_{·r} for every keyframe.
-    let robot_cols = lin.variable[r].map(|b| {
-        let mut x = faer::Mat::<f64>::zeros(n, d);
-        for k in 0..d {
-            x[(b * d + k, k)] = 1.0;
-        }
-        factor.solve_in_place(x.as_mut());
-        x
-    });
-    let block_of = |x: &faer::Mat<f64>, row_block: usize, col0: usize| {
-        DMatrix::from_fn(d, d, |a, b| x[(row_block * d + a, col0 + b)])
-    };
+    let tree = factor.elimination_tree();
+    let mut ws = ForwardWorkspace::new(n);
+    let columns = |b: usize| -> Vec<usize> { (0..d).map(|k| b * d + k).collect() };
     let zero = DMatrix::<f64>::zeros(d, d);
-    let sigma_rr = match (&robot_cols, lin.variable[r]) {
-        (Some(x), Some(b)) => block_of(x, b, 0),
-        _ => zero.clone(),
-    };
-    let mut out = Vec::with_capacity(targets.len());
-    for chunk in targets.chunks(CHUNK) {
-        let vars: Vec<Option<usize>> = chunk.iter().map(|&v| lin.variable[v]).collect();
-        let cols = vars.iter().flatten().count();
-        let mut x = faer::Mat::<f64>::zeros(n, cols * d);
-        let mut col_of = vec![None; chunk.len()];
-        let mut next = 0;
-        for (k, v) in vars.iter().enumerate() {
-            if let Some(b) = v {
-                for a in 0..d {
-                    x[(b * d + a, next * d + a)] = 1.0;
-                }
-                col_of[k] = Some(next);
-                next += 1;
+    // Y_r, scattered densely over the (permuted) rows for the Σ_vr dots.
+    let robot = lin.variable[r].map(|b| factor.forward_columns(&tree, &columns(b), &mut ws));
+    let sigma_rr = robot.as_ref().map_or_else(|| zero.clone(), |y| y.gram());
+    let mut robot_dense = vec![0.0; if robot.is_some() { n * d } else { 0 }];
+    if let Some(y) = &robot {
+        for (i, &row) in y.rows.iter().enumerate() {
+            for k in 0..d {
+                robot_dense[row * d + k] = y.values[k * y.rows.len() + i];
             }
         }
-        if cols > 0 {
-            factor.solve_in_place(x.as_mut());
-        }
-        for (k, &v) in chunk.iter().enumerate() {
-            let sigma_vv = match (col_of[k], vars[k]) {
-                (Some(c), Some(b)) => block_of(&x, b, c * d),
-                _ => zero.clone(),
-            };
-            // Σ_vr: rows of v in the robot's columns.
-            let sigma_vr = match (&robot_cols, vars[k]) {
-                (Some(xr), Some(b)) => block_of(xr, b, 0),
-                _ => zero.clone(),
+    }
+    targets
+        .iter()
+        .map(|&v| {
+            let (sigma_vv, sigma_vr) = match lin.variable[v] {
+                Some(b) => {
+                    let y = factor.forward_columns(&tree, &columns(b), &mut ws);
+                    let vr = if robot.is_some() {
+                        let len = y.rows.len();
+                        DMatrix::from_fn(d, d, |a, c| {
+                            y.rows.iter().enumerate().map(|(i, &row)| y.values[a * len + i] * robot_dense[row * d + c]).sum()
+                        })
+                    } else {
+                        zero.clone()
+                    };
+                    (y.gram(), vr)
+                }
+                None => (zero.clone(), zero.clone()),
             };
             let j = relative_jacobian(&kfs[r].pose, &kfs[v].pose);
-            out.push(relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv));
+            relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv)
+        })
+        .collect()
+}
+
+/// The elimination tree of a factor over its (super)nodes: a simplicial
+/// factor's nodes are its columns.
+pub struct EliminationTree {
+    /// The node of each (permuted) column.
+    node_of: Vec<usize>,
+    /// Each node's parent; `usize::MAX` for a root.
+    parent: Vec<usize>,
+}
+
+/// Reusable scratch of [`SparseCholesky::forward_columns`].
+pub struct ForwardWorkspace {
+    /// Position of each permuted row in the current solution, or
+    /// `usize::MAX`.
+    position: Vec<usize>,
+    mark: Vec<bool>,
+    tmp: Vec<f64>,
+}
+
+impl ForwardWorkspace {
+    /// Scratch for a factor of dimension `n`.
+    pub fn new(n: usize) -> Self {
+        Self { position: vec![usize::MAX; n], mark: Vec::new(), tmp: Vec::new() }
+    }
+}
+
+/// `Y = L⁻¹ P E` for a few unit columns `E`, kept only on the rows where it
+/// can be non-zero.
+pub struct SparseColumns {
+    /// The permuted rows held, ascending.
+    pub rows: Vec<usize>,
+    /// `rows.len() × k` values, column-major.
+    pub values: Vec<f64>,
+    /// Number of columns `k`.
+    pub ncols: usize,
+}
+
+impl SparseColumns {
+    /// `Yᵀ Y`.
+    pub fn gram(&self) -> DMatrix<f64> {
+        let len = self.rows.len();
+        let col = |a: usize| &self.values[a * len..(a + 1) * len];
+        let mut g = DMatrix::zeros(self.ncols, self.ncols);
+        for a in 0..self.ncols {
+            for b in 0..=a {
+                let dot: f64 = col(a).iter().zip(col(b)).map(|(x, y)| x * y).sum();
+                g[(a, b)] = dot;
+                g[(b, a)] = dot;
+            }
+        }
+        g
+    }
+}
+
+impl SparseCholesky {
+    /// The elimination tree of `L` over its (super)nodes: the parent of a
+    /// node is the node of the first row below its diagonal block.
+    pub fn elimination_tree(&self) -> EliminationTree {
+        let n = self.symbolic.nrows();
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let (col_ptr, row_idx) = (s.col_ptr(), s.row_idx());
+                let parent = (0..n)
+                    .map(|j| row_idx[col_ptr[j]..col_ptr[j + 1]].iter().copied().filter(|&i| i > j).min().unwrap_or(usize::MAX))
+                    .collect();
+                EliminationTree { node_of: (0..n).collect(), parent }
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let mut node_of = vec![0; n];
+                for k in 0..s.n_supernodes() {
+                    node_of[s.supernode_begin()[k]..s.supernode_end()[k]].fill(k);
+                }
+                let parent = (0..s.n_supernodes())
+                    .map(|k| s.supernode(k).pattern().iter().min().map_or(usize::MAX, |&i| node_of[i]))
+                    .collect();
+                EliminationTree { node_of, parent }
+            }
         }
     }
-    out
+
+    /// `Y = L⁻¹ P E` for the unit columns `E` of the original (unpermuted)
+    /// indices `columns`, by a forward solve restricted to the ancestors of
+    /// those columns in the elimination tree (the only rows where `Y` can
+    /// be non-zero).
+    pub fn forward_columns(&self, tree: &EliminationTree, columns: &[usize], ws: &mut ForwardWorkspace) -> SparseColumns {
+        let m = columns.len();
+        let permuted: Vec<usize> = match self.symbolic.perm() {
+            Some(p) => columns.iter().map(|&c| p.arrays().1[c]).collect(),
+            None => columns.to_vec(),
+        };
+        // The nodes on the paths to the root, ascending (parents come
+        // after their children).
+        ws.mark.resize(tree.parent.len(), false);
+        let mut nodes = Vec::new();
+        for &c in &permuted {
+            let mut k = tree.node_of[c];
+            while k != usize::MAX && !ws.mark[k] {
+                ws.mark[k] = true;
+                nodes.push(k);
+                k = tree.parent[k];
+            }
+        }
+        nodes.sort_unstable();
+        for &k in &nodes {
+            ws.mark[k] = false;
+        }
+        let node_range = |k: usize| match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(_) => k..k + 1,
+            SymbolicCholeskyRaw::Supernodal(s) => s.supernode_begin()[k]..s.supernode_end()[k],
+        };
+        let mut rows = Vec::new();
+        for &k in &nodes {
+            rows.extend(node_range(k));
+        }
+        let len = rows.len();
+        for (i, &row) in rows.iter().enumerate() {
+            ws.position[row] = i;
+        }
+        let mut values = vec![0.0; len * m];
+        for (k, &c) in permuted.iter().enumerate() {
+            values[k * len + ws.position[c]] = 1.0;
+        }
+        let position = &ws.position;
+        let scatter_position = |row: usize| {
+            let p = position[row];
+            assert!(p != usize::MAX, "row {row} off the elimination-tree path");
+            p
+        };
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
+                let (col_ptr, row_idx, lv) = (s.col_ptr(), s.row_idx(), l.values());
+                let mut x = vec![0.0; m];
+                for &j in &nodes {
+                    let pj = position[j];
+                    let range = col_ptr[j]..col_ptr[j + 1];
+                    let ljj = range.clone().find(|&p| row_idx[p] == j).map_or(1.0, |p| lv[p]);
+                    for (k, xk) in x.iter_mut().enumerate() {
+                        values[k * len + pj] /= ljj;
+                        *xk = values[k * len + pj];
+                    }
+                    if x.iter().all(|&xk| xk == 0.0) {
+                        continue;
+                    }
+                    for p in range {
+                        let i = row_idx[p];
+                        if i > j {
+                            let pi = scatter_position(i);
+                            for (k, &xk) in x.iter().enumerate() {
+                                values[k * len + pi] -= lv[p] * xk;
+                            }
+                        }
+                    }
+                }
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let l = supernodal::SupernodalLltRef::<'_, usize, f64>::new(s, &self.values);
+                for &k in &nodes {
+                    let sn = l.supernode(k);
+                    let size = sn.val().ncols();
+                    let (top, bottom) = sn.val().split_at_row(size);
+                    let offset = position[sn.start()];
+                    let pattern = sn.pattern();
+                    ws.tmp.resize(pattern.len() * m, 0.0);
+                    {
+                        let y = MatMut::from_column_major_slice_mut(&mut values, len, m);
+                        let mut y_top = y.subrows_mut(offset, size);
+                        faer::linalg::triangular_solve::solve_lower_triangular_in_place(top, y_top.as_mut(), Par::Seq);
+                        let tmp = MatMut::from_column_major_slice_mut(&mut ws.tmp, pattern.len(), m);
+                        faer::linalg::matmul::matmul(tmp, faer::Accum::Replace, bottom, y_top.as_ref(), 1.0, Par::Seq);
+                    }
+                    let plen = pattern.len();
+                    for (idx, &i) in pattern.iter().enumerate() {
+                        let pi = scatter_position(i);
+                        for c in 0..m {
+                            values[c * len + pi] -= ws.tmp[c * plen + idx];
+                        }
+                    }
+                }
+            }
+        }
+        for &row in &rows {
+            ws.position[row] = usize::MAX;
+        }
+        SparseColumns { rows, values, ncols: m }
+    }
 }
 
 /// `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv`: the covariance of the
@@ -539,6 +791,18 @@ pub fn relative_from_blocks(
     let s = j * sigma_rr * &jt + j * sigma_vr.transpose() + sigma_vr * &jt + sigma_vv;
     // Symmetrize against rounding.
     (&s + s.transpose()) * 0.5
+}
+
+/// [`relative_from_blocks`] with fixed-size `D × D` blocks (no allocation).
+pub fn relative_from_blocks_fixed<const D: usize>(
+    j: &SMatrix<f64, D, D>,
+    sigma_rr: &SMatrix<f64, D, D>,
+    sigma_vr: &SMatrix<f64, D, D>,
+    sigma_vv: &SMatrix<f64, D, D>,
+) -> SMatrix<f64, D, D> {
+    let jt = j.transpose();
+    let s = j * sigma_rr * jt + j * sigma_vr.transpose() + sigma_vr * jt + sigma_vv;
+    (s + s.transpose()) * 0.5
 }
 
 /// The noise `Σ_{r,v}(l)` of a hypothetical loop closure reached after a
@@ -577,6 +841,15 @@ impl ClosureNoise {
         let translation_axes = if dim == 3 { 2 } else { 3 };
         (0..dim).map(|k| if k < translation_axes { t } else { r }).collect()
     }
+
+    /// [`Self::diagonal`] for `D = dim` as a fixed-size array (no
+    /// allocation).
+    pub fn diagonal_fixed<const D: usize>(&self, travel: f64) -> [f64; D] {
+        let t = self.translation_variance + self.translation_variance_per_metre * travel;
+        let r = self.rotation_variance + self.rotation_variance_per_metre * travel;
+        let translation_axes = if D == 3 { 2 } else { 3 };
+        std::array::from_fn(|k| if k < translation_axes { t } else { r })
+    }
 }
 
 /// `log ΔU` for Neighbor D-optimality (Eqs. 5-6):
@@ -600,11 +873,42 @@ pub fn log_reduction(sigma_minus: &DMatrix<f64>, noise: &[f64]) -> f64 {
     (log_det_sum - log_det_noise).max(0.0)
 }
 
+/// [`log_reduction`] with a fixed-size `Σ_-`, without allocation and
+/// with one logarithm instead of `2D`: the pivots of Gaussian elimination
+/// on the symmetric `Σ_- + Σ_l` are the squared diagonal of its Cholesky
+/// factor, so `log ΔU = log Π_k (pivot_k / σ_k)`; equal to
+/// [`log_reduction`] up to rounding, and `0` where a pivot is not positive
+/// (where that one's Cholesky fails).
+pub fn log_reduction_fixed<const D: usize>(sigma_minus: &SMatrix<f64, D, D>, noise: &[f64; D]) -> f64 {
+    let mut a = *sigma_minus;
+    for (k, &s) in noise.iter().enumerate() {
+        a[(k, k)] += s;
+    }
+    // Each factor is about 1 + σ_-kk/σ_k: no overflow or underflow.
+    let mut ratio = 1.0;
+    for k in 0..D {
+        let pivot = a[(k, k)];
+        if pivot.is_nan() || pivot <= 0.0 {
+            return 0.0;
+        }
+        ratio *= pivot / noise[k];
+        // Lower triangle of the trailing block.
+        for i in k + 1..D {
+            let f = a[(i, k)] / pivot;
+            for j in k + 1..=i {
+                a[(i, j)] -= f * a[(j, k)];
+            }
+        }
+    }
+    ratio.ln().max(0.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
     use crate::core::graph::{GraphEdge, Keyframe};
-    use nalgebra::{Isometry2, Isometry3, Matrix6, Translation3, Vector2};
+    use nalgebra::{Translation3, Vector2};
 
     fn planar(id: u64, x: f64, y: f64, yaw: f64) -> Keyframe {
         Keyframe { id, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), yaw)), view_score: 1.0 }
@@ -823,6 +1127,46 @@ mod tests {
         assert!((lr.exp() - 20.0).abs() < 1e-12);
         // A vanishing Σ_- removes nothing.
         assert_eq!(log_reduction(&DMatrix::zeros(3, 3), &[1.0, 1.0, 1.0]), 0.0);
+    }
+
+    #[test]
+    fn fixed_size_helpers_match_the_heap_ones() {
+        let noise = ClosureNoise::default();
+        for (xr, xv) in [
+            (planar(0, 1.0, 2.0, 0.3).pose, planar(1, -2.5, 1.0, 2.2).pose),
+            (spatial(0, [1.0, 2.0, 0.5], [0.1, -0.2, 0.3]).pose, spatial(1, [-2.0, 0.0, 1.0], [-0.3, 0.2, 2.1]).pose),
+        ] {
+            let j = relative_jacobian(&xr, &xv);
+            let d = j.nrows();
+            // A symmetric positive definite joint covariance of (r, v).
+            let m = DMatrix::from_fn(2 * d, 2 * d, |a, b| ((a * 7 + b * 3) % 5) as f64 * 0.1 - 0.2);
+            let joint = &m * m.transpose() + DMatrix::identity(2 * d, 2 * d) * 0.05;
+            let rr = joint.view((0, 0), (d, d)).into_owned();
+            let vr = joint.view((d, 0), (d, d)).into_owned();
+            let vv = joint.view((d, d), (d, d)).into_owned();
+            let heap = relative_from_blocks(&j, &rr, &vr, &vv);
+            let expected = log_reduction(&heap, &noise.diagonal(d, 3.5));
+            let (fixed, diag_ok) = match (&xr, &xv) {
+                (Pose::Planar(a), Pose::Planar(b)) => {
+                    let jf = relative_jacobian_planar(a, b);
+                    let s = relative_from_blocks_fixed(&jf, &Matrix3::from_column_slice(rr.as_slice()), &Matrix3::from_column_slice(vr.as_slice()), &Matrix3::from_column_slice(vv.as_slice()));
+                    assert!((DMatrix::from_column_slice(3, 3, s.as_slice()) - &heap).abs().max() < 1e-15);
+                    (log_reduction_fixed(&s, &noise.diagonal_fixed::<3>(3.5)), noise.diagonal_fixed::<3>(3.5).to_vec() == noise.diagonal(3, 3.5))
+                }
+                (Pose::Spatial(a), Pose::Spatial(b)) => {
+                    let jf = relative_jacobian_spatial(a, b);
+                    let s = relative_from_blocks_fixed(&jf, &Matrix6::from_column_slice(rr.as_slice()), &Matrix6::from_column_slice(vr.as_slice()), &Matrix6::from_column_slice(vv.as_slice()));
+                    assert!((DMatrix::from_column_slice(6, 6, s.as_slice()) - &heap).abs().max() < 1e-15);
+                    (log_reduction_fixed(&s, &noise.diagonal_fixed::<6>(3.5)), noise.diagonal_fixed::<6>(3.5).to_vec() == noise.diagonal(6, 3.5))
+                }
+                _ => unreachable!(),
+            };
+            assert!(diag_ok);
+            assert!(expected > 0.1);
+            assert!((fixed - expected).abs() < 1e-12 * expected, "{fixed} vs {expected}");
+        }
+        // A vanishing Σ_- removes nothing, as with the heap version.
+        assert_eq!(log_reduction_fixed(&Matrix3::zeros(), &[1.0, 1.0, 1.0]), 0.0);
     }
 
     #[test]
