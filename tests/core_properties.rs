@@ -30,6 +30,22 @@
 //!    corners between its anchors.
 //! 5. The traversable mask and anchoring match brute-force references.
 //!
+//! Properties 1 and 2 also run (48 cases each) with Neighbor D-optimality
+//! (Eqs. 5-6) as `ΔU`, on the same scenarios with random positive-definite
+//! information on every edge (3×3 for SE(2), 6×6 over g2o's
+//! `(x, y, z, qx, qy, qz)` for SE(3)), measurements sometimes off the
+//! current estimate, priors with and without information, information
+//! sometimes absent outside the robot's component, the robot sometimes on a
+//! detached keyframe, and random closure noise `Σ_{r,v}(l)`. Planning must
+//! succeed. Eq. 8 does not apply; instead `ΔU >= 1`, `ΔU(l_M) <= ΔU(d)`
+//! (strictly where `Σ_l` grows enough to show; this and `R <= R_ub` to a
+//! relative 1e-12, as the log-determinants round), `ΔU` equal to
+//! `det(I + Σ_l^{-1/2} Σ_- Σ_l^{-1/2})` by eigenvalues from the recovered
+//! `Σ_-` (finite, symmetric, positive semidefinite) with `Σ_l` from the
+//! documented noise model, `ΔU = 1` for the robot's own keyframe, and (for a
+//! few candidates) `log ΔU` equal to the full-graph gain
+//! `log det(Λ + ΔΛ) − log det Λ` by a second factorization.
+//!
 //! Plus a hand-built case where branch and bound saves A* calls.
 //!
 //! The references are written here from the documented semantics: graph
@@ -38,13 +54,18 @@
 //! whole grid) and map distances (one Dijkstra over the grid from the
 //! robot's cell).
 
+use alc::core::covariance::{ClosureNoise, Linearization};
+use alc::core::d_optimality::{closure_factor, log_det_gain_sparse};
 use alc::core::planner::{CandidateReport, Decision, Evaluated};
 use alc::core::grid::TraversableGrid;
 use alc::core::map_distance::MapDistance;
 use alc::core::reward::Score;
 use alc::core::selection::{Evaluation, select};
+use alc::core::uncertainty::{MetricKind, NeighborDOptimality};
 use alc::core::*;
-use nalgebra::{Isometry2, Isometry3, Translation3, UnitQuaternion, Vector2};
+use nalgebra::{
+    DMatrix, Isometry2, Isometry3, Matrix3, Matrix6, Translation3, UnitQuaternion, Vector2, Vector3,
+};
 use proptest::prelude::*;
 use proptest::sample::Index;
 use proptest::test_runner::TestCaseError;
@@ -348,6 +369,199 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
 }
 
 // ---------------------------------------------------------------------------
+// Scenarios for the covariance metric (Neighbor D-optimality)
+// ---------------------------------------------------------------------------
+
+/// A random information matrix `Ω = s L Lᵀ`: `L` lower triangular with the
+/// diagonal `diag` and (unless `diagonal`) the strict lower part `lower`,
+/// row by row. The leading 3×3 block is used for SE(2), the whole for SE(3),
+/// over g2o's error coordinates `(x, y, θ)` and `(x, y, z, qx, qy, qz)`.
+#[derive(Clone, Debug)]
+struct InfoSeed {
+    diag: [f64; 6],
+    lower: [f64; 15],
+    diagonal: bool,
+    scale: f64,
+}
+
+impl InfoSeed {
+    fn matrix(&self, dim: usize) -> DMatrix<f64> {
+        let mut l = DMatrix::<f64>::zeros(dim, dim);
+        let mut k = 0;
+        for r in 0..dim {
+            for c in 0..r {
+                if !self.diagonal {
+                    l[(r, c)] = self.lower[k];
+                }
+                k += 1;
+            }
+            l[(r, r)] = self.diag[r];
+        }
+        let m = &l * l.transpose() * self.scale;
+        (&m + m.transpose()) * 0.5
+    }
+
+    fn information(&self, spatial: bool) -> Information {
+        if spatial {
+            Information::Spatial(Matrix6::from_iterator(self.matrix(6).iter().copied()))
+        } else {
+            Information::Planar(Matrix3::from_iterator(self.matrix(3).iter().copied()))
+        }
+    }
+}
+
+/// Turns a scenario into one for Neighbor D-optimality: every non-prior
+/// edge gets an information matrix, measurements are sometimes off the
+/// estimate, priors carry information or not, and `Σ_{r,v}(l)` is random.
+#[derive(Clone, Debug)]
+struct CovSpec {
+    noise: ClosureNoise,
+    /// Cycled over the edges.
+    information: Vec<InfoSeed>,
+    /// Cycled over the edges: the measurement as the estimate composed with
+    /// this tangent offset `(x, y, z | θ, rx, ry, rz)`, or (`None`) no
+    /// measurement (the estimate itself).
+    offsets: Vec<Option<[f64; 6]>>,
+    /// Whether the first and the second prior carry information (without,
+    /// the prior anchors its keyframe).
+    prior_information: [bool; 2],
+    /// Drop the information of the edges outside the robot's component,
+    /// which the metric must not need.
+    strip_outside: bool,
+    /// Move the robot to the first detached keyframe, if there is one:
+    /// components of one or two keyframes.
+    robot_detached: bool,
+    /// Add a lighthouse at the robot's keyframe: a candidate with
+    /// `Σ_- = 0` (ΔU = 1 exactly, up to rounding).
+    robot_lighthouse: bool,
+}
+
+fn info_seed_strategy() -> impl Strategy<Value = InfoSeed> {
+    (
+        prop::array::uniform6(prop_oneof![1 => Just(1.0), 4 => 0.3f64..6.0]),
+        prop::array::uniform15(-1.5f64..1.5),
+        prop::bool::weighted(0.3),
+        prop_oneof![1 => Just(1.0), 1 => 5.0f64..50.0, 1 => 50.0f64..2000.0],
+    )
+        .prop_map(|(diag, lower, diagonal, scale)| InfoSeed { diag, lower, diagonal, scale })
+}
+
+fn closure_noise_strategy() -> impl Strategy<Value = ClosureNoise> {
+    let variance = || prop_oneof![1 => Just(0.0025), 4 => (-4.0f64..0.0).prop_map(|e| 10f64.powf(e))];
+    let rate = || prop_oneof![1 => Just(0.0), 4 => (-5.0f64..-1.0).prop_map(|e| 10f64.powf(e))];
+    (variance(), variance(), rate(), rate()).prop_map(|(t, r, tm, rm)| ClosureNoise {
+        translation_variance: t,
+        rotation_variance: r,
+        translation_variance_per_metre: tm,
+        rotation_variance_per_metre: rm,
+    })
+}
+
+fn cov_strategy() -> impl Strategy<Value = CovSpec> {
+    (
+        closure_noise_strategy(),
+        prop::collection::vec(info_seed_strategy(), 1..6),
+        prop_oneof![
+            1 => Just(vec![None]),
+            3 => prop::collection::vec(
+                prop_oneof![1 => Just(None), 3 => prop::array::uniform6(-0.08f64..0.08).prop_map(Some)],
+                1..6,
+            ),
+        ],
+        any::<[bool; 2]>(),
+        any::<bool>(),
+        prop::bool::weighted(0.15),
+        prop::bool::weighted(0.3),
+    )
+        .prop_map(
+            |(noise, information, offsets, prior_information, strip_outside, robot_detached, robot_lighthouse)| CovSpec {
+                noise,
+                information,
+                offsets,
+                prior_information,
+                strip_outside,
+                robot_detached,
+                robot_lighthouse,
+            },
+        )
+}
+
+/// A planning scenario: the base one, and its decoration for the covariance
+/// metric (`None`: the distance metric, edges without information).
+#[derive(Clone, Debug)]
+struct Scenario {
+    spec: Spec,
+    cov: Option<CovSpec>,
+}
+
+fn neighbor_scenario_strategy() -> impl Strategy<Value = Scenario> {
+    (spec_strategy(), cov_strategy()).prop_map(|(spec, cov)| Scenario { spec, cov: Some(cov) })
+}
+
+/// `X · Exp(offset)` (to first order).
+fn perturbed(x: &Pose, o: &[f64; 6]) -> Pose {
+    match x {
+        Pose::Planar(p) => Pose::Planar(p * Isometry2::new(Vector2::new(o[0], o[1]), o[3])),
+        Pose::Spatial(p) => Pose::Spatial(
+            p * Isometry3::from_parts(
+                Translation3::new(o[0], o[1], o[2]),
+                UnitQuaternion::from_scaled_axis(Vector3::new(o[3], o[4], o[5])),
+            ),
+        ),
+    }
+}
+
+fn relative(a: &Pose, b: &Pose) -> Pose {
+    match (a, b) {
+        (Pose::Planar(a), Pose::Planar(b)) => Pose::Planar(a.inverse() * b),
+        (Pose::Spatial(a), Pose::Spatial(b)) => Pose::Spatial(a.inverse() * b),
+        _ => unreachable!("the generator never mixes pose kinds"),
+    }
+}
+
+fn build_scenario(s: &Scenario, strategy: SelectionStrategy) -> PlanningProblem {
+    let mut p = build(&s.spec, strategy);
+    let Some(cov) = &s.cov else { return p };
+    let kfs = p.graph.keyframes().to_vec();
+    let spatial = matches!(kfs[0].pose, Pose::Spatial(_));
+    let walk = s.spec.steps.len() + 1;
+    let robot = if cov.robot_detached && kfs.len() > walk { walk } else { p.graph.robot() };
+    let mut edges = p.graph.edges().to_vec();
+    let mut priors = 0;
+    for (k, e) in edges.iter_mut().enumerate() {
+        let informed = if e.kind == EdgeKind::Prior {
+            priors += 1;
+            cov.prior_information[(priors - 1).min(1)]
+        } else {
+            true
+        };
+        if informed {
+            e.information = Some(cov.information[k % cov.information.len()].information(spatial));
+        }
+        if let Some(o) = &cov.offsets[k % cov.offsets.len()] {
+            let (xi, xj) = (&kfs[e.from].pose, &kfs[e.to].pose);
+            let estimate = if e.kind == EdgeKind::Prior { *xi } else { relative(xi, xj) };
+            e.measurement = Some(perturbed(&estimate, o));
+        }
+    }
+    let mut graph = PoseGraph::new(kfs.clone(), edges.clone(), robot).expect("indices are in range");
+    if cov.strip_outside {
+        let dist = reference_graph_distances(&graph);
+        for e in edges.iter_mut().filter(|e| dist[e.from].is_infinite()) {
+            e.information = None;
+        }
+        graph = PoseGraph::new(kfs, edges, robot).expect("indices are in range");
+    }
+    p.graph = graph;
+    if cov.robot_lighthouse {
+        p.lighthouses.push(Lighthouse { id: 10_000, keyframes: vec![robot] });
+    }
+    p.params.metric = MetricKind::NeighborDOptimality;
+    p.params.closure_noise = cov.noise;
+    p
+}
+
+// ---------------------------------------------------------------------------
 // Independent references
 // ---------------------------------------------------------------------------
 
@@ -608,9 +822,8 @@ fn evaluated(r: &CandidateReport) -> Option<&Evaluated> {
     }
 }
 
-/// Eq. 9 and Eq. 10 from scratch for a candidate at travel `t`:
-/// `(P_LC, ΔU, R)`.
-fn reference_score(p: &PlanningProblem, c: &Candidate, t: f64) -> (f64, f64, f64) {
+/// Eq. 9 from scratch: `P_LC` of a candidate at travel `t`.
+fn reference_probability(p: &PlanningProblem, c: &Candidate, t: f64) -> f64 {
     let pr = &p.params;
     let miss: f64 = c
         .members
@@ -620,15 +833,134 @@ fn reference_score(p: &PlanningProblem, c: &Candidate, t: f64) -> (f64, f64, f64
             1.0 - (pr.view_score_gain * m.view_score).tanh() * (-(l * l) / (pr.loop_closure_length_scale.powi(2))).exp()
         })
         .product();
-    let prob = 1.0 - miss;
-    let du = (c.graph_distance - t).max(0.0);
-    (prob, du, -pr.travel_cost_weight * t + prob * du)
+    1.0 - miss
 }
 
-fn run(spec: &Spec, strategy: SelectionStrategy) -> (PlanningProblem, Decision) {
-    let p = build(spec, strategy);
-    let d = compute_target(&p).expect("planning");
-    (p, d)
+/// Eq. 10 from scratch.
+fn reference_reward(p: &PlanningProblem, t: f64, probability: f64, reduction: f64) -> f64 {
+    -p.params.travel_cost_weight * t + probability * reduction
+}
+
+/// Eq. 4 from its documented semantics: `Σ_{r,v}(l)` is diagonal over the
+/// tangent `(ρ, φ)`, the closure's own variance plus a rate per metre, on
+/// the 2 (SE(2)) or 3 (SE(3)) translation axes and the 1 or 3 rotation axes.
+fn reference_closure_noise(n: &ClosureNoise, dim: usize, t: f64) -> Vec<f64> {
+    let (translation, rotation) = if dim == 3 { (2, 1) } else { (3, 3) };
+    let mut d = vec![n.translation_variance + n.translation_variance_per_metre * t; translation];
+    d.extend(std::iter::repeat_n(n.rotation_variance + n.rotation_variance_per_metre * t, rotation));
+    d
+}
+
+/// Eqs. 5-6 from `Σ_-`, by eigenvalues rather than determinants:
+/// `ΔU = det Σ_- / det Σ_+ = det(I + Σ_l^{-1/2} Σ_- Σ_l^{-1/2}) = Π (1 + λ_k)`.
+/// Returns `log ΔU` and the smallest `λ_k` relative to the largest (which
+/// must not be negative beyond rounding: `Σ_-` is a covariance).
+fn reference_neighbor_log_reduction(sigma: &DMatrix<f64>, noise: &[f64]) -> (f64, f64) {
+    let dim = sigma.nrows();
+    let m = DMatrix::from_fn(dim, dim, |a, b| sigma[(a, b)] / (noise[a] * noise[b]).sqrt());
+    let m = (&m + m.transpose()) * 0.5;
+    let eig = m.symmetric_eigen().eigenvalues;
+    let (lo, hi) = (eig.min(), eig.max());
+    (eig.iter().map(|l| l.ln_1p()).sum(), lo / (1.0 + hi.abs()))
+}
+
+/// What Neighbor D-optimality is measured against, for one problem: the
+/// recovered `Σ_-` of every representative (their relative covariances
+/// through the public API) and, independently of them, the linearized
+/// graph for the full-graph determinant ratio
+/// `log det(Λ + ΔΛ) − log det Λ`, which equals `log ΔU` exactly (matrix
+/// determinant lemma, as `uncertainty.rs` documents).
+struct NeighborReference {
+    metric: NeighborDOptimality,
+    lin: Linearization,
+    log_det: f64,
+    noise: ClosureNoise,
+}
+
+impl NeighborReference {
+    fn new(p: &PlanningProblem, reference: &Reference, d: &Decision) -> Result<Self, TestCaseError> {
+        let in_component: Vec<bool> = reference.graph_distance.iter().map(|l| l.is_finite()).collect();
+        let reps: Vec<usize> = d.candidates.iter().map(|c| c.candidate.representative).collect();
+        let noise = p.params.closure_noise;
+        let fail = |what: &str, e: &dyn std::fmt::Debug| TestCaseError::fail(format!("{what}: {e:?}"));
+        let metric = NeighborDOptimality::new(&p.graph, &in_component, &reps, noise).map_err(|e| fail("Σ_-", &e))?;
+        let lin = Linearization::new(&p.graph, &in_component).map_err(|e| fail("linearization", &e))?;
+        let log_det = lin.factor().map_err(|e| fail("factor", &e))?.log_det();
+        Ok(Self { metric, lin, log_det, noise })
+    }
+
+    /// `Σ_-` of a representative, checked symmetric and positive
+    /// semidefinite, and `log ΔU` from it at travel `t`.
+    fn log_reduction(&self, v: usize, t: f64) -> Result<f64, TestCaseError> {
+        let sigma = self.metric.relative_covariance(v);
+        prop_assert!(sigma.is_some(), "Σ_- of representative {} not recovered", v);
+        let sigma = sigma.unwrap();
+        prop_assert!(sigma.iter().all(|x| x.is_finite()), "Σ_- of {} not finite: {}", v, sigma);
+        prop_assert_eq!(sigma, &sigma.transpose(), "Σ_- of {} not symmetric", v);
+        let noise = reference_closure_noise(&self.noise, sigma.nrows(), t);
+        let (log, lowest) = reference_neighbor_log_reduction(sigma, &noise);
+        prop_assert!(lowest >= -1e-6, "Σ_- of {} not PSD (relative eigenvalue {}): {}", v, lowest, sigma);
+        Ok(log.max(0.0))
+    }
+
+    /// `log det(Λ + ΔΛ) − log det Λ` for the hypothetical closure between
+    /// the robot and `v` at travel `t`, by a second sparse factorization.
+    fn full_graph_log_gain(&self, p: &PlanningProblem, v: usize, t: f64) -> Result<f64, TestCaseError> {
+        let noise = reference_closure_noise(&self.noise, self.lin.dim, t);
+        let closure = closure_factor(&p.graph, &self.lin, p.graph.robot(), v, &noise);
+        log_det_gain_sparse(&self.lin, self.log_det, &closure)
+            .map_err(|e| TestCaseError::fail(format!("full-graph factorization: {e:?}")))
+    }
+}
+
+/// `|a - b|` within `tol` relative to `1 + max(|a|, |b|)`.
+fn near(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol * (1.0 + a.abs().max(b.abs()))
+}
+
+/// One score (`R_ub` at `d` or `R` at `l_M`) against Eq. 9, Eq. 10 and the
+/// metric's own reference: Eq. 8 for the distance metric; for Neighbor
+/// D-optimality `ΔU >= 1` and Eqs. 5-6 from `Σ_-`.
+fn check_score(
+    p: &PlanningProblem,
+    neighbor: Option<&NeighborReference>,
+    i: usize,
+    c: &Candidate,
+    s: &Score,
+) -> Result<(), TestCaseError> {
+    let prob = reference_probability(p, c, s.travel);
+    prop_assert!(close(s.probability, prob), "candidate {}: P_LC {:?} vs Eq. 9 {}", i, s, prob);
+    let du = match neighbor {
+        None => {
+            let du = (c.graph_distance - s.travel).max(0.0);
+            prop_assert!(close(s.reduction, du), "candidate {}: ΔU {:?} vs Eq. 8 {}", i, s, du);
+            du
+        }
+        Some(n) => {
+            prop_assert!(s.reduction >= 1.0, "candidate {}: ΔU = {} < 1 at {} m", i, s.reduction, s.travel);
+            let want = n.log_reduction(c.representative, s.travel)?;
+            if s.reduction < f64::MAX {
+                prop_assert!(near(s.reduction.ln(), want, 1e-7),
+                    "candidate {}: log ΔU {} vs Eqs. 5-6 {} at {} m", i, s.reduction.ln(), want, s.travel);
+            } else {
+                prop_assert!(want >= f64::MAX.ln() * (1.0 - 1e-7), "candidate {}: ΔU saturated, log ΔU = {}", i, want);
+            }
+            s.reduction
+        }
+    };
+    let r = reference_reward(p, s.travel, prob, du);
+    prop_assert!(close(s.reward, r), "candidate {}: R {:?} vs Eq. 10 {}", i, s, r);
+    Ok(())
+}
+
+/// Builds and plans; planning must not fail (with the covariance metric,
+/// every edge in the robot's component carries information).
+fn run(s: &Scenario, strategy: SelectionStrategy) -> Result<(PlanningProblem, Decision), TestCaseError> {
+    let p = build_scenario(s, strategy);
+    match compute_target(&p) {
+        Ok(d) => Ok((p, d)),
+        Err(e) => Err(TestCaseError::fail(format!("compute_target failed ({:?}): {e} ({e:?})", p.params.metric))),
+    }
 }
 
 /// `cases` per property unless `PROPTEST_CASES` is set (for longer soaks).
@@ -644,9 +976,9 @@ fn config(cases: u32) -> ProptestConfig {
 // ---------------------------------------------------------------------------
 
 /// Property 1: branch and bound and exhaustive search agree.
-fn check_strategies_agree(spec: &Spec) -> Result<(), TestCaseError> {
-    let (problem, bnb) = run(spec, SelectionStrategy::BranchAndBound);
-    let (_, exh) = run(spec, SelectionStrategy::Exhaustive);
+fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
+    let (problem, bnb) = run(s, SelectionStrategy::BranchAndBound)?;
+    let (_, exh) = run(s, SelectionStrategy::Exhaustive)?;
     let reference = reference(&problem);
 
     prop_assert_eq!(bnb.target, exh.target, "different targets");
@@ -714,8 +1046,8 @@ fn check_strategies_agree(spec: &Spec) -> Result<(), TestCaseError> {
 
 /// Property 2: every evaluated candidate obeys the bound and the ranges, and
 /// its numbers are those of Eq. 9 / Eq. 10 at the reference map distance.
-fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
-    let (problem, exh) = run(spec, SelectionStrategy::Exhaustive);
+fn check_candidate_scores(s: &Scenario) -> Result<(), TestCaseError> {
+    let (problem, exh) = run(s, SelectionStrategy::Exhaustive)?;
     let reference = reference(&problem);
     prop_assert_eq!(exh.candidates.len(), reference.candidates.len());
 
@@ -731,6 +1063,23 @@ fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
         }
     }
 
+    // The covariance metric's references (nothing to score without
+    // candidates: then the planner never builds the metric).
+    let neighbor = match problem.params.metric {
+        MetricKind::NeighborDOptimality if !exh.candidates.is_empty() => {
+            Some(NeighborReference::new(&problem, &reference, &exh)?)
+        }
+        _ => None,
+    };
+
+    // The distance metric keeps `ΔU(l_M) <= ΔU(d)` and `R <= R_ub` exactly
+    // (l_M is clamped to d). Neighbor D-optimality's ΔU comes from
+    // log-determinants, which rounding does not keep monotone in travel
+    // (ΔU(d) = 1 exactly beside ΔU(l_M) = 1 + 2 ulp when Σ_- vanishes, or
+    // an l_M 1 ulp above d giving a ΔU a few ulps above ΔU(d)), so there
+    // these two inequalities hold to a relative 1e-12.
+    let slack = if neighbor.is_some() { 1e-12 } else { 0.0 };
+
     let mut best: Option<(usize, f64)> = None;
     for (i, report) in exh.candidates.iter().enumerate() {
         let c = &report.candidate;
@@ -741,9 +1090,22 @@ fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
         prop_assert_eq!(ub.travel.to_bits(), c.euclidean_distance.to_bits());
         prop_assert!((0.0..=1.0).contains(&ub.probability), "candidate {}: P_LC(d) = {}", i, ub.probability);
         prop_assert!(ub.reduction >= 0.0, "candidate {}: ΔU(d) = {}", i, ub.reduction);
-        let (p_ub, du_ub, r_ub) = reference_score(&problem, c, c.euclidean_distance);
-        prop_assert!(close(ub.probability, p_ub) && close(ub.reduction, du_ub) && close(ub.reward, r_ub),
-            "candidate {}: R_ub {:?} vs Eq. 9/10 ({}, {}, {})", i, ub, p_ub, du_ub, r_ub);
+        check_score(&problem, neighbor.as_ref(), i, c, ub)?;
+        if let Some(n) = &neighbor {
+            if c.representative == problem.graph.robot() {
+                // A closure of the robot with itself constrains nothing:
+                // Σ_- = 0, ΔU = 1 (up to the rounding of Σ_-).
+                prop_assert!(ub.reduction.ln() <= 1e-6, "candidate {} at the robot: ΔU(d) = {}", i, ub.reduction);
+            } else if ub.reduction < f64::MAX && (i == 0 || i + 1 == exh.candidates.len() || exh.target == Ok(i)) {
+                // ΔU is the full-graph determinant ratio (the relative
+                // covariance enters only through it; travel only through
+                // Σ_l, checked above). One sparse factorization each, so
+                // only for the first and last candidates and τ*.
+                let gain = n.full_graph_log_gain(&problem, c.representative, ub.travel)?;
+                prop_assert!(near(ub.reduction.ln(), gain, 1e-6),
+                    "candidate {}: log ΔU(d) {} vs full-graph log det ratio {}", i, ub.reduction.ln(), gain);
+            }
+        }
 
         match (&report.outcome, reference.map_length[i]) {
             (CandidateOutcome::Pruned, _) => prop_assert!(false, "exhaustive search pruned candidate {}", i),
@@ -759,7 +1121,8 @@ fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
                 for x in [e.map_distance, s.travel, s.probability, s.reduction, s.reward] {
                     prop_assert!(x.is_finite(), "candidate {}: non-finite evaluation {:?}", i, e);
                 }
-                prop_assert!(ub.reward >= s.reward, "candidate {}: R_ub {} < R {}", i, ub.reward, s.reward);
+                prop_assert!(ub.reward >= s.reward - slack * ub.reward.abs().max(s.reward.abs()),
+                    "candidate {}: R_ub {} < R {}", i, ub.reward, s.reward);
                 prop_assert!(e.map_distance >= c.euclidean_distance, "candidate {}: l_M < d", i);
                 // The unclamped path is never shorter than the straight line
                 // (beyond rounding), so the clamp only absorbs rounding.
@@ -770,10 +1133,26 @@ fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
                 prop_assert_eq!(s.travel.to_bits(), e.map_distance.to_bits());
                 prop_assert!((0.0..=1.0).contains(&s.probability), "candidate {}: P_LC(l_M) = {}", i, s.probability);
                 prop_assert!(s.reduction >= 0.0, "candidate {}: ΔU(l_M) = {}", i, s.reduction);
-                prop_assert!(s.probability <= ub.probability && s.reduction <= ub.reduction);
-                let (p, du, r) = reference_score(&problem, c, e.map_distance);
-                prop_assert!(close(s.probability, p) && close(s.reduction, du) && close(s.reward, r),
-                    "candidate {}: R {:?} vs Eq. 9/10 ({}, {}, {})", i, s, p, du, r);
+                // Both factors of P_LC ΔU are non-increasing in travel.
+                prop_assert!(s.probability <= ub.probability,
+                    "candidate {}: P_LC(l_M) {} > P_LC(d) {}", i, s.probability, ub.probability);
+                prop_assert!(s.reduction <= ub.reduction * (1.0 + slack),
+                    "candidate {}: ΔU(l_M) {} > ΔU(d) {} (l_M {} >= d {})",
+                    i, s.reduction, ub.reduction, e.map_distance, c.euclidean_distance);
+                check_score(&problem, neighbor.as_ref(), i, c, s)?;
+                if let Some(n) = &neighbor {
+                    // Where Σ_l grows enough over the extra travel to change
+                    // ΔU visibly, ΔU falls strictly.
+                    let (at_d, at_l) = (
+                        n.log_reduction(c.representative, ub.travel)?,
+                        n.log_reduction(c.representative, s.travel)?,
+                    );
+                    if at_d - at_l > 1e-8 * (1.0 + at_d) {
+                        prop_assert!(s.reduction < ub.reduction,
+                            "candidate {}: ΔU(l_M) {} not below ΔU(d) {} (expected log ΔU {} -> {})",
+                            i, s.reduction, ub.reduction, at_d, at_l);
+                    }
+                }
                 if best.is_none_or(|(_, b)| s.reward > b) {
                     best = Some((i, s.reward));
                 }
@@ -793,8 +1172,8 @@ fn check_candidate_scores(spec: &Spec) -> Result<(), TestCaseError> {
 
 /// Property 3: candidates are Alg. 1's, their members are connected, and no
 /// disconnected keyframe takes part.
-fn check_candidates(spec: &Spec) -> Result<(), TestCaseError> {
-    let (problem, d) = run(spec, SelectionStrategy::BranchAndBound);
+fn check_candidates(s: &Scenario) -> Result<(), TestCaseError> {
+    let (problem, d) = run(s, SelectionStrategy::BranchAndBound)?;
     let reference = reference(&problem);
     let kfs = problem.graph.keyframes();
     let robot = kfs[problem.graph.robot()].pose.planar_position();
@@ -847,8 +1226,8 @@ fn check_candidates(spec: &Spec) -> Result<(), TestCaseError> {
 
 /// Property 4: the path runs from the robot to the target along free cells,
 /// and its length is the target's map distance.
-fn check_path(spec: &Spec) -> Result<(), TestCaseError> {
-    let (problem, d) = run(spec, SelectionStrategy::BranchAndBound);
+fn check_path(s: &Scenario) -> Result<(), TestCaseError> {
+    let (problem, d) = run(s, SelectionStrategy::BranchAndBound)?;
     let reference = reference(&problem);
     let Some((report, e)) = d.target() else {
         prop_assert!(d.path.is_empty(), "a path without a target");
@@ -1038,22 +1417,41 @@ proptest! {
 
     #[test]
     fn branch_and_bound_agrees_with_exhaustive(spec in spec_strategy()) {
-        check_strategies_agree(&spec)?;
+        check_strategies_agree(&Scenario { spec, cov: None })?;
     }
 
     #[test]
     fn candidate_scores_are_bounded_and_match_the_paper(spec in spec_strategy()) {
-        check_candidate_scores(&spec)?;
+        check_candidate_scores(&Scenario { spec, cov: None })?;
     }
 
     #[test]
     fn candidates_follow_alg1_and_are_connected(spec in spec_strategy()) {
-        check_candidates(&spec)?;
+        check_candidates(&Scenario { spec, cov: None })?;
     }
 
     #[test]
     fn path_runs_from_robot_to_target_with_the_map_distance(spec in spec_strategy()) {
-        check_path(&spec)?;
+        check_path(&Scenario { spec, cov: None })?;
+    }
+}
+
+// The same properties with Neighbor D-optimality (Eqs. 5-6) as `ΔU`: random
+// positive-definite information on every edge (3×3 planar, 6×6 over g2o's
+// `(x, y, z, qx, qy, qz)` for the SE(3) walks), measurements sometimes off
+// the estimate, priors with and without information, random `Σ_{r,v}(l)`.
+// The covariance path is heavier, so fewer cases.
+proptest! {
+    #![proptest_config(ProptestConfig { max_shrink_iters: 256, ..config(48) })]
+
+    #[test]
+    fn branch_and_bound_agrees_with_exhaustive_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
+        check_strategies_agree(&s)?;
+    }
+
+    #[test]
+    fn candidate_scores_are_bounded_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
+        check_candidate_scores(&s)?;
     }
 }
 
