@@ -345,10 +345,12 @@ impl SparseCholesky {
             SymbolicCholeskyRaw::Simplicial(s) => {
                 let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
                 let (col_ptr, row_idx) = (s.col_ptr(), s.row_idx());
+                let values = l.values();
                 for j in 0..s.ncols() {
-                    for k in col_ptr[j]..col_ptr[j + 1] {
-                        if row_idx[k] == j {
-                            sum += l.values()[k].ln();
+                    let range = col_ptr[j]..col_ptr[j + 1];
+                    for (&row, &value) in row_idx[range.clone()].iter().zip(&values[range]) {
+                        if row == j {
+                            sum += value.ln();
                         }
                     }
                 }
@@ -507,9 +509,13 @@ pub fn assemble(dim: usize, blocks: usize, factors: &[LinearFactor]) -> Result<S
     let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::new();
     for f in factors {
         for (x, (a, ja)) in f.blocks.iter().enumerate() {
-            for (b, jb) in &f.blocks[x..] {
-                // Keep the upper triangle: the block at (min, max).
-                let (lo, hi, m) = if a <= b {
+            for (y, (b, jb)) in f.blocks.iter().enumerate().skip(x) {
+                // Keep the upper triangle: the block at (min, max). A factor
+                // touching one block twice contributes both cross products
+                // to that diagonal block.
+                let (lo, hi, m) = if x != y && a == b {
+                    (*a, *b, ja.transpose() * jb + jb.transpose() * ja)
+                } else if a <= b {
                     (*a, *b, ja.transpose() * jb)
                 } else {
                     (*b, *a, jb.transpose() * ja)
@@ -1107,6 +1113,16 @@ mod tests {
         }
         // The anchored keyframe's relative covariance is the robot's own.
         assert!((&sig[0] - block(lin.variable[r], lin.variable[r])).abs().max() > 0.0);
+    }
+
+    #[test]
+    fn a_factor_touching_one_block_twice_assembles_both_cross_terms() {
+        // Residual A δ − A δ = 0 on one block: Λ must be 0, not 4I.
+        let a = DMatrix::identity(3, 3) * 2.0;
+        let f = LinearFactor { blocks: vec![(0, a.clone()), (0, -a)] };
+        let m = assemble(3, 1, &[f]).unwrap();
+        let total: f64 = (0..3).map(|c| m.val_of_col(c).iter().map(|v| v.abs()).sum::<f64>()).sum();
+        assert_eq!(total, 0.0);
     }
 
     #[test]

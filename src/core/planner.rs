@@ -222,7 +222,11 @@ fn plan(
         // Rounding aside, a path is never shorter than the straight line;
         // clamp so that R <= R_ub holds exactly.
         let map_distance = path.length.max(candidate.euclidean_distance);
-        let score = scorer.score(candidate, map_distance);
+        // R ≤ R_ub holds mathematically for every metric; rounding in a
+        // metric's arithmetic (log-determinants, for instance) may break it
+        // by an ulp, which could let branch and bound prune a candidate it
+        // must not. Clamp each term to its value at d.
+        let score = scorer.score(candidate, map_distance).at_most(&upper[i]);
         Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
     });
     statistics.astar_calls = search.astar_calls();

@@ -23,6 +23,17 @@ pub struct Score {
     pub reward: f64,
 }
 
+impl Score {
+    /// This score with each term clamped to at most `bound`'s: the score at
+    /// `l_M` may not exceed the one at `d <= l_M`, whatever rounding says.
+    pub fn at_most(mut self, bound: &Score) -> Score {
+        self.probability = self.probability.min(bound.probability);
+        self.reduction = self.reduction.min(bound.reduction);
+        self.reward = self.reward.min(bound.reward);
+        self
+    }
+}
+
 /// Scores candidates with one metric, one probability model and `c_t`.
 pub struct Scorer<'a> {
     /// The uncertainty metric giving `ΔU`.
