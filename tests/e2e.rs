@@ -5,14 +5,7 @@ mod common;
 
 use alc::proto::{self, compute_target_response::Outcome};
 use alc::scenarios;
-use common::TestServer;
-
-fn target(r: &proto::ComputeTargetResponse) -> &proto::Candidate {
-    match r.outcome.as_ref().expect("outcome") {
-        Outcome::Target(t) => t,
-        Outcome::NoTargetReason(reason) => panic!("no target: {:?}", proto::NoTargetReason::try_from(*reason)),
-    }
-}
+use common::{TestServer, target, to_spatial};
 
 fn position(r: &proto::ComputeTargetRequest, id: u64) -> (f64, f64) {
     let kf = r.graph.as_ref().unwrap().keyframes.iter().find(|k| k.id == id).unwrap();
@@ -177,15 +170,7 @@ async fn spatial_graph_is_projected_on_the_grid_plane() {
     let server = TestServer::start().await;
     let mut client = server.client().await;
     let planar = scenarios::fig1_loop();
-    let mut spatial = planar.clone();
-    for kf in &mut spatial.graph.as_mut().unwrap().keyframes {
-        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose else { unreachable!() };
-        let (s, c) = (p.yaw / 2.0).sin_cos();
-        kf.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
-            position: Some(proto::Vector3 { x: p.x, y: p.y, z: 0.0 }),
-            orientation: Some(proto::Quaternion { x: 0.0, y: 0.0, z: s, w: c }),
-        }));
-    }
+    let spatial = to_spatial(planar.clone(), 0.0);
     let a = client.compute_target(planar).await.unwrap().into_inner();
     let b = client.compute_target(spatial).await.unwrap().into_inner();
     let (ta, tb) = (target(&a), target(&b));

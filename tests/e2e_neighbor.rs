@@ -3,9 +3,9 @@
 
 mod common;
 
-use alc::proto::{self, compute_target_response::Outcome};
+use alc::proto;
 use alc::scenarios;
-use common::TestServer;
+use common::{TestServer, target, to_spatial};
 use std::path::Path;
 
 fn neighbor_params() -> proto::PlannerParameters {
@@ -34,25 +34,6 @@ fn with_information(mut r: proto::ComputeTargetRequest, spatial: bool) -> proto:
     r
 }
 
-fn to_spatial(mut r: proto::ComputeTargetRequest) -> proto::ComputeTargetRequest {
-    for kf in &mut r.graph.as_mut().unwrap().keyframes {
-        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose else { unreachable!() };
-        let (s, c) = (p.yaw / 2.0).sin_cos();
-        kf.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
-            position: Some(proto::Vector3 { x: p.x, y: p.y, z: 0.3 }),
-            orientation: Some(proto::Quaternion { x: 0.0, y: 0.0, z: s, w: c }),
-        }));
-    }
-    r
-}
-
-fn target(r: &proto::ComputeTargetResponse) -> &proto::Candidate {
-    match r.outcome.as_ref().unwrap() {
-        Outcome::Target(t) => t,
-        Outcome::NoTargetReason(x) => panic!("no target: {x}"),
-    }
-}
-
 fn check_candidates(r: &proto::ComputeTargetResponse) {
     for c in &r.candidates {
         if let Some(du) = c.uncertainty_reduction {
@@ -68,7 +49,7 @@ async fn neighbor_d_opt_on_the_fig1_loop_in_2d_and_3d() {
     let mut client = server.client().await;
     for spatial in [false, true] {
         let base = scenarios::fig1_loop();
-        let base = if spatial { to_spatial(base) } else { base };
+        let base = if spatial { to_spatial(base, 0.3) } else { base };
         let mut request = with_information(base, spatial);
         request.parameters = Some(neighbor_params());
         let response = client.compute_target(request.clone()).await.unwrap().into_inner();

@@ -2,7 +2,7 @@
 //! generated client.
 #![allow(dead_code)]
 
-use alc::proto::active_loop_closure_client::ActiveLoopClosureClient;
+use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
 use std::net::SocketAddr;
 use tokio::sync::oneshot;
 use tonic::transport::Channel;
@@ -51,4 +51,26 @@ impl Drop for TestServer {
             let _ = tx.send(());
         }
     }
+}
+
+/// The response's target; panics with the reason when there is none.
+pub fn target(r: &proto::ComputeTargetResponse) -> &proto::Candidate {
+    match r.outcome.as_ref().expect("outcome") {
+        Outcome::Target(t) => t,
+        Outcome::NoTargetReason(reason) => panic!("no target: {:?}", proto::NoTargetReason::try_from(*reason)),
+    }
+}
+
+/// The request with every planar keyframe turned into the same pose in 3D
+/// (a yaw-only quaternion) at height `z`.
+pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeTargetRequest {
+    for kf in &mut r.graph.as_mut().unwrap().keyframes {
+        let Some(proto::keyframe::Pose::Planar(p)) = kf.pose else { panic!("expected planar keyframes") };
+        let (s, c) = (p.yaw / 2.0).sin_cos();
+        kf.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+            position: Some(proto::Vector3 { x: p.x, y: p.y, z }),
+            orientation: Some(proto::Quaternion { x: 0.0, y: 0.0, z: s, w: c }),
+        }));
+    }
+    r
 }
