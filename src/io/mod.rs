@@ -29,6 +29,7 @@
 
 mod chain;
 mod proto;
+pub use proto::grid_to_proto;
 mod records;
 #[cfg(test)]
 mod tests;

@@ -79,3 +79,15 @@ impl GraphFile {
         proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(robot_keyframe_id) }
     }
 }
+
+/// The grid as the service receives it: `OccupancyGrid` with the same cells
+/// (row-major from cell (0, 0), int8 bytes).
+pub fn grid_to_proto(grid: &crate::core::grid::OccupancyGrid) -> proto::OccupancyGrid {
+    proto::OccupancyGrid {
+        resolution: grid.resolution,
+        origin: Some(proto::Pose2D { x: grid.origin_x, y: grid.origin_y, yaw: grid.origin_yaw }),
+        width: grid.width as u32,
+        height: grid.height as u32,
+        data: grid.cells.clone(),
+    }
+}
