@@ -1044,6 +1044,48 @@ fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// Property 1b: the Dijkstra sweep chooses exactly what exhaustive search
+/// chooses, with bit-identical numbers, and whatever it left unreached
+/// could not have won.
+fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
+    let (problem, sweep) = run(s, SelectionStrategy::DijkstraSweep)?;
+    let (_, exh) = run(s, SelectionStrategy::Exhaustive)?;
+    let reference = reference(&problem);
+    prop_assert_eq!(sweep.target, exh.target, "different targets");
+    match (sweep.target(), exh.target()) {
+        (Some((_, a)), Some((_, e))) => prop_assert_eq!(evaluated_bits(a), evaluated_bits(e)),
+        (None, None) => prop_assert!(sweep.target.is_err(), "a target index without an evaluation"),
+        _ => prop_assert!(false, "one strategy has an evaluated target, the other not"),
+    }
+    prop_assert_eq!(&sweep.path, &exh.path);
+    let best = exh.target.ok().and_then(|i| evaluated(&exh.candidates[i]).map(|e| (i, e.score.reward)));
+    for (i, (a, e)) in sweep.candidates.iter().zip(&exh.candidates).enumerate() {
+        prop_assert_eq!(&a.candidate, &e.candidate);
+        prop_assert_eq!(score_bits(&a.upper_bound), score_bits(&e.upper_bound));
+        match &a.outcome {
+            CandidateOutcome::Evaluated(ae) => {
+                let ee = evaluated(e);
+                prop_assert!(ee.is_some(), "candidate {} reached only by the sweep", i);
+                prop_assert_eq!(evaluated_bits(ae), evaluated_bits(ee.unwrap()), "candidate {}", i);
+            }
+            CandidateOutcome::Unreachable => {
+                prop_assert_eq!(&e.outcome, &CandidateOutcome::Unreachable, "candidate {}", i);
+            }
+            CandidateOutcome::Pruned => {
+                let (b, r) = best.expect("stopping early needs a best reward");
+                if let Some(ee) = evaluated(e) {
+                    let r_i = ee.score.reward;
+                    prop_assert!(r_i < r || (r_i == r && i > b), "candidate {} left unreached with R {} vs R* {}", i, r_i, r);
+                }
+            }
+        }
+    }
+    // No A* per candidate: one for the target's path, if there is one.
+    let expected = u32::from(reference.robot_anchor.is_some() && sweep.target.is_ok());
+    prop_assert_eq!(sweep.statistics.astar_calls, expected);
+    Ok(())
+}
+
 /// Property 2: every evaluated candidate obeys the bound and the ranges, and
 /// its numbers are those of Eq. 9 / Eq. 10 at the reference map distance.
 fn check_candidate_scores(s: &Scenario) -> Result<(), TestCaseError> {
@@ -1421,6 +1463,11 @@ proptest! {
     }
 
     #[test]
+    fn dijkstra_sweep_agrees_with_exhaustive(spec in spec_strategy()) {
+        check_sweep_agrees(&Scenario { spec, cov: None })?;
+    }
+
+    #[test]
     fn candidate_scores_are_bounded_and_match_the_paper(spec in spec_strategy()) {
         check_candidate_scores(&Scenario { spec, cov: None })?;
     }
@@ -1447,6 +1494,11 @@ proptest! {
     #[test]
     fn branch_and_bound_agrees_with_exhaustive_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
         check_strategies_agree(&s)?;
+    }
+
+    #[test]
+    fn dijkstra_sweep_agrees_with_exhaustive_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
+        check_sweep_agrees(&s)?;
     }
 
     #[test]

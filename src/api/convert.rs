@@ -337,6 +337,7 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
             SelectionStrategy::BranchAndBound
         }
         Ok(proto::SelectionStrategy::Exhaustive) => SelectionStrategy::Exhaustive,
+        Ok(proto::SelectionStrategy::DijkstraSweep) => SelectionStrategy::DijkstraSweep,
         Err(_) => return Err(FieldError::new("strategy", format!("unknown value {}", p.strategy))),
     };
     let metric = match proto::UncertaintyMetric::try_from(p.metric) {

@@ -3,9 +3,7 @@
 
 use crate::core::Point2;
 use crate::core::grid::{OccupancyGrid, TraversableGrid};
-use ordered_float::OrderedFloat;
 use std::cell::Cell;
-use std::f64::consts::SQRT_2;
 
 /// A point of the map attached to a free grid cell.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -25,8 +23,50 @@ pub struct GridPath {
     /// Never shorter than the straight line between the two points, which is
     /// what keeps `R_ub >= R` (Sec. V-D.1).
     pub length: f64,
+    /// Cost of the cell-centre path in [`STEP_STRAIGHT`] units.
+    pub cost: u64,
     /// Linear cell indices from start to goal.
     pub cells: Vec<usize>,
+}
+
+/// Cost of a straight step between cell centres: 2³² units per cell.
+///
+/// Path costs are integers so that a path's cost does not depend on the
+/// order its steps were summed in: A* to one goal, a Dijkstra sweep and a
+/// brute-force reference all give the same cost, and so bit-identical `l_M`
+/// and rewards, which is what lets every selection strategy choose exactly
+/// the same target. 2³² units leave room for 4·10⁹ cells of path in a `u64`
+/// while rounding √2 by less than 10⁻¹⁰ of a step.
+pub const STEP_STRAIGHT: u64 = 1 << 32;
+
+/// Cost of a diagonal step: √2 · [`STEP_STRAIGHT`], rounded to the nearest
+/// integer (√2 · 2³² = 6 074 000 999.95).
+pub const STEP_DIAGONAL: u64 = 6_074_001_000;
+
+/// Metres of a path of `cost` units on cells of `resolution` metres.
+pub fn cost_to_metres(cost: u64, resolution: f64) -> f64 {
+    cost as f64 * (resolution / STEP_STRAIGHT as f64)
+}
+
+/// The free 8-neighbours of cell `n` with their step costs. No diagonal
+/// step cuts the corner of a blocked cell. Returns a fixed-size iterator, so
+/// no search loop allocates per expansion.
+#[inline]
+fn neighbours(free: &TraversableGrid, n: usize) -> impl Iterator<Item = (usize, u64)> + '_ {
+    let w = free.width;
+    let (i, j) = ((n % w) as i64, (n / w) as i64);
+    MOVES.iter().filter_map(move |&(di, dj)| {
+        let (ni, nj) = (i + di, j + dj);
+        if !free.is_free(ni, nj) {
+            return None;
+        }
+        let diagonal = di != 0 && dj != 0;
+        if diagonal && !(free.is_free(i + di, j) && free.is_free(i, j + dj)) {
+            return None;
+        }
+        let cost = if diagonal { STEP_DIAGONAL } else { STEP_STRAIGHT };
+        Some((nj as usize * w + ni as usize, cost))
+    })
 }
 
 /// The 8 neighbour offsets: 4 straight moves then 4 diagonals.
@@ -51,6 +91,11 @@ impl<'a> MapDistance<'a> {
     /// Grid cells expanded so far over all searches.
     pub fn cells_expanded(&self) -> u64 {
         self.expanded.get()
+    }
+
+    /// Cells of the grid.
+    pub fn cell_count(&self) -> usize {
+        self.free.width * self.free.height
     }
 
     /// A* searches run so far.
@@ -96,40 +141,53 @@ impl<'a> MapDistance<'a> {
 
     /// Shortest path from `start` to `goal` through free cells, or `None`
     /// when the goal cannot be reached. 8-connected with octile step costs
-    /// (resolution straight, √2·resolution diagonal); a diagonal step may not
-    /// cut the corner of a blocked cell. The heuristic is the octile distance,
-    /// which is admissible and consistent for these costs.
+    /// (one cell straight, √2 cells diagonal, see [`STEP_STRAIGHT`]); a
+    /// diagonal step may not cut the corner of a blocked cell. The heuristic
+    /// is the octile distance in the same integer units, which is admissible
+    /// and consistent for these costs.
     pub fn shortest_path(&mut self, start: &Anchor, goal: &Anchor) -> Option<GridPath> {
         self.calls += 1;
         let w = self.free.width;
-        let res = self.free.resolution;
         let (gi, gj) = ((goal.cell % w) as i64, (goal.cell / w) as i64);
         let free = self.free;
         let expanded = &self.expanded;
         let successors = |&n: &usize| {
             expanded.set(expanded.get() + 1);
-            let (i, j) = ((n % w) as i64, (n / w) as i64);
-            MOVES.iter().filter_map(move |&(di, dj)| {
-                let (ni, nj) = (i + di, j + dj);
-                if !free.is_free(ni, nj) {
-                    return None;
-                }
-                let diagonal = di != 0 && dj != 0;
-                if diagonal && !(free.is_free(i + di, j) && free.is_free(i, j + dj)) {
-                    return None;
-                }
-                let cost = if diagonal { SQRT_2 * res } else { res };
-                Some((nj as usize * w + ni as usize, OrderedFloat(cost)))
-            })
+            neighbours(free, n)
         };
         let heuristic = |&n: &usize| {
-            let dx = ((n % w) as i64 - gi).unsigned_abs() as f64;
-            let dy = ((n / w) as i64 - gj).unsigned_abs() as f64;
-            OrderedFloat(res * (dx.max(dy) - dx.min(dy) + SQRT_2 * dx.min(dy)))
+            let dx = ((n % w) as i64 - gi).unsigned_abs();
+            let dy = ((n / w) as i64 - gj).unsigned_abs();
+            STEP_STRAIGHT * (dx.max(dy) - dx.min(dy)) + STEP_DIAGONAL * dx.min(dy)
         };
         let (cells, cost) =
             pathfinding::directed::astar::astar(&start.cell, successors, heuristic, |&n| n == goal.cell)?;
-        Some(GridPath { length: start.offset + cost.0 + goal.offset, cells })
+        Some(GridPath { length: self.length(start, cost, goal), cost, cells })
+    }
+
+    /// `l_M` in metres for a grid path of `cost` (in [`STEP_STRAIGHT`]
+    /// units) between two anchors: start offset + cell-centre path + goal
+    /// offset. Every strategy computes lengths here, so the same cost gives
+    /// the same bits whichever search found it, and a lower bound on the
+    /// cost gives a lower bound on the length that holds in floating point
+    /// too (IEEE addition and multiplication are monotone).
+    pub fn length(&self, start: &Anchor, cost: u64, goal: &Anchor) -> f64 {
+        start.offset + cost_to_metres(cost, self.free.resolution) + goal.offset
+    }
+
+    /// Dijkstra from `start` over the same graph as
+    /// [`MapDistance::shortest_path`]: every reachable free cell with its
+    /// grid cost, in non-decreasing order of cost, computed lazily so that a
+    /// caller can stop the sweep at any radius. Settled cells count as
+    /// expanded.
+    pub fn sweep<'s>(&'s self, start: &Anchor) -> impl Iterator<Item = (usize, u64)> + 's {
+        let free = self.free;
+        let expanded = &self.expanded;
+        pathfinding::directed::dijkstra::dijkstra_reach(&start.cell, move |&n: &usize| {
+            expanded.set(expanded.get() + 1);
+            neighbours(free, n)
+        })
+        .map(|item| (item.node, item.total_cost))
     }
 
     /// The path as map-frame waypoints: the start point, the centres of the
@@ -162,6 +220,7 @@ impl<'a> MapDistance<'a> {
 mod tests {
     use super::*;
     use crate::core::grid::{Traversability, UNKNOWN};
+    use std::f64::consts::SQRT_2;
 
     /// Builds a grid from rows written top row first, as a map is drawn:
     /// '#' occupied, '?' unknown, '.' free.
@@ -196,7 +255,7 @@ mod tests {
         let s = md.anchor(Point2::new(0.5, 0.5)).unwrap();
         let t = md.anchor(Point2::new(3.5, 1.5)).unwrap();
         let p = md.shortest_path(&s, &t).unwrap();
-        assert!((p.length - (SQRT_2 + 2.0)).abs() < 1e-12);
+        assert!((p.length - (SQRT_2 + 2.0)).abs() < 1e-10);
         assert_eq!(md.astar_calls(), 1);
         assert!(md.cells_expanded() >= 3);
     }
@@ -219,6 +278,36 @@ mod tests {
         let expected = [(0.5, 0.5), (0.5, 2.5), (2.5, 2.5), (2.5, 0.5)];
         let got: Vec<(f64, f64)> = wp.iter().map(|p| (p.x, p.y)).collect();
         assert_eq!(got, expected);
+    }
+
+    #[test]
+    fn diagonal_step_is_root_two_straight_steps() {
+        let exact = SQRT_2 * STEP_STRAIGHT as f64;
+        assert!((STEP_DIAGONAL as f64 - exact).abs() <= 0.5, "{exact}");
+        // 0.05 m cells: a diagonal is 0.0707106781 m.
+        assert!((cost_to_metres(STEP_DIAGONAL, 0.05) - 0.05 * SQRT_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn sweep_settles_cells_in_order_of_the_a_star_cost() {
+        // The wall-with-a-gap grid: the sweep from (0,0) must reach every
+        // free cell, in non-decreasing cost, each with exactly the cost A*
+        // finds to it.
+        let g = grid_from_ascii(&["...", ".#.", ".#."], 1.0);
+        let free = TraversableGrid::new(&g, &no_inflation());
+        let md = MapDistance::new(&g, &free, 0.0);
+        let s = md.anchor(Point2::new(0.5, 0.5)).unwrap();
+        let swept: Vec<(usize, u64)> = md.sweep(&s).collect();
+        assert_eq!(swept.len(), 7, "every free cell once");
+        assert!(swept.windows(2).all(|w| w[0].1 <= w[1].1));
+        let mut astar = MapDistance::new(&g, &free, 0.0);
+        for &(cell, cost) in &swept {
+            let goal = astar.anchor(g.cell_centre(cell)).unwrap();
+            assert_eq!(astar.shortest_path(&s, &goal).unwrap().cost, cost, "cell {cell}");
+        }
+        // Cell (2,0) is 6 straight steps away (up, across, down).
+        assert_eq!(swept.last().unwrap(), &(2, 6 * STEP_STRAIGHT));
+        assert_eq!(md.cells_expanded(), 7);
     }
 
     #[test]

@@ -6,11 +6,13 @@ use crate::core::candidates::{Candidate, CandidateSet, Lighthouse, construct_can
 use crate::core::covariance::CovarianceError;
 use crate::core::graph::PoseGraph;
 use crate::core::grid::{OccupancyGrid, TraversableGrid, Traversability};
-use crate::core::map_distance::MapDistance;
+use crate::core::map_distance::{Anchor, MapDistance, STEP_STRAIGHT};
 use crate::core::params::PlannerParams;
 use crate::core::probability::{LoopClosureModel, TanhExpModel};
 use crate::core::reward::{Score, Scorer};
-use crate::core::selection::{CandidateOutcome, Evaluation, select};
+use crate::core::selection::{
+    CandidateOutcome, Evaluation, Selection, SelectionStrategy, SweepEvent, select, select_by_sweep,
+};
 use crate::core::trigger;
 use crate::core::uncertainty::{DistanceMetric, MetricKind, NeighborDOptimality, UncertaintyMetric};
 use std::time::Instant;
@@ -213,22 +215,27 @@ fn plan(
         return finish(set.candidates, outcomes, Err(NoTargetReason::RobotBlocked), Vec::new(), statistics);
     };
 
-    // Alg. 3 line 3 (Alg. 2 or the exhaustive reference).
-    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
-    let selection = select(params.strategy, &bounds, |i| {
-        let candidate = &set.candidates[i];
-        let goal = search.anchor(candidate.position)?;
-        let path = search.shortest_path(&start, &goal)?;
-        // Rounding aside, a path is never shorter than the straight line;
-        // clamp so that R <= R_ub holds exactly.
-        let map_distance = path.length.max(candidate.euclidean_distance);
-        // R ≤ R_ub holds mathematically for every metric; rounding in a
-        // metric's arithmetic (log-determinants, for instance) may break it
-        // by an ulp, which could let branch and bound prune a candidate it
-        // must not. Clamp each term to its value at d.
-        let score = scorer.score(candidate, map_distance).at_most(&upper[i]);
-        Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
-    });
+    // Alg. 3 line 3 (Alg. 2, the exhaustive reference, or the sweep).
+    let selection = if params.strategy == SelectionStrategy::DijkstraSweep {
+        let selection = sweep_selection(&search, &start, &set.candidates, &scorer, &upper);
+        // The sweep keeps no parents (its search map is the crate's); one
+        // A* to τ* recovers the path, and finds the very cost the sweep did.
+        let path = selection.best.and_then(|(i, ())| {
+            let goal = search.anchor(set.candidates[i].position)?;
+            search.shortest_path(&start, &goal).map(|p| (i, p))
+        });
+        Selection { outcomes: selection.outcomes, best: path }
+    } else {
+        let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+        select(params.strategy, &bounds, |i| {
+            let candidate = &set.candidates[i];
+            let goal = search.anchor(candidate.position)?;
+            let path = search.shortest_path(&start, &goal)?;
+            let map_distance = path.length.max(candidate.euclidean_distance);
+            let score = clamped_score(&scorer, candidate, map_distance, &upper[i]);
+            Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
+        })
+    };
     statistics.astar_calls = search.astar_calls();
     statistics.cells_expanded = search.cells_expanded();
     let (target, path) = match selection.best {
@@ -236,6 +243,76 @@ fn plan(
         None => (Err(NoTargetReason::NoneReachable), Vec::new()),
     };
     finish(set.candidates, selection.outcomes, target, path, statistics)
+}
+
+/// The score at a map distance, clamped to the score at `d`.
+///
+/// Rounding aside, a path is never shorter than the straight line, and the
+/// caller clamps `map_distance >= d` so that holds exactly. R ≤ R_ub holds
+/// mathematically for every metric; rounding in a metric's arithmetic
+/// (log-determinants, for instance) may break it by an ulp, which could let
+/// branch and bound prune a candidate it must not. So each term is clamped
+/// to its value at `d`.
+fn clamped_score(scorer: &Scorer, candidate: &Candidate, map_distance: f64, upper: &Score) -> Score {
+    scorer.score(candidate, map_distance).at_most(upper)
+}
+
+/// [`SelectionStrategy::DijkstraSweep`]: one Dijkstra sweep from the robot
+/// feeding [`select_by_sweep`]. A candidate's bound at sweep radius `r` is
+/// its score at `max(d, l)` with `l` the length of a path of grid cost `r`
+/// to its goal cell, the shortest any path it has left can be.
+fn sweep_selection(
+    search: &MapDistance,
+    start: &Anchor,
+    candidates: &[Candidate],
+    scorer: &Scorer,
+    upper: &[Score],
+) -> Selection<Evaluated, ()> {
+    let goals: Vec<Option<Anchor>> = candidates.iter().map(|c| search.anchor(c.position)).collect();
+    let unreachable: Vec<bool> = goals.iter().map(Option::is_none).collect();
+    // Goal cells, sorted, for the lookup per settled cell; a bit mask in
+    // front keeps the common case (no goal here) to one load.
+    let mut by_cell: Vec<(usize, usize)> =
+        goals.iter().enumerate().filter_map(|(i, g)| g.map(|g| (g.cell, i))).collect();
+    by_cell.sort_unstable();
+    let mut mask = vec![0u64; search.cell_count().div_ceil(64)];
+    for &(cell, _) in &by_cell {
+        mask[cell / 64] |= 1 << (cell % 64);
+    }
+    let mut next_radius = 0u64;
+    let events = search.sweep(start).flat_map(|(cell, cost)| {
+        // Report the radius once per cell of growth: checking more often
+        // would only stop the sweep a fraction of a cell earlier.
+        let radius = (cost >= next_radius).then(|| {
+            next_radius = cost.saturating_add(STEP_STRAIGHT);
+            SweepEvent::Radius(cost)
+        });
+        let here: &[(usize, usize)] = if mask[cell / 64] & (1 << (cell % 64)) != 0 {
+            let lo = by_cell.partition_point(|&(c, _)| c < cell);
+            let hi = by_cell.partition_point(|&(c, _)| c <= cell);
+            &by_cell[lo..hi]
+        } else {
+            &[]
+        };
+        radius.into_iter().chain(here.iter().map(move |&(_, i)| SweepEvent::Reached { candidate: i, cost }))
+    });
+    let length = |i: usize, cost: u64| {
+        // Only candidates with a goal cell are ever reached or bounded.
+        let d = candidates[i].euclidean_distance;
+        goals[i].as_ref().map_or(d, |goal| search.length(start, cost, goal).max(d))
+    };
+    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+    select_by_sweep(
+        &bounds,
+        &unreachable,
+        events,
+        |i, r| clamped_score(scorer, &candidates[i], length(i, r), &upper[i]).reward,
+        |i, cost| {
+            let map_distance = length(i, cost);
+            let score = clamped_score(scorer, &candidates[i], map_distance, &upper[i]);
+            Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: () }
+        },
+    )
 }
 
 /// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
