@@ -1,4 +1,5 @@
 //! Pose-graph files: TORO 2D (`.graph`) and g2o 2D/3D (`.g2o`).
+//! ROS `map_server` occupancy maps (YAML + image) are read by [`ros_map`].
 //!
 //! [`read_graph`] and [`parse_graph`] turn a file into a [`GraphFile`]; the
 //! format is recognised by the record tags, not by the file name:
@@ -31,6 +32,7 @@ mod chain;
 mod proto;
 pub use proto::grid_to_proto;
 mod records;
+pub mod ros_map;
 #[cfg(test)]
 mod tests;
 

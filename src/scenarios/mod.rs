@@ -1,5 +1,10 @@
 //! Small synthetic planning requests, built in code, for tests, examples
 //! and demonstrations. Every scenario is deterministic.
+//!
+//! [`exploration`] generates larger ones: a frontier explorer's whole run
+//! through the free space of any occupancy grid, from a seed.
+
+pub mod exploration;
 
 use crate::proto;
 
