@@ -1044,11 +1044,16 @@ fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
     Ok(())
 }
 
-/// Property 1b: the Dijkstra sweep chooses exactly what exhaustive search
-/// chooses, with bit-identical numbers, and whatever it left unreached
-/// could not have won.
+/// Property 1b: the Dijkstra sweep and incremental branch and bound choose
+/// exactly what exhaustive search chooses, with bit-identical numbers, and
+/// whatever they left unevaluated could not have won.
 fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
-    let (problem, sweep) = run(s, SelectionStrategy::DijkstraSweep)?;
+    check_agrees_with_exhaustive(s, SelectionStrategy::DijkstraSweep)?;
+    check_agrees_with_exhaustive(s, SelectionStrategy::IncrementalBranchAndBound)
+}
+
+fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Result<(), TestCaseError> {
+    let (problem, sweep) = run(s, strategy)?;
     let (_, exh) = run(s, SelectionStrategy::Exhaustive)?;
     let reference = reference(&problem);
     prop_assert_eq!(sweep.target, exh.target, "different targets");
@@ -1057,7 +1062,15 @@ fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
         (None, None) => prop_assert!(sweep.target.is_err(), "a target index without an evaluation"),
         _ => prop_assert!(false, "one strategy has an evaluated target, the other not"),
     }
-    prop_assert_eq!(&sweep.path, &exh.path);
+    // Equally short paths may differ (the shared tree breaks ties its own
+    // way); their lengths may not.
+    let polyline = |p: &[Point2]| p.windows(2).map(|w| (w[1] - w[0]).norm()).sum::<f64>();
+    prop_assert!(
+        sweep.path == exh.path || (polyline(&sweep.path) - polyline(&exh.path)).abs() <= 1e-9 * polyline(&exh.path).max(1.0),
+        "paths {:?} vs {:?}", sweep.path, exh.path
+    );
+    prop_assert_eq!(sweep.path.first(), exh.path.first());
+    prop_assert_eq!(sweep.path.last(), exh.path.last());
     let best = exh.target.ok().and_then(|i| evaluated(&exh.candidates[i]).map(|e| (i, e.score.reward)));
     for (i, (a, e)) in sweep.candidates.iter().zip(&exh.candidates).enumerate() {
         prop_assert_eq!(&a.candidate, &e.candidate);
@@ -1080,9 +1093,15 @@ fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
             }
         }
     }
-    // No A* per candidate: one for the target's path, if there is one.
-    let expected = u32::from(reference.robot_anchor.is_some() && sweep.target.is_ok());
-    prop_assert_eq!(sweep.statistics.astar_calls, expected);
+    if strategy == SelectionStrategy::DijkstraSweep {
+        // No A* per candidate: one for the target's path, if there is one.
+        let expected = u32::from(reference.robot_anchor.is_some() && sweep.target.is_ok());
+        prop_assert_eq!(sweep.statistics.astar_calls, expected);
+    } else {
+        // The same candidates as branch and bound are probed, or fewer.
+        let (_, bnb) = run(s, SelectionStrategy::BranchAndBound)?;
+        prop_assert!(sweep.statistics.astar_calls <= bnb.statistics.astar_calls);
+    }
     Ok(())
 }
 
@@ -1463,7 +1482,7 @@ proptest! {
     }
 
     #[test]
-    fn dijkstra_sweep_agrees_with_exhaustive(spec in spec_strategy()) {
+    fn sweep_and_incremental_agree_with_exhaustive(spec in spec_strategy()) {
         check_sweep_agrees(&Scenario { spec, cov: None })?;
     }
 
@@ -1497,7 +1516,7 @@ proptest! {
     }
 
     #[test]
-    fn dijkstra_sweep_agrees_with_exhaustive_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
+    fn sweep_and_incremental_agree_with_exhaustive_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
         check_sweep_agrees(&s)?;
     }
 

@@ -338,6 +338,7 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
         }
         Ok(proto::SelectionStrategy::Exhaustive) => SelectionStrategy::Exhaustive,
         Ok(proto::SelectionStrategy::DijkstraSweep) => SelectionStrategy::DijkstraSweep,
+        Ok(proto::SelectionStrategy::IncrementalBranchAndBound) => SelectionStrategy::IncrementalBranchAndBound,
         Err(_) => return Err(FieldError::new("strategy", format!("unknown value {}", p.strategy))),
     };
     let metric = match proto::UncertaintyMetric::try_from(p.metric) {

@@ -2,6 +2,7 @@
 //! traversable-cell mask the A* searches run on.
 
 use crate::core::Point2;
+use std::cell::OnceCell;
 
 /// Value of an unknown cell in the int8 encoding (-1 as a byte).
 pub const UNKNOWN: u8 = 0xFF;
@@ -71,50 +72,75 @@ impl OccupancyGrid {
     }
 }
 
-/// The grid reduced to what A* needs: which cells are blocked after
-/// inflation. Built once per request.
+/// Edge length of an inflation tile, cells.
+const TILE: usize = 32;
+
+/// The grid reduced to what the searches need: which cells are blocked
+/// after inflation. Built once per request, and lazily: the map is cut into
+/// 32 × 32 tiles, and a tile is inflated (with the linear-time distance
+/// transform, over the tile plus a margin of the robot radius) the first
+/// time a search asks about one of its cells. A search that stays near the
+/// robot, which is what branch and bound is for, then pays for the part of
+/// the map it touches, not for the whole map (a 1006 × 1674 map takes about
+/// 60 ms to inflate in full). The answer for every cell is the same as
+/// inflating the whole map at once: a cell's nearest obstacle within the
+/// radius always lies inside its tile's margin.
+///
+/// Borrows the grid; nothing of it is copied.
 #[derive(Clone, Debug)]
-pub struct TraversableGrid {
+pub struct TraversableGrid<'g> {
     /// Columns.
     pub width: usize,
     /// Rows.
     pub height: usize,
     /// Cell edge length, metres.
     pub resolution: f64,
-    blocked: Vec<bool>,
+    grid: &'g OccupancyGrid,
+    traversability: Traversability,
+    /// Squared inflation radius in cells², with a tolerance; `None` when the
+    /// radius is below one cell and inflates nothing.
+    inflate_limit: Option<f64>,
+    /// Cells of margin around a tile that can hold an obstacle within the
+    /// radius of one of its cells.
+    margin: usize,
+    tiles_x: usize,
+    tiles: Vec<OnceCell<Box<[bool]>>>,
 }
 
-impl TraversableGrid {
+impl<'g> TraversableGrid<'g> {
     /// Marks obstacles (`occupancy >= occupied_threshold`), unknown cells
     /// unless allowed, and every cell whose centre lies within
-    /// `robot_radius` of an obstacle cell's centre.
-    pub fn new(grid: &OccupancyGrid, t: &Traversability) -> Self {
-        let obstacle: Vec<bool> =
-            grid.cells.iter().map(|&c| c != UNKNOWN && c >= t.occupied_threshold).collect();
+    /// `robot_radius` of an obstacle cell's centre. O(1) here; the work is
+    /// done per tile on first use.
+    pub fn new(grid: &'g OccupancyGrid, t: &Traversability) -> Self {
         let radius_cells = t.robot_radius / grid.resolution;
         // Distinct cell centres are at least one cell apart, so a radius
-        // below one cell inflates nothing.
-        let inflated = if radius_cells >= 1.0 {
-            let d2 = squared_distance_transform(&obstacle, grid.width, grid.height);
-            // A small tolerance keeps cells at exactly the radius blocked
-            // despite rounding in radius / resolution.
-            let limit = radius_cells * radius_cells * (1.0 + 1e-9);
-            d2.into_iter().map(|d| d <= limit).collect()
-        } else {
-            obstacle
-        };
-        let blocked = inflated
-            .into_iter()
-            .zip(&grid.cells)
-            .map(|(b, &c)| b || (c == UNKNOWN && !t.allow_unknown))
-            .collect();
-        Self { width: grid.width, height: grid.height, resolution: grid.resolution, blocked }
+        // below one cell inflates nothing. A small tolerance keeps cells at
+        // exactly the radius blocked despite rounding in radius / resolution.
+        let inflate_limit = (radius_cells >= 1.0).then(|| radius_cells * radius_cells * (1.0 + 1e-9));
+        let margin = inflate_limit.map_or(0, |l| l.sqrt().floor() as usize + 1);
+        let tiles_x = grid.width.div_ceil(TILE);
+        let tiles_y = grid.height.div_ceil(TILE);
+        Self {
+            width: grid.width,
+            height: grid.height,
+            resolution: grid.resolution,
+            grid,
+            traversability: *t,
+            inflate_limit,
+            margin,
+            tiles_x,
+            tiles: (0..tiles_x * tiles_y).map(|_| OnceCell::new()).collect(),
+        }
     }
 
     /// Whether the cell with linear index `idx` is blocked.
     #[inline]
     pub fn is_blocked(&self, idx: usize) -> bool {
-        self.blocked[idx]
+        let (i, j) = (idx % self.width, idx / self.width);
+        let (ti, tj) = (i / TILE, j / TILE);
+        let tile = self.tiles[tj * self.tiles_x + ti].get_or_init(|| self.inflate_tile(ti, tj));
+        tile[(j % TILE) * TILE + i % TILE]
     }
 
     /// Whether column `i`, row `j` is inside the grid and free.
@@ -124,7 +150,55 @@ impl TraversableGrid {
             && j >= 0
             && (i as usize) < self.width
             && (j as usize) < self.height
-            && !self.blocked[j as usize * self.width + i as usize]
+            && !self.is_blocked(j as usize * self.width + i as usize)
+    }
+
+    /// Tiles inflated so far (of `ceil(width/32) * ceil(height/32)`).
+    pub fn tiles_prepared(&self) -> usize {
+        self.tiles.iter().filter(|t| t.get().is_some()).count()
+    }
+
+    /// The blocked flags of tile (`ti`, `tj`), row-major, `TILE × TILE`
+    /// (cells beyond the map's edge are left unblocked and never asked for).
+    fn inflate_tile(&self, ti: usize, tj: usize) -> Box<[bool]> {
+        let t = &self.traversability;
+        let obstacle = |c: u8| c != UNKNOWN && c >= t.occupied_threshold;
+        let (x0, y0) = (ti * TILE, tj * TILE);
+        let (x1, y1) = ((x0 + TILE).min(self.width), (y0 + TILE).min(self.height));
+        let mut out = vec![false; TILE * TILE].into_boxed_slice();
+        let cells = &self.grid.cells;
+        match self.inflate_limit {
+            None => {
+                for j in y0..y1 {
+                    for i in x0..x1 {
+                        out[(j - y0) * TILE + i - x0] = obstacle(cells[j * self.width + i]);
+                    }
+                }
+            }
+            Some(limit) => {
+                let m = self.margin;
+                let (wx0, wy0) = (x0.saturating_sub(m), y0.saturating_sub(m));
+                let (wx1, wy1) = ((x1 + m).min(self.width), (y1 + m).min(self.height));
+                let ww = wx1 - wx0;
+                let seed: Vec<bool> = (wy0..wy1)
+                    .flat_map(|j| cells[j * self.width + wx0..j * self.width + wx1].iter().map(|&c| obstacle(c)))
+                    .collect();
+                let d2 = squared_distance_transform(&seed, ww, wy1 - wy0);
+                for j in y0..y1 {
+                    for i in x0..x1 {
+                        out[(j - y0) * TILE + i - x0] = d2[(j - wy0) * ww + i - wx0] <= limit;
+                    }
+                }
+            }
+        }
+        if !t.allow_unknown {
+            for j in y0..y1 {
+                for i in x0..x1 {
+                    out[(j - y0) * TILE + i - x0] |= cells[j * self.width + i] == UNKNOWN;
+                }
+            }
+        }
+        out
     }
 }
 
@@ -248,10 +322,47 @@ mod tests {
         // blocked cells are those with (di² + dj²) <= 4, i.e. 13 cells.
         let mut cells = vec![0u8; 49];
         cells[3 * 7 + 3] = 100;
-        let t = TraversableGrid::new(&grid(7, 7, cells), &Traversability { robot_radius: 0.2, ..Default::default() });
+        let g = grid(7, 7, cells);
+        let t = TraversableGrid::new(&g, &Traversability { robot_radius: 0.2, ..Default::default() });
         let blocked = (0..49).filter(|&c| t.is_blocked(c)).count();
         assert_eq!(blocked, 13);
         assert!(t.is_blocked(3 * 7 + 1) && !t.is_blocked(2 * 7 + 1));
+    }
+
+    #[test]
+    fn tiled_inflation_matches_inflating_the_whole_map() {
+        // Maps larger than a tile with random obstacles and unknown cells;
+        // the reference inflates the whole map with one distance transform.
+        let mut state = 99u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state >> 33
+        };
+        for (w, h, radius) in [(70, 45, 0.35), (33, 97, 0.1), (64, 64, 0.05), (40, 40, 0.2)] {
+            let cells: Vec<u8> = (0..w * h)
+                .map(|_| match next() % 50 {
+                    0 => 100,
+                    1 => UNKNOWN,
+                    2 => 70,
+                    _ => 10,
+                })
+                .collect();
+            let g = grid(w, h, cells);
+            for allow_unknown in [false, true] {
+                let tr = Traversability { robot_radius: radius, allow_unknown, ..Default::default() };
+                let obstacle: Vec<bool> = g.cells.iter().map(|&c| c != UNKNOWN && c >= 65).collect();
+                let d2 = squared_distance_transform(&obstacle, w, h);
+                let r = radius / g.resolution;
+                let lazy = TraversableGrid::new(&g, &tr);
+                assert_eq!(lazy.tiles_prepared(), 0, "nothing is inflated up front");
+                for c in 0..w * h {
+                    let inflated = if r >= 1.0 { d2[c] <= r * r * (1.0 + 1e-9) } else { obstacle[c] };
+                    let expected = inflated || (g.cells[c] == UNKNOWN && !allow_unknown);
+                    assert_eq!(lazy.is_blocked(c), expected, "{w}x{h} r {radius} cell {c}");
+                }
+                assert_eq!(lazy.tiles_prepared(), w.div_ceil(32) * h.div_ceil(32));
+            }
+        }
     }
 
     #[test]

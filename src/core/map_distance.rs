@@ -4,6 +4,8 @@
 use crate::core::Point2;
 use crate::core::grid::{OccupancyGrid, TraversableGrid};
 use std::cell::Cell;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 /// A point of the map attached to a free grid cell.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -52,7 +54,7 @@ pub fn cost_to_metres(cost: u64, resolution: f64) -> f64 {
 /// step cuts the corner of a blocked cell. Returns a fixed-size iterator, so
 /// no search loop allocates per expansion.
 #[inline]
-fn neighbours(free: &TraversableGrid, n: usize) -> impl Iterator<Item = (usize, u64)> + '_ {
+fn neighbours<'f>(free: &'f TraversableGrid<'_>, n: usize) -> impl Iterator<Item = (usize, u64)> + 'f {
     let w = free.width;
     let (i, j) = ((n % w) as i64, (n / w) as i64);
     MOVES.iter().filter_map(move |&(di, dj)| {
@@ -69,23 +71,119 @@ fn neighbours(free: &TraversableGrid, n: usize) -> impl Iterator<Item = (usize, 
     })
 }
 
+/// What [`MapDistance::reach`] found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reach {
+    /// The goal's exact grid cost.
+    Found(u64),
+    /// Every cell reachable from the start is closed; the goal is not.
+    Unreachable,
+    /// The caller's bound refuted the goal before it was reached.
+    Refuted,
+}
+
+/// A* state rooted at one start cell, kept across goals.
+///
+/// Dense per-cell arrays, allocated zeroed: the allocator hands out fresh
+/// zero pages for large blocks, so only the pages of cells the search
+/// touches are ever written, and no expansion allocates.
+pub struct SearchTree {
+    /// Cost + 1 of the best path found to each cell; 0 = not reached.
+    g: Vec<u64>,
+    /// Parent cell + 1 on that path; 0 = none (the start).
+    parent: Vec<usize>,
+    /// One bit per cell: closed (cost final).
+    closed: Vec<u64>,
+    /// Open list: (g + h, larger g first, cell), h for `goal`.
+    heap: BinaryHeap<Reverse<(u64, Reverse<u64>, usize)>>,
+    goal: Option<usize>,
+}
+
+impl SearchTree {
+    fn new(start: usize, cells: usize) -> Self {
+        let mut t = Self {
+            g: vec![0; cells],
+            parent: vec![0; cells],
+            closed: vec![0; cells.div_ceil(64)],
+            heap: BinaryHeap::new(),
+            goal: None,
+        };
+        t.g[start] = 1;
+        t.heap.push(Reverse((0, Reverse(0), start)));
+        t
+    }
+
+    #[inline]
+    fn is_closed(&self, n: usize) -> bool {
+        self.closed[n / 64] & (1 << (n % 64)) != 0
+    }
+
+    #[inline]
+    fn close(&mut self, n: usize) {
+        self.closed[n / 64] |= 1 << (n % 64);
+    }
+
+    /// The cost of the best path found to `n` (final once `n` is closed).
+    #[inline]
+    fn cost(&self, n: usize) -> u64 {
+        self.g[n].wrapping_sub(1)
+    }
+
+    /// Records a path of cost `g` to `n` via `from` if it is the best yet.
+    #[inline]
+    fn offer(&mut self, n: usize, g: u64, from: usize) -> bool {
+        if self.g[n] == 0 || g < self.cost(n) {
+            self.g[n] = g + 1;
+            self.parent[n] = from + 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Rebuilds the open list with heuristic `h`, dropping stale entries.
+    fn rekey(&mut self, h: impl Fn(usize) -> u64) {
+        let mut entries = std::mem::take(&mut self.heap).into_vec();
+        entries.retain(|&Reverse((_, Reverse(g), n))| !self.is_closed(n) && g == self.cost(n));
+        entries.sort_unstable_by_key(|&Reverse((_, _, n))| n);
+        entries.dedup_by_key(|&mut Reverse((_, _, n))| n);
+        for Reverse((f, Reverse(g), n)) in &mut entries {
+            *f = *g + h(*n);
+        }
+        self.heap = BinaryHeap::from(entries);
+    }
+
+    /// Cells from the start to closed cell `goal`.
+    pub fn path(&self, goal: usize) -> Vec<usize> {
+        let mut cells = vec![goal];
+        let mut n = goal;
+        while self.parent[n] != 0 {
+            n = self.parent[n] - 1;
+            cells.push(n);
+        }
+        cells.reverse();
+        cells
+    }
+}
+
 /// The 8 neighbour offsets: 4 straight moves then 4 diagonals.
 const MOVES: [(i64, i64); 8] = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
 
 /// A* searches on one traversable grid, counting the cells they expand.
 pub struct MapDistance<'a> {
     grid: &'a OccupancyGrid,
-    free: &'a TraversableGrid,
+    free: &'a TraversableGrid<'a>,
     snap_radius: f64,
     expanded: Cell<u64>,
     calls: u32,
+    calls_shared: Cell<u32>,
 }
 
 impl<'a> MapDistance<'a> {
     /// Searches on `free`, a traversable view of `grid`; blocked endpoints
     /// snap to a free cell within `snap_radius` metres.
-    pub fn new(grid: &'a OccupancyGrid, free: &'a TraversableGrid, snap_radius: f64) -> Self {
-        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0 }
+    pub fn new(grid: &'a OccupancyGrid, free: &'a TraversableGrid<'a>, snap_radius: f64) -> Self {
+        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0) }
     }
 
     /// Grid cells expanded so far over all searches.
@@ -98,9 +196,9 @@ impl<'a> MapDistance<'a> {
         self.free.width * self.free.height
     }
 
-    /// A* searches run so far.
+    /// A* searches run so far (on a shared tree or not).
     pub fn astar_calls(&self) -> u32 {
-        self.calls
+        self.calls + self.calls_shared.get()
     }
 
     /// The free cell for a map point: its own cell if free, otherwise the
@@ -188,6 +286,62 @@ impl<'a> MapDistance<'a> {
             neighbours(free, n)
         })
         .map(|item| (item.node, item.total_cost))
+    }
+
+    /// A search tree rooted at `start`, grown by [`MapDistance::reach`].
+    pub fn tree(&self, start: &Anchor) -> SearchTree {
+        SearchTree::new(start.cell, self.cell_count())
+    }
+
+    /// A* toward `goal` on `tree`, reusing whatever earlier calls on the
+    /// same tree settled: a cell A* closes has its exact cost whatever goal
+    /// the heuristic pointed at, so a goal already closed costs no
+    /// expansion, and the open list is only re-keyed for the new goal's
+    /// octile heuristic. `refute(f)` is asked before every expansion with
+    /// the smallest `g + h` on the open list, a lower bound on the grid cost
+    /// to `goal`; when it returns true the search stops with
+    /// [`Reach::Refuted`] and the tree stays valid for later goals.
+    pub fn reach(&self, tree: &mut SearchTree, goal: &Anchor, mut refute: impl FnMut(u64) -> bool) -> Reach {
+        self.calls_shared.set(self.calls_shared.get() + 1);
+        if tree.is_closed(goal.cell) {
+            return Reach::Found(tree.cost(goal.cell));
+        }
+        let w = self.free.width;
+        let (gi, gj) = ((goal.cell % w) as i64, (goal.cell / w) as i64);
+        let h = |n: usize| {
+            let dx = ((n % w) as i64 - gi).unsigned_abs();
+            let dy = ((n / w) as i64 - gj).unsigned_abs();
+            STEP_STRAIGHT * (dx.max(dy) - dx.min(dy)) + STEP_DIAGONAL * dx.min(dy)
+        };
+        if tree.goal != Some(goal.cell) {
+            tree.rekey(h);
+            tree.goal = Some(goal.cell);
+        }
+        while let Some(&Reverse((f, Reverse(g), n))) = tree.heap.peek() {
+            if tree.is_closed(n) || g != tree.cost(n) {
+                tree.heap.pop();
+                continue;
+            }
+            if refute(f) {
+                return Reach::Refuted;
+            }
+            tree.heap.pop();
+            tree.close(n);
+            self.expanded.set(self.expanded.get() + 1);
+            // Relax the goal's neighbours too: the tree's invariant (every
+            // closed cell has offered its neighbours) is what makes its
+            // costs exact for the goals that come later.
+            for (m, step) in neighbours(self.free, n) {
+                let gm = g + step;
+                if !tree.is_closed(m) && tree.offer(m, gm, n) {
+                    tree.heap.push(Reverse((gm + h(m), Reverse(gm), m)));
+                }
+            }
+            if n == goal.cell {
+                return Reach::Found(g);
+            }
+        }
+        Reach::Unreachable
     }
 
     /// The path as map-frame waypoints: the start point, the centres of the
@@ -308,6 +462,52 @@ mod tests {
         // Cell (2,0) is 6 straight steps away (up, across, down).
         assert_eq!(swept.last().unwrap(), &(2, 6 * STEP_STRAIGHT));
         assert_eq!(md.cells_expanded(), 7);
+    }
+
+    #[test]
+    fn a_shared_tree_finds_the_a_star_cost_to_every_goal() {
+        // Random walls; goals visited in a random order on one tree, some
+        // refuted part-way: every goal reached gets A*'s exact cost, and
+        // unreachable goals are reported so.
+        let mut state = 7u64;
+        let mut next = |m: u64| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for _ in 0..40 {
+            let (w, h) = (3 + next(20) as usize, 3 + next(20) as usize);
+            let rows: Vec<String> =
+                (0..h).map(|_| (0..w).map(|_| if next(4) == 0 { '#' } else { '.' }).collect()).collect();
+            let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+            let g = grid_from_ascii(&rows, 0.5);
+            let free = TraversableGrid::new(&g, &no_inflation());
+            let mut md = MapDistance::new(&g, &free, 0.0);
+            let cells: Vec<usize> = (0..w * h).filter(|&c| !free.is_blocked(c)).collect();
+            if cells.is_empty() {
+                continue;
+            }
+            let start = md.anchor(g.cell_centre(cells[next(cells.len() as u64) as usize])).unwrap();
+            let mut tree = md.tree(&start);
+            for _ in 0..10 {
+                let goal = md.anchor(g.cell_centre(cells[next(cells.len() as u64) as usize])).unwrap();
+                let expected = md.shortest_path(&start, &goal).map(|p| p.cost);
+                let give_up = next(3) == 0;
+                let mut asked = 0;
+                let got = md.reach(&mut tree, &goal, |f| {
+                    asked += 1;
+                    give_up && asked > 3 && expected.is_some_and(|e| f <= e)
+                });
+                match (got, expected) {
+                    (Reach::Found(c), Some(e)) => assert_eq!(c, e, "{rows:?}"),
+                    (Reach::Unreachable, None) | (Reach::Refuted, _) => {}
+                    other => panic!("{other:?} {rows:?}"),
+                }
+                if let Reach::Found(_) = got {
+                    let path = tree.path(goal.cell);
+                    assert_eq!((path[0], *path.last().unwrap()), (start.cell, goal.cell));
+                }
+            }
+        }
     }
 
     #[test]

@@ -6,12 +6,13 @@ use crate::core::candidates::{Candidate, CandidateSet, Lighthouse, construct_can
 use crate::core::covariance::CovarianceError;
 use crate::core::graph::PoseGraph;
 use crate::core::grid::{OccupancyGrid, TraversableGrid, Traversability};
-use crate::core::map_distance::{Anchor, MapDistance, STEP_STRAIGHT};
+use crate::core::map_distance::{Anchor, GridPath, MapDistance, Reach, STEP_STRAIGHT};
 use crate::core::params::PlannerParams;
 use crate::core::probability::{LoopClosureModel, TanhExpModel};
 use crate::core::reward::{Score, Scorer};
 use crate::core::selection::{
-    CandidateOutcome, Evaluation, Selection, SelectionStrategy, SweepEvent, select, select_by_sweep,
+    CandidateOutcome, Evaluation, Probe, Selection, SelectionStrategy, SweepEvent, refutes, select, select_by_sweep,
+    select_refining,
 };
 use crate::core::trigger;
 use crate::core::uncertainty::{DistanceMetric, MetricKind, NeighborDOptimality, UncertaintyMetric};
@@ -216,7 +217,9 @@ fn plan(
     };
 
     // Alg. 3 line 3 (Alg. 2, the exhaustive reference, or the sweep).
-    let selection = if params.strategy == SelectionStrategy::DijkstraSweep {
+    let selection = if params.strategy == SelectionStrategy::IncrementalBranchAndBound {
+        incremental_selection(&search, &start, &set.candidates, &scorer, &upper)
+    } else if params.strategy == SelectionStrategy::DijkstraSweep {
         let selection = sweep_selection(&search, &start, &set.candidates, &scorer, &upper);
         // The sweep keeps no parents (its search map is the crate's); one
         // A* to τ* recovers the path, and finds the very cost the sweep did.
@@ -255,6 +258,58 @@ fn plan(
 /// to its value at `d`.
 fn clamped_score(scorer: &Scorer, candidate: &Candidate, map_distance: f64, upper: &Score) -> Score {
     scorer.score(candidate, map_distance).at_most(upper)
+}
+
+/// [`SelectionStrategy::IncrementalBranchAndBound`]: [`select_refining`]
+/// with every A* on one search tree from the robot. A probe refutes a
+/// candidate when its score at the length of the cheapest path its A* could
+/// still find (the open list's smallest `g + h`; before any expansion, the
+/// octile distance) falls below the best reward.
+fn incremental_selection(
+    search: &MapDistance,
+    start: &Anchor,
+    candidates: &[Candidate],
+    scorer: &Scorer,
+    upper: &[Score],
+) -> Selection<Evaluated, GridPath> {
+    let mut tree = search.tree(start);
+    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+    let selection = select_refining(&bounds, |i, best| {
+        let candidate = &candidates[i];
+        let Some(goal) = search.anchor(candidate.position) else { return Probe::Unreachable };
+        let d = candidate.euclidean_distance;
+        let score_at = |cost: u64| {
+            let map_distance = search.length(start, cost, &goal).max(d);
+            (map_distance, clamped_score(scorer, candidate, map_distance, &upper[i]))
+        };
+        // The bound only falls as f grows, so it is re-scored once per cell
+        // of growth: the search may run a fraction of a cell longer than it
+        // must, never shorter, and scoring (a sum over the cluster) stays
+        // off the per-expansion path.
+        let mut next_check = 0u64;
+        let refute = |f: u64| {
+            if best.is_none() || f < next_check {
+                return false;
+            }
+            next_check = f.saturating_add(STEP_STRAIGHT);
+            refutes(score_at(f).1.reward, best)
+        };
+        match search.reach(&mut tree, &goal, refute) {
+            Reach::Found(cost) => {
+                let (map_distance, score) = score_at(cost);
+                let path = GridPath { length: search.length(start, cost, &goal), cost, cells: Vec::new() };
+                Probe::Evaluated(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: (goal.cell, path) })
+            }
+            Reach::Unreachable => Probe::Unreachable,
+            Reach::Refuted => Probe::Refuted,
+        }
+    });
+    // The tree keeps every settled cell's parent: τ*'s path costs nothing.
+    let best = selection.best.map(|(i, (cell, mut path))| {
+        path.cells = tree.path(cell);
+        (i, path)
+    });
+    Selection { outcomes: selection.outcomes, best }
 }
 
 /// [`SelectionStrategy::DijkstraSweep`]: one Dijkstra sweep from the robot

@@ -16,6 +16,12 @@ pub enum SelectionStrategy {
     /// map distance and stops once no unsettled candidate's reward bound at
     /// the sweep radius can beat the best reward found ([`select_by_sweep`]).
     DijkstraSweep,
+    /// Alg. 2 made cheaper, same target: every A* grows one search tree
+    /// from the robot (a cell settled for one candidate stays settled for
+    /// the next), each candidate is first bounded with the octile distance
+    /// instead of the straight line, and an A* stops as soon as its open
+    /// list proves the candidate cannot beat τ* ([`select_refining`]).
+    IncrementalBranchAndBound,
 }
 
 /// What selection did with one candidate.
@@ -61,9 +67,9 @@ fn improves<P>(best: &Option<(usize, f64, P)>, i: usize, reward: f64) -> bool {
 }
 
 /// Chooses τ* with [`SelectionStrategy::BranchAndBound`] or
-/// [`SelectionStrategy::Exhaustive`]; [`SelectionStrategy::DijkstraSweep`]
-/// needs the sweep's events and goes through [`select_by_sweep`] instead
-/// (passing it here runs the exhaustive search). `upper_bounds[i]` is `R_ub(τ_i)`; `evaluate(i)` runs the map
+/// [`SelectionStrategy::Exhaustive`]. The other strategies need more than
+/// one evaluation per candidate and go through [`select_by_sweep`] and
+/// [`select_refining`] (passing them here runs the exhaustive search). `upper_bounds[i]` is `R_ub(τ_i)`; `evaluate(i)` runs the map
 /// search for candidate `i` and returns its evaluation, or `None` when it is
 /// unreachable. `evaluate` is called at most once per candidate.
 pub fn select<T, P>(
@@ -86,7 +92,7 @@ pub fn select<T, P>(
         }
     };
     match strategy {
-        SelectionStrategy::Exhaustive | SelectionStrategy::DijkstraSweep => {
+        SelectionStrategy::Exhaustive | SelectionStrategy::DijkstraSweep | SelectionStrategy::IncrementalBranchAndBound => {
             for i in 0..n {
                 visit(i, &mut outcomes, &mut best);
             }
@@ -112,6 +118,66 @@ pub fn select<T, P>(
         }
     }
     Selection { outcomes, best: best.map(|(i, _, p)| (i, p)) }
+}
+
+/// Whether a reward bound is certainly below the best reward: below by a
+/// relative 10⁻⁹, so that rounding in a metric's arithmetic (which can make
+/// a computed `R` exceed its computed bound by an ulp) can never rule out
+/// the true best, or a candidate tying it from a lower index.
+fn beaten(bound: f64, best: f64) -> bool {
+    bound + 1e-9 * best.abs().max(1.0) < best
+}
+
+/// What probing one candidate found ([`select_refining`]).
+pub enum Probe<T, P> {
+    /// The map distance is exact.
+    Evaluated(Evaluation<T, P>),
+    /// No path.
+    Unreachable,
+    /// A tighter bound than `R_ub` showed it cannot beat the best reward
+    /// passed to the probe.
+    Refuted,
+}
+
+/// Alg. 2 with probes that may refute a candidate before its map distance
+/// is known: candidates in order of `R_ub`, largest first, stopping once
+/// `R_ub < R(τ*)` as branch and bound does; `probe(i, best)` is told the
+/// best reward so far and may answer [`Probe::Refuted`] when some lower
+/// bound on `l_M` (the octile distance, an A* open list) puts `R(τ_i)`
+/// below it — see [`refutes`] for the margin it must keep. Refuted
+/// candidates are reported as pruned.
+pub fn select_refining<T, P>(
+    upper_bounds: &[f64],
+    mut probe: impl FnMut(usize, Option<f64>) -> Probe<T, P>,
+) -> Selection<T, P> {
+    let n = upper_bounds.len();
+    let mut outcomes: Vec<CandidateOutcome<T>> = (0..n).map(|_| CandidateOutcome::Pruned).collect();
+    let mut best: Option<(usize, f64, P)> = None;
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| upper_bounds[b].total_cmp(&upper_bounds[a]).then(a.cmp(&b)));
+    for i in order {
+        if best.as_ref().is_some_and(|(_, r, _)| upper_bounds[i] < *r) {
+            break;
+        }
+        match probe(i, best.as_ref().map(|(_, r, _)| *r)) {
+            Probe::Evaluated(e) => {
+                if improves(&best, i, e.reward) {
+                    best = Some((i, e.reward, e.payload));
+                }
+                outcomes[i] = CandidateOutcome::Evaluated(e.summary);
+            }
+            Probe::Unreachable => outcomes[i] = CandidateOutcome::Unreachable,
+            Probe::Refuted => {}
+        }
+    }
+    Selection { outcomes, best: best.map(|(i, _, p)| (i, p)) }
+}
+
+/// Whether a candidate whose reward is at most `bound` can be refuted
+/// against the best reward `best`: [`select_refining`]'s probes must use
+/// this test (or a stricter one) to stay exact.
+pub fn refutes(bound: f64, best: Option<f64>) -> bool {
+    best.is_some_and(|b| beaten(bound, b))
 }
 
 /// What a Dijkstra sweep from the robot reports, in order of map distance.
@@ -148,11 +214,8 @@ pub enum SweepEvent {
 /// be reached at all (no goal cell); those never block stopping.
 ///
 /// A candidate's bound must be *below* `R(τ*)` by a relative 10⁻⁹ before it
-/// stops blocking, so that rounding in a metric's arithmetic (which can
-/// make the computed `R` exceed its computed bound by an ulp) can never end
-/// the sweep before the true best, or a candidate tying it from a lower
-/// index, is reached. A candidate left unreached when the sweep runs out
-/// of cells is unreachable.
+/// stops blocking (see [`refutes`]). A candidate left unreached when the
+/// sweep runs out of cells is unreachable.
 pub fn select_by_sweep<T, P>(
     upper_bounds: &[f64],
     unreachable: &[bool],
@@ -192,8 +255,7 @@ pub fn select_by_sweep<T, P>(
             }
             SweepEvent::Radius(r) => {
                 let Some((_, r_best, _)) = &best else { continue };
-                let margin = 1e-9 * r_best.abs().max(1.0);
-                let beaten = |x: f64| x + margin < *r_best;
+                let beaten = |x: f64| beaten(x, *r_best);
                 let mut stop = true;
                 while cursor < n {
                     let c = order[cursor];
