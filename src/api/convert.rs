@@ -333,9 +333,8 @@ fn lighthouses(ls: &[proto::Lighthouse], ids: &IdIndex) -> Checked<Vec<Lighthous
 fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
     let d = PlannerParams::default();
     let strategy = match proto::SelectionStrategy::try_from(p.strategy) {
-        Ok(proto::SelectionStrategy::Unspecified | proto::SelectionStrategy::BranchAndBound) => {
-            SelectionStrategy::BranchAndBound
-        }
+        Ok(proto::SelectionStrategy::Unspecified) => SelectionStrategy::default(),
+        Ok(proto::SelectionStrategy::BranchAndBound) => SelectionStrategy::BranchAndBound,
         Ok(proto::SelectionStrategy::Exhaustive) => SelectionStrategy::Exhaustive,
         Ok(proto::SelectionStrategy::DijkstraSweep) => SelectionStrategy::DijkstraSweep,
         Ok(proto::SelectionStrategy::IncrementalBranchAndBound) => SelectionStrategy::IncrementalBranchAndBound,

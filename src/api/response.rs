@@ -30,6 +30,8 @@ pub fn compute_target_response(graph: &PoseGraph, d: &Decision) -> proto::Comput
             astar_calls: s.astar_calls,
             cells_expanded: s.cells_expanded,
             compute_seconds: s.compute_seconds,
+            search_seconds: s.search_seconds,
+            cells_line_checked: s.cells_line_checked,
         }),
         disconnected_keyframe_ids: d.disconnected_keyframes.iter().map(|&i| kfs[i].id).collect(),
         disconnected_lighthouse_ids: d.disconnected_lighthouses.clone(),

@@ -84,61 +84,105 @@ pub enum Reach {
 
 /// A* state rooted at one start cell, kept across goals.
 ///
-/// Dense per-cell arrays, allocated zeroed: the allocator hands out fresh
-/// zero pages for large blocks, so only the pages of cells the search
-/// touches are ever written, and no expansion allocates.
+/// Per-cell state lives in pages of 32 × 32 cells, allocated when the
+/// search first writes to one, so a request pays for the part of the map
+/// it searches (a dense array over a 1.7-million-cell map costs
+/// milliseconds to zero), and no expansion allocates except the first
+/// touch of a page.
 pub struct SearchTree {
-    /// Cost + 1 of the best path found to each cell; 0 = not reached.
-    g: Vec<u64>,
-    /// Parent cell + 1 on that path; 0 = none (the start).
-    parent: Vec<usize>,
-    /// One bit per cell: closed (cost final).
-    closed: Vec<u64>,
+    width: usize,
+    pages_x: usize,
+    /// Per page: cost + 1 of the best path found to each cell (0 = not
+    /// reached), then parent cell + 1 (0 = none), then closed bits.
+    pages: Vec<Option<Box<[u64]>>>,
     /// Open list: (g + h, larger g first, cell), h for `goal`.
     heap: BinaryHeap<Reverse<(u64, Reverse<u64>, usize)>>,
     goal: Option<usize>,
+    root: usize,
+    /// Goals reached by a straight path instead of the search, with it.
+    straight: Vec<(usize, Vec<usize>)>,
 }
 
+/// Edge of a page of [`SearchTree`], cells.
+const PAGE: usize = 32;
+const PAGE_CELLS: usize = PAGE * PAGE;
+const PARENTS: usize = PAGE_CELLS;
+const CLOSED: usize = 2 * PAGE_CELLS;
+const PAGE_WORDS: usize = 2 * PAGE_CELLS + PAGE_CELLS / 64;
+
 impl SearchTree {
-    fn new(start: usize, cells: usize) -> Self {
+    fn new(start: usize, width: usize, height: usize) -> Self {
+        let pages_x = width.div_ceil(PAGE);
         let mut t = Self {
-            g: vec![0; cells],
-            parent: vec![0; cells],
-            closed: vec![0; cells.div_ceil(64)],
+            width,
+            pages_x,
+            pages: vec![None; pages_x * height.div_ceil(PAGE)],
             heap: BinaryHeap::new(),
             goal: None,
+            root: start,
+            straight: Vec::new(),
         };
-        t.g[start] = 1;
+        let (page, k) = t.locate(start);
+        t.page_mut(page)[k] = 1;
         t.heap.push(Reverse((0, Reverse(0), start)));
         t
     }
 
+    /// Page and offset of cell `n`.
+    #[inline]
+    fn locate(&self, n: usize) -> (usize, usize) {
+        let (i, j) = (n % self.width, n / self.width);
+        ((j / PAGE) * self.pages_x + i / PAGE, (j % PAGE) * PAGE + i % PAGE)
+    }
+
+    #[inline]
+    fn page_mut(&mut self, page: usize) -> &mut [u64] {
+        self.pages[page].get_or_insert_with(|| vec![0; PAGE_WORDS].into_boxed_slice())
+    }
+
+    #[inline]
+    fn word(&self, page: usize, k: usize) -> u64 {
+        self.pages[page].as_ref().map_or(0, |p| p[k])
+    }
+
     #[inline]
     fn is_closed(&self, n: usize) -> bool {
-        self.closed[n / 64] & (1 << (n % 64)) != 0
+        let (page, k) = self.locate(n);
+        self.word(page, CLOSED + k / 64) & (1 << (k % 64)) != 0
     }
 
     #[inline]
     fn close(&mut self, n: usize) {
-        self.closed[n / 64] |= 1 << (n % 64);
+        let (page, k) = self.locate(n);
+        self.page_mut(page)[CLOSED + k / 64] |= 1 << (k % 64);
     }
 
     /// The cost of the best path found to `n` (final once `n` is closed).
     #[inline]
     fn cost(&self, n: usize) -> u64 {
-        self.g[n].wrapping_sub(1)
+        let (page, k) = self.locate(n);
+        self.word(page, k).wrapping_sub(1)
     }
 
     /// Records a path of cost `g` to `n` via `from` if it is the best yet.
     #[inline]
     fn offer(&mut self, n: usize, g: u64, from: usize) -> bool {
-        if self.g[n] == 0 || g < self.cost(n) {
-            self.g[n] = g + 1;
-            self.parent[n] = from + 1;
+        let (page, k) = self.locate(n);
+        let known = self.word(page, k);
+        if known == 0 || g < known - 1 {
+            let p = self.page_mut(page);
+            p[k] = g + 1;
+            p[PARENTS + k] = from as u64 + 1;
             true
         } else {
             false
         }
+    }
+
+    fn parent(&self, n: usize) -> Option<usize> {
+        let (page, k) = self.locate(n);
+        let p = self.word(page, PARENTS + k);
+        (p != 0).then(|| (p - 1) as usize)
     }
 
     /// Rebuilds the open list with heuristic `h`, dropping stale entries.
@@ -153,12 +197,17 @@ impl SearchTree {
         self.heap = BinaryHeap::from(entries);
     }
 
-    /// Cells from the start to closed cell `goal`.
+    /// Cells from the start to `goal`, a cell [`MapDistance::reach`] found.
     pub fn path(&self, goal: usize) -> Vec<usize> {
+        if !self.is_closed(goal)
+            && let Some((_, cells)) = self.straight.iter().find(|(g, _)| *g == goal)
+        {
+            return cells.clone();
+        }
         let mut cells = vec![goal];
         let mut n = goal;
-        while self.parent[n] != 0 {
-            n = self.parent[n] - 1;
+        while let Some(p) = self.parent(n) {
+            n = p;
             cells.push(n);
         }
         cells.reverse();
@@ -177,13 +226,14 @@ pub struct MapDistance<'a> {
     expanded: Cell<u64>,
     calls: u32,
     calls_shared: Cell<u32>,
+    line_checked: Cell<u64>,
 }
 
 impl<'a> MapDistance<'a> {
     /// Searches on `free`, a traversable view of `grid`; blocked endpoints
     /// snap to a free cell within `snap_radius` metres.
     pub fn new(grid: &'a OccupancyGrid, free: &'a TraversableGrid<'a>, snap_radius: f64) -> Self {
-        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0) }
+        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0), line_checked: Cell::new(0) }
     }
 
     /// Grid cells expanded so far over all searches.
@@ -288,9 +338,48 @@ impl<'a> MapDistance<'a> {
         .map(|item| (item.node, item.total_cost))
     }
 
+    /// The cells of a straight octile path from `from` to `to` — the
+    /// diagonal steps first or the straight steps first — when one is free
+    /// (no blocked cell, no cut corner), else `None`. Such a path costs the
+    /// octile distance, the least any grid path can.
+    pub fn straight_path(&self, from: usize, to: usize) -> Option<Vec<usize>> {
+        let w = self.free.width as i64;
+        let (fi, fj) = (from as i64 % w, from as i64 / w);
+        let (ti, tj) = (to as i64 % w, to as i64 / w);
+        let (dx, dy) = (ti - fi, tj - fj);
+        let (sx, sy) = (dx.signum(), dy.signum());
+        let diagonals = dx.abs().min(dy.abs());
+        let straights = dx.abs().max(dy.abs()) - diagonals;
+        let straight = if dx.abs() > dy.abs() { (sx, 0) } else { (0, sy) };
+        let free = self.free;
+        let walk = |first: (i64, i64), n_first: i64, second: (i64, i64), n_second: i64| {
+            let mut cells = Vec::with_capacity((n_first + n_second + 1) as usize);
+            let (mut i, mut j) = (fi, fj);
+            cells.push(from);
+            for (d, n) in [(first, n_first), (second, n_second)] {
+                for _ in 0..n {
+                    let (ni, nj) = (i + d.0, j + d.1);
+                    let diagonal = d.0 != 0 && d.1 != 0;
+                    if !free.is_free(ni, nj) || (diagonal && !(free.is_free(ni, j) && free.is_free(i, nj))) {
+                        return None;
+                    }
+                    (i, j) = (ni, nj);
+                    cells.push((j * w + i) as usize);
+                }
+            }
+            Some(cells)
+        };
+        walk((sx, sy), diagonals, straight, straights).or_else(|| walk(straight, straights, (sx, sy), diagonals))
+    }
+
+    /// Cells examined by straight-path tests so far (no search involved).
+    pub fn cells_line_checked(&self) -> u64 {
+        self.line_checked.get()
+    }
+
     /// A search tree rooted at `start`, grown by [`MapDistance::reach`].
     pub fn tree(&self, start: &Anchor) -> SearchTree {
-        SearchTree::new(start.cell, self.cell_count())
+        SearchTree::new(start.cell, self.free.width, self.free.height)
     }
 
     /// A* toward `goal` on `tree`, reusing whatever earlier calls on the
@@ -316,6 +405,21 @@ impl<'a> MapDistance<'a> {
         if tree.goal != Some(goal.cell) {
             tree.rekey(h);
             tree.goal = Some(goal.cell);
+        }
+        // Before searching: a refutation costs nothing, and then a free
+        // straight octile path, when there is one, is a shortest path (the
+        // octile distance bounds every grid path from below) found without
+        // a heap. Either way the tree is left as it was.
+        if let Some(&Reverse((f, _, _))) = tree.heap.peek()
+            && refute(f)
+        {
+            return Reach::Refuted;
+        }
+        if let Some(cells) = self.straight_path(tree.root, goal.cell) {
+            self.line_checked.set(self.line_checked.get() + cells.len() as u64);
+            let cost = h(tree.root);
+            tree.straight.push((goal.cell, cells));
+            return Reach::Found(cost);
         }
         while let Some(&Reverse((f, Reverse(g), n))) = tree.heap.peek() {
             if tree.is_closed(n) || g != tree.cost(n) {
@@ -508,6 +612,22 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn straight_paths_cost_the_octile_distance_or_are_refused() {
+        // From (0,0) to (4,2): 2 diagonals and 2 straight steps. The wall
+        // cell (1,1) blocks the diagonal-first path; the straight-first
+        // path (right, right, then up-right twice) is free.
+        let g = grid_from_ascii(&[".....", ".#...", "....."], 1.0);
+        let free = TraversableGrid::new(&g, &no_inflation());
+        let md = MapDistance::new(&g, &free, 0.0);
+        let path = md.straight_path(0, 2 * 5 + 4).unwrap();
+        assert_eq!(path, [0, 1, 2, 8, 14]);
+        // From (0,0) to (2,2): the only octile path is the diagonal through
+        // the wall.
+        assert_eq!(md.straight_path(0, 2 * 5 + 2), None);
+        assert_eq!(md.straight_path(3, 3), Some(vec![3]));
     }
 
     #[test]

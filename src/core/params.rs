@@ -53,7 +53,7 @@ impl Default for PlannerParams {
             view_score_gain: 2.0,
             loop_closure_length_scale: 30.0,
             travel_cost_weight: 0.1,
-            strategy: SelectionStrategy::BranchAndBound,
+            strategy: SelectionStrategy::IncrementalBranchAndBound,
             trigger_schedule: ThresholdSchedule::default(),
             metric: MetricKind::Distance,
             closure_noise: ClosureNoise::default(),

@@ -76,6 +76,12 @@ pub struct Statistics {
     pub cells_expanded: u64,
     /// Wall time of the computation, seconds.
     pub compute_seconds: f64,
+    /// The part of it spent choosing the target (Alg. 3 line 3): anchors,
+    /// searches, and the inflation of the map tiles they touched. Seconds.
+    pub search_seconds: f64,
+    /// Cells walked by straight-path tests (incremental branch and bound),
+    /// not counted in `cells_expanded`.
+    pub cells_line_checked: u64,
 }
 
 /// The answer of Alg. 3.
@@ -208,6 +214,7 @@ fn plan(
     }
 
     // The grid is prepared only once candidates exist.
+    let search_started = Instant::now();
     let free = TraversableGrid::new(&problem.grid, &problem.traversability);
     let mut search = MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius);
     let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
@@ -239,8 +246,10 @@ fn plan(
             Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
         })
     };
+    statistics.search_seconds = search_started.elapsed().as_secs_f64();
     statistics.astar_calls = search.astar_calls();
     statistics.cells_expanded = search.cells_expanded();
+    statistics.cells_line_checked = search.cells_line_checked();
     let (target, path) = match selection.best {
         Some((i, path)) => (Ok(i), search.waypoints(robot_point, &path, set.candidates[i].position)),
         None => (Err(NoTargetReason::NoneReachable), Vec::new()),

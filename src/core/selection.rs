@@ -8,7 +8,6 @@
 pub enum SelectionStrategy {
     /// Alg. 2: A* only for candidates whose `R_ub` can still beat the best
     /// reward found.
-    #[default]
     BranchAndBound,
     /// A* to every candidate.
     Exhaustive,
@@ -21,6 +20,9 @@ pub enum SelectionStrategy {
     /// the next), each candidate is first bounded with the octile distance
     /// instead of the straight line, and an A* stops as soon as its open
     /// list proves the candidate cannot beat τ* ([`select_refining`]).
+    /// The default: never more A* calls than Alg. 2, and far fewer
+    /// expansions where walls make `R_ub` loose.
+    #[default]
     IncrementalBranchAndBound,
 }
 

@@ -1,0 +1,507 @@
+//! `ComputeTarget` end to end over gRPC on loopback, and where the time
+//! outside the planning core goes.
+//!
+//! # What it measures
+//!
+//! The request is a simulated exploration of a ROS map
+//! ([`Exploration::generate`], default `data/maps/warehouse.yaml`, 2,000
+//! keyframes, seed 1) with the whole map as the grid. The real server
+//! ([`alc::server::bind`] + [`alc::server::serve`], exactly as
+//! `tests/common/mod.rs` starts it) runs in this process on
+//! `127.0.0.1:0`, and a generated client talks to it over TCP.
+//!
+//! For every selection strategy (the server default, i.e. the request with
+//! no parameters, then BranchAndBound, IncrementalBranchAndBound and
+//! DijkstraSweep; Exhaustive only with `--exhaustive`, it is slow) a few
+//! warm-up calls are made, then N timed calls (default 50). Each timed call
+//! is the client-side round trip of `ComputeTarget`: client encode, HTTP/2
+//! over loopback, server decode, validation, planning, response building,
+//! response encode, client decode. The request is cloned *before* the clock
+//! starts (the client API takes it by value). From each response it takes
+//! `statistics.compute_seconds`, the planning core's own wall time measured
+//! inside the server ("core").
+//!
+//! Then, outside gRPC, on the same request, it times (medians over N) the
+//! pieces the round trip is made of that can be run on their own:
+//!
+//! * `req enc`: `prost` encode of the request (`encode_to_vec`);
+//! * `req dec`: `ComputeTargetRequest::decode` of those bytes;
+//! * `validate`: [`alc::api::convert::compute_target_problem`] (validation
+//!   and conversion to the core types);
+//! * `core`: [`alc::core::planner::compute_target`] called directly;
+//! * `resp build`, `resp enc`, `resp dec`: building the response from the
+//!   decision, and encoding/decoding it.
+//!
+//! Every call must return the same target (candidate index, representative
+//! keyframe and position), across calls, strategies and the direct core
+//! call; the bench panics otherwise. Nothing is asserted about time.
+//!
+//! # How to run it
+//!
+//! ```sh
+//! cargo bench --bench grpc_e2e
+//! cargo bench --bench grpc_e2e -- --keyframes 10000
+//! cargo bench --bench grpc_e2e -- --map data/maps/depot.yaml --iterations 100
+//! cargo bench --bench grpc_e2e -- --exhaustive --iterations 3
+//! ```
+//!
+//! Options (each also read from an environment variable):
+//! `--map PATH` (`ALC_BENCH_MAP`, relative paths are taken from the
+//! package root), `--keyframes N` (`ALC_BENCH_KEYFRAMES`, default 2000),
+//! `--seed N` (`ALC_BENCH_SEED`, default 1), `--iterations N`
+//! (`ALC_BENCH_ITERATIONS`, default 50), `--warmup N`
+//! (`ALC_BENCH_WARMUP`, default 3), `--exhaustive`
+//! (`ALC_BENCH_EXHAUSTIVE=true`; an Exhaustive call on the default
+//! warehouse request takes seconds, hence the fewer iterations above).
+//! Progress goes to stderr, the tables to stdout.
+//!
+//! # How to read the output
+//!
+//! Table 1 (gRPC): `rtt p50`/`rtt p99` are the client round trip
+//! percentiles (nearest rank; with 50 calls p99 is the slowest call),
+//! `core p50` the median server-side core time, `outside p50` the median
+//! over calls of `rtt - core` in milliseconds. `out% p50` is the median
+//! over calls of `1 - core/rtt`, `out% agg` is `1 - Σcore/Σrtt` (the share
+//! of all the time spent outside the core). `A*` is the response's A* call
+//! count.
+//!
+//! Table 2 (breakdown, milliseconds, medians): the pieces above measured
+//! on their own. `known` is the sum of the non-core pieces
+//! (`req enc + req dec + validate + resp build + resp enc + resp dec`);
+//! `rest` is `outside p50 - known`: what is left for the transport itself
+//! (HTTP/2 framing and flow control, loopback TCP, copies into and out of
+//! the socket buffers), the hand-off to the blocking pool and task wake-ups.
+//! So `rtt ≈ req enc + rest + req dec + validate + core + resp build +
+//! resp enc + resp dec`. Medians do not add exactly, and the pieces run
+//! here with warm caches, so `rest` is an estimate; comparing `core` in
+//! both tables shows how much the core itself slows down inside the
+//! server (there every request's memory is fresh, so the core also pays
+//! the page faults of first touching it, which the warm loop here does
+//! not). When `rest` is negative the pieces were slower on their own than
+//! within the round trip.
+//!
+//! A round trip that stays at about the same value whatever the strategy's
+//! core time is the signature of a fixed wait on the connection rather
+//! than of work, e.g. Nagle's algorithm on one end holding small frames
+//! until the other end's delayed ACK (40 ms on Linux); `rest` then carries
+//! it.
+//!
+//! Last, one line per strategy says whether the share outside the core is
+//! within the project's floor of 15 % (by both measures).
+//!
+//! The runtime is a multi-threaded tokio runtime built here with one worker
+//! per core: client and server share it, as they would share a robot's
+//! machine; the planning runs on tokio's blocking pool as in production.
+
+use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
+use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+use clap::Parser;
+use prost::Message;
+use std::hint::black_box;
+use std::path::PathBuf;
+use std::time::Instant;
+use tonic::transport::Channel;
+
+/// The project's floor for the share of the round trip spent outside the
+/// planning core.
+const OUTSIDE_CORE_FLOOR: f64 = 0.15;
+
+/// `ComputeTarget` over gRPC on loopback vs. the planning core alone.
+#[derive(Debug, Parser)]
+#[command(name = "grpc_e2e")]
+struct Args {
+    /// ROS map_server YAML file; relative paths are taken from the package
+    /// root. Default: data/maps/warehouse.yaml.
+    #[arg(long, env = "ALC_BENCH_MAP")]
+    map: Option<PathBuf>,
+    /// Keyframes of the simulated exploration (the request's graph size).
+    #[arg(long, env = "ALC_BENCH_KEYFRAMES", default_value_t = 2000)]
+    keyframes: usize,
+    /// Seed of the simulated exploration.
+    #[arg(long, env = "ALC_BENCH_SEED", default_value_t = 1)]
+    seed: u64,
+    /// Timed calls per strategy (and timed runs of each piece).
+    #[arg(long, env = "ALC_BENCH_ITERATIONS", default_value_t = 50,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    iterations: u32,
+    /// Untimed warm-up calls per strategy.
+    #[arg(long, env = "ALC_BENCH_WARMUP", default_value_t = 3)]
+    warmup: u32,
+    /// Also run the Exhaustive strategy (an A* to every candidate: slow).
+    #[arg(long, env = "ALC_BENCH_EXHAUSTIVE")]
+    exhaustive: bool,
+    /// `cargo bench` passes `--bench` to harness = false benches; accepted
+    /// and ignored.
+    #[arg(long, hide = true)]
+    bench: bool,
+}
+
+/// What a call decided, compared across calls and strategies. Only the
+/// candidate's identity and position: rewards and map distances of the
+/// target are computed along different search orders and need not agree to
+/// the last bit.
+#[derive(Clone, Debug, PartialEq)]
+enum Decided {
+    Target { index: u32, keyframe: u64, x: f64, y: f64 },
+    NoTarget(i32),
+}
+
+fn decided(r: &proto::ComputeTargetResponse) -> Decided {
+    match r.outcome.as_ref().expect("response without outcome") {
+        Outcome::Target(t) => {
+            let p = t.representative_pose.unwrap_or_default();
+            Decided::Target { index: t.index, keyframe: t.representative_keyframe_id, x: p.x, y: p.y }
+        }
+        Outcome::NoTargetReason(reason) => Decided::NoTarget(*reason),
+    }
+}
+
+/// Per-strategy results of the gRPC run.
+struct Grpc {
+    rtt: Vec<f64>,
+    core: Vec<f64>,
+    response_bytes: usize,
+    astar_calls: u32,
+    candidates: u32,
+}
+
+/// Per-strategy medians of the pieces run on their own, seconds.
+struct Pieces {
+    core: f64,
+    response_build: f64,
+    response_encode: f64,
+    response_decode: f64,
+}
+
+/// Strategy-independent pieces, seconds.
+struct RequestPieces {
+    clone: f64,
+    encode: f64,
+    decode: f64,
+    validate: f64,
+}
+
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
+}
+
+/// Nearest-rank percentile, `p` in (0, 1].
+fn percentile(xs: &[f64], p: f64) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let rank = ((p * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
+}
+
+/// Median wall time of `f` over `n` runs, each on a fresh input from
+/// `setup` (untimed). The output is dropped after the clock stops, so
+/// freeing it is not counted: the pieces are timed for what they compute.
+fn time_median<I, T>(n: u32, mut setup: impl FnMut() -> I, mut f: impl FnMut(I) -> T) -> f64 {
+    let mut times = Vec::with_capacity(n as usize);
+    for _ in 0..n {
+        let input = setup();
+        let t0 = Instant::now();
+        let out = black_box(f(black_box(input)));
+        times.push(t0.elapsed().as_secs_f64());
+        drop(out);
+    }
+    median(&times)
+}
+
+fn ms(s: f64) -> f64 {
+    s * 1e3
+}
+
+fn pct(x: f64) -> f64 {
+    x * 100.0
+}
+
+fn label(s: proto::SelectionStrategy) -> &'static str {
+    match s {
+        proto::SelectionStrategy::Unspecified => "default (unspecified)",
+        proto::SelectionStrategy::BranchAndBound => "BranchAndBound",
+        proto::SelectionStrategy::Exhaustive => "Exhaustive",
+        proto::SelectionStrategy::DijkstraSweep => "DijkstraSweep",
+        proto::SelectionStrategy::IncrementalBranchAndBound => "IncrementalBranchAndBound",
+    }
+}
+
+/// The request with `strategy`; the server default leaves the parameters
+/// out altogether, as a client that does not care would.
+fn with_strategy(
+    base: &proto::ComputeTargetRequest,
+    strategy: proto::SelectionStrategy,
+) -> proto::ComputeTargetRequest {
+    let mut r = base.clone();
+    r.parameters = match strategy {
+        proto::SelectionStrategy::Unspecified => None,
+        s => Some(proto::PlannerParameters { strategy: s.into(), ..Default::default() }),
+    };
+    r
+}
+
+async fn client(addr: std::net::SocketAddr) -> ActiveLoopClosureClient<Channel> {
+    let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
+    ActiveLoopClosureClient::new(channel)
+        .max_decoding_message_size(alc::server::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(alc::server::MAX_MESSAGE_BYTES)
+}
+
+async fn run_grpc(
+    client: &mut ActiveLoopClosureClient<Channel>,
+    request: &proto::ComputeTargetRequest,
+    args: &Args,
+    expected: &mut Option<Decided>,
+    name: &str,
+) -> Grpc {
+    let mut check = |r: &proto::ComputeTargetResponse| {
+        let d = decided(r);
+        match expected {
+            Some(e) => assert_eq!(&d, e, "{name}: target differs from the first call's"),
+            None => *expected = Some(d),
+        }
+    };
+    for _ in 0..args.warmup {
+        let r = client.compute_target(request.clone()).await.expect("ComputeTarget").into_inner();
+        check(&r);
+    }
+    let n = args.iterations as usize;
+    let mut out = Grpc {
+        rtt: Vec::with_capacity(n),
+        core: Vec::with_capacity(n),
+        response_bytes: 0,
+        astar_calls: 0,
+        candidates: 0,
+    };
+    for _ in 0..n {
+        // The client takes the request by value; the clone is ours, not
+        // the round trip's.
+        let r = request.clone();
+        let t0 = Instant::now();
+        let response = client.compute_target(r).await;
+        let rtt = t0.elapsed().as_secs_f64();
+        let response = response.expect("ComputeTarget").into_inner();
+        check(&response);
+        let stats = response.statistics.expect("statistics");
+        out.rtt.push(rtt);
+        out.core.push(stats.compute_seconds);
+        out.response_bytes = response.encoded_len();
+        out.astar_calls = stats.astar_calls;
+        out.candidates = stats.candidate_count;
+    }
+    out
+}
+
+fn request_pieces(request: &proto::ComputeTargetRequest, n: u32) -> RequestPieces {
+    let bytes = request.encode_to_vec();
+    RequestPieces {
+        clone: time_median(n, || (), |()| request.clone()),
+        encode: time_median(n, || (), |()| request.encode_to_vec()),
+        decode: time_median(n, || (), |()| proto::ComputeTargetRequest::decode(bytes.as_slice()).expect("decode")),
+        validate: time_median(
+            n,
+            || request.clone(),
+            |r| alc::api::convert::compute_target_problem(r).expect("valid request"),
+        ),
+    }
+}
+
+fn strategy_pieces(request: &proto::ComputeTargetRequest, n: u32, expected: &Decided, name: &str) -> Pieces {
+    let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
+    let decision = alc::core::planner::compute_target(&problem).expect("compute_target");
+    let response = alc::api::response::compute_target_response(&problem.graph, &decision);
+    assert_eq!(&decided(&response), expected, "{name}: the core alone chose another target than over gRPC");
+    let bytes = response.encode_to_vec();
+    Pieces {
+        core: time_median(n, || (), |()| alc::core::planner::compute_target(&problem).expect("compute_target")),
+        response_build: time_median(
+            n,
+            || (),
+            |()| alc::api::response::compute_target_response(&problem.graph, &decision),
+        ),
+        response_encode: time_median(n, || (), |()| response.encode_to_vec()),
+        response_decode: time_median(
+            n,
+            || (),
+            |()| proto::ComputeTargetResponse::decode(bytes.as_slice()).expect("decode"),
+        ),
+    }
+}
+
+fn main() {
+    let args = Args::parse();
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let map = match &args.map {
+        Some(p) if p.is_absolute() => p.clone(),
+        Some(p) => root.join(p),
+        None => root.join("data/maps/warehouse.yaml"),
+    };
+
+    let t0 = Instant::now();
+    let grid = alc::io::ros_map::read_ros_map(&map).unwrap_or_else(|e| panic!("{}: {e}", map.display()));
+    let config = ExplorationConfig { target_keyframes: args.keyframes, ..Default::default() };
+    let exploration = Exploration::generate(&grid, &config, args.seed).expect("exploration");
+    let base = exploration.request(alc::io::grid_to_proto(&grid));
+    eprintln!("grpc_e2e: scenario generated in {:.1} s", t0.elapsed().as_secs_f64());
+
+    let mut strategies = vec![
+        proto::SelectionStrategy::Unspecified,
+        proto::SelectionStrategy::BranchAndBound,
+        proto::SelectionStrategy::IncrementalBranchAndBound,
+        proto::SelectionStrategy::DijkstraSweep,
+    ];
+    if args.exhaustive {
+        strategies.push(proto::SelectionStrategy::Exhaustive);
+    }
+    let requests: Vec<_> = strategies.iter().map(|&s| with_strategy(&base, s)).collect();
+
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("tokio runtime");
+    let mut expected: Option<Decided> = None;
+    let grpc: Vec<Grpc> = runtime.block_on(async {
+        let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().expect("addr")).await.expect("bind");
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(async move {
+            alc::server::serve(listener, async {
+                let _ = stopped.await;
+            })
+            .await
+            .expect("server");
+        });
+        let mut client = client(addr).await;
+        let mut out = Vec::new();
+        for (&s, request) in strategies.iter().zip(&requests) {
+            eprintln!("grpc_e2e: gRPC {} ...", label(s));
+            out.push(run_grpc(&mut client, request, &args, &mut expected, label(s)).await);
+        }
+        drop(client);
+        let _ = stop.send(());
+        server.await.expect("server task");
+        out
+    });
+    let expected = expected.expect("at least one call");
+
+    eprintln!("grpc_e2e: pieces on their own ...");
+    let req = request_pieces(&base, args.iterations);
+    let pieces: Vec<Pieces> = strategies
+        .iter()
+        .zip(&requests)
+        .map(|(&s, r)| strategy_pieces(r, args.iterations, &expected, label(s)))
+        .collect();
+
+    // Header: what was measured.
+    let graph = base.graph.as_ref().expect("graph");
+    let grid_proto = base.map.as_ref().expect("map");
+    println!();
+    println!(
+        "grpc_e2e: {} (seed {}): {} keyframes, {} edges, {} lighthouses, grid {} x {} ({} cells), {} candidates",
+        map.strip_prefix(&root).unwrap_or(&map).display(),
+        args.seed,
+        graph.keyframes.len(),
+        graph.edges.len(),
+        base.lighthouses.len(),
+        grid_proto.width,
+        grid_proto.height,
+        grid_proto.data.len(),
+        grpc[0].candidates,
+    );
+    println!(
+        "request {} bytes (grid {} bytes); {} timed calls per strategy after {} warm-up; target {:?}",
+        base.encoded_len(),
+        grid_proto.data.len(),
+        args.iterations,
+        args.warmup,
+        expected,
+    );
+    println!("request clone (excluded from the round trip): {:.3} ms", ms(req.clone));
+
+    println!();
+    println!("gRPC round trip (client side) vs. core time reported by the server; ms unless noted");
+    println!(
+        "{:<26} {:>10} {:>9} {:>6} {:>9} {:>9} {:>9} {:>11} {:>9} {:>9}",
+        "strategy",
+        "req bytes",
+        "resp B",
+        "A*",
+        "rtt p50",
+        "rtt p99",
+        "core p50",
+        "outside p50",
+        "out% p50",
+        "out% agg"
+    );
+    for (&s, g) in strategies.iter().zip(&grpc) {
+        let outside: Vec<f64> = g.rtt.iter().zip(&g.core).map(|(r, c)| r - c).collect();
+        let share: Vec<f64> = g.rtt.iter().zip(&g.core).map(|(r, c)| 1.0 - c / r).collect();
+        let aggregate = 1.0 - g.core.iter().sum::<f64>() / g.rtt.iter().sum::<f64>();
+        let bytes = requests[strategies.iter().position(|&x| x == s).expect("strategy")].encoded_len();
+        println!(
+            "{:<26} {:>10} {:>9} {:>6} {:>9.3} {:>9.3} {:>9.3} {:>11.3} {:>8.1}% {:>8.1}%",
+            label(s),
+            bytes,
+            g.response_bytes,
+            g.astar_calls,
+            ms(median(&g.rtt)),
+            ms(percentile(&g.rtt, 0.99)),
+            ms(median(&g.core)),
+            ms(median(&outside)),
+            pct(median(&share)),
+            pct(aggregate),
+        );
+    }
+
+    println!();
+    println!("breakdown: pieces run on their own outside gRPC, medians, ms (known = sum of non-core pieces)");
+    println!(
+        "{:<26} {:>8} {:>8} {:>8} {:>8} {:>10} {:>8} {:>8} {:>8} {:>11} {:>8}",
+        "strategy",
+        "req enc",
+        "req dec",
+        "validate",
+        "core",
+        "resp build",
+        "resp enc",
+        "resp dec",
+        "known",
+        "outside p50",
+        "rest"
+    );
+    for ((&s, g), p) in strategies.iter().zip(&grpc).zip(&pieces) {
+        let outside: Vec<f64> = g.rtt.iter().zip(&g.core).map(|(r, c)| r - c).collect();
+        let known = req.encode + req.decode + req.validate + p.response_build + p.response_encode + p.response_decode;
+        println!(
+            "{:<26} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>10.3} {:>8.3} {:>8.3} {:>8.3} {:>11.3} {:>8.3}",
+            label(s),
+            ms(req.encode),
+            ms(req.decode),
+            ms(req.validate),
+            ms(p.core),
+            ms(p.response_build),
+            ms(p.response_encode),
+            ms(p.response_decode),
+            ms(known),
+            ms(median(&outside)),
+            ms(median(&outside) - known),
+        );
+    }
+
+    println!();
+    for (&s, g) in strategies.iter().zip(&grpc) {
+        let share = median(&g.rtt.iter().zip(&g.core).map(|(r, c)| 1.0 - c / r).collect::<Vec<_>>());
+        let aggregate = 1.0 - g.core.iter().sum::<f64>() / g.rtt.iter().sum::<f64>();
+        let verdict = match (share <= OUTSIDE_CORE_FLOOR, aggregate <= OUTSIDE_CORE_FLOOR) {
+            (true, true) => "HOLDS",
+            (false, false) => "DOES NOT HOLD",
+            _ => "HOLDS BY ONE MEASURE ONLY",
+        };
+        println!(
+            "{:<26} outside the core: median {:.1} %, aggregate {:.1} % -> floor <= {:.0} % {verdict}",
+            label(s),
+            pct(share),
+            pct(aggregate),
+            pct(OUTSIDE_CORE_FLOOR),
+        );
+    }
+}
