@@ -53,7 +53,10 @@
 //! (`ALC_BENCH_WARMUP`, default 3), `--exhaustive`
 //! (`ALC_BENCH_EXHAUSTIVE=true`; an Exhaustive call on the default
 //! warehouse request takes seconds, hence the fewer iterations above).
-//! Progress goes to stderr, the tables to stdout.
+//! Progress goes to stderr, the tables to stdout. At the defaults the
+//! bench runs in about 15 s on two cores; with `--keyframes 10000` it
+//! takes minutes, since BranchAndBound then needs most of a second per
+//! call.
 //!
 //! # How to read the output
 //!
@@ -432,15 +435,14 @@ fn main() {
         "out% p50",
         "out% agg"
     );
-    for (&s, g) in strategies.iter().zip(&grpc) {
+    for ((&s, g), request) in strategies.iter().zip(&grpc).zip(&requests) {
         let outside: Vec<f64> = g.rtt.iter().zip(&g.core).map(|(r, c)| r - c).collect();
         let share: Vec<f64> = g.rtt.iter().zip(&g.core).map(|(r, c)| 1.0 - c / r).collect();
         let aggregate = 1.0 - g.core.iter().sum::<f64>() / g.rtt.iter().sum::<f64>();
-        let bytes = requests[strategies.iter().position(|&x| x == s).expect("strategy")].encoded_len();
         println!(
             "{:<26} {:>10} {:>9} {:>6} {:>9.3} {:>9.3} {:>9.3} {:>11.3} {:>8.1}% {:>8.1}%",
             label(s),
-            bytes,
+            request.encoded_len(),
             g.response_bytes,
             g.astar_calls,
             ms(median(&g.rtt)),

@@ -6,12 +6,14 @@ use crate::proto::{self, active_loop_closure_server::ActiveLoopClosureServer};
 use std::future::Future;
 use std::net::SocketAddr;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
 /// Largest request or response accepted, bytes: room for a 4,000 × 4,000
 /// grid (16 MB of cells) plus a large pose graph.
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// HTTP/2 flow-control window per stream and per connection, bytes.
+pub const MAX_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 
 /// Fully qualified name of the planning service, as health checks name it.
 pub const SERVICE_NAME: &str = "alc.v1.ActiveLoopClosure";
@@ -62,13 +64,22 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
         health.set_service_status("", ServingStatus::NotServing).await;
         health.set_not_serving::<ActiveLoopClosureServer<AlcService>>().await;
     };
+    // TCP_NODELAY must be set on the accepted sockets themselves: the
+    // builder's `tcp_nodelay` is ignored for a caller-supplied incoming
+    // stream, and without it Nagle's algorithm holds the small response
+    // frames until the client's delayed ACK, ~40 ms per call on Linux.
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     tonic::transport::Server::builder()
-        .tcp_nodelay(true)
+        // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB
+        // windows would make the client wait for a window update every
+        // 64 KiB.
+        .initial_stream_window_size(Some(MAX_WINDOW_BYTES))
+        .initial_connection_window_size(Some(MAX_WINDOW_BYTES))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(planner)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())
 }

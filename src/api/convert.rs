@@ -3,7 +3,7 @@
 
 use crate::api::error::{Checked, FieldError, finite, num, param};
 use crate::core::{
-    self, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
+    EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
 use crate::core::covariance::ClosureNoise;
@@ -275,7 +275,11 @@ fn occupancy_grid(mut m: proto::OccupancyGrid) -> Checked<OccupancyGrid> {
             format!("must hold width * height = {} * {} = {cells} cells, got {}", m.width, m.height, m.data.len()),
         ));
     }
-    if let Some(k) = m.data.iter().position(|&c| c > 100 && c != core::grid::UNKNOWN) {
+    // A branch-free scan first (it vectorizes: -1 → 0, 0..=100 → 1..=101),
+    // then the slow search for the first bad cell only when there is one.
+    let bad = |c: u8| c.wrapping_add(1) > 101;
+    let any_bad = m.data.chunks(4096).any(|chunk| chunk.iter().fold(false, |acc, &c| acc | bad(c)));
+    if any_bad && let Some(k) = m.data.iter().position(|&c| bad(c)) {
         return Err(FieldError::new(
             format!("data[{k}]"),
             format!("must be -1 (unknown) or 0..100, got {}", m.data[k] as i8),
