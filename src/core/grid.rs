@@ -117,7 +117,7 @@ impl<'g> TraversableGrid<'g> {
         // Distinct cell centres are at least one cell apart, so a radius
         // below one cell inflates nothing. A small tolerance keeps cells at
         // exactly the radius blocked despite rounding in radius / resolution.
-        let inflate_limit = (radius_cells >= 1.0).then(|| radius_cells * radius_cells * (1.0 + 1e-9));
+        let inflate_limit = (radius_cells >= 1.0).then_some(radius_cells * radius_cells * (1.0 + 1e-9));
         let margin = inflate_limit.map_or(0, |l| l.sqrt().floor() as usize + 1);
         let tiles_x = grid.width.div_ceil(TILE);
         let tiles_y = grid.height.div_ceil(TILE);
