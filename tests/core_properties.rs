@@ -1053,9 +1053,8 @@ fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
 }
 
 fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Result<(), TestCaseError> {
-    let (problem, sweep) = run(s, strategy)?;
+    let (_, sweep) = run(s, strategy)?;
     let (_, exh) = run(s, SelectionStrategy::Exhaustive)?;
-    let reference = reference(&problem);
     prop_assert_eq!(sweep.target, exh.target, "different targets");
     match (sweep.target(), exh.target()) {
         (Some((_, a)), Some((_, e))) => prop_assert_eq!(evaluated_bits(a), evaluated_bits(e)),
@@ -1094,9 +1093,8 @@ fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Re
         }
     }
     if strategy == SelectionStrategy::DijkstraSweep {
-        // No A* per candidate: one for the target's path, if there is one.
-        let expected = u32::from(reference.robot_anchor.is_some() && sweep.target.is_ok());
-        prop_assert_eq!(sweep.statistics.astar_calls, expected);
+        // No A* at all: the sweep's own parents give the path.
+        prop_assert_eq!(sweep.statistics.astar_calls, 0);
     } else {
         // The same candidates as branch and bound are probed, or fewer.
         let (_, bnb) = run(s, SelectionStrategy::BranchAndBound)?;

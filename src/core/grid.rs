@@ -137,7 +137,14 @@ impl<'g> TraversableGrid<'g> {
     /// Whether the cell with linear index `idx` is blocked.
     #[inline]
     pub fn is_blocked(&self, idx: usize) -> bool {
-        let (i, j) = (idx % self.width, idx / self.width);
+        self.is_blocked_at(idx % self.width, idx / self.width)
+    }
+
+    /// Whether column `i`, row `j` (inside the grid) is blocked. Searches
+    /// call this with coordinates they already have: the tile arithmetic is
+    /// shifts and masks, no division.
+    #[inline]
+    pub fn is_blocked_at(&self, i: usize, j: usize) -> bool {
         let (ti, tj) = (i / TILE, j / TILE);
         let tile = self.tiles[tj * self.tiles_x + ti].get_or_init(|| self.inflate_tile(ti, tj));
         tile[(j % TILE) * TILE + i % TILE]
@@ -146,11 +153,7 @@ impl<'g> TraversableGrid<'g> {
     /// Whether column `i`, row `j` is inside the grid and free.
     #[inline]
     pub fn is_free(&self, i: i64, j: i64) -> bool {
-        i >= 0
-            && j >= 0
-            && (i as usize) < self.width
-            && (j as usize) < self.height
-            && !self.is_blocked(j as usize * self.width + i as usize)
+        i >= 0 && j >= 0 && (i as usize) < self.width && (j as usize) < self.height && !self.is_blocked_at(i as usize, j as usize)
     }
 
     /// Tiles inflated so far (of `ceil(width/32) * ceil(height/32)`).

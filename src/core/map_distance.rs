@@ -56,7 +56,13 @@ pub fn cost_to_metres(cost: u64, resolution: f64) -> f64 {
 #[inline]
 fn neighbours<'f>(free: &'f TraversableGrid<'_>, n: usize) -> impl Iterator<Item = (usize, u64)> + 'f {
     let w = free.width;
-    let (i, j) = ((n % w) as i64, (n / w) as i64);
+    neighbours_at(free, n % w, n / w).map(move |(ni, nj, cost)| (nj * w + ni, cost))
+}
+
+/// [`neighbours`] by coordinates: (column, row, step cost).
+#[inline]
+fn neighbours_at<'f>(free: &'f TraversableGrid<'_>, i: usize, j: usize) -> impl Iterator<Item = (usize, usize, u64)> + 'f {
+    let (i, j) = (i as i64, j as i64);
     MOVES.iter().filter_map(move |&(di, dj)| {
         let (ni, nj) = (i + di, j + dj);
         if !free.is_free(ni, nj) {
@@ -67,7 +73,7 @@ fn neighbours<'f>(free: &'f TraversableGrid<'_>, n: usize) -> impl Iterator<Item
             return None;
         }
         let cost = if diagonal { STEP_DIAGONAL } else { STEP_STRAIGHT };
-        Some((nj as usize * w + ni as usize, cost))
+        Some((ni as usize, nj as usize, cost))
     })
 }
 
@@ -131,8 +137,53 @@ impl SearchTree {
     /// Page and offset of cell `n`.
     #[inline]
     fn locate(&self, n: usize) -> (usize, usize) {
-        let (i, j) = (n % self.width, n / self.width);
+        self.locate_at(n % self.width, n / self.width)
+    }
+
+    /// Page and offset of column `i`, row `j`: shifts and masks only.
+    #[inline]
+    fn locate_at(&self, i: usize, j: usize) -> (usize, usize) {
         ((j / PAGE) * self.pages_x + i / PAGE, (j % PAGE) * PAGE + i % PAGE)
+    }
+
+    /// Closed bit at a located cell.
+    #[inline]
+    fn closed_at(&self, (page, k): (usize, usize)) -> bool {
+        self.word(page, CLOSED + k / 64) & (1 << (k % 64)) != 0
+    }
+
+    /// Records a path of cost `g` via `from` at a located cell if it is the
+    /// best yet.
+    #[inline]
+    fn offer_at(&mut self, (page, k): (usize, usize), g: u64, from: usize) -> bool {
+        let known = self.word(page, k);
+        if known == 0 || g < known - 1 {
+            let p = self.page_mut(page);
+            p[k] = g + 1;
+            p[PARENTS + k] = from as u64 + 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Settles the open cell `n` of cost `g` and offers its neighbours,
+    /// pushing each improved one with its cost plus `h`. The inner loop of
+    /// both the A* and the sweep: one division per expansion, none per
+    /// neighbour.
+    #[inline]
+    fn expand(&mut self, free: &TraversableGrid<'_>, n: usize, g: u64, h: impl Fn(usize, usize) -> u64) {
+        let w = self.width;
+        let (i, j) = (n % w, n / w);
+        let here = self.locate_at(i, j);
+        self.page_mut(here.0)[CLOSED + here.1 / 64] |= 1 << (here.1 % 64);
+        for (mi, mj, step) in neighbours_at(free, i, j) {
+            let at = self.locate_at(mi, mj);
+            let gm = g + step;
+            if !self.closed_at(at) && self.offer_at(at, gm, n) {
+                self.heap.push(Reverse((gm + h(mi, mj), Reverse(gm), mj * w + mi)));
+            }
+        }
     }
 
     #[inline]
@@ -151,32 +202,11 @@ impl SearchTree {
         self.word(page, CLOSED + k / 64) & (1 << (k % 64)) != 0
     }
 
-    #[inline]
-    fn close(&mut self, n: usize) {
-        let (page, k) = self.locate(n);
-        self.page_mut(page)[CLOSED + k / 64] |= 1 << (k % 64);
-    }
-
     /// The cost of the best path found to `n` (final once `n` is closed).
     #[inline]
     fn cost(&self, n: usize) -> u64 {
         let (page, k) = self.locate(n);
         self.word(page, k).wrapping_sub(1)
-    }
-
-    /// Records a path of cost `g` to `n` via `from` if it is the best yet.
-    #[inline]
-    fn offer(&mut self, n: usize, g: u64, from: usize) -> bool {
-        let (page, k) = self.locate(n);
-        let known = self.word(page, k);
-        if known == 0 || g < known - 1 {
-            let p = self.page_mut(page);
-            p[k] = g + 1;
-            p[PARENTS + k] = from as u64 + 1;
-            true
-        } else {
-            false
-        }
     }
 
     fn parent(&self, n: usize) -> Option<usize> {
@@ -323,19 +353,27 @@ impl<'a> MapDistance<'a> {
         start.offset + cost_to_metres(cost, self.free.resolution) + goal.offset
     }
 
-    /// Dijkstra from `start` over the same graph as
-    /// [`MapDistance::shortest_path`]: every reachable free cell with its
-    /// grid cost, in non-decreasing order of cost, computed lazily so that a
-    /// caller can stop the sweep at any radius. Settled cells count as
-    /// expanded.
-    pub fn sweep<'s>(&'s self, start: &Anchor) -> impl Iterator<Item = (usize, u64)> + 's {
-        let free = self.free;
-        let expanded = &self.expanded;
-        pathfinding::directed::dijkstra::dijkstra_reach(&start.cell, move |&n: &usize| {
-            expanded.set(expanded.get() + 1);
-            neighbours(free, n)
+    /// Dijkstra on `tree` (a fresh one, from [`MapDistance::tree`]) over
+    /// the same graph as [`MapDistance::shortest_path`]: every reachable
+    /// free cell with its grid cost, in non-decreasing order of cost,
+    /// computed lazily so that a caller can stop the sweep at any radius.
+    /// Settled cells count as expanded, and keep their parents for
+    /// [`SearchTree::path`].
+    pub fn sweep<'s>(&'s self, tree: &'s mut SearchTree) -> impl Iterator<Item = (usize, u64)> + 's {
+        // A zero heuristic: the tree's A* order is Dijkstra's.
+        tree.goal = None;
+        tree.rekey(|_| 0);
+        std::iter::from_fn(move || {
+            while let Some(Reverse((_, Reverse(g), n))) = tree.heap.pop() {
+                if tree.is_closed(n) || g != tree.cost(n) {
+                    continue;
+                }
+                self.expanded.set(self.expanded.get() + 1);
+                tree.expand(self.free, n, g, |_, _| 0);
+                return Some((n, g));
+            }
+            None
         })
-        .map(|item| (item.node, item.total_cost))
     }
 
     /// The cells of a straight octile path from `from` to `to` — the
@@ -397,11 +435,12 @@ impl<'a> MapDistance<'a> {
         }
         let w = self.free.width;
         let (gi, gj) = ((goal.cell % w) as i64, (goal.cell / w) as i64);
-        let h = |n: usize| {
-            let dx = ((n % w) as i64 - gi).unsigned_abs();
-            let dy = ((n / w) as i64 - gj).unsigned_abs();
+        let h_at = |i: usize, j: usize| {
+            let dx = (i as i64 - gi).unsigned_abs();
+            let dy = (j as i64 - gj).unsigned_abs();
             STEP_STRAIGHT * (dx.max(dy) - dx.min(dy)) + STEP_DIAGONAL * dx.min(dy)
         };
+        let h = |n: usize| h_at(n % w, n / w);
         if tree.goal != Some(goal.cell) {
             tree.rekey(h);
             tree.goal = Some(goal.cell);
@@ -430,17 +469,11 @@ impl<'a> MapDistance<'a> {
                 return Reach::Refuted;
             }
             tree.heap.pop();
-            tree.close(n);
             self.expanded.set(self.expanded.get() + 1);
             // Relax the goal's neighbours too: the tree's invariant (every
             // closed cell has offered its neighbours) is what makes its
             // costs exact for the goals that come later.
-            for (m, step) in neighbours(self.free, n) {
-                let gm = g + step;
-                if !tree.is_closed(m) && tree.offer(m, gm, n) {
-                    tree.heap.push(Reverse((gm + h(m), Reverse(gm), m)));
-                }
-            }
+            tree.expand(self.free, n, g, h_at);
             if n == goal.cell {
                 return Reach::Found(g);
             }
@@ -555,7 +588,9 @@ mod tests {
         let free = TraversableGrid::new(&g, &no_inflation());
         let md = MapDistance::new(&g, &free, 0.0);
         let s = md.anchor(Point2::new(0.5, 0.5)).unwrap();
-        let swept: Vec<(usize, u64)> = md.sweep(&s).collect();
+        let mut tree = md.tree(&s);
+        let swept: Vec<(usize, u64)> = md.sweep(&mut tree).collect();
+        assert_eq!(tree.path(2), [0, 3, 6, 7, 8, 5, 2], "parents kept for the path");
         assert_eq!(swept.len(), 7, "every free cell once");
         assert!(swept.windows(2).all(|w| w[0].1 <= w[1].1));
         let mut astar = MapDistance::new(&g, &free, 0.0);

@@ -227,14 +227,7 @@ fn plan(
     let selection = if params.strategy == SelectionStrategy::IncrementalBranchAndBound {
         incremental_selection(&search, &start, &set.candidates, &scorer, &upper)
     } else if params.strategy == SelectionStrategy::DijkstraSweep {
-        let selection = sweep_selection(&search, &start, &set.candidates, &scorer, &upper);
-        // The sweep keeps no parents (its search map is the crate's); one
-        // A* to τ* recovers the path, and finds the very cost the sweep did.
-        let path = selection.best.and_then(|(i, ())| {
-            let goal = search.anchor(set.candidates[i].position)?;
-            search.shortest_path(&start, &goal).map(|p| (i, p))
-        });
-        Selection { outcomes: selection.outcomes, best: path }
+        sweep_selection(&search, &start, &set.candidates, &scorer, &upper)
     } else {
         let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
         select(params.strategy, &bounds, |i| {
@@ -331,7 +324,7 @@ fn sweep_selection(
     candidates: &[Candidate],
     scorer: &Scorer,
     upper: &[Score],
-) -> Selection<Evaluated, ()> {
+) -> Selection<Evaluated, GridPath> {
     let goals: Vec<Option<Anchor>> = candidates.iter().map(|c| search.anchor(c.position)).collect();
     let unreachable: Vec<bool> = goals.iter().map(Option::is_none).collect();
     // Goal cells, sorted, for the lookup per settled cell; a bit mask in
@@ -344,7 +337,8 @@ fn sweep_selection(
         mask[cell / 64] |= 1 << (cell % 64);
     }
     let mut next_radius = 0u64;
-    let events = search.sweep(start).flat_map(|(cell, cost)| {
+    let mut tree = search.tree(start);
+    let events = search.sweep(&mut tree).flat_map(|(cell, cost)| {
         // Report the radius once per cell of growth: checking more often
         // would only stop the sweep a fraction of a cell earlier.
         let radius = (cost >= next_radius).then(|| {
@@ -366,7 +360,7 @@ fn sweep_selection(
         goals[i].as_ref().map_or(d, |goal| search.length(start, cost, goal).max(d))
     };
     let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
-    select_by_sweep(
+    let selection = select_by_sweep(
         &bounds,
         &unreachable,
         events,
@@ -374,9 +368,17 @@ fn sweep_selection(
         |i, cost| {
             let map_distance = length(i, cost);
             let score = clamped_score(scorer, &candidates[i], map_distance, &upper[i]);
-            Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: () }
+            let path = goals[i].as_ref().map(|g| GridPath { length: search.length(start, cost, g), cost, cells: vec![g.cell] });
+            Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path }
         },
-    )
+    );
+    // The sweep settled τ*'s cell: its parents give the path for free.
+    let best = selection.best.and_then(|(i, path)| {
+        let mut path = path?;
+        path.cells = tree.path(path.cells[0]);
+        Some((i, path))
+    });
+    Selection { outcomes: selection.outcomes, best }
 }
 
 /// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
