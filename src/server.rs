@@ -15,6 +15,10 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 /// HTTP/2 flow-control window per stream and per connection, bytes.
 pub const MAX_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 
+/// Largest HTTP/2 frame the server accepts, bytes (HTTP/2 allows up to
+/// 16 MiB − 1; the default is 16 KiB).
+pub const MAX_FRAME_BYTES: u32 = 1024 * 1024;
+
 /// Fully qualified name of the planning service, as health checks name it.
 pub const SERVICE_NAME: &str = "alc.v1.ActiveLoopClosure";
 
@@ -75,6 +79,8 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
         // 64 KiB.
         .initial_stream_window_size(Some(MAX_WINDOW_BYTES))
         .initial_connection_window_size(Some(MAX_WINDOW_BYTES))
+        // And larger frames: fewer headers and wake-ups per megabyte.
+        .max_frame_size(Some(MAX_FRAME_BYTES))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
