@@ -77,9 +77,10 @@ const TILE: usize = 32;
 
 /// The grid reduced to what the searches need: which cells are blocked
 /// after inflation. Built once per request, and lazily: the map is cut into
-/// 32 × 32 tiles, and a tile is inflated (with the linear-time distance
-/// transform, over the tile plus a margin of the robot radius) the first
-/// time a search asks about one of its cells. A search that stays near the
+/// 32 × 32 tiles, and a tile is inflated (over the tile plus a margin of the
+/// robot radius) the first time a search asks about one of its cells (an exact Euclidean distance
+/// transform in two linear passes: along the columns, then the lower
+/// envelope of parabolas along the rows). A search that stays near the
 /// robot, which is what branch and bound is for, then pays for the part of
 /// the map it touches, not for the whole map (a 1006 × 1674 map takes about
 /// 60 ms to inflate in full). The answer for every cell is the same as
@@ -182,14 +183,43 @@ impl<'g> TraversableGrid<'g> {
                 let m = self.margin;
                 let (wx0, wy0) = (x0.saturating_sub(m), y0.saturating_sub(m));
                 let (wx1, wy1) = ((x1 + m).min(self.width), (y1 + m).min(self.height));
-                let ww = wx1 - wx0;
-                let seed: Vec<bool> = (wy0..wy1)
-                    .flat_map(|j| cells[j * self.width + wx0..j * self.width + wx1].iter().map(|&c| obstacle(c)))
-                    .collect();
-                let d2 = squared_distance_transform(&seed, ww, wy1 - wy0);
+                let (ww, wh) = (wx1 - wx0, wy1 - wy0);
+                // Pass 1, down the columns: distance to the nearest
+                // obstacle in the same column, capped at m + 1 (anything
+                // farther is beyond the radius either way). Row-major, so it
+                // streams through memory.
+                let cap = m as i64 + 1;
+                let mut vertical = vec![cap; ww * wh];
+                for j in 0..wh {
+                    let row = &cells[(wy0 + j) * self.width + wx0..(wy0 + j) * self.width + wx1];
+                    for (i, &c) in row.iter().enumerate() {
+                        let above = if j > 0 { vertical[(j - 1) * ww + i] + 1 } else { cap };
+                        vertical[j * ww + i] = if obstacle(c) { 0 } else { above.min(cap) };
+                    }
+                }
+                for j in (0..wh.saturating_sub(1)).rev() {
+                    for i in 0..ww {
+                        let below = vertical[(j + 1) * ww + i] + 1;
+                        if below < vertical[j * ww + i] {
+                            vertical[j * ww + i] = below;
+                        }
+                    }
+                }
+                // Pass 2, along each row of the tile: the exact squared
+                // distance, min over p of (q - p)² + vertical[p]², by the
+                // lower envelope of parabolas (Meijster et al., integer).
+                let mut f = vec![0i64; ww];
+                let mut d = vec![0i64; ww];
+                let mut s_ = vec![0usize; ww];
+                let mut t_ = vec![0i64; ww];
                 for j in y0..y1 {
+                    let jw = j - wy0;
+                    for (fi, &v) in f.iter_mut().zip(&vertical[jw * ww..(jw + 1) * ww]) {
+                        *fi = v * v;
+                    }
+                    lower_envelope(&f, &mut d, &mut s_, &mut t_);
                     for i in x0..x1 {
-                        out[(j - y0) * TILE + i - x0] = d2[(j - wy0) * ww + i - wx0] <= limit;
+                        out[(j - y0) * TILE + i - x0] = d[i - wx0] as f64 <= limit;
                     }
                 }
             }
@@ -233,6 +263,48 @@ pub fn squared_distance_transform(seed: &[bool], width: usize, height: usize) ->
         row.copy_from_slice(&d[..width]);
     }
     out
+}
+
+/// `d[q] = min_p (q - p)² + f[p]` for finite non-negative `f`, in linear
+/// time and exact integer arithmetic: the lower envelope of the parabolas
+/// rooted at each `p` (Meijster, Roerdink & Hesselink 2000, phase 2).
+/// `s` and `t` are scratch of `f`'s length.
+fn lower_envelope(f: &[i64], d: &mut [i64], s: &mut [usize], t: &mut [i64]) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    let value = |x: i64, p: usize| (x - p as i64).pow(2) + f[p];
+    // First x at which the parabola of u lies below that of p (p < u).
+    let sep = |p: usize, u: usize| {
+        let (pi, ui) = (p as i64, u as i64);
+        (ui * ui - pi * pi + f[u] - f[p]).div_euclid(2 * (ui - pi))
+    };
+    let mut q: isize = 0;
+    s[0] = 0;
+    t[0] = 0;
+    for u in 1..n {
+        while q >= 0 && value(t[q as usize], s[q as usize]) > value(t[q as usize], u) {
+            q -= 1;
+        }
+        if q < 0 {
+            q = 0;
+            s[0] = u;
+        } else {
+            let w = 1 + sep(s[q as usize], u);
+            if w < n as i64 {
+                q += 1;
+                s[q as usize] = u;
+                t[q as usize] = w;
+            }
+        }
+    }
+    for u in (0..n).rev() {
+        d[u] = value(u as i64, s[q as usize]);
+        if u as i64 == t[q as usize] {
+            q -= 1;
+        }
+    }
 }
 
 /// One-dimensional squared distance transform `d[q] = min_p (q - p)² + f[p]`.
@@ -364,6 +436,27 @@ mod tests {
                     assert_eq!(lazy.is_blocked(c), expected, "{w}x{h} r {radius} cell {c}");
                 }
                 assert_eq!(lazy.tiles_prepared(), w.div_ceil(32) * h.div_ceil(32));
+            }
+        }
+    }
+
+    #[test]
+    fn integer_lower_envelope_matches_brute_force() {
+        let mut state = 5u64;
+        for n in 1..40 {
+            for _ in 0..20 {
+                let f: Vec<i64> = (0..n)
+                    .map(|_| {
+                        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        ((state >> 40) % 50) as i64
+                    })
+                    .collect();
+                let (mut d, mut s, mut t) = (vec![0; n], vec![0; n], vec![0; n]);
+                lower_envelope(&f, &mut d, &mut s, &mut t);
+                for q in 0..n {
+                    let expected = (0..n).map(|p| (q as i64 - p as i64).pow(2) + f[p]).min().unwrap();
+                    assert_eq!(d[q], expected, "f {f:?} q {q}");
+                }
             }
         }
     }
