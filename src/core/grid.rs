@@ -453,9 +453,9 @@ mod tests {
                     .collect();
                 let (mut d, mut s, mut t) = (vec![0; n], vec![0; n], vec![0; n]);
                 lower_envelope(&f, &mut d, &mut s, &mut t);
-                for q in 0..n {
+                for (q, &dq) in d.iter().enumerate() {
                     let expected = (0..n).map(|p| (q as i64 - p as i64).pow(2) + f[p]).min().unwrap();
-                    assert_eq!(d[q], expected, "f {f:?} q {q}");
+                    assert_eq!(dq, expected, "f {f:?} q {q}");
                 }
             }
         }
