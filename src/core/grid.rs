@@ -72,8 +72,8 @@ impl OccupancyGrid {
     }
 }
 
-/// Edge length of an inflation tile, cells.
-const TILE: usize = 32;
+/// Smallest edge length of an inflation tile, cells (log2).
+const MIN_TILE_SHIFT: u32 = 5;
 
 /// The grid reduced to what the searches need: which cells are blocked
 /// after inflation. Built once per request, and lazily: the map is cut into
@@ -104,6 +104,8 @@ pub struct TraversableGrid<'g> {
     /// Cells of margin around a tile that can hold an obstacle within the
     /// radius of one of its cells.
     margin: usize,
+    /// Tiles are `2^tile_shift` cells on a side.
+    tile_shift: u32,
     tiles_x: usize,
     tiles: Vec<OnceCell<Box<[bool]>>>,
 }
@@ -119,9 +121,19 @@ impl<'g> TraversableGrid<'g> {
         // below one cell inflates nothing. A small tolerance keeps cells at
         // exactly the radius blocked despite rounding in radius / resolution.
         let inflate_limit = (radius_cells >= 1.0).then_some(radius_cells * radius_cells * (1.0 + 1e-9));
-        let margin = inflate_limit.map_or(0, |l| l.sqrt().floor() as usize + 1);
-        let tiles_x = grid.width.div_ceil(TILE);
-        let tiles_y = grid.height.div_ceil(TILE);
+        // Saturating: an absurd radius makes the whole map one tile, never
+        // an overflow.
+        let margin = inflate_limit.map_or(0, |l| (l.sqrt().floor() as usize).saturating_add(1));
+        // Tiles at least twice the margin, so that inflating a tile never
+        // reads more than ~4 times its area, whatever the radius: the whole
+        // map then costs O(cells), as one transform over it would.
+        let mut tile_shift = MIN_TILE_SHIFT;
+        while (1usize << tile_shift) < margin.saturating_mul(2) && tile_shift < usize::BITS - 2 {
+            tile_shift += 1;
+        }
+        let tile = 1usize << tile_shift;
+        let tiles_x = grid.width.div_ceil(tile);
+        let tiles_y = grid.height.div_ceil(tile);
         Self {
             width: grid.width,
             height: grid.height,
@@ -130,6 +142,7 @@ impl<'g> TraversableGrid<'g> {
             traversability: *t,
             inflate_limit,
             margin,
+            tile_shift,
             tiles_x,
             tiles: (0..tiles_x * tiles_y).map(|_| OnceCell::new()).collect(),
         }
@@ -146,9 +159,13 @@ impl<'g> TraversableGrid<'g> {
     /// shifts and masks, no division.
     #[inline]
     pub fn is_blocked_at(&self, i: usize, j: usize) -> bool {
-        let (ti, tj) = (i / TILE, j / TILE);
+        let sh = self.tile_shift;
+        let (ti, tj) = (i >> sh, j >> sh);
         let tile = self.tiles[tj * self.tiles_x + ti].get_or_init(|| self.inflate_tile(ti, tj));
-        tile[(j % TILE) * TILE + i % TILE]
+        // Tiles on the map's right edge are narrower than the rest.
+        let x0 = ti << sh;
+        let tw = (self.width - x0).min(1 << sh);
+        tile[(j - (tj << sh)) * tw + i - x0]
     }
 
     /// Whether column `i`, row `j` is inside the grid and free.
@@ -157,51 +174,57 @@ impl<'g> TraversableGrid<'g> {
         i >= 0 && j >= 0 && (i as usize) < self.width && (j as usize) < self.height && !self.is_blocked_at(i as usize, j as usize)
     }
 
-    /// Tiles inflated so far (of `ceil(width/32) * ceil(height/32)`).
+    /// Tiles inflated so far (of `ceil(width/T) * ceil(height/T)` for tiles
+    /// of `T` = 32 cells, or more for radii beyond 16 cells).
     pub fn tiles_prepared(&self) -> usize {
         self.tiles.iter().filter(|t| t.get().is_some()).count()
     }
 
-    /// The blocked flags of tile (`ti`, `tj`), row-major, `TILE × TILE`
-    /// (cells beyond the map's edge are left unblocked and never asked for).
+    /// The blocked flags of tile (`ti`, `tj`), row-major over the part of
+    /// the tile inside the map.
     fn inflate_tile(&self, ti: usize, tj: usize) -> Box<[bool]> {
         let t = &self.traversability;
         let obstacle = |c: u8| c != UNKNOWN && c >= t.occupied_threshold;
-        let (x0, y0) = (ti * TILE, tj * TILE);
-        let (x1, y1) = ((x0 + TILE).min(self.width), (y0 + TILE).min(self.height));
-        let mut out = vec![false; TILE * TILE].into_boxed_slice();
+        let tile = 1usize << self.tile_shift;
+        let (x0, y0) = (ti * tile, tj * tile);
+        let (x1, y1) = ((x0 + tile).min(self.width), (y0 + tile).min(self.height));
+        let tw = x1 - x0;
+        let mut out = vec![false; tw * (y1 - y0)].into_boxed_slice();
         let cells = &self.grid.cells;
         match self.inflate_limit {
             None => {
                 for j in y0..y1 {
                     for i in x0..x1 {
-                        out[(j - y0) * TILE + i - x0] = obstacle(cells[j * self.width + i]);
+                        out[(j - y0) * tw + i - x0] = obstacle(cells[j * self.width + i]);
                     }
                 }
             }
             Some(limit) => {
                 let m = self.margin;
                 let (wx0, wy0) = (x0.saturating_sub(m), y0.saturating_sub(m));
-                let (wx1, wy1) = ((x1 + m).min(self.width), (y1 + m).min(self.height));
+                let (wx1, wy1) = (x1.saturating_add(m).min(self.width), y1.saturating_add(m).min(self.height));
                 let (ww, wh) = (wx1 - wx0, wy1 - wy0);
                 // Pass 1, down the columns: distance to the nearest
-                // obstacle in the same column, capped at m + 1 (anything
-                // farther is beyond the radius either way). Row-major, so it
-                // streams through memory.
-                let cap = m as i64 + 1;
-                let mut vertical = vec![cap; ww * wh];
+                // obstacle in the same column of the window (NONE if there
+                // is none). Row-major, so it streams through memory.
+                let mut vertical = vec![NONE; ww * wh];
                 for j in 0..wh {
                     let row = &cells[(wy0 + j) * self.width + wx0..(wy0 + j) * self.width + wx1];
                     for (i, &c) in row.iter().enumerate() {
-                        let above = if j > 0 { vertical[(j - 1) * ww + i] + 1 } else { cap };
-                        vertical[j * ww + i] = if obstacle(c) { 0 } else { above.min(cap) };
+                        vertical[j * ww + i] = if obstacle(c) {
+                            0
+                        } else if j > 0 && vertical[(j - 1) * ww + i] != NONE {
+                            vertical[(j - 1) * ww + i] + 1
+                        } else {
+                            NONE
+                        };
                     }
                 }
                 for j in (0..wh.saturating_sub(1)).rev() {
                     for i in 0..ww {
-                        let below = vertical[(j + 1) * ww + i] + 1;
-                        if below < vertical[j * ww + i] {
-                            vertical[j * ww + i] = below;
+                        let below = vertical[(j + 1) * ww + i];
+                        if below != NONE && below + 1 < vertical[j * ww + i] {
+                            vertical[j * ww + i] = below + 1;
                         }
                     }
                 }
@@ -215,11 +238,12 @@ impl<'g> TraversableGrid<'g> {
                 for j in y0..y1 {
                     let jw = j - wy0;
                     for (fi, &v) in f.iter_mut().zip(&vertical[jw * ww..(jw + 1) * ww]) {
-                        *fi = v * v;
+                        *fi = if v == NONE { NONE } else { v * v };
                     }
                     lower_envelope(&f, &mut d, &mut s_, &mut t_);
                     for i in x0..x1 {
-                        out[(j - y0) * TILE + i - x0] = d[i - wx0] as f64 <= limit;
+                        let di = d[i - wx0];
+                        out[(j - y0) * tw + i - x0] = di != NONE && di as f64 <= limit;
                     }
                 }
             }
@@ -227,7 +251,7 @@ impl<'g> TraversableGrid<'g> {
         if !t.allow_unknown {
             for j in y0..y1 {
                 for i in x0..x1 {
-                    out[(j - y0) * TILE + i - x0] |= cells[j * self.width + i] == UNKNOWN;
+                    out[(j - y0) * tw + i - x0] |= cells[j * self.width + i] == UNKNOWN;
                 }
             }
         }
@@ -265,15 +289,20 @@ pub fn squared_distance_transform(seed: &[bool], width: usize, height: usize) ->
     out
 }
 
-/// `d[q] = min_p (q - p)² + f[p]` for finite non-negative `f`, in linear
-/// time and exact integer arithmetic: the lower envelope of the parabolas
-/// rooted at each `p` (Meijster, Roerdink & Hesselink 2000, phase 2).
-/// `s` and `t` are scratch of `f`'s length.
+/// No obstacle: an infinite squared distance.
+const NONE: i64 = i64::MAX;
+
+/// `d[q] = min_p (q - p)² + f[p]` for non-negative `f` where [`NONE`]
+/// entries are infinite (and `d` is [`NONE`] where every entry is), in
+/// linear time and exact integer arithmetic: the lower envelope of the
+/// parabolas rooted at each finite `p` (Meijster, Roerdink & Hesselink
+/// 2000, phase 2). `s` and `t` are scratch of `f`'s length.
 fn lower_envelope(f: &[i64], d: &mut [i64], s: &mut [usize], t: &mut [i64]) {
     let n = f.len();
-    if n == 0 {
+    let Some(first) = f.iter().position(|&x| x != NONE) else {
+        d.fill(NONE);
         return;
-    }
+    };
     let value = |x: i64, p: usize| (x - p as i64).pow(2) + f[p];
     // First x at which the parabola of u lies below that of p (p < u).
     let sep = |p: usize, u: usize| {
@@ -281,15 +310,19 @@ fn lower_envelope(f: &[i64], d: &mut [i64], s: &mut [usize], t: &mut [i64]) {
         (ui * ui - pi * pi + f[u] - f[p]).div_euclid(2 * (ui - pi))
     };
     let mut q: isize = 0;
-    s[0] = 0;
+    s[0] = first;
     t[0] = 0;
-    for u in 1..n {
+    for u in first + 1..n {
+        if f[u] == NONE {
+            continue;
+        }
         while q >= 0 && value(t[q as usize], s[q as usize]) > value(t[q as usize], u) {
             q -= 1;
         }
         if q < 0 {
             q = 0;
             s[0] = u;
+            t[0] = 0;
         } else {
             let w = 1 + sep(s[q as usize], u);
             if w < n as i64 {
@@ -413,7 +446,8 @@ mod tests {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             state >> 33
         };
-        for (w, h, radius) in [(70, 45, 0.35), (33, 97, 0.1), (64, 64, 0.05), (40, 40, 0.2)] {
+        // The last case has a 2.5 m radius = 25 cells: 64-cell tiles.
+        for (w, h, radius) in [(70, 45, 0.35), (33, 97, 0.1), (64, 64, 0.05), (40, 40, 0.2), (150, 70, 2.5)] {
             let cells: Vec<u8> = (0..w * h)
                 .map(|_| match next() % 50 {
                     0 => 100,
@@ -435,7 +469,8 @@ mod tests {
                     let expected = inflated || (g.cells[c] == UNKNOWN && !allow_unknown);
                     assert_eq!(lazy.is_blocked(c), expected, "{w}x{h} r {radius} cell {c}");
                 }
-                assert_eq!(lazy.tiles_prepared(), w.div_ceil(32) * h.div_ceil(32));
+                let tile = if radius > 1.6 { 64 } else { 32 };
+                assert_eq!(lazy.tiles_prepared(), w.div_ceil(tile) * h.div_ceil(tile));
             }
         }
     }
@@ -448,17 +483,39 @@ mod tests {
                 let f: Vec<i64> = (0..n)
                     .map(|_| {
                         state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        ((state >> 40) % 50) as i64
+                        let v = ((state >> 40) % 60) as i64;
+                        if v >= 50 { NONE } else { v }
                     })
                     .collect();
                 let (mut d, mut s, mut t) = (vec![0; n], vec![0; n], vec![0; n]);
                 lower_envelope(&f, &mut d, &mut s, &mut t);
                 for (q, &dq) in d.iter().enumerate() {
-                    let expected = (0..n).map(|p| (q as i64 - p as i64).pow(2) + f[p]).min().unwrap();
+                    let expected = (0..n)
+                        .filter(|&p| f[p] != NONE)
+                        .map(|p| (q as i64 - p as i64).pow(2) + f[p])
+                        .min()
+                        .unwrap_or(NONE);
                     assert_eq!(dq, expected, "f {f:?} q {q}");
                 }
             }
         }
+    }
+
+    #[test]
+    fn absurd_radii_make_one_tile_not_an_overflow() {
+        // One obstacle: with a radius larger than the map (or than any
+        // number of cells), every cell is blocked; with no obstacle, none.
+        let mut cells = vec![0u8; 50 * 40];
+        cells[7] = 100;
+        let g = grid(50, 40, cells);
+        for radius in [1e3, 1e300, f64::MAX] {
+            let t = TraversableGrid::new(&g, &Traversability { robot_radius: radius, ..Default::default() });
+            assert!((0..50 * 40).all(|c| t.is_blocked(c)), "radius {radius}");
+            assert_eq!(t.tiles_prepared(), 1);
+        }
+        let empty = grid(50, 40, vec![0; 2000]);
+        let t = TraversableGrid::new(&empty, &Traversability { robot_radius: 1e300, ..Default::default() });
+        assert!((0..2000).all(|c| !t.is_blocked(c)));
     }
 
     #[test]
