@@ -312,6 +312,7 @@ fn lower_envelope(f: &[i64], d: &mut [i64], s: &mut [usize], t: &mut [i64]) {
     let mut q: isize = 0;
     s[0] = first;
     t[0] = 0;
+    #[allow(clippy::needless_range_loop)] // u indexes f, s and t, and is a coordinate
     for u in first + 1..n {
         if f[u] == NONE {
             continue;
