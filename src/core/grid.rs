@@ -208,36 +208,41 @@ impl<'g> TraversableGrid<'g> {
                 // obstacle in the same column of the window (NONE if there
                 // is none). Row-major, so it streams through memory.
                 let mut vertical = vec![NONE; ww * wh];
+                // Saturating steps keep NONE (i64::MAX) infinite without a
+                // branch, so both loops vectorize.
                 for j in 0..wh {
-                    let row = &cells[(wy0 + j) * self.width + wx0..(wy0 + j) * self.width + wx1];
-                    for (i, &c) in row.iter().enumerate() {
-                        vertical[j * ww + i] = if obstacle(c) {
-                            0
-                        } else if j > 0 && vertical[(j - 1) * ww + i] != NONE {
-                            vertical[(j - 1) * ww + i] + 1
-                        } else {
-                            NONE
-                        };
+                    let cells_row = &cells[(wy0 + j) * self.width + wx0..(wy0 + j) * self.width + wx1];
+                    let (done, rest) = vertical.split_at_mut(j * ww);
+                    let above = if j > 0 { &done[(j - 1) * ww..] } else { &[][..] };
+                    for (i, (v, &c)) in rest[..ww].iter_mut().zip(cells_row).enumerate() {
+                        let from_above = above.get(i).map_or(NONE, |a| a.saturating_add(1));
+                        *v = if obstacle(c) { 0 } else { from_above };
                     }
                 }
                 for j in (0..wh.saturating_sub(1)).rev() {
-                    for i in 0..ww {
-                        let below = vertical[(j + 1) * ww + i];
-                        if below != NONE && below + 1 < vertical[j * ww + i] {
-                            vertical[j * ww + i] = below + 1;
-                        }
+                    let (head, tail) = vertical.split_at_mut((j + 1) * ww);
+                    for (v, b) in head[j * ww..].iter_mut().zip(&tail[..ww]) {
+                        *v = (*v).min(b.saturating_add(1));
                     }
                 }
                 // Pass 2, along each row of the tile: the exact squared
                 // distance, min over p of (q - p)² + vertical[p]², by the
                 // lower envelope of parabolas (Meijster et al., integer).
+                let far = i64::try_from(m).unwrap_or(i64::MAX);
                 let mut f = vec![0i64; ww];
                 let mut d = vec![0i64; ww];
                 let mut s_ = vec![0usize; ww];
                 let mut t_ = vec![0i64; ww];
                 for j in y0..y1 {
                     let jw = j - wy0;
-                    for (fi, &v) in f.iter_mut().zip(&vertical[jw * ww..(jw + 1) * ww]) {
+                    let row = &vertical[jw * ww..(jw + 1) * ww];
+                    // Most rows of a building map have no obstacle within
+                    // the margin of any column: then no cell of the row is
+                    // within the radius (every distance is >= m > radius).
+                    if row.iter().all(|&v| v >= far) {
+                        continue;
+                    }
+                    for (fi, &v) in f.iter_mut().zip(row) {
                         *fi = if v == NONE { NONE } else { v * v };
                     }
                     lower_envelope(&f, &mut d, &mut s_, &mut t_);
