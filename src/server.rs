@@ -2,6 +2,13 @@
 //! reflection services, and a clean shutdown.
 
 use crate::api::AlcService;
+use crate::api::service::Limits;
+use std::convert::Infallible;
+use std::task::{Context, Poll};
+use std::time::Duration;
+use tonic::codegen::{BoxFuture, http};
+use tonic::server::NamedService;
+use tower::{BoxError, Service, ServiceBuilder};
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosureServer};
 use std::future::Future;
 use std::net::SocketAddr;
@@ -44,11 +51,113 @@ pub async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), ServerE
     Ok((listener, local))
 }
 
+/// How the server runs. Every field has a default ([`ServerConfig::default`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ServerConfig {
+    /// Planning requests computed at once; more wait in the queue. Default:
+    /// the number of CPUs.
+    pub max_concurrent_jobs: usize,
+    /// Planning requests that may wait for a worker; beyond, requests are
+    /// refused at once with RESOURCE_EXHAUSTED. Default: 2 per worker.
+    pub queue: usize,
+    /// Largest request or response, bytes. Default [`MAX_MESSAGE_BYTES`].
+    pub max_message_bytes: usize,
+    /// Deadline of a request that brings none (the client's `grpc-timeout`
+    /// wins when it is shorter). Default 60 s; `None`: no default.
+    pub default_deadline: Option<Duration>,
+    /// Per-request size limits.
+    pub limits: Limits,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self {
+            max_concurrent_jobs: cpus,
+            queue: 2 * cpus,
+            max_message_bytes: MAX_MESSAGE_BYTES,
+            default_deadline: Some(Duration::from_secs(60)),
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// Serves with [`ServerConfig::default`]; see [`serve_with`].
+pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<(), ServerError> {
+    serve_with(listener, &ServerConfig::default(), shutdown).await
+}
+
+/// The planning service behind tower's load shedding: requests beyond the
+/// workers wait in a bounded queue ([`tower::buffer`]), at most
+/// `max_concurrent_jobs` run ([`tower::limit`]), and when the queue is full
+/// a request is refused at once ([`tower::load_shed`]) with
+/// RESOURCE_EXHAUSTED instead of growing memory and latency. Health and
+/// reflection are not behind it, so probes answer under any load.
+#[derive(Clone)]
+struct Shed<S> {
+    inner: S,
+    /// Why the inner service could not become ready, answered on the next
+    /// call (the router wants an infallible service).
+    broken: Option<std::sync::Arc<BoxError>>,
+}
+
+impl<S> NamedService for Shed<S> {
+    const NAME: &'static str = SERVICE_NAME;
+}
+
+type HttpRequest = http::Request<tonic::body::Body>;
+type HttpResponse = http::Response<tonic::body::Body>;
+
+impl<S> Service<HttpRequest> for Shed<S>
+where
+    S: Service<HttpRequest, Response = HttpResponse, Error = BoxError>,
+    S::Future: Send + 'static,
+{
+    type Response = HttpResponse;
+    type Error = Infallible;
+    type Future = BoxFuture<HttpResponse, Infallible>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        match self.inner.poll_ready(cx) {
+            Poll::Ready(Ok(())) => Poll::Ready(Ok(())),
+            Poll::Ready(Err(e)) => {
+                self.broken = Some(std::sync::Arc::new(e));
+                Poll::Ready(Ok(()))
+            }
+            Poll::Pending => Poll::Pending,
+        }
+    }
+
+    fn call(&mut self, request: HttpRequest) -> Self::Future {
+        if let Some(e) = self.broken.take() {
+            return Box::pin(async move { Ok(overload_status(&**e).into_http()) });
+        }
+        let response = self.inner.call(request);
+        Box::pin(async move { Ok(response.await.unwrap_or_else(|e| overload_status(&*e).into_http())) })
+    }
+}
+
+/// RESOURCE_EXHAUSTED for a shed request (the client should back off and
+/// retry, or try another replica); UNAVAILABLE if the queue itself failed.
+fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic::Status {
+    if e.is::<tower::load_shed::error::Overloaded>() {
+        tracing::warn!("shed a request: every planning worker is busy and the queue is full");
+        tonic::Status::resource_exhausted("server overloaded: every planning worker is busy and the queue is full; retry with backoff")
+    } else {
+        tracing::error!(error = %e, "planning queue failed");
+        tonic::Status::unavailable(format!("planning queue failed: {e}"))
+    }
+}
+
 /// Serves `alc.v1.ActiveLoopClosure`, `grpc.health.v1.Health` and gRPC
 /// reflection (v1 and v1alpha) on `listener` until `shutdown` completes.
 /// Health reports SERVING while the server runs and NOT_SERVING once
 /// shutdown begins; in-flight requests are let finish.
-pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<(), ServerError> {
+pub async fn serve_with(
+    listener: TcpListener,
+    config: &ServerConfig,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), ServerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ActiveLoopClosureServer<AlcService>>().await;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
@@ -59,9 +168,19 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let planner = ActiveLoopClosureServer::new(AlcService)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let planner = ActiveLoopClosureServer::new(AlcService::new(config.limits))
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+    let jobs = config.max_concurrent_jobs.max(1);
+    let limited = ServiceBuilder::new().concurrency_limit(jobs).service(planner);
+    // A queue of 0 means no waiting at all: shed whenever every worker is
+    // busy (tower's buffer needs room for at least one request).
+    let planner = if config.queue == 0 {
+        Shed { inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().map_err(BoxError::from).service(limited)), broken: None }
+    } else {
+        let queued = tower::buffer::Buffer::new(limited, config.queue);
+        Shed { inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().service(queued)), broken: None }
+    };
     let shutdown = async move {
         shutdown.await;
         tracing::info!("shutting down: health NOT_SERVING, draining in-flight requests");
@@ -73,7 +192,11 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
     // stream, and without it Nagle's algorithm holds the small response
     // frames until the client's delayed ACK, ~40 ms per call on Linux.
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(d) = config.default_deadline {
+        builder = builder.timeout(d);
+    }
+    builder
         // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB
         // windows would make the client wait for a window update every
         // 64 KiB.

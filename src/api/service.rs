@@ -1,15 +1,68 @@
 //! The tonic service: validation and planning run on the blocking pool, off
-//! the async runtime's worker threads.
+//! the async runtime's worker threads, and stop when the request is dropped
+//! (its deadline expired or its client went away).
 
 use crate::api::{convert, response};
 use crate::core;
+use crate::core::cancel::{Cancel, CancelOnDrop};
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use tonic::{Request, Response, Status};
+
+/// Per-request size limits, checked before any work on the request.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Limits {
+    /// Most grid cells (`width × height`) a request may carry.
+    pub max_grid_cells: u64,
+    /// Most keyframes a request's graph may carry.
+    pub max_keyframes: usize,
+}
+
+impl Default for Limits {
+    /// 4096 × 4096 cells and 200,000 keyframes: far beyond a building, well
+    /// within the default message size.
+    fn default() -> Self {
+        Self { max_grid_cells: 4096 * 4096, max_keyframes: 200_000 }
+    }
+}
 
 /// The `alc.v1.ActiveLoopClosure` service. Stateless: every request carries
 /// all it needs.
 #[derive(Clone, Copy, Debug, Default)]
-pub struct AlcService;
+pub struct AlcService {
+    limits: Limits,
+}
+
+impl AlcService {
+    /// The service with these per-request limits.
+    pub fn new(limits: Limits) -> Self {
+        Self { limits }
+    }
+
+    /// `RESOURCE_EXHAUSTED`, naming the field, when the request is larger
+    /// than the limits: cheap checks on the undecoded sizes, so an oversized
+    /// request costs no validation or planning.
+    fn check_limits(&self, graph: Option<&proto::PoseGraph>, map: Option<&proto::OccupancyGrid>) -> Result<(), Status> {
+        if let Some(m) = map {
+            let cells = u64::from(m.width) * u64::from(m.height);
+            if cells > self.limits.max_grid_cells {
+                return Err(Status::resource_exhausted(format!(
+                    "map: {} × {} = {cells} cells is more than this server accepts ({}, set by --max-grid-cells)",
+                    m.width, m.height, self.limits.max_grid_cells
+                )));
+            }
+        }
+        if let Some(g) = graph
+            && g.keyframes.len() > self.limits.max_keyframes
+        {
+            return Err(Status::resource_exhausted(format!(
+                "graph.keyframes: {} keyframes is more than this server accepts ({}, set by --max-keyframes)",
+                g.keyframes.len(),
+                self.limits.max_keyframes
+            )));
+        }
+        Ok(())
+    }
+}
 
 /// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
 /// bad input) becomes INTERNAL for this request; the server keeps serving.
@@ -28,7 +81,13 @@ fn rejected(method: &'static str, e: &crate::api::FieldError) {
 /// recovery on a graph whose information the client sent: bad input.
 fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner::PlanError) -> Status {
     use core::covariance::CovarianceError;
-    let core::planner::PlanError::Covariance(e) = e;
+    let e = match e {
+        core::planner::PlanError::Covariance(e) => e,
+        core::planner::PlanError::Cancelled => {
+            tracing::info!(method, "cancelled: deadline expired or client gone");
+            return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
+        }
+    };
     let kfs = p.graph.keyframes();
     let field: crate::api::FieldError = match e {
         CovarianceError::MissingInformation { edge } => crate::api::FieldError::new(
@@ -73,9 +132,15 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ComputeTargetRequest>,
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         let request = request.into_inner();
+        self.check_limits(request.graph.as_ref(), request.map.as_ref())?;
+        // Dropping this future (deadline, disconnect) drops the guard, which
+        // stops the blocking work at its next search expansion.
+        let cancel = Cancel::new();
+        let _guard = CancelOnDrop(cancel.clone());
         let reply = blocking(move || {
             let problem = convert::compute_target_problem(request).inspect_err(|e| rejected("ComputeTarget", e))?;
-            let decision = core::compute_target(&problem).map_err(|e| plan_failed("ComputeTarget", &problem, e))?;
+            let decision = core::planner::compute_target_cancellable(&problem, &cancel)
+                .map_err(|e| plan_failed("ComputeTarget", &problem, e))?;
             planned("ComputeTarget", &problem, &decision);
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
@@ -88,11 +153,14 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ShouldTriggerRequest>,
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         let request = request.into_inner();
+        self.check_limits(request.graph.as_ref(), request.map.as_ref())?;
+        let cancel = Cancel::new();
+        let _guard = CancelOnDrop(cancel.clone());
         let reply = blocking(move || {
             let (problem, seconds) =
                 convert::should_trigger_problem(request).inspect_err(|e| rejected("ShouldTrigger", e))?;
-            let decision =
-                core::should_trigger(&problem, seconds).map_err(|e| plan_failed("ShouldTrigger", &problem, e))?;
+            let decision = core::planner::should_trigger_cancellable(&problem, seconds, &cancel)
+                .map_err(|e| plan_failed("ShouldTrigger", &problem, e))?;
             planned("ShouldTrigger", &problem, &decision.decision);
             tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
             Ok(response::should_trigger_response(&problem.graph, &decision))

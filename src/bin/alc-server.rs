@@ -18,6 +18,41 @@ struct Args {
     /// exiting anyway.
     #[arg(long, env = "ALC_GRACE_PERIOD", default_value_t = 10.0, value_parser = parse_seconds)]
     grace_period: f64,
+
+    /// Threads of the async runtime (network, protocol); planning runs on
+    /// separate blocking threads. Default: the number of CPUs.
+    #[arg(long, env = "ALC_WORKER_THREADS", value_parser = clap::value_parser!(u32).range(1..=1024))]
+    worker_threads: Option<u32>,
+
+    /// Planning requests computed at once. Default: the number of CPUs.
+    #[arg(long, env = "ALC_MAX_JOBS", value_parser = clap::value_parser!(u32).range(1..=4096))]
+    max_jobs: Option<u32>,
+
+    /// Planning requests that may wait for a free job slot; when the queue
+    /// is full, requests are refused at once with RESOURCE_EXHAUSTED.
+    /// Default: twice --max-jobs. 0: never wait.
+    #[arg(long, env = "ALC_QUEUE", value_parser = clap::value_parser!(u32).range(0..=1_000_000))]
+    queue: Option<u32>,
+
+    /// Largest request or response, bytes.
+    #[arg(long, env = "ALC_MAX_MESSAGE_BYTES", default_value_t = alc::server::MAX_MESSAGE_BYTES as u64,
+          value_parser = clap::value_parser!(u64).range(1024..=(1u64 << 31)))]
+    max_message_bytes: u64,
+
+    /// Most grid cells (width × height) per request; larger maps get
+    /// RESOURCE_EXHAUSTED before any work.
+    #[arg(long, env = "ALC_MAX_GRID_CELLS", default_value_t = alc::api::service::Limits::default().max_grid_cells)]
+    max_grid_cells: u64,
+
+    /// Most keyframes per request; larger graphs get RESOURCE_EXHAUSTED
+    /// before any work.
+    #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
+    max_keyframes: usize,
+
+    /// Deadline, seconds, of requests whose client sets none (a shorter
+    /// client deadline wins). 0: none.
+    #[arg(long, env = "ALC_DEFAULT_DEADLINE", default_value_t = 60.0, value_parser = parse_seconds)]
+    default_deadline: f64,
 }
 
 fn parse_seconds(s: &str) -> Result<f64, String> {
@@ -27,9 +62,36 @@ fn parse_seconds(s: &str) -> Result<f64, String> {
     }
 }
 
-#[tokio::main]
-async fn main() -> ExitCode {
+fn main() -> ExitCode {
     let args = Args::parse();
+    let mut runtime = tokio::runtime::Builder::new_multi_thread();
+    runtime.enable_all();
+    if let Some(n) = args.worker_threads {
+        runtime.worker_threads(n as usize);
+    }
+    let defaults = alc::server::ServerConfig::default();
+    let jobs = args.max_jobs.map_or(defaults.max_concurrent_jobs, |n| n as usize);
+    // Planning runs on the blocking pool; the job limit bounds it, and a
+    // few more threads leave room for the runtime's own blocking work.
+    runtime.max_blocking_threads(jobs + 4);
+    let runtime = match runtime.build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("alc-server: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let config = alc::server::ServerConfig {
+        max_concurrent_jobs: jobs,
+        queue: args.queue.map_or(2 * jobs, |n| n as usize),
+        max_message_bytes: args.max_message_bytes as usize,
+        default_deadline: (args.default_deadline > 0.0).then(|| Duration::from_secs_f64(args.default_deadline)),
+        limits: alc::api::service::Limits { max_grid_cells: args.max_grid_cells, max_keyframes: args.max_keyframes },
+    };
+    runtime.block_on(run(args, config))
+}
+
+async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("ALC_LOG").unwrap_or_else(|_| "info".into()),
@@ -44,11 +106,24 @@ async fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    tracing::info!(
+        jobs = config.max_concurrent_jobs,
+        queue = config.queue,
+        max_message_bytes = config.max_message_bytes,
+        max_grid_cells = config.limits.max_grid_cells,
+        max_keyframes = config.limits.max_keyframes,
+        default_deadline_seconds = config.default_deadline.map_or(0.0, |d| d.as_secs_f64()),
+        "configuration"
+    );
+    // Alone on its line: scripts and tests read the address from it.
     tracing::info!("alc-server listening on {addr}");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let mut server = tokio::spawn(alc::server::serve(listener, async {
-        let _ = stopped.await;
-    }));
+    let mut server = tokio::spawn(async move {
+        alc::server::serve_with(listener, &config, async {
+            let _ = stopped.await;
+        })
+        .await
+    });
     let finished = tokio::select! {
         r = &mut server => Some(r),
         () = alc::server::shutdown_signal() => None,

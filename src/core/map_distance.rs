@@ -2,6 +2,7 @@
 //! A* from the `pathfinding` crate (Sec. III).
 
 use crate::core::Point2;
+use crate::core::cancel::Cancel;
 use crate::core::grid::{OccupancyGrid, TraversableGrid};
 use std::cell::Cell;
 use std::cmp::Reverse;
@@ -257,18 +258,33 @@ pub struct MapDistance<'a> {
     calls: u32,
     calls_shared: Cell<u32>,
     line_checked: Cell<u64>,
+    cancel: Option<Cancel>,
 }
 
 impl<'a> MapDistance<'a> {
     /// Searches on `free`, a traversable view of `grid`; blocked endpoints
     /// snap to a free cell within `snap_radius` metres.
     pub fn new(grid: &'a OccupancyGrid, free: &'a TraversableGrid<'a>, snap_radius: f64) -> Self {
-        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0), line_checked: Cell::new(0) }
+        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0), line_checked: Cell::new(0), cancel: None }
     }
 
     /// Grid cells expanded so far over all searches.
     pub fn cells_expanded(&self) -> u64 {
         self.expanded.get()
+    }
+
+    /// Stops every search at its next expansion once `cancel` is set: a
+    /// stopped search reports its goal unreachable, and the caller, who
+    /// knows it cancelled, discards the result.
+    pub fn with_cancel(mut self, cancel: Cancel) -> Self {
+        self.cancel = Some(cancel);
+        self
+    }
+
+    /// Whether the searches were told to stop.
+    #[inline]
+    pub fn cancelled(&self) -> bool {
+        self.cancel.as_ref().is_some_and(Cancel::is_cancelled)
     }
 
     /// Cells of the grid.
@@ -329,9 +345,12 @@ impl<'a> MapDistance<'a> {
         let (gi, gj) = ((goal.cell % w) as i64, (goal.cell / w) as i64);
         let free = self.free;
         let expanded = &self.expanded;
+        let cancel = self.cancel.as_ref();
         let successors = |&n: &usize| {
             expanded.set(expanded.get() + 1);
-            neighbours(free, n)
+            // A cancelled search expands into nothing and so ends at once.
+            let stop = cancel.is_some_and(Cancel::is_cancelled);
+            neighbours(free, n).filter(move |_| !stop)
         };
         let heuristic = |&n: &usize| {
             let dx = ((n % w) as i64 - gi).unsigned_abs();
@@ -365,6 +384,9 @@ impl<'a> MapDistance<'a> {
         tree.rekey(|_| 0);
         std::iter::from_fn(move || {
             while let Some(Reverse((_, Reverse(g), n))) = tree.heap.pop() {
+                if self.cancelled() {
+                    return None;
+                }
                 if tree.is_closed(n) || g != tree.cost(n) {
                     continue;
                 }
@@ -467,6 +489,9 @@ impl<'a> MapDistance<'a> {
             }
             if refute(f) {
                 return Reach::Refuted;
+            }
+            if self.cancelled() {
+                return Reach::Unreachable;
             }
             tree.heap.pop();
             self.expanded.set(self.expanded.get() + 1);

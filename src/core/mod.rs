@@ -15,6 +15,7 @@
 //! | overall target computation | Alg. 3 | [`planner`] |
 //! | trigger threshold | Sec. VI-A | [`trigger`] |
 
+pub mod cancel;
 pub mod candidates;
 pub mod covariance;
 pub mod d_optimality;
@@ -29,6 +30,7 @@ pub mod selection;
 pub mod trigger;
 pub mod uncertainty;
 
+pub use cancel::Cancel;
 pub use candidates::{Candidate, CandidateSource, Lighthouse};
 pub use graph::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
 pub use grid::{OccupancyGrid, Traversability};

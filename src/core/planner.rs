@@ -2,6 +2,7 @@
 //! Sec. VI-A built on it.
 
 use crate::core::Point2;
+use crate::core::cancel::Cancel;
 use crate::core::candidates::{Candidate, CandidateSet, Lighthouse, construct_candidates};
 use crate::core::covariance::CovarianceError;
 use crate::core::graph::PoseGraph;
@@ -131,11 +132,21 @@ pub enum PlanError {
     /// The covariance metric could not recover `Σ_-`.
     #[error(transparent)]
     Covariance(#[from] CovarianceError),
+    /// The caller cancelled the computation ([`Cancel`]); nothing was
+    /// decided.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Alg. 3 with the metric the parameters choose (Eq. 8 or Eqs. 5-6) and the
 /// paper's probability model (Sec. V-B).
 pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> {
+    compute_target_cancellable(problem, &Cancel::new())
+}
+
+/// [`compute_target`] that stops soon after `cancel` is set, with
+/// [`PlanError::Cancelled`]: the searches check it at every expansion.
+pub fn compute_target_cancellable(problem: &PlanningProblem, cancel: &Cancel) -> Result<Decision, PlanError> {
     let started = Instant::now();
     let params = &problem.params;
     let model = TanhExpModel {
@@ -145,19 +156,30 @@ pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> 
     let graph_distance = problem.graph.distances_from_robot();
     // Alg. 3 line 1 (Alg. 1).
     let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, params);
+    if cancel.is_cancelled() {
+        return Err(PlanError::Cancelled);
+    }
     let decision = match params.metric {
-        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, &model),
+        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel),
         MetricKind::NeighborDOptimality => {
             let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
             let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
             if reps.is_empty() {
-                plan(problem, started, &graph_distance, set, &DistanceMetric, &model)
+                plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel)
             } else {
                 let metric = NeighborDOptimality::new(&problem.graph, &in_component, &reps, params.closure_noise)?;
-                plan(problem, started, &graph_distance, set, &metric, &model)
+                if cancel.is_cancelled() {
+                    return Err(PlanError::Cancelled);
+                }
+                plan(problem, started, &graph_distance, set, &metric, &model, cancel)
             }
         }
     };
+    // A cancelled search reports its goals unreachable: whatever it
+    // decided is not an answer.
+    if cancel.is_cancelled() {
+        return Err(PlanError::Cancelled);
+    }
     Ok(decision)
 }
 
@@ -170,7 +192,7 @@ pub fn compute_target_with(
     let started = Instant::now();
     let graph_distance = problem.graph.distances_from_robot();
     let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params);
-    plan(problem, started, &graph_distance, set, metric, model)
+    plan(problem, started, &graph_distance, set, metric, model, &Cancel::new())
 }
 
 /// Alg. 3 lines 2-3 on the candidates of line 1.
@@ -181,6 +203,7 @@ fn plan(
     set: CandidateSet,
     metric: &dyn UncertaintyMetric,
     model: &dyn LoopClosureModel,
+    cancel: &Cancel,
 ) -> Decision {
     let params = &problem.params;
     let disconnected_keyframes =
@@ -216,7 +239,8 @@ fn plan(
     // The grid is prepared only once candidates exist.
     let search_started = Instant::now();
     let free = TraversableGrid::new(&problem.grid, &problem.traversability);
-    let mut search = MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius);
+    let mut search =
+        MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius).with_cancel(cancel.clone());
     let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
     let Some(start) = search.anchor(robot_point) else {
         let outcomes = set.candidates.iter().map(|_| CandidateOutcome::Unreachable).collect();
@@ -387,7 +411,16 @@ pub fn should_trigger(
     problem: &PlanningProblem,
     seconds_since_last_loop_closure: f64,
 ) -> Result<TriggerDecision, PlanError> {
-    let decision = compute_target(problem)?;
+    should_trigger_cancellable(problem, seconds_since_last_loop_closure, &Cancel::new())
+}
+
+/// [`should_trigger`] that stops soon after `cancel` is set.
+pub fn should_trigger_cancellable(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    cancel: &Cancel,
+) -> Result<TriggerDecision, PlanError> {
+    let decision = compute_target_cancellable(problem, cancel)?;
     let threshold = problem.params.trigger_schedule.threshold(seconds_since_last_loop_closure);
     let reduction = decision.target().map(|(_, e)| e.score.reduction);
     let trigger = reduction.is_some_and(|du| trigger::should_trigger(du, threshold));
