@@ -178,8 +178,15 @@ pub async fn serve_with(
     let planner = if config.queue == 0 {
         Shed { inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().map_err(BoxError::from).service(limited)), broken: None }
     } else {
-        let queued = tower::buffer::Buffer::new(limited, config.queue);
-        Shed { inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().service(queued)), broken: None }
+        // Admission is exact at the outer limit (jobs + queue requests in
+        // the system, each holding a permit until its response is done or
+        // dropped); the buffer moves the wait for one of the `jobs` inner
+        // permits into the request's future, and never fills, since the
+        // outer limit admits no more than its bound.
+        let admitted = jobs + config.queue;
+        let queued = tower::buffer::Buffer::new(limited, admitted);
+        let svc = ServiceBuilder::new().load_shed().concurrency_limit(admitted).service(queued);
+        Shed { inner: tower::util::BoxCloneSyncService::new(svc), broken: None }
     };
     let shutdown = async move {
         shutdown.await;

@@ -6,6 +6,7 @@ use crate::api::{convert, response};
 use crate::core;
 use crate::core::cancel::{Cancel, CancelOnDrop};
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use tonic::{Request, Response, Status};
 
 /// Per-request size limits, checked before any work on the request.
@@ -42,14 +43,18 @@ impl AlcService {
     /// than the limits: cheap checks on the undecoded sizes, so an oversized
     /// request costs no validation or planning.
     fn check_limits(&self, graph: Option<&proto::PoseGraph>, map: Option<&proto::OccupancyGrid>) -> Result<(), Status> {
-        if let Some(m) = map {
-            let cells = u64::from(m.width) * u64::from(m.height);
-            if cells > self.limits.max_grid_cells {
-                return Err(Status::resource_exhausted(format!(
-                    "map: {} × {} = {cells} cells is more than this server accepts ({}, set by --max-grid-cells)",
-                    m.width, m.height, self.limits.max_grid_cells
-                )));
-            }
+        // The cells actually sent: a width × height that does not match
+        // them is malformed, and validation says so (INVALID_ARGUMENT).
+        if let Some(m) = map
+            && m.data.len() as u64 > self.limits.max_grid_cells
+        {
+            return Err(Status::resource_exhausted(format!(
+                "map: {} × {} = {} cells is more than this server accepts ({}, set by --max-grid-cells)",
+                m.width,
+                m.height,
+                m.data.len(),
+                self.limits.max_grid_cells
+            )));
         }
         if let Some(g) = graph
             && g.keyframes.len() > self.limits.max_keyframes
@@ -64,9 +69,31 @@ impl AlcService {
     }
 }
 
+/// Planning jobs running right now in this process, on the blocking pool:
+/// a job that keeps running after its request was dropped shows here.
+pub fn running_jobs() -> usize {
+    RUNNING.load(Ordering::Relaxed)
+}
+
+static RUNNING: AtomicUsize = AtomicUsize::new(0);
+
+/// Decrements [`RUNNING`] when a job ends, however it ends.
+struct Running;
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        RUNNING.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 /// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
 /// bad input) becomes INTERNAL for this request; the server keeps serving.
 async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + Send + 'static) -> Result<T, Status> {
+    let work = move || {
+        RUNNING.fetch_add(1, Ordering::Relaxed);
+        let _running = Running;
+        work()
+    };
     tokio::task::spawn_blocking(work).await.map_err(|e| {
         tracing::error!(error = %e, "planning task failed");
         Status::internal("planning failed unexpectedly")

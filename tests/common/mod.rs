@@ -16,10 +16,14 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start() -> Self {
+        Self::start_with(alc::server::ServerConfig::default()).await
+    }
+
+    pub async fn start_with(config: alc::server::ServerConfig) -> Self {
         let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().unwrap()).await.expect("bind");
         let (tx, rx) = oneshot::channel();
         let task = tokio::spawn(async move {
-            alc::server::serve(listener, async {
+            alc::server::serve_with(listener, &config, async {
                 let _ = rx.await;
             })
             .await
@@ -73,4 +77,29 @@ pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeT
         }));
     }
     r
+}
+
+/// A request that takes seconds to plan: exhaustive search (an A* to each
+/// of 91 candidates) on the warehouse map at 2,000 keyframes.
+pub fn slow_request() -> proto::ComputeTargetRequest {
+    use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/warehouse.yaml");
+    let grid = alc::io::ros_map::read_ros_map(std::path::Path::new(path)).expect("warehouse map");
+    let config = ExplorationConfig { target_keyframes: 2000, ..Default::default() };
+    let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
+    let mut request = exploration.request(alc::io::grid_to_proto(&grid));
+    request.parameters.get_or_insert_with(Default::default).strategy = proto::SelectionStrategy::Exhaustive.into();
+    request
+}
+
+/// Polls `done` every 20 ms for up to `seconds`; whether it became true.
+pub async fn eventually(seconds: f64, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(seconds);
+    while std::time::Instant::now() < deadline {
+        if done() {
+            return true;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    done()
 }

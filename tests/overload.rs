@@ -1,0 +1,128 @@
+//! Production behaviour: size limits, load shedding with a bounded queue,
+//! and cancellation of planning when a request's deadline expires. Its own
+//! test binary, because it reads the process-wide count of running
+//! planning jobs.
+
+mod common;
+
+use alc::server::ServerConfig;
+use common::{TestServer, eventually, slow_request};
+use std::time::Duration;
+use tonic::Code;
+
+fn config(jobs: usize, queue: usize) -> ServerConfig {
+    ServerConfig { max_concurrent_jobs: jobs, queue, default_deadline: None, ..Default::default() }
+}
+
+fn with_timeout<T>(message: T, seconds: f64) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    r.set_timeout(Duration::from_secs_f64(seconds));
+    r
+}
+
+/// A deadline that expires mid-search stops the search: the job ends long
+/// before the seconds it would take, and the slot serves the next request.
+/// Then: with one job slot and a queue of one, a third request is shed at
+/// once with RESOURCE_EXHAUSTED while the first runs and the second waits,
+/// and both of those are cancelled by their deadlines, not left running.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
+    let slow = slow_request();
+    let light = alc::scenarios::fig1_loop();
+
+    // Without a deadline the slow request runs for seconds (exhaustive
+    // search over 91 candidates, ~2.6 s in release): check it is slow
+    // enough for what follows to mean anything.
+    let server = TestServer::start_with(config(1, 0)).await;
+    let mut client = server.client().await;
+    let status = client.compute_target(with_timeout(slow.clone(), 0.3)).await.expect_err("deadline");
+    assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
+    // The job saw the cancellation and ended: no planning job is left.
+    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "the cancelled job kept running");
+    // And the single slot serves the next request.
+    let r = client.compute_target(light.clone()).await.expect("served after the cancellation");
+    assert!(r.into_inner().outcome.is_some());
+    server.stop().await;
+
+    // One slot, one place in the queue.
+    let server = TestServer::start_with(config(1, 1)).await;
+    let first = {
+        let mut c = server.client().await;
+        let r = slow.clone();
+        tokio::spawn(async move { c.compute_target(with_timeout(r, 1.5)).await })
+    };
+    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await, "the first job never started");
+    let second = {
+        let mut c = server.client().await;
+        let r = slow.clone();
+        tokio::spawn(async move { c.compute_target(with_timeout(r, 1.5)).await })
+    };
+    // Give the second request time to reach the queue.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut c = server.client().await;
+    let shed = c.compute_target(light.clone()).await.expect_err("shed");
+    assert_eq!(shed.code(), Code::ResourceExhausted, "{shed:?}");
+    assert!(shed.message().contains("overloaded"), "{}", shed.message());
+    // Health and reflection are not behind the queue.
+    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
+    let h = health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("health");
+    assert_eq!(h.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    for task in [first, second] {
+        let status = task.await.unwrap().expect_err("deadline");
+        assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
+    }
+    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "cancelled jobs kept running");
+    let r = c.compute_target(light).await.expect("served once the load is gone");
+    assert!(r.into_inner().outcome.is_some());
+    server.stop().await;
+}
+
+/// Requests beyond the server's size limits are refused before any work,
+/// naming the field and the flag that sets the limit.
+#[tokio::test]
+async fn oversized_requests_are_refused_with_resource_exhausted() {
+    let limits = alc::api::service::Limits { max_grid_cells: 10_000, max_keyframes: 50 };
+    let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
+    let mut client = server.client().await;
+    let request = alc::scenarios::fig1_loop();
+    let map = request.map.as_ref().unwrap();
+    let cells = u64::from(map.width) * u64::from(map.height);
+    assert!(cells > 10_000, "the scenario must exceed the test limit");
+    let status = client.compute_target(request.clone()).await.expect_err("too many cells");
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    assert!(status.message().starts_with("map: ") && status.message().contains("--max-grid-cells"), "{}", status.message());
+
+    let mut small_map = request.clone();
+    small_map.map = Some(alc::scenarios::walled_grid(5.0, 5.0, 0.1, &[]));
+    assert!(small_map.graph.as_ref().unwrap().keyframes.len() > 50);
+    let status = client.compute_target(small_map.clone()).await.expect_err("too many keyframes");
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    assert!(status.message().starts_with("graph.keyframes: "), "{}", status.message());
+    let trigger = alc::scenarios::should_trigger_request(&small_map, 10.0);
+    let status = client.should_trigger(trigger).await.expect_err("too many keyframes");
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    server.stop().await;
+}
+
+/// The core honours a cancelled flag whatever the strategy: nothing is
+/// decided, and without the flag the same problem plans normally.
+#[test]
+fn a_cancelled_computation_returns_cancelled() {
+    use alc::core::planner::{PlanError, compute_target_cancellable, should_trigger_cancellable};
+    let request = alc::scenarios::fig1_loop();
+    let problem = alc::api::convert::compute_target_problem(request).expect("valid");
+    for strategy in [
+        alc::core::SelectionStrategy::BranchAndBound,
+        alc::core::SelectionStrategy::IncrementalBranchAndBound,
+        alc::core::SelectionStrategy::DijkstraSweep,
+        alc::core::SelectionStrategy::Exhaustive,
+    ] {
+        let mut p = problem.clone();
+        p.params.strategy = strategy;
+        let cancel = alc::core::Cancel::new();
+        assert!(compute_target_cancellable(&p, &cancel).is_ok(), "{strategy:?}");
+        cancel.cancel();
+        assert_eq!(compute_target_cancellable(&p, &cancel).unwrap_err(), PlanError::Cancelled, "{strategy:?}");
+        assert_eq!(should_trigger_cancellable(&p, 5.0, &cancel).unwrap_err(), PlanError::Cancelled);
+    }
+}
