@@ -103,3 +103,94 @@ fn rejects_a_bad_listen_address_with_a_clear_message() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("--listen"), "{stderr}");
 }
+
+/// The client retry policy of the README: UNAVAILABLE (no server there), or
+/// a connection that broke under the call (tonic reports UNKNOWN with the
+/// transport or I/O error as its source). Both planning RPCs are stateless
+/// and idempotent, so a retry on another replica is always safe.
+fn retryable(s: &tonic::Status) -> bool {
+    if s.code() == tonic::Code::Unavailable {
+        return true;
+    }
+    let mut source = std::error::Error::source(s);
+    while let Some(e) = source {
+        if e.is::<tonic::transport::Error>() || e.is::<std::io::Error>() {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
+
+/// Scale-out is replicas behind a load balancer: three servers, a client
+/// that sends round-robin over them and retries UNAVAILABLE on the next
+/// replica (the retry policy the README gives), and one replica killed
+/// with SIGKILL while four flows of requests run. No request is lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_replicas_with_client_round_robin_lose_no_request_when_one_is_killed() {
+    use alc::proto::active_loop_closure_client::ActiveLoopClosureClient;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let mut replicas: Vec<(Child, String)> = (0..3).map(|_| start(&["--listen", "127.0.0.1:0"], &[])).collect();
+    let clients: Vec<_> = replicas
+        .iter()
+        .map(|(_, addr)| {
+            let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
+            ActiveLoopClosureClient::new(channel)
+        })
+        .collect();
+    let request = alc::scenarios::fig1_loop();
+    let next = Arc::new(AtomicUsize::new(0));
+    let served: Arc<Vec<AtomicUsize>> = Arc::new((0..3).map(|_| AtomicUsize::new(0)).collect());
+    let retries = Arc::new(AtomicUsize::new(0));
+    let (flows, per_flow) = (4, 30);
+    let mut tasks = Vec::new();
+    for _ in 0..flows {
+        let (clients, request, next, served, retries) =
+            (clients.clone(), request.clone(), next.clone(), served.clone(), retries.clone());
+        tasks.push(tokio::spawn(async move {
+            for _ in 0..per_flow {
+                // Round robin over the replicas; on UNAVAILABLE, the next
+                // one, after a short backoff that doubles.
+                let mut k = next.fetch_add(1, Ordering::Relaxed) % 3;
+                let mut backoff = Duration::from_millis(10);
+                let mut attempts = 0;
+                loop {
+                    match clients[k].clone().compute_target(request.clone()).await {
+                        Ok(r) => {
+                            assert!(r.into_inner().outcome.is_some());
+                            served[k].fetch_add(1, Ordering::Relaxed);
+                            break;
+                        }
+                        Err(s) if retryable(&s) && attempts < 5 => {
+                            retries.fetch_add(1, Ordering::Relaxed);
+                            attempts += 1;
+                            k = (k + 1) % 3;
+                            tokio::time::sleep(backoff).await;
+                            backoff *= 2;
+                        }
+                        Err(s) => panic!("request lost: {s:?}"),
+                    }
+                }
+            }
+        }));
+    }
+    // Kill replica 1 once the flows are under way.
+    while served.iter().map(|s| s.load(Ordering::Relaxed)).sum::<usize>() < 20 {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    replicas[1].0.kill().expect("SIGKILL");
+    replicas[1].0.wait().expect("reap");
+    let killed_at = served[1].load(Ordering::Relaxed);
+    for t in tasks {
+        t.await.expect("flow");
+    }
+    let counts: Vec<usize> = served.iter().map(|s| s.load(Ordering::Relaxed)).collect();
+    assert_eq!(counts.iter().sum::<usize>(), flows * per_flow, "every request served once: {counts:?}");
+    assert!(counts[0] > 0 && counts[2] > 0, "{counts:?}");
+    assert!(counts[1] <= killed_at + flows, "the killed replica kept serving: {counts:?}");
+    assert!(retries.load(Ordering::Relaxed) > 0, "no request met the killed replica");
+    for i in [0, 2] {
+        terminate(&mut replicas[i].0).await;
+    }
+}
