@@ -194,3 +194,59 @@ async fn three_replicas_with_client_round_robin_lose_no_request_when_one_is_kill
         terminate(&mut replicas[i].0).await;
     }
 }
+
+/// `--log-format json`: every line on stderr is one JSON object, and each
+/// request logs a `finished` line inside its span, with the method, the
+/// request's size and the outcome as a gRPC code.
+#[tokio::test]
+async fn json_logs_carry_one_span_per_request_with_size_and_outcome() {
+    let log = std::env::temp_dir().join(format!("alc-json-log-{}.jsonl", std::process::id()));
+    let file = std::fs::File::create(&log).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_alc-server"))
+        .args(["--listen", "127.0.0.1:0", "--log-format", "json"])
+        .env("ALC_LOG", "info")
+        .stderr(file)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("spawn alc-server");
+    let read_lines = || -> Vec<serde_json::Value> {
+        std::fs::read_to_string(&log)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+            .collect()
+    };
+    let mut addr = None;
+    for _ in 0..1500 {
+        addr = read_lines().iter().find_map(|v| {
+            let m = v["fields"]["message"].as_str()?;
+            Some(m.split_once("listening on ")?.1.to_string())
+        });
+        if addr.is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let addr = addr.expect("alc-server logged no address");
+    let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+    let mut client = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(channel);
+    let request = alc::scenarios::fig1_loop();
+    let keyframes = request.graph.as_ref().unwrap().keyframes.len();
+    client.compute_target(request.clone()).await.expect("planned");
+    let mut bad = request;
+    bad.graph.as_mut().unwrap().robot_keyframe_id = Some(987_654);
+    client.compute_target(bad).await.expect_err("invalid");
+    terminate(&mut child).await;
+    let lines = read_lines();
+    let finished: Vec<&serde_json::Value> =
+        lines.iter().filter(|v| v["fields"]["message"].as_str() == Some("finished")).collect();
+    assert_eq!(finished.len(), 2, "{lines:?}");
+    let outcomes: Vec<&str> = finished.iter().map(|v| v["fields"]["outcome"].as_str().unwrap()).collect();
+    assert_eq!(outcomes, ["Ok", "InvalidArgument"]);
+    for f in finished {
+        assert_eq!(f["span"]["method"].as_str(), Some("ComputeTarget"), "{f}");
+        assert_eq!(f["span"]["keyframes"].as_u64(), Some(keyframes as u64), "{f}");
+        assert!(f["span"]["cells"].as_u64().unwrap() > 0, "{f}");
+    }
+    let _ = std::fs::remove_file(&log);
+}

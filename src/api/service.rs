@@ -100,6 +100,31 @@ async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + 
     })?
 }
 
+/// One span per request: its method and size, and (recorded at the end)
+/// its outcome as a gRPC status code. Every log line of the request
+/// carries these fields.
+fn request_span(method: &'static str, graph: Option<&proto::PoseGraph>, map: Option<&proto::OccupancyGrid>) -> tracing::Span {
+    tracing::info_span!(
+        "request",
+        method,
+        keyframes = graph.map_or(0, |g| g.keyframes.len()),
+        edges = graph.map_or(0, |g| g.edges.len()),
+        cells = map.map_or(0, |m| m.data.len()),
+        outcome = tracing::field::Empty,
+    )
+}
+
+fn outcome(span: &tracing::Span, status: &Status) {
+    let code = format!("{:?}", status.code());
+    span.record("outcome", code.as_str());
+    tracing::info!(parent: span, outcome = code, error = status.message(), "finished");
+}
+
+fn succeeded(span: &tracing::Span) {
+    span.record("outcome", "Ok");
+    tracing::info!(parent: span, outcome = "Ok", "finished");
+}
+
 fn rejected(method: &'static str, e: &crate::api::FieldError) {
     tracing::info!(method, error = %e, "rejected: invalid argument");
 }
@@ -159,19 +184,24 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ComputeTargetRequest>,
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         let request = request.into_inner();
-        self.check_limits(request.graph.as_ref(), request.map.as_ref())?;
+        let span = request_span("ComputeTarget", request.graph.as_ref(), request.map.as_ref());
+        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| outcome(&span, s))?;
         // Dropping this future (deadline, disconnect) drops the guard, which
         // stops the blocking work at its next search expansion.
         let cancel = Cancel::new();
         let _guard = CancelOnDrop(cancel.clone());
+        let job_span = span.clone();
         let reply = blocking(move || {
+            let _in_span = job_span.enter();
             let problem = convert::compute_target_problem(request).inspect_err(|e| rejected("ComputeTarget", e))?;
             let decision = core::planner::compute_target_cancellable(&problem, &cancel)
                 .map_err(|e| plan_failed("ComputeTarget", &problem, e))?;
             planned("ComputeTarget", &problem, &decision);
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
-        .await?;
+        .await
+        .inspect_err(|s| outcome(&span, s))?;
+        succeeded(&span);
         Ok(Response::new(reply))
     }
 
@@ -180,10 +210,13 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ShouldTriggerRequest>,
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         let request = request.into_inner();
-        self.check_limits(request.graph.as_ref(), request.map.as_ref())?;
+        let span = request_span("ShouldTrigger", request.graph.as_ref(), request.map.as_ref());
+        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| outcome(&span, s))?;
         let cancel = Cancel::new();
         let _guard = CancelOnDrop(cancel.clone());
+        let job_span = span.clone();
         let reply = blocking(move || {
+            let _in_span = job_span.enter();
             let (problem, seconds) =
                 convert::should_trigger_problem(request).inspect_err(|e| rejected("ShouldTrigger", e))?;
             let decision = core::planner::should_trigger_cancellable(&problem, seconds, &cancel)
@@ -192,7 +225,9 @@ impl ActiveLoopClosure for AlcService {
             tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
             Ok(response::should_trigger_response(&problem.graph, &decision))
         })
-        .await?;
+        .await
+        .inspect_err(|s| outcome(&span, s))?;
+        succeeded(&span);
         Ok(Response::new(reply))
     }
 }

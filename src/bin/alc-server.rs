@@ -49,10 +49,21 @@ struct Args {
     #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
     max_keyframes: usize,
 
+    /// Log format on stderr: `text` for people, `json` (one object per
+    /// line, with the request span's fields) for log collectors.
+    #[arg(long, env = "ALC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+
     /// Deadline, seconds, of requests whose client sets none (a shorter
     /// client deadline wins). 0: none.
     #[arg(long, env = "ALC_DEFAULT_DEADLINE", default_value_t = 60.0, value_parser = parse_seconds)]
     default_deadline: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
 }
 
 fn parse_seconds(s: &str) -> Result<f64, String> {
@@ -92,13 +103,12 @@ fn main() -> ExitCode {
 }
 
 async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("ALC_LOG").unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    let filter = tracing_subscriber::EnvFilter::try_from_env("ALC_LOG").unwrap_or_else(|_| "info".into());
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match args.log_format {
+        LogFormat::Text => logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init(),
+        LogFormat::Json => logs.json().with_current_span(true).init(),
+    }
     let (listener, addr) = match alc::server::bind(args.listen).await {
         Ok(bound) => bound,
         Err(e) => {
