@@ -10,6 +10,9 @@ use common::{TestServer, eventually, slow_request};
 use std::time::Duration;
 use tonic::Code;
 
+/// The tests that count running jobs take turns: the count is per process.
+static JOBS_GAUGE: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn config(jobs: usize, queue: usize) -> ServerConfig {
     ServerConfig { max_concurrent_jobs: jobs, queue, default_deadline: None, ..Default::default() }
 }
@@ -27,6 +30,7 @@ fn with_timeout<T>(message: T, seconds: f64) -> tonic::Request<T> {
 /// and both of those are cancelled by their deadlines, not left running.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
+    let _turn = JOBS_GAUGE.lock().await;
     let slow = slow_request();
     let light = alc::scenarios::fig1_loop();
 
@@ -125,4 +129,49 @@ fn a_cancelled_computation_returns_cancelled() {
         assert_eq!(compute_target_cancellable(&p, &cancel).unwrap_err(), PlanError::Cancelled, "{strategy:?}");
         assert_eq!(should_trigger_cancellable(&p, 5.0, &cancel).unwrap_err(), PlanError::Cancelled);
     }
+}
+
+/// Graceful shutdown: once it begins, health says NOT_SERVING and new calls
+/// are refused, while the request already planning completes normally.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
+    let _turn = JOBS_GAUGE.lock().await;
+    use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
+    let server = TestServer::start_with(config(2, 2)).await;
+    let addr = server.addr;
+    // Seconds of planning: certainly still in flight when shutdown begins.
+    let slow = slow_request();
+    let in_flight = {
+        let mut c = server.client().await;
+        tokio::spawn(async move { c.compute_target(slow).await })
+    };
+    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await, "never started");
+    let mut health = HealthClient::new(server.channel().await);
+    let stopping = tokio::spawn(server.stop());
+    let not_serving = async {
+        for _ in 0..250 {
+            match health.check(HealthCheckRequest { service: "alc.v1.ActiveLoopClosure".into() }).await {
+                Ok(r) if r.get_ref().status == ServingStatus::NotServing as i32 => return true,
+                Err(_) => return true, // the connection already went away: not serving either
+                _ => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        }
+        false
+    };
+    assert!(not_serving.await, "health never left SERVING");
+    assert_eq!(alc::api::service::running_jobs(), 1, "the in-flight job must still be running here");
+    // A new call is refused: the connection fails, or never completes its
+    // handshake while the server drains, or the call fails.
+    let attempt = async {
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await?;
+        let mut c = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(channel);
+        c.compute_target(alc::scenarios::fig1_loop()).await.map_err(|s| Box::new(s) as Box<dyn std::error::Error>)?;
+        Ok::<(), Box<dyn std::error::Error>>(())
+    };
+    if let Ok(result) = tokio::time::timeout(Duration::from_millis(500), attempt).await {
+        assert!(result.is_err(), "a new call was served during shutdown");
+    }
+    let response = in_flight.await.unwrap().expect("the in-flight request completes");
+    assert!(response.into_inner().outcome.is_some());
+    stopping.await.unwrap();
 }
