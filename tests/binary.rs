@@ -250,3 +250,20 @@ async fn json_logs_carry_one_span_per_request_with_size_and_outcome() {
     }
     let _ = std::fs::remove_file(&log);
 }
+
+/// `--health-check` asks the server at `--listen` over the gRPC health
+/// protocol: success while it serves, failure where nothing listens. The
+/// container images use it as their health check.
+#[tokio::test]
+async fn health_check_flag_reports_serving_and_failure() {
+    let (mut child, addr) = start(&["--listen", "127.0.0.1:0"], &[]);
+    let check = |addr: &str| {
+        Command::new(env!("CARGO_BIN_EXE_alc-server")).args(["--health-check", "--listen", addr]).output().unwrap()
+    };
+    let ok = check(&addr);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    terminate(&mut child).await;
+    let down = check(&addr);
+    assert!(!down.status.success());
+    assert!(String::from_utf8_lossy(&down.stderr).contains(&addr), "{}", String::from_utf8_lossy(&down.stderr));
+}

@@ -49,6 +49,12 @@ struct Args {
     #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
     max_keyframes: usize,
 
+    /// Instead of serving: ask the server at --listen (a wildcard address
+    /// means this host) whether it is SERVING, by the gRPC health protocol,
+    /// and exit 0 if so, 1 if not. For container health checks.
+    #[arg(long)]
+    health_check: bool,
+
     /// Log format on stderr: `text` for people, `json` (one object per
     /// line, with the request span's fields) for log collectors.
     #[arg(long, env = "ALC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
@@ -99,7 +105,39 @@ fn main() -> ExitCode {
         default_deadline: (args.default_deadline > 0.0).then(|| Duration::from_secs_f64(args.default_deadline)),
         limits: alc::api::service::Limits { max_grid_cells: args.max_grid_cells, max_keyframes: args.max_keyframes },
     };
+    if args.health_check {
+        return runtime.block_on(health_check(args.listen));
+    }
     runtime.block_on(run(args, config))
+}
+
+async fn health_check(listen: SocketAddr) -> ExitCode {
+    use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
+    let mut addr = listen;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(if addr.is_ipv6() { std::net::Ipv6Addr::LOCALHOST.into() } else { std::net::Ipv4Addr::LOCALHOST.into() });
+    }
+    let check = async {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?.connect().await?;
+        let request = HealthCheckRequest { service: alc::server::SERVICE_NAME.into() };
+        let status = HealthClient::new(channel).check(request).await?.into_inner().status;
+        Ok::<bool, Box<dyn std::error::Error>>(status == ServingStatus::Serving as i32)
+    };
+    match tokio::time::timeout(Duration::from_secs(3), check).await {
+        Ok(Ok(true)) => ExitCode::SUCCESS,
+        Ok(Ok(false)) => {
+            eprintln!("alc-server at {addr} is not serving");
+            ExitCode::FAILURE
+        }
+        Ok(Err(e)) => {
+            eprintln!("alc-server at {addr}: health check failed: {e}");
+            ExitCode::FAILURE
+        }
+        Err(_) => {
+            eprintln!("alc-server at {addr}: no answer within 3 s");
+            ExitCode::FAILURE
+        }
+    }
 }
 
 async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
