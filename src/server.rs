@@ -67,6 +67,51 @@ pub struct ServerConfig {
     pub default_deadline: Option<Duration>,
     /// Per-request size limits.
     pub limits: Limits,
+    /// Serve TLS instead of plaintext. Default: plaintext.
+    pub tls: Option<TlsFiles>,
+    /// When set, planning calls must carry `authorization: Bearer <token>`
+    /// or get UNAUTHENTICATED; health and reflection stay open for probes.
+    pub auth_token: Option<String>,
+}
+
+/// TLS material, PEM-encoded.
+#[derive(Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    /// The server's certificate chain.
+    pub cert: Vec<u8>,
+    /// The server's private key.
+    pub key: Vec<u8>,
+    /// When set, mutual TLS: clients must present a certificate that this
+    /// CA signed, or the handshake fails.
+    pub client_ca: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for TlsFiles {
+    /// Never prints the key.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlsFiles").field("mutual", &self.client_ca.is_some()).finish_non_exhaustive()
+    }
+}
+
+/// The bearer-token check of [`ServerConfig::auth_token`], as a tonic
+/// interceptor on the planning service. Constant-time comparison, so the
+/// token cannot be guessed byte by byte from response times.
+#[derive(Clone)]
+struct TokenCheck(Option<std::sync::Arc<Vec<u8>>>);
+
+impl tonic::service::Interceptor for TokenCheck {
+    fn call(&mut self, request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        let Some(expected) = &self.0 else { return Ok(request) };
+        let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
+        let token = given.strip_prefix(b"Bearer ").unwrap_or_default();
+        let same = token.len() == expected.len() && token.iter().zip(expected.iter()).fold(0u8, |d, (a, b)| d | (a ^ b)) == 0;
+        if same {
+            Ok(request)
+        } else {
+            tracing::info!("refused: missing or wrong bearer token");
+            Err(tonic::Status::unauthenticated("missing or wrong bearer token (metadata `authorization: Bearer <token>`)"))
+        }
+    }
 }
 
 impl Default for ServerConfig {
@@ -78,6 +123,8 @@ impl Default for ServerConfig {
             max_message_bytes: MAX_MESSAGE_BYTES,
             default_deadline: Some(Duration::from_secs(60)),
             limits: Limits::default(),
+            tls: None,
+            auth_token: None,
         }
     }
 }
@@ -168,11 +215,16 @@ pub async fn serve_with(
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
+    let token = TokenCheck(config.auth_token.as_ref().map(|t| std::sync::Arc::new(t.as_bytes().to_vec())));
     let planner = ActiveLoopClosureServer::new(AlcService::new(config.limits))
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
+    let planner = tonic::service::interceptor::InterceptedService::new(planner, token);
     let jobs = config.max_concurrent_jobs.max(1);
-    let limited = ServiceBuilder::new().concurrency_limit(jobs).service(planner);
+    let limited = ServiceBuilder::new()
+        .concurrency_limit(jobs)
+        .map_response(|r: http::Response<_>| r.map(tonic::body::Body::new))
+        .service(planner);
     // A queue of 0 means no waiting at all: shed whenever every worker is
     // busy (tower's buffer needs room for at least one request).
     let planner = if config.queue == 0 {
@@ -200,6 +252,14 @@ pub async fn serve_with(
     // frames until the client's delayed ACK, ~40 ms per call on Linux.
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &config.tls {
+        let mut t = tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(&tls.cert, &tls.key));
+        if let Some(ca) = &tls.client_ca {
+            t = t.client_ca_root(tonic::transport::Certificate::from_pem(ca));
+        }
+        builder = builder.tls_config(t)?;
+    }
     if let Some(d) = config.default_deadline {
         builder = builder.timeout(d);
     }

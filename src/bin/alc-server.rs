@@ -55,6 +55,25 @@ struct Args {
     #[arg(long)]
     health_check: bool,
 
+    /// PEM certificate chain: serve TLS (needs --tls-key).
+    #[arg(long, env = "ALC_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<std::path::PathBuf>,
+
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "ALC_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<std::path::PathBuf>,
+
+    /// PEM CA certificate: mutual TLS, clients must present a certificate
+    /// it signed (needs --tls-cert).
+    #[arg(long, env = "ALC_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<std::path::PathBuf>,
+
+    /// File holding a bearer token: planning calls must send
+    /// `authorization: Bearer <token>` (health and reflection stay open).
+    /// Leading and trailing whitespace in the file is ignored.
+    #[arg(long, env = "ALC_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<std::path::PathBuf>,
+
     /// Log format on stderr: `text` for people, `json` (one object per
     /// line, with the request span's fields) for log collectors.
     #[arg(long, env = "ALC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
@@ -98,7 +117,42 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    let read = |what: &str, path: &std::path::Path| {
+        std::fs::read(path).map_err(|e| format!("alc-server: cannot read the {what} {}: {e}", path.display()))
+    };
+    let secrets = (|| -> Result<_, String> {
+        let tls = match (&args.tls_cert, &args.tls_key) {
+            (Some(cert), Some(key)) => Some(alc::server::TlsFiles {
+                cert: read("TLS certificate", cert)?,
+                key: read("TLS key", key)?,
+                client_ca: args.tls_client_ca.as_deref().map(|p| read("client CA", p)).transpose()?,
+            }),
+            _ => None,
+        };
+        let token = match &args.auth_token_file {
+            Some(p) => {
+                let t = String::from_utf8(read("auth token file", p)?)
+                    .map_err(|_| format!("alc-server: the auth token file {} is not UTF-8", p.display()))?;
+                let t = t.trim().to_string();
+                if t.is_empty() {
+                    return Err(format!("alc-server: the auth token file {} is empty", p.display()));
+                }
+                Some(t)
+            }
+            None => None,
+        };
+        Ok((tls, token))
+    })();
+    let (tls, auth_token) = match secrets {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("{e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let config = alc::server::ServerConfig {
+        tls,
+        auth_token,
         max_concurrent_jobs: jobs,
         queue: args.queue.map_or(2 * jobs, |n| n as usize),
         max_message_bytes: args.max_message_bytes as usize,

@@ -1,0 +1,112 @@
+//! TLS, mutual TLS and the bearer token, with certificates generated at test
+//! time by rcgen: accepted with the right credentials, refused without.
+
+mod common;
+
+use alc::proto::active_loop_closure_client::ActiveLoopClosureClient;
+use alc::server::{ServerConfig, TlsFiles};
+use common::TestServer;
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+use tonic::Code;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+
+struct Pki {
+    ca_pem: String,
+    issuer: CertifiedIssuer<'static, KeyPair>,
+}
+
+impl Pki {
+    fn new() -> Self {
+        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        let issuer = CertifiedIssuer::self_signed(params, KeyPair::generate().unwrap()).unwrap();
+        Self { ca_pem: issuer.pem(), issuer }
+    }
+
+    /// A certificate and key for `names`, signed by this CA.
+    fn leaf(&self, names: &[&str]) -> (String, String) {
+        let key = KeyPair::generate().unwrap();
+        let params = CertificateParams::new(names.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap();
+        let cert = params.signed_by(&key, &self.issuer).unwrap();
+        (cert.pem(), key.serialize_pem())
+    }
+}
+
+async fn tls_channel(server: &TestServer, ca: &str, identity: Option<&(String, String)>) -> Result<Channel, tonic::transport::Error> {
+    let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)).domain_name("localhost");
+    if let Some((cert, key)) = identity {
+        tls = tls.identity(Identity::from_pem(cert, key));
+    }
+    Channel::from_shared(format!("https://{}", server.addr)).unwrap().tls_config(tls)?.connect().await
+}
+
+async fn plan(channel: Channel) -> Result<(), tonic::Status> {
+    ActiveLoopClosureClient::new(channel).compute_target(alc::scenarios::fig1_loop()).await.map(|_| ())
+}
+
+#[tokio::test]
+async fn tls_serves_verified_clients_and_plaintext_is_refused() {
+    let pki = Pki::new();
+    let (cert, key) = pki.leaf(&["localhost"]);
+    let tls = TlsFiles { cert: cert.into_bytes(), key: key.into_bytes(), client_ca: None };
+    let server = TestServer::start_with(ServerConfig { tls: Some(tls), ..Default::default() }).await;
+    plan(tls_channel(&server, &pki.ca_pem, None).await.expect("TLS handshake")).await.expect("planned over TLS");
+    // A client that trusts another CA refuses the server.
+    let other = Pki::new();
+    let refused = match tls_channel(&server, &other.ca_pem, None).await {
+        Err(_) => true,
+        Ok(c) => plan(c).await.is_err(),
+    };
+    assert!(refused, "a client trusting another CA got through");
+    // Plaintext against the TLS port fails.
+    let plain = match Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await {
+        Err(_) => true,
+        Ok(c) => plan(c).await.is_err(),
+    };
+    assert!(plain, "plaintext was served on the TLS port");
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn mutual_tls_requires_a_client_certificate_from_the_ca() {
+    let pki = Pki::new();
+    let (cert, key) = pki.leaf(&["localhost"]);
+    let tls = TlsFiles { cert: cert.into_bytes(), key: key.into_bytes(), client_ca: Some(pki.ca_pem.clone().into_bytes()) };
+    let server = TestServer::start_with(ServerConfig { tls: Some(tls), ..Default::default() }).await;
+    let client = pki.leaf(&["robot-7"]);
+    plan(tls_channel(&server, &pki.ca_pem, Some(&client)).await.expect("mTLS handshake")).await.expect("planned");
+    for identity in [None, Some(Pki::new().leaf(&["intruder"]))] {
+        let refused = match tls_channel(&server, &pki.ca_pem, identity.as_ref()).await {
+            Err(_) => true,
+            Ok(c) => plan(c).await.is_err(),
+        };
+        assert!(refused, "a client without a certificate from the CA got through");
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn the_bearer_token_guards_planning_but_not_health() {
+    let server = TestServer::start_with(ServerConfig { auth_token: Some("s3cret-fleet".into()), ..Default::default() }).await;
+    let channel = server.channel().await;
+    let call = |token: Option<&str>| {
+        let channel = channel.clone();
+        let token = token.map(str::to_string);
+        async move {
+            let mut request = tonic::Request::new(alc::scenarios::fig1_loop());
+            if let Some(t) = token {
+                request.metadata_mut().insert("authorization", t.parse().unwrap());
+            }
+            ActiveLoopClosureClient::new(channel).compute_target(request).await.map(|_| ())
+        }
+    };
+    for bad in [None, Some("Bearer wrong"), Some("s3cret-fleet"), Some("Bearer s3cret-flee"), Some("Bearer s3cret-fleet2")] {
+        let status = call(bad).await.expect_err("refused");
+        assert_eq!(status.code(), Code::Unauthenticated, "{bad:?}");
+    }
+    call(Some("Bearer s3cret-fleet")).await.expect("accepted with the token");
+    let health = HealthClient::new(channel.clone()).check(HealthCheckRequest { service: String::new() }).await;
+    assert!(health.is_ok(), "probes need no token");
+    server.stop().await;
+}
