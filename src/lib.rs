@@ -9,6 +9,7 @@ pub mod api;
 pub mod core;
 pub mod experiments;
 pub mod io;
+pub mod metrics;
 pub mod scenarios;
 pub mod server;
 

@@ -180,7 +180,12 @@ where
             return Box::pin(async move { Ok(overload_status(&**e).into_http()) });
         }
         let response = self.inner.call(request);
-        Box::pin(async move { Ok(response.await.unwrap_or_else(|e| overload_status(&*e).into_http())) })
+        Box::pin(async move {
+            let admitted = crate::metrics::Admitted::new();
+            let answer = response.await;
+            drop(admitted);
+            Ok(answer.unwrap_or_else(|e| overload_status(&*e).into_http()))
+        })
     }
 }
 
@@ -189,6 +194,7 @@ where
 fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic::Status {
     if e.is::<tower::load_shed::error::Overloaded>() {
         tracing::warn!("shed a request: every planning worker is busy and the queue is full");
+        crate::metrics::shed();
         tonic::Status::resource_exhausted("server overloaded: every planning worker is busy and the queue is full; retry with backoff")
     } else {
         tracing::error!(error = %e, "planning queue failed");

@@ -114,13 +114,15 @@ fn request_span(method: &'static str, graph: Option<&proto::PoseGraph>, map: Opt
     )
 }
 
-fn outcome(span: &tracing::Span, status: &Status) {
+fn outcome(span: &tracing::Span, method: &'static str, started: std::time::Instant, status: &Status) {
+    crate::metrics::call_finished(method, status.code(), started.elapsed().as_secs_f64());
     let code = format!("{:?}", status.code());
     span.record("outcome", code.as_str());
     tracing::info!(parent: span, outcome = code, error = status.message(), "finished");
 }
 
-fn succeeded(span: &tracing::Span) {
+fn succeeded(span: &tracing::Span, method: &'static str, started: std::time::Instant) {
+    crate::metrics::call_finished(method, tonic::Code::Ok, started.elapsed().as_secs_f64());
     span.record("outcome", "Ok");
     tracing::info!(parent: span, outcome = "Ok", "finished");
 }
@@ -184,8 +186,10 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ComputeTargetRequest>,
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         let request = request.into_inner();
+        let started = std::time::Instant::now();
         let span = request_span("ComputeTarget", request.graph.as_ref(), request.map.as_ref());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| outcome(&span, s))?;
+        self.check_limits(request.graph.as_ref(), request.map.as_ref())
+            .inspect_err(|s| outcome(&span, "ComputeTarget", started, s))?;
         // Dropping this future (deadline, disconnect) drops the guard, which
         // stops the blocking work at its next search expansion.
         let cancel = Cancel::new();
@@ -200,8 +204,8 @@ impl ActiveLoopClosure for AlcService {
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
         .await
-        .inspect_err(|s| outcome(&span, s))?;
-        succeeded(&span);
+        .inspect_err(|s| outcome(&span, "ComputeTarget", started, s))?;
+        succeeded(&span, "ComputeTarget", started);
         Ok(Response::new(reply))
     }
 
@@ -210,8 +214,10 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ShouldTriggerRequest>,
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         let request = request.into_inner();
+        let started = std::time::Instant::now();
         let span = request_span("ShouldTrigger", request.graph.as_ref(), request.map.as_ref());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| outcome(&span, s))?;
+        self.check_limits(request.graph.as_ref(), request.map.as_ref())
+            .inspect_err(|s| outcome(&span, "ShouldTrigger", started, s))?;
         let cancel = Cancel::new();
         let _guard = CancelOnDrop(cancel.clone());
         let job_span = span.clone();
@@ -226,8 +232,8 @@ impl ActiveLoopClosure for AlcService {
             Ok(response::should_trigger_response(&problem.graph, &decision))
         })
         .await
-        .inspect_err(|s| outcome(&span, s))?;
-        succeeded(&span);
+        .inspect_err(|s| outcome(&span, "ShouldTrigger", started, s))?;
+        succeeded(&span, "ShouldTrigger", started);
         Ok(Response::new(reply))
     }
 }

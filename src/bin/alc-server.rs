@@ -74,6 +74,11 @@ struct Args {
     #[arg(long, env = "ALC_AUTH_TOKEN_FILE")]
     auth_token_file: Option<std::path::PathBuf>,
 
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this
+    /// address. Default: no metrics endpoint.
+    #[arg(long, env = "ALC_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+
     /// Log format on stderr: `text` for people, `json` (one object per
     /// line, with the request span's fields) for log collectors.
     #[arg(long, env = "ALC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
@@ -219,6 +224,23 @@ async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
     );
     // Alone on its line: scripts and tests read the address from it.
     tracing::info!("alc-server listening on {addr}");
+    if let Some(metrics_addr) = args.metrics_listen {
+        match tokio::net::TcpListener::bind(metrics_addr).await {
+            Ok(l) => {
+                let local = l.local_addr().map_or_else(|_| metrics_addr.to_string(), |a| a.to_string());
+                tracing::info!("metrics on http://{local}/metrics");
+                tokio::spawn(async move {
+                    if let Err(e) = alc::metrics::serve(l, std::future::pending()).await {
+                        tracing::error!("metrics endpoint failed: {e}");
+                    }
+                });
+            }
+            Err(e) => {
+                tracing::error!("cannot listen for metrics on {metrics_addr}: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    }
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let mut server = tokio::spawn(async move {
         alc::server::serve_with(listener, &config, async {

@@ -1,0 +1,120 @@
+//! Prometheus metrics, served as text on a separate HTTP port
+//! (`--metrics-listen`), with the official `prometheus-client` crate.
+//!
+//! | metric | type | labels | meaning |
+//! | --- | --- | --- | --- |
+//! | `alc_requests_total` | counter | `method`, `code` | finished planning calls by gRPC code |
+//! | `alc_request_duration_seconds` | histogram | `method` | planning call time, from its start on a worker to its answer |
+//! | `alc_shed_total` | counter | | calls refused with RESOURCE_EXHAUSTED because every worker was busy and the queue full |
+//! | `alc_jobs_running` | gauge | | planning jobs running now |
+//! | `alc_queue_depth` | gauge | | planning calls admitted and waiting for a worker |
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicI64, Ordering};
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct CallLabels {
+    method: &'static str,
+    code: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct MethodLabels {
+    method: &'static str,
+}
+
+struct Metrics {
+    registry: Registry,
+    requests: Family<CallLabels, Counter>,
+    durations: Family<MethodLabels, Histogram>,
+    shed: Counter,
+    running: Gauge,
+    queued: Gauge,
+}
+
+/// Calls admitted past load shedding and not yet answered.
+static ADMITTED: AtomicI64 = AtomicI64::new(0);
+
+fn metrics() -> &'static Metrics {
+    static METRICS: OnceLock<Metrics> = OnceLock::new();
+    METRICS.get_or_init(|| {
+        let mut registry = Registry::default();
+        let requests = Family::<CallLabels, Counter>::default();
+        // 0.5 ms to ~16 s.
+        let durations =
+            Family::<MethodLabels, Histogram>::new_with_constructor(|| Histogram::new(exponential_buckets(0.0005, 2.0, 16)));
+        let (shed, running, queued) = (Counter::default(), Gauge::default(), Gauge::default());
+        registry.register("alc_requests", "Finished planning calls by method and gRPC code", requests.clone());
+        registry.register("alc_request_duration_seconds", "Planning call time on a worker, seconds", durations.clone());
+        registry.register("alc_shed", "Calls refused because every worker was busy and the queue full", shed.clone());
+        registry.register("alc_jobs_running", "Planning jobs running now", running.clone());
+        registry.register("alc_queue_depth", "Planning calls admitted and waiting for a worker", queued.clone());
+        Metrics { registry, requests, durations, shed, running, queued }
+    })
+}
+
+/// Records a finished planning call.
+pub fn call_finished(method: &'static str, code: tonic::Code, seconds: f64) {
+    let m = metrics();
+    m.requests.get_or_create(&CallLabels { method, code: format!("{code:?}") }).inc();
+    m.durations.get_or_create(&MethodLabels { method }).observe(seconds);
+}
+
+/// Records a shed call.
+pub fn shed() {
+    metrics().shed.inc();
+}
+
+/// A call passed load shedding; dropped when it is answered (or abandoned).
+pub struct Admitted(());
+
+impl Admitted {
+    /// Counts one more admitted call.
+    pub fn new() -> Self {
+        ADMITTED.fetch_add(1, Ordering::Relaxed);
+        Self(())
+    }
+}
+
+impl Default for Admitted {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for Admitted {
+    fn drop(&mut self) {
+        ADMITTED.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The metrics in Prometheus text format.
+pub fn render() -> String {
+    let m = metrics();
+    let running = crate::api::service::running_jobs() as i64;
+    m.running.set(running);
+    m.queued.set((ADMITTED.load(Ordering::Relaxed) - running).max(0));
+    let mut out = String::new();
+    // Writing to a String cannot fail.
+    let _ = prometheus_client::encoding::text::encode(&mut out, &m.registry);
+    out
+}
+
+/// Serves `GET /metrics` on `listener` until `shutdown` completes.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    use axum::http::header::CONTENT_TYPE;
+    let app = axum::Router::new().route(
+        "/metrics",
+        axum::routing::get(|| async { ([(CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], render()) }),
+    );
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}

@@ -1,0 +1,65 @@
+//! Prometheus metrics on their own HTTP port: request counts by method and
+//! code, latency histograms, shed count, jobs running and queue depth. Its
+//! own test binary: the metrics are per process.
+
+mod common;
+
+use alc::server::ServerConfig;
+use common::{TestServer, eventually, slow_request};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+async fn scrape(addr: std::net::SocketAddr) -> String {
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: alc\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    assert!(out.contains("text/plain; version=0.0.4"), "{out}");
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_count_calls_codes_latency_and_shedding() {
+    let server =
+        TestServer::start_with(ServerConfig { max_concurrent_jobs: 1, queue: 0, default_deadline: None, ..Default::default() }).await;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let metrics_addr = listener.local_addr().unwrap();
+    tokio::spawn(alc::metrics::serve(listener, std::future::pending()));
+
+    let mut client = server.client().await;
+    let good = alc::scenarios::fig1_loop();
+    client.compute_target(good.clone()).await.expect("planned");
+    let mut bad = good.clone();
+    bad.graph.as_mut().unwrap().robot_keyframe_id = Some(424_242);
+    client.compute_target(bad).await.expect_err("invalid");
+    client.should_trigger(alc::scenarios::should_trigger_request(&good, 30.0)).await.expect("trigger");
+
+    // One slow call holds the only job slot; the next is shed.
+    let slow = {
+        let mut c = server.client().await;
+        let mut r = tonic::Request::new(slow_request());
+        r.set_timeout(Duration::from_secs(1));
+        tokio::spawn(async move { c.compute_target(r).await })
+    };
+    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await);
+    let during = scrape(metrics_addr).await;
+    assert!(during.contains("alc_jobs_running 1"), "{during}");
+    let shed = client.compute_target(good.clone()).await.expect_err("shed");
+    assert_eq!(shed.code(), tonic::Code::ResourceExhausted);
+    let _ = slow.await.unwrap();
+
+    let text = scrape(metrics_addr).await;
+    for line in [
+        r#"alc_requests_total{method="ComputeTarget",code="Ok"} 1"#,
+        r#"alc_requests_total{method="ComputeTarget",code="InvalidArgument"} 1"#,
+        r#"alc_requests_total{method="ShouldTrigger",code="Ok"} 1"#,
+        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 2"#,
+        "alc_shed_total 1",
+        "# TYPE alc_request_duration_seconds histogram",
+        "# TYPE alc_queue_depth gauge",
+    ] {
+        assert!(text.contains(line), "missing {line:?} in\n{text}");
+    }
+    server.stop().await;
+}
