@@ -49,12 +49,23 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     assert_eq!(shed.code(), tonic::Code::ResourceExhausted);
     let _ = slow.await.unwrap();
 
-    let text = scrape(metrics_addr).await;
+    // The slow call was dropped by its deadline: counted as Cancelled, once
+    // the server has seen the drop.
+    let cancelled = r#"alc_requests_total{method="ComputeTarget",code="Cancelled"} 1"#;
+    let mut text = scrape(metrics_addr).await;
+    for _ in 0..100 {
+        if text.contains(cancelled) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        text = scrape(metrics_addr).await;
+    }
     for line in [
+        cancelled,
         r#"alc_requests_total{method="ComputeTarget",code="Ok"} 1"#,
         r#"alc_requests_total{method="ComputeTarget",code="InvalidArgument"} 1"#,
         r#"alc_requests_total{method="ShouldTrigger",code="Ok"} 1"#,
-        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 2"#,
+        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 3"#,
         "alc_shed_total 1",
         "# TYPE alc_request_duration_seconds histogram",
         "# TYPE alc_queue_depth gauge",

@@ -114,17 +114,49 @@ fn request_span(method: &'static str, graph: Option<&proto::PoseGraph>, map: Opt
     )
 }
 
-fn outcome(span: &tracing::Span, method: &'static str, started: std::time::Instant, status: &Status) {
-    crate::metrics::call_finished(method, status.code(), started.elapsed().as_secs_f64());
-    let code = format!("{:?}", status.code());
-    span.record("outcome", code.as_str());
-    tracing::info!(parent: span, outcome = code, error = status.message(), "finished");
+/// One call's record: when it ends (answered, refused, or dropped by its
+/// deadline or client) it logs a `finished` line in its span and counts in
+/// the metrics, exactly once.
+struct Call {
+    span: tracing::Span,
+    method: &'static str,
+    started: std::time::Instant,
+    finished: std::cell::Cell<bool>,
 }
 
-fn succeeded(span: &tracing::Span, method: &'static str, started: std::time::Instant) {
-    crate::metrics::call_finished(method, tonic::Code::Ok, started.elapsed().as_secs_f64());
-    span.record("outcome", "Ok");
-    tracing::info!(parent: span, outcome = "Ok", "finished");
+impl Call {
+    fn new(method: &'static str, span: tracing::Span) -> Self {
+        Self { span, method, started: std::time::Instant::now(), finished: std::cell::Cell::new(false) }
+    }
+
+    fn finish(&self, code: tonic::Code, error: Option<&str>) {
+        if self.finished.replace(true) {
+            return;
+        }
+        crate::metrics::call_finished(self.method, code, self.started.elapsed().as_secs_f64());
+        let code = format!("{code:?}");
+        self.span.record("outcome", code.as_str());
+        match error {
+            Some(error) => tracing::info!(parent: &self.span, outcome = code, error, "finished"),
+            None => tracing::info!(parent: &self.span, outcome = code, "finished"),
+        }
+    }
+
+    fn failed(&self, status: &Status) {
+        self.finish(status.code(), Some(status.message()));
+    }
+
+    fn ok(&self) {
+        self.finish(tonic::Code::Ok, None);
+    }
+}
+
+impl Drop for Call {
+    /// Dropped unanswered: the deadline expired or the client went away
+    /// (the client sees DEADLINE_EXCEEDED or CANCELLED).
+    fn drop(&mut self) {
+        self.finish(tonic::Code::Cancelled, Some("dropped before an answer: deadline expired or client went away"));
+    }
 }
 
 fn rejected(method: &'static str, e: &crate::api::FieldError) {
@@ -186,10 +218,9 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ComputeTargetRequest>,
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         let request = request.into_inner();
-        let started = std::time::Instant::now();
         let span = request_span("ComputeTarget", request.graph.as_ref(), request.map.as_ref());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref())
-            .inspect_err(|s| outcome(&span, "ComputeTarget", started, s))?;
+        let call = Call::new("ComputeTarget", span.clone());
+        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| call.failed(s))?;
         // Dropping this future (deadline, disconnect) drops the guard, which
         // stops the blocking work at its next search expansion.
         let cancel = Cancel::new();
@@ -204,8 +235,8 @@ impl ActiveLoopClosure for AlcService {
             Ok(response::compute_target_response(&problem.graph, &decision))
         })
         .await
-        .inspect_err(|s| outcome(&span, "ComputeTarget", started, s))?;
-        succeeded(&span, "ComputeTarget", started);
+        .inspect_err(|s| call.failed(s))?;
+        call.ok();
         Ok(Response::new(reply))
     }
 
@@ -214,10 +245,9 @@ impl ActiveLoopClosure for AlcService {
         request: Request<proto::ShouldTriggerRequest>,
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         let request = request.into_inner();
-        let started = std::time::Instant::now();
         let span = request_span("ShouldTrigger", request.graph.as_ref(), request.map.as_ref());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref())
-            .inspect_err(|s| outcome(&span, "ShouldTrigger", started, s))?;
+        let call = Call::new("ShouldTrigger", span.clone());
+        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| call.failed(s))?;
         let cancel = Cancel::new();
         let _guard = CancelOnDrop(cancel.clone());
         let job_span = span.clone();
@@ -232,8 +262,8 @@ impl ActiveLoopClosure for AlcService {
             Ok(response::should_trigger_response(&problem.graph, &decision))
         })
         .await
-        .inspect_err(|s| outcome(&span, "ShouldTrigger", started, s))?;
-        succeeded(&span, "ShouldTrigger", started);
+        .inspect_err(|s| call.failed(s))?;
+        call.ok();
         Ok(Response::new(reply))
     }
 }
