@@ -45,6 +45,15 @@ async fn plan(channel: Channel) -> Result<(), tonic::Status> {
     ActiveLoopClosureClient::new(channel).compute_target(alc::scenarios::fig1_loop()).await.map(|_| ())
 }
 
+/// Whether a connection attempt ended without a plan: the handshake failed,
+/// or the call on the connection did.
+async fn refused(connection: Result<Channel, tonic::transport::Error>) -> bool {
+    match connection {
+        Err(_) => true,
+        Ok(c) => plan(c).await.is_err(),
+    }
+}
+
 #[tokio::test]
 async fn tls_serves_verified_clients_and_plaintext_is_refused() {
     let pki = Pki::new();
@@ -54,17 +63,10 @@ async fn tls_serves_verified_clients_and_plaintext_is_refused() {
     plan(tls_channel(&server, &pki.ca_pem, None).await.expect("TLS handshake")).await.expect("planned over TLS");
     // A client that trusts another CA refuses the server.
     let other = Pki::new();
-    let refused = match tls_channel(&server, &other.ca_pem, None).await {
-        Err(_) => true,
-        Ok(c) => plan(c).await.is_err(),
-    };
-    assert!(refused, "a client trusting another CA got through");
+    assert!(refused(tls_channel(&server, &other.ca_pem, None).await).await, "a client trusting another CA got through");
     // Plaintext against the TLS port fails.
-    let plain = match Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await {
-        Err(_) => true,
-        Ok(c) => plan(c).await.is_err(),
-    };
-    assert!(plain, "plaintext was served on the TLS port");
+    let plain = Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await;
+    assert!(refused(plain).await, "plaintext was served on the TLS port");
     server.stop().await;
 }
 
@@ -77,11 +79,8 @@ async fn mutual_tls_requires_a_client_certificate_from_the_ca() {
     let client = pki.leaf(&["robot-7"]);
     plan(tls_channel(&server, &pki.ca_pem, Some(&client)).await.expect("mTLS handshake")).await.expect("planned");
     for identity in [None, Some(Pki::new().leaf(&["intruder"]))] {
-        let refused = match tls_channel(&server, &pki.ca_pem, identity.as_ref()).await {
-            Err(_) => true,
-            Ok(c) => plan(c).await.is_err(),
-        };
-        assert!(refused, "a client without a certificate from the CA got through");
+        let attempt = tls_channel(&server, &pki.ca_pem, identity.as_ref()).await;
+        assert!(refused(attempt).await, "a client without a certificate from the CA got through");
     }
     server.stop().await;
 }
