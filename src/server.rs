@@ -211,7 +211,33 @@ pub async fn serve_with(
     config: &ServerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServerError> {
+    serve_with_health(listener, None, config, shutdown).await
+}
+
+/// [`serve_with`], and when `health_listener` is given, the health service
+/// alone there too, always in plaintext: probes that cannot speak TLS
+/// (Kubernetes' gRPC probes, `alc-server --health-check`) can then check a
+/// TLS server. It reports the same status, NOT_SERVING during the drain,
+/// and stops after the main server.
+pub async fn serve_with_health(
+    listener: TcpListener,
+    health_listener: Option<TcpListener>,
+    config: &ServerConfig,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), ServerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
+    let (stop_health, health_stopped) = tokio::sync::oneshot::channel::<()>();
+    let health_only = health_listener.map(|l| {
+        let service = health_service.clone();
+        let incoming = tonic::transport::server::TcpIncoming::from(l).with_nodelay(Some(true));
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming_shutdown(incoming, async move {
+                    let _ = health_stopped.await;
+                }),
+        )
+    });
     health.set_serving::<ActiveLoopClosureServer<AlcService>>().await;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
@@ -269,7 +295,7 @@ pub async fn serve_with(
     if let Some(d) = config.default_deadline {
         builder = builder.timeout(d);
     }
-    builder
+    let served = builder
         // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB
         // windows would make the client wait for a window update every
         // 64 KiB.
@@ -282,7 +308,15 @@ pub async fn serve_with(
         .add_service(reflection_v1alpha)
         .add_service(planner)
         .serve_with_incoming_shutdown(incoming, shutdown)
-        .await?;
+        .await;
+    let _ = stop_health.send(());
+    if let Some(task) = health_only {
+        match task.await {
+            Ok(r) => r?,
+            Err(e) => tracing::error!("health server task failed: {e}"),
+        }
+    }
+    served?;
     Ok(())
 }
 

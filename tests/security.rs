@@ -109,3 +109,39 @@ async fn the_bearer_token_guards_planning_but_not_health() {
     assert!(health.is_ok(), "probes need no token");
     server.stop().await;
 }
+
+/// With TLS on, a separate plaintext port serves health alone, for probes
+/// that cannot speak TLS; it reports the planner's status and serves
+/// nothing else.
+#[tokio::test]
+async fn a_tls_server_answers_plaintext_health_probes_on_its_health_port() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let pki = Pki::new();
+    let (cert, key) = pki.leaf(&["localhost"]);
+    let config = ServerConfig { tls: Some(TlsFiles { cert: cert.into_bytes(), key: key.into_bytes(), client_ca: None }), ..Default::default() };
+    let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (health_listener, health_addr) = alc::server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(async move {
+        alc::server::serve_with_health(listener, Some(health_listener), &config, async {
+            let _ = stopped.await;
+        })
+        .await
+    });
+    let plain = Channel::from_shared(format!("http://{health_addr}")).unwrap().connect().await.expect("plaintext health port");
+    let status = HealthClient::new(plain.clone())
+        .check(HealthCheckRequest { service: alc::server::SERVICE_NAME.into() })
+        .await
+        .expect("health over plaintext")
+        .into_inner()
+        .status;
+    assert_eq!(status, ServingStatus::Serving as i32);
+    let planning = plan(plain).await.expect_err("the health port serves no planning");
+    assert_eq!(planning.code(), Code::Unimplemented);
+    let main_port = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await;
+    assert!(refused(main_port).await, "plaintext was served on the TLS port");
+    let _ = stop.send(());
+    server.await.unwrap().expect("server");
+    let after = Channel::from_shared(format!("http://{health_addr}")).unwrap().connect().await;
+    assert!(after.is_err(), "the health port outlived the server");
+}

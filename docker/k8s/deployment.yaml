@@ -3,6 +3,10 @@
 # as a pod starts shutting down (health reports NOT_SERVING), so the Service
 # stops sending it requests while in-flight ones drain within the grace
 # period.
+#
+# With TLS (ALC_TLS_CERT/ALC_TLS_KEY from a Secret), kubelet's gRPC probes
+# cannot check the TLS port: set ALC_HEALTH_LISTEN to "[::]:50052" and point
+# both probes at port 50052, which serves health alone in plaintext.
 apiVersion: apps/v1
 kind: Deployment
 metadata:

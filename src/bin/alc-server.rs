@@ -49,11 +49,18 @@ struct Args {
     #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
     max_keyframes: usize,
 
-    /// Instead of serving: ask the server at --listen (a wildcard address
-    /// means this host) whether it is SERVING, by the gRPC health protocol,
-    /// and exit 0 if so, 1 if not. For container health checks.
+    /// Instead of serving: ask the server at --health-listen, or else at
+    /// --listen (a wildcard address means this host), whether it is
+    /// SERVING, by the gRPC health protocol in plaintext, and exit 0 if so,
+    /// 1 if not. For container health checks.
     #[arg(long)]
     health_check: bool,
+
+    /// Also serve the gRPC health service alone on this address, always in
+    /// plaintext, for probes that cannot speak TLS (Kubernetes' gRPC
+    /// probes). Default: health only on --listen.
+    #[arg(long, env = "ALC_HEALTH_LISTEN")]
+    health_listen: Option<SocketAddr>,
 
     /// PEM certificate chain: serve TLS (needs --tls-key).
     #[arg(long, env = "ALC_TLS_CERT", requires = "tls_key")]
@@ -165,12 +172,12 @@ fn main() -> ExitCode {
         limits: alc::api::service::Limits { max_grid_cells: args.max_grid_cells, max_keyframes: args.max_keyframes },
     };
     if args.health_check {
-        return runtime.block_on(health_check(args.listen));
+        return runtime.block_on(health_check(args.health_listen.unwrap_or(args.listen), args.health_listen.is_none() && args.tls_cert.is_some()));
     }
     runtime.block_on(run(args, config))
 }
 
-async fn health_check(listen: SocketAddr) -> ExitCode {
+async fn health_check(listen: SocketAddr, tls_only: bool) -> ExitCode {
     use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
     let mut addr = listen;
     if addr.ip().is_unspecified() {
@@ -190,6 +197,9 @@ async fn health_check(listen: SocketAddr) -> ExitCode {
         }
         Ok(Err(e)) => {
             eprintln!("alc-server at {addr}: health check failed: {e}");
+            if tls_only {
+                eprintln!("the server serves TLS there and --health-check speaks plaintext: set --health-listen (ALC_HEALTH_LISTEN) on both");
+            }
             ExitCode::FAILURE
         }
         Err(_) => {
@@ -241,9 +251,22 @@ async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
             }
         }
     }
+    let health_listener = match args.health_listen {
+        Some(a) => match alc::server::bind(a).await {
+            Ok((l, local)) => {
+                tracing::info!("plaintext health service on {local}");
+                Some(l)
+            }
+            Err(e) => {
+                tracing::error!("cannot listen for health checks on {a}: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+        None => None,
+    };
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let mut server = tokio::spawn(async move {
-        alc::server::serve_with(listener, &config, async {
+        alc::server::serve_with_health(listener, health_listener, &config, async {
             let _ = stopped.await;
         })
         .await
