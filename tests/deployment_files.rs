@@ -1,0 +1,122 @@
+//! The deployment files in `docker/` agree with the binary and with each
+//! other: every `ALC_*` variable they set is one `alc-server` reads, the
+//! Kubernetes objects select the same pods, the probes check the port the
+//! container serves, and the grace periods leave room for the drain.
+//! (No container engine or cluster runs here; `docker/buildah-scratch.sh`
+//! runs the `FROM scratch` image for real.)
+
+use serde_yaml_ng::Value;
+use std::collections::BTreeSet;
+use std::path::Path;
+
+fn read(path: &str) -> String {
+    let full = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
+    std::fs::read_to_string(&full).unwrap_or_else(|e| panic!("{}: {e}", full.display()))
+}
+
+fn yaml(path: &str) -> Value {
+    serde_yaml_ng::from_str(&read(path)).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+/// The environment variables `alc-server --help` documents.
+fn server_env_vars() -> BTreeSet<String> {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_alc-server")).arg("--help").output().unwrap();
+    let help = String::from_utf8(out.stdout).unwrap();
+    let vars: BTreeSet<String> = help.split("[env: ").skip(1).map(|s| s.split('=').next().unwrap().to_string()).collect();
+    assert!(vars.contains("ALC_LISTEN"), "--help lists no environment variables: {help}");
+    vars
+}
+
+/// Every `ALC_…` word in `text`.
+fn alc_words(text: &str) -> BTreeSet<String> {
+    text.split(|c: char| !(c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_'))
+        .filter(|w| w.starts_with("ALC_") && w.len() > 4)
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn every_variable_the_files_and_readme_name_is_one_the_server_reads() {
+    // ALC_LOG is read by the log filter, not by clap.
+    let mut known = server_env_vars();
+    known.insert("ALC_LOG".into());
+    for file in ["docker/Dockerfile", "docker/Dockerfile.scratch", "docker/compose.yaml", "docker/k8s/deployment.yaml"] {
+        for var in alc_words(&read(file)) {
+            assert!(known.contains(&var), "{file} names {var}, which alc-server does not read (it reads {known:?})");
+        }
+    }
+    // The README's configuration table documents exactly the server's
+    // variables (other ALC_ words in the README belong to benches).
+    let readme = read("README.md");
+    let table: String = readme.lines().filter(|l| l.starts_with("| `--")).collect::<Vec<_>>().join("\n");
+    let documented = alc_words(&table);
+    known.remove("ALC_LOG");
+    assert_eq!(documented, known, "the README's configuration table and `alc-server --help` disagree");
+}
+
+fn seconds(v: &Value) -> f64 {
+    match v {
+        Value::Number(n) => n.as_f64().unwrap(),
+        Value::String(s) => s.trim_end_matches('s').parse().unwrap_or_else(|_| panic!("not seconds: {s}")),
+        other => panic!("not seconds: {other:?}"),
+    }
+}
+
+#[test]
+fn kubernetes_objects_select_the_deployment_and_probe_its_grpc_port() {
+    let deployment = yaml("docker/k8s/deployment.yaml");
+    let service = yaml("docker/k8s/service.yaml");
+    let hpa = yaml("docker/k8s/hpa.yaml");
+    let pdb = yaml("docker/k8s/pdb.yaml");
+    assert_eq!(deployment["kind"], "Deployment");
+    let name = &deployment["metadata"]["name"];
+    let labels = &deployment["spec"]["template"]["metadata"]["labels"];
+    assert_eq!(&deployment["spec"]["selector"]["matchLabels"], labels, "the Deployment selects its own pods");
+    assert_eq!(&service["spec"]["selector"], labels, "the Service selects the Deployment's pods");
+    assert_eq!(&pdb["spec"]["selector"]["matchLabels"], labels, "the PodDisruptionBudget covers the Deployment's pods");
+    assert_eq!(&hpa["spec"]["scaleTargetRef"]["name"], name);
+    assert_eq!(hpa["spec"]["scaleTargetRef"]["kind"], "Deployment");
+    let min_available = pdb["spec"]["minAvailable"].as_u64().unwrap();
+    assert!(hpa["spec"]["minReplicas"].as_u64().unwrap() > min_available, "the PDB would block every drain");
+
+    let pod = &deployment["spec"]["template"]["spec"];
+    let container = &pod["containers"][0];
+    let env: Vec<(String, String)> = container["env"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .map(|e| (e["name"].as_str().unwrap().to_string(), e["value"].as_str().unwrap().to_string()))
+        .collect();
+    let var = |n: &str| env.iter().find(|(k, _)| k == n).map(|(_, v)| v.clone());
+    let listen: std::net::SocketAddr = var("ALC_LISTEN").expect("ALC_LISTEN").parse().unwrap();
+    let port = container["ports"][0]["containerPort"].as_u64().unwrap();
+    assert_eq!(u64::from(listen.port()), port, "the container port is the one alc-server listens on");
+    let port_name = &container["ports"][0]["name"];
+    assert_eq!(&service["spec"]["ports"][0]["targetPort"], port_name);
+    for probe in ["readinessProbe", "livenessProbe"] {
+        assert_eq!(container[probe]["grpc"]["port"].as_u64(), Some(port), "{probe} checks the gRPC port");
+    }
+    assert_eq!(container["readinessProbe"]["grpc"]["service"], alc::server::SERVICE_NAME, "readiness follows the planner's status");
+    let grace = var("ALC_GRACE_PERIOD").map_or(10.0, |g| g.parse().unwrap());
+    assert!(seconds(&pod["terminationGracePeriodSeconds"]) > grace, "Kubernetes would SIGKILL before the drain ends");
+}
+
+#[test]
+fn compose_and_dockerfiles_run_the_server_with_room_to_drain() {
+    let compose = yaml("docker/compose.yaml");
+    let alc = &compose["services"]["alc"];
+    assert_eq!(alc["build"]["dockerfile"], "docker/Dockerfile");
+    let grace = alc["environment"].get("ALC_GRACE_PERIOD").map_or(10.0, seconds);
+    assert!(seconds(&alc["stop_grace_period"]) > grace, "compose would SIGKILL before the drain ends");
+    assert!(alc["deploy"]["replicas"].as_u64().unwrap() >= 2);
+    // Envoy routes to the compose service by its name.
+    let envoy = read("docker/envoy.yaml");
+    assert!(envoy.contains("address: alc"), "envoy.yaml does not resolve the `alc` service");
+
+    let dockerfile = read("docker/Dockerfile");
+    let entry = dockerfile.lines().find_map(|l| l.strip_prefix("ENTRYPOINT [\"")).expect("ENTRYPOINT").split('"').next().unwrap().to_string();
+    assert!(dockerfile.contains(&format!("CMD [\"{entry}\", \"--health-check\"]")), "the health check runs the entrypoint's binary");
+    assert!(dockerfile.contains("USER nonroot"), "runs as non-root");
+    let scratch = read("docker/Dockerfile.scratch");
+    assert!(scratch.contains("FROM scratch") && scratch.contains("USER 65532"), "scratch image, non-root");
+}
