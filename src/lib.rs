@@ -4,12 +4,16 @@
 //! * [`api`] — the protobuf adapter: validation, conversion, the tonic
 //!   service.
 //! * [`server`] — the server: reflection, health, shutdown.
+//! * [`client`] — a client for robot code and the `alc` CLI.
+//! * [`render`] — a decision drawn as SVG (the paper's Fig. 2).
 
 pub mod api;
+pub mod client;
 pub mod core;
 pub mod experiments;
 pub mod io;
 pub mod metrics;
+pub mod render;
 pub mod scenarios;
 pub mod server;
 

@@ -26,6 +26,11 @@ pub const MAX_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// 16 MiB − 1; the default is 16 KiB).
 pub const MAX_FRAME_BYTES: u32 = 1024 * 1024;
 
+/// The message of a request shed by load shedding (RESOURCE_EXHAUSTED).
+/// Clients tell it from a request over the size limits (also
+/// RESOURCE_EXHAUSTED, but not worth retrying) by this text.
+pub const OVERLOADED: &str = "server overloaded: every planning worker is busy and the queue is full; retry with backoff";
+
 /// Fully qualified name of the planning service, as health checks name it.
 pub const SERVICE_NAME: &str = "alc.v1.ActiveLoopClosure";
 
@@ -195,7 +200,7 @@ fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic
     if e.is::<tower::load_shed::error::Overloaded>() {
         tracing::warn!("shed a request: every planning worker is busy and the queue is full");
         crate::metrics::shed();
-        tonic::Status::resource_exhausted("server overloaded: every planning worker is busy and the queue is full; retry with backoff")
+        tonic::Status::resource_exhausted(OVERLOADED)
     } else {
         tracing::error!(error = %e, "planning queue failed");
         tonic::Status::unavailable(format!("planning queue failed: {e}"))

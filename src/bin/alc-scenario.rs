@@ -4,8 +4,7 @@
 
 use alc::scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
-use prost::Message;
-use prost_reflect::{DescriptorPool, DynamicMessage};
+use alc::client::files;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -50,6 +49,20 @@ struct Args {
     /// instead of the whole map.
     #[arg(long)]
     seen_map: bool,
+
+    /// Also write the pose graph as a g2o file (for `alc target --graph`).
+    #[arg(long, value_name = "FILE")]
+    write_g2o: Option<PathBuf>,
+
+    /// Also write the lighthouses as an alc lighthouse file
+    /// (`alc target --lighthouses`).
+    #[arg(long, value_name = "FILE")]
+    write_lighthouses: Option<PathBuf>,
+
+    /// Also write the keyframes' view scores as an alc view score file
+    /// (`alc target --view-scores`).
+    #[arg(long, value_name = "FILE")]
+    write_view_scores: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -63,15 +76,8 @@ fn main() -> ExitCode {
     }
 }
 
-/// The request as a reflective message, whose serde serialization is the
-/// canonical proto3 JSON mapping (camelCase names, uint64 as strings, bytes
-/// as base64, defaults left out) that grpcurl reads.
-fn to_dynamic(request: &alc::proto::ComputeTargetRequest) -> Result<DynamicMessage, String> {
-    let pool = DescriptorPool::decode(alc::proto::FILE_DESCRIPTOR_SET).map_err(|e| e.to_string())?;
-    let descriptor = pool
-        .get_message_by_name("alc.v1.ComputeTargetRequest")
-        .ok_or("alc.v1.ComputeTargetRequest missing from the descriptor set")?;
-    DynamicMessage::decode(descriptor, request.encode_to_vec().as_slice()).map_err(|e| e.to_string())
+fn write_file(path: &std::path::Path, text: &str) -> Result<(), String> {
+    std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn run(args: &Args) -> Result<(), String> {
@@ -94,9 +100,19 @@ fn run(args: &Args) -> Result<(), String> {
     drop(grid);
     let request = exploration.request(map);
 
-    let dynamic = to_dynamic(&request)?;
+    let graph = request.graph.as_ref().expect("a generated request has a graph");
+    if let Some(path) = &args.write_g2o {
+        write_file(path, &alc::io::write_g2o(graph).map_err(|e| e.to_string())?)?;
+    }
+    if let Some(path) = &args.write_lighthouses {
+        write_file(path, &files::format_lighthouses(&request.lighthouses))?;
+    }
+    if let Some(path) = &args.write_view_scores {
+        write_file(path, &files::format_view_scores(graph))?;
+    }
+    let json = files::to_json(&request, "alc.v1.ComputeTargetRequest");
     let write = |out: &mut dyn Write| -> std::io::Result<()> {
-        serde_json::to_writer(&mut *out, &dynamic)?;
+        out.write_all(json.as_bytes())?;
         out.write_all(b"\n")?;
         out.flush()
     };
@@ -128,56 +144,17 @@ fn run(args: &Args) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use alc::core::grid::OccupancyGrid;
-    use alc::proto::edge::Measurement::PlanarMeasurement;
-    use alc::proto::keyframe::Pose;
 
     #[test]
     fn json_reads_back_as_the_same_request() {
         let map = alc::scenarios::walled_grid(8.0, 5.0, 0.05, &[(3.9, 0.0, 4.1, 3.0)]);
-        let grid = OccupancyGrid {
-            resolution: map.resolution,
-            origin_x: 0.0,
-            origin_y: 0.0,
-            origin_yaw: 0.0,
-            width: map.width as usize,
-            height: map.height as usize,
-            cells: map.data.clone(),
-        };
+        let grid = alc::io::grid_from_proto(map.clone());
         let config = ExplorationConfig { target_keyframes: 300, ..ExplorationConfig::default() };
         let request = Exploration::generate(&grid, &config, 3).unwrap().request(map);
-        let json = serde_json::to_string(&to_dynamic(&request).unwrap()).unwrap();
+        let json = files::to_json(&request, "alc.v1.ComputeTargetRequest");
         assert!(json.contains("\"robotKeyframeId\":\"299\"") && json.contains("EDGE_KIND_ODOMETRY"));
-        let descriptor = DescriptorPool::decode(alc::proto::FILE_DESCRIPTOR_SET)
-            .unwrap()
-            .get_message_by_name("alc.v1.ComputeTargetRequest")
-            .unwrap();
-        let mut de = serde_json::Deserializer::from_str(&json);
-        let back: alc::proto::ComputeTargetRequest =
-            DynamicMessage::deserialize(descriptor, &mut de).unwrap().transcode_to().unwrap();
-        // serde_json's default float parser may miss the last bit (it is
-        // not built with `float_roundtrip`); grpcurl's is exact. So floats
-        // are compared to a relative 1e-15, everything else exactly.
-        let close = |a: f64, b: f64| (a - b).abs() <= 1e-15 * a.abs().max(1.0);
-        let (g, h) = (request.graph.as_ref().unwrap(), back.graph.as_ref().unwrap());
-        assert_eq!(g.robot_keyframe_id, h.robot_keyframe_id);
-        assert_eq!(g.keyframes.len(), h.keyframes.len());
-        for (a, b) in g.keyframes.iter().zip(&h.keyframes) {
-            let (Some(Pose::Planar(p)), Some(Pose::Planar(q))) = (a.pose, b.pose) else { panic!("planar poses") };
-            assert_eq!(a.id, b.id);
-            assert!(close(a.view_score, b.view_score) && close(p.x, q.x) && close(p.y, q.y) && close(p.yaw, q.yaw));
-        }
-        assert_eq!(g.edges.len(), h.edges.len());
-        for (a, b) in g.edges.iter().zip(&h.edges) {
-            let (Some(PlanarMeasurement(p)), Some(PlanarMeasurement(q))) = (a.measurement, b.measurement) else {
-                panic!("planar measurements")
-            };
-            assert_eq!((a.from_id, a.to_id, a.kind), (b.from_id, b.to_id, b.kind));
-            assert!(close(p.x, q.x) && close(p.y, q.y) && close(p.yaw, q.yaw));
-            assert!(a.information.iter().zip(&b.information).all(|(&x, &y)| close(x, y)));
-        }
-        assert_eq!(back.map, request.map);
-        assert_eq!(back.lighthouses, request.lighthouses);
-        assert_eq!((back.traversability, back.parameters), (None, None));
+        let back: alc::proto::ComputeTargetRequest = files::from_json(&json, "alc.v1.ComputeTargetRequest", "r.json").unwrap();
+        // Exact, floats too: serde_json is built with `float_roundtrip`.
+        assert_eq!(back, request);
     }
 }

@@ -30,9 +30,11 @@
 
 mod chain;
 mod proto;
-pub use proto::grid_to_proto;
+pub use proto::{grid_from_proto, grid_to_proto};
 mod records;
 pub mod ros_map;
+mod write;
+pub use write::{WriteG2oError, write_g2o};
 #[cfg(test)]
 mod tests;
 

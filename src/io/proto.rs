@@ -91,3 +91,18 @@ pub fn grid_to_proto(grid: &crate::core::grid::OccupancyGrid) -> proto::Occupanc
         data: grid.cells.clone(),
     }
 }
+
+/// The inverse of [`grid_to_proto`], unchecked: for grids this program
+/// made (the service validates what clients send).
+pub fn grid_from_proto(p: proto::OccupancyGrid) -> crate::core::grid::OccupancyGrid {
+    let o = p.origin.unwrap_or_default();
+    crate::core::grid::OccupancyGrid {
+        resolution: p.resolution,
+        origin_x: o.x,
+        origin_y: o.y,
+        origin_yaw: o.yaw,
+        width: p.width as usize,
+        height: p.height as usize,
+        cells: p.data,
+    }
+}

@@ -1232,18 +1232,7 @@ mod tests {
     use crate::scenarios::walled_grid;
     use prost::Message;
 
-    fn core_grid(p: proto::OccupancyGrid) -> OccupancyGrid {
-        let o = p.origin.unwrap_or_default();
-        OccupancyGrid {
-            resolution: p.resolution,
-            origin_x: o.x,
-            origin_y: o.y,
-            origin_yaw: o.yaw,
-            width: p.width as usize,
-            height: p.height as usize,
-            cells: p.data,
-        }
-    }
+    use crate::io::grid_from_proto as core_grid;
 
     /// Two 6 m × 6 m rooms joined by a 1 m door, a pillar in the left one,
     /// at 0.05 m per cell.
