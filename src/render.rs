@@ -825,7 +825,8 @@ impl<'a> Scene<'a> {
             write_list(out, &l.keyframe_ids)?;
             out.write_str("</title>")?;
             Mark::Lighthouse.write(out, at)?;
-            writeln!(out, r#"<text class="label" x="{:.1}" y="{:.1}">L{}</text></g>"#, at.0 + 9.0, at.1 - 7.0, l.id)?;
+            // Upper right, clear of a target ring around the same spot.
+            writeln!(out, r#"<text class="label" x="{:.1}" y="{:.1}">L{}</text></g>"#, at.0 + 12.0, at.1 - 12.0, l.id)?;
         }
         writeln!(out, "</g>")
     }

@@ -5,16 +5,9 @@ mod common;
 
 use alc::proto::{self, compute_target_response::Outcome};
 use common::TestServer;
-use prost_reflect::{DescriptorPool, DynamicMessage};
 
 fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
-    let pool = DescriptorPool::decode(proto::FILE_DESCRIPTOR_SET).unwrap();
-    let descriptor = pool.get_message_by_name(name).unwrap();
-    let text = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap();
-    let mut de = serde_json::Deserializer::from_str(&text);
-    let dynamic = DynamicMessage::deserialize(descriptor, &mut de).unwrap_or_else(|e| panic!("{path}: {e}"));
-    de.end().unwrap();
-    dynamic.transcode_to().unwrap()
+    alc::client::files::read_json(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path), name).unwrap_or_else(|e| panic!("{e}"))
 }
 
 #[tokio::test]

@@ -282,9 +282,9 @@ impl RequestFiles {
         Ok(proto::ComputeTargetRequest {
             graph: Some(graph.to_proto_graph(robot, |id| scores.get(&id).copied().unwrap_or(default))),
             map: Some(crate::io::grid_to_proto(grid)),
-            traversability: self.traversability.clone(),
+            traversability: self.traversability,
             lighthouses,
-            parameters: self.parameters.clone(),
+            parameters: self.parameters,
         })
     }
 }

@@ -36,8 +36,8 @@ fn numbers(out: &mut String, values: impl IntoIterator<Item = f64>) {
 }
 
 fn position(p: &proto::Pose3D) -> [f64; 7] {
-    let t = p.position.clone().unwrap_or_default();
-    let q = p.orientation.clone().unwrap_or(proto::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 });
+    let t = p.position.unwrap_or_default();
+    let q = p.orientation.unwrap_or(proto::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 });
     [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
 }
 
@@ -176,7 +176,7 @@ mod tests {
     #[test]
     fn a_written_spatial_graph_with_a_prior_reads_back_the_same() {
         let q = proto::Quaternion { x: 0.0, y: 0.0, z: 0.6, w: 0.8 };
-        let pose = |x: f64| proto::Pose3D { position: Some(proto::Vector3 { x, y: 2.0, z: 0.25 }), orientation: Some(q.clone()) };
+        let pose = |x: f64| proto::Pose3D { position: Some(proto::Vector3 { x, y: 2.0, z: 0.25 }), orientation: Some(q) };
         let graph = proto::PoseGraph {
             keyframes: (0..2).map(|i| proto::Keyframe { id: i, view_score: 1.0, pose: Some(Pose::Spatial(pose(i as f64))) }).collect(),
             edges: vec![

@@ -1,0 +1,244 @@
+//! The Python example client (examples/python/alc_client.py, grpcio) against
+//! a live server: its answers match the Rust client's, and it sends the
+//! bearer token.
+//!
+//! The Python interpreter is `$ALC_PYTHON` when set (used as is). Otherwise
+//! the test makes a venv once at `$CARGO_TARGET_TMPDIR/python-venv` with
+//! `python3 -m venv` and installs examples/python/requirements.txt into it
+//! (needs Python 3 with venv and pip, and PyPI). It is built in a directory
+//! of its own and renamed into place, so concurrent test processes never see
+//! a half-made venv. When this fails, the test fails and says what to install.
+
+mod common;
+
+use alc::proto::{self, compute_target_response::Outcome};
+use common::TestServer;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+const VENV: &str = concat!(env!("CARGO_TARGET_TMPDIR"), "/python-venv");
+
+/// A committed proto3 JSON request.
+fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
+    alc::client::files::read_json(&Path::new(ROOT).join(path), name).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Runs a command to completion; Err with its output when it cannot start
+/// or exits non-zero.
+fn run(cmd: &mut Command) -> Result<(), String> {
+    match cmd.stdin(Stdio::null()).output() {
+        Ok(o) if o.status.success() => Ok(()),
+        Ok(o) => Err(format!(
+            "{cmd:?} exited with {}:\n{}{}",
+            o.status,
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        )),
+        Err(e) => Err(format!("{cmd:?} did not start: {e}")),
+    }
+}
+
+/// Whether `python` can import the client's packages.
+fn has_grpc(python: &Path) -> Result<(), String> {
+    run(Command::new(python).args(["-c", "import grpc, grpc_tools, google.protobuf"]))
+}
+
+fn venv_python(venv: &Path) -> PathBuf {
+    venv.join("bin/python")
+}
+
+/// Makes the venv at VENV (see the module comment).
+fn provision_venv() -> Result<PathBuf, String> {
+    let venv = Path::new(VENV);
+    if has_grpc(&venv_python(venv)).is_ok() {
+        return Ok(venv_python(venv));
+    }
+    let requirements = Path::new(ROOT).join("examples/python/requirements.txt");
+    // A venv that is there but can no longer import grpc (an interrupted
+    // install into it, a removed base interpreter): install into it when
+    // its Python runs, else move it aside and start over.
+    if venv.exists() {
+        let py = venv_python(venv);
+        if run(Command::new(&py).args(["-c", "pass"])).is_ok() {
+            let pip = Command::new(&py)
+                .args(["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "-r"])
+                .arg(&requirements)
+                .output();
+            if pip.is_ok_and(|o| o.status.success()) && has_grpc(&py).is_ok() {
+                return Ok(py);
+            }
+        }
+        let aside = PathBuf::from(format!("{VENV}.broken-{}", std::process::id()));
+        if std::fs::rename(venv, &aside).is_ok() {
+            let _ = std::fs::remove_dir_all(&aside);
+        }
+    }
+    let tmp = PathBuf::from(format!("{VENV}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let started = Instant::now();
+    let built = (|| {
+        run(Command::new("python3").args(["-m", "venv"]).arg(&tmp))?;
+        run(Command::new(venv_python(&tmp))
+            .args(["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "-r"])
+            .arg(&requirements))?;
+        has_grpc(&venv_python(&tmp))
+    })();
+    if let Err(e) = built {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    eprintln!("python_client: made {VENV} in {:.1} s", started.elapsed().as_secs_f64());
+    // Renaming onto an existing non-empty directory fails: another test
+    // process was faster, and its venv is as good as this one.
+    if std::fs::rename(&tmp, venv).is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    has_grpc(&venv_python(venv))?;
+    Ok(venv_python(venv))
+}
+
+/// The interpreter for the client, provisioned once per test process;
+/// panics with what to install when there is none.
+fn python() -> PathBuf {
+    static PYTHON: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let found = PYTHON.get_or_init(|| match std::env::var_os("ALC_PYTHON") {
+        Some(p) => {
+            let p = PathBuf::from(p);
+            has_grpc(&p).map(|()| p.clone()).map_err(|e| {
+                format!(
+                    "ALC_PYTHON={0} cannot import grpc: {e}\n\
+                     install the client's packages into it: {0} -m pip install -r {ROOT}/examples/python/requirements.txt",
+                    p.display()
+                )
+            })
+        }
+        None => provision_venv().map_err(|e| {
+            format!(
+                "cannot provision the Python venv {VENV}: {e}\n\
+                 this test needs `python3` (3.10 or newer) on PATH with the venv module and pip \
+                 (Debian/Ubuntu: apt-get install python3 python3-venv python3-pip) and access to PyPI; \
+                 or set ALC_PYTHON to an interpreter that has run \
+                 `pip install -r examples/python/requirements.txt`"
+            )
+        }),
+    });
+    match found {
+        Ok(p) => p.clone(),
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// What one run of the client gave.
+struct ClientRun {
+    success: bool,
+    stdout: String,
+    stderr: String,
+}
+
+/// Runs alc_client.py with `args` (blocking; at most 120 s).
+fn run_client(args: &[&str]) -> ClientRun {
+    use std::io::Read;
+    let python = python();
+    let mut child = Command::new(&python)
+        .arg(Path::new(ROOT).join("examples/python/alc_client.py"))
+        .args(args)
+        .env("no_grpc_proxy", "127.0.0.1,localhost")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{} did not start: {e}", python.display()));
+    // Read both pipes on threads, so that a large output cannot block the child.
+    let mut out = child.stdout.take().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let out = std::thread::spawn(move || {
+        let mut s = String::new();
+        out.read_to_string(&mut s).map(|_| s)
+    });
+    let err = std::thread::spawn(move || {
+        let mut s = String::new();
+        err.read_to_string(&mut s).map(|_| s)
+    });
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("alc_client.py {args:?} ran for more than 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    ClientRun {
+        success: status.success(),
+        stdout: out.join().unwrap().expect("client stdout"),
+        stderr: err.join().unwrap().expect("client stderr"),
+    }
+}
+
+/// Runs `f` on the blocking pool; its panic becomes the test's.
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    tokio::task::spawn_blocking(f).await.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
+}
+
+async fn run_client_async(args: Vec<String>) -> ClientRun {
+    blocking(move || run_client(&args.iter().map(String::as_str).collect::<Vec<_>>())).await
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn python_client_agrees_with_the_rust_client() {
+    // Provision first, so that the pip install does not eat into any deadline.
+    blocking(python).await;
+    let server = TestServer::start().await;
+    let out = run_client_async(vec!["--server".into(), server.addr.to_string(), "--json".into()]).await;
+    assert!(out.success, "alc_client.py failed:\n{}{}", out.stdout, out.stderr);
+    let json: serde_json::Value =
+        serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", out.stdout));
+
+    let mut client = server.client().await;
+    let request: proto::ComputeTargetRequest =
+        from_json("alc.v1.ComputeTargetRequest", "examples/requests/compute_target.json");
+    let rust = client.compute_target(request).await.unwrap().into_inner();
+    let Some(Outcome::Target(t)) = &rust.outcome else { panic!("Rust client: {:?}", rust.outcome) };
+    let py = &json["compute_target"]["target"];
+    assert_eq!(py["index"].as_u64(), Some(u64::from(t.index)), "index; Python target: {py}");
+    // uint64 is a string in proto3 JSON.
+    assert_eq!(
+        py["representative_keyframe_id"].as_str(),
+        Some(t.representative_keyframe_id.to_string().as_str()),
+        "representative keyframe; Python target: {py}"
+    );
+    let (py_reward, reward) = (py["reward"].as_f64().expect("reward"), t.reward.expect("reward"));
+    assert!((py_reward - reward).abs() <= 1e-9 * reward.abs().max(1.0), "reward {py_reward} vs {reward}");
+
+    let request: proto::ShouldTriggerRequest =
+        from_json("alc.v1.ShouldTriggerRequest", "examples/requests/should_trigger.json");
+    let rust = client.should_trigger(request).await.unwrap().into_inner();
+    let py = &json["should_trigger"];
+    assert_eq!(py["trigger"].as_bool(), Some(rust.trigger), "trigger; Python: {}", py["trigger"]);
+    assert!((py["threshold"].as_f64().expect("threshold") - rust.threshold).abs() < 1e-9);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn python_client_sends_the_bearer_token() {
+    blocking(python).await;
+    let config = alc::server::ServerConfig { auth_token: Some("t0ken".into()), ..Default::default() };
+    let server = TestServer::start_with(config).await;
+    let addr = server.addr.to_string();
+
+    let out = run_client_async(vec!["--server".into(), addr.clone(), "--json".into()]).await;
+    assert!(!out.success, "succeeded without a token:\n{}", out.stdout);
+    assert!(out.stderr.contains("UNAUTHENTICATED"), "stderr does not name UNAUTHENTICATED:\n{}", out.stderr);
+
+    let out = run_client_async(vec!["--server".into(), addr, "--json".into(), "--token".into(), "t0ken".into()]).await;
+    assert!(out.success, "failed with the token:\n{}{}", out.stdout, out.stderr);
+    let json: serde_json::Value = serde_json::from_str(&out.stdout).expect("JSON on stdout");
+    assert!(json["compute_target"]["target"].is_object(), "no target: {json}");
+    server.stop().await;
+}
