@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod render;
 pub mod scenarios;
 pub mod server;
+pub mod sim;
 
 /// Generated protobuf messages and gRPC stubs of `proto/alc/v1/alc.proto`.
 pub mod proto {

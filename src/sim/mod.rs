@@ -1,0 +1,45 @@
+//! `alc-sim`: a seeded 2D simulation of robots exploring a ground-truth ROS
+//! map, with the alc service in the loop as a robot would call it.
+//!
+//! * [`sensor`] — the narrow depth sensor, ray-cast against the true map,
+//!   and the view score.
+//! * [`mapping`] — the robot's occupancy grid from scans at estimated
+//!   poses; map quality measures.
+//! * [`optimize`] — SE(2) pose-graph optimization (Levenberg–Marquardt over
+//!   the service's sparse Cholesky).
+//! * [`align`] — trajectory alignment and absolute trajectory error.
+//! * [`explore`] — one robot: drift, SLAM, frontier exploration, the
+//!   strategies.
+//! * [`experiment`] — many runs: CSV, plots, summary.
+//! * [`plots`] — SVG box plots and maps.
+
+pub mod align;
+pub mod experiment;
+pub mod explore;
+pub mod mapping;
+pub mod optimize;
+pub mod plots;
+pub mod sensor;
+
+use crate::proto;
+
+/// [`explore::Planner`] over gRPC: a [`crate::client::Client`] (with its
+/// retries) driven from a simulation thread through a runtime handle.
+pub struct GrpcPlanner {
+    handle: tokio::runtime::Handle,
+    client: crate::client::Client,
+}
+
+impl GrpcPlanner {
+    /// Calls go through `client` on the runtime of `handle`. The simulation
+    /// must not run on that runtime's own threads (it blocks on each call).
+    pub fn new(handle: tokio::runtime::Handle, client: crate::client::Client) -> Self {
+        Self { handle, client }
+    }
+}
+
+impl explore::Planner for GrpcPlanner {
+    fn should_trigger(&mut self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+        self.handle.block_on(self.client.should_trigger(request)).map_err(|s| format!("ShouldTrigger: {:?}: {}", s.code(), s.message()))
+    }
+}
