@@ -119,6 +119,11 @@ pub struct SimConfig {
     pub time_budget: f64,
     /// ALCv2 asks `ShouldTrigger` this often.
     pub trigger_interval: f64,
+    /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
+    /// in metres of ΔU: `(initial, floor, time constant s)`, exponential.
+    pub threshold_distance: (f64, f64, f64),
+    /// The same with Neighbor D-optimality (ΔU is a log-determinant ratio).
+    pub threshold_neighbor: (f64, f64, f64),
     /// ALCv1 goes to a lighthouse this often.
     pub alcv1_period: f64,
     /// The explorer replans after driving this far toward a frontier.
@@ -135,7 +140,7 @@ impl Default for SimConfig {
             sensor: DepthSensor::default(),
             keyframe_spacing: 0.3,
             keyframe_turn: 0.5,
-            odometry_sigma: [0.02, 0.02, 0.02],
+            odometry_sigma: [0.02, 0.02, 0.04],
             turn_noise_metres: 0.1,
             closure_sigma: [0.03, 0.03, 0.01],
             closure_range: 2.0,
@@ -149,6 +154,8 @@ impl Default for SimConfig {
             map_resolution: 0.1,
             time_budget: 900.0,
             trigger_interval: 5.0,
+            threshold_distance: (20.0, 5.0, 180.0),
+            threshold_neighbor: (40.0, 10.0, 180.0),
             alcv1_period: 60.0,
             replan_distance: 2.0,
         }
@@ -221,7 +228,7 @@ pub struct RunResult {
 impl RunResult {
     /// Wall time spent waiting for the service, s.
     pub fn service_seconds(&self) -> f64 {
-        self.service_latencies.iter().sum()
+        self.service_latencies.iter().fold(0.0, |a, b| a + b)
     }
 
     /// Exploration speed as in Fig. 5: explored area over duration, m²/min.
@@ -363,6 +370,16 @@ pub struct Simulation<'a> {
     last_closure_time: f64,
     last_trigger_check: f64,
     last_alc: f64,
+    /// When the robot last finished driving to an active loop closure
+    /// target (it then turns 360° there).
+    last_alc_done: f64,
+    /// The target keyframe of the active loop closure under way, with the
+    /// loop closure count when it began.
+    alc_target: Option<(Point2, usize)>,
+    /// Where targets were visited without closing a loop (drift put the
+    /// robot out of sight of the place): targets within
+    /// `closure_range` of one are not tried again until some loop closes.
+    failed_targets: Vec<Point2>,
     distance: f64,
     triggers: usize,
     trigger_points: Vec<Point2>,
@@ -429,6 +446,9 @@ impl<'a> Simulation<'a> {
             last_closure_time: 0.0,
             last_trigger_check: 0.0,
             last_alc: 0.0,
+            last_alc_done: 0.0,
+            alc_target: None,
+            failed_targets: Vec::new(),
             distance: 0.0,
             triggers: 0,
             trigger_points: Vec::new(),
@@ -609,6 +629,7 @@ impl<'a> Simulation<'a> {
         self.closure_edges.push(true);
         self.last_closure_keyframe = Some(k);
         self.last_closure_time = self.time;
+        self.failed_targets.clear();
         true
     }
 
@@ -719,6 +740,7 @@ impl<'a> Simulation<'a> {
                 self.plan_exploration();
             }
             Mode::GoBack { .. } => {
+                self.last_alc_done = self.time;
                 self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
             }
             Mode::Explore { path, .. } => {
@@ -729,7 +751,16 @@ impl<'a> Simulation<'a> {
                 }
                 self.plan_exploration();
             }
-            Mode::Rotate { .. } => self.plan_exploration(),
+            Mode::Rotate { .. } => {
+                // The end of the turn at an active loop closure target:
+                // remember a target that closed nothing.
+                if let Some((target, closures)) = self.alc_target.take()
+                    && self.loop_closures() == closures
+                {
+                    self.failed_targets.push(target);
+                }
+                self.plan_exploration()
+            }
         }
     }
 
@@ -770,13 +801,24 @@ impl<'a> Simulation<'a> {
                 if !response.trigger {
                     return Ok(());
                 }
-                let path: Vec<Point2> = response.plan.map(|p| p.path.iter().map(|q| Point2::new(q.x, q.y)).collect()).unwrap_or_default();
+                let Some(plan) = response.plan else { return Ok(()) };
+                let Some(proto::compute_target_response::Outcome::Target(target)) = &plan.outcome else { return Ok(()) };
+                let at = target.representative_pose.map_or(Point2::origin(), |p| Point2::new(p.x, p.y));
+                if self.failed_targets.iter().any(|f| (f - at).norm() <= self.config.closure_range) {
+                    return Ok(());
+                }
+                let path: Vec<Point2> = plan.path.iter().map(|q| Point2::new(q.x, q.y)).collect();
                 if path.len() >= 2 {
+                    self.alc_target = Some((at, self.loop_closures()));
                     self.start_going_back(path[1..].to_vec());
                 }
                 Ok(())
             }
         }
+    }
+
+    fn loop_closures(&self) -> usize {
+        self.closure_edges.iter().filter(|&&c| c).count()
     }
 
     fn start_going_back(&mut self, path: Vec<Point2>) {
@@ -821,9 +863,15 @@ impl<'a> Simulation<'a> {
                 }
             })
             .collect();
-        let metric = match self.strategy {
-            Strategy::AlcV2NeighborDOpt => proto::UncertaintyMetric::NeighborDOpt,
-            _ => proto::UncertaintyMetric::Distance,
+        let (metric, (initial, floor, time_constant)) = match self.strategy {
+            Strategy::AlcV2NeighborDOpt => (proto::UncertaintyMetric::NeighborDOpt, self.config.threshold_neighbor),
+            _ => (proto::UncertaintyMetric::Distance, self.config.threshold_distance),
+        };
+        let trigger_schedule = proto::ThresholdSchedule {
+            shape: proto::ThresholdShape::Exponential as i32,
+            initial: Some(initial),
+            floor: Some(floor),
+            time_constant: Some(time_constant),
         };
         proto::ShouldTriggerRequest {
             graph: Some(proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(self.keyframes.len().saturating_sub(1) as u64) }),
@@ -835,8 +883,13 @@ impl<'a> Simulation<'a> {
                 .enumerate()
                 .map(|(i, m)| proto::Lighthouse { id: i as u64, keyframe_ids: m.iter().map(|&k| k as u64).collect() })
                 .collect(),
-            parameters: Some(proto::PlannerParameters { metric: metric as i32, ..Default::default() }),
-            seconds_since_last_loop_closure: self.time - self.last_closure_time,
+            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule: Some(trigger_schedule), ..Default::default() }),
+            // The threshold falls with the time since the last active loop
+            // closure (Sec. VI-A): since the robot last went back, or since
+            // the SLAM last closed a loop on its own, whichever is later. A
+            // visit that closed nothing must not leave the threshold at its
+            // floor, or the robot would go back to the same place again.
+            seconds_since_last_loop_closure: self.time - self.last_closure_time.max(self.last_alc_done),
         }
     }
 
@@ -856,7 +909,7 @@ impl<'a> Simulation<'a> {
             map_agreement: map_agreement(&grid, self.truth, &to_truth),
             sealed_passages: sealed_passages(&grid, &estimated_path),
             triggers: self.triggers,
-            loop_closures: self.closure_edges.iter().filter(|&&c| c).count(),
+            loop_closures: self.loop_closures(),
             distance: self.distance,
             service_latencies: self.service_latencies,
             keyframes: self.keyframes.len(),

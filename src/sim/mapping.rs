@@ -10,7 +10,7 @@
 //! matter up to clamping: a ray's hit cell gains [`LOG_ODDS_HIT`] (+0.85,
 //! p = 0.70 for one hit), every cell the ray crosses before it loses
 //! [`LOG_ODDS_MISS`] (0.40, p = 0.40 for one miss), and `L` stays within
-//! [`LOG_ODDS_MIN`, `LOG_ODDS_MAX`] = [-2.0, +3.5] (p in [0.12, 0.97]) so
+//! `LOG_ODDS_MIN ..= LOG_ODDS_MAX` = -2.0 ..= +3.5 (p in 0.12 ..= 0.97) so
 //! that a cell can change its mind after a few observations. As a grid
 //! ([`GridMapper::grid`]) a cell is **occupied** (100) when `L > 0`, **free**
 //! (0) when `L <= 0`, and **unknown** ([`UNKNOWN`]) only when no ray ever
@@ -37,9 +37,10 @@ const NEVER: i16 = i16::MIN;
 /// [`map_agreement`] and [`sealed_passages`] (map_server's 0.65).
 pub const OCCUPIED_THRESHOLD: u8 = 65;
 
-/// Slack, in hundred-thousandths of a cell length, so that a hit reported
-/// exactly at a cell boundary of the true map lands in the cell beyond it
-/// here too despite rounding in range / resolution.
+/// Slack, cells (a millionth of a cell), added to a hit's range so that a
+/// hit reported exactly at a cell boundary of the true map lands in the
+/// cell beyond that boundary here too, despite rounding in range /
+/// resolution.
 const HIT_TOLERANCE: f64 = 1e-6;
 
 /// The robot's occupancy grid, built from scans at estimated keyframe
@@ -323,7 +324,7 @@ fn pair_sealed(grid: &OccupancyGrid, a: Point2, b: Point2) -> bool {
         |&c| octile(c),
         |&c| c == goal,
     );
-    !result.is_some_and(|(_, cost)| cost <= limit)
+    result.is_none_or(|(_, cost)| cost > limit)
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 //! * **Constraint.** A [`Constraint`] says `Z ≈ X_i⁻¹ X_j` with `i = from`,
 //!   `j = to`: `Z` is the pose of `j` seen from `i`.
 //! * **Error** (g2o; Grisetti, Kümmerle, Stachniss, Burgard, "A Tutorial on
-//!   Graph-Based SLAM", IEEE ITS Magazine 2010, Eq. 30):
+//!   Graph-Based SLAM", IEEE ITS Magazine 2010):
 //!   `e_ij = t2v(Z⁻¹ X_i⁻¹ X_j) = (x, y, θ)`, the translation and the angle
 //!   of the error pose taken separately (not the SE(2) logarithm, whose
 //!   translation part is `V(θ)⁻¹ t`), with `θ` wrapped to `(−π, π]`.
@@ -36,26 +36,38 @@
 //!
 //! Each iteration linearizes every constraint at the current estimate,
 //! `e(δ) ≈ e + A δ`, and accumulates the normal equations
-//! `H = Σ Aᵀ Ω A`, `b = Σ Aᵀ Ω e` (Grisetti et al., Alg. 1) into the upper
+//! `H = Σ Aᵀ Ω A`, `b = Σ Aᵀ Ω e` (Grisetti et al.) into the upper
 //! triangle of a sparse matrix whose pattern is built once per call. The
 //! damped system `(H + λ D) Δ = −b` with Marquardt's scaling
 //! `D = diag(H)` (Marquardt 1963) is factored by [`SparseCholesky`] and
 //! the step `X ← X ⊕ Δ` is accepted when `χ²` decreases. `λ` follows
 //! Nielsen's rule (Madsen, Nielsen, Tingleff, "Methods for Non-Linear Least
-//! Squares Problems", 2004, Eq. 2.21): with the gain ratio
+//! Squares Problems", 2004, Sec. 3.2): with the gain ratio
 //! `ρ = (χ²(X) − χ²(X ⊕ Δ)) / (Δᵀ (λ D Δ − b))` (actual over predicted
 //! decrease of the quadratic model `χ² + 2 bᵀ Δ + Δᵀ H Δ`), an accepted step
 //! sets `λ ← λ · max(⅓, 1 − (2ρ − 1)³)`, `ν ← 2`; a rejected one
 //! `λ ← λ ν`, `ν ← 2ν`. It stops when an accepted step decreases `χ²` by less
 //! than `tolerance` relative, when `χ² = 0`, when the step becomes
-//! negligible (`‖Δ‖∞ < 1e-12`) or no damping finds a decrease (a minimum
-//! to machine precision; all three are reported as converged), or after
-//! `max_iterations` linearizations.
+//! negligible (`‖Δ‖∞ < 1e-12`), when a rejected first trial step had a
+//! predicted decrease below `tolerance · χ²` (χ² at its rounding floor), or
+//! when no damping up to `λ = 1e16` finds a decrease (a minimum to machine
+//! precision) — all reported as converged — or after `max_iterations`
+//! linearizations.
 //!
 //! [`crate::core::covariance::assemble`] is not used: it rebuilds `H` from
 //! triplets (a sort) and whitens each factor by a Cholesky of `Ω` on every
 //! call, while LM re-factors `H + λ D` for each trial `λ`; here the pattern is
 //! fixed and values are written in place.
+//!
+//! # Cost
+//!
+//! On 2,000 poses and 2,533 constraints (the ignored test
+//! `timing_2000_poses`, release), one iteration is ≈ 4.5 ms: linearization
+//! 0.8 ms, factorization 3.4 ms (of which ≈ 2 ms is the symbolic AMD
+//! analysis that [`SparseCholesky::factor`] redoes on every call although the
+//! pattern never changes), solve and `χ²` the rest. A warm re-solve takes
+//! 1 iteration (≈ 5 ms), adding 100 odometry-chained poses with their
+//! closures 4 (≈ 19 ms).
 
 use crate::core::covariance::{FactorError, SparseCholesky, between_jacobians};
 use crate::core::graph::Pose;
@@ -87,13 +99,18 @@ pub struct OptimizeOptions {
     /// of `χ²`. Default `1e-9`.
     pub tolerance: f64,
     /// Initial Marquardt damping `λ` (relative: `H + λ diag(H)`). Default
-    /// `1e-4`, nearly Gauss–Newton.
+    /// `1e-8`: Gauss–Newton until a step fails to decrease `χ²`. Pose graphs
+    /// have soft modes (a long chain swinging about its base) whose
+    /// curvature is far below `diag(H)`, so a larger start damps exactly the
+    /// corrections a loop closure needs: on the 2,000-pose timing graph, `1e-4`
+    /// took 9 iterations where `1e-8` takes 3. Zero or negative: plain
+    /// Gauss–Newton, with damping `1e-6` introduced on the first failure.
     pub initial_lambda: f64,
 }
 
 impl Default for OptimizeOptions {
     fn default() -> Self {
-        Self { max_iterations: 30, tolerance: 1e-9, initial_lambda: 1e-4 }
+        Self { max_iterations: 30, tolerance: 1e-9, initial_lambda: 1e-8 }
     }
 }
 
@@ -487,6 +504,7 @@ pub fn optimize(
         report.iterations += 1;
         system.linearize(&x, constraints);
         let mut decreased = false;
+        let mut first_try = true;
         while !decreased {
             let factor = system.factor_damped(lambda)?;
             for (i, g) in system.gradient.iter().enumerate() {
@@ -515,13 +533,18 @@ pub fn optimize(
                 }
             } else {
                 // No decrease: more damping, unless the step is already
-                // negligible (a minimum to machine precision).
-                if step_norm < MIN_STEP || lambda > MAX_LAMBDA {
+                // negligible (a minimum to machine precision), or the model
+                // itself promised less than the tolerance at the damping that
+                // just succeeded (χ² is at its rounding floor: escalating λ
+                // would only re-factor a dozen times for nothing).
+                let negligible = first_try && predicted <= options.tolerance * current;
+                if negligible || step_norm < MIN_STEP || lambda > MAX_LAMBDA {
                     report.converged = true;
                     break;
                 }
                 lambda = if lambda > 0.0 { lambda * nu } else { 1e-6 };
                 nu *= 2.0;
+                first_try = false;
             }
         }
     }
@@ -787,8 +810,9 @@ mod tests {
     }
 
     /// Timing on a graph the size of a long simulation run: 2,000 poses on
-    /// five laps of a 400-pose circle, odometry plus 500 loop closures to the
-    /// previous lap, from a drifted guess. Prints; asserts no time.
+    /// five laps of a 400-pose circle, odometry plus 534 loop closures to the
+    /// previous lap (2,533 constraints), from a drifted guess, warm, and
+    /// incrementally. Prints; asserts no time.
     /// `cargo test --release --lib sim::optimize::tests::timing -- --ignored --nocapture`
     #[test]
     #[ignore]
@@ -816,24 +840,24 @@ mod tests {
             let last = *guess.last().unwrap();
             guess.push(last * z * pose(0.0, 0.0, 0.002));
         }
-        let mut closures = 0;
-        let mut i = lap;
-        while closures < 500 && i < n {
+        // A closure every third pose from the second lap on: 534.
+        for i in (lap..n).step_by(3) {
             let j = i - lap + (i % 3);
             let z = noisy(&mut rng, truth[j].inverse() * truth[i]);
             constraints.push(Constraint { from: j, to: i, measurement: z, information: info });
-            closures += 1;
-            i += 3;
         }
         println!("{} poses, {} constraints", n, constraints.len());
-        for run in 0..3 {
+        let runs = 5;
+        let mut best = std::time::Duration::MAX;
+        for _ in 0..runs {
             let mut poses = guess.clone();
             let t = std::time::Instant::now();
             let report = optimize(&mut poses, &constraints, 0, &OptimizeOptions::default()).unwrap();
-            let dt = t.elapsed();
+            best = best.min(t.elapsed());
             let err = poses.iter().zip(&truth).map(|(p, t)| (p.translation.vector - t.translation.vector).norm()).fold(0.0, f64::max);
-            println!("run {run}: {dt:?}, {report:?}, max error {err:.3} m");
+            println!("cold: {:?}, {report:?}, max error {err:.3} m", t.elapsed());
         }
+        println!("cold (4 rad of heading drift): best of {runs}: {best:?}");
         // Warm start (the simulator's case: re-optimizing after one more
         // closure from the previous optimum).
         let mut poses = guess.clone();
@@ -852,9 +876,15 @@ mod tests {
             let last = *poses.last().unwrap();
             poses.push(last * c.measurement * pose(0.0, 0.0, 0.002));
         }
-        let t = std::time::Instant::now();
-        let report = optimize(&mut poses, &constraints, 0, &OptimizeOptions::default()).unwrap();
-        println!("incremental (+100 poses): {:?}, {report:?}", t.elapsed());
+        let mut best = std::time::Duration::MAX;
+        for _ in 0..runs {
+            let mut p = poses.clone();
+            let t = std::time::Instant::now();
+            let report = optimize(&mut p, &constraints, 0, &OptimizeOptions::default()).unwrap();
+            best = best.min(t.elapsed());
+            println!("incremental (+100 poses): {:?}, {report:?}", t.elapsed());
+        }
+        println!("incremental: best of {runs}: {best:?}");
         let mut system = NormalEquations::new(n, 0, &constraints);
         let t = std::time::Instant::now();
         system.linearize(&poses, &constraints);

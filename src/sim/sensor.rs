@@ -347,7 +347,7 @@ pub(crate) fn cell_index(grid: &OccupancyGrid, i: i64, j: i64) -> Option<usize> 
 /// blocked. A ray through a cell corner is blocked by either cell beside
 /// the corner.
 pub fn cast_ray(grid: &OccupancyGrid, from: Point2, angle: f64, range: f64, blocked: impl Fn(u8) -> bool) -> Option<f64> {
-    if !(range >= 0.0) || !angle.is_finite() {
+    if range.is_nan() || range < 0.0 || !angle.is_finite() {
         return None;
     }
     let start = grid.to_grid(from);
