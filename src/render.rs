@@ -377,7 +377,7 @@ impl Display for Px {
 }
 
 /// Text written XML-escaped, without the characters XML 1.0 forbids.
-struct Esc<'a>(&'a str);
+pub(crate) struct Esc<'a>(pub(crate) &'a str);
 
 impl Display for Esc<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {

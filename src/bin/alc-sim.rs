@@ -226,7 +226,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
                 let truth = read_map(path)?;
                 let name = map_name(path);
                 let progress = |row: &Row| print_run(&row.map, &row.result);
-                rows.extend(experiment::run_all(&name, &truth, &config, &strategies, &seeds, jobs, &factory, &progress).map_err(|e| e.to_string())?);
+                rows.extend(experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
             }
             let csv = out.join("results.csv");
             std::fs::write(&csv, experiment::csv(&rows)).map_err(|e| format!("{}: {e}", csv.display()))?;
@@ -244,7 +244,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let started = std::time::Instant::now();
             let name = map_name(&map);
             let progress = |row: &Row| print_run(&row.map, &row.result);
-            let rows = experiment::run_all(&name, &truth, &config, &[strategy], &seeds, robots as usize, &factory, &progress).map_err(|e| e.to_string())?;
+            let rows = experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &[strategy], seeds: &seeds, jobs: robots as usize }, &factory, &progress).map_err(|e| e.to_string())?;
             let mut latencies: Vec<f64> = rows.iter().flat_map(|r| r.result.service_latencies.iter().copied()).collect();
             latencies.sort_by(f64::total_cmp);
             let q = |p: f64| latencies.get(((latencies.len().max(1) - 1) as f64 * p).round() as usize).map_or(f64::NAN, |v| v * 1e3);

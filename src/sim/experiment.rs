@@ -18,19 +18,29 @@ pub struct Row {
     pub result: RunResult,
 }
 
-/// Runs `strategies` × `seeds` on `truth` (named `map`), up to `jobs` at a
-/// time, each with a planner from `planner()`. Rows come back in
+/// Which runs to make.
+#[derive(Clone, Copy, Debug)]
+pub struct Runs<'a> {
+    /// Every strategy...
+    pub strategies: &'a [Strategy],
+    /// ...for every seed...
+    pub seeds: &'a [u64],
+    /// ...up to this many at a time.
+    pub jobs: usize,
+}
+
+/// Makes `runs` on `truth` (named `map`), each thread with a planner from
+/// `planner()`; `progress` sees each row as it completes. Rows come back in
 /// (seed, strategy) order whatever the scheduling.
 pub fn run_all(
     map: &str,
     truth: &OccupancyGrid,
     config: &SimConfig,
-    strategies: &[Strategy],
-    seeds: &[u64],
-    jobs: usize,
+    runs: Runs,
     planner: &(dyn Fn() -> Box<dyn Planner + Send> + Sync),
     progress: &(dyn Fn(&Row) + Sync),
 ) -> Result<Vec<Row>, SimError> {
+    let Runs { strategies, seeds, jobs } = runs;
     let work: Vec<(u64, Strategy)> = seeds.iter().flat_map(|&s| strategies.iter().map(move |&k| (s, k))).collect();
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: std::sync::Mutex<Vec<Option<Result<Row, SimError>>>> = std::sync::Mutex::new(vec![None; work.len()]);

@@ -340,14 +340,7 @@ mod tests {
     const WAREHOUSE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/warehouse.yaml");
     const DEPOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/depot.yaml");
 
-    fn grid(width: usize, height: usize, resolution: f64) -> OccupancyGrid {
-        OccupancyGrid { resolution, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width, height, cells: vec![0; width * height] }
-    }
-
-    fn set(g: &mut OccupancyGrid, i: usize, j: usize, v: u8) {
-        let w = g.width;
-        g.cells[j * w + i] = v;
-    }
+    use crate::sim::sensor::tests::{grid, set};
 
     fn pose(x: f64, y: f64, yaw: f64) -> Isometry2<f64> {
         Isometry2::new(Vector2::new(x, y), yaw)

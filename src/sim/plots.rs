@@ -14,6 +14,7 @@
 //! helpers of [`crate::render`]; they are repeated here (compactly) because
 //! that module exposes none of them.
 
+use crate::render::Esc;
 use crate::core::Point2;
 use crate::core::grid::OccupancyGrid;
 use std::fmt::{self, Display, Write};
@@ -208,27 +209,6 @@ fn nice_step(raw: f64) -> f64 {
         10.0
     };
     nice * mag
-}
-
-/// Text written XML-escaped, without the characters XML 1.0 forbids.
-struct Esc<'a>(&'a str);
-
-impl Display for Esc<'_> {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        for ch in self.0.chars() {
-            match ch {
-                '&' => f.write_str("&amp;")?,
-                '<' => f.write_str("&lt;")?,
-                '>' => f.write_str("&gt;")?,
-                '"' => f.write_str("&quot;")?,
-                '\'' => f.write_str("&apos;")?,
-                '\t' | '\n' | '\r' => f.write_char(ch)?,
-                '\u{0}'..='\u{1f}' | '\u{fffe}' | '\u{ffff}' => {}
-                _ => f.write_char(ch)?,
-            }
-        }
-        Ok(())
-    }
 }
 
 /// A pixel coordinate with one decimal, clamped to ±[`MAX_PX`]; `0` in

@@ -467,7 +467,7 @@ pub(crate) fn traverse(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::io::ros_map::read_ros_map;
     use proptest::prelude::*;
@@ -478,11 +478,11 @@ mod tests {
     const WAREHOUSE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/warehouse.yaml");
     const DEPOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/depot.yaml");
 
-    fn grid(width: usize, height: usize, resolution: f64) -> OccupancyGrid {
+    pub(crate) fn grid(width: usize, height: usize, resolution: f64) -> OccupancyGrid {
         OccupancyGrid { resolution, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width, height, cells: vec![0; width * height] }
     }
 
-    fn set(g: &mut OccupancyGrid, i: usize, j: usize, v: u8) {
+    pub(crate) fn set(g: &mut OccupancyGrid, i: usize, j: usize, v: u8) {
         let w = g.width;
         g.cells[j * w + i] = v;
     }
