@@ -83,6 +83,12 @@ struct Common {
     /// Heading drift: odometry heading standard deviation per metre, rad.
     #[arg(long, default_value_t = SimConfig::default().odometry_sigma[2])]
     heading_noise: f64,
+    /// Robot radius, metres.
+    #[arg(long, default_value_t = SimConfig::default().robot_radius)]
+    radius: f64,
+    /// Robot speed, metres per second.
+    #[arg(long, default_value_t = SimConfig::default().speed)]
+    speed: f64,
     /// Sensor field of view, degrees.
     #[arg(long, default_value_t = SimConfig::default().sensor.fov.to_degrees())]
     fov: f64,
@@ -110,6 +116,13 @@ impl Common {
         if !(self.heading_noise >= 0.0 && self.heading_noise.is_finite()) {
             return Err(format!("--heading-noise must be >= 0, got {}", self.heading_noise));
         }
+        for (flag, v) in [("--radius", self.radius), ("--speed", self.speed)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("{flag} must be > 0, got {v}"));
+            }
+        }
+        c.robot_radius = self.radius;
+        c.speed = self.speed;
         c.sensor.fov = self.fov.to_radians();
         c.sensor.range = self.range;
         c.odometry_sigma[2] = self.heading_noise;
