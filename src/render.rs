@@ -205,7 +205,7 @@ text{font-family:'DejaVu Sans',Arial,sans-serif;font-size:13px;fill:#222}
 ";
 
 /// A point of the map frame, metres, or of the picture, pixels.
-type Xy = (f64, f64);
+pub(crate) type Xy = (f64, f64);
 
 /// A keyframe's pose on the grid plane.
 #[derive(Clone, Copy, Debug)]
@@ -311,24 +311,26 @@ impl<'a> Grid<'a> {
     }
 }
 
-/// The map-frame-to-pixel transform of the map area.
-struct Frame {
-    min_x: f64,
-    max_y: f64,
+/// The map-frame-to-pixel transform of a map area (north up). Shared with
+/// the simulator's plots.
+pub(crate) struct Frame {
+    pub(crate) min_x: f64,
+    pub(crate) max_y: f64,
     /// Pixels per metre.
-    scale: f64,
+    pub(crate) scale: f64,
     /// Pixel position of the map area's top-left corner.
-    left: f64,
-    top: f64,
+    pub(crate) left: f64,
+    pub(crate) top: f64,
     /// Size of the map area, pixels.
-    width: f64,
-    height: f64,
+    pub(crate) width: f64,
+    pub(crate) height: f64,
 }
 
 impl Frame {
     /// The frame that fits `points` (those within ±[`MAX_COORDINATE`]) in a
-    /// map area whose longer side is `side` pixels, below `top`.
-    fn fit(points: impl IntoIterator<Item = Xy>, side: f64, top: f64) -> Self {
+    /// map area whose longer side is `side` pixels, with its top-left
+    /// corner at (`left`, `top`).
+    pub(crate) fn fit(points: impl IntoIterator<Item = Xy>, side: f64, left: f64, top: f64) -> Self {
         let (mut min_x, mut min_y, mut max_x, mut max_y) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for (x, y) in points {
             if x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE {
@@ -340,30 +342,24 @@ impl Frame {
         }
         let longest = (max_x - min_x).max(max_y - min_y).max(1e-9);
         let scale = side / longest;
-        Self { min_x, max_y, scale, left: MARGIN, top, width: (max_x - min_x) * scale, height: (max_y - min_y) * scale }
+        Self { min_x, max_y, scale, left, top, width: (max_x - min_x) * scale, height: (max_y - min_y) * scale }
     }
 
-    /// The pixel position of a map-frame point; `None` when it is not
-    /// finite.
-    fn px(&self, (x, y): Xy) -> Option<Xy> {
+    /// The pixel position of a map-frame point, clamped to ±[`MAX_PX`];
+    /// `None` when it is not finite.
+    pub(crate) fn px(&self, (x, y): Xy) -> Option<Xy> {
         let px = self.left + (x - self.min_x) * self.scale;
         let py = self.top + (self.max_y - y) * self.scale;
         (px.is_finite() && py.is_finite()).then(|| (px.clamp(-MAX_PX, MAX_PX), py.clamp(-MAX_PX, MAX_PX)))
     }
 
-    /// The SVG `matrix(a b c d e f)` taking grid coordinates (cells) to
-    /// pixels.
-    fn grid_matrix(&self, grid: &Grid) -> [f64; 6] {
-        let (s, c) = grid.origin.yaw.sin_cos();
-        let k = self.scale * grid.resolution;
-        [
-            k * c,
-            -k * s,
-            -k * s,
-            -k * c,
-            self.left + (grid.origin.x - self.min_x) * self.scale,
-            self.top + (self.max_y - grid.origin.y) * self.scale,
-        ]
+    /// The SVG `matrix(a b c d e f)` taking grid coordinates (cells) of a
+    /// grid with this origin (map frame, metres and radians) and
+    /// resolution to pixels.
+    pub(crate) fn grid_matrix(&self, (ox, oy, yaw): (f64, f64, f64), resolution: f64) -> [f64; 6] {
+        let (s, c) = yaw.sin_cos();
+        let k = self.scale * resolution;
+        [k * c, -k * s, -k * s, -k * c, self.left + (ox - self.min_x) * self.scale, self.top + (self.max_y - oy) * self.scale]
     }
 }
 
@@ -554,7 +550,7 @@ impl Layout {
     fn new(options: &RenderOptions, points: impl Iterator<Item = Xy>, legend_rows: usize, number_lines: usize) -> Self {
         let top = MARGIN + if options.title.is_some() { TITLE_HEIGHT } else { 0.0 };
         let side = f64::from(options.max_side_px.clamp(200, 16384));
-        let frame = Frame::fit(points, side, top);
+        let frame = Frame::fit(points, side, MARGIN, top);
         let panel_x = frame.left + frame.width + PANEL_GAP;
         // One row more than the marks: the reward ramp.
         let legend_height = BOX_HEADING + LEGEND_ROW * (legend_rows as f64 + 1.0);
@@ -750,7 +746,7 @@ impl<'a> Scene<'a> {
     /// the occupied runs.
     fn write_map(&self, out: &mut String) -> fmt::Result {
         let g = &self.grid;
-        let m = self.layout.frame.grid_matrix(g);
+        let m = self.layout.frame.grid_matrix((g.origin.x, g.origin.y, g.origin.yaw), g.resolution);
         writeln!(out, r#"<g id="map" transform="matrix({} {} {} {} {} {})">"#, m[0], m[1], m[2], m[3], m[4], m[5])?;
         writeln!(out, r#"<rect class="unknown" width="{}" height="{}"/>"#, g.width, g.height)?;
         for (class, cell) in [("free", Cell::Free), ("occupied", Cell::Occupied)] {

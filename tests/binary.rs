@@ -104,23 +104,8 @@ fn rejects_a_bad_listen_address_with_a_clear_message() {
     assert!(stderr.contains("--listen"), "{stderr}");
 }
 
-/// The client retry policy of the README: UNAVAILABLE (no server there), or
-/// a connection that broke under the call (tonic reports UNKNOWN with the
-/// transport or I/O error as its source). Both planning RPCs are stateless
-/// and idempotent, so a retry on another replica is always safe.
-fn retryable(s: &tonic::Status) -> bool {
-    if s.code() == tonic::Code::Unavailable {
-        return true;
-    }
-    let mut source = std::error::Error::source(s);
-    while let Some(e) = source {
-        if e.is::<tonic::transport::Error>() || e.is::<std::io::Error>() {
-            return true;
-        }
-        source = e.source();
-    }
-    false
-}
+/// The client retry policy of the README, as the client library has it.
+use alc::client::retryable;
 
 /// Scale-out is replicas behind a load balancer: three servers, a client
 /// that sends round-robin over them and retries UNAVAILABLE on the next

@@ -307,32 +307,35 @@ impl Server {
         format!("server {}: {code}: {}{hint}", self.server, status.message())
     }
 
-    /// ComputeTarget on the server, or in this process with `--local`.
-    async fn compute_target(&self, request: proto::ComputeTargetRequest) -> Result<proto::ComputeTargetResponse, String> {
-        use proto::active_loop_closure_server::ActiveLoopClosure;
+    /// One call: to the server, or with `--local` to the service in this
+    /// process, with a spinner meanwhile.
+    async fn ask<M, T>(
+        &self,
+        request: M,
+        local: impl AsyncFnOnce(alc::api::AlcService, tonic::Request<M>) -> Result<tonic::Response<T>, tonic::Status>,
+        remote: impl AsyncFnOnce(Client, M) -> Result<T, tonic::Status>,
+    ) -> Result<T, String> {
         let bar = step(if self.local { "planning".into() } else { format!("asking {}", self.server) });
         let result = if self.local {
             let service = alc::api::AlcService::new(Default::default());
-            service.compute_target(tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
+            local(service, tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
         } else {
-            self.client().await?.compute_target(request).await.map_err(|s| self.explain(s))
+            remote(self.client().await?, request).await.map_err(|s| self.explain(s))
         };
         bar.finish_and_clear();
         result
     }
 
+    /// ComputeTarget on the server, or in this process with `--local`.
+    async fn compute_target(&self, request: proto::ComputeTargetRequest) -> Result<proto::ComputeTargetResponse, String> {
+        use proto::active_loop_closure_server::ActiveLoopClosure;
+        self.ask(request, async |s, r| s.compute_target(r).await, async |mut c, r| c.compute_target(r).await).await
+    }
+
     /// ShouldTrigger on the server, or in this process with `--local`.
     async fn should_trigger(&self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
         use proto::active_loop_closure_server::ActiveLoopClosure;
-        let bar = step(if self.local { "planning".into() } else { format!("asking {}", self.server) });
-        let result = if self.local {
-            let service = alc::api::AlcService::new(Default::default());
-            service.should_trigger(tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
-        } else {
-            self.client().await?.should_trigger(request).await.map_err(|s| self.explain(s))
-        };
-        bar.finish_and_clear();
-        result
+        self.ask(request, async |s, r| s.should_trigger(r).await, async |mut c, r| c.should_trigger(r).await).await
     }
 }
 

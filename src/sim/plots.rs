@@ -14,7 +14,7 @@
 //! helpers of [`crate::render`]; they are repeated here (compactly) because
 //! that module exposes none of them.
 
-use crate::render::Esc;
+use crate::render::{Esc, Frame};
 use crate::core::Point2;
 use crate::core::grid::OccupancyGrid;
 use std::fmt::{self, Display, Write};
@@ -550,41 +550,6 @@ fn drawable_rows(grid: &OccupancyGrid) -> usize {
     if ok { grid.height.min(grid.cells.len() / grid.width) } else { 0 }
 }
 
-/// The map-frame-to-pixel transform of the map area.
-struct Frame {
-    min_x: f64,
-    max_y: f64,
-    scale: f64,
-    left: f64,
-    top: f64,
-    width: f64,
-    height: f64,
-}
-
-impl Frame {
-    fn fit(points: impl IntoIterator<Item = (f64, f64)>, side: f64, left: f64, top: f64) -> Self {
-        let (mut min_x, mut min_y, mut max_x, mut max_y) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for (x, y) in points {
-            if x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE {
-                (min_x, min_y, max_x, max_y) = (min_x.min(x), min_y.min(y), max_x.max(x), max_y.max(y));
-            }
-        }
-        if min_x > max_x {
-            (min_x, min_y, max_x, max_y) = (0.0, 0.0, 1.0, 1.0);
-        }
-        let longest = (max_x - min_x).max(max_y - min_y).max(1e-9);
-        let scale = side / longest;
-        Self { min_x, max_y, scale, left, top, width: (max_x - min_x) * scale, height: (max_y - min_y) * scale }
-    }
-
-    /// The pixel position of a map-frame point; `None` when not finite.
-    fn px(&self, p: &Point2) -> Option<(f64, f64)> {
-        let x = self.left + (p.x - self.min_x) * self.scale;
-        let y = self.top + (self.max_y - p.y) * self.scale;
-        (x.is_finite() && y.is_finite()).then_some((x, y))
-    }
-}
-
 /// Legend layout, pixels.
 const LEGEND_GAP: f64 = 24.0;
 const LEGEND_ROW: f64 = 24.0;
@@ -644,7 +609,7 @@ fn write_map_svg(
             pick(t.colour, k)
         )?;
         let mut first = true;
-        for at in t.points.iter().filter_map(|p| frame.px(p)) {
+        for at in t.points.iter().filter_map(|p| frame.px((p.x, p.y))) {
             write!(out, "{}{},{}", if first { "" } else { " " }, P(at.0), P(at.1))?;
             first = false;
         }
@@ -660,7 +625,7 @@ fn write_map_svg(
             Esc(m.label),
             pick(m.colour, tracks.len() + k)
         )?;
-        for at in m.points.iter().filter_map(|p| frame.px(p)) {
+        for at in m.points.iter().filter_map(|p| frame.px((p.x, p.y))) {
             marker_shape(out, k, at)?;
         }
         writeln!(out, "</g></g>")?;
@@ -731,11 +696,9 @@ fn write_grid(out: &mut String, grid: &OccupancyGrid, rows: usize, frame: &Frame
     if rows == 0 {
         return writeln!(out, r#"<g id="map"/>"#);
     }
-    let (s, c) = grid.origin_yaw.sin_cos();
+    let m = frame.grid_matrix((grid.origin_x, grid.origin_y, grid.origin_yaw), grid.resolution);
+    // Pixels per cell.
     let k = frame.scale * grid.resolution;
-    let e = frame.left + (grid.origin_x - frame.min_x) * frame.scale;
-    let f = frame.top + (frame.max_y - grid.origin_y) * frame.scale;
-    let m = [k * c, -k * s, -k * s, -k * c, e, f];
     if m.iter().any(|v| !v.is_finite()) {
         return writeln!(out, r#"<g id="map"/>"#);
     }
