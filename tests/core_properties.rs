@@ -1018,10 +1018,10 @@ fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
                 prop_assert!(b.upper_bound.reward < r, "candidate {} pruned with R_ub {} >= R* {}", i, b.upper_bound.reward, r);
             }
         }
-        if let Some(r) = best {
-            if b.upper_bound.reward >= r {
-                prop_assert!(b.outcome != CandidateOutcome::Pruned, "candidate {} could tie but was pruned", i);
-            }
+        if let Some(r) = best
+            && b.upper_bound.reward >= r
+        {
+            prop_assert!(b.outcome != CandidateOutcome::Pruned, "candidate {} could tie but was pruned", i);
         }
     }
 
@@ -1387,10 +1387,10 @@ fn check_select(ub: &[i8], gap: &[Option<u8>]) -> Result<(), TestCaseError> {
     prop_assert!(bnb_visited.len() <= exh_visited.len());
     let mut expected: Option<(usize, f64)> = None;
     for (i, r) in rewards.iter().enumerate() {
-        if let Some(r) = *r {
-            if expected.is_none_or(|(_, b)| r > b) {
-                expected = Some((i, r));
-            }
+        if let Some(r) = *r
+            && expected.is_none_or(|(_, b)| r > b)
+        {
+            expected = Some((i, r));
         }
     }
     prop_assert_eq!(bnb.best.as_ref().map(|b| b.0), expected.map(|e| e.0));

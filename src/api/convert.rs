@@ -79,13 +79,13 @@ fn problem(parts: Parts) -> Checked<PlanningProblem> {
         traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
     let lighthouses = lighthouses(&parts.lighthouses, &ids)?;
     let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
-    if params.metric == MetricKind::NeighborDOptimality {
-        if let Some(k) = graph.edges().iter().position(|e| e.kind != EdgeKind::Prior && e.information.is_none()) {
-            return Err(FieldError::new(
-                format!("graph.edges[{k}].information"),
-                "required when parameters.metric is UNCERTAINTY_METRIC_NEIGHBOR_D_OPT",
-            ));
-        }
+    if params.metric == MetricKind::NeighborDOptimality
+        && let Some(k) = graph.edges().iter().position(|e| e.kind != EdgeKind::Prior && e.information.is_none())
+    {
+        return Err(FieldError::new(
+            format!("graph.edges[{k}].information"),
+            "required when parameters.metric is UNCERTAINTY_METRIC_NEIGHBOR_D_OPT",
+        ));
     }
     Ok(PlanningProblem { graph, grid, traversability, lighthouses, params })
 }

@@ -460,10 +460,10 @@ impl PlanGrid {
         }
         // Planning cells hanging over the map's far edges are partly off the
         // map, so not entirely traversable.
-        if grid.width % factor != 0 {
+        if !grid.width.is_multiple_of(factor) {
             (0..height).for_each(|j| free[j * width + width - 1] = false);
         }
-        if grid.height % factor != 0 {
+        if !grid.height.is_multiple_of(factor) {
             (0..width).for_each(|i| free[(height - 1) * width + i] = false);
         }
         Self { width, height, factor, cell: factor as f64 * grid.resolution, free, opaque }
@@ -509,11 +509,11 @@ fn largest_component(plan: &PlanGrid) -> Option<(Vec<usize>, Vec<bool>)> {
             head += 1;
             let (i, j) = ((c % plan.width) as i64, (c / plan.width) as i64);
             for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-                if let Some(m) = plan.index(i + di, j + dj) {
-                    if plan.free[m] && label[m] == u32::MAX {
-                        label[m] = next;
-                        queue.push(m);
-                    }
+                if let Some(m) = plan.index(i + di, j + dj)
+                    && plan.free[m] && label[m] == u32::MAX
+                {
+                    label[m] = next;
+                    queue.push(m);
                 }
             }
         }
@@ -1025,12 +1025,12 @@ impl<'a> Explorer<'a> {
         let (i, j) = ((c % self.plan.width) as i64, (c / self.plan.width) as i64);
         for dj in -1..=1 {
             for di in -1..=1 {
-                if let Some(m) = self.plan.index(i + di, j + dj) {
-                    if self.first_seen[m] == u32::MAX {
-                        self.first_seen[m] = stamp;
-                        if self.reachable[m] {
-                            self.unseen_reachable -= 1;
-                        }
+                if let Some(m) = self.plan.index(i + di, j + dj)
+                    && self.first_seen[m] == u32::MAX
+                {
+                    self.first_seen[m] = stamp;
+                    if self.reachable[m] {
+                        self.unseen_reachable -= 1;
                     }
                 }
             }

@@ -1051,7 +1051,7 @@ mod tests {
                 let t = k as f64 / 400.0;
                 let lane = (t * 6.0).floor().min(5.0);
                 let u = t * 6.0 - lane;
-                let x = if lane as usize % 2 == 0 { -w + 2.0 * w * u } else { w - 2.0 * w * u };
+                let x = if (lane as usize).is_multiple_of(2) { -w + 2.0 * w * u } else { w - 2.0 * w * u };
                 Point2::new(c.x + x, c.y - h + 2.0 * h * (lane + u.powi(8)) / 6.0)
             })
             .collect();
