@@ -315,7 +315,7 @@ fn request_pieces(request: &proto::ComputeTargetRequest, n: u32) -> RequestPiece
 fn strategy_pieces(request: &proto::ComputeTargetRequest, n: u32, expected: &Decided, name: &str) -> Pieces {
     let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
     let decision = alc::core::planner::compute_target(&problem).expect("compute_target");
-    let response = alc::api::response::compute_target_response(&problem.graph, &decision);
+    let response = alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap();
     assert_eq!(&decided(&response), expected, "{name}: the core alone chose another target than over gRPC");
     let bytes = response.encode_to_vec();
     Pieces {
@@ -323,7 +323,7 @@ fn strategy_pieces(request: &proto::ComputeTargetRequest, n: u32, expected: &Dec
         response_build: time_median(
             n,
             || (),
-            |()| alc::api::response::compute_target_response(&problem.graph, &decision),
+            |()| alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap(),
         ),
         response_encode: time_median(n, || (), |()| response.encode_to_vec()),
         response_decode: time_median(

@@ -72,6 +72,10 @@ pub struct ServerConfig {
     pub default_deadline: Option<Duration>,
     /// Per-request size limits.
     pub limits: Limits,
+    /// Working memory the requests in flight may reserve together, bytes
+    /// (see [`crate::api::service::MemoryBudget`]). Default: three quarters
+    /// of the container's memory limit, or of the machine's memory.
+    pub max_memory: u64,
     /// Serve TLS instead of plaintext. Default: plaintext.
     pub tls: Option<TlsFiles>,
     /// When set, planning calls must carry `authorization: Bearer <token>`
@@ -128,6 +132,7 @@ impl Default for ServerConfig {
             max_message_bytes: MAX_MESSAGE_BYTES,
             default_deadline: Some(Duration::from_secs(60)),
             limits: Limits::default(),
+            max_memory: crate::api::service::MemoryBudget::default_bytes(),
             tls: None,
             auth_token: None,
         }
@@ -253,7 +258,12 @@ pub async fn serve_with_health(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
     let token = TokenCheck(config.auth_token.as_ref().map(|t| std::sync::Arc::new(t.as_bytes().to_vec())));
-    let planner = ActiveLoopClosureServer::new(AlcService::new(config.limits))
+    // The response limit is the message limit; the job slots are held by
+    // the planning work itself (see `AlcService`), so a job that outlives
+    // its dropped request still counts against --max-jobs.
+    let limits = Limits { max_response_bytes: config.max_message_bytes, ..config.limits };
+    let service = AlcService::with_resources(limits, config.max_concurrent_jobs.max(1), config.max_memory);
+    let planner = ActiveLoopClosureServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
     let planner = tonic::service::interceptor::InterceptedService::new(planner, token);

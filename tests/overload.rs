@@ -85,7 +85,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
 /// naming the field and the flag that sets the limit.
 #[tokio::test]
 async fn oversized_requests_are_refused_with_resource_exhausted() {
-    let limits = alc::api::service::Limits { max_grid_cells: 10_000, max_keyframes: 50 };
+    let limits = alc::api::service::Limits { max_grid_cells: 10_000, max_keyframes: 50, ..Default::default() };
     let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
     let mut client = server.client().await;
     let request = alc::scenarios::fig1_loop();

@@ -26,7 +26,7 @@ const IDS: [&str; 11] = [
 fn plan(request: &proto::ComputeTargetRequest) -> proto::ComputeTargetResponse {
     let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
     let decision = alc::core::planner::compute_target(&problem).expect("planned");
-    alc::api::response::compute_target_response(&problem.graph, &decision)
+    alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap()
 }
 
 /// Writes `svg` to `$ALC_RENDER_DIR/name` when that variable is set, to

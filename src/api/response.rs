@@ -2,13 +2,80 @@
 
 use crate::core::planner::{CandidateReport, Decision, NoTargetReason, TriggerDecision};
 use crate::core::{CandidateOutcome, CandidateSource, PoseGraph};
+use crate::core::candidates::{Candidate, CandidateSet};
 use crate::proto;
+use prost::Message;
+use prost::encoding::encoded_len_varint;
 
-/// The ComputeTarget response for a decision on `graph`.
-pub fn compute_target_response(graph: &PoseGraph, d: &Decision) -> proto::ComputeTargetResponse {
+/// Most bytes one candidate's entry takes besides its member ids: every
+/// scalar at its widest varint or fixed size, with tags and length
+/// prefixes (index 6, source 13, representative id 11, pose 29, seven
+/// doubles 63, status 2, member count 6, the ids' tag and length 6, the
+/// entry's own tag and length 6).
+const CANDIDATE_BYTES: usize = 142;
+
+/// Bytes of a response's fixed parts: the outcome tag, the statistics, and
+/// ShouldTrigger's trigger, threshold, ΔU and wrapping.
+const FIXED_BYTES: usize = 128;
+
+/// The member ids a candidate's entry reports: its first `cap` members.
+fn reported(c: &Candidate, cap: usize) -> impl Iterator<Item = usize> + '_ {
+    c.members.keyframes().take(cap)
+}
+
+/// An upper bound on the encoded size of the response to candidates `set`
+/// on `graph`, reporting at most `max_member_ids` ids per candidate, for
+/// either RPC, except for the path of τ* (at most one point per cell of its
+/// grid path, 22 bytes each), which only the search can tell. O(candidates
+/// × min(members, max_member_ids) + keyframes).
+pub fn size_bound(graph: &PoseGraph, graph_distance: &[f64], set: &CandidateSet, max_member_ids: usize) -> usize {
+    let kfs = graph.keyframes();
+    let entry = |c: &Candidate| {
+        CANDIDATE_BYTES + reported(c, max_member_ids).map(|k| encoded_len_varint(kfs[k].id)).sum::<usize>()
+    };
+    let entries: Vec<usize> = set.candidates.iter().map(entry).collect();
+    // τ* is sent twice: as the target and in the list.
+    let target = entries.iter().copied().max().unwrap_or(0);
+    let disconnected: usize = graph_distance
+        .iter()
+        .zip(kfs)
+        .filter(|(d, _)| d.is_infinite())
+        .map(|(_, k)| encoded_len_varint(k.id))
+        .sum::<usize>();
+    let lighthouses: usize = set.disconnected_lighthouses.iter().map(|&id| encoded_len_varint(id)).sum();
+    FIXED_BYTES + entries.iter().sum::<usize>() + target + 6 + disconnected + 6 + lighthouses
+}
+
+/// RESOURCE_EXHAUSTED for a response over the limit. Only the path can
+/// make one once [`size_bound`] passed.
+fn check_size(bytes: usize, limit: usize) -> Result<(), tonic::Status> {
+    if bytes > limit {
+        return Err(tonic::Status::resource_exhausted(format!(
+            "path: the response with the path to the target is {bytes} bytes, more than this server sends ({limit}, \
+             set by --max-message-bytes)"
+        )));
+    }
+    Ok(())
+}
+
+/// The ComputeTarget response for a decision on `graph`, with at most
+/// `max_member_ids` member ids per candidate, refused when its encoding
+/// is over `max_bytes`.
+pub fn compute_target_response(
+    graph: &PoseGraph,
+    d: &Decision,
+    max_member_ids: usize,
+    max_bytes: usize,
+) -> Result<proto::ComputeTargetResponse, tonic::Status> {
+    let r = build(graph, d, max_member_ids);
+    check_size(r.encoded_len(), max_bytes)?;
+    Ok(r)
+}
+
+fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::ComputeTargetResponse {
     let kfs = graph.keyframes();
     let candidates: Vec<proto::Candidate> =
-        d.candidates.iter().enumerate().map(|(i, c)| candidate(graph, i, c)).collect();
+        d.candidates.iter().enumerate().map(|(i, c)| candidate(graph, i, c, max_member_ids)).collect();
     let outcome = match d.target {
         Ok(i) => proto::compute_target_response::Outcome::Target(candidates[i].clone()),
         Err(reason) => proto::compute_target_response::Outcome::NoTargetReason(
@@ -38,17 +105,24 @@ pub fn compute_target_response(graph: &PoseGraph, d: &Decision) -> proto::Comput
     }
 }
 
-/// The ShouldTrigger response.
-pub fn should_trigger_response(graph: &PoseGraph, t: &TriggerDecision) -> proto::ShouldTriggerResponse {
-    proto::ShouldTriggerResponse {
+/// The ShouldTrigger response, as [`compute_target_response`].
+pub fn should_trigger_response(
+    graph: &PoseGraph,
+    t: &TriggerDecision,
+    max_member_ids: usize,
+    max_bytes: usize,
+) -> Result<proto::ShouldTriggerResponse, tonic::Status> {
+    let r = proto::ShouldTriggerResponse {
         trigger: t.trigger,
         threshold: t.threshold,
         uncertainty_reduction: t.reduction,
-        plan: Some(compute_target_response(graph, &t.decision)),
-    }
+        plan: Some(build(graph, &t.decision, max_member_ids)),
+    };
+    check_size(r.encoded_len(), max_bytes)?;
+    Ok(r)
 }
 
-fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport) -> proto::Candidate {
+fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport, max_member_ids: usize) -> proto::Candidate {
     let kfs = graph.keyframes();
     let c = &r.candidate;
     let source = match c.source {
@@ -67,7 +141,8 @@ fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport) -> proto::Can
         source: Some(source),
         representative_keyframe_id: kfs[c.representative].id,
         representative_pose: Some(proto::Pose2D { x: c.position.x, y: c.position.y, yaw: c.yaw }),
-        member_keyframe_ids: c.members.iter().map(|m| kfs[m.keyframe].id).collect(),
+        member_keyframe_ids: reported(c, max_member_ids).map(|k| kfs[k].id).collect(),
+        member_count: c.members.len() as u32,
         map_distance: evaluated.map(|e| e.map_distance),
         graph_distance: c.graph_distance,
         euclidean_distance: c.euclidean_distance,

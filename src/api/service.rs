@@ -5,66 +5,356 @@
 use crate::api::{convert, response};
 use crate::core;
 use crate::core::cancel::{Cancel, CancelOnDrop};
+use crate::core::candidates::WorkLimits;
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
-/// Per-request size limits, checked before any work on the request.
+/// Per-request limits, checked before the work they bound. Each is a flag
+/// and an environment variable of `alc-server`; a request past one gets
+/// `RESOURCE_EXHAUSTED` naming the field and the flag.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Limits {
     /// Most grid cells (`width × height`) a request may carry.
     pub max_grid_cells: u64,
     /// Most keyframes a request's graph may carry.
     pub max_keyframes: usize,
+    /// Most edges a request's graph may carry.
+    pub max_edges: usize,
+    /// Most lighthouses a request may carry.
+    pub max_lighthouses: usize,
+    /// Most keyframe ids one lighthouse may name.
+    pub max_lighthouse_keyframes: usize,
+    /// Most candidates `N_τ` (checked after the graph distances, before any
+    /// cluster is built).
+    pub max_candidates: usize,
+    /// Most cluster members `Σ |V(τ)|` over all candidates (construction
+    /// stops as soon as the count passes it).
+    pub max_cluster_members: usize,
+    /// Member keyframe ids reported per candidate (`member_count` always
+    /// gives the full count).
+    pub max_member_ids: usize,
+    /// Largest response, bytes: a request whose response could be larger
+    /// is refused before the search.
+    pub max_response_bytes: usize,
 }
 
 impl Default for Limits {
-    /// 4096 × 4096 cells and 200,000 keyframes: far beyond a building, well
-    /// within the default message size.
+    /// 4096 × 4096 cells, 200,000 keyframes, 1,000,000 edges, 10,000
+    /// lighthouses of up to 1,000 keyframes, 100,000 candidates holding
+    /// 16,777,216 members, 1,000 member ids per candidate, 64 MiB responses:
+    /// far beyond a building, well within the default message size.
     fn default() -> Self {
-        Self { max_grid_cells: 4096 * 4096, max_keyframes: 200_000 }
+        let work = WorkLimits::default();
+        Self {
+            max_grid_cells: 4096 * 4096,
+            max_keyframes: 200_000,
+            max_edges: 1_000_000,
+            max_lighthouses: 10_000,
+            max_lighthouse_keyframes: 1_000,
+            max_candidates: work.max_candidates,
+            max_cluster_members: work.max_cluster_members,
+            max_member_ids: 1_000,
+            max_response_bytes: crate::server::MAX_MESSAGE_BYTES,
+        }
     }
+}
+
+impl Limits {
+    /// The limits of candidate construction.
+    pub fn work(&self) -> WorkLimits {
+        WorkLimits { max_candidates: self.max_candidates, max_cluster_members: self.max_cluster_members }
+    }
+}
+
+/// The request's parts that the limits look at.
+struct Sizes<'a> {
+    graph: Option<&'a proto::PoseGraph>,
+    map: Option<&'a proto::OccupancyGrid>,
+    lighthouses: &'a [proto::Lighthouse],
+}
+
+fn exhausted(message: String) -> Status {
+    Status::resource_exhausted(message)
 }
 
 /// The `alc.v1.ActiveLoopClosure` service. Stateless: every request carries
-/// all it needs.
-#[derive(Clone, Copy, Debug, Default)]
+/// all it needs. Clones share the job slots and the memory budget.
+#[derive(Clone, Debug)]
 pub struct AlcService {
     limits: Limits,
+    /// One permit per planning job: held by the blocking work itself, so a
+    /// job that outlives its request still holds its slot until it stops.
+    jobs: Arc<Semaphore>,
+    memory: Arc<MemoryBudget>,
+}
+
+impl Default for AlcService {
+    fn default() -> Self {
+        Self::new(Limits::default())
+    }
 }
 
 impl AlcService {
-    /// The service with these per-request limits.
+    /// The service with these per-request limits, one job per CPU and the
+    /// default memory budget.
     pub fn new(limits: Limits) -> Self {
-        Self { limits }
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self::with_resources(limits, cpus, MemoryBudget::default_bytes())
+    }
+
+    /// The service with `jobs` planning jobs at once and `memory_bytes` of
+    /// working memory shared by the requests in flight.
+    pub fn with_resources(limits: Limits, jobs: usize, memory_bytes: u64) -> Self {
+        Self { limits, jobs: Arc::new(Semaphore::new(jobs.max(1))), memory: Arc::new(MemoryBudget::new(memory_bytes)) }
     }
 
     /// `RESOURCE_EXHAUSTED`, naming the field, when the request is larger
-    /// than the limits: cheap checks on the undecoded sizes, so an oversized
-    /// request costs no validation or planning.
-    fn check_limits(&self, graph: Option<&proto::PoseGraph>, map: Option<&proto::OccupancyGrid>) -> Result<(), Status> {
+    /// than the limits: cheap checks on the undecoded sizes (O(lighthouses)),
+    /// so an oversized request costs no validation or planning.
+    fn check_limits(&self, r: &Sizes<'_>) -> Result<(), Status> {
+        let l = &self.limits;
         // The cells actually sent: a width × height that does not match
         // them is malformed, and validation says so (INVALID_ARGUMENT).
-        if let Some(m) = map
-            && m.data.len() as u64 > self.limits.max_grid_cells
+        if let Some(m) = r.map
+            && m.data.len() as u64 > l.max_grid_cells
         {
-            return Err(Status::resource_exhausted(format!(
+            return Err(exhausted(format!(
                 "map: {} × {} = {} cells is more than this server accepts ({}, set by --max-grid-cells)",
                 m.width,
                 m.height,
                 m.data.len(),
-                self.limits.max_grid_cells
+                l.max_grid_cells
             )));
         }
-        if let Some(g) = graph
-            && g.keyframes.len() > self.limits.max_keyframes
-        {
-            return Err(Status::resource_exhausted(format!(
-                "graph.keyframes: {} keyframes is more than this server accepts ({}, set by --max-keyframes)",
-                g.keyframes.len(),
-                self.limits.max_keyframes
+        if let Some(g) = r.graph {
+            if g.keyframes.len() > l.max_keyframes {
+                return Err(exhausted(format!(
+                    "graph.keyframes: {} keyframes is more than this server accepts ({}, set by --max-keyframes)",
+                    g.keyframes.len(),
+                    l.max_keyframes
+                )));
+            }
+            if g.edges.len() > l.max_edges {
+                return Err(exhausted(format!(
+                    "graph.edges: {} edges is more than this server accepts ({}, set by --max-edges)",
+                    g.edges.len(),
+                    l.max_edges
+                )));
+            }
+        }
+        if r.lighthouses.len() > l.max_lighthouses {
+            return Err(exhausted(format!(
+                "lighthouses: {} lighthouses is more than this server accepts ({}, set by --max-lighthouses)",
+                r.lighthouses.len(),
+                l.max_lighthouses
             )));
         }
+        if let Some((i, lh)) = r.lighthouses.iter().enumerate().find(|(_, lh)| lh.keyframe_ids.len() > l.max_lighthouse_keyframes) {
+            return Err(exhausted(format!(
+                "lighthouses[{i}].keyframe_ids: {} keyframes is more than this server accepts per lighthouse ({}, set by --max-lighthouse-keyframes)",
+                lh.keyframe_ids.len(),
+                l.max_lighthouse_keyframes
+            )));
+        }
+        Ok(())
+    }
+
+    /// Admission of a request that passed the limits: its working memory
+    /// (estimated from its sizes) from the budget, then a job slot. Both
+    /// waits are bounded by the request's deadline, which drops this future.
+    async fn admit(&self, r: &Sizes<'_>) -> Result<Admission, Status> {
+        let bytes = estimate_memory(r);
+        let memory = self.memory.reserve(bytes).await?;
+        let job = self.jobs.clone().acquire_owned().await.map_err(|_| Status::unavailable("the server is shutting down"))?;
+        Ok(Admission { _job: job, memory })
+    }
+
+    /// Validation, candidates, the response bound, the search and the
+    /// response, on the blocking pool with the admission's permits.
+    async fn plan<Req, Res>(
+        &self,
+        method: &'static str,
+        request: Req,
+        sizes: for<'a> fn(&'a Req) -> Sizes<'a>,
+        convert: impl FnOnce(Req) -> Result<(core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
+        answer: impl FnOnce(&core::PlanningProblem, f64, core::Decision, &Limits) -> Result<Res, Status> + Send + 'static,
+    ) -> Result<Res, Status>
+    where
+        Req: Send + 'static,
+        Res: Send + 'static,
+    {
+        let s = sizes(&request);
+        let span = request_span(method, &s);
+        let call = Call::new(method, span.clone());
+        let admission = async {
+            self.check_limits(&s)?;
+            self.admit(&s).await
+        }
+        .await
+        .inspect_err(|st| call.failed(st))?;
+        // Dropping this future (deadline, disconnect) drops the guard, which
+        // stops the blocking work at its next check of the token.
+        let cancel = Cancel::new();
+        let _guard = CancelOnDrop(cancel.clone());
+        let limits = self.limits;
+        let reply = blocking(move || {
+            let mut admission = admission;
+            let _in_span = span.enter();
+            let started = std::time::Instant::now();
+            let (problem, seconds) = convert(request).inspect_err(|e| rejected(method, e))?;
+            let (graph_distance, set) = core::planner::prepare_candidates(&problem, &limits.work(), &cancel)
+                .map_err(|e| plan_failed(method, &problem, e))?;
+            // The members are known now: their memory joins the reservation,
+            // and the response's size is bounded before any search.
+            admission.memory.grow(members_memory(&set))?;
+            let bound = response::size_bound(&problem.graph, &graph_distance, &set, limits.max_member_ids);
+            if bound > limits.max_response_bytes {
+                return Err(exhausted(format!(
+                    "parameters: the response would hold {} candidates with {} member ids, up to {} bytes, more than \
+                     this server sends ({}, set by --max-message-bytes); raise parameters.downsample_stride, lower \
+                     parameters.max_euclidean_range, or lower --max-member-ids",
+                    set.candidates.len(),
+                    set.candidates.iter().map(|c| c.members.len().min(limits.max_member_ids)).sum::<usize>(),
+                    bound,
+                    limits.max_response_bytes
+                )));
+            }
+            let decision = core::planner::compute_target_prepared(&problem, started, graph_distance, set, &cancel)
+                .map_err(|e| plan_failed(method, &problem, e))?;
+            planned(method, &problem, &decision);
+            answer(&problem, seconds, decision, &limits)
+        })
+        .await
+        .inspect_err(|st| call.failed(st))?;
+        call.ok();
+        Ok(reply)
+    }
+}
+
+/// Bytes of working memory a request may need besides its cluster
+/// members, from its sizes alone: the decoded graph, its index and adjacency,
+/// the graph distances, the map's inflation tiles and search pages, the
+/// lighthouses, and (for Neighbor D-optimality) the linearized system and
+/// its factor. The coefficients are upper bounds measured by the
+/// adversarial bench (`benches/adversarial.rs`), with margin.
+pub fn estimate_memory_of(keyframes: usize, edges: usize, cells: u64, lighthouse_ids: usize, information: usize) -> u64 {
+    const BASE: u64 = 1 << 20;
+    BASE + 400 * keyframes as u64 + 200 * edges as u64 + 24 * cells + 24 * lighthouse_ids as u64 + 160 * information as u64
+}
+
+fn estimate_memory(r: &Sizes<'_>) -> u64 {
+    let (keyframes, edges, information) = r.graph.map_or((0, 0, 0), |g| {
+        (g.keyframes.len(), g.edges.len(), g.edges.iter().map(|e| e.information.len()).sum::<usize>())
+    });
+    let cells = r.map.map_or(0, |m| m.data.len() as u64);
+    let ids = r.lighthouses.iter().map(|l| l.keyframe_ids.len()).sum();
+    estimate_memory_of(keyframes, edges, cells, ids, information)
+}
+
+/// Bytes the candidates add: their member pool and their reports.
+fn members_memory(set: &core::candidates::CandidateSet) -> u64 {
+    4 * set.member_count() as u64 + 512 * set.candidates.len() as u64
+}
+
+/// The permits a request holds while it is planned.
+struct Admission {
+    _job: OwnedSemaphorePermit,
+    memory: Reservation,
+}
+
+/// The server-wide budget of working memory (`--max-memory`): a request
+/// reserves its estimate before it runs, waiting while others hold the
+/// budget, and is refused when its estimate alone is more than the budget.
+#[derive(Debug)]
+pub struct MemoryBudget {
+    /// Permits of [`MemoryBudget::UNIT`] bytes.
+    permits: Arc<Semaphore>,
+    total_units: u32,
+}
+
+impl MemoryBudget {
+    /// Bytes per permit.
+    pub const UNIT: u64 = 64 * 1024;
+
+    /// A budget of `bytes` (at least one unit, at most 2³² units).
+    pub fn new(bytes: u64) -> Self {
+        let units = (bytes / Self::UNIT).clamp(1, u64::from(u32::MAX >> 3)) as u32;
+        Self { permits: Arc::new(Semaphore::new(units as usize)), total_units: units }
+    }
+
+    /// The budget in bytes.
+    pub fn bytes(&self) -> u64 {
+        u64::from(self.total_units) * Self::UNIT
+    }
+
+    /// The default: three quarters of the container's memory limit (cgroup
+    /// v2 `memory.max`, or v1 `memory.limit_in_bytes`) when there is one,
+    /// else of the machine's memory.
+    pub fn default_bytes() -> u64 {
+        let read = |p: &str| std::fs::read_to_string(p).ok().and_then(|s| s.trim().parse::<u64>().ok());
+        let physical = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
+            s.lines().find_map(|l| l.strip_prefix("MemTotal:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        });
+        let physical = physical.map_or(8 << 30, |kib| kib * 1024);
+        let cgroup = read("/sys/fs/cgroup/memory.max").or_else(|| read("/sys/fs/cgroup/memory/memory.limit_in_bytes"));
+        // cgroup v1 reports "no limit" as a huge number.
+        let limit = cgroup.filter(|&c| c < physical).unwrap_or(physical);
+        limit / 4 * 3
+    }
+
+    fn units(bytes: u64) -> u64 {
+        bytes.div_ceil(Self::UNIT).max(1)
+    }
+
+    fn refused(&self, bytes: u64) -> Status {
+        exhausted(format!(
+            "the request needs about {} MiB of working memory, more than this server's memory budget ({} MiB, set by --max-memory)",
+            bytes.div_ceil(1 << 20),
+            self.bytes() >> 20
+        ))
+    }
+
+    /// Waits until `bytes` of the budget are free and reserves them.
+    async fn reserve(self: &Arc<Self>, bytes: u64) -> Result<Reservation, Status> {
+        let units = Self::units(bytes);
+        if units > u64::from(self.total_units) {
+            return Err(self.refused(bytes));
+        }
+        let permit = self.permits.clone().acquire_many_owned(units as u32).await.map_err(|_| self.refused(bytes))?;
+        Ok(Reservation { budget: self.clone(), permit, bytes })
+    }
+}
+
+/// Part of the [`MemoryBudget`], given back when dropped.
+struct Reservation {
+    budget: Arc<MemoryBudget>,
+    permit: OwnedSemaphorePermit,
+    bytes: u64,
+}
+
+impl Reservation {
+    /// Adds `bytes` to the reservation without waiting (the job already
+    /// holds a job slot, and waiting here could deadlock jobs on each
+    /// other): `RESOURCE_EXHAUSTED` when the budget has not that much free.
+    fn grow(&mut self, bytes: u64) -> Result<(), Status> {
+        let units = MemoryBudget::units(bytes);
+        let total = self.bytes + bytes;
+        if MemoryBudget::units(total) > u64::from(self.budget.total_units) {
+            return Err(self.budget.refused(total));
+        }
+        let more = self.budget.permits.clone().try_acquire_many_owned(units as u32).map_err(|_| {
+            exhausted(format!(
+                "the request's clusters need {} MiB more working memory and the server's memory budget ({} MiB, \
+                 --max-memory) is in use by other requests; retry with backoff",
+                bytes.div_ceil(1 << 20),
+                self.budget.bytes() >> 20
+            ))
+        })?;
+        self.permit.merge(more);
+        self.bytes = total;
         Ok(())
     }
 }
@@ -103,13 +393,13 @@ async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + 
 /// One span per request: its method and size, and (recorded at the end)
 /// its outcome as a gRPC status code. Every log line of the request
 /// carries these fields.
-fn request_span(method: &'static str, graph: Option<&proto::PoseGraph>, map: Option<&proto::OccupancyGrid>) -> tracing::Span {
+fn request_span(method: &'static str, r: &Sizes<'_>) -> tracing::Span {
     tracing::info_span!(
         "request",
         method,
-        keyframes = graph.map_or(0, |g| g.keyframes.len()),
-        edges = graph.map_or(0, |g| g.edges.len()),
-        cells = map.map_or(0, |m| m.data.len()),
+        keyframes = r.graph.map_or(0, |g| g.keyframes.len()),
+        edges = r.graph.map_or(0, |g| g.edges.len()),
+        cells = r.map.map_or(0, |m| m.data.len()),
         outcome = tracing::field::Empty,
     )
 }
@@ -165,6 +455,26 @@ fn rejected(method: &'static str, e: &crate::api::FieldError) {
 
 /// A planning error as a status. The only one today comes from covariance
 /// recovery on a graph whose information the client sent: bad input.
+/// A candidate limit as `RESOURCE_EXHAUSTED`, naming the parameters that
+/// make the candidates and the flag that limits them.
+fn too_large(method: &'static str, e: &core::candidates::CandidateError) -> Status {
+    use core::candidates::CandidateError;
+    let message = match e {
+        CandidateError::TooManyCandidates { count, limit } => format!(
+            "parameters: {count} candidates pass the filters of Alg. 1, more than this server plans ({limit}, set by \
+             --max-candidates); raise parameters.downsample_stride or lower parameters.max_euclidean_range"
+        ),
+        CandidateError::TooManyMembers { limit, candidates, total, .. } => format!(
+            "parameters.cluster_radius: the clusters hold more than {limit} keyframes in all (passed at candidate \
+             {candidates} of {total}), more than this server plans (set by --max-cluster-members); lower \
+             parameters.cluster_radius or raise parameters.downsample_stride"
+        ),
+        CandidateError::Cancelled => return Status::cancelled("planning stopped: the deadline expired or the client cancelled"),
+    };
+    tracing::info!(method, error = %message, "refused: too much work");
+    exhausted(message)
+}
+
 fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner::PlanError) -> Status {
     use core::covariance::CovarianceError;
     let e = match e {
@@ -173,6 +483,7 @@ fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner
             tracing::info!(method, "cancelled: deadline expired or client gone");
             return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }
+        core::planner::PlanError::TooLarge(e) => return too_large(method, &e),
     };
     let kfs = p.graph.keyframes();
     let field: crate::api::FieldError = match e {
@@ -217,53 +528,34 @@ impl ActiveLoopClosure for AlcService {
         &self,
         request: Request<proto::ComputeTargetRequest>,
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
-        let request = request.into_inner();
-        let span = request_span("ComputeTarget", request.graph.as_ref(), request.map.as_ref());
-        let call = Call::new("ComputeTarget", span.clone());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| call.failed(s))?;
-        // Dropping this future (deadline, disconnect) drops the guard, which
-        // stops the blocking work at its next search expansion.
-        let cancel = Cancel::new();
-        let _guard = CancelOnDrop(cancel.clone());
-        let job_span = span.clone();
-        let reply = blocking(move || {
-            let _in_span = job_span.enter();
-            let problem = convert::compute_target_problem(request).inspect_err(|e| rejected("ComputeTarget", e))?;
-            let decision = core::planner::compute_target_cancellable(&problem, &cancel)
-                .map_err(|e| plan_failed("ComputeTarget", &problem, e))?;
-            planned("ComputeTarget", &problem, &decision);
-            Ok(response::compute_target_response(&problem.graph, &decision))
-        })
+        self.plan(
+            "ComputeTarget",
+            request.into_inner(),
+            |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
+            |r| convert::compute_target_problem(r).map(|p| (p, 0.0)),
+            |problem, _, decision, limits| response::compute_target_response(&problem.graph, &decision, limits.max_member_ids, limits.max_response_bytes),
+        )
         .await
-        .inspect_err(|s| call.failed(s))?;
-        call.ok();
-        Ok(Response::new(reply))
+        .map(Response::new)
     }
 
     async fn should_trigger(
         &self,
         request: Request<proto::ShouldTriggerRequest>,
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
-        let request = request.into_inner();
-        let span = request_span("ShouldTrigger", request.graph.as_ref(), request.map.as_ref());
-        let call = Call::new("ShouldTrigger", span.clone());
-        self.check_limits(request.graph.as_ref(), request.map.as_ref()).inspect_err(|s| call.failed(s))?;
-        let cancel = Cancel::new();
-        let _guard = CancelOnDrop(cancel.clone());
-        let job_span = span.clone();
-        let reply = blocking(move || {
-            let _in_span = job_span.enter();
-            let (problem, seconds) =
-                convert::should_trigger_problem(request).inspect_err(|e| rejected("ShouldTrigger", e))?;
-            let decision = core::planner::should_trigger_cancellable(&problem, seconds, &cancel)
-                .map_err(|e| plan_failed("ShouldTrigger", &problem, e))?;
-            planned("ShouldTrigger", &problem, &decision.decision);
-            tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
-            Ok(response::should_trigger_response(&problem.graph, &decision))
-        })
+        self.plan(
+            "ShouldTrigger",
+            request.into_inner(),
+            |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
+            convert::should_trigger_problem,
+            |problem, seconds, decision, limits| {
+                let decision = core::planner::trigger_decision(problem, seconds, decision)
+                    .map_err(|e| plan_failed("ShouldTrigger", problem, e))?;
+                tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
+                response::should_trigger_response(&problem.graph, &decision, limits.max_member_ids, limits.max_response_bytes)
+            },
+        )
         .await
-        .inspect_err(|s| call.failed(s))?;
-        call.ok();
-        Ok(Response::new(reply))
+        .map(Response::new)
     }
 }

@@ -49,6 +49,45 @@ struct Args {
     #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
     max_keyframes: usize,
 
+    /// Most edges per request; more get RESOURCE_EXHAUSTED before any work.
+    #[arg(long, env = "ALC_MAX_EDGES", default_value_t = alc::api::service::Limits::default().max_edges)]
+    max_edges: usize,
+
+    /// Most lighthouses per request; more get RESOURCE_EXHAUSTED before any
+    /// work.
+    #[arg(long, env = "ALC_MAX_LIGHTHOUSES", default_value_t = alc::api::service::Limits::default().max_lighthouses)]
+    max_lighthouses: usize,
+
+    /// Most keyframe ids one lighthouse may name; more get
+    /// RESOURCE_EXHAUSTED before any work.
+    #[arg(long, env = "ALC_MAX_LIGHTHOUSE_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_lighthouse_keyframes)]
+    max_lighthouse_keyframes: usize,
+
+    /// Most candidates (lighthouses plus qualifying seeds) per request;
+    /// more get RESOURCE_EXHAUSTED after the graph distances, before any
+    /// cluster is built.
+    #[arg(long, env = "ALC_MAX_CANDIDATES", default_value_t = alc::api::service::Limits::default().max_candidates)]
+    max_candidates: usize,
+
+    /// Most cluster members over all candidates of a request (4 bytes
+    /// each); construction stops with RESOURCE_EXHAUSTED as soon as the
+    /// count passes it, before any search.
+    #[arg(long, env = "ALC_MAX_CLUSTER_MEMBERS", default_value_t = alc::api::service::Limits::default().max_cluster_members)]
+    max_cluster_members: usize,
+
+    /// Member keyframe ids listed per candidate in a response
+    /// (`member_count` always gives the full count).
+    #[arg(long, env = "ALC_MAX_MEMBER_IDS", default_value_t = alc::api::service::Limits::default().max_member_ids)]
+    max_member_ids: usize,
+
+    /// Working memory that the requests in flight may reserve together
+    /// (bytes, or with a KiB/MiB/GiB suffix). A request waits while others
+    /// hold the budget, and is refused (RESOURCE_EXHAUSTED) if its estimate
+    /// alone is larger. Default: 3/4 of the cgroup memory limit, or of the
+    /// machine's memory.
+    #[arg(long, env = "ALC_MAX_MEMORY", value_parser = parse_bytes)]
+    max_memory: Option<u64>,
+
     /// Instead of serving: ask the server at --health-listen, or else at
     /// --listen (a wildcard address means this host), whether it is
     /// SERVING, by the gRPC health protocol in plaintext, and exit 0 if so,
@@ -107,6 +146,27 @@ fn parse_seconds(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
         _ => Err(format!("expected a number of seconds >= 0, got {s:?}")),
+    }
+}
+
+/// Bytes, optionally with a binary suffix: `1048576`, `512MiB`, `2GiB`.
+fn parse_bytes(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (digits, unit) = match t.find(|c: char| !c.is_ascii_digit()) {
+        Some(i) => t.split_at(i),
+        None => (t, ""),
+    };
+    let scale: u64 = match unit.trim() {
+        "" | "B" => 1,
+        "KiB" | "K" => 1 << 10,
+        "MiB" | "M" => 1 << 20,
+        "GiB" | "G" => 1 << 30,
+        "TiB" | "T" => 1 << 40,
+        _ => return Err(format!("expected bytes such as 1048576, 512MiB or 2GiB, got {s:?}")),
+    };
+    match digits.parse::<u64>().ok().and_then(|v| v.checked_mul(scale)) {
+        Some(v) if v > 0 => Ok(v),
+        _ => Err(format!("expected bytes > 0 such as 1048576, 512MiB or 2GiB, got {s:?}")),
     }
 }
 
@@ -169,7 +229,18 @@ fn main() -> ExitCode {
         queue: args.queue.map_or(2 * jobs, |n| n as usize),
         max_message_bytes: args.max_message_bytes as usize,
         default_deadline: (args.default_deadline > 0.0).then(|| Duration::from_secs_f64(args.default_deadline)),
-        limits: alc::api::service::Limits { max_grid_cells: args.max_grid_cells, max_keyframes: args.max_keyframes },
+        limits: alc::api::service::Limits {
+            max_grid_cells: args.max_grid_cells,
+            max_keyframes: args.max_keyframes,
+            max_edges: args.max_edges,
+            max_lighthouses: args.max_lighthouses,
+            max_lighthouse_keyframes: args.max_lighthouse_keyframes,
+            max_candidates: args.max_candidates,
+            max_cluster_members: args.max_cluster_members,
+            max_member_ids: args.max_member_ids,
+            max_response_bytes: args.max_message_bytes as usize,
+        },
+        max_memory: args.max_memory.unwrap_or_else(alc::api::service::MemoryBudget::default_bytes),
     };
     if args.health_check {
         return runtime.block_on(health_check(args.health_listen.unwrap_or(args.listen), args.health_listen.is_none() && args.tls_cert.is_some()));

@@ -1,9 +1,21 @@
 //! Loop closure candidates `T_alc` (Sec. V-A, Alg. 1).
+//!
+//! **Cost.** With `n` keyframes, `L` lighthouse keyframe ids and `M` cluster
+//! members in all, construction takes O(n + L + M log M) time and
+//! 4·(L + M) + 40·n bytes besides the candidates themselves: every member
+//! list is a slice of one shared pool of `u32` keyframe indices, never a
+//! copy per candidate, and `M` is refused past [`WorkLimits`] as soon as the
+//! count passes it, so the work done before a refusal is bounded by the
+//! limit. Neighbourhoods come from a spatial hash with cells of the cluster
+//! radius (3×3 cells per query), and the loops check the cancel token every
+//! few thousand members.
 
 use crate::core::Point2;
+use crate::core::cancel::Cancel;
 use crate::core::graph::PoseGraph;
 use crate::core::params::PlannerParams;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 /// A lighthouse `L_i`: the keyframes recorded during a 360° rotation.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -38,6 +50,136 @@ pub struct Member {
     pub graph_distance: f64,
 }
 
+/// Work limits of candidate construction. A request that would pass one is
+/// refused ([`CandidateError`]) before the search starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WorkLimits {
+    /// Most candidates `N_τ` (lighthouses plus clusters).
+    pub max_candidates: usize,
+    /// Most cluster members `Σ |V(τ)|` over all candidates.
+    pub max_cluster_members: usize,
+}
+
+impl WorkLimits {
+    /// No limit but what memory allows (library use; the server sets its
+    /// own).
+    pub const UNLIMITED: Self = Self { max_candidates: usize::MAX, max_cluster_members: usize::MAX };
+}
+
+impl Default for WorkLimits {
+    /// 100,000 candidates and 16,777,216 members (64 MiB of indices): far
+    /// beyond what a building's exploration makes with the default
+    /// parameters (thousands of candidates, a few hundred members each).
+    fn default() -> Self {
+        Self { max_candidates: 100_000, max_cluster_members: 1 << 24 }
+    }
+}
+
+/// Why candidates could not be built.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum CandidateError {
+    /// More candidates than [`WorkLimits::max_candidates`].
+    #[error("{count} candidates pass the filters of Alg. 1, more than the limit of {limit}")]
+    TooManyCandidates {
+        /// Candidates counted (lighthouses plus qualifying seeds).
+        count: usize,
+        /// The limit.
+        limit: usize,
+    },
+    /// More members than [`WorkLimits::max_cluster_members`].
+    #[error("the clusters hold more than {limit} keyframes in all (counted {count} by candidate {candidates} of {total})")]
+    TooManyMembers {
+        /// Members counted when construction stopped.
+        count: usize,
+        /// The limit.
+        limit: usize,
+        /// Candidates built when construction stopped.
+        candidates: usize,
+        /// Candidates there would have been.
+        total: usize,
+    },
+    /// The cancel token was set.
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// The member lists of every candidate: one flat array of keyframe indices
+/// (a compressed sparse row layout) and the per-keyframe attributes a
+/// member needs.
+#[derive(Debug, Default, PartialEq)]
+pub struct MemberPool {
+    indices: Vec<u32>,
+    view_score: Vec<f64>,
+    graph_distance: Vec<f64>,
+}
+
+/// `V(τ)`: a slice of the shared [`MemberPool`]. Cloning is a reference
+/// count increment, never a copy of the list.
+#[derive(Clone)]
+pub struct Members {
+    pool: Arc<MemberPool>,
+    start: usize,
+    end: usize,
+}
+
+impl Members {
+    /// A list of its own (tests, and metrics built without a graph).
+    pub fn from_list(members: &[Member]) -> Self {
+        let n = members.iter().map(|m| m.keyframe + 1).max().unwrap_or(0);
+        let mut pool = MemberPool { indices: Vec::with_capacity(members.len()), view_score: vec![0.0; n], graph_distance: vec![0.0; n] };
+        for m in members {
+            pool.indices.push(m.keyframe as u32);
+            pool.view_score[m.keyframe] = m.view_score;
+            pool.graph_distance[m.keyframe] = m.graph_distance;
+        }
+        Self { pool: Arc::new(pool), start: 0, end: members.len() }
+    }
+
+    /// Number of members `|V(τ)|`.
+    pub fn len(&self) -> usize {
+        self.end - self.start
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.start == self.end
+    }
+
+    /// Keyframe indices of the members, in order.
+    pub fn keyframes(&self) -> impl ExactSizeIterator<Item = usize> + '_ {
+        self.pool.indices[self.start..self.end].iter().map(|&k| k as usize)
+    }
+
+    /// The members with their view scores and graph distances, in order.
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = Member> + '_ {
+        let p = &*self.pool;
+        p.indices[self.start..self.end].iter().map(move |&k| {
+            let k = k as usize;
+            Member { keyframe: k, view_score: p.view_score[k], graph_distance: p.graph_distance[k] }
+        })
+    }
+}
+
+impl<'a> IntoIterator for &'a Members {
+    type Item = Member;
+    type IntoIter = Box<dyn Iterator<Item = Member> + 'a>;
+    fn into_iter(self) -> Self::IntoIter {
+        Box::new(self.iter())
+    }
+}
+
+impl PartialEq for Members {
+    fn eq(&self, other: &Self) -> bool {
+        self.len() == other.len() && self.iter().zip(other.iter()).all(|(a, b)| a == b)
+    }
+}
+
+impl std::fmt::Debug for Members {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.keyframes()).finish()
+    }
+}
+
 /// An ALC candidate `τ` with the attributes of Sec. V-A that do not depend on
 /// the map search.
 #[derive(Clone, Debug, PartialEq)]
@@ -51,7 +193,7 @@ pub struct Candidate {
     /// Heading of `p_τ`, radians.
     pub yaw: f64,
     /// `V(τ)` with view scores and graph distances.
-    pub members: Vec<Member>,
+    pub members: Members,
     /// `l(p_r, p_τ, G)`, metres.
     pub graph_distance: f64,
     /// `d(p_r, p_τ)` on the grid plane, metres.
@@ -68,58 +210,46 @@ pub struct CandidateSet {
     pub disconnected_lighthouses: Vec<u64>,
 }
 
-/// Alg. 1: builds the candidates from the lighthouses and from every
-/// `downsample_stride`-th keyframe (in ascending id order) that passes the
-/// filters of line 7, each grouped with the keyframes within
-/// `cluster_radius`. `graph_distance[i]` is `l(p_r, p_{v_i}, G)`
-/// (infinite for keyframes not connected to `v_r`, which never become
-/// candidates or members).
+impl CandidateSet {
+    /// `Σ |V(τ)|` over the candidates.
+    pub fn member_count(&self) -> usize {
+        self.candidates.iter().map(|c| c.members.len()).sum()
+    }
+}
+
+/// Alg. 1 without limits or cancellation; see [`construct_candidates_limited`].
 pub fn construct_candidates(
     graph: &PoseGraph,
     graph_distance: &[f64],
     lighthouses: &[Lighthouse],
     params: &PlannerParams,
 ) -> CandidateSet {
+    construct_candidates_limited(graph, graph_distance, lighthouses, params, &WorkLimits::UNLIMITED, &Cancel::new())
+        .unwrap_or_default()
+}
+
+/// Alg. 1: builds the candidates from the lighthouses and from every
+/// `downsample_stride`-th keyframe (in ascending id order) that passes the
+/// filters of line 7, each grouped with the keyframes within
+/// `cluster_radius`. `graph_distance[i]` is `l(p_r, p_{v_i}, G)`
+/// (infinite for keyframes not connected to `v_r`, which never become
+/// candidates or members). Refuses, before building any cluster, more
+/// candidates than `limits` allow, and stops as soon as the members pass
+/// their limit or `cancel` is set.
+pub fn construct_candidates_limited(
+    graph: &PoseGraph,
+    graph_distance: &[f64],
+    lighthouses: &[Lighthouse],
+    params: &PlannerParams,
+    limits: &WorkLimits,
+    cancel: &Cancel,
+) -> Result<CandidateSet, CandidateError> {
     let kfs = graph.keyframes();
     let robot = kfs[graph.robot()].pose.planar_position();
     let connected = |i: usize| graph_distance[i].is_finite();
-    let member = |i: usize| Member {
-        keyframe: i,
-        view_score: kfs[i].view_score,
-        graph_distance: graph_distance[i],
-    };
-    let make = |source, rep: usize, members: Vec<Member>| {
-        let position = kfs[rep].pose.planar_position();
-        Candidate {
-            source,
-            representative: rep,
-            position,
-            yaw: kfs[rep].pose.yaw(),
-            members,
-            graph_distance: graph_distance[rep],
-            euclidean_distance: (position - robot).norm(),
-        }
-    };
 
-    let mut out = CandidateSet::default();
-    // Alg. 1 lines 1-4: every lighthouse is a candidate. Its keyframes that
-    // are not connected to v_r cannot close a loop the graph knows about.
-    for lh in lighthouses {
-        let mut members: Vec<usize> = Vec::with_capacity(lh.keyframes.len());
-        for &k in &lh.keyframes {
-            if connected(k) && !members.contains(&k) {
-                members.push(k);
-            }
-        }
-        match members.first() {
-            Some(&rep) => {
-                out.candidates.push(make(CandidateSource::Lighthouse(lh.id), rep, members.into_iter().map(member).collect()))
-            }
-            None => out.disconnected_lighthouses.push(lh.id),
-        }
-    }
-
-    // Alg. 1 lines 5-14.
+    // Alg. 1 lines 5-7: the seeds, known before any cluster is built so
+    // that the candidate limit costs nothing to check.
     let mut order: Vec<usize> = (0..kfs.len()).collect();
     order.sort_unstable_by_key(|&i| kfs[i].id);
     let stride = params.downsample_stride.max(1);
@@ -135,36 +265,114 @@ pub fn construct_candidates(
                 && graph_distance[i] >= params.min_graph_distance
         })
         .collect();
-    if seeds.is_empty() {
-        return out;
+    drop(order);
+    let total = lighthouses.len().saturating_add(seeds.len());
+    if total > limits.max_candidates {
+        return Err(CandidateError::TooManyCandidates { count: total, limit: limits.max_candidates });
     }
-    let neighbourhood = Neighbourhood::new(graph, graph_distance, params.cluster_radius);
-    for seed in seeds {
-        // Line 11: V(τ) ← keyframes in the neighbourhood of v_i.
-        let members = neighbourhood.within(kfs[seed].pose.planar_position()).into_iter().map(member).collect();
-        out.candidates.push(make(CandidateSource::Cluster { seed }, seed, members));
+
+    let mut indices: Vec<u32> = Vec::new();
+    // Per candidate: source, representative, and its range in `indices`.
+    let mut built: Vec<(CandidateSource, usize, usize, usize)> = Vec::with_capacity(total);
+    let mut disconnected_lighthouses = Vec::new();
+    let too_many = |count: usize, built: usize| CandidateError::TooManyMembers {
+        count,
+        limit: limits.max_cluster_members,
+        candidates: built,
+        total,
+    };
+
+    // Alg. 1 lines 1-4: every lighthouse is a candidate. Its keyframes that
+    // are not connected to v_r cannot close a loop the graph knows about.
+    // A keyframe named twice counts once: `stamp` remembers, per keyframe,
+    // the last lighthouse that took it, so de-duplication is O(1) per id.
+    let mut stamp: Vec<u32> = Vec::new();
+    if !lighthouses.is_empty() {
+        stamp = vec![u32::MAX; kfs.len()];
     }
-    out
+    for (l, lh) in lighthouses.iter().enumerate() {
+        if cancel.is_cancelled() {
+            return Err(CandidateError::Cancelled);
+        }
+        let start = indices.len();
+        for &k in &lh.keyframes {
+            if connected(k) && stamp[k] != l as u32 {
+                stamp[k] = l as u32;
+                indices.push(k as u32);
+            }
+        }
+        if indices.len() > limits.max_cluster_members {
+            return Err(too_many(indices.len(), built.len()));
+        }
+        match indices.get(start) {
+            Some(&rep) => built.push((CandidateSource::Lighthouse(lh.id), rep as usize, start, indices.len())),
+            None => disconnected_lighthouses.push(lh.id),
+        }
+    }
+    drop(stamp);
+
+    // Alg. 1 lines 8-14.
+    if !seeds.is_empty() {
+        let neighbourhood = Neighbourhood::new(graph, graph_distance, params.cluster_radius);
+        let mut found = Vec::new();
+        for &seed in &seeds {
+            if cancel.is_cancelled() {
+                return Err(CandidateError::Cancelled);
+            }
+            // Line 11: V(τ) ← keyframes in the neighbourhood of v_i.
+            neighbourhood.within(kfs[seed].pose.planar_position(), &mut found);
+            if indices.len() + found.len() > limits.max_cluster_members {
+                return Err(too_many(indices.len() + found.len(), built.len()));
+            }
+            let start = indices.len();
+            indices.extend_from_slice(&found);
+            built.push((CandidateSource::Cluster { seed }, seed, start, indices.len()));
+        }
+    }
+
+    indices.shrink_to_fit();
+    let pool = Arc::new(MemberPool {
+        indices,
+        view_score: kfs.iter().map(|k| k.view_score).collect(),
+        graph_distance: graph_distance.to_vec(),
+    });
+    let candidates = built
+        .into_iter()
+        .map(|(source, rep, start, end)| {
+            let position = kfs[rep].pose.planar_position();
+            Candidate {
+                source,
+                representative: rep,
+                position,
+                yaw: kfs[rep].pose.yaw(),
+                members: Members { pool: pool.clone(), start, end },
+                graph_distance: graph_distance[rep],
+                euclidean_distance: (position - robot).norm(),
+            }
+        })
+        .collect();
+    Ok(CandidateSet { candidates, disconnected_lighthouses })
 }
 
 /// Connected keyframes bucketed in square cells of the cluster radius, so a
-/// radius query looks at 3×3 buckets instead of the whole graph.
+/// radius query looks at 3×3 buckets instead of the whole graph: a query
+/// costs O(k log k) for the k keyframes in those buckets.
 struct Neighbourhood<'a> {
     graph: &'a PoseGraph,
     radius: f64,
     cell: f64,
-    buckets: HashMap<(i64, i64), Vec<usize>>,
+    buckets: HashMap<(i64, i64), Vec<u32>>,
 }
 
 impl<'a> Neighbourhood<'a> {
     fn new(graph: &'a PoseGraph, graph_distance: &[f64], radius: f64) -> Self {
         // A zero radius still needs a positive bucket size.
         let cell = radius.max(1e-3);
-        let mut buckets: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+        let mut buckets: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
         for (i, kf) in graph.keyframes().iter().enumerate() {
             if graph_distance[i].is_finite() {
                 let p = kf.pose.planar_position();
-                buckets.entry(Self::key(p, cell)).or_default().push(i);
+                buckets.entry(Self::key(p, cell)).or_default().push(i as u32);
             }
         }
         Self { graph, radius, cell, buckets }
@@ -174,23 +382,23 @@ impl<'a> Neighbourhood<'a> {
         ((p.x / cell).floor() as i64, (p.y / cell).floor() as i64)
     }
 
-    /// Connected keyframes within the radius of `p`, in ascending id order.
-    fn within(&self, p: Point2) -> Vec<usize> {
+    /// Connected keyframes within the radius of `p`, in ascending id order,
+    /// into `found` (cleared first).
+    fn within(&self, p: Point2, found: &mut Vec<u32>) {
+        found.clear();
         let (bx, by) = Self::key(p, self.cell);
         let kfs = self.graph.keyframes();
-        let mut found = Vec::new();
         for dx in -1..=1 {
             for dy in -1..=1 {
                 let Some(bucket) = self.buckets.get(&(bx.saturating_add(dx), by.saturating_add(dy))) else {
                     continue;
                 };
                 found.extend(
-                    bucket.iter().copied().filter(|&i| (kfs[i].pose.planar_position() - p).norm() <= self.radius),
+                    bucket.iter().copied().filter(|&i| (kfs[i as usize].pose.planar_position() - p).norm() <= self.radius),
                 );
             }
         }
-        found.sort_unstable_by_key(|&i| kfs[i].id);
-        found
+        found.sort_unstable_by_key(|&i| kfs[i as usize].id);
     }
 }
 
@@ -207,11 +415,13 @@ pub(crate) mod tests {
             representative: 0,
             position: Point2::new(euclidean, 0.0),
             yaw: 0.0,
-            members: members
-                .iter()
-                .enumerate()
-                .map(|(k, &(s, l))| Member { keyframe: k, view_score: s, graph_distance: l })
-                .collect(),
+            members: Members::from_list(
+                &members
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &(s, l))| Member { keyframe: k, view_score: s, graph_distance: l })
+                    .collect::<Vec<_>>(),
+            ),
             graph_distance,
             euclidean_distance: euclidean,
         }

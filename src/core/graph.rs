@@ -1,6 +1,7 @@
 //! The pose graph `G = (V, E)` and shortest graph distances `l(v_r, ·, G)`
 //! (Sec. III).
 
+use crate::core::cancel::Cancel;
 use crate::core::Point2;
 use nalgebra::{Isometry2, Isometry3, Matrix3, Matrix6, Point3};
 use ordered_float::OrderedFloat;
@@ -192,15 +193,25 @@ impl PoseGraph {
     /// every keyframe, metres, by Dijkstra over the edge lengths. Keyframes
     /// with no path to `v_r` get `f64::INFINITY`.
     pub fn distances_from_robot(&self) -> Vec<f64> {
-        let reached = pathfinding::directed::dijkstra::dijkstra_all(&self.robot, |&n| {
+        self.distances_from_robot_cancellable(&Cancel::new()).unwrap_or_default()
+    }
+
+    /// [`PoseGraph::distances_from_robot`], or `None` soon after `cancel` is
+    /// set: O((n + e) log n) for `n` keyframes and `e` edges, the token
+    /// checked every 1,024 settled keyframes.
+    pub fn distances_from_robot_cancellable(&self, cancel: &Cancel) -> Option<Vec<f64>> {
+        let reached = pathfinding::directed::dijkstra::dijkstra_reach(&self.robot, |&n| {
             self.neighbours(n).iter().map(|&(m, w)| (m, OrderedFloat(w)))
         });
         let mut dist = vec![f64::INFINITY; self.keyframes.len()];
-        dist[self.robot] = 0.0;
-        for (node, (_, cost)) in reached {
-            dist[node] = cost.0;
+        for (k, item) in reached.enumerate() {
+            if k % 1024 == 0 && cancel.is_cancelled() {
+                return None;
+            }
+            dist[item.node] = item.total_cost.0;
         }
-        dist
+        dist[self.robot] = 0.0;
+        Some(dist)
     }
 }
 

@@ -3,7 +3,9 @@
 
 use crate::core::Point2;
 use crate::core::cancel::Cancel;
-use crate::core::candidates::{Candidate, CandidateSet, Lighthouse, construct_candidates};
+use crate::core::candidates::{
+    Candidate, CandidateError, CandidateSet, Lighthouse, WorkLimits, construct_candidates, construct_candidates_limited,
+};
 use crate::core::covariance::CovarianceError;
 use crate::core::graph::PoseGraph;
 use crate::core::grid::{OccupancyGrid, TraversableGrid, Traversability};
@@ -136,6 +138,19 @@ pub enum PlanError {
     /// decided.
     #[error("cancelled")]
     Cancelled,
+    /// Alg. 1 would build more candidates or members than the
+    /// [`WorkLimits`] allow; nothing was searched.
+    #[error("{0}")]
+    TooLarge(CandidateError),
+}
+
+impl From<CandidateError> for PlanError {
+    fn from(e: CandidateError) -> Self {
+        match e {
+            CandidateError::Cancelled => PlanError::Cancelled,
+            e => PlanError::TooLarge(e),
+        }
+    }
 }
 
 /// Alg. 3 with the metric the parameters choose (Eq. 8 or Eqs. 5-6) and the
@@ -146,16 +161,47 @@ pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> 
 
 /// [`compute_target`] that stops soon after `cancel` is set, with
 /// [`PlanError::Cancelled`]: the searches check it at every expansion.
+/// Candidate construction is limited by [`WorkLimits::default`].
 pub fn compute_target_cancellable(problem: &PlanningProblem, cancel: &Cancel) -> Result<Decision, PlanError> {
+    compute_target_limited(problem, &WorkLimits::default(), cancel)
+}
+
+/// The graph distances and the candidates of Alg. 3 line 1, within
+/// `limits`, stopping soon after `cancel` is set: the first phases of every
+/// planning call, which the service also uses to bound the response's size
+/// before the search.
+pub fn prepare_candidates(
+    problem: &PlanningProblem,
+    limits: &WorkLimits,
+    cancel: &Cancel,
+) -> Result<(Vec<f64>, CandidateSet), PlanError> {
+    let graph_distance = problem.graph.distances_from_robot_cancellable(cancel).ok_or(PlanError::Cancelled)?;
+    // Alg. 3 line 1 (Alg. 1).
+    let set = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params, limits, cancel)?;
+    Ok((graph_distance, set))
+}
+
+/// [`compute_target_cancellable`] with explicit work limits.
+pub fn compute_target_limited(problem: &PlanningProblem, limits: &WorkLimits, cancel: &Cancel) -> Result<Decision, PlanError> {
     let started = Instant::now();
+    let (graph_distance, set) = prepare_candidates(problem, limits, cancel)?;
+    compute_target_prepared(problem, started, graph_distance, set, cancel)
+}
+
+/// Alg. 3 lines 2-3 on candidates from [`prepare_candidates`]; `started` is
+/// when the call began (for [`Statistics::compute_seconds`]).
+pub fn compute_target_prepared(
+    problem: &PlanningProblem,
+    started: Instant,
+    graph_distance: Vec<f64>,
+    set: CandidateSet,
+    cancel: &Cancel,
+) -> Result<Decision, PlanError> {
     let params = &problem.params;
     let model = TanhExpModel {
         view_score_gain: params.view_score_gain,
         length_scale: params.loop_closure_length_scale,
     };
-    let graph_distance = problem.graph.distances_from_robot();
-    // Alg. 3 line 1 (Alg. 1).
-    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, params);
     if cancel.is_cancelled() {
         return Err(PlanError::Cancelled);
     }
@@ -209,8 +255,24 @@ fn plan(
     let disconnected_keyframes =
         graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
     let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
-    // Alg. 3 line 2: R_ub for every candidate.
-    let upper: Vec<Score> = set.candidates.iter().map(|c| scorer.upper_bound(c)).collect();
+    // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|). A cancelled
+    // call stops here; its caller discards the decision.
+    let upper: Vec<Score> = set
+        .candidates
+        .iter()
+        .map_while(|c| (!cancel.is_cancelled()).then(|| scorer.upper_bound(c)))
+        .collect();
+    if upper.len() < set.candidates.len() {
+        let statistics = Statistics::default();
+        return Decision {
+            candidates: Vec::new(),
+            target: Err(NoTargetReason::NoCandidates),
+            path: Vec::new(),
+            statistics,
+            disconnected_keyframes,
+            disconnected_lighthouses: set.disconnected_lighthouses,
+        };
+    }
     let mut statistics = Statistics { candidate_count: set.candidates.len(), ..Default::default() };
     let finish = |candidates: Vec<Candidate>,
                   outcomes: Vec<CandidateOutcome<Evaluated>>,
@@ -420,7 +482,26 @@ pub fn should_trigger_cancellable(
     seconds_since_last_loop_closure: f64,
     cancel: &Cancel,
 ) -> Result<TriggerDecision, PlanError> {
-    let decision = compute_target_cancellable(problem, cancel)?;
+    should_trigger_limited(problem, seconds_since_last_loop_closure, &WorkLimits::default(), cancel)
+}
+
+/// [`should_trigger_cancellable`] with explicit work limits.
+pub fn should_trigger_limited(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    limits: &WorkLimits,
+    cancel: &Cancel,
+) -> Result<TriggerDecision, PlanError> {
+    let decision = compute_target_limited(problem, limits, cancel)?;
+    trigger_decision(problem, seconds_since_last_loop_closure, decision)
+}
+
+/// Sec. VI-A on a decision already made.
+pub fn trigger_decision(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    decision: Decision,
+) -> Result<TriggerDecision, PlanError> {
     let threshold = problem.params.trigger_schedule.threshold(seconds_since_last_loop_closure);
     let reduction = decision.target().map(|(_, e)| e.score.reduction);
     let trigger = reduction.is_some_and(|du| trigger::should_trigger(du, threshold));
