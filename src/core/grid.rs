@@ -174,6 +174,22 @@ impl<'g> TraversableGrid<'g> {
         i >= 0 && j >= 0 && (i as usize) < self.width && (j as usize) < self.height && !self.is_blocked_at(i as usize, j as usize)
     }
 
+    /// Tiles are `2^tile_shift()` cells on a side.
+    pub fn tile_shift(&self) -> u32 {
+        self.tile_shift
+    }
+
+    /// Tiles per row and per column.
+    pub fn tile_counts(&self) -> (usize, usize) {
+        (self.tiles_x, self.tiles.len() / self.tiles_x.max(1))
+    }
+
+    /// Free cells of tile (`ti`, `tj`), inflating it if it is not yet.
+    pub fn free_in_tile(&self, ti: usize, tj: usize) -> usize {
+        let tile = self.tiles[tj * self.tiles_x + ti].get_or_init(|| self.inflate_tile(ti, tj));
+        tile.iter().filter(|&&b| !b).count()
+    }
+
     /// Tiles inflated so far (of `ceil(width/T) * ceil(height/T)` for tiles
     /// of `T` = 32 cells, or more for radii beyond 16 cells).
     pub fn tiles_prepared(&self) -> usize {

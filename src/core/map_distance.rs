@@ -259,13 +259,59 @@ pub struct MapDistance<'a> {
     calls_shared: Cell<u32>,
     line_checked: Cell<u64>,
     cancel: Option<Cancel>,
+    /// Free cells per tile, summed, for snapping far (built on first need).
+    free_index: std::cell::OnceCell<Option<FreeIndex>>,
+}
+
+/// Snap discs with at most this many cells in their bounding box are
+/// scanned cell by cell; larger ones search the [`FreeIndex`].
+const DIRECT_SNAP_CELLS: f64 = 4096.0;
+
+/// A summed-area table of the free cells per tile of a [`TraversableGrid`]:
+/// whether a rectangle of tiles holds a free cell costs four look-ups. It
+/// lets a snap search skip blocked regions whole, so snapping a point in a
+/// large blocked area costs O(log tiles) look-ups plus the tiles that hold
+/// its answer, instead of every cell of its disc. Building it inflates the
+/// whole map once: O(cells), shared by every snap of the request.
+struct FreeIndex {
+    tiles_x: usize,
+    tiles_y: usize,
+    shift: u32,
+    /// `(tiles_x + 1) × (tiles_y + 1)` prefix sums of free cells.
+    sums: Vec<u64>,
+}
+
+impl FreeIndex {
+    /// `None` when `cancel` was set while the tiles were inflated.
+    fn new(free: &TraversableGrid<'_>, cancel: Option<&Cancel>) -> Option<Self> {
+        let (tiles_x, tiles_y) = free.tile_counts();
+        let mut sums = vec![0u64; (tiles_x + 1) * (tiles_y + 1)];
+        let w = tiles_x + 1;
+        for tj in 0..tiles_y {
+            if cancel.is_some_and(Cancel::is_cancelled) {
+                return None;
+            }
+            let mut row = 0u64;
+            for ti in 0..tiles_x {
+                row += free.free_in_tile(ti, tj) as u64;
+                sums[(tj + 1) * w + ti + 1] = sums[tj * w + ti + 1] + row;
+            }
+        }
+        Some(Self { tiles_x, tiles_y, shift: free.tile_shift(), sums })
+    }
+
+    /// Free cells in tiles `ti0..ti1` × `tj0..tj1` (half-open).
+    fn count(&self, ti0: usize, ti1: usize, tj0: usize, tj1: usize) -> u64 {
+        let w = self.tiles_x + 1;
+        self.sums[tj1 * w + ti1] + self.sums[tj0 * w + ti0] - self.sums[tj0 * w + ti1] - self.sums[tj1 * w + ti0]
+    }
 }
 
 impl<'a> MapDistance<'a> {
     /// Searches on `free`, a traversable view of `grid`; blocked endpoints
     /// snap to a free cell within `snap_radius` metres.
     pub fn new(grid: &'a OccupancyGrid, free: &'a TraversableGrid<'a>, snap_radius: f64) -> Self {
-        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0), line_checked: Cell::new(0), cancel: None }
+        Self { grid, free, snap_radius, expanded: Cell::new(0), calls: 0, calls_shared: Cell::new(0), line_checked: Cell::new(0), cancel: None, free_index: std::cell::OnceCell::new() }
     }
 
     /// Grid cells expanded so far over all searches.
@@ -304,7 +350,6 @@ impl<'a> MapDistance<'a> {
         let (gx, gy) = self.grid.to_grid(point);
         let (ci, cj) = (gx.floor(), gy.floor());
         let res = self.grid.resolution;
-        let w = self.free.width as i64;
         if ci.is_finite() && cj.is_finite() && self.free.is_free(ci as i64, cj as i64) {
             let cell = cj as usize * self.free.width + ci as usize;
             let offset = (self.grid.cell_centre(cell) - point).norm();
@@ -318,19 +363,90 @@ impl<'a> MapDistance<'a> {
         if !(lo_i <= hi_i && lo_j <= hi_j) {
             return None;
         }
-        let mut best: Option<(f64, usize)> = None;
-        for j in lo_j as i64..=hi_j as i64 {
-            for i in lo_i as i64..=hi_i as i64 {
-                if !self.free.is_free(i, j) {
+        let bbox = (lo_i as usize, hi_i as usize, lo_j as usize, hi_j as usize);
+        let best = if (hi_i - lo_i + 1.0) * (hi_j - lo_j + 1.0) <= DIRECT_SNAP_CELLS {
+            let mut best = None;
+            self.snap_scan(gx, gy, r, bbox, &mut best);
+            best
+        } else {
+            self.snap_indexed(gx, gy, r, bbox)
+        };
+        best.map(|(d2, cell)| Anchor { point, cell, offset: d2.sqrt() * res })
+    }
+
+    /// The nearest free cell to grid point (`gx`, `gy`) within `r` cells
+    /// among columns `lo_i..=hi_i`, rows `lo_j..=hi_j`, folded into `best`
+    /// as (squared distance, index): the smaller distance wins, ties the
+    /// lower index, so the answer does not depend on the order cells are
+    /// visited in.
+    fn snap_scan(&self, gx: f64, gy: f64, r: f64, (lo_i, hi_i, lo_j, hi_j): (usize, usize, usize, usize), best: &mut Option<(f64, usize)>) {
+        let w = self.free.width;
+        for j in lo_j..=hi_j {
+            for i in lo_i..=hi_i {
+                if self.free.is_blocked_at(i, j) {
                     continue;
                 }
                 let d2 = (i as f64 + 0.5 - gx).powi(2) + (j as f64 + 0.5 - gy).powi(2);
-                if d2 <= r * r && best.is_none_or(|(b, _)| d2 < b) {
-                    best = Some((d2, (j * w + i) as usize));
+                let cell = j * w + i;
+                if d2 <= r * r && best.is_none_or(|(b, c)| d2 < b || (d2 == b && cell < c)) {
+                    *best = Some((d2, cell));
                 }
             }
         }
-        best.map(|(d2, cell)| Anchor { point, cell, offset: d2.sqrt() * res })
+    }
+
+    /// [`MapDistance::snap_scan`] over a large disc: branch and bound over
+    /// rectangles of tiles, skipping those with no free cell (one
+    /// [`FreeIndex`] query) or farther than the best cell found. Stops with
+    /// no answer once the cancel token is set.
+    fn snap_indexed(&self, gx: f64, gy: f64, r: f64, bbox: (usize, usize, usize, usize)) -> Option<(f64, usize)> {
+        let index = self.free_index.get_or_init(|| FreeIndex::new(self.free, self.cancel.as_ref())).as_ref()?;
+        let (lo_i, hi_i, lo_j, hi_j) = bbox;
+        let sh = index.shift;
+        let (ti0, ti1, tj0, tj1) = (lo_i >> sh, (hi_i >> sh) + 1, lo_j >> sh, (hi_j >> sh) + 1);
+        let mut best: Option<(f64, usize)> = None;
+        // Lower bound on the squared distance from the point to a cell
+        // centre of the tile rectangle, by the same arithmetic as a cell's
+        // own distance, so it never exceeds one.
+        let bound = |a: (usize, usize, usize, usize)| {
+            let (i0, i1) = ((a.0 << sh).max(lo_i), ((a.1 << sh) - 1).min(hi_i));
+            let (j0, j1) = ((a.2 << sh).max(lo_j), ((a.3 << sh) - 1).min(hi_j));
+            let dx = if gx < i0 as f64 + 0.5 { i0 as f64 + 0.5 - gx } else if gx > i1 as f64 + 0.5 { gx - (i1 as f64 + 0.5) } else { 0.0 };
+            let dy = if gy < j0 as f64 + 0.5 { j0 as f64 + 0.5 - gy } else if gy > j1 as f64 + 0.5 { gy - (j1 as f64 + 0.5) } else { 0.0 };
+            dx.powi(2) + dy.powi(2)
+        };
+        let mut stack = vec![(ti0, ti1.min(index.tiles_x), tj0, tj1.min(index.tiles_y))];
+        while let Some(a) = stack.pop() {
+            if self.cancelled() {
+                return None;
+            }
+            let (a0, a1, b0, b1) = a;
+            if a0 >= a1 || b0 >= b1 || index.count(a0, a1, b0, b1) == 0 {
+                continue;
+            }
+            let lb = bound(a);
+            if lb > r * r || best.is_some_and(|(b, _)| lb > b) {
+                continue;
+            }
+            if a1 - a0 == 1 && b1 - b0 == 1 {
+                let cells = ((a0 << sh).max(lo_i), ((a1 << sh) - 1).min(hi_i), (b0 << sh).max(lo_j), ((b1 << sh) - 1).min(hi_j));
+                self.snap_scan(gx, gy, r, cells, &mut best);
+                continue;
+            }
+            // Split the longer side; visit the nearer half first (pushed
+            // last), so the best found so far prunes the farther one.
+            let halves = if a1 - a0 >= b1 - b0 {
+                let m = (a0 + a1) / 2;
+                [(a0, m, b0, b1), (m, a1, b0, b1)]
+            } else {
+                let m = (b0 + b1) / 2;
+                [(a0, a1, b0, m), (a0, a1, m, b1)]
+            };
+            let (near, far) = if bound(halves[0]) <= bound(halves[1]) { (halves[0], halves[1]) } else { (halves[1], halves[0]) };
+            stack.push(far);
+            stack.push(near);
+        }
+        best
     }
 
     /// Shortest path from `start` to `goal` through free cells, or `None`
@@ -698,6 +814,49 @@ mod tests {
         let s = md.anchor(Point2::new(0.5, 0.5)).unwrap();
         let t = md.anchor(Point2::new(2.5, 0.5)).unwrap();
         assert!(md.shortest_path(&s, &t).is_none());
+    }
+
+    /// Snapping in a large disc searches the free-cell index; it must pick
+    /// exactly the cell a scan of every cell of the disc picks (nearest,
+    /// ties to the lowest index), on sparse, dense and empty maps.
+    #[test]
+    fn indexed_snapping_matches_a_scan_of_every_cell() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for (case, free_share) in [0.0, 0.0005, 0.01, 0.2].into_iter().enumerate() {
+            let (width, height) = (203, 157);
+            let cells = (0..width * height).map(|_| if rng.random::<f64>() < free_share { 0 } else { 100 }).collect();
+            let g = OccupancyGrid { resolution: 0.1, origin_x: -3.0, origin_y: 2.0, origin_yaw: 0.0, width, height, cells };
+            let free = TraversableGrid::new(&g, &no_inflation());
+            for radius in [0.05, 2.0, 7.5, 1e9] {
+                let search = MapDistance::new(&g, &free, radius);
+                for _ in 0..40 {
+                    let p = Point2::new(rng.random_range(-5.0..20.0), rng.random_range(0.0..20.0));
+                    let (gx, gy) = g.to_grid(p);
+                    let r = radius / g.resolution;
+                    let mut brute: Option<(f64, usize)> = None;
+                    for cell in 0..width * height {
+                        let (i, j) = (cell % width, cell / width);
+                        if free.is_blocked(cell) {
+                            continue;
+                        }
+                        let d2 = (i as f64 + 0.5 - gx).powi(2) + (j as f64 + 0.5 - gy).powi(2);
+                        if d2 <= r * r && brute.is_none_or(|(b, _)| d2 < b) {
+                            brute = Some((d2, cell));
+                        }
+                    }
+                    let own = {
+                        let (ci, cj) = (gx.floor(), gy.floor());
+                        (ci >= 0.0 && cj >= 0.0 && (ci as usize) < width && (cj as usize) < height)
+                            .then(|| cj as usize * width + ci as usize)
+                            .filter(|&c| !free.is_blocked(c))
+                    };
+                    let got = search.anchor(p).map(|a| a.cell);
+                    let want = own.or(brute.map(|(_, c)| c));
+                    assert_eq!(got, want, "case {case}, radius {radius}, point {p:?}");
+                }
+            }
+        }
     }
 
     #[test]
