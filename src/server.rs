@@ -261,7 +261,7 @@ pub async fn serve_with_health(
     // The response limit is the message limit; the job slots are held by
     // the planning work itself (see `AlcService`), so a job that outlives
     // its dropped request still counts against --max-jobs.
-    let limits = Limits { max_response_bytes: config.max_message_bytes, ..config.limits };
+    let limits = Limits { max_response_bytes: config.max_message_bytes.min(config.limits.max_response_bytes), ..config.limits };
     let service = AlcService::with_resources(limits, config.max_concurrent_jobs.max(1), config.max_memory);
     let planner = ActiveLoopClosureServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
