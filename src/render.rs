@@ -857,7 +857,8 @@ impl<'a> Scene<'a> {
             out,
             "representative keyframe {}, {} members",
             c.representative_keyframe_id,
-            c.member_keyframe_ids.len()
+            // The full count: the ids listed may be capped by the server.
+            (c.member_count as usize).max(c.member_keyframe_ids.len())
         )?;
         writeln!(
             out,

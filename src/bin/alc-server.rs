@@ -1,6 +1,17 @@
 //! `alc-server`: the active loop closure planning service over gRPC.
 
 use clap::Parser;
+
+#[cfg(all(feature = "jemalloc", feature = "mimalloc"))]
+compile_error!("choose one global allocator: feature `jemalloc` or `mimalloc`");
+
+#[cfg(feature = "jemalloc")]
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::net::SocketAddr;
 use std::process::ExitCode;
 use std::time::Duration;
