@@ -7,7 +7,7 @@
 
 use crate::core::{Pose, PoseGraph};
 use crate::core::covariance::{
-    ClosureNoise, CovarianceError, Linearization, SparseCholesky, log_reduction_fixed, relative_from_blocks_fixed,
+    ClosureNoise, CovarianceError, Linearization, SparseCholesky, ldexp, log_reduction_fixed, relative_from_blocks_fixed,
     relative_jacobian_planar, relative_jacobian_spatial,
 };
 use crate::core::d_optimality::{closure_factor, dense_information, log_det_gain_sparse, posterior_d_optimality_dense};
@@ -81,7 +81,10 @@ fn neighbor_fixed<const D: usize>(
     let diagonal: Vec<SMatrix<f64, D, D>> = (0..graph.keyframes().len()).map(|v| block(v, v)).collect();
     choose(graph.keyframes().len(), sources, |r, v| {
         let s = relative_from_blocks_fixed(&jacobian(r, v), &diagonal[r], &block(v, r), &diagonal[v]);
-        Ok(log_reduction_fixed(&s, &noise.diagonal_fixed::<D>(travel(graph, r, v))))
+        // `sigma` is `2^-k Σ` for the linearization's scale `k`; the noise
+        // is scaled alike, which leaves the determinant ratio unchanged.
+        let diag = noise.diagonal_fixed::<D>(travel(graph, r, v)).map(|x| ldexp(x, -lin.scale_exponent));
+        Ok(log_reduction_fixed(&s, &diag))
     })
 }
 

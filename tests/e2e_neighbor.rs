@@ -106,7 +106,7 @@ async fn neighbor_d_opt_needs_information_on_every_edge() {
         ..neighbor_params()
     });
     let status = client.compute_target(bad_noise).await.unwrap_err();
-    assert!(status.message().starts_with("parameters.closure_noise.rotation_variance: must be > 0, got 0"), "{}", status.message());
+    assert!(status.message().starts_with("parameters.closure_noise.rotation_variance: must be in [1e-18, 1e270], got 0"), "{}", status.message());
     server.stop().await;
 }
 

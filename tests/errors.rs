@@ -138,7 +138,32 @@ fn cases() -> Vec<(&'static str, Mutation)> {
         ("parameters.loop_closure_length_scale: must be > 0, got inf", Box::new(|r| {
             params(r).loop_closure_length_scale = Some(f64::INFINITY)
         })),
-        ("parameters.travel_cost_weight: must be >= 0, got -0.5", Box::new(|r| params(r).travel_cost_weight = Some(-0.5))),
+        ("parameters.travel_cost_weight: must be in [0, 1e270], got -0.5", Box::new(|r| params(r).travel_cost_weight = Some(-0.5))),
+        // c_t · l must stay finite for every distance a request can hold
+        // (< 1e30 m), so that R and R_ub (Eq. 10) are finite.
+        ("parameters.travel_cost_weight: must be in [0, 1e270], got 1e308", Box::new(|r| {
+            params(r).travel_cost_weight = Some(1e308)
+        })),
+        ("parameters.travel_cost_weight: must be in [0, 1e270], got 1.0000000000000002e270", Box::new(|r| {
+            params(r).travel_cost_weight = Some(f64::from_bits(1e270f64.to_bits() + 1))
+        })),
+        ("parameters.closure_noise.translation_variance: must be in [1e-18, 1e270], got 1e-300", Box::new(|r| {
+            params(r).closure_noise = Some(proto::ClosureNoise { translation_variance: Some(1e-300), ..Default::default() })
+        })),
+        ("parameters.closure_noise.rotation_variance: must be in [1e-18, 1e270], got 1e300", Box::new(|r| {
+            params(r).closure_noise = Some(proto::ClosureNoise { rotation_variance: Some(1e300), ..Default::default() })
+        })),
+        ("parameters.closure_noise.translation_variance_per_metre: must be in [0, 1e270], got 1e308", Box::new(|r| {
+            params(r).closure_noise =
+                Some(proto::ClosureNoise { translation_variance_per_metre: Some(1e308), ..Default::default() })
+        })),
+        ("parameters.closure_noise.rotation_variance_per_metre: must be in [0, 1e270], got -1", Box::new(|r| {
+            params(r).closure_noise = Some(proto::ClosureNoise { rotation_variance_per_metre: Some(-1.0), ..Default::default() })
+        })),
+        ("parameters.closure_noise.rotation_variance_per_metre: must be in [0, 1e270], got inf", Box::new(|r| {
+            params(r).closure_noise =
+                Some(proto::ClosureNoise { rotation_variance_per_metre: Some(f64::INFINITY), ..Default::default() })
+        })),
         ("parameters.strategy: unknown value 9", Box::new(|r| params(r).strategy = 9)),
         ("parameters.trigger_schedule.initial: must be >= floor (3)", Box::new(|r| {
             params(r).trigger_schedule =
@@ -167,6 +192,14 @@ async fn every_malformed_request_is_invalid_argument_naming_the_field() {
             Err(status) => {
                 if status.code() != Code::InvalidArgument || !status.message().starts_with(expected) {
                     failures.push(format!("{expected}: got {:?} {:?}", status.code(), status.message()));
+                }
+                // The google.rpc.BadRequest detail names the same field.
+                use tonic_types::StatusExt;
+                let field = expected.split(": ").next().unwrap();
+                let details = status.get_error_details();
+                let violation = details.bad_request().and_then(|b| b.field_violations.first());
+                if violation.map(|v| v.field.as_str()) != Some(field) {
+                    failures.push(format!("{expected}: BadRequest detail {violation:?}, expected field {field}"));
                 }
             }
         }

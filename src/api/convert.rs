@@ -6,7 +6,7 @@ use crate::core::{
     EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
-use crate::core::covariance::ClosureNoise;
+use crate::core::covariance::{ClosureNoise, equilibrated_cholesky};
 use crate::core::uncertainty::MetricKind;
 use crate::proto;
 use nalgebra::{DMatrix, Isometry2, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
@@ -219,7 +219,14 @@ pub fn information(upper: &[f64], spatial: bool) -> Checked<DMatrix<f64>> {
             k += 1;
         }
     }
-    if m.clone().cholesky().is_none() {
+    // Judged on the matrix equilibrated by powers of two (exact), so that
+    // positive definiteness does not depend on the scale: a matrix of
+    // entries around 1e-308 (some subnormal) or 1e300 is accepted exactly
+    // when the same matrix around 1 would be. This is the test the
+    // covariance recovery's whitening runs, so an accepted matrix always
+    // whitens; whether the graph as a whole is then numerically
+    // constrained is the planner's to report.
+    if equilibrated_cholesky(&m).is_none() {
         return Err(FieldError::new("", "must be symmetric positive definite"));
     }
     Ok(m)
@@ -371,7 +378,13 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
             "> 0",
             |v| v > 0.0,
         )?,
-        travel_cost_weight: param("travel_cost_weight", p.travel_cost_weight, d.travel_cost_weight, ">= 0", |v| v >= 0.0)?,
+        travel_cost_weight: param(
+            "travel_cost_weight",
+            p.travel_cost_weight,
+            d.travel_cost_weight,
+            &format!("in [0, {:e}]", PlannerParams::MAX_TRAVEL_COST_WEIGHT),
+            |v| (0.0..=PlannerParams::MAX_TRAVEL_COST_WEIGHT).contains(&v),
+        )?,
         strategy,
         trigger_schedule: schedule(p.trigger_schedule.unwrap_or_default()).map_err(|e| e.within("trigger_schedule"))?,
         metric,
@@ -379,24 +392,33 @@ fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
     })
 }
 
+/// The closure noise of Eq. 4, each variance bounded so that
+/// `base + per_metre · l` is finite for every travel `l` (below
+/// [`PlannerParams::MAX_DISTANCE`]) and, from below, so that `ΔU` overflows
+/// only for an unconstrained graph ([`ClosureNoise::MIN_VARIANCE`]).
 fn closure_noise(n: proto::ClosureNoise) -> Checked<ClosureNoise> {
     let d = ClosureNoise::default();
+    let (lo, hi) = (ClosureNoise::MIN_VARIANCE, ClosureNoise::MAX_VARIANCE);
+    let base = format!("in [{lo:e}, {hi:e}]");
+    let rate = format!("in [0, {hi:e}]");
+    let base_ok = |v: f64| (lo..=hi).contains(&v);
+    let rate_ok = |v: f64| (0.0..=hi).contains(&v);
     Ok(ClosureNoise {
-        translation_variance: param("translation_variance", n.translation_variance, d.translation_variance, "> 0", |v| v > 0.0)?,
-        rotation_variance: param("rotation_variance", n.rotation_variance, d.rotation_variance, "> 0", |v| v > 0.0)?,
+        translation_variance: param("translation_variance", n.translation_variance, d.translation_variance, &base, base_ok)?,
+        rotation_variance: param("rotation_variance", n.rotation_variance, d.rotation_variance, &base, base_ok)?,
         translation_variance_per_metre: param(
             "translation_variance_per_metre",
             n.translation_variance_per_metre,
             d.translation_variance_per_metre,
-            ">= 0",
-            |v| v >= 0.0,
+            &rate,
+            rate_ok,
         )?,
         rotation_variance_per_metre: param(
             "rotation_variance_per_metre",
             n.rotation_variance_per_metre,
             d.rotation_variance_per_metre,
-            ">= 0",
-            |v| v >= 0.0,
+            &rate,
+            rate_ok,
         )?,
     })
 }

@@ -16,6 +16,23 @@
 //! rotation error as the quaternion's vector part, half the rotation vector,
 //! so its information is mapped onto `Log R_E` by `Ω = S Ω_g2o S`,
 //! `S = diag(1, 1, 1, ½, ½, ½)`.
+//!
+//! **Scale.** Information matrices may hold any positive definite values,
+//! from subnormal to near the largest double, and `ΔU` (Eqs. 5-6) depends on
+//! their scale. Every rescaling here is by a power of two, which is exact in
+//! floating point, so it changes no digit of any result that was
+//! representable without it:
+//!
+//! * each edge's information is factored equilibrated (unit diagonal up to a
+//!   power of two, [`equilibrated_cholesky`]), so its Cholesky neither
+//!   underflows nor overflows;
+//! * when the graph's largest information is far from 1 (outside
+//!   [`UNSCALED_INFORMATION`]), the whole system is multiplied by `2^k`
+//!   before `Λ` is formed ([`Linearization::scale_exponent`]), and the
+//!   covariances solved from it are `2^-k Σ`;
+//! * `log ΔU` takes that `2^k` back in log space
+//!   ([`log_reduction_scaled`]), so `Σ_-` itself never has to be
+//!   representable, only `ΔU`.
 
 use crate::core::graph::{EdgeKind, Information, Pose, PoseGraph};
 use faer::sparse::linalg::cholesky::{
@@ -404,15 +421,107 @@ pub struct Linearization {
     pub factors: Vec<LinearFactor>,
     /// Upper triangle of `Λ = Σ Aᵀ A`.
     pub upper: SparseColMat<usize, f64>,
+    /// `k`, even: `factors`, `upper` and every factorization of them are
+    /// those of `2^k Λ`, so covariances solved from them are `2^-k Σ` and
+    /// log-determinants are `log det Λ + n k ln 2`. 0 unless the information
+    /// lies outside [`UNSCALED_INFORMATION`]. Differences of
+    /// log-determinants (a hypothetical edge scaled alike,
+    /// [`closure_factor`](crate::core::d_optimality::closure_factor)) and
+    /// ratios of covariances do not depend on it.
+    pub scale_exponent: i32,
 }
 
-/// `Cᵀ` with `Ω = C Cᵀ`: whitens a residual with information `Ω`.
-fn whitener(omega: &DMatrix<f64>) -> DMatrix<f64> {
-    match omega.clone().cholesky() {
-        Some(c) => c.l().transpose(),
-        // Validated information is positive definite; keep the factor out
-        // rather than fail if rounding says otherwise.
+/// `x · 2^e`. Exact whenever the result is a normal number (a power of two
+/// only changes the exponent); applied in steps so that no intermediate
+/// power of two overflows, whatever `e`.
+pub fn ldexp(mut x: f64, mut e: i32) -> f64 {
+    // 2^k for k in [-1022, 1023], straight from the exponent bits.
+    let pow2 = |k: i32| f64::from_bits(((k + 1023) as u64) << 52);
+    while e > 1023 {
+        x *= pow2(1023);
+        e -= 1023;
+    }
+    while e < -1022 {
+        x *= pow2(-1022);
+        e += 1022;
+    }
+    x * pow2(e)
+}
+
+/// `⌊log₂ x⌋` for a finite `x > 0`, subnormals included (an off-by-one at
+/// exact powers of two would only make an equilibration a factor 2 off).
+fn log2_floor(x: f64) -> i32 {
+    x.log2().floor() as i32
+}
+
+/// Cholesky of a symmetric matrix `M` after equilibration by powers of two:
+/// returns `(L̃, e)` with `M = D L̃ L̃ᵀ D`, `D = diag(2^e_i)`, where
+/// `D⁻¹ M D⁻¹` has its diagonal in `[1, 4)`. `None` when `M` is not
+/// (numerically) positive definite.
+///
+/// Positive definiteness does not depend on scale, and neither does this
+/// test: a matrix whose entries are all around `1e-308` (some subnormal) or
+/// `1e300` is judged exactly as the same matrix around 1 would be, because
+/// the scaling is exact and the factorization then sees entries of order 1.
+/// Without a power-of-two scaling nothing changes either: Cholesky commutes
+/// with it, so `D L̃` is bit for bit the unequilibrated factor whenever that
+/// one neither underflows nor overflows.
+pub fn equilibrated_cholesky(m: &DMatrix<f64>) -> Option<(DMatrix<f64>, Vec<i32>)> {
+    let n = m.nrows();
+    let mut e = Vec::with_capacity(n);
+    for i in 0..n {
+        let d = m[(i, i)];
+        if !(d.is_finite() && d > 0.0) {
+            return None;
+        }
+        // 2^(2 e_i) <= d < 2^(2 e_i + 2).
+        e.push(log2_floor(d).div_euclid(2));
+    }
+    let scaled = DMatrix::from_fn(n, n, |r, c| ldexp(m[(r, c)], -e[r] - e[c]));
+    let chol = scaled.cholesky()?;
+    Some((chol.l(), e))
+}
+
+/// `2^h Cᵀ` with `Ω = C Cᵀ`: whitens a residual with information `4^h Ω`
+/// (`h` is half of [`Linearization::scale_exponent`]). From the
+/// equilibrated factor, `C = D L̃`, so `Cᵀ = L̃ᵀ D`: column `j` of `L̃ᵀ`
+/// times `2^(e_j + h)`. A column may underflow to zero when this edge's
+/// information is more than ~1e300 times weaker than the graph's strongest
+/// in that direction; it then constrains nothing numerically, and a
+/// keyframe constrained only by it is reported singular.
+fn whitener(omega: &DMatrix<f64>, half_exponent: i32) -> DMatrix<f64> {
+    match equilibrated_cholesky(omega) {
+        Some((l, e)) => {
+            let mut w = l.transpose();
+            for (j, &ej) in e.iter().enumerate() {
+                for x in w.column_mut(j).iter_mut() {
+                    *x = ldexp(*x, ej + half_exponent);
+                }
+            }
+            w
+        }
+        // Validated information passes the same test; keep the factor out
+        // rather than fail if it somehow does not.
         None => DMatrix::zeros(omega.nrows(), omega.ncols()),
+    }
+}
+
+/// Largest diagonal information (of any edge in the robot's component, in
+/// tangent coordinates) for which the system is factored as is: `2^±256`
+/// (about `1e±77`). Within it, `Λ` (information times squared Jacobians up
+/// to ~1e19 from lever arms of 1e9 m, summed over edges) and the
+/// covariances solved from it stay far inside the double range, and results
+/// are bit for bit those of an unscaled computation. Beyond it the system is
+/// scaled by `2^k` so that its largest diagonal information lies in `[1, 4)`.
+pub const UNSCALED_INFORMATION: std::ops::RangeInclusive<f64> = 8.636168555094445e-78..=1.157920892373162e77;
+
+/// The even exponent `k` that brings the largest information `max_diag`
+/// into `[1, 4)` when it lies outside [`UNSCALED_INFORMATION`]; else 0.
+fn scale_exponent(max_diag: f64) -> i32 {
+    if !(max_diag.is_finite() && max_diag > 0.0) || UNSCALED_INFORMATION.contains(&max_diag) {
+        0
+    } else {
+        -2 * log2_floor(max_diag).div_euclid(2)
     }
 }
 
@@ -449,6 +558,17 @@ impl Linearization {
                 blocks += 1;
             }
         }
+        // The largest diagonal information in the component decides the
+        // scale of the whole system (a common factor, so that Λ = Σ Jᵀ Ω J
+        // scales with it).
+        let max_diag = graph
+            .edges()
+            .iter()
+            .filter(|e| in_component[e.from] && in_component[e.to])
+            .filter_map(|e| e.information.as_ref())
+            .map(|info| tangent_information(info).diagonal().iter().fold(0.0f64, |m, &x| m.max(x)))
+            .fold(0.0f64, f64::max);
+        let scale_exponent = scale_exponent(max_diag);
         let mut factors = Vec::with_capacity(graph.edges().len());
         for (k, e) in graph.edges().iter().enumerate() {
             if !in_component[e.from] || !in_component[e.to] {
@@ -460,7 +580,7 @@ impl Linearization {
                 }
                 return Err(CovarianceError::MissingInformation { edge: k });
             };
-            let white = whitener(&tangent_information(info));
+            let white = whitener(&tangent_information(info), scale_exponent / 2);
             let mut touched = Vec::with_capacity(2);
             if e.kind == EdgeKind::Prior {
                 if let Some(a) = variable[e.from] {
@@ -480,7 +600,7 @@ impl Linearization {
             }
         }
         let upper = assemble(dim, blocks, &factors)?;
-        Ok(Self { dim, variable, blocks, factors, upper })
+        Ok(Self { dim, variable, blocks, factors, upper, scale_exponent })
     }
 
     /// Factors `Λ`, naming the keyframe whose block is singular on failure.
@@ -548,7 +668,29 @@ pub fn assemble(dim: usize, blocks: usize, factors: &[LinearFactor]) -> Result<S
 /// (super)nodes on that path are touched: on sphere2500, about a fifth of
 /// `L`. The three blocks per target are then small dot products over that
 /// path.
+///
+/// Returns `Σ_-` itself: `2^k` times [`relative_covariances_scaled`], exact
+/// (and identical to it when `k = 0`); entries beyond the double range
+/// become infinite, which is why the metric works on the scaled form.
 pub fn relative_covariances(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    factor: &SparseCholesky,
+    targets: &[usize],
+) -> Vec<DMatrix<f64>> {
+    let mut sigmas = relative_covariances_scaled(graph, lin, factor, targets);
+    if lin.scale_exponent != 0 {
+        for s in &mut sigmas {
+            s.apply(|x| *x = ldexp(*x, lin.scale_exponent));
+        }
+    }
+    sigmas
+}
+
+/// [`relative_covariances`] as solved from the scaled system: `2^-k Σ_-`
+/// with `k` = [`Linearization::scale_exponent`], in range whenever the
+/// system is well scaled.
+pub fn relative_covariances_scaled(
     graph: &PoseGraph,
     lin: &Linearization,
     factor: &SparseCholesky,
@@ -840,6 +982,19 @@ impl Default for ClosureNoise {
 }
 
 impl ClosureNoise {
+    /// Smallest accepted variance of the loop closure itself (m² or rad²):
+    /// σ = 1 nm or 1 nrad, far below any sensor. `ΔU` grows as `Σ_l`
+    /// shrinks (`ΔU ≈ det Σ_- / det Σ_l`), so with this bound a `ΔU` beyond
+    /// the double range needs `Σ_-` above ~1e33 per axis in 3D (1e85 in 2D):
+    /// a graph whose information leaves the relative pose unconstrained, not
+    /// an overconfident closure.
+    pub const MIN_VARIANCE: f64 = 1e-18;
+
+    /// Largest accepted variance and variance per metre: with travel up to
+    /// [`PlannerParams::MAX_DISTANCE`](crate::core::PlannerParams::MAX_DISTANCE)
+    /// (1e30 m), `base + per_metre · l <= 1e270 + 1e300` is finite.
+    pub const MAX_VARIANCE: f64 = 1e270;
+
     /// The diagonal of `Σ_{r,v}(l)` for tangent dimension `dim` (3 or 6).
     pub fn diagonal(&self, dim: usize, travel: f64) -> Vec<f64> {
         let t = self.translation_variance + self.translation_variance_per_metre * travel;
@@ -863,12 +1018,54 @@ impl ClosureNoise {
 /// `ΔU = det Σ_- · det(Σ_-⁻¹ + Σ_l⁻¹) = det(Σ_- + Σ_l) / det Σ_l`,
 /// which needs no inverse of `Σ_-` (it may be singular, e.g. for an
 /// anchored keyframe) and is computed from two log-determinants.
+///
+/// [`log_reduction_scaled`] with no scale; `0` where it has no answer
+/// (non-finite input), as always.
 pub fn log_reduction(sigma_minus: &DMatrix<f64>, noise: &[f64]) -> f64 {
-    let mut sum = sigma_minus.clone();
+    let l = log_reduction_scaled(sigma_minus, 0, noise);
+    if l.is_nan() { 0.0 } else { l }
+}
+
+/// `log ΔU` (Eqs. 5-6) for `Σ_- = 2^e S`, given `S`, without forming
+/// `Σ_-`: `ΔU = det(2^e S + Σ_l) / det Σ_l`.
+///
+/// Both are multiplied by the same `2^f`, chosen so that the largest entry
+/// of `2^f (2^e S + Σ_l)` is about 1 (`f = 0` when everything is within
+/// `2^±500`, where this is exactly the unscaled formula):
+/// `log ΔU = log det(2^(e+f) S + 2^f Σ_l) − Σ_k log(2^f σ_k)`, each
+/// log-determinant from a Cholesky factor (`2 Σ log L_kk`). A ratio of
+/// determinants is unchanged by a common factor, and the scaling is exact.
+///
+/// Returns `+∞` when `ΔU` certainly exceeds the largest double: for
+/// positive semidefinite `Σ_-`,
+/// `ΔU ≥ 1 + λ_max(Σ_l^{-½} Σ_- Σ_l^{-½}) ≥ 1 + max|Σ_-ij| / max σ_k`, so
+/// once `log₂(max|Σ_-ij| / max σ_k) > 1025` no factorization is needed.
+/// NaN when `S` or the noise is not finite (the caller reports it);
+/// `0` (no reduction) where the factorization fails, which for a positive
+/// semidefinite `Σ_-` plus a positive definite `Σ_l` only rounding on a
+/// vanishing `Σ_-` can cause.
+pub fn log_reduction_scaled(s: &DMatrix<f64>, e: i32, noise: &[f64]) -> f64 {
+    if s.iter().any(|x| !x.is_finite()) || noise.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+        return f64::NAN;
+    }
+    let s_max = s.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let noise_max = noise.iter().fold(0.0f64, |m, &x| m.max(x));
+    // log₂ of the largest entry of Σ_- and of Σ_l.
+    let s_log2 = if s_max > 0.0 { f64::from(e) + s_max.log2() } else { f64::NEG_INFINITY };
+    let noise_log2 = noise_max.log2();
+    if s_log2 - noise_log2 > 1025.0 {
+        return f64::INFINITY;
+    }
+    let top = s_log2.max(noise_log2);
+    let f = if (-500.0..=500.0).contains(&top) { 0 } else { -(top.round() as i32) };
+    let mut sum = DMatrix::from_fn(s.nrows(), s.ncols(), |r, c| ldexp(s[(r, c)], e + f));
     let mut log_det_noise = 0.0;
-    for (k, &s) in noise.iter().enumerate() {
-        sum[(k, k)] += s;
-        log_det_noise += s.ln();
+    for (k, &sigma) in noise.iter().enumerate() {
+        let scaled = ldexp(sigma, f);
+        sum[(k, k)] += scaled;
+        // 2^f σ_k may be subnormal when σ is tiny next to Σ_-; its log is
+        // then taken unscaled.
+        log_det_noise += if scaled >= f64::MIN_POSITIVE { scaled.ln() } else { sigma.ln() + f64::from(f) * std::f64::consts::LN_2 };
     }
     let log_det_sum = match sum.cholesky() {
         Some(c) => 2.0 * c.l().diagonal().iter().map(|x| x.ln()).sum::<f64>(),

@@ -12,7 +12,7 @@
 //! explains why Neighbor D-optimality ranks candidates exactly as these do.
 
 use crate::core::covariance::{
-    CovarianceError, LinearFactor, Linearization, SparseCholesky, assemble, relative_jacobian,
+    CovarianceError, LinearFactor, Linearization, SparseCholesky, assemble, ldexp, relative_jacobian,
 };
 use crate::core::graph::PoseGraph;
 use nalgebra::DMatrix;
@@ -28,10 +28,17 @@ pub fn d_optimality(covariance: &DMatrix<f64>) -> f64 {
 /// The hypothetical loop closure between keyframes `r` and `v` with noise
 /// `Σ_l = diag(noise)`, as a whitened factor: its residual is the relative
 /// pose `p_r⁻¹ p_v` against a measurement equal to the current estimate,
-/// with Jacobians `J` ([`relative_jacobian`]) and `I`.
+/// with Jacobians `J` ([`relative_jacobian`]) and `I`. Scaled as the
+/// linearization is (its information times `2^k`,
+/// [`Linearization::scale_exponent`]), so that it adds `2^k ΔΛ` to `2^k Λ`
+/// and log-determinant differences are those of the unscaled graph.
 pub fn closure_factor(graph: &PoseGraph, lin: &Linearization, r: usize, v: usize, noise: &[f64]) -> LinearFactor {
     let kfs = graph.keyframes();
-    let white = DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(noise.len(), noise.iter().map(|s| 1.0 / s.sqrt())));
+    let half = lin.scale_exponent / 2;
+    let white = DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+        noise.len(),
+        noise.iter().map(|s| ldexp(1.0 / s.sqrt(), half)),
+    ));
     let mut blocks = Vec::with_capacity(2);
     if let Some(a) = lin.variable[r] {
         blocks.push((a, &white * relative_jacobian(&kfs[r].pose, &kfs[v].pose)));

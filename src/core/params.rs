@@ -40,6 +40,22 @@ impl PlannerParams {
     /// Upper limit on the cluster radius, metres: a cluster is a small
     /// neighbourhood (Sec. V-A), and a bound keeps cluster building cheap.
     pub const MAX_CLUSTER_RADIUS: f64 = 10.0;
+
+    /// A bound on every distance a validated request can produce, metres:
+    /// `d`, `l_M`, `l_G` and so the travel `l` of Eq. 10 and Eq. 4.
+    /// Positions lie within ±1e9 m, so `d` and one edge are at most
+    /// `2√3·1e9 ≈ 3.5e9` m; a shortest graph path has fewer edges than the
+    /// request has keyframes, fewer than 2^62 (each takes bytes on the
+    /// wire), so `l_G < 1.6e28` m; a grid path crosses each of at most
+    /// `(2^32)²` cells once, at most `√2 · 100` m each, so `l_M < 2.7e21` m.
+    /// For the distance metric `ΔU <= l_G` (Eq. 8) is below it too.
+    pub const MAX_DISTANCE: f64 = 1e30;
+
+    /// Upper limit on `c_t` (ΔU per metre): `c_t · l <= 1e270 · 1e30 =
+    /// 1e300` ([`Self::MAX_DISTANCE`]), so the travel cost of Eq. 10 is
+    /// finite, and `R = −c_t l + P_LC ΔU`, a difference of two finite
+    /// non-negative terms, is finite too.
+    pub const MAX_TRAVEL_COST_WEIGHT: f64 = 1e270;
 }
 
 impl Default for PlannerParams {

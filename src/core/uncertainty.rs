@@ -2,7 +2,9 @@
 //! uncertainty between the robot and a candidate after a loop closure there.
 
 use crate::core::candidates::Candidate;
-use crate::core::covariance::{ClosureNoise, CovarianceError, Linearization, log_reduction, relative_covariances};
+use crate::core::covariance::{
+    ClosureNoise, CovarianceError, Linearization, ldexp, log_reduction_scaled, relative_covariances_scaled,
+};
 use crate::core::graph::PoseGraph;
 
 /// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
@@ -69,17 +71,46 @@ impl UncertaintyMetric for DistanceMetric {
 /// test `neighbor_d_opt_equals_full_graph_determinant_ratio` and the w100
 /// experiment check it numerically.
 ///
+/// **Range.** `Σ_-` is kept as solved from the scaled system
+/// (`2^-k Σ_-`, see [`covariance`]) and `ΔU` computed from it in log
+/// space, so information of any magnitude gives the exact `ΔU` when that is
+/// a double. When it is not — `ΔU` at zero travel (its largest value) above
+/// `f64::MAX`, or a `Σ_-` that is not finite because `Λ` is numerically
+/// singular — [`NeighborDOptimality::new`] fails naming the robot and the
+/// candidate, instead of answering a saturated or collapsed number.
+///
 /// [`covariance`]: crate::core::covariance
 pub struct NeighborDOptimality {
-    sigma_minus: std::collections::HashMap<usize, nalgebra::DMatrix<f64>>,
+    relative: std::collections::HashMap<usize, Relative>,
     noise: ClosureNoise,
     dim: usize,
+    scale_exponent: i32,
 }
+
+/// What is kept per representative keyframe.
+struct Relative {
+    /// `2^-k Σ_-`, as solved.
+    scaled: nalgebra::DMatrix<f64>,
+    /// `Σ_-` (`2^k` times `scaled`; may hold infinities when `Σ_-` is
+    /// beyond the double range although `ΔU` is not).
+    sigma_minus: nalgebra::DMatrix<f64>,
+    /// `log ΔU` at zero travel, the largest it can be.
+    log_at_zero: f64,
+}
+
+/// `ln f64::MAX`: the largest `log ΔU` whose `ΔU` is a double.
+pub const MAX_LOG_REDUCTION: f64 = 709.782712893384;
 
 impl NeighborDOptimality {
     /// Recovers `Σ_-` for each representative keyframe. `in_component[i]`
     /// says whether keyframe `i` is connected to the robot; only those are
     /// linearized.
+    ///
+    /// Fails with [`CovarianceError::Singular`] naming the robot and `v`
+    /// when `ΔU` for `v` is not representable: `Σ_-` not finite, or
+    /// `ΔU(0) > f64::MAX` (the graph's information along the relative pose
+    /// is negligible next to the loop closure's, by more than the double
+    /// range).
     pub fn new(
         graph: &PoseGraph,
         in_component: &[bool],
@@ -91,19 +122,38 @@ impl NeighborDOptimality {
         let mut reps: Vec<usize> = representatives.to_vec();
         reps.sort_unstable();
         reps.dedup();
-        let sigmas = relative_covariances(graph, &lin, &factor, &reps);
-        Ok(Self { sigma_minus: reps.into_iter().zip(sigmas).collect(), noise, dim: lin.dim })
+        let sigmas = relative_covariances_scaled(graph, &lin, &factor, &reps);
+        let k = lin.scale_exponent;
+        let zero = noise.diagonal(lin.dim, 0.0);
+        let robot = graph.robot();
+        let mut relative = std::collections::HashMap::with_capacity(reps.len());
+        for (v, scaled) in reps.into_iter().zip(sigmas) {
+            let log_at_zero = log_reduction_scaled(&scaled, k, &zero);
+            // NaN fails this too.
+            if !(log_at_zero <= MAX_LOG_REDUCTION) {
+                let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
+                return Err(CovarianceError::Singular { keyframes });
+            }
+            let sigma_minus = scaled.map(|x| ldexp(x, k));
+            relative.insert(v, Relative { scaled, sigma_minus, log_at_zero });
+        }
+        Ok(Self { relative, noise, dim: lin.dim, scale_exponent: k })
     }
 
     /// `Σ_-` between the robot and keyframe `v`, if it was recovered.
     pub fn relative_covariance(&self, v: usize) -> Option<&nalgebra::DMatrix<f64>> {
-        self.sigma_minus.get(&v)
+        self.relative.get(&v).map(|r| &r.sigma_minus)
     }
 
-    /// `log ΔU` for keyframe `v` after travelling `travel` metres.
+    /// `log ΔU` for keyframe `v` after travelling `travel` metres (Eq. 6 in
+    /// log space), at most [`MAX_LOG_REDUCTION`].
     pub fn log_reduction(&self, v: usize, travel: f64) -> f64 {
-        match self.sigma_minus.get(&v) {
-            Some(s) => log_reduction(s, &self.noise.diagonal(self.dim, travel)),
+        match self.relative.get(&v) {
+            // ΔU falls with travel, so its value at zero travel (checked
+            // representable in `new`) bounds it: the `min` only removes
+            // rounding above that bound.
+            Some(r) => log_reduction_scaled(&r.scaled, self.scale_exponent, &self.noise.diagonal(self.dim, travel))
+                .min(r.log_at_zero),
             None => 0.0,
         }
     }
@@ -111,7 +161,8 @@ impl NeighborDOptimality {
 
 impl UncertaintyMetric for NeighborDOptimality {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
-        // Eq. 6, from log space; saturates instead of overflowing.
+        // Eq. 6, from log space. `new` checked that ΔU at zero travel is a
+        // double, so exp can only round past f64::MAX by an ulp.
         self.log_reduction(candidate.representative, travel).exp().min(f64::MAX)
     }
 }
