@@ -1383,6 +1383,112 @@ mod tests {
     }
 
     #[test]
+    fn ldexp_is_exact_and_never_overflows_an_intermediate() {
+        assert_eq!(ldexp(3.0, 4), 48.0);
+        assert_eq!(ldexp(3.0, -2), 0.75);
+        // 2^-1074 (the smallest subnormal) times 2^2000 = 2^926, in steps.
+        assert_eq!(ldexp(f64::from_bits(1), 2000), 2f64.powi(926));
+        assert_eq!(ldexp(2f64.powi(1000), -1500), 2f64.powi(-500));
+        assert_eq!(ldexp(1.0, 1024), f64::INFINITY);
+        assert_eq!(ldexp(1.0, -1075), 0.0);
+    }
+
+    #[test]
+    fn equilibrated_cholesky_by_hand_at_any_scale() {
+        // M = [[4, 2], [2, 5]] = L Lᵀ with L = [[2, 0], [1, 2]]. The diagonal
+        // 4 and 5 lies in [4, 16): e = (1, 1), D = diag(2, 2), L̃ = L / 2.
+        let m = DMatrix::from_row_slice(2, 2, &[4.0, 2.0, 2.0, 5.0]);
+        let (l, e) = equilibrated_cholesky(&m).unwrap();
+        assert_eq!(e, [1, 1]);
+        assert_eq!(l, DMatrix::from_row_slice(2, 2, &[1.0, 0.0, 0.5, 1.0]));
+        // The same matrix times 2^-1060 (every entry subnormal) and times
+        // 2^1020 (5 · 2^1020 ≈ 5.6e307, a third of f64::MAX): the same L̃,
+        // exponents shifted by -530 and +510.
+        for (k, shift) in [(-1060, -530), (1020, 510)] {
+            let scaled = m.map(|x| ldexp(x, k));
+            let (ls, es) = equilibrated_cholesky(&scaled).unwrap();
+            assert_eq!(ls, l);
+            assert_eq!(es, [1 + shift, 1 + shift]);
+        }
+        // Rows of different magnitude: [[1e300, 2], [2, 1e-300]] has
+        // determinant 1 - 4 < 0; with 0.5 off the diagonal, 1 - 0.25 > 0.
+        assert!(equilibrated_cholesky(&DMatrix::from_row_slice(2, 2, &[1e300, 2.0, 2.0, 1e-300])).is_none());
+        assert!(equilibrated_cholesky(&DMatrix::from_row_slice(2, 2, &[1e300, 0.5, 0.5, 1e-300])).is_some());
+        // Indefinite stays rejected at every scale.
+        let bad = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
+        for k in [-1070, 0, 1000] {
+            assert!(equilibrated_cholesky(&bad.map(|x| ldexp(x, k))).is_none());
+        }
+    }
+
+    #[test]
+    fn scale_exponent_is_even_and_only_outside_the_band() {
+        assert_eq!(scale_exponent(1e-3), 0);
+        assert_eq!(scale_exponent(1e70), 0);
+        // 1e-300 ≈ 2^-996.6: ⌊−996.6⌋ = −997, halved down to −499, k = 998,
+        // and 1e-300 · 2^998 ≈ 2.67 in [1, 4).
+        assert_eq!(scale_exponent(1e-300), 998);
+        let k = scale_exponent(1e300);
+        assert_eq!(k % 2, 0);
+        assert!((1.0..4.0).contains(&ldexp(1e300, k)));
+    }
+
+    #[test]
+    fn eq6_scaled_by_hand() {
+        // Eq. 6 as eq5_eq6_reduction_by_hand, Σ_- = diag(4, 1, 0.25),
+        // Σ_l = diag(1, 1, 0.25): ΔU = 20. Given as S = 2^-1000 Σ_- with
+        // e = 1000, and with both Σ_- and Σ_l times 2^600 (the ratio of
+        // determinants is unchanged; this takes the f ≠ 0 branch).
+        let s = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![4.0, 1.0, 0.25]));
+        let tiny = s.map(|x| ldexp(x, -1000));
+        assert!((log_reduction_scaled(&tiny, 1000, &[1.0, 1.0, 0.25]) - 20f64.ln()).abs() < 1e-14);
+        let big = s.map(|x| ldexp(x, -600));
+        let noise = [1.0, 1.0, 0.25].map(|x| ldexp(x, 600));
+        assert!((log_reduction_scaled(&big, 1200, &noise) - 20f64.ln()).abs() < 1e-12);
+        // Σ_- = 2^300 I, Σ_l = I: ΔU = (1 + 2^300)³, log ΔU = 900 ln 2 to
+        // double precision (2^-300 is lost next to 1), a double (< 709.78)
+        // although Σ_- need not be formed.
+        let i3 = DMatrix::<f64>::identity(3, 3);
+        let l = log_reduction_scaled(&i3, 300, &[1.0; 3]);
+        assert!((l - 900.0 * std::f64::consts::LN_2).abs() < 1e-12, "{l}");
+        // Σ_- = 2^-1100 I: ΔU = (1 + 2^-1100)³ = 1 in doubles.
+        assert_eq!(log_reduction_scaled(&i3, -1100, &[1.0; 3]), 0.0);
+        // Σ_- = 2^1100 I next to Σ_l = I: ΔU ≥ 1 + 2^1100 > f64::MAX.
+        assert_eq!(log_reduction_scaled(&i3, 1100, &[1.0; 3]), f64::INFINITY);
+        // Non-finite input has no answer.
+        assert!(log_reduction_scaled(&i3.map(|_| f64::INFINITY), 0, &[1.0; 3]).is_nan());
+        // With no scale it is the unscaled formula, bit for bit.
+        let noise = ClosureNoise::default().diagonal(3, 2.5);
+        assert_eq!(log_reduction_scaled(&s, 0, &noise).to_bits(), log_reduction(&s, &noise).to_bits());
+    }
+
+    #[test]
+    fn scaling_the_information_changes_no_bit_of_the_marginals() {
+        // The square graph with every information times 2^-1000: far outside
+        // the band, so the system is scaled by 2^k; powers of two are exact,
+        // so 2^-k Σ_- is the unscaled Σ_- times 2^(1000 - k) exactly.
+        let g = square();
+        let lin = Linearization::new(&g, &[true; 4]).unwrap();
+        assert_eq!(lin.scale_exponent, 0);
+        let targets = [1, 3];
+        let reference = relative_covariances(&g, &lin, &lin.factor().unwrap(), &targets);
+        let mut edges = g.edges().to_vec();
+        for e in &mut edges {
+            if let Some(Information::Planar(m)) = &mut e.information {
+                *m = m.map(|x| ldexp(x, -1000));
+            }
+        }
+        let scaled_graph = PoseGraph::new(g.keyframes().to_vec(), edges, g.robot()).unwrap();
+        let lin_s = Linearization::new(&scaled_graph, &[true; 4]).unwrap();
+        let k = lin_s.scale_exponent;
+        assert_ne!(k, 0);
+        let scaled = relative_covariances_scaled(&scaled_graph, &lin_s, &lin_s.factor().unwrap(), &targets);
+        for (a, b) in reference.iter().zip(&scaled) {
+            assert_eq!(&a.map(|x| ldexp(x, 1000 - k)), b);
+        }
+    }
+
+    #[test]
     fn closure_noise_grows_linearly() {
         // 0.25 + 0.5 · 2 = 1.25 m²; 0.125 + 0.0625 · 2 = 0.25 rad².
         let n = ClosureNoise { translation_variance: 0.25, rotation_variance: 0.125, translation_variance_per_metre: 0.5, rotation_variance_per_metre: 0.0625 };
