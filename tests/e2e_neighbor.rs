@@ -159,3 +159,45 @@ async fn neighbor_d_opt_on_real_2d_and_3d_graphs() {
     }
     server.stop().await;
 }
+
+#[tokio::test]
+async fn information_of_any_scale_gives_the_exact_reduction_or_names_the_graph() {
+    // Every information matrix of the Fig. 1 loop times `s`. Σ_- scales by
+    // 1/s while Σ_l does not, so ΔU = det(Σ_-/s + Σ_l)/det Σ_l: 1 to double
+    // precision for s = 1e300; beyond the largest double for s = 1e-300 and
+    // 1e-308 (entries down to 1e-308·400, valid and positive definite),
+    // which must be an error naming the graph, not a saturated or collapsed
+    // ΔU.
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    for spatial in [false, true] {
+        let base = scenarios::fig1_loop();
+        let base = if spatial { to_spatial(base, 0.3) } else { base };
+        let mut request = with_information(base, spatial);
+        request.parameters = Some(neighbor_params());
+        let scale = |s: f64| {
+            let mut r = request.clone();
+            for e in &mut r.graph.as_mut().unwrap().edges {
+                e.information.iter_mut().for_each(|x| *x *= s);
+            }
+            r
+        };
+        let huge = client.compute_target(scale(1e300)).await.unwrap().into_inner();
+        check_candidates(&huge);
+        assert!(huge.candidates.iter().all(|c| c.uncertainty_reduction.is_none_or(|du| du == 1.0)), "spatial = {spatial}");
+        // Weaker information, larger ΔU, still a double.
+        let one = target(&client.compute_target(scale(1.0)).await.unwrap().into_inner()).uncertainty_reduction.unwrap();
+        let weak = target(&client.compute_target(scale(1e-20)).await.unwrap().into_inner()).uncertainty_reduction.unwrap();
+        assert!(weak.is_finite() && weak > 1e20 * one, "spatial = {spatial}: {weak} vs {one}");
+        for s in [1e-300, 1e-308] {
+            let status = client.compute_target(scale(s)).await.unwrap_err();
+            assert_eq!(status.code(), tonic::Code::InvalidArgument, "spatial = {spatial}, s = {s:e}");
+            assert!(
+                status.message().starts_with("graph: the information matrix is singular: keyframes"),
+                "spatial = {spatial}, s = {s:e}: {}",
+                status.message()
+            );
+        }
+    }
+    server.stop().await;
+}
