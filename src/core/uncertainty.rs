@@ -129,8 +129,7 @@ impl NeighborDOptimality {
         let mut relative = std::collections::HashMap::with_capacity(reps.len());
         for (v, scaled) in reps.into_iter().zip(sigmas) {
             let log_at_zero = log_reduction_scaled(&scaled, k, &zero);
-            // NaN fails this too.
-            if !(log_at_zero <= MAX_LOG_REDUCTION) {
+            if log_at_zero.is_nan() || log_at_zero > MAX_LOG_REDUCTION {
                 let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
                 return Err(CovarianceError::Singular { keyframes });
             }
