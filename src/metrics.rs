@@ -3,8 +3,8 @@
 //!
 //! | metric | type | labels | meaning |
 //! | --- | --- | --- | --- |
-//! | `alc_requests_total` | counter | `method`, `code` | finished planning calls by gRPC code |
-//! | `alc_request_duration_seconds` | histogram | `method` | planning call time, from its start on a worker to its answer |
+//! | `alc_requests_total` | counter | `method`, `code` | finished planning calls by gRPC code, including those refused before planning: `Unauthenticated` (no or wrong token), `Internal` (undecodable request bytes), `OutOfRange` (a message over `--max-message-bytes`), `Unimplemented` (`method="unknown"`); not the shed ones |
+//! | `alc_request_duration_seconds` | histogram | `method` | planning call time, from the handler's start to its answer (calls refused before the handler are not in it) |
 //! | `alc_shed_total` | counter | | calls refused with RESOURCE_EXHAUSTED because every worker was busy and the queue full |
 //! | `alc_jobs_running` | gauge | | planning jobs running now |
 //! | `alc_queue_depth` | gauge | | planning calls admitted and waiting for a worker |
@@ -15,8 +15,8 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
-use std::sync::OnceLock;
-use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct CallLabels {
@@ -59,11 +59,33 @@ fn metrics() -> &'static Metrics {
     })
 }
 
+tokio::task_local! {
+    /// Set by [`call_finished`] inside [`recorded`]: whether the planning
+    /// handler recorded the call.
+    static RECORDED: Arc<AtomicBool>;
+}
+
 /// Records a finished planning call.
 pub fn call_finished(method: &'static str, code: tonic::Code, seconds: f64) {
     let m = metrics();
     m.requests.get_or_create(&CallLabels { method, code: format!("{code:?}") }).inc();
     m.durations.get_or_create(&MethodLabels { method }).observe(seconds);
+    let _ = RECORDED.try_with(|r| r.store(true, Ordering::Relaxed));
+}
+
+/// Records a planning call refused before its handler ran (it has no
+/// duration on a worker).
+pub fn call_refused(method: &'static str, code: tonic::Code) {
+    metrics().requests.get_or_create(&CallLabels { method, code: format!("{code:?}") }).inc();
+}
+
+/// Runs a call's future and tells whether the handler recorded the call
+/// ([`call_finished`] ran within it): when not, tonic answered it before
+/// the handler, and the server records it with [`call_refused`].
+pub(crate) async fn recorded<F: std::future::Future>(call: F) -> (F::Output, bool) {
+    let flag = Arc::new(AtomicBool::new(false));
+    let output = RECORDED.scope(flag.clone(), call).await;
+    (output, flag.load(Ordering::Relaxed))
 }
 
 /// Records a shed call.

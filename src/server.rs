@@ -1,5 +1,18 @@
 //! The gRPC server: the planning service with the standard health and
 //! reflection services, and a clean shutdown.
+//!
+//! A planning call passes, from the outside in: [`drain::Draining`]
+//! (UNAVAILABLE once shutdown began), [`layers::Deadline`]
+//! (DEADLINE_EXCEEDED), the router, [`layers::Authenticated`]
+//! (UNAUTHENTICATED, before any slot is taken), `Shed` (RESOURCE_EXHAUSTED
+//! when every job slot is busy and the queue full), [`layers::Refusals`]
+//! (logs and counts what tonic refuses before the handler), and the
+//! generated server with the handler.
+
+mod drain;
+mod layers;
+
+pub use drain::SHUTTING_DOWN;
 
 use crate::api::AlcService;
 use crate::api::service::Limits;
@@ -95,27 +108,6 @@ impl std::fmt::Debug for TlsFiles {
     /// Never prints the key.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("TlsFiles").field("mutual", &self.client_ca.is_some()).finish_non_exhaustive()
-    }
-}
-
-/// The bearer-token check of [`ServerConfig::auth_token`], as a tonic
-/// interceptor on the planning service. Constant-time comparison, so the
-/// token cannot be guessed byte by byte from response times.
-#[derive(Clone)]
-struct TokenCheck(Option<std::sync::Arc<Vec<u8>>>);
-
-impl tonic::service::Interceptor for TokenCheck {
-    fn call(&mut self, request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        let Some(expected) = &self.0 else { return Ok(request) };
-        let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
-        let token = given.strip_prefix(b"Bearer ").unwrap_or_default();
-        let same = token.len() == expected.len() && token.iter().zip(expected.iter()).fold(0u8, |d, (a, b)| d | (a ^ b)) == 0;
-        if same {
-            Ok(request)
-        } else {
-            tracing::info!("refused: missing or wrong bearer token");
-            Err(tonic::Status::unauthenticated("missing or wrong bearer token (metadata `authorization: Bearer <token>`)"))
-        }
     }
 }
 
@@ -230,7 +222,9 @@ pub async fn serve_with_health(
     config: &ServerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServerError> {
-    let (health, health_service) = tonic_health::server::health_reporter();
+    let drain = drain::Drain::new();
+    let health = tonic_health::server::HealthReporter::new();
+    let health_service = tonic_health::pb::health_server::HealthServer::new(drain::DrainingHealth::new(health.clone(), drain.clone()));
     let (stop_health, health_stopped) = tokio::sync::oneshot::channel::<()>();
     let health_only = health_listener.map(|l| {
         let service = health_service.clone();
@@ -252,16 +246,12 @@ pub async fn serve_with_health(
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let token = TokenCheck(config.auth_token.as_ref().map(|t| std::sync::Arc::new(t.as_bytes().to_vec())));
     let planner = ActiveLoopClosureServer::new(AlcService::new(config.limits))
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
-    let planner = tonic::service::interceptor::InterceptedService::new(planner, token);
+    let planner = layers::Refusals(planner);
     let jobs = config.max_concurrent_jobs.max(1);
-    let limited = ServiceBuilder::new()
-        .concurrency_limit(jobs)
-        .map_response(|r: http::Response<_>| r.map(tonic::body::Body::new))
-        .service(planner);
+    let limited = ServiceBuilder::new().concurrency_limit(jobs).service(planner);
     // A queue of 0 means no waiting at all: shed whenever every worker is
     // busy (tower's buffer needs room for at least one request).
     let planner = if config.queue == 0 {
@@ -277,17 +267,29 @@ pub async fn serve_with_health(
         let svc = ServiceBuilder::new().load_shed().concurrency_limit(admitted).service(queued);
         Shed { inner: tower::util::BoxCloneSyncService::new(svc), broken: None }
     };
-    let shutdown = async move {
-        shutdown.await;
-        tracing::info!("shutting down: health NOT_SERVING, draining in-flight requests");
-        health.set_service_status("", ServingStatus::NotServing).await;
-        health.set_not_serving::<ActiveLoopClosureServer<AlcService>>().await;
-    };
+    // The token is checked before admission: a call without it never
+    // takes a job or queue slot.
+    let planner = layers::Authenticated::new(planner, config.auth_token.as_deref());
     // TCP_NODELAY must be set on the accepted sockets themselves: the
     // builder's `tcp_nodelay` is ignored for a caller-supplied incoming
     // stream, and without it Nagle's algorithm holds the small response
     // frames until the client's delayed ACK, ~40 ms per call on Linux.
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let listener = drain::Listener::new(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)));
+    let shutdown = {
+        let (drain, listener) = (drain.clone(), listener.clone());
+        async move {
+            shutdown.await;
+            tracing::info!("shutting down: health NOT_SERVING, new calls UNAVAILABLE, draining in-flight calls");
+            health.set_service_status("", ServingStatus::NotServing).await;
+            health.set_not_serving::<ActiveLoopClosureServer<AlcService>>().await;
+            drain.begin();
+            drain.idle().await;
+            // Only now: tonic's graceful shutdown (GOAWAY on every
+            // connection) follows this future's end.
+            tracing::info!("in-flight calls answered: closing the listener and the connections");
+            listener.close();
+        }
+    };
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &config.tls {
         let mut t = tonic::transport::ServerTlsConfig::new()
@@ -297,10 +299,11 @@ pub async fn serve_with_health(
         }
         builder = builder.tls_config(t)?;
     }
-    if let Some(d) = config.default_deadline {
-        builder = builder.timeout(d);
-    }
+    // No `builder.timeout(..)`: tonic's timeout answers CANCELLED; the
+    // Deadline layer answers DEADLINE_EXCEEDED.
     let served = builder
+        .layer(drain::DrainLayer(drain))
+        .layer(layers::DeadlineLayer(config.default_deadline))
         // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB
         // windows would make the client wait for a window update every
         // 64 KiB.
@@ -312,7 +315,7 @@ pub async fn serve_with_health(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(planner)
-        .serve_with_incoming_shutdown(incoming, shutdown)
+        .serve_with_incoming_shutdown(listener, shutdown)
         .await;
     let _ = stop_health.send(());
     if let Some(task) = health_only {
