@@ -72,5 +72,22 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     ] {
         assert!(text.contains(line), "missing {line:?} in\n{text}");
     }
+
+    // Bytes that are no protobuf message never reach the handler: tonic
+    // answers INTERNAL (as grpc-go and grpc-java do); the server counts
+    // the call under that code and keeps serving.
+    let garbage = common::call_raw(server.channel().await, common::GARBAGE).await.expect_err("undecodable");
+    assert_eq!(garbage.code(), tonic::Code::Internal, "{garbage:?}");
+    assert!(garbage.message().contains("decode"), "{}", garbage.message());
+    client.compute_target(good).await.expect("served after the undecodable call");
+    let text = scrape(metrics_addr).await;
+    for line in [
+        r#"alc_requests_total{method="ComputeTarget",code="Internal"} 1"#,
+        r#"alc_requests_total{method="ComputeTarget",code="Ok"} 2"#,
+        // Nothing ran on a worker for the undecodable call.
+        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 4"#,
+    ] {
+        assert!(text.contains(line), "missing {line:?} in\n{text}");
+    }
     server.stop().await;
 }

@@ -145,3 +145,111 @@ async fn a_tls_server_answers_plaintext_health_probes_on_its_health_port() {
     let after = Channel::from_shared(format!("http://{health_addr}")).unwrap().connect().await;
     assert!(after.is_err(), "the health port outlived the server");
 }
+
+/// The token is checked before admission: with one job slot and no queue,
+/// a slow authenticated call in flight and a flood of calls without the
+/// token, the flood gets UNAUTHENTICATED (never RESOURCE_EXHAUSTED: it
+/// takes no slot), and once the slot is free again authenticated calls
+/// are served while the flood goes on, none shed because of it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calls_without_the_token_take_no_job_or_queue_slot() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    const TOKEN: &str = "fleet-token";
+    let config = ServerConfig {
+        auth_token: Some(TOKEN.into()),
+        max_concurrent_jobs: 1,
+        queue: 0,
+        // Ends the slow call below (the server's deadline: no race with
+        // the client's own timer).
+        default_deadline: Some(std::time::Duration::from_millis(1500)),
+        ..Default::default()
+    };
+    let server = TestServer::start_with(config).await;
+    let channel = server.channel().await;
+    let client = || ActiveLoopClosureClient::new(channel.clone()).max_encoding_message_size(alc::server::MAX_MESSAGE_BYTES);
+    let authenticated = |message: alc::proto::ComputeTargetRequest| {
+        let mut r = tonic::Request::new(message);
+        r.metadata_mut().insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+        r
+    };
+    let light = alc::scenarios::fig1_loop();
+
+    // A slow authenticated call takes the only slot, for at most 1.5 s.
+    let slow_request = common::slow_request();
+    let start_slow = || {
+        let r = authenticated(slow_request.clone());
+        let mut c = client();
+        tokio::spawn(async move { c.compute_target(r).await })
+    };
+    let mut slow = start_slow();
+    // The slot is taken once an authenticated call is shed. (A probe may
+    // take the slot first and get the slow call shed: then it starts
+    // again.)
+    let mut busy = false;
+    for _ in 0..500 {
+        if slow.is_finished() {
+            slow = start_slow();
+        }
+        match client().compute_target(authenticated(light.clone())).await {
+            Err(s) if s.code() == Code::ResourceExhausted => {
+                busy = true;
+                break;
+            }
+            _ => tokio::time::sleep(std::time::Duration::from_millis(10)).await,
+        }
+    }
+    assert!(busy, "the slow call never took the slot");
+    let flood: Vec<_> = (0..64)
+        .map(|_| {
+            let mut c = client();
+            let r = light.clone();
+            tokio::spawn(async move { c.compute_target(r).await })
+        })
+        .collect();
+    for call in flood {
+        let status = call.await.unwrap().expect_err("no token");
+        assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
+    }
+    let status = slow.await.unwrap().expect_err("ended by its deadline");
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("--default-deadline"), "{}", status.message());
+
+    // Wait for the slot to be free (the cancelled planning may hold it
+    // until it stops), then flood from six tasks while authenticated calls
+    // go one after another: each must be served.
+    let mut free = false;
+    for _ in 0..500 {
+        if client().compute_target(authenticated(light.clone())).await.is_ok() {
+            free = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    assert!(free, "the slot never came free");
+    let stop = Arc::new(AtomicBool::new(false));
+    let refused = Arc::new(AtomicUsize::new(0));
+    let flooders: Vec<_> = (0..6)
+        .map(|_| {
+            let (stop, refused, mut c, r) = (stop.clone(), refused.clone(), client(), light.clone());
+            tokio::spawn(async move {
+                while !stop.load(Ordering::Relaxed) {
+                    let status = c.compute_target(r.clone()).await.expect_err("no token");
+                    assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
+                    refused.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+        })
+        .collect();
+    let before = refused.load(Ordering::Relaxed);
+    for i in 0..30 {
+        client().compute_target(authenticated(light.clone())).await.unwrap_or_else(|s| panic!("call {i} during the flood: {s:?}"));
+    }
+    let during = refused.load(Ordering::Relaxed) - before;
+    stop.store(true, Ordering::Relaxed);
+    for f in flooders {
+        f.await.expect("flooder");
+    }
+    assert!(during >= 30, "the flood hardly ran alongside the authenticated calls ({during} calls)");
+    server.stop().await;
+}
