@@ -131,14 +131,23 @@ fn a_cancelled_computation_returns_cancelled() {
     }
 }
 
-/// Graceful shutdown: once it begins, health says NOT_SERVING and new calls
-/// are refused, while the request already planning completes normally.
+/// Graceful shutdown, as a client sees it: once it begins, an open health
+/// `Watch` stream gets NOT_SERVING and ends; new calls get UNAVAILABLE at
+/// once, on a new connection as on one opened before; health `Check` says
+/// NOT_SERVING; the request already planning completes normally; then the
+/// port is closed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
     let _turn = JOBS_GAUGE.lock().await;
     use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
+    let sanity = Duration::from_secs(5);
     let server = TestServer::start_with(config(2, 2)).await;
     let addr = server.addr;
+    let lazy = || tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
+    let health_request = || HealthCheckRequest { service: alc::server::SERVICE_NAME.into() };
+    let before = server.channel().await;
+    let mut watch = HealthClient::new(before.clone()).watch(health_request()).await.expect("watch").into_inner();
+    assert_eq!(watch.message().await.unwrap().map(|r| r.status), Some(ServingStatus::Serving as i32));
     // Seconds of planning: certainly still in flight when shutdown begins.
     let slow = slow_request();
     let in_flight = {
@@ -146,32 +155,63 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
         tokio::spawn(async move { c.compute_target(slow).await })
     };
     assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await, "never started");
-    let mut health = HealthClient::new(server.channel().await);
     let stopping = tokio::spawn(server.stop());
-    let not_serving = async {
-        for _ in 0..250 {
-            match health.check(HealthCheckRequest { service: "alc.v1.ActiveLoopClosure".into() }).await {
-                Ok(r) if r.get_ref().status == ServingStatus::NotServing as i32 => return true,
-                Err(_) => return true, // the connection already went away: not serving either
-                _ => tokio::time::sleep(Duration::from_millis(20)).await,
-            }
-        }
-        false
-    };
-    assert!(not_serving.await, "health never left SERVING");
-    assert_eq!(alc::api::service::running_jobs(), 1, "the in-flight job must still be running here");
-    // A new call is refused: the connection fails, or never completes its
-    // handshake while the server drains, or the call fails.
-    let attempt = async {
-        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await?;
-        let mut c = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(channel);
-        c.compute_target(alc::scenarios::fig1_loop()).await.map_err(|s| Box::new(s) as Box<dyn std::error::Error>)?;
-        Ok::<(), Box<dyn std::error::Error>>(())
-    };
-    if let Ok(result) = tokio::time::timeout(Duration::from_millis(500), attempt).await {
-        assert!(result.is_err(), "a new call was served during shutdown");
+
+    let update = tokio::time::timeout(sanity, watch.message()).await.expect("no watch update");
+    assert_eq!(update.expect("watch").map(|r| r.status), Some(ServingStatus::NotServing as i32));
+    let end = tokio::time::timeout(sanity, watch.message()).await.expect("the watch stream did not end");
+    assert!(end.expect("the watch stream ends cleanly").is_none(), "more watch messages after NOT_SERVING");
+
+    let fresh = lazy();
+    let mut calls = [alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(fresh.clone()),
+        alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(before.clone())];
+    for (which, c) in ["a new connection", "a connection opened before"].into_iter().zip(&mut calls) {
+        let refused = tokio::time::timeout(sanity, c.compute_target(alc::scenarios::fig1_loop())).await.expect("a new call hung");
+        let status = refused.expect_err("a new call was served during the drain");
+        assert_eq!(status.code(), Code::Unavailable, "{which}: {status:?}");
+        assert_eq!(status.message(), alc::server::SHUTTING_DOWN, "{which}");
     }
+    for (which, channel) in [("a new connection", fresh), ("a connection opened before", before)] {
+        let check = tokio::time::timeout(sanity, HealthClient::new(channel).check(health_request())).await.expect("health hung");
+        assert_eq!(check.expect("health answers during the drain").into_inner().status, ServingStatus::NotServing as i32, "{which}");
+    }
+    assert_eq!(alc::api::service::running_jobs(), 1, "the in-flight job must still be running here");
+
     let response = in_flight.await.unwrap().expect("the in-flight request completes");
     assert!(response.into_inner().outcome.is_some());
-    stopping.await.unwrap();
+    tokio::time::timeout(Duration::from_secs(30), stopping).await.expect("the server did not stop").unwrap();
+    // Once drained, the port is closed.
+    let after = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(lazy())
+        .compute_target(alc::scenarios::fig1_loop())
+        .await
+        .expect_err("served after the drain");
+    assert_eq!(after.code(), Code::Unavailable, "{after:?}");
+}
+
+/// The server's default deadline ends a call with DEADLINE_EXCEEDED (tonic's
+/// own timeout would say CANCELLED), naming the flag, and its planning
+/// stops; a shorter client deadline wins over it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_default_deadline_ends_calls_with_deadline_exceeded() {
+    let _turn = JOBS_GAUGE.lock().await;
+    let server = TestServer::start_with(ServerConfig { default_deadline: Some(Duration::from_millis(500)), ..config(2, 2) }).await;
+    let mut client = server.client().await;
+    let slow = slow_request();
+    let status = client.compute_target(slow.clone()).await.expect_err("the default deadline");
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("--default-deadline"), "{}", status.message());
+    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "the planning kept running");
+    // A shorter client deadline: the server ends the call at it, just
+    // before tonic's client does (that one says CANCELLED, its own code for
+    // its own timer), so either may report.
+    let status = client.compute_target(with_timeout(slow, 0.2)).await.expect_err("the client deadline");
+    match status.code() {
+        Code::DeadlineExceeded => assert!(status.message().contains("client's deadline"), "{}", status.message()),
+        Code::Cancelled => assert_eq!(status.message(), "Timeout expired", "{status:?}"),
+        _ => panic!("{status:?}"),
+    }
+    // A call well within the deadline is served.
+    let r = client.compute_target(alc::scenarios::fig1_loop()).await.expect("served");
+    assert!(r.into_inner().outcome.is_some());
+    server.stop().await;
 }
