@@ -245,6 +245,51 @@ mod tests {
         assert_eq!(grpc_timeout(&tonic::codegen::http::HeaderMap::new()), None);
     }
 
+    /// The status a response carries in its headers (trailers-only).
+    fn status_of(r: &HttpResponse) -> tonic::Status {
+        tonic::Status::from_header_map(r.headers()).expect("a trailers-only response")
+    }
+
+    /// Which deadline ends a call that never answers: the shorter of the
+    /// client's and the server's, as DEADLINE_EXCEEDED naming it; without
+    /// either the call is left alone.
+    #[tokio::test]
+    async fn the_shorter_deadline_ends_a_call_with_deadline_exceeded() {
+        let never = tower::service_fn(|_: HttpRequest| std::future::pending::<Result<HttpResponse, Infallible>>());
+        let request = |timeout: Option<&str>| {
+            let mut r = HttpRequest::new(tonic::body::Body::default());
+            *r.uri_mut() = "/alc.v1.ActiveLoopClosure/ComputeTarget".parse().unwrap();
+            if let Some(t) = timeout {
+                r.headers_mut().insert("grpc-timeout", t.parse().unwrap());
+            }
+            r
+        };
+        let hour = Some(Duration::from_secs(3600));
+        for (default, timeout, whose) in [
+            (Some(Duration::from_millis(50)), None, "--default-deadline"),
+            (Some(Duration::from_millis(50)), Some("1H"), "--default-deadline"),
+            (hour, Some("50m"), "the client's deadline of 0.05 s"),
+            (None, Some("50000u"), "the client's deadline of 0.05 s"),
+        ] {
+            let mut service = tower::Layer::layer(&DeadlineLayer(default), never);
+            let r = tokio::time::timeout(Duration::from_secs(5), service.ready().await.unwrap().call(request(timeout)))
+                .await
+                .expect("the deadline did not fire")
+                .unwrap();
+            let status = status_of(&r);
+            assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{timeout:?}");
+            assert!(status.message().contains(whose), "{timeout:?}: {}", status.message());
+        }
+        let mut no_default = tower::Layer::layer(&DeadlineLayer(None), never);
+        let unbounded = tokio::time::timeout(Duration::from_millis(200), no_default.ready().await.unwrap().call(request(None))).await;
+        assert!(unbounded.is_err(), "a call without any deadline was ended");
+        // A call that answers in time passes through untouched.
+        let quick = tower::service_fn(|_: HttpRequest| async { Ok::<_, Infallible>(tonic::Status::ok("").into_http()) });
+        let mut quick = tower::Layer::layer(&DeadlineLayer(Some(Duration::from_secs(5))), quick);
+        let r = quick.ready().await.unwrap().call(request(Some("5S"))).await.unwrap();
+        assert_eq!(status_of(&r).code(), tonic::Code::Ok);
+    }
+
     #[test]
     fn method_labels_are_the_planning_methods_or_unknown() {
         assert_eq!(method_of("/alc.v1.ActiveLoopClosure/ComputeTarget"), "ComputeTarget");
