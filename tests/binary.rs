@@ -6,8 +6,19 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
 
+mod common;
+
 /// Starts the binary and returns it with the address it logged.
 fn start(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
+    let (child, addr, _) = start_logged(args, env);
+    (child, addr)
+}
+
+/// Lines the binary wrote on stderr so far.
+type Logs = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
+
+/// [`start`], and every line of its stderr, collected as it comes.
+fn start_logged(args: &[&str], env: &[(&str, &str)]) -> (Child, String, Logs) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_alc-server"))
         .args(args)
         .envs(env.iter().copied())
@@ -18,24 +29,26 @@ fn start(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
         .spawn()
         .expect("spawn alc-server");
     let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
+    let logs = Logs::default();
+    // Reading on, so the child never blocks on a full pipe.
+    let collected = logs.clone();
     std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
+            collected.lock().unwrap().push(line);
         }
     });
+    let started = std::time::Instant::now();
     loop {
-        let Ok(line) = rx.recv_timeout(Duration::from_secs(30)) else {
+        let addr = logs.lock().unwrap().iter().find_map(|l| Some(l.split_once("listening on ")?.1.trim().to_string()));
+        if let Some(addr) = addr {
+            return (child, addr, logs);
+        }
+        if started.elapsed() > Duration::from_secs(30) {
             let _ = child.kill();
             let _ = child.wait();
             panic!("alc-server did not log its address within 30 s");
-        };
-        if let Some((_, addr)) = line.split_once("listening on ") {
-            let addr = addr.trim().to_string();
-            // Keep draining stderr so the child never blocks on a full pipe.
-            std::thread::spawn(move || while rx.recv().is_ok() {});
-            return (child, addr);
         }
+        std::thread::sleep(Duration::from_millis(10));
     }
 }
 
@@ -251,4 +264,119 @@ async fn health_check_flag_reports_serving_and_failure() {
     let down = check(&addr);
     assert!(!down.status.success());
     assert!(String::from_utf8_lossy(&down.stderr).contains(&addr), "{}", String::from_utf8_lossy(&down.stderr));
+}
+
+/// The first logged line containing `prefix`, from the prefix's end to the
+/// next whitespace, waiting up to 10 s for it.
+async fn logged_after(logs: &Logs, prefix: &str) -> String {
+    for _ in 0..500 {
+        let found = logs.lock().unwrap().iter().find_map(|l| Some(l.split_once(prefix)?.1.split_whitespace().next()?.to_string()));
+        if let Some(f) = found {
+            return f;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("nothing logged with {prefix:?}");
+}
+
+async fn scrape(addr: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: alc\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    out
+}
+
+/// SIGTERM as a client of the real binary sees it: an open health `Watch`
+/// gets NOT_SERVING and ends, new calls get UNAVAILABLE at once (on a new
+/// connection and on one opened before), health `Check` says NOT_SERVING,
+/// the call in flight completes, and then the process exits 0 and the port
+/// refuses connections. Also: undecodable request bytes get INTERNAL and a
+/// warn line, and the server keeps serving. The timeline goes to stderr
+/// (`--nocapture`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_refuses_new_calls_at_once_and_lets_the_call_in_flight_finish() {
+    use alc::proto::active_loop_closure_client::ActiveLoopClosureClient;
+    use tonic::Code;
+    let args = ["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--grace-period", "30", "--max-jobs", "2"];
+    let (mut child, addr, logs) = start_logged(&args, &[]);
+    let metrics = logged_after(&logs, "metrics on http://").await.trim_end_matches("/metrics").to_string();
+    let lazy = || tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
+    let health_request = || HealthCheckRequest { service: alc::server::SERVICE_NAME.into() };
+    let sanity = Duration::from_secs(5);
+
+    let garbage = common::call_raw(lazy(), common::GARBAGE).await.expect_err("undecodable");
+    assert_eq!(garbage.code(), Code::Internal, "{garbage:?}");
+    let warned = || logs.lock().unwrap().iter().any(|l| l.contains("WARN") && l.contains("refused before planning") && l.contains("code=Internal"));
+    assert!(common::eventually(5.0, warned).await, "no warn line for the undecodable call");
+
+    let before = lazy();
+    let mut watch = HealthClient::new(before.clone()).watch(health_request()).await.expect("watch").into_inner();
+    assert_eq!(watch.message().await.unwrap().map(|r| r.status), Some(ServingStatus::Serving as i32));
+    let in_flight = {
+        let mut c = ActiveLoopClosureClient::new(lazy()).max_encoding_message_size(alc::server::MAX_MESSAGE_BYTES);
+        let slow = common::slow_request();
+        tokio::spawn(async move {
+            let r = c.compute_target(slow).await;
+            (r, std::time::Instant::now())
+        })
+    };
+    let mut running = false;
+    for _ in 0..500 {
+        if scrape(&metrics).await.contains("alc_jobs_running 1") {
+            running = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(running, "the slow call never started");
+
+    let sigterm = std::time::Instant::now();
+    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    let ms = |t: std::time::Instant| t.duration_since(sigterm).as_secs_f64() * 1000.0;
+    let mut timeline = Vec::new();
+
+    let update = tokio::time::timeout(sanity, watch.message()).await.expect("no watch update");
+    assert_eq!(update.expect("watch").map(|r| r.status), Some(ServingStatus::NotServing as i32));
+    timeline.push(("watch: NOT_SERVING", ms(std::time::Instant::now())));
+    let end = tokio::time::timeout(sanity, watch.message()).await.expect("the watch stream did not end");
+    assert!(end.expect("the watch stream ends cleanly").is_none());
+    timeline.push(("watch: stream ended (OK)", ms(std::time::Instant::now())));
+
+    for (which, channel) in [("new call, new connection: UNAVAILABLE", lazy()), ("new call, old connection: UNAVAILABLE", before.clone())] {
+        let asked = std::time::Instant::now();
+        let r = tokio::time::timeout(sanity, ActiveLoopClosureClient::new(channel).compute_target(alc::scenarios::fig1_loop()))
+            .await
+            .expect("a new call hung during the drain");
+        let status = r.expect_err("a new call was served during the drain");
+        assert_eq!(status.code(), Code::Unavailable, "{which}: {status:?}");
+        assert_eq!(status.message(), alc::server::SHUTTING_DOWN);
+        timeline.push((which, ms(std::time::Instant::now())));
+        eprintln!("  {which}: answered {:.1} ms after it was sent", asked.elapsed().as_secs_f64() * 1000.0);
+    }
+    let check = tokio::time::timeout(sanity, HealthClient::new(lazy()).check(health_request())).await.expect("health hung");
+    assert_eq!(check.expect("health answers during the drain").into_inner().status, ServingStatus::NotServing as i32);
+    timeline.push(("health Check, new connection: NOT_SERVING", ms(std::time::Instant::now())));
+
+    let (response, done) = in_flight.await.unwrap();
+    assert!(response.expect("the call in flight completes").into_inner().outcome.is_some());
+    timeline.push(("in-flight call: OK", ms(done)));
+    let mut exited = None;
+    for _ in 0..1500 {
+        if let Some(code) = child.try_wait().unwrap() {
+            exited = Some(code);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let code = exited.expect("alc-server did not exit within 15 s of its last call");
+    assert!(code.success(), "{code}");
+    timeline.push(("process exited 0", ms(std::time::Instant::now())));
+    let after = ActiveLoopClosureClient::new(lazy()).compute_target(alc::scenarios::fig1_loop()).await.expect_err("served after exit");
+    assert_eq!(after.code(), Code::Unavailable, "{after:?}");
+    for (what, at) in timeline {
+        eprintln!("  {at:8.1} ms after SIGTERM: {what}");
+    }
+    drop(before);
 }
