@@ -37,19 +37,17 @@ fn start_logged(args: &[&str], env: &[(&str, &str)]) -> (Child, String, Logs) {
             collected.lock().unwrap().push(line);
         }
     });
-    let started = std::time::Instant::now();
-    loop {
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while std::time::Instant::now() < deadline {
         let addr = logs.lock().unwrap().iter().find_map(|l| Some(l.split_once("listening on ")?.1.trim().to_string()));
         if let Some(addr) = addr {
             return (child, addr, logs);
         }
-        if started.elapsed() > Duration::from_secs(30) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("alc-server did not log its address within 30 s");
-        }
         std::thread::sleep(Duration::from_millis(10));
     }
+    let _ = child.kill();
+    let _ = child.wait();
+    panic!("alc-server did not log its address within 30 s");
 }
 
 async fn health(addr: &str) -> i32 {
