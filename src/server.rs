@@ -1,11 +1,11 @@
 //! The gRPC server: the planning service with the standard health and
 //! reflection services, and a clean shutdown.
 //!
-//! A planning call passes, from the outside in: [`drain::Draining`]
-//! (UNAVAILABLE once shutdown began), [`layers::Deadline`]
-//! (DEADLINE_EXCEEDED), the router, [`layers::Authenticated`]
+//! A planning call passes, from the outside in: `Draining`
+//! (UNAVAILABLE once shutdown began), `Deadline`
+//! (DEADLINE_EXCEEDED), the router, `Authenticated`
 //! (UNAUTHENTICATED, before any slot is taken), `Shed` (RESOURCE_EXHAUSTED
-//! when every job slot is busy and the queue full), [`layers::Refusals`]
+//! when every job slot is busy and the queue full), `Refusals`
 //! (logs and counts what tonic refuses before the handler), and the
 //! generated server with the handler.
 
@@ -201,8 +201,10 @@ fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic
 
 /// Serves `alc.v1.ActiveLoopClosure`, `grpc.health.v1.Health` and gRPC
 /// reflection (v1 and v1alpha) on `listener` until `shutdown` completes.
-/// Health reports SERVING while the server runs and NOT_SERVING once
-/// shutdown begins; in-flight requests are let finish.
+/// Health reports SERVING while the server runs. Once shutdown begins it
+/// reports NOT_SERVING, health `Watch` streams end, new calls get
+/// UNAVAILABLE and in-flight requests are let finish; then the listener
+/// closes and the connections get GOAWAY.
 pub async fn serve_with(
     listener: TcpListener,
     config: &ServerConfig,
