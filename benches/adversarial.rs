@@ -1,0 +1,80 @@
+//! The adversarial bench: every request shape of `tests/common/adversarial.rs`
+//! at full scale, each against a fresh `alc-server` binary (`--max-jobs 2`,
+//! default limits, 64 MiB messages) under an address-space limit, with a
+//! 1 s client deadline. Prints a markdown table and exits non-zero, listing
+//! the violations, when a shape breaks a floor of the issue:
+//!
+//! - peak RSS ≤ 30 × request bytes + 64 MiB;
+//! - `alc_jobs_running` back to 0 within 100 ms of the deadline (or of the
+//!   answer, for calls answered before it);
+//! - the server survives (answers its health check after the call) and the
+//!   status is one the shape may end with.
+//!
+//! ```text
+//! cargo bench --bench adversarial
+//! cargo bench --bench adversarial -- --scale 0.1 --shape maze
+//! ```
+
+#[path = "../tests/common/adversarial.rs"]
+mod adversarial;
+
+use clap::Parser;
+
+#[derive(Parser, Debug)]
+struct Args {
+    /// Scale factor of every shape (1: the full shapes).
+    #[arg(long, default_value_t = 1.0)]
+    scale: f64,
+    /// Only the shapes whose name contains this.
+    #[arg(long)]
+    shape: Option<String>,
+    /// Passed by `cargo bench`; ignored.
+    #[arg(long, hide = true)]
+    bench: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+    let shapes: Vec<_> = adversarial::shapes()
+        .into_iter()
+        .filter(|s| args.shape.as_deref().is_none_or(|f| s.name.contains(f)))
+        .collect();
+    println!(
+        "adversarial: scale {}, server --max-jobs 2 under prlimit --as = {} × request bytes + {} MiB; \
+         floors: peak RSS <= {} × request bytes + {} MiB, jobs free within {} ms",
+        args.scale,
+        adversarial::AS_PER_REQUEST_BYTE,
+        adversarial::AS_BASE >> 20,
+        adversarial::AS_PER_REQUEST_BYTE,
+        adversarial::RSS_BASE >> 20,
+        adversarial::JOBS_FREE_WITHIN.as_millis()
+    );
+    let mut measurements = Vec::new();
+    let mut violations = Vec::new();
+    for shape in &shapes {
+        let m = runtime.block_on(adversarial::run(shape, args.scale));
+        eprintln!(
+            "{}: {:?} in {} ms, {} bytes, peak RSS {} MiB",
+            m.shape,
+            m.code,
+            m.elapsed.as_millis(),
+            m.request_bytes,
+            adversarial::mib(m.peak_rss)
+        );
+        violations.extend(m.violations(shape.expected));
+        measurements.push(m);
+    }
+    println!();
+    print!("{}", adversarial::table(&measurements));
+    if violations.is_empty() {
+        println!("\nall floors hold");
+        std::process::ExitCode::SUCCESS
+    } else {
+        println!("\n{} violation(s):", violations.len());
+        for v in &violations {
+            println!("- {v}");
+        }
+        std::process::ExitCode::FAILURE
+    }
+}
