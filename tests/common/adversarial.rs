@@ -30,8 +30,9 @@ pub const AS_PER_REQUEST_BYTE: u64 = 30;
 
 /// Address space an idle server needs besides its requests: the binary,
 /// the thread stacks and the allocator's arenas (each thread arena reserves
-/// 64 MiB of address space up front), measured with margin.
-pub const AS_BASE: u64 = 1 << 30;
+/// 64 MiB of address space up front): an idle server peaks near 210 MiB
+/// under the limit, so this leaves more than twice that.
+pub const AS_BASE: u64 = 512 << 20;
 
 /// The address-space limit for a request of `bytes`.
 pub fn as_limit(bytes: usize) -> u64 {
@@ -185,9 +186,10 @@ pub fn lighthouse_over_limit(s: f64) -> proto::ComputeTargetRequest {
     r
 }
 
-/// The square map side of the large-map shapes: `4096√s` cells (odd).
+/// The square map side of the large-map shapes: `4096√s` cells, at most
+/// the default cell limit (4096²).
 fn big_side(s: f64) -> u32 {
-    (scaled(4096.0, s.sqrt(), 64.0) as u32) | 1
+    scaled(4096.0, s.sqrt(), 64.0).min(4096) as u32
 }
 
 /// All-wall snapping: a `4096√s`-cell square map (4096² at s = 1, 5 cm
@@ -268,13 +270,13 @@ fn maze(side: u32, rng: &mut Rng) -> Vec<u8> {
     data
 }
 
-/// Maze with exhaustive search: a `4096√s`-cell square perfect maze (4096²
-/// at s = 1, 5 cm cells, corridors one cell wide, `robot_radius` 0),
+/// Maze with exhaustive search: a square perfect maze of `4096√s` cells
+/// rounded down to odd (4095² at s = 1, 5 cm cells, corridors one cell wide, `robot_radius` 0),
 /// `2,000 s` keyframes at random corridor cells chained by odometry in
 /// random order, `1,000 s` lighthouses of one keyframe each (view score 0:
 /// no seeds), `strategy` EXHAUSTIVE: an A* through the maze per candidate.
 pub fn maze_exhaustive(s: f64) -> proto::ComputeTargetRequest {
-    let side = big_side(s);
+    let side = (big_side(s) - 1) | 1;
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
     let data = maze(side, &mut rng);
     let nodes = (side as usize - 1) / 2;
@@ -334,8 +336,10 @@ pub fn huge_clusters(s: f64) -> proto::ComputeTargetRequest {
     request(chain(lawnmower(n, 1.0, 7.0, 0.1, 0.8)), free_map(9.0, 9.0), vec![], None, Some(parameters))
 }
 
-/// A shape: its builder, the client deadline, the codes it may end with,
-/// and extra server flags at scale `s`.
+/// A shape: its builder, the client deadline (1 s; 10 s for the refusals,
+/// whose point is the refusal, so that sending tens of MB cannot run into
+/// the deadline first), the codes it may end with, and extra server flags
+/// at scale `s`.
 pub struct Shape {
     pub name: &'static str,
     pub build: fn(f64) -> proto::ComputeTargetRequest,
@@ -358,8 +362,10 @@ const BUILD: &[Code] = &[Code::Ok, Code::ResourceExhausted, Code::DeadlineExceed
 
 /// Every shape, in the order the bench runs them.
 pub fn shapes() -> Vec<Shape> {
-    let d = Duration::from_secs(1);
-    let shape = |name, build, expected, server_args| Shape { name, build, deadline: d, expected, server_args };
+    let shape = |name, build, expected: &'static [Code], server_args| {
+        let seconds = if expected == REFUSED { 10 } else { 1 };
+        Shape { name, build, deadline: Duration::from_secs(seconds), expected, server_args }
+    };
     vec![
         shape("dense lattice", dense_lattice as fn(f64) -> _, BUILD, no_args as fn(f64) -> _),
         shape("patrol corridor", patrol_corridor, BUILD, no_args),
@@ -468,8 +474,8 @@ impl Server {
         tokio::time::timeout(Duration::from_secs(5), check).await.ok().flatten().unwrap_or(false)
     }
 
-    /// `VmHWM` and `VmRSS` of the process, bytes.
-    pub fn memory(&self) -> (u64, u64) {
+    /// `VmHWM`, `VmRSS` and `VmPeak` (address space) of the process, bytes.
+    pub fn memory(&self) -> (u64, u64, u64) {
         let status = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap_or_default();
         let field = |name: &str| {
             status
@@ -478,7 +484,7 @@ impl Server {
                 .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
                 .map_or(0, |kib| kib * 1024)
         };
-        (field("VmHWM:"), field("VmRSS:"))
+        (field("VmHWM:"), field("VmRSS:"), field("VmPeak:"))
     }
 
     /// Kills the process; how it had exited if it died before.
@@ -580,6 +586,8 @@ pub struct Measurement {
     pub peak_rss: u64,
     /// `VmRSS` of the server after the call, bytes.
     pub rss_after: u64,
+    /// `VmPeak` of the server (its largest address space), bytes.
+    pub vm_peak: u64,
     /// Whether the server still ran and answered its health check after.
     pub alive: bool,
     /// When it died: its exit status and last log lines.
@@ -636,6 +644,11 @@ pub async fn run(shape: &Shape, s: f64) -> Measurement {
     drop(client);
     let (code, message) = match &result {
         Ok(_) => (Code::Ok, String::new()),
+        // The client enforces the deadline too, and its timer may fire
+        // before the server's DEADLINE_EXCEEDED arrives.
+        Err(status) if status.code() == Code::Cancelled && answered - started >= shape.deadline => {
+            (Code::DeadlineExceeded, format!("at the client: {}", status.message()))
+        }
         Err(status) => (status.code(), status.message().chars().take(90).collect()),
     };
     drop(result);
@@ -644,7 +657,7 @@ pub async fn run(shape: &Shape, s: f64) -> Measurement {
     let max_jobs = poller.max();
     poller.finish();
     let alive = server.healthy().await;
-    let (peak_rss, rss_after) = server.memory();
+    let (peak_rss, rss_after, vm_peak) = server.memory();
     let log = server.log.clone();
     let death = server.stop().map(|status| format!("{status}; last log lines: {:?}", log.lock().unwrap()));
     Measurement {
@@ -658,6 +671,7 @@ pub async fn run(shape: &Shape, s: f64) -> Measurement {
         max_jobs,
         peak_rss,
         rss_after,
+        vm_peak,
         alive: alive && death.is_none(),
         death,
     }
@@ -666,14 +680,14 @@ pub async fn run(shape: &Shape, s: f64) -> Measurement {
 /// The measurements as a markdown table.
 pub fn table(ms: &[Measurement]) -> String {
     let mut out = String::from(
-        "| shape | request bytes | status | time | past deadline | peak RSS | peak RSS ÷ request | RSS after | prlimit --as |\n\
-         | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| shape | request bytes | status | time | past deadline | peak RSS | peak RSS ÷ request | RSS after | VmPeak | prlimit --as |\n\
+         | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for m in ms {
         let status = if m.message.is_empty() { format!("{:?}", m.code) } else { format!("{:?}: {}", m.code, m.message.replace('|', "\\|")) };
         let free = m.jobs_free_after.map_or("never".into(), |t| format!("{} ms", t.as_millis()));
         out += &format!(
-            "| {} | {} | {} | {} ms | {} | {} MiB | {:.1} | {} MiB | {} MiB |\n",
+            "| {} | {} | {} | {} ms | {} | {} MiB | {:.1} | {} MiB | {} MiB | {} MiB |\n",
             m.shape,
             m.request_bytes,
             status,
@@ -682,6 +696,7 @@ pub fn table(ms: &[Measurement]) -> String {
             mib(m.peak_rss),
             m.rss_ratio(),
             mib(m.rss_after),
+            mib(m.vm_peak),
             mib(m.as_limit)
         );
     }
