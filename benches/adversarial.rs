@@ -13,6 +13,7 @@
 //! ```text
 //! cargo bench --bench adversarial
 //! cargo bench --bench adversarial -- --scale 0.1 --shape maze
+//! cargo bench --bench adversarial -- --no-prlimit --shape edges
 //! ```
 
 #[path = "../tests/common/adversarial.rs"]
@@ -28,6 +29,10 @@ struct Args {
     /// Only the shapes whose name contains this.
     #[arg(long)]
     shape: Option<String>,
+    /// Run the servers without the address-space limit, to see what the
+    /// shapes cost unbounded.
+    #[arg(long)]
+    no_prlimit: bool,
     /// Passed by `cargo bench`; ignored.
     #[arg(long, hide = true)]
     bench: bool,
@@ -53,7 +58,7 @@ fn main() -> std::process::ExitCode {
     let mut measurements = Vec::new();
     let mut violations = Vec::new();
     for shape in &shapes {
-        let m = runtime.block_on(adversarial::run(shape, args.scale));
+        let m = runtime.block_on(adversarial::run_limited(shape, args.scale, !args.no_prlimit));
         eprintln!(
             "{}: {:?} in {} ms, {} bytes, peak RSS {} MiB",
             m.shape,

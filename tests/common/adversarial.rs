@@ -573,7 +573,7 @@ pub struct Measurement {
     /// The address-space limit the server ran under.
     pub as_limit: u64,
     pub code: Code,
-    /// The head of the status message (empty for OK).
+    /// The status message (empty for OK).
     pub message: String,
     /// Client-observed time of the call.
     pub elapsed: Duration,
@@ -630,10 +630,16 @@ pub fn mib(bytes: u64) -> String {
 /// Runs `shape` at scale `s` against a fresh server under
 /// `prlimit --as=as_limit(request bytes)` and stops the server after.
 pub async fn run(shape: &Shape, s: f64) -> Measurement {
+    run_limited(shape, s, true).await
+}
+
+/// [`run`], or with no address-space limit (`limited` false: `as_limit`
+/// of the measurement is then 0), to see what a shape costs unbounded.
+pub async fn run_limited(shape: &Shape, s: f64, limited: bool) -> Measurement {
     let request = (shape.build)(s);
     let request_bytes = request.encoded_len();
-    let limit = as_limit(request_bytes);
-    let mut server = Server::start(&(shape.server_args)(s), Some(limit));
+    let limit = if limited { as_limit(request_bytes) } else { 0 };
+    let mut server = Server::start(&(shape.server_args)(s), limited.then_some(limit));
     let mut client = server.client().await;
     let poller = JobsPoller::start(&server.metrics, Duration::from_millis(5));
     let mut call = tonic::Request::new(request);
@@ -649,7 +655,7 @@ pub async fn run(shape: &Shape, s: f64) -> Measurement {
         Err(status) if status.code() == Code::Cancelled && answered - started >= shape.deadline => {
             (Code::DeadlineExceeded, format!("at the client: {}", status.message()))
         }
-        Err(status) => (status.code(), status.message().chars().take(90).collect()),
+        Err(status) => (status.code(), status.message().to_string()),
     };
     drop(result);
     let from = if code == Code::DeadlineExceeded { started + shape.deadline } else { answered };
@@ -684,7 +690,7 @@ pub fn table(ms: &[Measurement]) -> String {
          | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for m in ms {
-        let status = if m.message.is_empty() { format!("{:?}", m.code) } else { format!("{:?}: {}", m.code, m.message.replace('|', "\\|")) };
+        let status = if m.message.is_empty() { format!("{:?}", m.code) } else { format!("{:?}: {}", m.code, m.message.chars().take(90).collect::<String>().replace('|', "\\|")) };
         let free = m.jobs_free_after.map_or("never".into(), |t| format!("{} ms", t.as_millis()));
         out += &format!(
             "| {} | {} | {} | {} ms | {} | {} MiB | {:.1} | {} MiB | {} MiB | {} MiB |\n",

@@ -1,0 +1,109 @@
+//! The adversarial shapes of `tests/common/adversarial.rs`, scaled down so
+//! the file runs in seconds, each against a fresh `alc-server` binary under
+//! an address-space limit: every shape ends with a code it may end with,
+//! the server survives it (a process that aborted on an allocation past
+//! the limit fails the test) and still answers its health check, and its
+//! job slots come free again. The full shapes, with the memory and timing
+//! floors, are the bench (`cargo bench --bench adversarial`).
+//!
+//! And the pile-up: slow calls with short deadlines on a server with two
+//! job slots never run more than two jobs at once, because the slots are
+//! held by the planning work itself, not by the calls that gave up.
+
+#[path = "common/adversarial.rs"]
+mod adversarial;
+
+use std::time::Duration;
+use tonic::Code;
+
+/// Scale of the shapes here (1: the bench's).
+const SCALE: f64 = 0.02;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_shape_ends_with_an_expected_code_and_the_server_survives() {
+    let mut failures = Vec::new();
+    for shape in adversarial::shapes() {
+        let m = adversarial::run(&shape, SCALE).await;
+        eprintln!("{}: {:?} {} in {} ms, {} bytes, prlimit --as {} MiB", m.shape, m.code, m.message, m.elapsed.as_millis(), m.request_bytes, m.as_limit >> 20);
+        if !m.alive {
+            failures.push(format!("{}: the server died or stopped answering: {:?}", m.shape, m.death));
+        }
+        if !shape.expected.contains(&m.code) {
+            failures.push(format!("{}: {:?} ({}), expected one of {:?}", m.shape, m.code, m.message, shape.expected));
+        }
+        if m.jobs_free_after.is_none() {
+            failures.push(format!("{}: alc_jobs_running never came back to 0", m.shape));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// The refusals name the limit that refused them, so a refusal for some
+/// other reason (the message size, the memory budget) does not pass.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn limit_refusals_name_their_flag() {
+    for (name, flag) in [("lighthouse over limit", "--max-lighthouse-keyframes"), ("too many edges", "--max-edges")] {
+        let shape = adversarial::shapes().into_iter().find(|s| s.name == name).expect(name);
+        let m = adversarial::run(&shape, SCALE).await;
+        assert_eq!(m.code, Code::ResourceExhausted, "{name}: {}", m.message);
+        assert!(m.message.contains(flag), "{name}: {}", m.message);
+        assert!(m.alive, "{name}: {:?}", m.death);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pile_up_of_abandoned_slow_calls_never_runs_more_jobs_than_slots() {
+    const CALLS: usize = 8;
+    const ROUNDS: usize = 5;
+    let request = adversarial::maze_exhaustive(0.05);
+    let mut server = adversarial::Server::start(&["--max-jobs", "2", "--queue", "8"].map(String::from), None);
+    let client = server.client().await;
+    let poller = adversarial::JobsPoller::start(&server.metrics, Duration::from_millis(2));
+    // Rounds of the pile-up: every one frees and refills the slots many
+    // times, and each handover is a chance to run a third job.
+    for _ in 0..ROUNDS {
+        let calls: Vec<_> = (0..CALLS)
+            .map(|_| {
+                let (mut client, request) = (client.clone(), request.clone());
+                tokio::spawn(async move {
+                    let mut call = tonic::Request::new(request);
+                    call.set_timeout(Duration::from_millis(200));
+                    client.compute_target(call).await.map(|_| ())
+                })
+            })
+            .collect();
+        for call in calls {
+            let status = call.await.unwrap().expect_err("a call finished within its 200 ms deadline: the shape is too fast for this test");
+            // The client's own timer may fire before the server's answer.
+            let deadline = status.code() == Code::DeadlineExceeded || (status.code() == Code::Cancelled && status.message().contains("Timeout"));
+            assert!(deadline, "{status:?}");
+        }
+    }
+    let after = std::time::Instant::now();
+    let free = poller.zero_after(after, Duration::from_secs(30));
+    let samples = poller.finish();
+    let most = samples.iter().map(|&(_, v)| v).max().unwrap_or(0);
+    assert!(samples.len() > 10, "too few readings of alc_jobs_running: {}", samples.len());
+    assert!(most >= 1, "no job was ever seen running");
+    // How long the gauge stayed above the slots, for the report.
+    let (mut over, mut longest, mut since) = (0, Duration::ZERO, None);
+    for &(t, v) in &samples {
+        if v > 2 {
+            over += 1;
+            let start = *since.get_or_insert(t);
+            longest = longest.max(t - start);
+        } else {
+            since = None;
+        }
+    }
+    assert!(
+        most <= 2,
+        "alc_jobs_running read {most} with --max-jobs 2 ({over} of {} readings above 2, the longest stretch {} µs from its first reading to its last)",
+        samples.len(),
+        longest.as_micros()
+    );
+    assert!(free.is_some(), "alc_jobs_running did not come back to 0 after the calls");
+    assert!(server.healthy().await, "the server stopped answering after the pile-up");
+    assert_eq!(adversarial::jobs_running(&server.metrics), Some(0));
+    assert!(server.stop().is_none(), "the server died during the pile-up");
+}
