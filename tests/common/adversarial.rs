@@ -336,6 +336,33 @@ pub fn huge_clusters(s: f64) -> proto::ComputeTargetRequest {
     request(chain(lawnmower(n, 1.0, 7.0, 0.1, 0.8)), free_map(9.0, 9.0), vec![], None, Some(parameters))
 }
 
+/// Neighbor D-optimality on a large graph: `100,000 s` keyframes 0.2 m
+/// apart on a lawnmower in a 40 m square (lanes 8 cm apart at s = 1), view
+/// score 0.8, every odometry edge with an information matrix, and a loop
+/// closure (with one too) from every 10th keyframe to the keyframe beside
+/// it in the previous lane; `metric` NEIGHBOR_D_OPT, default parameters,
+/// on a 42 m × 42 m free map.
+pub fn neighbor_d_opt(s: f64) -> proto::ComputeTargetRequest {
+    let n = scaled(100_000.0, s, 200.0);
+    let side = 40.0;
+    let kfs = lawnmower(n, 1.0, side, 0.2, 0.8);
+    let per_lane = (side / 0.2).floor() as usize + 1;
+    let mut graph = chain(kfs);
+    let information = vec![400.0, 0.0, 0.0, 400.0, 0.0, 2500.0];
+    for e in &mut graph.edges {
+        e.information.clone_from(&information);
+    }
+    for k in (per_lane..n).step_by(10) {
+        let (lane, step) = (k / per_lane, k % per_lane);
+        let beside = (lane - 1) * per_lane + (per_lane - 1 - step);
+        let mut e = edge(beside as u64 + 1, k as u64 + 1, proto::EdgeKind::LoopClosure);
+        e.information.clone_from(&information);
+        graph.edges.push(e);
+    }
+    let parameters = proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt.into(), ..Default::default() };
+    request(graph, free_map(42.0, 42.0), vec![], None, Some(parameters))
+}
+
 /// A shape: its builder, the client deadline (1 s; 10 s for the refusals,
 /// whose point is the refusal, so that sending tens of MB cannot run into
 /// the deadline first), the codes it may end with, and extra server flags
@@ -377,6 +404,7 @@ pub fn shapes() -> Vec<Shape> {
         shape("many edges", many_edges, SEARCH, edge_args),
         shape("too many edges", too_many_edges, REFUSED, edge_args),
         shape("huge clusters", huge_clusters, BUILD, no_args),
+        shape("neighbor D-opt", neighbor_d_opt, BUILD, no_args),
     ]
 }
 
