@@ -633,7 +633,9 @@ impl Measurement {
         let mut v = Vec::new();
         let name = self.shape;
         if !self.alive {
+            // Nothing else of a dead server is worth checking.
             v.push(format!("{name}: the server died: {}", self.death.as_deref().unwrap_or("no health answer")));
+            return v;
         }
         if !expected.contains(&self.code) {
             v.push(format!("{name}: status {:?} ({}), expected one of {expected:?}", self.code, self.message));
@@ -693,7 +695,12 @@ pub async fn run_limited(shape: &Shape, s: f64, limited: bool) -> Measurement {
     let alive = server.healthy().await;
     let (peak_rss, rss_after, vm_peak) = server.memory();
     let log = server.log.clone();
-    let death = server.stop().map(|status| format!("{status}; last log lines: {:?}", log.lock().unwrap()));
+    // The log lines after start-up: the abort message and the first frames.
+    let death = server.stop().map(|status| {
+        let log = log.lock().unwrap();
+        let last: Vec<&str> = log.iter().filter(|l| !l.contains(" INFO ")).take(8).map(|l| l.trim()).collect();
+        format!("{status}; it logged: {}", last.join(" / "))
+    });
     Measurement {
         shape: shape.name,
         request_bytes,
