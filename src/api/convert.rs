@@ -329,13 +329,15 @@ fn lighthouses(ls: &[proto::Lighthouse], ids: &IdIndex) -> Checked<Vec<Lighthous
         if l.keyframe_ids.is_empty() {
             return Err(at(FieldError::new("keyframe_ids", "must name at least one keyframe")));
         }
-        let keyframes = l
-            .keyframe_ids
-            .iter()
-            .enumerate()
-            .map(|(k, &id)| keyframe_index(&format!("keyframe_ids[{k}]"), id, ids))
-            .collect::<Checked<Vec<usize>>>()
-            .map_err(at)?;
+        // The field path is formatted only for the id that fails: a
+        // string per id would cost more than the look-ups.
+        let mut keyframes = Vec::with_capacity(l.keyframe_ids.len());
+        for (k, &id) in l.keyframe_ids.iter().enumerate() {
+            match ids.get(&id) {
+                Some(&i) => keyframes.push(i),
+                None => return Err(at(FieldError::new(format!("keyframe_ids[{k}]"), format!("unknown keyframe {id}")))),
+            }
+        }
         out.push(Lighthouse { id: l.id, keyframes });
     }
     Ok(out)

@@ -202,6 +202,9 @@ impl AlcService {
         let limits = self.limits;
         let reply = blocking(move || {
             let mut admission = admission;
+            // Declared after the admission, so dropped before it: the job
+            // stops counting as running before its slot can go to the next.
+            let _running = Running::start();
             let _in_span = span.enter();
             let started = std::time::Instant::now();
             let (problem, seconds) = convert(request).inspect_err(|e| rejected(method, e))?;
@@ -367,8 +370,17 @@ pub fn running_jobs() -> usize {
 
 static RUNNING: AtomicUsize = AtomicUsize::new(0);
 
-/// Decrements [`RUNNING`] when a job ends, however it ends.
+/// Counts a job in [`RUNNING`] from its start until it is dropped, however
+/// the job ends. Held inside the job's slot (see `AlcService::plan`), so the
+/// count never exceeds the slots.
 struct Running;
+
+impl Running {
+    fn start() -> Self {
+        RUNNING.fetch_add(1, Ordering::Relaxed);
+        Running
+    }
+}
 
 impl Drop for Running {
     fn drop(&mut self) {
@@ -379,11 +391,6 @@ impl Drop for Running {
 /// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
 /// bad input) becomes INTERNAL for this request; the server keeps serving.
 async fn blocking<T: Send + 'static>(work: impl FnOnce() -> Result<T, Status> + Send + 'static) -> Result<T, Status> {
-    let work = move || {
-        RUNNING.fetch_add(1, Ordering::Relaxed);
-        let _running = Running;
-        work()
-    };
     tokio::task::spawn_blocking(work).await.map_err(|e| {
         tracing::error!(error = %e, "planning task failed");
         Status::internal("planning failed unexpectedly")
@@ -497,6 +504,9 @@ fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner
                 "graph",
                 format!("the information matrix is singular: keyframes {ids:?} are not constrained by the edges' information"),
             )
+        }
+        CovarianceError::Cancelled => {
+            return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }
         CovarianceError::Factorization(s) => {
             tracing::error!(method, error = %s, "covariance recovery failed");

@@ -34,6 +34,7 @@
 //!   ([`log_reduction_scaled`]), so `Σ_-` itself never has to be
 //!   representable, only `ΔU`.
 
+use crate::core::cancel::Cancel;
 use crate::core::graph::{EdgeKind, Information, Pose, PoseGraph};
 use faer::sparse::linalg::cholesky::{
     self as sp_cholesky, LltRef, SymbolicCholesky, SymbolicCholeskyRaw, simplicial, supernodal,
@@ -64,6 +65,9 @@ pub enum CovarianceError {
     /// (memory).
     #[error("sparse factorization failed: {0}")]
     Factorization(String),
+    /// The cancel token was set between two steps of the recovery.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Dimension of the tangent space of a pose kind.
@@ -696,6 +700,18 @@ pub fn relative_covariances_scaled(
     factor: &SparseCholesky,
     targets: &[usize],
 ) -> Vec<DMatrix<f64>> {
+    relative_covariances_scaled_cancellable(graph, lin, factor, targets, &Cancel::new()).unwrap_or_default()
+}
+
+/// [`relative_covariances_scaled`], or `None` soon after `cancel` is set:
+/// the token is checked before each target's solve.
+pub fn relative_covariances_scaled_cancellable(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    factor: &SparseCholesky,
+    targets: &[usize],
+    cancel: &Cancel,
+) -> Option<Vec<DMatrix<f64>>> {
     let d = lin.dim;
     let n = lin.blocks * d;
     let kfs = graph.keyframes();
@@ -718,6 +734,9 @@ pub fn relative_covariances_scaled(
     targets
         .iter()
         .map(|&v| {
+            if cancel.is_cancelled() {
+                return None;
+            }
             let (sigma_vv, sigma_vr) = match lin.variable[v] {
                 Some(b) => {
                     let y = factor.forward_columns(&tree, &columns(b), &mut ws);
@@ -734,7 +753,7 @@ pub fn relative_covariances_scaled(
                 None => (zero.clone(), zero.clone()),
             };
             let j = relative_jacobian(&kfs[r].pose, &kfs[v].pose);
-            relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv)
+            Some(relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv))
         })
         .collect()
 }

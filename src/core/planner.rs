@@ -213,7 +213,12 @@ pub fn compute_target_prepared(
             if reps.is_empty() {
                 plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel)
             } else {
-                let metric = NeighborDOptimality::new(&problem.graph, &in_component, &reps, params.closure_noise)?;
+                let metric =
+                    NeighborDOptimality::new_cancellable(&problem.graph, &in_component, &reps, params.closure_noise, cancel)
+                        .map_err(|e| match e {
+                            CovarianceError::Cancelled => PlanError::Cancelled,
+                            e => PlanError::Covariance(e),
+                        })?;
                 if cancel.is_cancelled() {
                     return Err(PlanError::Cancelled);
                 }

@@ -1,9 +1,10 @@
 //! Uncertainty metrics: the predicted reduction `ΔU` of the relative
 //! uncertainty between the robot and a candidate after a loop closure there.
 
+use crate::core::cancel::Cancel;
 use crate::core::candidates::Candidate;
 use crate::core::covariance::{
-    ClosureNoise, CovarianceError, Linearization, ldexp, log_reduction_scaled, relative_covariances_scaled,
+    ClosureNoise, CovarianceError, Linearization, ldexp, log_reduction_scaled, relative_covariances_scaled_cancellable,
 };
 use crate::core::graph::PoseGraph;
 
@@ -117,12 +118,30 @@ impl NeighborDOptimality {
         representatives: &[usize],
         noise: ClosureNoise,
     ) -> Result<Self, CovarianceError> {
+        Self::new_cancellable(graph, in_component, representatives, noise, &Cancel::new())
+    }
+
+    /// [`NeighborDOptimality::new`] that stops with
+    /// [`CovarianceError::Cancelled`] soon after `cancel` is set: checked
+    /// after the linearization, after the factorization (faer's sparse
+    /// Cholesky, which cannot be interrupted), and before each solve.
+    pub fn new_cancellable(
+        graph: &PoseGraph,
+        in_component: &[bool],
+        representatives: &[usize],
+        noise: ClosureNoise,
+        cancel: &Cancel,
+    ) -> Result<Self, CovarianceError> {
+        let stopped = || if cancel.is_cancelled() { Err(CovarianceError::Cancelled) } else { Ok(()) };
         let lin = Linearization::new(graph, in_component)?;
+        stopped()?;
         let factor = lin.factor()?;
+        stopped()?;
         let mut reps: Vec<usize> = representatives.to_vec();
         reps.sort_unstable();
         reps.dedup();
-        let sigmas = relative_covariances_scaled(graph, &lin, &factor, &reps);
+        let sigmas = relative_covariances_scaled_cancellable(graph, &lin, &factor, &reps, cancel)
+            .ok_or(CovarianceError::Cancelled)?;
         let k = lin.scale_exponent;
         let zero = noise.diagonal(lin.dim, 0.0);
         let robot = graph.robot();
