@@ -14,6 +14,7 @@
 //! cargo bench --bench adversarial
 //! cargo bench --bench adversarial -- --scale 0.1 --shape maze
 //! cargo bench --bench adversarial -- --no-prlimit --shape edges
+//! ALC_SERVER_BIN=path/to/alc-server cargo bench --bench adversarial   # another build, same shapes
 //! ```
 
 #[path = "../tests/common/adversarial.rs"]

@@ -424,11 +424,13 @@ impl Server {
     /// Starts the binary on free ports (`--max-jobs 2` unless `args` say
     /// otherwise), under `prlimit --as=<as_limit>` when given.
     pub fn start(args: &[String], as_limit: Option<u64>) -> Self {
-        let bin = env!("CARGO_BIN_EXE_alc-server");
+        // `ALC_SERVER_BIN` runs another build of the server against the
+        // same shapes (an earlier version, another allocator).
+        let bin = std::env::var("ALC_SERVER_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_alc-server").to_string());
         let mut command = match as_limit {
             Some(limit) => {
                 let mut c = Command::new("prlimit");
-                c.arg(format!("--as={limit}")).arg("--").arg(bin);
+                c.arg(format!("--as={limit}")).arg("--").arg(&bin);
                 c
             }
             None => Command::new(bin),
