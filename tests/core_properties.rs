@@ -403,7 +403,7 @@ impl InfoSeed {
 
     fn information(&self, spatial: bool) -> Information {
         if spatial {
-            Information::Spatial(Matrix6::from_iterator(self.matrix(6).iter().copied()))
+            Information::Spatial(Box::new(Matrix6::from_iterator(self.matrix(6).iter().copied())))
         } else {
             Information::Planar(Matrix3::from_iterator(self.matrix(3).iter().copied()))
         }

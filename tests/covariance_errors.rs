@@ -70,7 +70,7 @@ fn ring(spatial: bool) -> PoseGraph {
                 m[(1, 0)] = 3.0;
                 m[(2, 5)] = 1.0;
                 m[(5, 2)] = 1.0;
-                Information::Spatial(m)
+                Information::Spatial(Box::new(m))
             } else {
                 Information::Planar(Matrix3::new(w, 2.0, 0.5, 2.0, 1.5 * w, 1.0, 0.5, 1.0, 300.0))
             });
@@ -100,9 +100,9 @@ fn ring(spatial: bool) -> PoseGraph {
 fn scaled(g: &PoseGraph, s: f64) -> PoseGraph {
     let mut edges = g.edges().to_vec();
     for e in &mut edges {
-        e.information = e.information.map(|i| match i {
+        e.information = e.information.take().map(|i| match i {
             Information::Planar(m) => Information::Planar(m * s),
-            Information::Spatial(m) => Information::Spatial(m * s),
+            Information::Spatial(m) => Information::Spatial(Box::new(*m * s)),
         });
     }
     PoseGraph::new(g.keyframes().to_vec(), edges, g.robot()).unwrap()

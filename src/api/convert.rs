@@ -98,7 +98,7 @@ pub fn pose_graph_from_proto(g: proto::PoseGraph) -> Checked<PoseGraph> {
 /// Keyframe ids to their indices.
 type IdIndex = HashMap<u64, usize>;
 
-fn pose_graph(g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
+fn pose_graph(mut g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
     let mut ids: IdIndex = HashMap::with_capacity(g.keyframes.len());
     let mut keyframes = Vec::with_capacity(g.keyframes.len());
     let mut spatial_graph: Option<bool> = None;
@@ -134,10 +134,7 @@ fn pose_graph(g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
     }
     let spatial_graph = spatial_graph.unwrap_or(false);
 
-    let mut edges = Vec::with_capacity(g.edges.len());
-    for (i, e) in g.edges.iter().enumerate() {
-        edges.push(edge(e, &ids, spatial_graph).map_err(|err| err.within(format_args!("edges[{i}]")))?);
-    }
+    let edges = edges(std::mem::take(&mut g.edges), &ids, spatial_graph)?;
     let robot_id = g.robot_keyframe_id.ok_or_else(|| FieldError::new("robot_keyframe_id", "required"))?;
     let robot = *ids
         .get(&robot_id)
@@ -145,6 +142,32 @@ fn pose_graph(g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
     let graph = PoseGraph::new(keyframes, edges, robot)
         .map_err(|e| FieldError::new("", format!("inconsistent graph: {e}")))?;
     Ok((graph, ids))
+}
+
+/// The edges, validated, in the request's order. The decoded edges are
+/// consumed from the back and their buffer shrunk as it empties, so the
+/// proto edges and the graph's edges are never both held whole: the peak is
+/// about the larger of the two, not their sum (a million-edge request's
+/// decoded edges are 128 MB). The error, if any, is the lowest-index one.
+fn edges(mut proto_edges: Vec<proto::Edge>, ids: &IdIndex, spatial_graph: bool) -> Checked<Vec<GraphEdge>> {
+    let mut out = Vec::new();
+    let mut error: Option<FieldError> = None;
+    while let Some(e) = proto_edges.pop() {
+        let i = proto_edges.len();
+        match edge(&e, ids, spatial_graph) {
+            Ok(converted) if error.is_none() => out.push(converted),
+            Ok(_) => {}
+            Err(err) => error = Some(err.within(format_args!("edges[{i}]"))),
+        }
+        if error.is_none() && proto_edges.capacity() > 2 * proto_edges.len() + 1024 {
+            proto_edges.shrink_to_fit();
+        }
+    }
+    if let Some(e) = error {
+        return Err(e);
+    }
+    out.reverse();
+    Ok(out)
 }
 
 fn keyframe_index(field: &str, id: u64, ids: &IdIndex) -> Checked<usize> {
@@ -192,7 +215,7 @@ fn edge(e: &proto::Edge, ids: &IdIndex, spatial_graph: bool) -> Checked<GraphEdg
     } else {
         let m = information(&e.information, spatial_graph).map_err(|err| err.within("information"))?;
         Some(if spatial_graph {
-            Information::Spatial(nalgebra::Matrix6::from_iterator(m.iter().copied()))
+            Information::Spatial(Box::new(nalgebra::Matrix6::from_iterator(m.iter().copied())))
         } else {
             Information::Planar(nalgebra::Matrix3::from_iterator(m.iter().copied()))
         })

@@ -1344,7 +1344,7 @@ mod tests {
     #[test]
     fn spatial_information_is_mapped_to_rotation_vectors() {
         let m = Matrix6::from_diagonal(&nalgebra::Vector6::new(1.0, 2.0, 3.0, 400.0, 400.0, 100.0));
-        let t = tangent_information(&Information::Spatial(m));
+        let t = tangent_information(&Information::Spatial(Box::new(m)));
         assert_eq!(t.diagonal().as_slice(), [1.0, 2.0, 3.0, 100.0, 100.0, 25.0]);
     }
 

@@ -70,19 +70,20 @@ pub enum EdgeKind {
 /// `(x, y, θ)` for SE(2), `(x, y, z, qx, qy, qz)` for SE(3) (the vector part
 /// of the error quaternion, which is half the rotation vector to first
 /// order).
-// Kept inline (not boxed): edges are copied by value and a graph holds one
-// kind only, so the size difference costs less than an allocation per edge.
-#[allow(clippy::large_enum_variant)]
-#[derive(Clone, Copy, Debug, PartialEq)]
+// The 6×6 matrix is boxed: inline, it made every edge 384 bytes (a
+// million-edge request then needed 384 MB for its edges alone, ~60× its
+// wire size); boxed, an edge is 168 bytes and SE(3) information costs an
+// allocation only where it is sent.
+#[derive(Clone, Debug, PartialEq)]
 pub enum Information {
     /// 3×3, SE(2).
     Planar(Matrix3<f64>),
     /// 6×6, SE(3).
-    Spatial(Matrix6<f64>),
+    Spatial(Box<Matrix6<f64>>),
 }
 
 /// An edge between two keyframes, by their indices in [`PoseGraph::keyframes`].
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct GraphEdge {
     /// Index of the first keyframe.
     pub from: usize,
