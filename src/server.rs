@@ -5,12 +5,15 @@
 //! (UNAVAILABLE once shutdown began), `Deadline`
 //! (DEADLINE_EXCEEDED), the router, `Authenticated`
 //! (UNAUTHENTICATED, before any slot is taken), `Shed` (RESOURCE_EXHAUSTED
-//! when every job slot is busy and the queue full), `Refusals`
+//! when every job slot is busy and the queue full), `WireLimits`
+//! (RESOURCE_EXHAUSTED for a request over the per-request limits, from its
+//! wire bytes, before prost decodes and allocates it), `Refusals`
 //! (logs and counts what tonic refuses before the handler), and the
 //! generated server with the handler.
 
 mod drain;
 mod layers;
+pub mod wire;
 
 pub use drain::SHUTTING_DOWN;
 
@@ -262,6 +265,13 @@ pub async fn serve_with_health(
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
     let planner = layers::Refusals(planner);
+    // The wire scan sits inside admission, where tonic would read the
+    // body anyway: the request bytes buffered at once stay bounded by the
+    // job and queue slots (jobs + queue messages of at most
+    // --max-message-bytes), as they are without it. In front of the
+    // shedding, every connection could make the server buffer a whole
+    // message, unbounded by any slot.
+    let planner = wire::WireLimits::new(planner, limits, config.max_message_bytes);
     let jobs = config.max_concurrent_jobs.max(1);
     let limited = ServiceBuilder::new().concurrency_limit(jobs).service(planner);
     // A queue of 0 means no waiting at all: shed whenever every worker is

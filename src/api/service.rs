@@ -69,6 +69,71 @@ impl Limits {
     }
 }
 
+/// What the per-request limits look at, counted either on a decoded
+/// request or on its undecoded wire bytes, so that both refuse the same
+/// requests with the same message ([`Limits::refusal`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RequestCounts {
+    /// The map's `width`, `height` and the cells actually sent (the length
+    /// of `data`), when the request has a map.
+    pub map: Option<(u32, u32, u64)>,
+    /// Keyframes of the graph.
+    pub keyframes: usize,
+    /// Edges of the graph.
+    pub edges: usize,
+    /// Lighthouses.
+    pub lighthouses: usize,
+    /// The first lighthouse naming more than
+    /// [`Limits::max_lighthouse_keyframes`] ids: its index and its count.
+    pub long_lighthouse: Option<(usize, usize)>,
+}
+
+impl Limits {
+    /// Why a request of these counts is refused (the message of its
+    /// `RESOURCE_EXHAUSTED`, naming the field and the flag), or `None`
+    /// within the limits. The first limit passed, in a fixed order: map,
+    /// keyframes, edges, lighthouses, one lighthouse's ids.
+    pub fn refusal(&self, c: &RequestCounts) -> Option<String> {
+        // The cells actually sent: a width × height that does not match
+        // them is malformed, and validation says so (INVALID_ARGUMENT).
+        if let Some((width, height, cells)) = c.map
+            && cells > self.max_grid_cells
+        {
+            return Some(format!(
+                "map: {width} × {height} = {cells} cells is more than this server accepts ({}, set by --max-grid-cells)",
+                self.max_grid_cells
+            ));
+        }
+        if c.keyframes > self.max_keyframes {
+            return Some(format!(
+                "graph.keyframes: {} keyframes is more than this server accepts ({}, set by --max-keyframes)",
+                c.keyframes, self.max_keyframes
+            ));
+        }
+        if c.edges > self.max_edges {
+            return Some(format!(
+                "graph.edges: {} edges is more than this server accepts ({}, set by --max-edges)",
+                c.edges, self.max_edges
+            ));
+        }
+        if c.lighthouses > self.max_lighthouses {
+            return Some(format!(
+                "lighthouses: {} lighthouses is more than this server accepts ({}, set by --max-lighthouses)",
+                c.lighthouses, self.max_lighthouses
+            ));
+        }
+        if let Some((i, ids)) = c.long_lighthouse
+            && ids > self.max_lighthouse_keyframes
+        {
+            return Some(format!(
+                "lighthouses[{i}].keyframe_ids: {ids} keyframes is more than this server accepts per lighthouse ({}, set by --max-lighthouse-keyframes)",
+                self.max_lighthouse_keyframes
+            ));
+        }
+        None
+    }
+}
+
 /// The request's parts that the limits look at.
 struct Sizes<'a> {
     graph: Option<&'a proto::PoseGraph>,
@@ -112,54 +177,26 @@ impl AlcService {
     }
 
     /// `RESOURCE_EXHAUSTED`, naming the field, when the request is larger
-    /// than the limits: cheap checks on the undecoded sizes (O(lighthouses)),
-    /// so an oversized request costs no validation or planning.
+    /// than the limits: cheap checks on the decoded sizes (O(lighthouses)),
+    /// so an oversized request costs no validation or planning. The server
+    /// refuses the same requests, with the same words, from the wire bytes
+    /// before decoding (`crate::server::wire`); this check stays for
+    /// in-process callers of the service.
     fn check_limits(&self, r: &Sizes<'_>) -> Result<(), Status> {
         let l = &self.limits;
-        // The cells actually sent: a width × height that does not match
-        // them is malformed, and validation says so (INVALID_ARGUMENT).
-        if let Some(m) = r.map
-            && m.data.len() as u64 > l.max_grid_cells
-        {
-            return Err(exhausted(format!(
-                "map: {} × {} = {} cells is more than this server accepts ({}, set by --max-grid-cells)",
-                m.width,
-                m.height,
-                m.data.len(),
-                l.max_grid_cells
-            )));
-        }
-        if let Some(g) = r.graph {
-            if g.keyframes.len() > l.max_keyframes {
-                return Err(exhausted(format!(
-                    "graph.keyframes: {} keyframes is more than this server accepts ({}, set by --max-keyframes)",
-                    g.keyframes.len(),
-                    l.max_keyframes
-                )));
-            }
-            if g.edges.len() > l.max_edges {
-                return Err(exhausted(format!(
-                    "graph.edges: {} edges is more than this server accepts ({}, set by --max-edges)",
-                    g.edges.len(),
-                    l.max_edges
-                )));
-            }
-        }
-        if r.lighthouses.len() > l.max_lighthouses {
-            return Err(exhausted(format!(
-                "lighthouses: {} lighthouses is more than this server accepts ({}, set by --max-lighthouses)",
-                r.lighthouses.len(),
-                l.max_lighthouses
-            )));
-        }
-        if let Some((i, lh)) = r.lighthouses.iter().enumerate().find(|(_, lh)| lh.keyframe_ids.len() > l.max_lighthouse_keyframes) {
-            return Err(exhausted(format!(
-                "lighthouses[{i}].keyframe_ids: {} keyframes is more than this server accepts per lighthouse ({}, set by --max-lighthouse-keyframes)",
-                lh.keyframe_ids.len(),
-                l.max_lighthouse_keyframes
-            )));
-        }
-        Ok(())
+        let counts = RequestCounts {
+            map: r.map.map(|m| (m.width, m.height, m.data.len() as u64)),
+            keyframes: r.graph.map_or(0, |g| g.keyframes.len()),
+            edges: r.graph.map_or(0, |g| g.edges.len()),
+            lighthouses: r.lighthouses.len(),
+            long_lighthouse: r
+                .lighthouses
+                .iter()
+                .enumerate()
+                .find(|(_, lh)| lh.keyframe_ids.len() > l.max_lighthouse_keyframes)
+                .map(|(i, lh)| (i, lh.keyframe_ids.len())),
+        };
+        l.refusal(&counts).map_or(Ok(()), |message| Err(exhausted(message)))
     }
 
     /// Admission of a request that passed the limits: its working memory

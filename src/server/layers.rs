@@ -12,7 +12,7 @@ use tonic::server::NamedService;
 use tower::{Service, ServiceExt};
 
 /// The metric and log label of a planning call's path.
-fn method_of(path: &str) -> &'static str {
+pub(super) fn method_of(path: &str) -> &'static str {
     match path.strip_prefix("/alc.v1.ActiveLoopClosure/") {
         Some("ComputeTarget") => "ComputeTarget",
         Some("ShouldTrigger") => "ShouldTrigger",

@@ -1,0 +1,480 @@
+//! The per-request limits checked on the wire bytes, before decoding.
+//!
+//! prost decodes a whole request before the service can look at its sizes,
+//! and decoding a repeated field grows its `Vec` by doubling: 8,390,000
+//! edges of 6 bytes each (50 MB on the wire) become a 2 GiB allocation of
+//! decoded `Edge`s before the edge limit is ever compared. So the planning
+//! calls' message is collected and walked here first, field by field,
+//! counting what [`Limits`] bound without decoding any of it; a request
+//! over a limit is refused with the same RESOURCE_EXHAUSTED that the
+//! service's own check gives ([`Limits::refusal`]), and any other is passed
+//! on, its bytes untouched.
+
+use super::{HttpRequest, HttpResponse};
+use crate::api::service::{Limits, RequestCounts};
+use http_body::{Body as _, Frame};
+use std::pin::Pin;
+use std::task::{Context, Poll};
+use tonic::body::Body;
+use tonic::codegen::{BoxFuture, Bytes};
+use tower::Service;
+
+// Wire types (protobuf encoding).
+const VARINT: u8 = 0;
+const FIXED64: u8 = 1;
+const LEN: u8 = 2;
+const START_GROUP: u8 = 3;
+const END_GROUP: u8 = 4;
+const FIXED32: u8 = 5;
+
+/// How deep groups may nest, as prost allows (its `RECURSION_LIMIT`).
+const MAX_DEPTH: u32 = 100;
+
+/// The counts of an encoded `ComputeTargetRequest` or `ShouldTriggerRequest`
+/// (both carry `graph` = 1, `map` = 2 and `lighthouses` = 4), as prost would
+/// decode them: fields that occur more than once merge (the graph's
+/// keyframes and edges add up; the map's `width`, `height` and `data` are
+/// the last ones sent), lighthouse ids count packed and unpacked alike.
+/// `long_lighthouse` is the first lighthouse over
+/// `max_lighthouse_keyframes`.
+///
+/// Malformed bytes end the walk: the counts are then those of the bytes
+/// before the fault, which prost too would have decoded (and allocated)
+/// before failing on it, so a request over a limit is refused however it
+/// ends. Below the limits, such a request is left to prost, which answers
+/// it as it always did.
+pub fn scan(message: &[u8], max_lighthouse_keyframes: usize) -> RequestCounts {
+    let mut counts = RequestCounts::default();
+    // `None` is a malformed message: the counts so far stand.
+    let _ = request(message, max_lighthouse_keyframes, &mut counts);
+    counts
+}
+
+/// The request's own fields.
+fn request(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option<()> {
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (1, LEN) => graph(r.bytes()?, c)?,
+            (2, LEN) => map(r.bytes()?, c)?,
+            (4, LEN) => {
+                let index = c.lighthouses;
+                c.lighthouses += 1;
+                let ids = lighthouse_ids(r.bytes()?)?;
+                if ids > max_ids && c.long_lighthouse.is_none() {
+                    c.long_lighthouse = Some((index, ids));
+                }
+            }
+            // A known field with the wrong wire type: prost refuses it.
+            (1 | 2 | 4, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(())
+}
+
+/// `PoseGraph`: keyframes = 1, edges = 2, counted without being walked.
+fn graph(message: &[u8], c: &mut RequestCounts) -> Option<()> {
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (1, LEN) => {
+                r.bytes()?;
+                c.keyframes += 1;
+            }
+            (2, LEN) => {
+                r.bytes()?;
+                c.edges += 1;
+            }
+            (1 | 2, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(())
+}
+
+/// `OccupancyGrid`: width = 3, height = 4 (uint32: prost keeps the low 32
+/// bits of the varint), data = 5.
+fn map(message: &[u8], c: &mut RequestCounts) -> Option<()> {
+    let (width, height, cells) = c.map.get_or_insert((0, 0, 0));
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (3, VARINT) => *width = r.varint()? as u32,
+            (4, VARINT) => *height = r.varint()? as u32,
+            (5, LEN) => *cells = r.bytes()?.len() as u64,
+            (3 | 4 | 5, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(())
+}
+
+/// The number of `keyframe_ids` (field 2, repeated uint64) of a
+/// `Lighthouse`: one per varint of a packed run, one per unpacked value.
+fn lighthouse_ids(message: &[u8]) -> Option<usize> {
+    let mut ids = 0;
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (2, LEN) => {
+                let mut packed = Reader(r.bytes()?);
+                while !packed.0.is_empty() {
+                    packed.varint()?;
+                    ids += 1;
+                }
+            }
+            (2, VARINT) => {
+                r.varint()?;
+                ids += 1;
+            }
+            (2, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(ids)
+}
+
+/// The unread rest of a message; every read is `None` where prost would
+/// fail to decode.
+struct Reader<'a>(&'a [u8]);
+
+impl<'a> Reader<'a> {
+    /// A varint of at most 10 bytes whose 10th is at most 1 (prost's rule).
+    fn varint(&mut self) -> Option<u64> {
+        let mut value = 0u64;
+        for (i, &b) in self.0.iter().enumerate().take(10) {
+            if i == 9 && b > 1 {
+                return None;
+            }
+            value |= u64::from(b & 0x7f) << (7 * i);
+            if b < 0x80 {
+                self.0 = &self.0[i + 1..];
+                return Some(value);
+            }
+        }
+        None
+    }
+
+    /// A field key: its number (at least 1, the key at most `u32::MAX`)
+    /// and its wire type (0 to 5).
+    fn key(&mut self) -> Option<(u32, u8)> {
+        let key = self.varint()?;
+        let key = u32::try_from(key).ok()?;
+        let (field, wire) = (key >> 3, (key & 7) as u8);
+        (field >= 1 && wire <= FIXED32).then_some((field, wire))
+    }
+
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        let (head, rest) = self.0.split_at_checked(n)?;
+        self.0 = rest;
+        Some(head)
+    }
+
+    /// A length-delimited payload.
+    fn bytes(&mut self) -> Option<&'a [u8]> {
+        let n = usize::try_from(self.varint()?).ok()?;
+        self.take(n)
+    }
+
+    /// Skips a field the limits do not look at, groups included (up to
+    /// prost's nesting limit); a stray end of group is malformed.
+    fn skip(&mut self, field: u32, wire: u8, depth: u32) -> Option<()> {
+        if depth >= MAX_DEPTH {
+            return None;
+        }
+        match wire {
+            VARINT => self.varint().map(drop),
+            FIXED64 => self.take(8).map(drop),
+            LEN => self.bytes().map(drop),
+            FIXED32 => self.take(4).map(drop),
+            START_GROUP => loop {
+                match self.key()? {
+                    (inner, END_GROUP) => return (inner == field).then_some(()),
+                    (inner, wire) => self.skip(inner, wire, depth + 1)?,
+                }
+            },
+            _ => None,
+        }
+    }
+}
+
+/// Whether a path is one of the planning calls, whose requests the limits
+/// bound.
+fn is_planning(path: &str) -> bool {
+    matches!(path, "/alc.v1.ActiveLoopClosure/ComputeTarget" | "/alc.v1.ActiveLoopClosure/ShouldTrigger")
+}
+
+/// The gRPC message prefix: the compressed flag and the length (big endian).
+const PREFIX: usize = 5;
+
+/// In front of the generated planning server (after authentication and
+/// admission, see `serve_with_health`): collects a planning call's first
+/// message, up to `max_message_bytes`, refuses it when [`scan`] finds it
+/// over a limit, and otherwise passes the call on with a body that replays
+/// the collected bytes and then the rest of the original.
+///
+/// Left to tonic, untouched, so that its answers stay as they are: a
+/// message whose prefix announces more than `max_message_bytes` (tonic
+/// answers OUT_OF_RANGE from the prefix alone, before reading the body), a
+/// compressed message (the server enables no compression, so tonic
+/// refuses it; were compression enabled, it would pass unscanned), and a
+/// body that ends, fails or sends trailers before its message is complete.
+#[derive(Clone)]
+pub(crate) struct WireLimits<S> {
+    inner: S,
+    limits: Limits,
+    max_message_bytes: usize,
+}
+
+impl<S> WireLimits<S> {
+    pub(crate) fn new(inner: S, limits: Limits, max_message_bytes: usize) -> Self {
+        Self { inner, limits, max_message_bytes }
+    }
+}
+
+impl<S> Service<HttpRequest> for WireLimits<S>
+where
+    S: Service<HttpRequest, Response = HttpResponse> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+{
+    type Response = HttpResponse;
+    type Error = S::Error;
+    type Future = BoxFuture<HttpResponse, S::Error>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: HttpRequest) -> Self::Future {
+        if !is_planning(request.uri().path()) {
+            return Box::pin(self.inner.call(request));
+        }
+        // The service that was made ready goes with the call (the body is
+        // read before it is called); a clone takes its place here.
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        let (limits, max) = (self.limits, self.max_message_bytes);
+        Box::pin(async move {
+            let method = super::layers::method_of(request.uri().path());
+            let (parts, body) = request.into_parts();
+            let (replay, message) = collect(body, max).await;
+            if let Some(message) = message {
+                let counts = scan(&replay.head[PREFIX..PREFIX + message], limits.max_lighthouse_keyframes);
+                if let Some(why) = limits.refusal(&counts) {
+                    tracing::info!(method, "refused before decoding: {why}");
+                    crate::metrics::call_refused(method, tonic::Code::ResourceExhausted);
+                    return Ok(tonic::Status::resource_exhausted(why).into_http());
+                }
+            }
+            inner.call(HttpRequest::from_parts(parts, Body::new(replay.into_body()))).await
+        })
+    }
+}
+
+/// What was read of a request body, to be replayed in order before the
+/// rest of it.
+struct Replay {
+    /// The data read, in one buffer.
+    head: Vec<u8>,
+    /// A frame that ended the collection early (trailers or an error).
+    held: Option<Result<Frame<Bytes>, tonic::Status>>,
+    /// The body still to read; `None` once it ended.
+    rest: Option<Body>,
+}
+
+/// Reads `body` until its first message is complete; with the message's
+/// length when it is (uncompressed, at most `max` bytes), to be scanned at
+/// `head[PREFIX..PREFIX + length]`.
+async fn collect(body: Body, max: usize) -> (Replay, Option<usize>) {
+    let mut replay = Replay { head: Vec::new(), held: None, rest: Some(body) };
+    let mut wanted = PREFIX;
+    let mut length = None;
+    while let Some(body) = replay.rest.as_mut() {
+        if replay.head.len() >= wanted {
+            if length.is_some() {
+                break;
+            }
+            let prefix = &replay.head[..PREFIX];
+            let n = u32::from_be_bytes([prefix[1], prefix[2], prefix[3], prefix[4]]) as usize;
+            if prefix[0] != 0 || n > max {
+                return (replay, None);
+            }
+            // As tonic does, room for the announced length at once, which
+            // is at most `max`: one buffer, no doubling.
+            replay.head.reserve_exact((PREFIX + n).saturating_sub(replay.head.len()));
+            wanted = PREFIX + n;
+            length = Some(n);
+            continue;
+        }
+        match std::future::poll_fn(|cx| Pin::new(&mut *body).poll_frame(cx)).await {
+            None => replay.rest = None,
+            Some(Ok(frame)) => match frame.into_data() {
+                Ok(data) => replay.head.extend_from_slice(&data),
+                Err(other) => {
+                    replay.held = Some(Ok(other));
+                    break;
+                }
+            },
+            Some(Err(e)) => {
+                replay.held = Some(Err(e));
+                break;
+            }
+        }
+    }
+    let complete = replay.head.len() >= wanted;
+    (replay, length.filter(|_| complete))
+}
+
+impl Replay {
+    fn into_body(self) -> ReplayBody {
+        let head = (!self.head.is_empty()).then(|| Bytes::from(self.head));
+        ReplayBody { head, held: self.held, rest: self.rest }
+    }
+}
+
+/// The collected data as one frame, then the held frame, then the rest.
+struct ReplayBody {
+    head: Option<Bytes>,
+    held: Option<Result<Frame<Bytes>, tonic::Status>>,
+    rest: Option<Body>,
+}
+
+impl http_body::Body for ReplayBody {
+    type Data = Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, tonic::Status>>> {
+        if let Some(head) = self.head.take() {
+            return Poll::Ready(Some(Ok(Frame::data(head))));
+        }
+        if let Some(held) = self.held.take() {
+            return Poll::Ready(Some(held));
+        }
+        match self.rest.as_mut() {
+            Some(rest) => Pin::new(rest).poll_frame(cx),
+            None => Poll::Ready(None),
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.head.is_none() && self.held.is_none() && self.rest.as_ref().is_none_or(|r| r.is_end_stream())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto;
+    use prost::Message;
+
+    fn request() -> proto::ComputeTargetRequest {
+        let mut r = crate::scenarios::fig1_loop();
+        r.lighthouses = vec![
+            proto::Lighthouse { id: 1, keyframe_ids: vec![1, 2, 300] },
+            proto::Lighthouse { id: 2, keyframe_ids: vec![1, 2, 3, 4, 5] },
+        ];
+        r
+    }
+
+    /// The counts of the service's own check on the decoded request.
+    fn decoded(r: &proto::ComputeTargetRequest, max_ids: usize) -> RequestCounts {
+        let g = r.graph.as_ref();
+        RequestCounts {
+            map: r.map.as_ref().map(|m| (m.width, m.height, m.data.len() as u64)),
+            keyframes: g.map_or(0, |g| g.keyframes.len()),
+            edges: g.map_or(0, |g| g.edges.len()),
+            lighthouses: r.lighthouses.len(),
+            long_lighthouse: r
+                .lighthouses
+                .iter()
+                .enumerate()
+                .find(|(_, l)| l.keyframe_ids.len() > max_ids)
+                .map(|(i, l)| (i, l.keyframe_ids.len())),
+        }
+    }
+
+    #[test]
+    fn the_scan_counts_what_prost_decodes() {
+        let r = request();
+        let bytes = r.encode_to_vec();
+        for max_ids in [0, 3, 4, 10] {
+            assert_eq!(scan(&bytes, max_ids), decoded(&r, max_ids), "max ids {max_ids}");
+        }
+        let trigger = crate::scenarios::should_trigger_request(&r, 2.0).encode_to_vec();
+        assert_eq!(scan(&trigger, 3), decoded(&r, 3));
+    }
+
+    /// A field sent twice merges in prost: the graph's repeated fields add
+    /// up, the map's scalars and data are the last ones; unknown fields of
+    /// every wire type (groups too) are skipped; unpacked ids count.
+    #[test]
+    fn merged_fields_unknown_fields_and_unpacked_ids_count_as_prost_decodes_them() {
+        let r = request();
+        let mut bytes = r.encode_to_vec();
+        let mut second = proto::ComputeTargetRequest {
+            graph: r.graph.clone(),
+            map: Some(proto::OccupancyGrid { width: 7, data: vec![0; 3], ..Default::default() }),
+            ..Default::default()
+        }
+        .encode_to_vec();
+        // Unknown fields: 11 varint, 12 fixed64, 13 bytes, 14 group
+        // holding a varint, 15 fixed32.
+        second.extend([11 << 3, 0x96, 0x01, (12 << 3) | 1, 0, 0, 0, 0, 0, 0, 0, 0, (13 << 3) | 2, 2, 9, 9]);
+        second.extend([(14 << 3) | 3, 0x08, 0x01, (14 << 3) | 4, (15 << 3) | 5, 1, 2, 3, 4]);
+        // A lighthouse with unpacked ids: field 2 varints.
+        second.extend([(4 << 3) | 2, 6, 0x08, 0x03, 0x10, 0x01, 0x10, 0x02]);
+        bytes.extend(&second);
+        let merged = proto::ComputeTargetRequest::decode(&bytes[..]).expect("prost decodes it");
+        assert_eq!(merged.lighthouses[2].keyframe_ids, vec![1, 2]);
+        assert_eq!(scan(&bytes, 1), decoded(&merged, 1));
+        assert_eq!(scan(&bytes, 1).map, Some((7, merged.map.as_ref().unwrap().height, 3)));
+    }
+
+    /// Malformed bytes stop the count where prost too stops decoding.
+    #[test]
+    fn malformed_messages_count_up_to_the_fault() {
+        let r = request();
+        let good = r.encode_to_vec();
+        let edges = r.graph.as_ref().unwrap().edges.len();
+        let graph_only = proto::ComputeTargetRequest { graph: r.graph.clone(), ..Default::default() }.encode_to_vec();
+        for tail in [&[0x0f_u8, 0xff][..], &[0xff; 11], &[(1 << 3) | 2, 100], &[(15 << 3) | 4], &[2 << 3]] {
+            let mut bytes = graph_only.clone();
+            bytes.extend(tail);
+            assert!(proto::ComputeTargetRequest::decode(&bytes[..]).is_err(), "{tail:?}");
+            let c = scan(&bytes, 10);
+            assert_eq!((c.edges, c.map, c.lighthouses), (edges, None, 0), "{tail:?}");
+        }
+        // Truncated in the middle: everything before the cut still counts.
+        let c = scan(&good[..good.len() - 1], 10);
+        assert_eq!(c.edges, edges);
+        assert_eq!(scan(&[], 10), RequestCounts::default());
+    }
+
+    #[test]
+    fn varints_follow_prosts_rules() {
+        assert_eq!(Reader(&[0x96, 0x01]).varint(), Some(150));
+        let max = [0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01];
+        assert_eq!(Reader(&max).varint(), Some(u64::MAX));
+        let mut over = max;
+        over[9] = 0x02;
+        assert_eq!(Reader(&over).varint(), None);
+        assert_eq!(Reader(&[0x80]).varint(), None);
+        assert_eq!(Reader(&[0x00]).key(), None, "field number 0");
+        assert_eq!(Reader(&[0x0e]).key(), None, "wire type 6");
+    }
+
+    #[test]
+    fn the_refusal_names_the_first_limit_passed() {
+        let r = request();
+        let counts = scan(&r.encode_to_vec(), 4);
+        let limits = Limits { max_edges: 1, max_lighthouses: 1, max_lighthouse_keyframes: 4, ..Limits::default() };
+        assert!(limits.refusal(&counts).unwrap().starts_with("graph.edges: "));
+        let limits = Limits { max_lighthouses: 1, max_lighthouse_keyframes: 4, ..Limits::default() };
+        assert!(limits.refusal(&counts).unwrap().starts_with("lighthouses: 2 lighthouses"));
+        let limits = Limits { max_lighthouse_keyframes: 4, ..Limits::default() };
+        assert!(limits.refusal(&counts).unwrap().starts_with("lighthouses[1].keyframe_ids: 5 keyframes"));
+        assert_eq!(Limits::default().refusal(&counts), None);
+    }
+}
