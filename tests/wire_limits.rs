@@ -46,7 +46,7 @@ fn over_each_limit() -> Vec<(proto::ComputeTargetRequest, &'static str, &'static
     map.map.as_mut().unwrap().data.push(0);
     let mut keyframes = b.clone();
     let g = keyframes.graph.as_mut().unwrap();
-    let mut extra = g.keyframes[0].clone();
+    let mut extra = g.keyframes[0];
     extra.id = g.keyframes.iter().map(|k| k.id).max().unwrap() + 1;
     g.keyframes.push(extra);
     let mut edges = b.clone();

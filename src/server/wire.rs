@@ -103,7 +103,7 @@ fn map(message: &[u8], c: &mut RequestCounts) -> Option<()> {
             (3, VARINT) => *width = r.varint()? as u32,
             (4, VARINT) => *height = r.varint()? as u32,
             (5, LEN) => *cells = r.bytes()?.len() as u64,
-            (3 | 4 | 5, _) => return None,
+            (3..=5, _) => return None,
             (field, wire) => r.skip(field, wire, 0)?,
         }
     }
