@@ -220,8 +220,12 @@ fn all_wall(s: f64, free_patch: bool) -> proto::ComputeTargetRequest {
     }
     let lh = (1..=256).map(|k| proto::Lighthouse { id: k, keyframe_ids: vec![k] }).collect();
     let map = proto::OccupancyGrid { resolution: RESOLUTION, origin: Some(proto::Pose2D::default()), width: side, height: side, data };
-    let traversability = proto::Traversability { snap_radius: Some(1e9), ..Default::default() };
-    request(chain(kfs), map, lh, Some(traversability), None)
+    // No inflation: the 3 × 3 patch must stay free for the robot, so that
+    // the search starts and every candidate has to snap across the map.
+    let traversability = proto::Traversability { snap_radius: Some(1e9), robot_radius: Some(0.0), ..Default::default() };
+    // Exhaustive search anchors every candidate: each one snaps.
+    let parameters = proto::PlannerParameters { strategy: proto::SelectionStrategy::Exhaustive.into(), ..Default::default() };
+    request(chain(kfs), map, lh, Some(traversability), Some(parameters))
 }
 
 /// [`all_wall`] with no free cell at all.
