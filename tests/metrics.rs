@@ -49,19 +49,25 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     assert_eq!(shed.code(), tonic::Code::ResourceExhausted);
     let _ = slow.await.unwrap();
 
-    // The slow call was dropped by its deadline: counted as Cancelled, once
-    // the server has seen the drop.
+    // The slow call was dropped by its deadline: counted as
+    // DeadlineExceeded once the server has seen the drop (its deadline
+    // layer fires just before the client's own timer; were the client's
+    // reset first, the call would count as Cancelled: either, once).
+    let expired = r#"alc_requests_total{method="ComputeTarget",code="DeadlineExceeded"} 1"#;
     let cancelled = r#"alc_requests_total{method="ComputeTarget",code="Cancelled"} 1"#;
     let mut text = scrape(metrics_addr).await;
     for _ in 0..100 {
-        if text.contains(cancelled) {
+        if text.contains(expired) || text.contains(cancelled) {
             break;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
         text = scrape(metrics_addr).await;
     }
+    assert!(
+        text.contains(expired) != text.contains(cancelled),
+        "the dropped call counts once, as DeadlineExceeded (or Cancelled): {text}"
+    );
     for line in [
-        cancelled,
         r#"alc_requests_total{method="ComputeTarget",code="Ok"} 1"#,
         r#"alc_requests_total{method="ComputeTarget",code="InvalidArgument"} 1"#,
         r#"alc_requests_total{method="ShouldTrigger",code="Ok"} 1"#,

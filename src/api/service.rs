@@ -214,6 +214,7 @@ impl AlcService {
     async fn plan<Req, Res>(
         &self,
         method: &'static str,
+        deadline: Option<std::time::Instant>,
         request: Req,
         sizes: for<'a> fn(&'a Req) -> Sizes<'a>,
         convert: impl FnOnce(Req) -> Result<(core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
@@ -225,7 +226,7 @@ impl AlcService {
     {
         let s = sizes(&request);
         let span = request_span(method, &s);
-        let call = Call::new(method, span.clone());
+        let call = Call::new(method, span.clone(), deadline);
         let admission = async {
             self.check_limits(&s)?;
             self.admit(&s).await
@@ -456,11 +457,19 @@ struct Call {
     method: &'static str,
     started: std::time::Instant,
     finished: std::cell::Cell<bool>,
+    deadline: Option<std::time::Instant>,
 }
 
+/// When the call's deadline expires, put in the request's extensions by
+/// the server's deadline layer, so that a call dropped unanswered is
+/// recorded as DEADLINE_EXCEEDED (its deadline passed) or CANCELLED (its
+/// client went away first).
+#[derive(Clone, Copy, Debug)]
+pub struct CallDeadline(pub std::time::Instant);
+
 impl Call {
-    fn new(method: &'static str, span: tracing::Span) -> Self {
-        Self { span, method, started: std::time::Instant::now(), finished: std::cell::Cell::new(false) }
+    fn new(method: &'static str, span: tracing::Span, deadline: Option<std::time::Instant>) -> Self {
+        Self { span, method, started: std::time::Instant::now(), finished: std::cell::Cell::new(false), deadline }
     }
 
     fn finish(&self, code: tonic::Code, error: Option<&str>) {
@@ -489,7 +498,11 @@ impl Drop for Call {
     /// Dropped unanswered: the deadline expired or the client went away
     /// (the client sees DEADLINE_EXCEEDED or CANCELLED).
     fn drop(&mut self) {
-        self.finish(tonic::Code::Cancelled, Some("dropped before an answer: deadline expired or client went away"));
+        if self.deadline.is_some_and(|d| std::time::Instant::now() >= d) {
+            self.finish(tonic::Code::DeadlineExceeded, Some("dropped before an answer: the deadline expired"));
+        } else {
+            self.finish(tonic::Code::Cancelled, Some("dropped before an answer: the client went away"));
+        }
     }
 }
 
@@ -577,6 +590,7 @@ impl ActiveLoopClosure for AlcService {
     ) -> Result<Response<proto::ComputeTargetResponse>, Status> {
         self.plan(
             "ComputeTarget",
+            request.extensions().get::<CallDeadline>().map(|d| d.0),
             request.into_inner(),
             |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
             |r| convert::compute_target_problem(r).map(|p| (p, 0.0)),
@@ -592,6 +606,7 @@ impl ActiveLoopClosure for AlcService {
     ) -> Result<Response<proto::ShouldTriggerResponse>, Status> {
         self.plan(
             "ShouldTrigger",
+            request.extensions().get::<CallDeadline>().map(|d| d.0),
             request.into_inner(),
             |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
             convert::should_trigger_problem,
