@@ -200,3 +200,17 @@ fn the_response_size_bound_is_an_upper_bound() {
         }
     }
 }
+
+/// Validation stops when its call is cancelled, and says so without
+/// blaming a field; the same request validates when it is not.
+#[test]
+fn validation_stops_when_cancelled() {
+    let request = crowded(5000);
+    let cancel = alc::core::Cancel::new();
+    assert!(alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).is_ok());
+    cancel.cancel();
+    let e = alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).unwrap_err();
+    assert!(e.problem.contains("cancelled"), "{e}");
+    let trigger = alc::scenarios::should_trigger_request(&request, 1.0);
+    assert!(alc::api::convert::should_trigger_problem_cancellable(trigger, &cancel).is_err());
+}

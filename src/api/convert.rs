@@ -1,6 +1,7 @@
 //! Requests to planning problems: every field checked, every rejection
 //! naming its field path. Nothing below this module sees a proto type.
 
+use crate::core::cancel::Cancel;
 use crate::api::error::{Checked, FieldError, finite, num, param};
 use crate::core::{
     EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
@@ -44,18 +45,36 @@ struct Parts {
 
 /// Validates a ComputeTarget request. The map cells are moved, not copied.
 pub fn compute_target_problem(r: proto::ComputeTargetRequest) -> Checked<PlanningProblem> {
+    compute_target_problem_cancellable(r, &Cancel::new())
+}
+
+/// The error of a validation stopped by its cancel token. Its caller knows
+/// it cancelled and answers for that instead; no client sees this error.
+fn stopped() -> FieldError {
+    FieldError::new("", "validation stopped: the call was cancelled")
+}
+
+/// [`compute_target_problem`] that stops soon after `cancel` is set (checked
+/// every 4,096 keyframes or edges and per lighthouse), with an error the
+/// caller must not report as the client's.
+pub fn compute_target_problem_cancellable(r: proto::ComputeTargetRequest, cancel: &Cancel) -> Checked<PlanningProblem> {
     problem(Parts {
         graph: r.graph,
         map: r.map,
         traversability: r.traversability,
         lighthouses: r.lighthouses,
         parameters: r.parameters,
-    })
+    }, cancel)
 }
 
 /// Validates a ShouldTrigger request; also returns the seconds since the last
 /// active loop closure.
 pub fn should_trigger_problem(r: proto::ShouldTriggerRequest) -> Checked<(PlanningProblem, f64)> {
+    should_trigger_problem_cancellable(r, &Cancel::new())
+}
+
+/// [`should_trigger_problem`] that stops soon after `cancel` is set.
+pub fn should_trigger_problem_cancellable(r: proto::ShouldTriggerRequest, cancel: &Cancel) -> Checked<(PlanningProblem, f64)> {
     let seconds = finite("seconds_since_last_loop_closure", r.seconds_since_last_loop_closure)?;
     if seconds < 0.0 {
         return Err(FieldError::new("seconds_since_last_loop_closure", format!("must be >= 0, got {}", num(seconds))));
@@ -66,18 +85,18 @@ pub fn should_trigger_problem(r: proto::ShouldTriggerRequest) -> Checked<(Planni
         traversability: r.traversability,
         lighthouses: r.lighthouses,
         parameters: r.parameters,
-    })?;
+    }, cancel)?;
     Ok((p, seconds))
 }
 
-fn problem(parts: Parts) -> Checked<PlanningProblem> {
+fn problem(parts: Parts, cancel: &Cancel) -> Checked<PlanningProblem> {
     let graph = parts.graph.ok_or_else(|| FieldError::new("graph", "required"))?;
-    let (graph, ids) = pose_graph(graph).map_err(|e| e.within("graph"))?;
+    let (graph, ids) = pose_graph(graph, cancel).map_err(|e| e.within("graph"))?;
     let map = parts.map.ok_or_else(|| FieldError::new("map", "required"))?;
     let grid = occupancy_grid(map).map_err(|e| e.within("map"))?;
     let traversability =
         traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
-    let lighthouses = lighthouses(&parts.lighthouses, &ids)?;
+    let lighthouses = lighthouses(&parts.lighthouses, &ids, cancel)?;
     let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
     if params.metric == MetricKind::NeighborDOptimality
         && let Some(k) = graph.edges().iter().position(|e| e.kind != EdgeKind::Prior && e.information.is_none())
@@ -92,17 +111,20 @@ fn problem(parts: Parts) -> Checked<PlanningProblem> {
 
 /// Validates a pose graph on its own (as `graph` of a request).
 pub fn pose_graph_from_proto(g: proto::PoseGraph) -> Checked<PoseGraph> {
-    pose_graph(g).map(|(graph, _)| graph).map_err(|e| e.within("graph"))
+    pose_graph(g, &Cancel::new()).map(|(graph, _)| graph).map_err(|e| e.within("graph"))
 }
 
 /// Keyframe ids to their indices.
 type IdIndex = HashMap<u64, usize>;
 
-fn pose_graph(mut g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
+fn pose_graph(mut g: proto::PoseGraph, cancel: &Cancel) -> Checked<(PoseGraph, IdIndex)> {
     let mut ids: IdIndex = HashMap::with_capacity(g.keyframes.len());
     let mut keyframes = Vec::with_capacity(g.keyframes.len());
     let mut spatial_graph: Option<bool> = None;
     for (i, kf) in g.keyframes.iter().enumerate() {
+        if i % 4096 == 0 && cancel.is_cancelled() {
+            return Err(stopped());
+        }
         let at = |e: FieldError| e.within(format_args!("keyframes[{i}]"));
         match ids.entry(kf.id) {
             Entry::Occupied(o) => {
@@ -134,7 +156,7 @@ fn pose_graph(mut g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
     }
     let spatial_graph = spatial_graph.unwrap_or(false);
 
-    let edges = edges(std::mem::take(&mut g.edges), &ids, spatial_graph)?;
+    let edges = edges(std::mem::take(&mut g.edges), &ids, spatial_graph, cancel)?;
     let robot_id = g.robot_keyframe_id.ok_or_else(|| FieldError::new("robot_keyframe_id", "required"))?;
     let robot = *ids
         .get(&robot_id)
@@ -149,11 +171,14 @@ fn pose_graph(mut g: proto::PoseGraph) -> Checked<(PoseGraph, IdIndex)> {
 /// proto edges and the graph's edges are never both held whole: the peak is
 /// about the larger of the two, not their sum (a million-edge request's
 /// decoded edges are 128 MB). The error, if any, is the lowest-index one.
-fn edges(mut proto_edges: Vec<proto::Edge>, ids: &IdIndex, spatial_graph: bool) -> Checked<Vec<GraphEdge>> {
+fn edges(mut proto_edges: Vec<proto::Edge>, ids: &IdIndex, spatial_graph: bool, cancel: &Cancel) -> Checked<Vec<GraphEdge>> {
     let mut out = Vec::new();
     let mut error: Option<FieldError> = None;
     while let Some(e) = proto_edges.pop() {
         let i = proto_edges.len();
+        if i % 4096 == 0 && cancel.is_cancelled() {
+            return Err(stopped());
+        }
         match edge(&e, ids, spatial_graph) {
             Ok(converted) if error.is_none() => out.push(converted),
             Ok(_) => {}
@@ -341,10 +366,13 @@ fn traversability(t: proto::Traversability) -> Checked<Traversability> {
     })
 }
 
-fn lighthouses(ls: &[proto::Lighthouse], ids: &IdIndex) -> Checked<Vec<Lighthouse>> {
+fn lighthouses(ls: &[proto::Lighthouse], ids: &IdIndex, cancel: &Cancel) -> Checked<Vec<Lighthouse>> {
     let mut seen: HashMap<u64, usize> = HashMap::with_capacity(ls.len());
     let mut out = Vec::with_capacity(ls.len());
     for (i, l) in ls.iter().enumerate() {
+        if cancel.is_cancelled() {
+            return Err(stopped());
+        }
         let at = |e: FieldError| e.within(format_args!("lighthouses[{i}]"));
         if let Some(j) = seen.insert(l.id, i) {
             return Err(at(FieldError::new("id", format!("duplicate id {} (also lighthouses[{j}])", l.id))));

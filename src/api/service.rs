@@ -217,7 +217,7 @@ impl AlcService {
         deadline: Option<std::time::Instant>,
         request: Req,
         sizes: for<'a> fn(&'a Req) -> Sizes<'a>,
-        convert: impl FnOnce(Req) -> Result<(core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
+        convert: impl FnOnce(Req, &Cancel) -> Result<(core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
         answer: impl FnOnce(&core::PlanningProblem, f64, core::Decision, &Limits) -> Result<Res, Status> + Send + 'static,
     ) -> Result<Res, Status>
     where
@@ -245,7 +245,17 @@ impl AlcService {
             let _running = Running::start();
             let _in_span = span.enter();
             let started = std::time::Instant::now();
-            let (problem, seconds) = convert(request).inspect_err(|e| rejected(method, e))?;
+            let (problem, seconds) = match convert(request, &cancel) {
+                Ok(p) => p,
+                // A stopped validation is not the client's error.
+                Err(_) if cancel.is_cancelled() => {
+                    return Err(Status::cancelled("planning stopped: the deadline expired or the client cancelled"));
+                }
+                Err(e) => {
+                    rejected(method, &e);
+                    return Err(e.into());
+                }
+            };
             let (graph_distance, set) = core::planner::prepare_candidates(&problem, &limits.work(), &cancel)
                 .map_err(|e| plan_failed(method, &problem, e))?;
             // The members are known now: their memory joins the reservation,
@@ -283,7 +293,7 @@ impl AlcService {
 /// adversarial bench (`benches/adversarial.rs`), with margin.
 pub fn estimate_memory_of(keyframes: usize, edges: usize, cells: u64, lighthouse_ids: usize, information: usize) -> u64 {
     const BASE: u64 = 1 << 20;
-    BASE + 400 * keyframes as u64 + 200 * edges as u64 + 24 * cells + 24 * lighthouse_ids as u64 + 160 * information as u64
+    BASE + 400 * keyframes as u64 + 360 * edges as u64 + 24 * cells + 24 * lighthouse_ids as u64 + 160 * information as u64
 }
 
 fn estimate_memory(r: &Sizes<'_>) -> u64 {
@@ -593,7 +603,7 @@ impl ActiveLoopClosure for AlcService {
             request.extensions().get::<CallDeadline>().map(|d| d.0),
             request.into_inner(),
             |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
-            |r| convert::compute_target_problem(r).map(|p| (p, 0.0)),
+            |r, cancel| convert::compute_target_problem_cancellable(r, cancel).map(|p| (p, 0.0)),
             |problem, _, decision, limits| response::compute_target_response(&problem.graph, &decision, limits.max_member_ids, limits.max_response_bytes),
         )
         .await
@@ -609,7 +619,7 @@ impl ActiveLoopClosure for AlcService {
             request.extensions().get::<CallDeadline>().map(|d| d.0),
             request.into_inner(),
             |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
-            convert::should_trigger_problem,
+            convert::should_trigger_problem_cancellable,
             |problem, seconds, decision, limits| {
                 let decision = core::planner::trigger_decision(problem, seconds, decision)
                     .map_err(|e| plan_failed("ShouldTrigger", problem, e))?;
