@@ -182,7 +182,7 @@ fn neighbor_d_opt_is_exact_or_an_error_at_every_information_scale() {
                     }
                     ok += 1;
                 }
-                Err(CovarianceError::Singular { keyframes }) => {
+                Err(CovarianceError::Unrepresentable { keyframes, .. }) => {
                     assert!(largest > MAX_LOG_REDUCTION - 1e-9, "spatial {spatial}, s = 1e{k}: ΔU = e^{largest} is a double, yet an error");
                     assert!(keyframes.contains(&r), "{keyframes:?}");
                     if table {

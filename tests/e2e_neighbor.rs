@@ -193,7 +193,8 @@ async fn information_of_any_scale_gives_the_exact_reduction_or_names_the_graph()
             let status = client.compute_target(scale(s)).await.unwrap_err();
             assert_eq!(status.code(), tonic::Code::InvalidArgument, "spatial = {spatial}, s = {s:e}");
             assert!(
-                status.message().starts_with("graph: the information matrix is singular: keyframes"),
+                status.message().starts_with("graph: Neighbor D-optimality's ΔU between keyframes")
+                    && status.message().contains("beyond the double range"),
                 "spatial = {spatial}, s = {s:e}: {}",
                 status.message()
             );

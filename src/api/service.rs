@@ -565,6 +565,17 @@ fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner
                 format!("the information matrix is singular: keyframes {ids:?} are not constrained by the edges' information"),
             )
         }
+        CovarianceError::Unrepresentable { keyframes } => {
+            let ids: Vec<u64> = keyframes.iter().map(|&i| kfs[i].id).collect();
+            crate::api::FieldError::new(
+                "graph",
+                format!(
+                    "Neighbor D-optimality's ΔU between keyframes {ids:?} is beyond the double range (over 1.8e308): the edges' \
+                     information leaves their relative pose almost unconstrained next to parameters.closure_noise; \
+                     check the information matrices' scale"
+                ),
+            )
+        }
         CovarianceError::Cancelled => {
             return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }

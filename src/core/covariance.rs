@@ -65,6 +65,14 @@ pub enum CovarianceError {
     /// (memory).
     #[error("sparse factorization failed: {0}")]
     Factorization(String),
+    /// `ΔU` between the robot and a keyframe is beyond the double range
+    /// (`Σ_-` not finite, or `ΔU(0) > f64::MAX`): the graph constrains
+    /// their relative pose negligibly next to the loop closure's noise.
+    #[error("ΔU between keyframes {keyframes:?} is beyond the double range")]
+    Unrepresentable {
+        /// The robot and the keyframe (the robot alone for itself).
+        keyframes: Vec<usize>,
+    },
     /// The cancel token was set between two steps of the recovery.
     #[error("cancelled")]
     Cancelled,

@@ -107,7 +107,7 @@ impl NeighborDOptimality {
     /// says whether keyframe `i` is connected to the robot; only those are
     /// linearized.
     ///
-    /// Fails with [`CovarianceError::Singular`] naming the robot and `v`
+    /// Fails with [`CovarianceError::Unrepresentable`] naming the robot and `v`
     /// when `ΔU` for `v` is not representable: `Σ_-` not finite, or
     /// `ΔU(0) > f64::MAX` (the graph's information along the relative pose
     /// is negligible next to the loop closure's, by more than the double
@@ -150,7 +150,7 @@ impl NeighborDOptimality {
             let log_at_zero = log_reduction_scaled(&scaled, k, &zero);
             if log_at_zero.is_nan() || log_at_zero > MAX_LOG_REDUCTION {
                 let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
-                return Err(CovarianceError::Singular { keyframes });
+                return Err(CovarianceError::Unrepresentable { keyframes });
             }
             let sigma_minus = scaled.map(|x| ldexp(x, k));
             relative.insert(v, Relative { scaled, sigma_minus, log_at_zero });
