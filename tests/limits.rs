@@ -20,10 +20,10 @@ fn config(limits: Limits) -> ServerConfig {
 fn crowded(n: usize) -> proto::ComputeTargetRequest {
     let mut r = alc::scenarios::fig1_loop();
     let g = r.graph.as_mut().unwrap();
-    let first = g.keyframes[0].clone();
+    let first = g.keyframes[0];
     let next_id = g.keyframes.iter().map(|k| k.id).max().unwrap() + 1;
     for k in 0..n as u64 {
-        let mut kf = first.clone();
+        let mut kf = first;
         kf.id = next_id + k;
         g.keyframes.push(kf);
         g.edges.push(proto::Edge {

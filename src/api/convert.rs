@@ -122,7 +122,7 @@ fn pose_graph(mut g: proto::PoseGraph, cancel: &Cancel) -> Checked<(PoseGraph, I
     let mut keyframes = Vec::with_capacity(g.keyframes.len());
     let mut spatial_graph: Option<bool> = None;
     for (i, kf) in g.keyframes.iter().enumerate() {
-        if i % 4096 == 0 && cancel.is_cancelled() {
+        if i.is_multiple_of(4096) && cancel.is_cancelled() {
             return Err(stopped());
         }
         let at = |e: FieldError| e.within(format_args!("keyframes[{i}]"));
@@ -176,7 +176,7 @@ fn edges(mut proto_edges: Vec<proto::Edge>, ids: &IdIndex, spatial_graph: bool, 
     let mut error: Option<FieldError> = None;
     while let Some(e) = proto_edges.pop() {
         let i = proto_edges.len();
-        if i % 4096 == 0 && cancel.is_cancelled() {
+        if i.is_multiple_of(4096) && cancel.is_cancelled() {
             return Err(stopped());
         }
         match edge(&e, ids, spatial_graph) {

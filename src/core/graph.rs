@@ -206,7 +206,7 @@ impl PoseGraph {
         });
         let mut dist = vec![f64::INFINITY; self.keyframes.len()];
         for (k, item) in reached.enumerate() {
-            if k % 1024 == 0 && cancel.is_cancelled() {
+            if k.is_multiple_of(1024) && cancel.is_cancelled() {
                 return None;
             }
             dist[item.node] = item.total_cost.0;
