@@ -238,7 +238,13 @@ impl AlcService {
         let cancel = Cancel::new();
         let _guard = CancelOnDrop(cancel.clone());
         let limits = self.limits;
+        let large = admission.memory.bytes >= TRIM_AFTER_BYTES;
+        let dropped_trim = cancel.clone();
         let reply = blocking(move || {
+            // Declared first, so dropped last, after the request's working
+            // memory: a call whose client is gone (nobody waits for its
+            // answer) gives that memory back to the system here.
+            let _trim = TrimIfDropped { large, cancel: dropped_trim };
             let mut admission = admission;
             // Declared after the admission, so dropped before it: the job
             // stops counting as running before its slot can go to the next.
@@ -278,8 +284,13 @@ impl AlcService {
             planned(method, &problem, &decision);
             answer(&problem, seconds, decision, &limits)
         })
-        .await
-        .inspect_err(|st| call.failed(st))?;
+        .await;
+        // The request's working memory is free now: hand it back to the
+        // system, off the answer's path.
+        if large {
+            tokio::task::spawn_blocking(release_free_memory);
+        }
+        let reply = reply.inspect_err(|st| call.failed(st))?;
         call.ok();
         Ok(reply)
     }
@@ -308,6 +319,44 @@ fn estimate_memory(r: &Sizes<'_>) -> u64 {
 /// Bytes the candidates add: their member pool and their reports.
 fn members_memory(set: &core::candidates::CandidateSet) -> u64 {
     4 * set.member_count() as u64 + 512 * set.candidates.len() as u64
+}
+
+/// Requests that reserved at least this much working memory return the
+/// allocator's free memory to the system when they end (see
+/// [`release_free_memory`]).
+const TRIM_AFTER_BYTES: u64 = 64 << 20;
+
+/// Returns free heap memory to the system. glibc's allocator keeps freed
+/// memory in its arenas (a container limit sees it as used: after a burst
+/// of large requests the server held hundreds of MiB it no longer used);
+/// `malloc_trim` gives back what is free. A no-op with other allocators.
+fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu", not(feature = "jemalloc"), not(feature = "mimalloc")))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> i32;
+        }
+        // SAFETY: malloc_trim only releases free memory of glibc's own
+        // arenas; it takes no pointer and is thread-safe.
+        unsafe {
+            malloc_trim(0);
+        }
+    }
+}
+
+/// Runs [`release_free_memory`] when dropped, for a large call that was
+/// cancelled (answered calls trim after their answer is handed over).
+struct TrimIfDropped {
+    large: bool,
+    cancel: Cancel,
+}
+
+impl Drop for TrimIfDropped {
+    fn drop(&mut self) {
+        if self.large && self.cancel.is_cancelled() {
+            release_free_memory();
+        }
+    }
 }
 
 /// The permits a request holds while it is planned.
