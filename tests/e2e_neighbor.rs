@@ -43,15 +43,22 @@ fn check_candidates(r: &proto::ComputeTargetResponse) {
     }
 }
 
+/// The Fig. 1 loop (in 3D at z = 0.3 m when `spatial`) with information on
+/// every edge, asking for Neighbor D-optimality.
+fn fig1_neighbor(spatial: bool) -> proto::ComputeTargetRequest {
+    let base = scenarios::fig1_loop();
+    let base = if spatial { to_spatial(base, 0.3) } else { base };
+    let mut request = with_information(base, spatial);
+    request.parameters = Some(neighbor_params());
+    request
+}
+
 #[tokio::test]
 async fn neighbor_d_opt_on_the_fig1_loop_in_2d_and_3d() {
     let server = TestServer::start().await;
     let mut client = server.client().await;
     for spatial in [false, true] {
-        let base = scenarios::fig1_loop();
-        let base = if spatial { to_spatial(base, 0.3) } else { base };
-        let mut request = with_information(base, spatial);
-        request.parameters = Some(neighbor_params());
+        let mut request = fig1_neighbor(spatial);
         let response = client.compute_target(request.clone()).await.unwrap().into_inner();
         check_candidates(&response);
         let t = target(&response);
@@ -171,10 +178,7 @@ async fn information_of_any_scale_gives_the_exact_reduction_or_names_the_graph()
     let server = TestServer::start().await;
     let mut client = server.client().await;
     for spatial in [false, true] {
-        let base = scenarios::fig1_loop();
-        let base = if spatial { to_spatial(base, 0.3) } else { base };
-        let mut request = with_information(base, spatial);
-        request.parameters = Some(neighbor_params());
+        let request = fig1_neighbor(spatial);
         let scale = |s: f64| {
             let mut r = request.clone();
             for e in &mut r.graph.as_mut().unwrap().edges {

@@ -12,6 +12,7 @@
 //! (`alc_jobs_running` on its metrics endpoint), and its peak memory.
 #![allow(dead_code)]
 
+use rand::Rng as _;
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient};
 use prost::Message;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -95,22 +96,8 @@ fn lawnmower(n: usize, x0: f64, side: f64, spacing: f64, view_score: f64) -> Vec
         .collect()
 }
 
-/// A small deterministic generator (xorshift64*), so the shapes need no
-/// seeding API.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
+/// The shapes' random numbers: seeded, so every run builds the same shapes.
+type Rng = rand_chacha::ChaCha8Rng;
 
 fn scaled(full: f64, s: f64, least: f64) -> usize {
     (full * s).round().max(least) as usize
@@ -264,7 +251,7 @@ fn maze(side: u32, rng: &mut Rng) -> Vec<u8> {
             stack.pop();
             continue;
         }
-        let (ni, nj) = options[rng.below(count)];
+        let (ni, nj) = options[rng.random_range(0..count)];
         seen[nj * nodes + ni] = true;
         data[cell(ni, nj)] = 0;
         // The wall cell between the two nodes.
@@ -281,13 +268,13 @@ fn maze(side: u32, rng: &mut Rng) -> Vec<u8> {
 /// no seeds), `strategy` EXHAUSTIVE: an A* through the maze per candidate.
 pub fn maze_exhaustive(s: f64) -> proto::ComputeTargetRequest {
     let side = (big_side(s) - 1) | 1;
-    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+    let mut rng = <Rng as rand::SeedableRng>::seed_from_u64(0x9e37_79b9_7f4a_7c15);
     let data = maze(side, &mut rng);
     let nodes = (side as usize - 1) / 2;
     let n = scaled(2_000.0, s, 20.0);
     let kfs = (0..n)
         .map(|k| {
-            let (i, j) = (rng.below(nodes), rng.below(nodes));
+            let (i, j) = (rng.random_range(0..nodes), rng.random_range(0..nodes));
             let (x, y) = ((2 * i + 1) as f64 + 0.5, (2 * j + 1) as f64 + 0.5);
             keyframe(k as u64 + 1, x * RESOLUTION, y * RESOLUTION, 0.0, 0.0)
         })
