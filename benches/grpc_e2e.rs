@@ -28,7 +28,7 @@
 //! * `req dec`: `ComputeTargetRequest::decode` of those bytes;
 //! * `validate`: [`alc::api::convert::compute_target_problem`] (validation
 //!   and conversion to the core types);
-//! * `core`: [`alc::core::planner::compute_target`] called directly;
+//! * `core`: [`alc_core::planner::compute_target`] called directly;
 //! * `resp build`, `resp enc`, `resp dec`: building the response from the
 //!   decision, and encoding/decoding it.
 //!
@@ -97,7 +97,7 @@
 //! machine; the planning runs on tokio's blocking pool as in production.
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
-use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
 use prost::Message;
 use std::hint::black_box;
@@ -314,12 +314,12 @@ fn request_pieces(request: &proto::ComputeTargetRequest, n: u32) -> RequestPiece
 
 fn strategy_pieces(request: &proto::ComputeTargetRequest, n: u32, expected: &Decided, name: &str) -> Pieces {
     let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
-    let decision = alc::core::planner::compute_target(&problem).expect("compute_target");
+    let decision = alc_core::planner::compute_target(&problem).expect("compute_target");
     let response = alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap();
     assert_eq!(&decided(&response), expected, "{name}: the core alone chose another target than over gRPC");
     let bytes = response.encode_to_vec();
     Pieces {
-        core: time_median(n, || (), |()| alc::core::planner::compute_target(&problem).expect("compute_target")),
+        core: time_median(n, || (), |()| alc_core::planner::compute_target(&problem).expect("compute_target")),
         response_build: time_median(
             n,
             || (),
@@ -344,10 +344,10 @@ fn main() {
     };
 
     let t0 = Instant::now();
-    let grid = alc::io::ros_map::read_ros_map(&map).unwrap_or_else(|e| panic!("{}: {e}", map.display()));
+    let grid = alc_formats::ros_map::read_ros_map(&map).unwrap_or_else(|e| panic!("{}: {e}", map.display()));
     let config = ExplorationConfig { target_keyframes: args.keyframes, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, args.seed).expect("exploration");
-    let base = exploration.request(alc::io::grid_to_proto(&grid));
+    let base = exploration.request(alc_formats::grid_to_proto(&grid));
     eprintln!("grpc_e2e: scenario generated in {:.1} s", t0.elapsed().as_secs_f64());
 
     let mut strategies = vec![

@@ -15,7 +15,7 @@
 #[path = "../tests/common/load.rs"]
 mod load;
 
-use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -44,11 +44,11 @@ fn main() {
 }
 
 async fn run(args: Args) {
-    let grid = alc::io::ros_map::read_ros_map(std::path::Path::new("data/maps/warehouse.yaml")).expect("map");
+    let grid = alc_formats::ros_map::read_ros_map(std::path::Path::new("data/maps/warehouse.yaml")).expect("map");
     let exploration =
         Exploration::generate(&grid, &ExplorationConfig { target_keyframes: 2000, ..Default::default() }, 1).expect("scenario");
-    let warehouse = exploration.request(alc::io::grid_to_proto(&grid));
-    let fig1 = alc::scenarios::fig1_loop();
+    let warehouse = exploration.request(alc_formats::grid_to_proto(&grid));
+    let fig1 = alc_scenarios::fig1_loop();
     let rss_before = load::peak_rss_mib();
 
     let config = alc::server::ServerConfig {

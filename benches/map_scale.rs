@@ -34,9 +34,9 @@
 //! incremental variant; then the averages, the paper's Fig. 4 figures
 //! (13.70 candidates, 2.36 A* calls on average for branch and bound).
 
-use alc::core::planner::{Decision, PlanningProblem, compute_target};
-use alc::core::selection::SelectionStrategy;
-use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+use alc_core::planner::{Decision, PlanningProblem, compute_target};
+use alc_core::selection::SelectionStrategy;
+use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -121,8 +121,8 @@ fn target_bits(d: &Decision) -> Option<(usize, u64, u64)> {
     Some((i, e.score.reward.to_bits(), e.map_distance.to_bits()))
 }
 
-fn generate(map: &std::path::Path, keyframes: usize, seed: u64) -> (alc::core::grid::OccupancyGrid, Exploration) {
-    let grid = alc::io::ros_map::read_ros_map(map).unwrap_or_else(|e| panic!("{e}"));
+fn generate(map: &std::path::Path, keyframes: usize, seed: u64) -> (alc_core::grid::OccupancyGrid, Exploration) {
+    let grid = alc_formats::ros_map::read_ros_map(map).unwrap_or_else(|e| panic!("{e}"));
     let config = ExplorationConfig { target_keyframes: keyframes, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, seed).unwrap_or_else(|e| panic!("{e}"));
     (grid, exploration)
@@ -139,7 +139,7 @@ fn table(args: &Args) {
         for &size in &args.sizes {
             for &seed in &args.seeds {
                 let (grid, exploration) = generate(map, size, seed);
-                let request = exploration.request(alc::io::grid_to_proto(&grid));
+                let request = exploration.request(alc_formats::grid_to_proto(&grid));
                 let problem = alc::api::convert::compute_target_problem(request).expect("valid scenario");
                 let mut rows: Vec<(&str, SelectionStrategy, Measured)> = Vec::new();
                 for &(strategy, label) in &STRATEGIES {

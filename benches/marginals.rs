@@ -36,8 +36,8 @@
 //! comparison was skipped. Nothing is asserted about time; the bench fails
 //! if the two sides' `Σ_-` differ by more than 1e-6 (relative).
 
-use alc::core::PoseGraph;
-use alc::core::covariance::{Linearization, relative_covariances, relative_jacobian};
+use alc_core::PoseGraph;
+use alc_core::covariance::{Linearization, relative_covariances, relative_jacobian};
 use nalgebra::DMatrix;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -48,7 +48,7 @@ const CANDIDATES: usize = 50;
 
 fn load(name: &str) -> PoseGraph {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/graphs").join(name);
-    let file = alc::io::read_graph(&path).unwrap_or_else(|e| panic!("{e}"));
+    let file = alc_formats::read_graph(&path).unwrap_or_else(|e| panic!("{e}"));
     let last = file.vertices.last().expect("vertices").id;
     alc::api::convert::pose_graph_from_proto(file.to_proto_graph(last, |_| 1.0)).expect("valid graph")
 }

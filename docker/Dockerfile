@@ -11,14 +11,17 @@
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock build.rs ./
+# The whole workspace: cargo reads every member's manifest (and checks
+# that their declared targets exist) even to build one binary.
+COPY Cargo.toml Cargo.lock ./
 COPY proto proto
+COPY crates crates
 COPY src src
 COPY benches benches
 COPY examples examples
 COPY tests tests
 RUN RUSTFLAGS="-C target-feature=+crt-static" \
-    cargo build --release --locked --target x86_64-unknown-linux-gnu --bin alc-server \
+    cargo build --release --locked --target x86_64-unknown-linux-gnu -p alc --bin alc-server \
  && cp target/x86_64-unknown-linux-gnu/release/alc-server /alc-server
 
 FROM gcr.io/distroless/static-debian12:nonroot

@@ -7,8 +7,6 @@
 //! ```
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
-use prost::Message;
-use prost_reflect::{DescriptorPool, DynamicMessage};
 use std::process::ExitCode;
 
 #[tokio::main(flavor = "current_thread")]
@@ -18,8 +16,6 @@ async fn main() -> ExitCode {
         eprintln!("usage: call ADDRESS REQUEST.json");
         return ExitCode::FAILURE;
     };
-    let pool = DescriptorPool::decode(proto::FILE_DESCRIPTOR_SET).expect("descriptor set");
-    let descriptor = pool.get_message_by_name("alc.v1.ComputeTargetRequest").expect("request type");
     let text = match std::fs::read_to_string(file) {
         Ok(t) => t,
         Err(e) => {
@@ -27,11 +23,10 @@ async fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let mut json = serde_json::Deserializer::from_str(&text);
-    let request = match DynamicMessage::deserialize(descriptor, &mut json) {
-        Ok(m) => proto::ComputeTargetRequest::decode(m.encode_to_vec().as_slice()).expect("re-decode"),
+    let request = match alc_wire::json::from_json::<proto::ComputeTargetRequest>(&text, "alc.v1.ComputeTargetRequest") {
+        Ok(r) => r,
         Err(e) => {
-            eprintln!("{file}: not a ComputeTargetRequest: {e}");
+            eprintln!("{file}: {e}");
             return ExitCode::FAILURE;
         }
     };

@@ -1,28 +1,19 @@
-//! alc: probabilistic active loop closure planning as a gRPC service.
+//! alc's server: probabilistic active loop closure planning as a gRPC
+//! service. The planning itself is `alc-core`; the messages are
+//! `alc-wire`. This package holds what only a server needs:
 //!
-//! * [`core`] — the planning core of the paper, plain synchronous Rust.
-//! * [`api`] — the protobuf adapter: validation, conversion, the tonic
-//!   service.
-//! * [`server`] — the server: reflection, health, shutdown.
-//! * [`client`] — a client for robot code and the `alc` CLI.
-//! * [`render`] — a decision drawn as SVG (the paper's Fig. 2).
+//! * [`api`] — the protobuf adapter: validation, conversion into the
+//!   core's types, responses, and the tonic service with its limits.
+//! * [`server`] — the transport stack: layers, reflection, health, TLS,
+//!   shutdown.
+//! * [`metrics`] — Prometheus metrics and their HTTP endpoint.
+//!
+//! Clients link `alc-client` instead; nothing here is needed to call the
+//! service.
 
 pub mod api;
-pub mod client;
-pub mod core;
-pub mod experiments;
-pub mod io;
 pub mod metrics;
-pub mod render;
-pub mod scenarios;
 pub mod server;
-pub mod sim;
 
-/// Generated protobuf messages and gRPC stubs of `proto/alc/v1/alc.proto`.
-pub mod proto {
-    #![allow(missing_docs, clippy::all)]
-    tonic::include_proto!("alc.v1");
-
-    /// Encoded descriptor set of the proto, served by gRPC reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("alc_descriptor");
-}
+/// The wire types (`alc-wire`), under the name the server's code uses.
+pub use alc_wire as proto;

@@ -15,7 +15,7 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
-use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -116,10 +116,37 @@ impl Drop for Admitted {
     }
 }
 
+/// Planning jobs running right now in this process, on the blocking pool:
+/// a job that keeps running after its request was dropped shows here.
+pub fn running_jobs() -> usize {
+    RUNNING.load(Ordering::Relaxed)
+}
+
+static RUNNING: AtomicUsize = AtomicUsize::new(0);
+
+/// Counts a job in [`running_jobs`] from its start until it is dropped,
+/// however the job ends. The service holds it inside the job's slot, so
+/// the count never exceeds the slots.
+pub struct Running(());
+
+impl Running {
+    /// Counts one more running job.
+    pub fn start() -> Self {
+        RUNNING.fetch_add(1, Ordering::Relaxed);
+        Running(())
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        RUNNING.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 /// The metrics in Prometheus text format.
 pub fn render() -> String {
     let m = metrics();
-    let running = crate::api::service::running_jobs() as i64;
+    let running = running_jobs() as i64;
     m.running.set(running);
     m.queued.set((ADMITTED.load(Ordering::Relaxed) - running).max(0));
     let mut out = String::new();

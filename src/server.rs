@@ -31,9 +31,10 @@ use std::net::SocketAddr;
 use tokio::net::TcpListener;
 use tonic_health::ServingStatus;
 
-/// Largest request or response accepted, bytes: room for a 4,000 × 4,000
-/// grid (16 MB of cells) plus a large pose graph.
-pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+/// Largest request or response accepted by default, bytes: room for a
+/// 4,000 × 4,000 grid (16 MB of cells) plus a large pose graph. The
+/// protocol's constant, shared with clients through the wire crate.
+pub use alc_wire::MAX_MESSAGE_BYTES;
 
 /// HTTP/2 flow-control window per stream and per connection, bytes.
 pub const MAX_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
@@ -42,13 +43,31 @@ pub const MAX_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// 16 MiB − 1; the default is 16 KiB).
 pub const MAX_FRAME_BYTES: u32 = 1024 * 1024;
 
-/// The message of a request shed by load shedding (RESOURCE_EXHAUSTED).
-/// Clients tell it from a request over the size limits (also
-/// RESOURCE_EXHAUSTED, but not worth retrying) by this text.
+/// The message of a request shed by load shedding (RESOURCE_EXHAUSTED),
+/// for people. Clients tell shedding from a request over the size limits
+/// (also RESOURCE_EXHAUSTED, but not worth retrying) by the status's
+/// `google.rpc.ErrorInfo` (reason `OVERLOADED`, see
+/// [`alc_wire::status`]), never by this text.
 pub const OVERLOADED: &str = "server overloaded: every planning worker is busy and the queue is full; retry with backoff";
 
+/// The wait a shed request's `google.rpc.RetryInfo` asks for: about what
+/// one planning call on a small map takes.
+pub const SHED_RETRY_DELAY: std::time::Duration = std::time::Duration::from_millis(50);
+
 /// Fully qualified name of the planning service, as health checks name it.
-pub const SERVICE_NAME: &str = "alc.v1.ActiveLoopClosure";
+pub use alc_wire::SERVICE_NAME;
+
+/// A status with alc's `google.rpc.ErrorInfo` (`reason`, domain
+/// [`alc_wire::status::ERROR_DOMAIN`]) and, when given, a
+/// `google.rpc.RetryInfo` with `retry_delay`.
+pub fn status_with_reason(code: tonic::Code, message: &str, reason: &str, retry_delay: Option<std::time::Duration>) -> tonic::Status {
+    use tonic_types::{ErrorDetails, StatusExt};
+    let mut details = ErrorDetails::with_error_info(reason, alc_wire::status::ERROR_DOMAIN, std::collections::HashMap::new());
+    if retry_delay.is_some() {
+        details.set_retry_info(retry_delay);
+    }
+    tonic::Status::with_error_details(code, message, details)
+}
 
 /// Errors that stop the server.
 #[derive(Debug, thiserror::Error)]
@@ -200,7 +219,7 @@ fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic
     if e.is::<tower::load_shed::error::Overloaded>() {
         tracing::warn!("shed a request: every planning worker is busy and the queue is full");
         crate::metrics::shed();
-        tonic::Status::resource_exhausted(OVERLOADED)
+        status_with_reason(tonic::Code::ResourceExhausted, OVERLOADED, alc_wire::status::REASON_OVERLOADED, Some(SHED_RETRY_DELAY))
     } else {
         tracing::error!(error = %e, "planning queue failed");
         tonic::Status::unavailable(format!("planning queue failed: {e}"))

@@ -116,7 +116,7 @@ fn rejects_a_bad_listen_address_with_a_clear_message() {
 }
 
 /// The client retry policy of the README, as the client library has it.
-use alc::client::retryable;
+use alc_client::retryable;
 
 /// Scale-out is replicas behind a load balancer: three servers, a client
 /// that sends round-robin over them and retries UNAVAILABLE on the next
@@ -135,7 +135,7 @@ async fn three_replicas_with_client_round_robin_lose_no_request_when_one_is_kill
             ActiveLoopClosureClient::new(channel)
         })
         .collect();
-    let request = alc::scenarios::fig1_loop();
+    let request = alc_scenarios::fig1_loop();
     let next = Arc::new(AtomicUsize::new(0));
     let served: Arc<Vec<AtomicUsize>> = Arc::new((0..3).map(|_| AtomicUsize::new(0)).collect());
     let retries = Arc::new(AtomicUsize::new(0));
@@ -226,7 +226,7 @@ async fn json_logs_carry_one_span_per_request_with_size_and_outcome() {
     let addr = addr.expect("alc-server logged no address");
     let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
     let mut client = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(channel);
-    let request = alc::scenarios::fig1_loop();
+    let request = alc_scenarios::fig1_loop();
     let keyframes = request.graph.as_ref().unwrap().keyframes.len();
     client.compute_target(request.clone()).await.expect("planned");
     let mut bad = request;
@@ -344,7 +344,7 @@ async fn sigterm_refuses_new_calls_at_once_and_lets_the_call_in_flight_finish() 
 
     for (which, channel) in [("new call, new connection: UNAVAILABLE", lazy()), ("new call, old connection: UNAVAILABLE", before.clone())] {
         let asked = std::time::Instant::now();
-        let r = tokio::time::timeout(sanity, ActiveLoopClosureClient::new(channel).compute_target(alc::scenarios::fig1_loop()))
+        let r = tokio::time::timeout(sanity, ActiveLoopClosureClient::new(channel).compute_target(alc_scenarios::fig1_loop()))
             .await
             .expect("a new call hung during the drain");
         let status = r.expect_err("a new call was served during the drain");
@@ -371,7 +371,7 @@ async fn sigterm_refuses_new_calls_at_once_and_lets_the_call_in_flight_finish() 
     let code = exited.expect("alc-server did not exit within 15 s of its last call");
     assert!(code.success(), "{code}");
     timeline.push(("process exited 0", ms(std::time::Instant::now())));
-    let after = ActiveLoopClosureClient::new(lazy()).compute_target(alc::scenarios::fig1_loop()).await.expect_err("served after exit");
+    let after = ActiveLoopClosureClient::new(lazy()).compute_target(alc_scenarios::fig1_loop()).await.expect_err("served after exit");
     assert_eq!(after.code(), Code::Unavailable, "{after:?}");
     for (what, at) in timeline {
         eprintln!("  {at:8.1} ms after SIGTERM: {what}");

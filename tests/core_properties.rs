@@ -54,15 +54,15 @@
 //! whole grid) and map distances (one Dijkstra over the grid from the
 //! robot's cell).
 
-use alc::core::covariance::{ClosureNoise, Linearization};
-use alc::core::d_optimality::{closure_factor, log_det_gain_sparse};
-use alc::core::planner::{CandidateReport, Decision, Evaluated};
-use alc::core::grid::TraversableGrid;
-use alc::core::map_distance::MapDistance;
-use alc::core::reward::Score;
-use alc::core::selection::{Evaluation, select};
-use alc::core::uncertainty::{MetricKind, NeighborDOptimality};
-use alc::core::*;
+use alc_core::covariance::{ClosureNoise, Linearization};
+use alc_core::d_optimality::{closure_factor, log_det_gain_sparse};
+use alc_core::planner::{CandidateReport, Decision, Evaluated};
+use alc_core::grid::TraversableGrid;
+use alc_core::map_distance::MapDistance;
+use alc_core::reward::Score;
+use alc_core::selection::{Evaluation, select};
+use alc_core::uncertainty::{MetricKind, NeighborDOptimality};
+use alc_core::*;
 use nalgebra::{
     DMatrix, Isometry2, Isometry3, Matrix3, Matrix6, Translation3, UnitQuaternion, Vector2, Vector3,
 };

@@ -1,7 +1,7 @@
 //! Covariance recovery on graphs that do not constrain every keyframe.
 
-use alc::core::covariance::{CovarianceError, Linearization};
-use alc::core::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
+use alc_core::covariance::{CovarianceError, Linearization};
+use alc_core::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
 use nalgebra::{Isometry2, Matrix3, Vector2};
 
 fn kf(id: u64, x: f64) -> Keyframe {
@@ -112,8 +112,8 @@ fn scaled(g: &PoseGraph, s: f64) -> PoseGraph {
 /// sparse factorization: the dense inverse of `Λ` (nalgebra) and the
 /// relative pose's Jacobian `[J, I]` over `(δ_r, δ_v)`.
 fn dense_relative_covariances(g: &PoseGraph) -> Vec<nalgebra::DMatrix<f64>> {
-    use alc::core::covariance::relative_jacobian;
-    use alc::core::d_optimality::dense_information;
+    use alc_core::covariance::relative_jacobian;
+    use alc_core::d_optimality::dense_information;
     use nalgebra::DMatrix;
     let n = g.keyframes().len();
     let lin = Linearization::new(g, &vec![true; n]).unwrap();
@@ -149,8 +149,8 @@ fn reference_log_reduction(sigma1: &nalgebra::DMatrix<f64>, s: f64, noise: &[f64
 
 #[test]
 fn neighbor_d_opt_is_exact_or_an_error_at_every_information_scale() {
-    use alc::core::covariance::ClosureNoise;
-    use alc::core::uncertainty::{MAX_LOG_REDUCTION, NeighborDOptimality};
+    use alc_core::covariance::ClosureNoise;
+    use alc_core::uncertainty::{MAX_LOG_REDUCTION, NeighborDOptimality};
     let noise = ClosureNoise::default();
     for spatial in [false, true] {
         let g = ring(spatial);

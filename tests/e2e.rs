@@ -4,7 +4,7 @@
 mod common;
 
 use alc::proto::{self, compute_target_response::Outcome};
-use alc::scenarios;
+use alc_scenarios as scenarios;
 use common::{TestServer, target, to_spatial};
 
 fn position(r: &proto::ComputeTargetRequest, id: u64) -> (f64, f64) {
@@ -104,7 +104,7 @@ async fn trigger_fires_only_once_enough_time_has_passed() {
         }),
         ..Default::default()
     });
-    let ask = |seconds: f64| scenarios::should_trigger_request(&base, seconds);
+    let ask = |seconds: f64| base.should_trigger_request(seconds);
     let mut answers = Vec::new();
     for seconds in [0.0, 30.0, 60.0, 90.0, 200.0] {
         let r = client.should_trigger(ask(seconds)).await.unwrap().into_inner();

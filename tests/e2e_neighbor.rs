@@ -4,7 +4,7 @@
 mod common;
 
 use alc::proto;
-use alc::scenarios;
+use alc_scenarios as scenarios;
 use common::{TestServer, target, to_spatial};
 use std::path::Path;
 
@@ -86,7 +86,7 @@ async fn neighbor_d_opt_on_the_fig1_loop_in_2d_and_3d() {
                 }),
                 ..neighbor_params()
             });
-            let r = client.should_trigger(scenarios::should_trigger_request(&request, 5.0)).await.unwrap().into_inner();
+            let r = client.should_trigger(request.should_trigger_request(5.0)).await.unwrap().into_inner();
             assert_eq!(r.trigger, fires, "threshold {initial}, ΔU {du}");
             assert_eq!(r.uncertainty_reduction, Some(du));
         }
@@ -120,7 +120,7 @@ async fn neighbor_d_opt_needs_information_on_every_edge() {
 /// A real graph from `data/graphs/` in an all-free map around it.
 fn real_graph_request(file: &str) -> proto::ComputeTargetRequest {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/graphs").join(file);
-    let graph_file = alc::io::read_graph(&path).unwrap();
+    let graph_file = alc_formats::read_graph(&path).unwrap();
     let last = graph_file.vertices.last().unwrap().id;
     let graph = graph_file.to_proto_graph(last, |id| 0.4 + 0.5 * ((id * 7919 % 101) as f64 / 100.0));
     let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));

@@ -4,7 +4,7 @@
 mod common;
 
 use alc::proto::{self, keyframe::Pose};
-use alc::scenarios;
+use alc_scenarios as scenarios;
 use common::TestServer;
 use tonic::Code;
 
@@ -216,7 +216,7 @@ async fn should_trigger_validates_its_inputs_and_its_time() {
     let mut client = server.client().await;
     let base = scenarios::fig1_loop();
     let request = |seconds: f64, edit: &dyn Fn(&mut proto::ShouldTriggerRequest)| {
-        let mut r = scenarios::should_trigger_request(&base, seconds);
+        let mut r = base.should_trigger_request(seconds);
         edit(&mut r);
         r
     };

@@ -7,7 +7,7 @@ use alc::proto::{self, compute_target_response::Outcome};
 use common::TestServer;
 
 fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
-    alc::client::files::read_json(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path), name).unwrap_or_else(|e| panic!("{e}"))
+    alc_formats::requests::read_json(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path), name).unwrap_or_else(|e| panic!("{e}"))
 }
 
 #[tokio::test]
@@ -15,7 +15,7 @@ async fn committed_compute_target_json_gets_the_fig1_target() {
     let request: proto::ComputeTargetRequest =
         from_json("alc.v1.ComputeTargetRequest", "examples/requests/compute_target.json");
     // It is the Fig. 1 scenario on a 0.25 m grid.
-    let expected = alc::scenarios::fig1_loop_at(0.25);
+    let expected = alc_scenarios::fig1_loop_at(0.25);
     assert_eq!(request.graph, expected.graph);
     assert_eq!(request.map, expected.map);
     let server = TestServer::start().await;

@@ -18,7 +18,7 @@ fn config(limits: Limits) -> ServerConfig {
 /// Fig. 1 with `n` extra keyframes stacked on the robot's start, so that one
 /// cluster grows without changing the decision's geometry.
 fn crowded(n: usize) -> proto::ComputeTargetRequest {
-    let mut r = alc::scenarios::fig1_loop();
+    let mut r = alc_scenarios::fig1_loop();
     let g = r.graph.as_mut().unwrap();
     let first = g.keyframes[0];
     let next_id = g.keyframes.iter().map(|k| k.id).max().unwrap() + 1;
@@ -52,7 +52,7 @@ fn refused(status: &tonic::Status, field: &str, flag: &str) {
 
 #[tokio::test]
 async fn edges_lighthouses_and_their_keyframes_are_limited_before_any_work() {
-    let base = alc::scenarios::fig1_loop();
+    let base = alc_scenarios::fig1_loop();
     let edges = base.graph.as_ref().unwrap().edges.len();
     let limits = Limits { max_edges: edges, max_lighthouses: 1, max_lighthouse_keyframes: 3, ..Default::default() };
     let server = TestServer::start_with(config(limits)).await;
@@ -75,7 +75,7 @@ async fn edges_lighthouses_and_their_keyframes_are_limited_before_any_work() {
     long.lighthouses = vec![proto::Lighthouse { id: 1, keyframe_ids: vec![id; 4] }];
     let status = err(client.compute_target(long).await);
     refused(&status, "lighthouses[0].keyframe_ids: ", "--max-lighthouse-keyframes");
-    let trigger = alc::scenarios::should_trigger_request(&crowded(1), 1.0);
+    let trigger = crowded(1).should_trigger_request(1.0);
     refused(&err(client.should_trigger(trigger).await), "graph.edges: ", "--max-edges");
     server.stop().await;
 }
@@ -84,7 +84,7 @@ async fn edges_lighthouses_and_their_keyframes_are_limited_before_any_work() {
 async fn candidates_and_cluster_members_are_limited_before_the_search() {
     // Fig. 1 builds a handful of candidates; stride 1 makes one per
     // qualifying keyframe.
-    let mut many = alc::scenarios::fig1_loop();
+    let mut many = alc_scenarios::fig1_loop();
     many.parameters.get_or_insert_with(Default::default).downsample_stride = Some(1);
     let open = TestServer::start().await;
     let answer = open.client().await.compute_target(many.clone()).await.expect("default limits").into_inner();
@@ -158,7 +158,7 @@ async fn a_response_that_could_pass_the_message_limit_is_refused_before_the_sear
 
 #[tokio::test]
 async fn the_memory_budget_refuses_what_it_cannot_hold() {
-    let request = alc::scenarios::fig1_loop();
+    let request = alc_scenarios::fig1_loop();
     let server = TestServer::start_with(ServerConfig { max_memory: 256 * 1024, ..Default::default() }).await;
     let status = err(server.client().await.compute_target(request.clone()).await);
     assert_eq!(status.code(), Code::ResourceExhausted);
@@ -173,7 +173,7 @@ async fn the_memory_budget_refuses_what_it_cannot_hold() {
 /// encoded response, for both RPCs and any cap, once the path is added.
 #[test]
 fn the_response_size_bound_is_an_upper_bound() {
-    use alc::core::planner::{compute_target_prepared, prepare_candidates, trigger_decision};
+    use alc_core::planner::{compute_target_prepared, prepare_candidates, trigger_decision};
     for (extra, stride) in [(0, 5), (0, 1), (30, 1), (300, 2)] {
         let mut request = crowded(extra);
         request.parameters.get_or_insert_with(Default::default).downsample_stride = Some(stride);
@@ -185,7 +185,7 @@ fn the_response_size_bound_is_an_upper_bound() {
         });
         let problem = alc::api::convert::compute_target_problem(request).unwrap();
         for cap in [0, 1, 7, 1000] {
-            let cancel = alc::core::Cancel::new();
+            let cancel = alc_core::Cancel::new();
             let (distances, set) = prepare_candidates(&problem, &Default::default(), &cancel).unwrap();
             let bound = alc::api::response::size_bound(&problem.graph, &distances, &set, cap);
             let decision = compute_target_prepared(&problem, std::time::Instant::now(), distances, set, &cancel).unwrap();
@@ -206,11 +206,11 @@ fn the_response_size_bound_is_an_upper_bound() {
 #[test]
 fn validation_stops_when_cancelled() {
     let request = crowded(5000);
-    let cancel = alc::core::Cancel::new();
+    let cancel = alc_core::Cancel::new();
     assert!(alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).is_ok());
     cancel.cancel();
     let e = alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).unwrap_err();
     assert!(e.problem.contains("cancelled"), "{e}");
-    let trigger = alc::scenarios::should_trigger_request(&request, 1.0);
+    let trigger = request.should_trigger_request(1.0);
     assert!(alc::api::convert::should_trigger_problem_cancellable(trigger, &cancel).is_err());
 }

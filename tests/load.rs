@@ -20,7 +20,7 @@ async fn many_clients_for_a_fixed_time_are_served_or_shed_and_nothing_else() {
     let mut slow = common::slow_request();
     // The default strategy: milliseconds per call, so the 3 s see many.
     slow.parameters.as_mut().unwrap().strategy = alc::proto::SelectionStrategy::Unspecified.into();
-    let requests = [alc::scenarios::fig1_loop(), slow];
+    let requests = [alc_scenarios::fig1_loop(), slow];
     let report = load::run_load(server.addr, &requests, 16, 3.0).await;
     println!("load: 16 clients for 3 s, jobs 1 queue 2: {}", report.summary());
     if let Some(peak) = load::peak_rss_mib() {

@@ -28,12 +28,12 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     tokio::spawn(alc::metrics::serve(listener, std::future::pending()));
 
     let mut client = server.client().await;
-    let good = alc::scenarios::fig1_loop();
+    let good = alc_scenarios::fig1_loop();
     client.compute_target(good.clone()).await.expect("planned");
     let mut bad = good.clone();
     bad.graph.as_mut().unwrap().robot_keyframe_id = Some(424_242);
     client.compute_target(bad).await.expect_err("invalid");
-    client.should_trigger(alc::scenarios::should_trigger_request(&good, 30.0)).await.expect("trigger");
+    client.should_trigger(good.should_trigger_request(30.0)).await.expect("trigger");
 
     // One slow call holds the only job slot; the next is shed.
     let slow = {

@@ -32,7 +32,7 @@ fn with_timeout<T>(message: T, seconds: f64) -> tonic::Request<T> {
 async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
     let _turn = JOBS_GAUGE.lock().await;
     let slow = slow_request();
-    let light = alc::scenarios::fig1_loop();
+    let light = alc_scenarios::fig1_loop();
 
     // Without a deadline the slow request runs for seconds (exhaustive
     // search over 91 candidates, ~2.6 s in release): check it is slow
@@ -88,7 +88,7 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
     let limits = alc::api::service::Limits { max_grid_cells: 10_000, max_keyframes: 50, ..Default::default() };
     let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
     let mut client = server.client().await;
-    let request = alc::scenarios::fig1_loop();
+    let request = alc_scenarios::fig1_loop();
     let map = request.map.as_ref().unwrap();
     let cells = u64::from(map.width) * u64::from(map.height);
     assert!(cells > 10_000, "the scenario must exceed the test limit");
@@ -97,12 +97,12 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
     assert!(status.message().starts_with("map: ") && status.message().contains("--max-grid-cells"), "{}", status.message());
 
     let mut small_map = request.clone();
-    small_map.map = Some(alc::scenarios::walled_grid(5.0, 5.0, 0.1, &[]));
+    small_map.map = Some(alc_scenarios::walled_grid(5.0, 5.0, 0.1, &[]));
     assert!(small_map.graph.as_ref().unwrap().keyframes.len() > 50);
     let status = client.compute_target(small_map.clone()).await.expect_err("too many keyframes");
     assert_eq!(status.code(), Code::ResourceExhausted);
     assert!(status.message().starts_with("graph.keyframes: "), "{}", status.message());
-    let trigger = alc::scenarios::should_trigger_request(&small_map, 10.0);
+    let trigger = small_map.should_trigger_request(10.0);
     let status = client.should_trigger(trigger).await.expect_err("too many keyframes");
     assert_eq!(status.code(), Code::ResourceExhausted);
     server.stop().await;
@@ -112,18 +112,18 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
 /// decided, and without the flag the same problem plans normally.
 #[test]
 fn a_cancelled_computation_returns_cancelled() {
-    use alc::core::planner::{PlanError, compute_target_cancellable, should_trigger_cancellable};
-    let request = alc::scenarios::fig1_loop();
+    use alc_core::planner::{PlanError, compute_target_cancellable, should_trigger_cancellable};
+    let request = alc_scenarios::fig1_loop();
     let problem = alc::api::convert::compute_target_problem(request).expect("valid");
     for strategy in [
-        alc::core::SelectionStrategy::BranchAndBound,
-        alc::core::SelectionStrategy::IncrementalBranchAndBound,
-        alc::core::SelectionStrategy::DijkstraSweep,
-        alc::core::SelectionStrategy::Exhaustive,
+        alc_core::SelectionStrategy::BranchAndBound,
+        alc_core::SelectionStrategy::IncrementalBranchAndBound,
+        alc_core::SelectionStrategy::DijkstraSweep,
+        alc_core::SelectionStrategy::Exhaustive,
     ] {
         let mut p = problem.clone();
         p.params.strategy = strategy;
-        let cancel = alc::core::Cancel::new();
+        let cancel = alc_core::Cancel::new();
         assert!(compute_target_cancellable(&p, &cancel).is_ok(), "{strategy:?}");
         cancel.cancel();
         assert_eq!(compute_target_cancellable(&p, &cancel).unwrap_err(), PlanError::Cancelled, "{strategy:?}");
@@ -166,7 +166,7 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
     let mut calls = [alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(fresh.clone()),
         alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(before.clone())];
     for (which, c) in ["a new connection", "a connection opened before"].into_iter().zip(&mut calls) {
-        let refused = tokio::time::timeout(sanity, c.compute_target(alc::scenarios::fig1_loop())).await.expect("a new call hung");
+        let refused = tokio::time::timeout(sanity, c.compute_target(alc_scenarios::fig1_loop())).await.expect("a new call hung");
         let status = refused.expect_err("a new call was served during the drain");
         assert_eq!(status.code(), Code::Unavailable, "{which}: {status:?}");
         assert_eq!(status.message(), alc::server::SHUTTING_DOWN, "{which}");
@@ -182,7 +182,7 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
     tokio::time::timeout(Duration::from_secs(30), stopping).await.expect("the server did not stop").unwrap();
     // Once drained, the port is closed.
     let after = alc::proto::active_loop_closure_client::ActiveLoopClosureClient::new(lazy())
-        .compute_target(alc::scenarios::fig1_loop())
+        .compute_target(alc_scenarios::fig1_loop())
         .await
         .expect_err("served after the drain");
     assert_eq!(after.code(), Code::Unavailable, "{after:?}");
@@ -211,7 +211,7 @@ async fn the_default_deadline_ends_calls_with_deadline_exceeded() {
         _ => panic!("{status:?}"),
     }
     // A call well within the deadline is served.
-    let r = client.compute_target(alc::scenarios::fig1_loop()).await.expect("served");
+    let r = client.compute_target(alc_scenarios::fig1_loop()).await.expect("served");
     assert!(r.into_inner().outcome.is_some());
     server.stop().await;
 }

@@ -23,7 +23,7 @@ const VENV: &str = concat!(env!("CARGO_TARGET_TMPDIR"), "/python-venv");
 
 /// A committed proto3 JSON request.
 fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
-    alc::client::files::read_json(&Path::new(ROOT).join(path), name).unwrap_or_else(|e| panic!("{e}"))
+    alc_formats::requests::read_json(&Path::new(ROOT).join(path), name).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Runs a command to completion; Err with its output when it cannot start

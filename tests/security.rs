@@ -42,7 +42,7 @@ async fn tls_channel(server: &TestServer, ca: &str, identity: Option<&(String, S
 }
 
 async fn plan(channel: Channel) -> Result<(), tonic::Status> {
-    ActiveLoopClosureClient::new(channel).compute_target(alc::scenarios::fig1_loop()).await.map(|_| ())
+    ActiveLoopClosureClient::new(channel).compute_target(alc_scenarios::fig1_loop()).await.map(|_| ())
 }
 
 /// Whether a connection attempt ended without a plan: the handshake failed,
@@ -93,7 +93,7 @@ async fn the_bearer_token_guards_planning_but_not_health() {
         let channel = channel.clone();
         let token = token.map(str::to_string);
         async move {
-            let mut request = tonic::Request::new(alc::scenarios::fig1_loop());
+            let mut request = tonic::Request::new(alc_scenarios::fig1_loop());
             if let Some(t) = token {
                 request.metadata_mut().insert("authorization", t.parse().unwrap());
             }
@@ -173,7 +173,7 @@ async fn calls_without_the_token_take_no_job_or_queue_slot() {
         r.metadata_mut().insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
         r
     };
-    let light = alc::scenarios::fig1_loop();
+    let light = alc_scenarios::fig1_loop();
 
     // A slow authenticated call takes the only slot, for at most 1.5 s.
     let slow_request = common::slow_request();

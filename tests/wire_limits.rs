@@ -20,7 +20,7 @@ use tonic::Code;
 
 /// Fig. 1 with one lighthouse of three ids.
 fn base() -> proto::ComputeTargetRequest {
-    let mut r = alc::scenarios::fig1_loop();
+    let mut r = alc_scenarios::fig1_loop();
     let ids = r.graph.as_ref().unwrap().keyframes.iter().take(3).map(|k| k.id).collect();
     r.lighthouses = vec![proto::Lighthouse { id: 1, keyframe_ids: ids }];
     r
@@ -92,14 +92,14 @@ async fn each_limit_is_refused_with_the_services_own_message() {
     let in_process = AlcService::new(limits);
 
     client.compute_target(b.clone()).await.expect("ComputeTarget at the limits");
-    client.should_trigger(alc::scenarios::should_trigger_request(&b, 1.0)).await.expect("ShouldTrigger at the limits");
+    client.should_trigger(b.should_trigger_request(1.0)).await.expect("ShouldTrigger at the limits");
 
     for (request, field, flag) in over_each_limit() {
         let status = err(client.compute_target(request.clone()).await);
         refused(&status, field, flag);
         let own = err(in_process.compute_target(tonic::Request::new(request.clone())).await);
         assert_eq!(status.message(), own.message(), "the two checks word {field} differently");
-        let trigger = alc::scenarios::should_trigger_request(&request, 1.0);
+        let trigger = request.should_trigger_request(1.0);
         let status = err(client.should_trigger(trigger).await);
         refused(&status, field, flag);
         assert_eq!(status.message(), own.message());
@@ -185,7 +185,7 @@ async fn a_request_whose_decoding_would_exhaust_memory_is_refused_and_the_server
 
     let b = base();
     client.compute_target(b.clone()).await.expect("ComputeTarget within the limits after the refusals");
-    client.should_trigger(alc::scenarios::should_trigger_request(&b, 1.0)).await.expect("ShouldTrigger within the limits");
+    client.should_trigger(b.should_trigger_request(1.0)).await.expect("ShouldTrigger within the limits");
     assert!(server.stop().is_none(), "the server died");
 }
 

@@ -1,14 +1,14 @@
 //! Requests to planning problems: every field checked, every rejection
 //! naming its field path. Nothing below this module sees a proto type.
 
-use crate::core::cancel::Cancel;
+use alc_core::cancel::Cancel;
 use crate::api::error::{Checked, FieldError, finite, num, param};
-use crate::core::{
+use alc_core::{
     EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
-use crate::core::covariance::{ClosureNoise, equilibrated_cholesky};
-use crate::core::uncertainty::MetricKind;
+use alc_core::covariance::{ClosureNoise, equilibrated_cholesky};
+use alc_core::uncertainty::MetricKind;
 use crate::proto;
 use nalgebra::{DMatrix, Isometry2, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
 use std::collections::HashMap;
@@ -17,13 +17,10 @@ use std::collections::hash_map::Entry;
 /// How far from 1 a quaternion's norm may be.
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-5;
 
-/// Largest accepted magnitude of a position coordinate, metres. Far beyond
-/// any building, and small enough that no distance computed from positions
-/// can overflow.
-pub const MAX_COORDINATE: f64 = 1e9;
-
-/// Largest accepted cell size, metres per cell.
-pub const MAX_RESOLUTION: f64 = 100.0;
+/// Largest accepted magnitude of a position coordinate, metres, and
+/// largest accepted cell size, metres per cell: the protocol's bounds,
+/// shared with clients through the wire crate.
+pub use alc_wire::limits::{MAX_COORDINATE, MAX_RESOLUTION};
 
 /// A finite coordinate within ±[`MAX_COORDINATE`].
 fn coordinate(field: &str, v: f64) -> Checked<f64> {

@@ -1,8 +1,8 @@
 //! Planning decisions to responses.
 
-use crate::core::planner::{CandidateReport, Decision, NoTargetReason, TriggerDecision};
-use crate::core::{CandidateOutcome, CandidateSource, PoseGraph};
-use crate::core::candidates::{Candidate, CandidateSet};
+use alc_core::planner::{CandidateReport, Decision, NoTargetReason, TriggerDecision};
+use alc_core::{CandidateOutcome, CandidateSource, PoseGraph};
+use alc_core::candidates::{Candidate, CandidateSet};
 use crate::proto;
 use prost::Message;
 use prost::encoding::encoded_len_varint;

@@ -3,12 +3,12 @@
 //! (its deadline expired or its client went away).
 
 use crate::api::{convert, response};
-use crate::core;
-use crate::core::cancel::{Cancel, CancelOnDrop};
-use crate::core::candidates::WorkLimits;
+
+use alc_core::cancel::{Cancel, CancelOnDrop};
+use alc_core::candidates::WorkLimits;
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
@@ -217,8 +217,8 @@ impl AlcService {
         deadline: Option<std::time::Instant>,
         request: Req,
         sizes: for<'a> fn(&'a Req) -> Sizes<'a>,
-        convert: impl FnOnce(Req, &Cancel) -> Result<(core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
-        answer: impl FnOnce(&core::PlanningProblem, f64, core::Decision, &Limits) -> Result<Res, Status> + Send + 'static,
+        convert: impl FnOnce(Req, &Cancel) -> Result<(alc_core::PlanningProblem, f64), crate::api::FieldError> + Send + 'static,
+        answer: impl FnOnce(&alc_core::PlanningProblem, f64, alc_core::Decision, &Limits) -> Result<Res, Status> + Send + 'static,
     ) -> Result<Res, Status>
     where
         Req: Send + 'static,
@@ -262,7 +262,7 @@ impl AlcService {
                     return Err(e.into());
                 }
             };
-            let (graph_distance, set) = core::planner::prepare_candidates(&problem, &limits.work(), &cancel)
+            let (graph_distance, set) = alc_core::planner::prepare_candidates(&problem, &limits.work(), &cancel)
                 .map_err(|e| plan_failed(method, &problem, e))?;
             // The members are known now: their memory joins the reservation,
             // and the response's size is bounded before any search.
@@ -279,7 +279,7 @@ impl AlcService {
                     limits.max_response_bytes
                 )));
             }
-            let decision = core::planner::compute_target_prepared(&problem, started, graph_distance, set, &cancel)
+            let decision = alc_core::planner::compute_target_prepared(&problem, started, graph_distance, set, &cancel)
                 .map_err(|e| plan_failed(method, &problem, e))?;
             planned(method, &problem, &decision);
             answer(&problem, seconds, decision, &limits)
@@ -317,7 +317,7 @@ fn estimate_memory(r: &Sizes<'_>) -> u64 {
 }
 
 /// Bytes the candidates add: their member pool and their reports.
-fn members_memory(set: &core::candidates::CandidateSet) -> u64 {
+fn members_memory(set: &alc_core::candidates::CandidateSet) -> u64 {
     4 * set.member_count() as u64 + 512 * set.candidates.len() as u64
 }
 
@@ -459,31 +459,10 @@ impl Reservation {
     }
 }
 
-/// Planning jobs running right now in this process, on the blocking pool:
-/// a job that keeps running after its request was dropped shows here.
-pub fn running_jobs() -> usize {
-    RUNNING.load(Ordering::Relaxed)
-}
-
-static RUNNING: AtomicUsize = AtomicUsize::new(0);
-
-/// Counts a job in [`RUNNING`] from its start until it is dropped, however
-/// the job ends. Held inside the job's slot (see `AlcService::plan`), so the
-/// count never exceeds the slots.
-struct Running;
-
-impl Running {
-    fn start() -> Self {
-        RUNNING.fetch_add(1, Ordering::Relaxed);
-        Running
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        RUNNING.fetch_sub(1, Ordering::Relaxed);
-    }
-}
+/// Planning jobs running right now in this process (counted by
+/// [`crate::metrics::Running`]).
+pub use crate::metrics::running_jobs;
+use crate::metrics::Running;
 
 /// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
 /// bad input) becomes INTERNAL for this request; the server keeps serving.
@@ -573,8 +552,8 @@ fn rejected(method: &'static str, e: &crate::api::FieldError) {
 /// recovery on a graph whose information the client sent: bad input.
 /// A candidate limit as `RESOURCE_EXHAUSTED`, naming the parameters that
 /// make the candidates and the flag that limits them.
-fn too_large(method: &'static str, e: &core::candidates::CandidateError) -> Status {
-    use core::candidates::CandidateError;
+fn too_large(method: &'static str, e: &alc_core::candidates::CandidateError) -> Status {
+    use alc_core::candidates::CandidateError;
     let message = match e {
         CandidateError::TooManyCandidates { count, limit } => format!(
             "parameters: {count} candidates pass the filters of Alg. 1, more than this server plans ({limit}, set by \
@@ -591,15 +570,15 @@ fn too_large(method: &'static str, e: &core::candidates::CandidateError) -> Stat
     exhausted(message)
 }
 
-fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner::PlanError) -> Status {
-    use core::covariance::CovarianceError;
+fn plan_failed(method: &'static str, p: &alc_core::PlanningProblem, e: alc_core::planner::PlanError) -> Status {
+    use alc_core::covariance::CovarianceError;
     let e = match e {
-        core::planner::PlanError::Covariance(e) => e,
-        core::planner::PlanError::Cancelled => {
+        alc_core::planner::PlanError::Covariance(e) => e,
+        alc_core::planner::PlanError::Cancelled => {
             tracing::info!(method, "cancelled: deadline expired or client gone");
             return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }
-        core::planner::PlanError::TooLarge(e) => return too_large(method, &e),
+        alc_core::planner::PlanError::TooLarge(e) => return too_large(method, &e),
     };
     let kfs = p.graph.keyframes();
     let field: crate::api::FieldError = match e {
@@ -637,7 +616,7 @@ fn plan_failed(method: &'static str, p: &core::PlanningProblem, e: core::planner
     field.into()
 }
 
-fn planned(method: &'static str, p: &core::PlanningProblem, d: &core::Decision) {
+fn planned(method: &'static str, p: &alc_core::PlanningProblem, d: &alc_core::Decision) {
     tracing::info!(
         method,
         keyframes = p.graph.keyframes().len(),
@@ -681,7 +660,7 @@ impl ActiveLoopClosure for AlcService {
             |r| Sizes { graph: r.graph.as_ref(), map: r.map.as_ref(), lighthouses: &r.lighthouses },
             convert::should_trigger_problem_cancellable,
             |problem, seconds, decision, limits| {
-                let decision = core::planner::trigger_decision(problem, seconds, decision)
+                let decision = alc_core::planner::trigger_decision(problem, seconds, decision)
                     .map_err(|e| plan_failed("ShouldTrigger", problem, e))?;
                 tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
                 response::should_trigger_response(&problem.graph, &decision, limits.max_member_ids, limits.max_response_bytes)

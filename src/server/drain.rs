@@ -142,7 +142,8 @@ where
         }
         let Some(in_flight) = self.drain.admit() else {
             tracing::debug!(path = request.uri().path(), "refused: shutting down");
-            return Box::pin(async { Ok(tonic::Status::unavailable(SHUTTING_DOWN).into_http()) });
+            let status = super::status_with_reason(tonic::Code::Unavailable, SHUTTING_DOWN, alc_wire::status::REASON_SHUTTING_DOWN, None);
+            return Box::pin(async move { Ok(status.into_http()) });
         };
         let response = self.inner.call(request);
         Box::pin(async move {

@@ -370,7 +370,7 @@ mod tests {
     use prost::Message;
 
     fn request() -> proto::ComputeTargetRequest {
-        let mut r = crate::scenarios::fig1_loop();
+        let mut r = alc_scenarios::fig1_loop();
         r.lighthouses = vec![
             proto::Lighthouse { id: 1, keyframe_ids: vec![1, 2, 300] },
             proto::Lighthouse { id: 2, keyframe_ids: vec![1, 2, 3, 4, 5] },
@@ -402,7 +402,7 @@ mod tests {
         for max_ids in [0, 3, 4, 10] {
             assert_eq!(scan(&bytes, max_ids), decoded(&r, max_ids), "max ids {max_ids}");
         }
-        let trigger = crate::scenarios::should_trigger_request(&r, 2.0).encode_to_vec();
+        let trigger = r.should_trigger_request(2.0).encode_to_vec();
         assert_eq!(scan(&trigger, 3), decoded(&r, 3));
     }
 

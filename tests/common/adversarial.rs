@@ -67,7 +67,7 @@ fn chain(keyframes: Vec<proto::Keyframe>) -> proto::PoseGraph {
 
 /// A free map of `width_m × height_m` metres with a one-cell wall around.
 fn free_map(width_m: f64, height_m: f64) -> proto::OccupancyGrid {
-    alc::scenarios::walled_grid(width_m, height_m, RESOLUTION, &[])
+    alc_scenarios::walled_grid(width_m, height_m, RESOLUTION, &[])
 }
 
 fn request(

@@ -82,12 +82,12 @@ pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeT
 /// A request that takes seconds to plan: exhaustive search (an A* to each
 /// of 91 candidates) on the warehouse map at 2,000 keyframes.
 pub fn slow_request() -> proto::ComputeTargetRequest {
-    use alc::scenarios::exploration::{Exploration, ExplorationConfig};
+    use alc_scenarios::exploration::{Exploration, ExplorationConfig};
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/warehouse.yaml");
-    let grid = alc::io::ros_map::read_ros_map(std::path::Path::new(path)).expect("warehouse map");
+    let grid = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).expect("warehouse map");
     let config = ExplorationConfig { target_keyframes: 2000, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
-    let mut request = exploration.request(alc::io::grid_to_proto(&grid));
+    let mut request = exploration.request(alc_formats::grid_to_proto(&grid));
     request.parameters.get_or_insert_with(Default::default).strategy = proto::SelectionStrategy::Exhaustive.into();
     request
 }

@@ -1,0 +1,11 @@
+//! The `alc` command line's library: decisions as readable tables
+//! ([`table`]) and drawn as SVG in the style of the paper's Fig. 2
+//! ([`render`]). The binary (`src/main.rs`) builds requests from files
+//! with `alc-formats`, asks a server through `alc-client`, or plans in
+//! process with the server's service (`--local`).
+//!
+//! The renderer works on wire types alone: it must not depend on the
+//! planning core, so that what it draws is what the server sent.
+
+pub mod render;
+pub mod table;

@@ -1,0 +1,395 @@
+//! `alc`: the robot-side command line. Builds requests from the files a
+//! robot already has (a g2o or TORO pose graph, a ROS map, optional
+//! lighthouse and view score files), asks an alc server (or plans in this
+//! process with `--local`), and prints the decision, writes the request
+//! for grpcurl, or draws the decision as SVG.
+
+use alc_client::{Client, ClientConfig, ClientTls, RetryPolicy};
+use alc_formats::{RequestFiles, requests as files};
+use alc_wire::{self as proto, json};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "alc", version, about = "Active loop closure from the command line: ask an alc server where and when to close a loop")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Ask for the loop-closure target (ComputeTarget) and print it.
+    Target {
+        #[command(flatten)]
+        inputs: Inputs,
+        #[command(flatten)]
+        server: Server,
+        #[command(flatten)]
+        output: Output,
+    },
+    /// Ask whether to go for a loop closure now (ShouldTrigger) and print
+    /// the decision.
+    Trigger {
+        #[command(flatten)]
+        inputs: Inputs,
+        /// Seconds since the last loop closure (the trigger threshold falls
+        /// with it, Sec. VI-A).
+        #[arg(long, value_name = "SECONDS", value_parser = non_negative)]
+        since: f64,
+        #[command(flatten)]
+        server: Server,
+        #[command(flatten)]
+        output: Output,
+    },
+    /// Write the request as proto3 JSON instead of sending it, for
+    /// `grpcurl -d @ ... < FILE`.
+    Request {
+        #[command(flatten)]
+        inputs: Inputs,
+        /// Write a ShouldTriggerRequest with this many seconds since the
+        /// last loop closure, instead of a ComputeTargetRequest.
+        #[arg(long, value_name = "SECONDS", value_parser = non_negative)]
+        since: Option<f64>,
+        /// Where to write; stdout when omitted.
+        #[arg(long, short, value_name = "FILE")]
+        output: Option<PathBuf>,
+    },
+    /// Ask for the target and draw the decision as SVG (the paper's Fig. 2):
+    /// map, pose graph, lighthouses, every candidate by reward, the target
+    /// and its A* path.
+    Render {
+        #[command(flatten)]
+        inputs: Inputs,
+        #[command(flatten)]
+        server: Server,
+        /// The SVG file to write.
+        #[arg(long, short, value_name = "FILE")]
+        output: PathBuf,
+        /// Title printed above the picture.
+        #[arg(long)]
+        title: Option<String>,
+        /// Longest side of the picture, pixels.
+        #[arg(long, default_value_t = alc_cli::render::RenderOptions::default().max_side_px)]
+        size: u32,
+    },
+}
+
+/// The files a request is built from.
+#[derive(Debug, Args)]
+struct Inputs {
+    /// Pose graph: g2o (VERTEX_SE2/EDGE_SE2 or VERTEX_SE3:QUAT/EDGE_SE3:QUAT)
+    /// or TORO (VERTEX2/EDGE2). Edges between consecutive ids are odometry,
+    /// others loop closures.
+    #[arg(long, value_name = "FILE")]
+    graph: PathBuf,
+    /// ROS map_server YAML (its image, PGM or PNG, is found relative to it).
+    #[arg(long, value_name = "FILE")]
+    map: PathBuf,
+    /// Lighthouse file: one per line, `lighthouse_id keyframe_id...`.
+    #[arg(long, value_name = "FILE")]
+    lighthouses: Option<PathBuf>,
+    /// View score file: one keyframe per line, `keyframe_id score` with the
+    /// score in [0, 1].
+    #[arg(long, value_name = "FILE")]
+    view_scores: Option<PathBuf>,
+    /// View score of keyframes the view score file does not list.
+    #[arg(long, default_value_t = 1.0, value_parser = unit_interval)]
+    view_score: f64,
+    /// The robot's keyframe id. Default: the graph's highest id.
+    #[arg(long, value_name = "ID")]
+    robot: Option<u64>,
+    /// Planner parameters as proto3 JSON (alc.v1.PlannerParameters, e.g.
+    /// `{"travelCostWeight": 0.5}`); the flags below override it.
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
+    /// Target search.
+    #[arg(long, value_enum)]
+    strategy: Option<Strategy>,
+    /// Uncertainty measure ΔU.
+    #[arg(long, value_enum)]
+    metric: Option<Metric>,
+    /// Robot radius, metres: obstacles are inflated by it for A*.
+    #[arg(long, value_name = "METRES", value_parser = non_negative)]
+    robot_radius: Option<f64>,
+    /// Let paths cross unknown cells.
+    #[arg(long)]
+    allow_unknown: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Strategy {
+    /// Incremental branch and bound on one shared search tree (default).
+    Incremental,
+    /// The paper's branch and bound (Alg. 2).
+    BranchAndBound,
+    /// A* to every candidate.
+    Exhaustive,
+    /// One Dijkstra sweep from the robot.
+    DijkstraSweep,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Metric {
+    /// Graph distance (Sec. V-C).
+    Distance,
+    /// Neighbor D-optimality (covariance recovery).
+    NeighborDOpt,
+}
+
+/// Where the request goes.
+#[derive(Debug, Args)]
+struct Server {
+    /// The alc server: http://host:port, or https://host:port for TLS.
+    #[arg(long, env = "ALC_SERVER", default_value = alc_client::DEFAULT_SERVER)]
+    server: String,
+    /// Plan in this process instead of asking a server.
+    #[arg(long, conflicts_with_all = ["ca", "cert", "token_file"])]
+    local: bool,
+    /// PEM CA certificate the server's certificate must be signed by.
+    #[arg(long, env = "ALC_CA", value_name = "FILE")]
+    ca: Option<PathBuf>,
+    /// PEM client certificate, for mutual TLS (needs --key).
+    #[arg(long, env = "ALC_CERT", value_name = "FILE", requires = "key")]
+    cert: Option<PathBuf>,
+    /// PEM key of --cert.
+    #[arg(long, env = "ALC_KEY", value_name = "FILE", requires = "cert")]
+    key: Option<PathBuf>,
+    /// File holding the server's bearer token.
+    #[arg(long, env = "ALC_TOKEN_FILE", value_name = "FILE")]
+    token_file: Option<PathBuf>,
+    /// Deadline of each try, seconds.
+    #[arg(long, default_value_t = 60.0, value_parser = positive)]
+    timeout: f64,
+    /// Tries in all when the server is unavailable or overloaded (1: no
+    /// retry); waits 10 ms, doubling, at most 1 s between tries.
+    #[arg(long, default_value_t = RetryPolicy::default().max_attempts, value_parser = clap::value_parser!(u32).range(1..=100))]
+    attempts: u32,
+}
+
+#[derive(Debug, Args)]
+struct Output {
+    /// Print the response as proto3 JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// List every candidate, not only the ten best.
+    #[arg(long)]
+    all: bool,
+}
+
+fn parse_f64(s: &str) -> Result<f64, String> {
+    s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| format!("expected a number, got {s:?}"))
+}
+
+fn non_negative(s: &str) -> Result<f64, String> {
+    parse_f64(s).and_then(|v| if v >= 0.0 { Ok(v) } else { Err(format!("expected a number >= 0, got {s}")) })
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    parse_f64(s).and_then(|v| if v > 0.0 { Ok(v) } else { Err(format!("expected a number > 0, got {s}")) })
+}
+
+fn unit_interval(s: &str) -> Result<f64, String> {
+    parse_f64(s).and_then(|v| if (0.0..=1.0).contains(&v) { Ok(v) } else { Err(format!("expected a number in [0, 1], got {s}")) })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("alc: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli.command)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("alc: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// A spinner on stderr while a long step runs; drawn only on a terminal.
+fn step(message: String) -> ProgressBar {
+    let bar = ProgressBar::new_spinner().with_message(message);
+    bar.set_style(ProgressStyle::with_template("{spinner} {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_spinner()));
+    bar.enable_steady_tick(Duration::from_millis(100));
+    bar
+}
+
+impl Inputs {
+    fn request_files(&self) -> Result<RequestFiles, String> {
+        let mut parameters: Option<proto::PlannerParameters> = match &self.params {
+            Some(p) => Some(files::read_json(p, "alc.v1.PlannerParameters").map_err(|e| e.to_string())?),
+            None => None,
+        };
+        if let Some(s) = self.strategy {
+            parameters.get_or_insert_with(Default::default).strategy = match s {
+                Strategy::Incremental => proto::SelectionStrategy::IncrementalBranchAndBound,
+                Strategy::BranchAndBound => proto::SelectionStrategy::BranchAndBound,
+                Strategy::Exhaustive => proto::SelectionStrategy::Exhaustive,
+                Strategy::DijkstraSweep => proto::SelectionStrategy::DijkstraSweep,
+            } as i32;
+        }
+        if let Some(m) = self.metric {
+            parameters.get_or_insert_with(Default::default).metric = match m {
+                Metric::Distance => proto::UncertaintyMetric::Distance,
+                Metric::NeighborDOpt => proto::UncertaintyMetric::NeighborDOpt,
+            } as i32;
+        }
+        let traversability = (self.robot_radius.is_some() || self.allow_unknown).then(|| proto::Traversability {
+            robot_radius: self.robot_radius,
+            allow_unknown: self.allow_unknown.then_some(true),
+            ..Default::default()
+        });
+        Ok(RequestFiles {
+            graph: self.graph.clone(),
+            map: self.map.clone(),
+            lighthouses: self.lighthouses.clone(),
+            view_scores: self.view_scores.clone(),
+            default_view_score: self.view_score,
+            robot_keyframe: self.robot,
+            traversability,
+            parameters,
+        })
+    }
+
+    /// Reads the files, with a spinner for big ones.
+    async fn compute_target_request(&self) -> Result<proto::ComputeTargetRequest, String> {
+        let files = self.request_files()?;
+        let bar = step(format!("reading {} and {}", self.graph.display(), self.map.display()));
+        let request = tokio::task::spawn_blocking(move || files.compute_target_request())
+            .await
+            .map_err(|e| format!("reading the files failed: {e}"))?
+            .map_err(|e| e.to_string());
+        bar.finish_and_clear();
+        request
+    }
+}
+
+fn read(what: &str, path: &Path) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("{}: cannot read the {what}: {e}", path.display()))
+}
+
+impl Server {
+    async fn client(&self) -> Result<Client, String> {
+        let mut config = ClientConfig::new(self.server.clone());
+        config.timeout = Some(Duration::from_secs_f64(self.timeout));
+        config.retry.max_attempts = self.attempts;
+        if self.ca.is_some() || self.cert.is_some() {
+            config.tls = Some(ClientTls {
+                ca: self.ca.as_deref().map(|p| read("CA certificate", p)).transpose()?,
+                identity: match (&self.cert, &self.key) {
+                    (Some(c), Some(k)) => Some((read("client certificate", c)?, read("client key", k)?)),
+                    _ => None,
+                },
+                domain: None,
+            });
+        }
+        if let Some(p) = &self.token_file {
+            let token = String::from_utf8(read("token file", p)?).map_err(|_| format!("{}: the token file is not UTF-8", p.display()))?;
+            config.token = Some(token.trim().to_string());
+        }
+        Client::connect(config).await.map_err(|e| e.to_string())
+    }
+
+    fn explain(&self, status: tonic::Status) -> String {
+        let code = format!("{:?}", status.code());
+        let hint = match status.code() {
+            tonic::Code::Unavailable => format!(" (is alc-server running at {}? start it with `cargo run --release --bin alc-server`)", self.server),
+            tonic::Code::Unauthenticated => " (pass the token with --token-file)".into(),
+            _ => String::new(),
+        };
+        format!("server {}: {code}: {}{hint}", self.server, status.message())
+    }
+
+    /// One call: to the server, or with `--local` to the service in this
+    /// process, with a spinner meanwhile.
+    async fn ask<M, T>(
+        &self,
+        request: M,
+        local: impl AsyncFnOnce(alc::api::AlcService, tonic::Request<M>) -> Result<tonic::Response<T>, tonic::Status>,
+        remote: impl AsyncFnOnce(Client, M) -> Result<T, tonic::Status>,
+    ) -> Result<T, String> {
+        let bar = step(if self.local { "planning".into() } else { format!("asking {}", self.server) });
+        let result = if self.local {
+            let service = alc::api::AlcService::new(Default::default());
+            local(service, tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
+        } else {
+            remote(self.client().await?, request).await.map_err(|s| self.explain(s))
+        };
+        bar.finish_and_clear();
+        result
+    }
+
+    /// ComputeTarget on the server, or in this process with `--local`.
+    async fn compute_target(&self, request: proto::ComputeTargetRequest) -> Result<proto::ComputeTargetResponse, String> {
+        use proto::active_loop_closure_server::ActiveLoopClosure;
+        self.ask(request, async |s, r| s.compute_target(r).await, async |mut c, r| c.compute_target(r).await).await
+    }
+
+    /// ShouldTrigger on the server, or in this process with `--local`.
+    async fn should_trigger(&self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+        use proto::active_loop_closure_server::ActiveLoopClosure;
+        self.ask(request, async |s, r| s.should_trigger(r).await, async |mut c, r| c.should_trigger(r).await).await
+    }
+}
+
+fn write_output(path: Option<&Path>, text: &str) -> Result<(), String> {
+    match path {
+        Some(p) => std::fs::write(p, text).map_err(|e| format!("{}: cannot write: {e}", p.display())),
+        None => {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            out.write_all(text.as_bytes()).and_then(|()| out.flush()).map_err(|e| format!("stdout: {e}"))
+        }
+    }
+}
+
+async fn run(command: Command) -> Result<(), String> {
+    match command {
+        Command::Target { inputs, server, output } => {
+            let response = server.compute_target(inputs.compute_target_request().await?).await?;
+            let text = if output.json {
+                json::to_json(&response, "alc.v1.ComputeTargetResponse") + "\n"
+            } else {
+                alc_cli::table::target(&response, output.all)
+            };
+            write_output(None, &text)
+        }
+        Command::Trigger { inputs, since, server, output } => {
+            let request = inputs.compute_target_request().await?.should_trigger_request(since);
+            let response = server.should_trigger(request).await?;
+            let text = if output.json {
+                json::to_json(&response, "alc.v1.ShouldTriggerResponse") + "\n"
+            } else {
+                alc_cli::table::trigger(&response, output.all)
+            };
+            write_output(None, &text)
+        }
+        Command::Request { inputs, since, output } => {
+            let request = inputs.compute_target_request().await?;
+            let json = match since {
+                Some(s) => json::to_json(&request.should_trigger_request(s), "alc.v1.ShouldTriggerRequest"),
+                None => json::to_json(&request, "alc.v1.ComputeTargetRequest"),
+            };
+            write_output(output.as_deref(), &(json + "\n"))
+        }
+        Command::Render { inputs, server, output, title, size } => {
+            let request = inputs.compute_target_request().await?;
+            let response = server.compute_target(request.clone()).await?;
+            let bar = step(format!("drawing {}", output.display()));
+            let options = alc_cli::render::RenderOptions { max_side_px: size, title };
+            let svg = alc_cli::render::render_svg(&request, &response, &options).map_err(|e| e.to_string());
+            bar.finish_and_clear();
+            std::fs::write(&output, svg?).map_err(|e| format!("{}: cannot write: {e}", output.display()))?;
+            eprintln!("alc: wrote {}", output.display());
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,1127 @@
+//! A planning decision drawn as SVG, in the style of the paper's Fig. 2.
+//!
+//! [`render_svg`] draws a ComputeTarget request together with the response
+//! the planner gave it, as one standalone SVG 1.1 document. There is no
+//! raster image and no script, just shapes, text and a small stylesheet:
+//!
+//! * the occupancy grid `M`: unknown space light grey, free space white,
+//!   obstacles (occupancy ≥ the request's `occupied_threshold`, default
+//!   65 %) dark. Free and occupied cells are drawn as rectangles, one per
+//!   horizontal run of equal cells, and a run that repeats unchanged on the
+//!   rows above grows into one taller rectangle, so walls and corridors cost
+//!   a few rectangles each even on a 2000 × 2000 grid;
+//! * the pose graph `G`: odometry edges as thin blue lines, loop closures as
+//!   dashed green lines, keyframes as dots (a 3D pose is drawn at its `x`,
+//!   `y`);
+//! * the lighthouses as yellow stars, at the mean position of their
+//!   keyframes, labelled `L<id>`;
+//! * every candidate τ at its representative pose: evaluated candidates as
+//!   filled circles whose colour (pale yellow → dark red) and size grow with
+//!   the reward `R`, normalised over the evaluated candidates; pruned ones
+//!   as dashed grey rings; unreachable ones as red crosses. Each carries a
+//!   `<title>` tooltip with its numbers;
+//! * the target τ* as a pink ring labelled `τ*`, and the A* path from the
+//!   robot to it as a pink line;
+//! * the robot `v_r` (the graph's `robot_keyframe_id`, else its last
+//!   keyframe) as a black arrowhead pointing along its heading;
+//! * beside the map, a legend and the key numbers of τ* (`l_M`, `l_G`, `d`,
+//!   `ΔU`, `P_LC`, `R`) with the work statistics, or why there is no target.
+//!
+//! North (map +y) is up: the map frame's y axis is flipped onto the SVG's
+//! downward y. The longer side of the map area is
+//! [`RenderOptions::max_side_px`] pixels; the legend panel adds about 340
+//! pixels on the right.
+//!
+//! # Element ids and classes
+//!
+//! Every id below names a `<g>` group, present in every picture (empty when
+//! there is nothing to draw):
+//!
+//! | id                   | contents |
+//! |----------------------|----------|
+//! | `map`                | the grid, in cell units under a `matrix` transform: `rect.unknown` (the whole grid), `g.free` and `g.occupied` with one `<rect>` per merged run |
+//! | `odometry-edges`     | one `<path>` with every odometry edge |
+//! | `loop-closure-edges` | one `<path>` with every loop-closure edge |
+//! | `keyframes`          | one `<path>` with a dot per keyframe |
+//! | `path`               | one `<polyline>` with a point per point of the response's A* `path` |
+//! | `lighthouses`        | a `g.lighthouse` per drawn lighthouse, with `data-id` |
+//! | `candidates`         | a `g.candidate` per response candidate, in order, with a second class `evaluated`, `pruned`, `unreachable` or `unspecified`, and `data-index`, `data-x`, `data-y` (map frame, metres) |
+//! | `target`             | τ*: a `circle.target-mark` at the target's position, with `data-index`, `data-x`, `data-y` |
+//! | `robot`              | the robot's marker, with `data-id` (its keyframe id) |
+//! | `legend`             | the legend |
+//! | `key-numbers`        | the numbers of τ* and the statistics |
+//!
+//! Text from the request or options is XML-escaped, and non-finite numbers
+//! are never written: a point with a non-finite coordinate is left out, a
+//! number shows as `—`.
+
+use alc_wire::limits::{MAX_COORDINATE, MAX_RESOLUTION};
+use alc_wire::{self as proto, compute_target_response::Outcome};
+use std::collections::HashMap;
+use std::fmt::{self, Display, Write};
+
+/// How the picture is drawn.
+#[derive(Clone, Debug)]
+pub struct RenderOptions {
+    /// Length in pixels of the longer side of the map area (the legend
+    /// panel comes beside it). Clamped to 200..=16384. Default 1200.
+    pub max_side_px: u32,
+    /// A heading drawn above the map, also the document's `<title>`.
+    pub title: Option<String>,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self { max_side_px: 1200, title: None }
+    }
+}
+
+/// Why a request cannot be drawn.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum RenderError {
+    /// The request has no occupancy grid.
+    #[error("request.map is missing: there is no occupancy grid to draw")]
+    MissingMap,
+    /// The request has no pose graph.
+    #[error("request.graph is missing: there is no pose graph to draw")]
+    MissingGraph,
+    /// The grid has no cells.
+    #[error("request.map: the grid is empty ({width} × {height} cells)")]
+    EmptyMap {
+        /// Columns.
+        width: u32,
+        /// Rows.
+        height: u32,
+    },
+    /// `width × height` does not match the cells sent.
+    #[error("request.map: width × height = {width} × {height} = {cells} cells, but data holds {len} bytes")]
+    MapSizeMismatch {
+        /// Columns.
+        width: u32,
+        /// Rows.
+        height: u32,
+        /// `width × height`.
+        cells: u64,
+        /// Length of `data`.
+        len: usize,
+    },
+    /// The cell size is not a number in (0, 100] metres.
+    #[error("request.map.resolution: must be in (0, {max}] metres per cell, got {value}", max = MAX_RESOLUTION)]
+    BadResolution {
+        /// The resolution sent.
+        value: f64,
+    },
+    /// The grid origin is not finite or lies beyond ±1e9 m.
+    #[error("request.map.origin: must be finite and within ±{max:e} m, got ({x}, {y}, yaw {yaw})", max = MAX_COORDINATE)]
+    BadOrigin {
+        /// Origin x, metres.
+        x: f64,
+        /// Origin y, metres.
+        y: f64,
+        /// Origin heading, radians.
+        yaw: f64,
+    },
+    /// Writing into the output string failed (never happens with `String`).
+    #[error("writing the SVG failed")]
+    Write(#[from] fmt::Error),
+}
+
+/// Renders the decision `response` made for `request` as an SVG document
+/// (see the [module documentation](self) for what it shows and how to find
+/// its parts).
+///
+/// # Errors
+/// When the request has no map or graph, or the map is malformed (no cells,
+/// `width × height ≠ data.len()`, a resolution outside (0, 100] m, an origin
+/// that is not finite). Any other input, however inconsistent, gives a
+/// well-formed document.
+pub fn render_svg(
+    request: &proto::ComputeTargetRequest,
+    response: &proto::ComputeTargetResponse,
+    options: &RenderOptions,
+) -> Result<String, RenderError> {
+    let map = request.map.as_ref().ok_or(RenderError::MissingMap)?;
+    let graph = request.graph.as_ref().ok_or(RenderError::MissingGraph)?;
+    let threshold = request.traversability.and_then(|t| t.occupied_threshold).unwrap_or(65);
+    let grid = Grid::new(map, threshold)?;
+    let scene = Scene::new(request, response, options, graph, grid);
+    let mut out = String::with_capacity(64 * 1024);
+    scene.write(&mut out)?;
+    Ok(out)
+}
+
+/// Blank space around the map area, pixels.
+const MARGIN: f64 = 24.0;
+/// Height of the heading band above the map when there is a title, pixels.
+const TITLE_HEIGHT: f64 = 32.0;
+/// Gap between the map area and the panel, pixels.
+const PANEL_GAP: f64 = 24.0;
+/// Width of the legend and key-number boxes, pixels.
+const PANEL_WIDTH: f64 = 296.0;
+/// Gap between the legend and the key-number box, pixels.
+const BOX_GAP: f64 = 16.0;
+/// Height of a box's heading, pixels.
+const BOX_HEADING: f64 = 30.0;
+/// Height of a legend row, pixels.
+const LEGEND_ROW: f64 = 22.0;
+/// Height of a key-number line, pixels.
+const NUMBER_LINE: f64 = 19.0;
+/// Pixel coordinates are clamped to ±this, so a far-away point stays a
+/// short number.
+const MAX_PX: f64 = 1e7;
+/// Reward colour ramp, low to high (ColorBrewer YlOrRd).
+const RAMP: [(u8, u8, u8); 3] = [(0xfe, 0xd9, 0x76), (0xfd, 0x8d, 0x3c), (0xbd, 0x00, 0x26)];
+/// Radius of an evaluated candidate: this plus [`CANDIDATE_RADIUS_GAIN`]
+/// times its normalised reward, pixels.
+const CANDIDATE_RADIUS: f64 = 4.0;
+/// See [`CANDIDATE_RADIUS`].
+const CANDIDATE_RADIUS_GAIN: f64 = 5.0;
+/// Radius of the target ring, pixels.
+const TARGET_RADIUS: f64 = 15.0;
+
+/// The stylesheet: every mark's look, shared by the map and the legend.
+const STYLE: &str = "\
+text{font-family:'DejaVu Sans',Arial,sans-serif;font-size:13px;fill:#222}
+.heading{font-size:18px;font-weight:bold}
+.box{fill:#fff;stroke:#999;stroke-width:1}
+.box-heading{font-weight:bold}
+.end{text-anchor:end}
+.note{font-size:12px;fill:#555}
+.label{font-size:11px;font-weight:bold;paint-order:stroke;stroke:#fff;stroke-width:3px;stroke-linejoin:round}
+.unknown{fill:#d4d4d4}
+.free{fill:#fff}
+.occupied{fill:#2b2b2b}
+.swatch{stroke:#777;stroke-width:0.5}
+.odometry{fill:none;stroke:#2c7fd0;stroke-width:1.4;stroke-linejoin:round;stroke-linecap:round}
+.loop-closure{fill:none;stroke:#11a83c;stroke-width:2.8;stroke-dasharray:4 2;stroke-linecap:butt}
+.keyframe{fill:none;stroke:#0b2a4a;stroke-width:2.6;stroke-linecap:round}
+.lighthouse-mark{fill:#ffd92f;stroke:#333;stroke-width:1}
+.evaluated-mark{stroke:#222;stroke-width:0.9}
+.pruned-mark{fill:none;stroke:#444;stroke-width:1.5;stroke-dasharray:2.5 1.8}
+.unreachable-mark{fill:none;stroke:#c51b2b;stroke-width:2;stroke-linecap:round}
+.target-mark{fill:none;stroke:#e7298a;stroke-width:3.5}
+.path-mark{fill:none;stroke:#e7298a;stroke-width:2.5;stroke-linejoin:round;stroke-linecap:round;stroke-opacity:0.85}
+.robot-mark{fill:#111;stroke:#fff;stroke-width:1.5;stroke-linejoin:round}
+";
+
+/// A point of the map frame, metres, or of the picture, pixels.
+pub(crate) type Xy = (f64, f64);
+
+/// A keyframe's pose on the grid plane.
+#[derive(Clone, Copy, Debug)]
+struct Pose {
+    x: f64,
+    y: f64,
+    yaw: f64,
+}
+
+/// The pose of a keyframe, `None` without one or with a non-finite
+/// position. A 3D pose is projected on the plane; its heading is the yaw of
+/// its quaternion.
+fn keyframe_pose(k: &proto::Keyframe) -> Option<Pose> {
+    let pose = match k.pose.as_ref()? {
+        proto::keyframe::Pose::Planar(p) => Pose { x: p.x, y: p.y, yaw: p.yaw },
+        proto::keyframe::Pose::Spatial(p) => {
+            let position = p.position.unwrap_or_default();
+            let yaw = p
+                .orientation
+                .map_or(0.0, |q| (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z)));
+            Pose { x: position.x, y: position.y, yaw }
+        }
+    };
+    (pose.x.is_finite() && pose.y.is_finite()).then_some(pose)
+}
+
+/// A finite point of the plane, from a proto `Pose2D`.
+fn pose2d_point(p: Option<&proto::Pose2D>) -> Option<Xy> {
+    p.map(|p| (p.x, p.y)).filter(|&(x, y)| x.is_finite() && y.is_finite())
+}
+
+/// What a cell is drawn as.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Cell {
+    Unknown,
+    Free,
+    Occupied,
+}
+
+/// The checked occupancy grid.
+struct Grid<'a> {
+    width: usize,
+    height: usize,
+    resolution: f64,
+    origin: Pose,
+    cells: &'a [u8],
+    occupied_threshold: u8,
+}
+
+impl<'a> Grid<'a> {
+    /// Checks the geometry of `map`.
+    fn new(map: &'a proto::OccupancyGrid, occupied_threshold: u32) -> Result<Self, RenderError> {
+        let (width, height) = (map.width, map.height);
+        if width == 0 || height == 0 {
+            return Err(RenderError::EmptyMap { width, height });
+        }
+        let cells = u64::from(width) * u64::from(height);
+        if cells != map.data.len() as u64 {
+            return Err(RenderError::MapSizeMismatch { width, height, cells, len: map.data.len() });
+        }
+        let resolution = map.resolution;
+        if !(resolution > 0.0 && resolution <= MAX_RESOLUTION) {
+            return Err(RenderError::BadResolution { value: resolution });
+        }
+        let o = map.origin.unwrap_or_default();
+        let in_range = |v: f64| v.is_finite() && v.abs() <= MAX_COORDINATE;
+        if !(in_range(o.x) && in_range(o.y) && o.yaw.is_finite()) {
+            return Err(RenderError::BadOrigin { x: o.x, y: o.y, yaw: o.yaw });
+        }
+        Ok(Self {
+            width: width as usize,
+            height: height as usize,
+            resolution,
+            origin: Pose { x: o.x, y: o.y, yaw: o.yaw },
+            cells: &map.data,
+            // 1..=100 as the proto documents; anything else is drawn as the
+            // nearest valid threshold.
+            occupied_threshold: occupied_threshold.clamp(1, 100) as u8,
+        })
+    }
+
+    /// How a cell byte is drawn: 0xFF (-1) and bytes above 100 (invalid)
+    /// are unknown.
+    fn cell(&self, byte: u8) -> Cell {
+        match byte {
+            101.. => Cell::Unknown,
+            b if b >= self.occupied_threshold => Cell::Occupied,
+            _ => Cell::Free,
+        }
+    }
+
+    /// The map-frame point at grid coordinates `(i, j)`, in cells.
+    fn to_map(&self, (i, j): Xy) -> Xy {
+        let (s, c) = self.origin.yaw.sin_cos();
+        let (u, v) = (i * self.resolution, j * self.resolution);
+        (self.origin.x + c * u - s * v, self.origin.y + s * u + c * v)
+    }
+
+    /// The four corners of the grid, map frame.
+    fn corners(&self) -> [Xy; 4] {
+        let (w, h) = (self.width as f64, self.height as f64);
+        [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)].map(|p| self.to_map(p))
+    }
+}
+
+/// The map-frame-to-pixel transform of a map area (north up). Shared with
+/// the simulator's plots.
+pub struct Frame {
+    /// Smallest map-frame x of the area, metres.
+    pub min_x: f64,
+    /// Largest map-frame y of the area, metres.
+    pub max_y: f64,
+    /// Pixels per metre.
+    pub scale: f64,
+    /// Pixel position of the map area's top-left corner.
+    pub left: f64,
+    /// See `left`.
+    pub top: f64,
+    /// Size of the map area, pixels.
+    pub width: f64,
+    /// See `width`.
+    pub height: f64,
+}
+
+impl Frame {
+    /// The frame that fits `points` (those within ±[`MAX_COORDINATE`]) in a
+    /// map area whose longer side is `side` pixels, with its top-left
+    /// corner at (`left`, `top`).
+    pub fn fit(points: impl IntoIterator<Item = Xy>, side: f64, left: f64, top: f64) -> Self {
+        let (mut min_x, mut min_y, mut max_x, mut max_y) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for (x, y) in points {
+            if x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE {
+                (min_x, min_y, max_x, max_y) = (min_x.min(x), min_y.min(y), max_x.max(x), max_y.max(y));
+            }
+        }
+        if min_x > max_x {
+            (min_x, min_y, max_x, max_y) = (0.0, 0.0, 1.0, 1.0);
+        }
+        let longest = (max_x - min_x).max(max_y - min_y).max(1e-9);
+        let scale = side / longest;
+        Self { min_x, max_y, scale, left, top, width: (max_x - min_x) * scale, height: (max_y - min_y) * scale }
+    }
+
+    /// The pixel position of a map-frame point, clamped to ±[`MAX_PX`];
+    /// `None` when it is not finite.
+    pub fn px(&self, (x, y): Xy) -> Option<Xy> {
+        let px = self.left + (x - self.min_x) * self.scale;
+        let py = self.top + (self.max_y - y) * self.scale;
+        (px.is_finite() && py.is_finite()).then(|| (px.clamp(-MAX_PX, MAX_PX), py.clamp(-MAX_PX, MAX_PX)))
+    }
+
+    /// The SVG `matrix(a b c d e f)` taking grid coordinates (cells) of a
+    /// grid with this origin (map frame, metres and radians) and
+    /// resolution to pixels.
+    pub fn grid_matrix(&self, (ox, oy, yaw): (f64, f64, f64), resolution: f64) -> [f64; 6] {
+        let (s, c) = yaw.sin_cos();
+        let k = self.scale * resolution;
+        [k * c, -k * s, -k * s, -k * c, self.left + (ox - self.min_x) * self.scale, self.top + (self.max_y - oy) * self.scale]
+    }
+}
+
+/// A pixel position written `x,y` with one decimal.
+struct Px(Xy);
+
+impl Display for Px {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:.1},{:.1}", self.0.0, self.0.1)
+    }
+}
+
+/// Text written XML-escaped, without the characters XML 1.0 forbids.
+pub struct Esc<'a>(pub &'a str);
+
+impl Display for Esc<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for ch in self.0.chars() {
+            match ch {
+                '&' => f.write_str("&amp;")?,
+                '<' => f.write_str("&lt;")?,
+                '>' => f.write_str("&gt;")?,
+                '"' => f.write_str("&quot;")?,
+                '\'' => f.write_str("&apos;")?,
+                '\t' | '\n' | '\r' => f.write_char(ch)?,
+                '\u{0}'..='\u{1f}' | '\u{fffe}' | '\u{ffff}' => {}
+                _ => f.write_char(ch)?,
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `v` with `decimals` decimals and `unit`, or `—` when unset or not
+/// finite.
+fn number(v: Option<f64>, decimals: usize, unit: &str) -> String {
+    match v.filter(|v| v.is_finite()) {
+        Some(v) => format!("{v:.decimals$}{unit}"),
+        None => "—".to_owned(),
+    }
+}
+
+/// A colour of [`RAMP`] at `t` in [0, 1], as `#rrggbb`.
+fn ramp(t: f64) -> String {
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 } * (RAMP.len() - 1) as f64;
+    let k = (t.floor() as usize).min(RAMP.len() - 2);
+    let f = t - k as f64;
+    let mix = |a: u8, b: u8| (f64::from(a) + (f64::from(b) - f64::from(a)) * f).round() as u8;
+    let ((r0, g0, b0), (r1, g1, b1)) = (RAMP[k], RAMP[k + 1]);
+    format!("#{:02x}{:02x}{:02x}", mix(r0, r1), mix(g0, g1), mix(b0, b1))
+}
+
+/// The range of the evaluated candidates' rewards, to normalise them.
+#[derive(Clone, Copy)]
+struct RewardScale {
+    min: f64,
+    max: f64,
+}
+
+impl RewardScale {
+    /// The range over the candidates with a finite reward; `None` when
+    /// there is none.
+    fn of(candidates: &[proto::Candidate]) -> Option<Self> {
+        let rewards = candidates.iter().filter_map(|c| c.reward).filter(|r| r.is_finite());
+        rewards.fold(None, |s: Option<Self>, r| {
+            Some(s.map_or(Self { min: r, max: r }, |s| Self { min: s.min.min(r), max: s.max.max(r) }))
+        })
+    }
+
+    /// `reward` mapped to [0, 1]; 1 when all rewards are equal, 0 when it is
+    /// unknown.
+    fn normalise(scale: Option<Self>, reward: Option<f64>) -> f64 {
+        match (scale, reward.filter(|r| r.is_finite())) {
+            (Some(s), Some(r)) if s.max > s.min => ((r - s.min) / (s.max - s.min)).clamp(0.0, 1.0),
+            (Some(_), Some(_)) => 1.0,
+            _ => 0.0,
+        }
+    }
+}
+
+/// How a candidate is drawn, by its status.
+fn status_class(c: &proto::Candidate) -> &'static str {
+    match proto::CandidateStatus::try_from(c.status) {
+        Ok(proto::CandidateStatus::Evaluated) => "evaluated",
+        Ok(proto::CandidateStatus::Pruned) => "pruned",
+        Ok(proto::CandidateStatus::Unreachable) => "unreachable",
+        _ => "unspecified",
+    }
+}
+
+/// A mark of the map, drawn the same in the map and the legend.
+#[derive(Clone, Copy)]
+enum Mark {
+    /// A square of map colour (class `unknown`, `free` or `occupied`).
+    Swatch(&'static str),
+    /// A line of an edge class.
+    Line(&'static str),
+    Keyframe,
+    Lighthouse,
+    /// An evaluated candidate with normalised reward `t`.
+    Evaluated(f64),
+    /// A pruned candidate (or one of unspecified status).
+    Pruned,
+    Unreachable,
+    /// The target ring, of this radius (pixels).
+    Target(f64),
+    Path,
+    /// The robot, heading `yaw` (radians, map frame).
+    Robot(f64),
+}
+
+impl Mark {
+    /// Writes the mark centred at pixel `(x, y)`.
+    fn write(self, out: &mut String, (x, y): Xy) -> fmt::Result {
+        match self {
+            Mark::Swatch(class) => write!(
+                out,
+                r#"<rect class="{class} swatch" x="{:.1}" y="{:.1}" width="16" height="12"/>"#,
+                x - 8.0,
+                y - 6.0
+            ),
+            Mark::Line(class) => write!(out, r#"<path class="{class}" d="M{}h20"/>"#, Px((x - 10.0, y))),
+            Mark::Path => write!(out, r#"<path class="path-mark" d="M{}h20"/>"#, Px((x - 10.0, y))),
+            Mark::Keyframe => write!(out, r#"<path class="keyframe" d="M{}h0"/>"#, Px((x, y))),
+            Mark::Lighthouse => {
+                out.write_str(r#"<path class="lighthouse-mark" d=""#)?;
+                for k in 0..10 {
+                    let r = if k % 2 == 0 { 9.0 } else { 3.8 };
+                    let a = std::f64::consts::PI * (0.5 + 0.2 * f64::from(k));
+                    write!(out, "{}{}", if k == 0 { 'M' } else { 'L' }, Px((x + r * a.cos(), y - r * a.sin())))?;
+                }
+                out.write_str(r#"Z"/>"#)
+            }
+            Mark::Evaluated(t) => write!(
+                out,
+                r#"<circle class="evaluated-mark" cx="{x:.1}" cy="{y:.1}" r="{:.1}" fill="{}"/>"#,
+                CANDIDATE_RADIUS + CANDIDATE_RADIUS_GAIN * t,
+                ramp(t)
+            ),
+            Mark::Pruned => write!(out, r#"<circle class="pruned-mark" cx="{x:.1}" cy="{y:.1}" r="5.5"/>"#),
+            Mark::Unreachable => {
+                write!(out, r#"<path class="unreachable-mark" d="M{}l8,8m0,-8l-8,8"/>"#, Px((x - 4.0, y - 4.0)))
+            }
+            Mark::Target(r) => write!(out, r#"<circle class="target-mark" cx="{x:.1}" cy="{y:.1}" r="{r}"/>"#),
+            Mark::Robot(yaw) => {
+                let yaw = if yaw.is_finite() { yaw } else { 0.0 };
+                // Pixel y grows downwards: heading (cos, sin) is (cos, -sin).
+                let at = |r: f64, a: f64| Px((x + r * (yaw + a).cos(), y - r * (yaw + a).sin()));
+                let back = 2.4;
+                write!(
+                    out,
+                    r#"<path class="robot-mark" d="M{}L{}L{}L{}Z"/>"#,
+                    at(11.0, 0.0),
+                    at(8.0, back),
+                    at(3.0, std::f64::consts::PI),
+                    at(8.0, -back)
+                )
+            }
+        }
+    }
+}
+
+/// One line of the key-number box.
+enum NumberLine {
+    /// A bold line.
+    Heading(String),
+    /// A grey note.
+    Note(String),
+    /// A label on the left, its value on the right.
+    Value(String, String),
+}
+
+/// Where the parts go, pixels.
+struct Layout {
+    frame: Frame,
+    panel_x: f64,
+    legend_y: f64,
+    legend_height: f64,
+    numbers_y: f64,
+    numbers_height: f64,
+    width: f64,
+    height: f64,
+}
+
+impl Layout {
+    /// The map area fitted to `points` and the panel beside it, for a
+    /// legend of `legend_rows` rows and `number_lines` key-number lines.
+    fn new(options: &RenderOptions, points: impl Iterator<Item = Xy>, legend_rows: usize, number_lines: usize) -> Self {
+        let top = MARGIN + if options.title.is_some() { TITLE_HEIGHT } else { 0.0 };
+        let side = f64::from(options.max_side_px.clamp(200, 16384));
+        let frame = Frame::fit(points, side, MARGIN, top);
+        let panel_x = frame.left + frame.width + PANEL_GAP;
+        // One row more than the marks: the reward ramp.
+        let legend_height = BOX_HEADING + LEGEND_ROW * (legend_rows as f64 + 1.0);
+        let numbers_y = top + legend_height + BOX_GAP;
+        let numbers_height = BOX_HEADING + NUMBER_LINE * number_lines as f64;
+        let width = panel_x + PANEL_WIDTH + MARGIN;
+        let height = (frame.top + frame.height).max(numbers_y + numbers_height) + MARGIN;
+        Self { frame, panel_x, legend_y: top, legend_height, numbers_y, numbers_height, width, height }
+    }
+}
+
+/// Every map-frame point the map area must show: the grid's corners, the
+/// keyframes, the candidates and the path.
+fn extent_points<'a>(
+    grid: &Grid,
+    poses: &'a HashMap<u64, Pose>,
+    response: &'a proto::ComputeTargetResponse,
+) -> impl Iterator<Item = Xy> + 'a {
+    let keyframes = poses.values().map(|p| (p.x, p.y));
+    let candidates = response.candidates.iter().filter_map(|c| pose2d_point(c.representative_pose.as_ref()));
+    let path = response.path.iter().map(|p| (p.x, p.y)).filter(|p| p.0.is_finite() && p.1.is_finite());
+    grid.corners().into_iter().chain(keyframes).chain(candidates).chain(path)
+}
+
+/// The target τ*, if the response has one.
+fn target(response: &proto::ComputeTargetResponse) -> Option<&proto::Candidate> {
+    match &response.outcome {
+        Some(Outcome::Target(t)) => Some(t),
+        _ => None,
+    }
+}
+
+/// The legend rows: a mark and what it means.
+fn legend_rows(occupied_threshold: u8) -> Vec<(Mark, String)> {
+    let occupied = format!("occupied (≥ {occupied_threshold} %)");
+    let rows = [
+        (Mark::Swatch("unknown"), "unknown space"),
+        (Mark::Swatch("free"), "free space"),
+        (Mark::Swatch("occupied"), occupied.as_str()),
+        (Mark::Line("odometry"), "odometry edge"),
+        (Mark::Line("loop-closure"), "loop-closure edge"),
+        (Mark::Keyframe, "keyframe"),
+        (Mark::Lighthouse, "lighthouse L_i"),
+        (Mark::Robot(0.0), "robot v_r"),
+        (Mark::Evaluated(0.6), "candidate τ, evaluated by A*"),
+        (Mark::Pruned, "candidate pruned (R_ub < R(τ*))"),
+        (Mark::Unreachable, "candidate unreachable"),
+        (Mark::Target(7.0), "target τ*"),
+        (Mark::Path, "A* path from the robot to τ*"),
+    ];
+    rows.into_iter().map(|(mark, label)| (mark, label.to_owned())).collect()
+}
+
+/// The key numbers of τ* (or why there is none) and the statistics.
+fn number_lines(response: &proto::ComputeTargetResponse, delta_u_unit: &str) -> Vec<NumberLine> {
+    use NumberLine::{Heading, Note, Value};
+    let value = |label: &str, v: String| Value(label.to_owned(), v);
+    let mut lines = Vec::new();
+    match (target(response), &response.outcome) {
+        (Some(t), _) => {
+            lines.push(Heading(format!("Target τ* = candidate #{}", t.index)));
+            lines.push(Note(source(t)));
+            lines.push(value("l_M  map distance", number(t.map_distance, 2, " m")));
+            lines.push(value("l_G  graph distance", number(Some(t.graph_distance), 2, " m")));
+            lines.push(value("d  Euclidean distance", number(Some(t.euclidean_distance), 2, " m")));
+            lines.push(value("ΔU  uncertainty reduction", number(t.uncertainty_reduction, 3, delta_u_unit)));
+            lines.push(value("P_LC  loop closure prob.", number(t.loop_closure_probability, 3, "")));
+            lines.push(value("R  reward", number(t.reward, 3, "")));
+        }
+        (None, Some(Outcome::NoTargetReason(r))) => {
+            lines.push(Heading("No target τ*".to_owned()));
+            lines.push(Note(no_target_reason(*r).to_owned()));
+        }
+        (None, _) => {
+            lines.push(Heading("No target τ*".to_owned()));
+            lines.push(Note("the response has no outcome".to_owned()));
+        }
+    }
+    let count = |class: &str| response.candidates.iter().filter(|c| status_class(c) == class).count();
+    let stats = response.statistics.unwrap_or_default();
+    lines.push(Heading("Statistics".to_owned()));
+    lines.push(value("candidates N_τ", stats.candidate_count.to_string()));
+    for class in ["evaluated", "pruned", "unreachable"] {
+        lines.push(value(&format!("{class} candidates"), count(class).to_string()));
+    }
+    lines.push(value("A* calls", stats.astar_calls.to_string()));
+    lines.push(value("cells expanded", stats.cells_expanded.to_string()));
+    lines.push(value("compute time", number(Some(stats.compute_seconds * 1e3), 1, " ms")));
+    lines
+}
+
+/// Everything drawn, prepared.
+struct Scene<'a> {
+    response: &'a proto::ComputeTargetResponse,
+    options: &'a RenderOptions,
+    graph: &'a proto::PoseGraph,
+    lighthouses: &'a [proto::Lighthouse],
+    grid: Grid<'a>,
+    /// Poses of the keyframes with a finite position, by id.
+    poses: HashMap<u64, Pose>,
+    /// The robot's keyframe id and pose.
+    robot: Option<(u64, Pose)>,
+    rewards: Option<RewardScale>,
+    /// Unit of `ΔU`: metres for the distance metric, none (a ratio) for
+    /// neighbor D-optimality.
+    delta_u_unit: &'static str,
+    legend: Vec<(Mark, String)>,
+    numbers: Vec<NumberLine>,
+    layout: Layout,
+}
+
+impl<'a> Scene<'a> {
+    fn new(
+        request: &'a proto::ComputeTargetRequest,
+        response: &'a proto::ComputeTargetResponse,
+        options: &'a RenderOptions,
+        graph: &'a proto::PoseGraph,
+        grid: Grid<'a>,
+    ) -> Self {
+        let poses: HashMap<u64, Pose> =
+            graph.keyframes.iter().filter_map(|k| Some((k.id, keyframe_pose(k)?))).collect();
+        let robot = graph
+            .robot_keyframe_id
+            .and_then(|id| Some((id, *poses.get(&id)?)))
+            .or_else(|| graph.keyframes.last().and_then(|k| Some((k.id, keyframe_pose(k)?))));
+        let metric = request.parameters.map(|p| p.metric());
+        let delta_u_unit = if metric == Some(proto::UncertaintyMetric::NeighborDOpt) { "" } else { " m" };
+        let rewards = RewardScale::of(&response.candidates);
+        let legend = legend_rows(grid.occupied_threshold);
+        let numbers = number_lines(response, delta_u_unit);
+        let layout = Layout::new(options, extent_points(&grid, &poses, response), legend.len(), numbers.len());
+        Self {
+            response,
+            options,
+            graph,
+            lighthouses: &request.lighthouses,
+            grid,
+            poses,
+            robot,
+            rewards,
+            delta_u_unit,
+            legend,
+            numbers,
+            layout,
+        }
+    }
+
+    /// The target τ*, if the response has one.
+    fn target(&self) -> Option<&'a proto::Candidate> {
+        target(self.response)
+    }
+
+    /// Writes the whole document.
+    fn write(&self, out: &mut String) -> fmt::Result {
+        self.write_header(out)?;
+        self.write_map(out)?;
+        self.write_edges(out)?;
+        self.write_keyframes(out)?;
+        self.write_path(out)?;
+        self.write_lighthouses(out)?;
+        self.write_candidates(out)?;
+        self.write_target(out)?;
+        self.write_robot(out)?;
+        self.write_legend(out)?;
+        self.write_numbers(out)?;
+        out.write_str("</svg>\n")
+    }
+
+    fn write_header(&self, out: &mut String) -> fmt::Result {
+        let Layout { width, height, .. } = self.layout;
+        let title = self.options.title.as_deref().unwrap_or("Active loop closure decision");
+        writeln!(out, r#"<?xml version="1.0" encoding="UTF-8" standalone="no"?>"#)?;
+        writeln!(
+            out,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" version="1.1" width="{width:.0}" height="{height:.0}" viewBox="0 0 {width:.0} {height:.0}">"#
+        )?;
+        writeln!(out, "<title>{}</title>", Esc(title))?;
+        writeln!(out, "<style type=\"text/css\"><![CDATA[\n{STYLE}]]></style>")?;
+        out.write_str(r#"<defs><linearGradient id="reward-ramp">"#)?;
+        for k in 0..RAMP.len() {
+            let t = k as f64 / (RAMP.len() - 1) as f64;
+            write!(out, r#"<stop offset="{t}" stop-color="{}"/>"#, ramp(t))?;
+        }
+        writeln!(out, "</linearGradient></defs>")?;
+        writeln!(out, r##"<rect width="100%" height="100%" fill="#fff"/>"##)?;
+        if let Some(heading) = &self.options.title {
+            writeln!(out, r#"<text class="heading" x="{MARGIN}" y="{:.1}">{}</text>"#, MARGIN + 18.0, Esc(heading))?;
+        }
+        Ok(())
+    }
+
+    /// The grid, in cell units: the unknown background, then the free and
+    /// the occupied runs.
+    fn write_map(&self, out: &mut String) -> fmt::Result {
+        let g = &self.grid;
+        let m = self.layout.frame.grid_matrix((g.origin.x, g.origin.y, g.origin.yaw), g.resolution);
+        writeln!(out, r#"<g id="map" transform="matrix({} {} {} {} {} {})">"#, m[0], m[1], m[2], m[3], m[4], m[5])?;
+        writeln!(out, r#"<rect class="unknown" width="{}" height="{}"/>"#, g.width, g.height)?;
+        for (class, cell) in [("free", Cell::Free), ("occupied", Cell::Occupied)] {
+            writeln!(out, r#"<g class="{class}" shape-rendering="crispEdges">"#)?;
+            write_runs(out, g, cell)?;
+            writeln!(out, "</g>")?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    /// The odometry and the loop-closure edges, one path per kind.
+    fn write_edges(&self, out: &mut String) -> fmt::Result {
+        let kinds = [
+            ("odometry-edges", "odometry", proto::EdgeKind::Odometry),
+            ("loop-closure-edges", "loop-closure", proto::EdgeKind::LoopClosure),
+        ];
+        for (id, class, kind) in kinds {
+            let d = self.edge_path(kind)?;
+            write_group(out, id, class, &d, |out, d| write!(out, r#"<path d="{d}"/>"#))?;
+        }
+        Ok(())
+    }
+
+    /// Path data of the edges of `kind`: an edge that starts where the
+    /// previous one ended continues its subpath.
+    fn edge_path(&self, kind: proto::EdgeKind) -> Result<String, fmt::Error> {
+        let frame = &self.layout.frame;
+        let at = |id: u64| self.poses.get(&id).and_then(|p| frame.px((p.x, p.y)));
+        let mut d = String::new();
+        let mut last = None;
+        for e in self.graph.edges.iter().filter(|e| e.kind == kind as i32) {
+            let (Some(from), Some(to)) = (at(e.from_id), at(e.to_id)) else { continue };
+            if last != Some(e.from_id) {
+                write!(d, "M{}", Px(from))?;
+            }
+            write!(d, "L{}", Px(to))?;
+            last = Some(e.to_id);
+        }
+        Ok(d)
+    }
+
+    /// A dot per keyframe.
+    fn write_keyframes(&self, out: &mut String) -> fmt::Result {
+        let mut d = String::new();
+        for p in self.graph.keyframes.iter().filter_map(keyframe_pose) {
+            if let Some(at) = self.layout.frame.px((p.x, p.y)) {
+                write!(d, "M{}h0", Px(at))?;
+            }
+        }
+        write_group(out, "keyframes", "keyframe", &d, |out, d| write!(out, r#"<path d="{d}"/>"#))
+    }
+
+    /// The A* path from the robot to τ*.
+    fn write_path(&self, out: &mut String) -> fmt::Result {
+        let mut points = String::new();
+        for p in &self.response.path {
+            if let Some(at) = self.layout.frame.px((p.x, p.y)) {
+                write!(points, "{}{}", if points.is_empty() { "" } else { " " }, Px(at))?;
+            }
+        }
+        write_group(out, "path", "path-mark", &points, |out, p| write!(out, r#"<polyline points="{p}"/>"#))
+    }
+
+    fn write_lighthouses(&self, out: &mut String) -> fmt::Result {
+        writeln!(out, r#"<g id="lighthouses">"#)?;
+        for l in self.lighthouses {
+            let found: Vec<&Pose> = l.keyframe_ids.iter().filter_map(|id| self.poses.get(id)).collect();
+            let n = found.len() as f64;
+            let mean = (found.iter().map(|p| p.x).sum::<f64>() / n, found.iter().map(|p| p.y).sum::<f64>() / n);
+            let Some(at) = self.layout.frame.px(mean) else { continue };
+            write!(out, r#"<g class="lighthouse" data-id="{}"><title>lighthouse L{}: keyframes "#, l.id, l.id)?;
+            write_list(out, &l.keyframe_ids)?;
+            out.write_str("</title>")?;
+            Mark::Lighthouse.write(out, at)?;
+            // Upper right, clear of a target ring around the same spot.
+            writeln!(out, r#"<text class="label" x="{:.1}" y="{:.1}">L{}</text></g>"#, at.0 + 12.0, at.1 - 12.0, l.id)?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    fn write_candidates(&self, out: &mut String) -> fmt::Result {
+        writeln!(out, r#"<g id="candidates">"#)?;
+        for c in &self.response.candidates {
+            let class = status_class(c);
+            write!(out, r#"<g class="candidate {class}" data-index="{}"{}>"#, c.index, Position(c))?;
+            write!(out, "<title>")?;
+            self.write_tooltip(out, c, class)?;
+            write!(out, "</title>")?;
+            if let Some(at) = pose2d_point(c.representative_pose.as_ref()).and_then(|p| self.layout.frame.px(p)) {
+                let mark = match class {
+                    "evaluated" => Mark::Evaluated(RewardScale::normalise(self.rewards, c.reward)),
+                    "unreachable" => Mark::Unreachable,
+                    _ => Mark::Pruned,
+                };
+                mark.write(out, at)?;
+            }
+            writeln!(out, "</g>")?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    /// A candidate's tooltip text (escaped by construction: only numbers
+    /// and fixed words).
+    fn write_tooltip(&self, out: &mut String, c: &proto::Candidate, class: &str) -> fmt::Result {
+        let u = self.delta_u_unit;
+        writeln!(out, "candidate #{} ({class}), {}", c.index, source(c))?;
+        writeln!(
+            out,
+            "representative keyframe {}, {} members",
+            c.representative_keyframe_id,
+            // The full count: the ids listed may be capped by the server.
+            (c.member_count as usize).max(c.member_keyframe_ids.len())
+        )?;
+        writeln!(
+            out,
+            "l_M = {}, l_G = {}, d = {}",
+            number(c.map_distance, 2, " m"),
+            number(Some(c.graph_distance), 2, " m"),
+            number(Some(c.euclidean_distance), 2, " m")
+        )?;
+        writeln!(
+            out,
+            "P_LC = {}, ΔU = {}",
+            number(c.loop_closure_probability, 3, ""),
+            number(c.uncertainty_reduction, 3, u)
+        )?;
+        write!(out, "R = {}, R_ub = {}", number(c.reward, 3, ""), number(Some(c.reward_upper_bound), 3, ""))
+    }
+
+    fn write_target(&self, out: &mut String) -> fmt::Result {
+        let Some(t) = self.target() else { return writeln!(out, r#"<g id="target"/>"#) };
+        write!(
+            out,
+            r#"<g id="target" data-index="{}"{}><title>target τ*: candidate #{}</title>"#,
+            t.index,
+            Position(t),
+            t.index
+        )?;
+        if let Some(at) = pose2d_point(t.representative_pose.as_ref()).and_then(|p| self.layout.frame.px(p)) {
+            Mark::Target(TARGET_RADIUS).write(out, at)?;
+            // Upper left: a lighthouse's label goes upper right.
+            let label = (at.0 - TARGET_RADIUS * 0.8, at.1 - TARGET_RADIUS * 0.8);
+            write!(out, r#"<text class="label end" x="{:.1}" y="{:.1}">τ*</text>"#, label.0, label.1)?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    fn write_robot(&self, out: &mut String) -> fmt::Result {
+        let Some((id, pose)) = self.robot else { return writeln!(out, r#"<g id="robot"/>"#) };
+        write!(out, r#"<g id="robot" data-id="{id}"><title>robot v_r: keyframe {id}</title>"#)?;
+        if let Some(at) = self.layout.frame.px((pose.x, pose.y)) {
+            Mark::Robot(pose.yaw).write(out, at)?;
+            write!(out, r#"<text class="label" x="{:.1}" y="{:.1}">robot</text>"#, at.0 + 10.0, at.1 + 16.0)?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    fn write_legend(&self, out: &mut String) -> fmt::Result {
+        let l = &self.layout;
+        writeln!(out, r#"<g id="legend" transform="translate({:.1} {:.1})">"#, l.panel_x, l.legend_y)?;
+        write_box(out, "Legend", l.legend_height)?;
+        let mut y = BOX_HEADING + LEGEND_ROW / 2.0;
+        for (mark, label) in &self.legend {
+            mark.write(out, (24.0, y))?;
+            writeln!(out, r#"<text x="48" y="{:.1}">{}</text>"#, y + 4.5, Esc(label))?;
+            y += LEGEND_ROW;
+        }
+        // The reward ramp of the evaluated candidates, with its range.
+        let (low, high) = self.rewards.map_or((None, None), |s| (Some(s.min), Some(s.max)));
+        writeln!(
+            out,
+            r#"<rect x="14" y="{:.1}" width="60" height="10" fill="url(#reward-ramp)" class="swatch"/><text x="82" y="{:.1}" class="note">colour, size: R from {} to {}</text>"#,
+            y - 5.0,
+            y + 4.0,
+            number(low, 2, ""),
+            number(high, 2, "")
+        )?;
+        writeln!(out, "</g>")
+    }
+
+    fn write_numbers(&self, out: &mut String) -> fmt::Result {
+        let l = &self.layout;
+        writeln!(out, r#"<g id="key-numbers" transform="translate({:.1} {:.1})">"#, l.panel_x, l.numbers_y)?;
+        write_box(out, "Key numbers", l.numbers_height)?;
+        let mut y = BOX_HEADING + NUMBER_LINE * 0.7;
+        for line in &self.numbers {
+            match line {
+                NumberLine::Heading(s) => {
+                    writeln!(out, r#"<text class="box-heading" x="12" y="{y:.1}">{}</text>"#, Esc(s))?
+                }
+                NumberLine::Note(s) => writeln!(out, r#"<text class="note" x="12" y="{y:.1}">{}</text>"#, Esc(s))?,
+                NumberLine::Value(label, value) => writeln!(
+                    out,
+                    r#"<text x="12" y="{y:.1}">{}</text><text class="end" x="{:.1}" y="{y:.1}">{}</text>"#,
+                    Esc(label),
+                    PANEL_WIDTH - 12.0,
+                    Esc(value)
+                )?,
+            }
+            y += NUMBER_LINE;
+        }
+        writeln!(out, "</g>")
+    }
+}
+
+/// `data-x` and `data-y` of a candidate's representative pose, metres, when
+/// finite.
+struct Position<'a>(&'a proto::Candidate);
+
+impl Display for Position<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match pose2d_point(self.0.representative_pose.as_ref()) {
+            Some((x, y)) => write!(f, r#" data-x="{x:.3}" data-y="{y:.3}""#),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Where a candidate comes from, in words.
+fn source(c: &proto::Candidate) -> String {
+    match c.source {
+        Some(proto::candidate::Source::LighthouseId(id)) => format!("from lighthouse L{id}"),
+        Some(proto::candidate::Source::KeyframeCluster(k)) => {
+            format!("from the keyframe cluster of seed {}", k.seed_keyframe_id)
+        }
+        None => "of unknown source".to_owned(),
+    }
+}
+
+/// Why there is no target, in words.
+fn no_target_reason(reason: i32) -> &'static str {
+    match proto::NoTargetReason::try_from(reason) {
+        Ok(proto::NoTargetReason::NoCandidates) => "NO_CANDIDATES: Alg. 1 built no candidate",
+        Ok(proto::NoTargetReason::NoneReachable) => "NONE_REACHABLE: A* reaches no candidate",
+        Ok(proto::NoTargetReason::RobotBlocked) => "ROBOT_BLOCKED: the robot's cell is blocked",
+        _ => "unspecified reason",
+    }
+}
+
+/// A `<g id class>` around the element `inner` writes from `content`, the
+/// group left empty when `content` is.
+fn write_group(
+    out: &mut String,
+    id: &str,
+    class: &str,
+    content: &str,
+    inner: impl FnOnce(&mut String, &str) -> fmt::Result,
+) -> fmt::Result {
+    write!(out, r#"<g id="{id}" class="{class}">"#)?;
+    if !content.is_empty() {
+        inner(out, content)?;
+    }
+    writeln!(out, "</g>")
+}
+
+/// A panel box `height` pixels high with a bold heading.
+fn write_box(out: &mut String, heading: &str, height: f64) -> fmt::Result {
+    writeln!(out, r#"<rect class="box" width="{PANEL_WIDTH}" height="{height:.1}" rx="4"/>"#)?;
+    writeln!(out, r#"<text class="box-heading" x="12" y="20">{heading}</text>"#)
+}
+
+/// Ids separated by commas, at most 20 of them.
+fn write_list(out: &mut String, ids: &[u64]) -> fmt::Result {
+    for (k, id) in ids.iter().take(20).enumerate() {
+        write!(out, "{}{id}", if k == 0 { "" } else { ", " })?;
+    }
+    if ids.len() > 20 {
+        write!(out, ", … ({} in all)", ids.len())?;
+    }
+    Ok(())
+}
+
+/// An open run of equal cells: columns `start..end` from row `row` on.
+#[derive(Clone, Copy)]
+struct Run {
+    start: usize,
+    end: usize,
+    row: usize,
+}
+
+/// The cells of `grid` drawn as `kind`, as `<rect>`s in cell units: one per
+/// horizontal run of such cells, and a run repeated unchanged on the
+/// following rows is one rectangle over all of them.
+fn write_runs(out: &mut String, grid: &Grid, kind: Cell) -> fmt::Result {
+    let emit = |out: &mut String, r: Run, row_end: usize| {
+        writeln!(
+            out,
+            r#"<rect x="{}" y="{}" width="{}" height="{}"/>"#,
+            r.start,
+            r.row,
+            r.end - r.start,
+            row_end - r.row
+        )
+    };
+    // Open runs, sorted by start and disjoint, as the runs of a row are.
+    let mut open: Vec<Run> = Vec::new();
+    let mut next: Vec<Run> = Vec::new();
+    for (j, row) in grid.cells.chunks_exact(grid.width).enumerate() {
+        let mut k = 0;
+        for (start, end) in row_runs(row, |b| grid.cell(b) == kind) {
+            // Open runs starting left of this one cannot continue: the
+            // rest of this row starts further right.
+            while k < open.len() && open[k].start < start {
+                emit(out, open[k], j)?;
+                k += 1;
+            }
+            if k < open.len() && open[k].start == start {
+                if open[k].end == end {
+                    next.push(open[k]);
+                    k += 1;
+                    continue;
+                }
+                emit(out, open[k], j)?;
+                k += 1;
+            }
+            next.push(Run { start, end, row: j });
+        }
+        for &r in &open[k..] {
+            emit(out, r, j)?;
+        }
+        std::mem::swap(&mut open, &mut next);
+        next.clear();
+    }
+    for &r in &open {
+        emit(out, r, grid.height)?;
+    }
+    Ok(())
+}
+
+/// The maximal runs `start..end` of a row's cells for which `is` holds.
+fn row_runs(row: &[u8], is: impl Fn(u8) -> bool) -> impl Iterator<Item = (usize, usize)> {
+    let mut i = 0;
+    std::iter::from_fn(move || {
+        while i < row.len() && !is(row[i]) {
+            i += 1;
+        }
+        let start = i;
+        while i < row.len() && is(row[i]) {
+            i += 1;
+        }
+        (start < i).then_some((start, i))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn escapes_markup_and_drops_forbidden_characters() {
+        assert_eq!(Esc("a<&>\"'\u{1}\u{fffe}\tb").to_string(), "a&lt;&amp;&gt;&quot;&apos;\tb");
+    }
+
+    #[test]
+    fn ramp_ends_at_its_stops() {
+        assert_eq!(ramp(0.0), "#fed976");
+        assert_eq!(ramp(1.0), "#bd0026");
+        assert_eq!(ramp(f64::NAN), "#fed976");
+    }
+
+    #[test]
+    fn runs_merge_rows_that_repeat() {
+        // 3 × 3: an occupied column, then a row fully occupied.
+        let data = vec![100, 0, 0, 100, 0, 0, 100, 100, 100];
+        let map = proto::OccupancyGrid { resolution: 1.0, origin: None, width: 3, height: 3, data };
+        let grid = Grid::new(&map, 65).unwrap();
+        let mut out = String::new();
+        write_runs(&mut out, &grid, Cell::Occupied).unwrap();
+        assert_eq!(
+            out,
+            "<rect x=\"0\" y=\"0\" width=\"1\" height=\"2\"/>\n<rect x=\"0\" y=\"2\" width=\"3\" height=\"1\"/>\n"
+        );
+    }
+}

@@ -1,0 +1,443 @@
+//! The SVG drawing of a decision (`alc::render`): its structure on real
+//! scenarios, its size on a large map, and its robustness to bad input.
+
+use alc_wire::{self as proto, compute_target_response::Outcome};
+use alc_cli::render::{RenderError, RenderOptions, render_svg};
+use proptest::prelude::*;
+use roxmltree::{Document, Node};
+use std::path::Path;
+
+/// Every id the module documents.
+const IDS: [&str; 11] = [
+    "map",
+    "odometry-edges",
+    "loop-closure-edges",
+    "keyframes",
+    "path",
+    "lighthouses",
+    "candidates",
+    "target",
+    "robot",
+    "legend",
+    "key-numbers",
+];
+
+/// The response the service gives `request`, computed in-process.
+fn plan(request: &proto::ComputeTargetRequest) -> proto::ComputeTargetResponse {
+    let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
+    let decision = alc_core::planner::compute_target(&problem).expect("planned");
+    alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap()
+}
+
+/// Writes `svg` to `$ALC_RENDER_DIR/name` when that variable is set, to
+/// look at the pictures.
+fn keep(name: &str, svg: &str) {
+    if let Some(dir) = std::env::var_os("ALC_RENDER_DIR") {
+        std::fs::write(Path::new(&dir).join(name), svg).expect("write the SVG");
+    }
+}
+
+/// Parses `svg`, checks it is an SVG document with every documented id, and
+/// returns it.
+fn parse(svg: &str) -> Document<'_> {
+    let doc = Document::parse(svg).unwrap_or_else(|e| panic!("not well-formed XML: {e}"));
+    let root = doc.root_element();
+    assert_eq!(root.tag_name().name(), "svg");
+    assert_eq!(root.tag_name().namespace(), Some("http://www.w3.org/2000/svg"));
+    for attribute in ["width", "height", "viewBox"] {
+        assert!(root.attribute(attribute).is_some(), "the svg element has no {attribute}");
+    }
+    for id in IDS {
+        assert!(by_id(&doc, id).is_some(), "no element with id {id}");
+    }
+    assert!(!svg.contains("NaN") && !svg.contains("inf"), "a non-finite number was written");
+    doc
+}
+
+fn by_id<'a, 'i>(doc: &'a Document<'i>, id: &str) -> Option<Node<'a, 'i>> {
+    doc.descendants().find(|n| n.attribute("id") == Some(id))
+}
+
+fn has_class(node: &Node, class: &str) -> bool {
+    node.attribute("class").is_some_and(|c| c.split_whitespace().any(|c| c == class))
+}
+
+/// The candidate elements, in document order.
+fn candidate_nodes<'a, 'i>(doc: &'a Document<'i>) -> Vec<Node<'a, 'i>> {
+    doc.descendants().filter(|n| has_class(n, "candidate")).collect()
+}
+
+/// All text under `node`.
+fn text_of(node: Node) -> String {
+    node.descendants().filter(|n| n.is_text()).filter_map(|n| n.text()).collect::<Vec<_>>().join(" ")
+}
+
+fn number(node: &Node, attribute: &str) -> f64 {
+    node.attribute(attribute)
+        .unwrap_or_else(|| panic!("no {attribute}"))
+        .parse()
+        .unwrap_or_else(|e| panic!("{attribute}: {e}"))
+}
+
+/// The map's `matrix(a b c d e f)`: grid cells to pixels.
+fn map_matrix(doc: &Document) -> [f64; 6] {
+    let transform = by_id(doc, "map").unwrap().attribute("transform").expect("the map has a transform");
+    let inner = transform.strip_prefix("matrix(").and_then(|t| t.strip_suffix(')')).expect("a matrix transform");
+    let v: Vec<f64> = inner.split_whitespace().map(|v| v.parse().expect("a number")).collect();
+    v.try_into().expect("six numbers")
+}
+
+/// Pixel position of map-frame point `(x, y)` in the picture of `map`.
+fn to_px(doc: &Document, map: &proto::OccupancyGrid, (x, y): (f64, f64)) -> (f64, f64) {
+    let [a, b, c, d, e, f] = map_matrix(doc);
+    let o = map.origin.unwrap_or_default();
+    let (s, co) = o.yaw.sin_cos();
+    let (dx, dy) = (x - o.x, y - o.y);
+    let (i, j) = ((co * dx + s * dy) / map.resolution, (-s * dx + co * dy) / map.resolution);
+    (a * i + c * j + e, b * i + d * j + f)
+}
+
+fn assert_near(actual: (f64, f64), expected: (f64, f64), what: &str) {
+    let error = (actual.0 - expected.0).hypot(actual.1 - expected.1);
+    assert!(error < 0.2, "{what}: at {actual:?}, expected {expected:?}");
+}
+
+/// The points of the `<polyline>` in the `path` group.
+fn path_points(doc: &Document) -> Vec<(f64, f64)> {
+    let group = by_id(doc, "path").unwrap();
+    let Some(polyline) = group.children().find(|n| n.has_tag_name("polyline")) else { return vec![] };
+    polyline
+        .attribute("points")
+        .unwrap()
+        .split_whitespace()
+        .map(|p| {
+            let (x, y) = p.split_once(',').expect("x,y");
+            (x.parse().unwrap(), y.parse().unwrap())
+        })
+        .collect()
+}
+
+fn status_class(c: &proto::Candidate) -> &'static str {
+    match c.status() {
+        proto::CandidateStatus::Evaluated => "evaluated",
+        proto::CandidateStatus::Pruned => "pruned",
+        proto::CandidateStatus::Unreachable => "unreachable",
+        proto::CandidateStatus::Unspecified => "unspecified",
+    }
+}
+
+#[test]
+fn fig1_picture_shows_the_decision() {
+    let request = alc_scenarios::fig1_loop();
+    let response = plan(&request);
+    let options = RenderOptions { title: Some("Fig. 1 loop".to_owned()), ..Default::default() };
+    let svg = render_svg(&request, &response, &options).expect("rendered");
+    keep("fig1.svg", &svg);
+    eprintln!("fig1: {} bytes, {} candidates", svg.len(), response.candidates.len());
+    let doc = parse(&svg);
+    let map = request.map.as_ref().unwrap();
+    let graph = request.graph.as_ref().unwrap();
+
+    // Candidates: one element each, in order, with their status.
+    let nodes = candidate_nodes(&doc);
+    assert_eq!(nodes.len(), response.candidates.len());
+    assert!(!nodes.is_empty(), "fig1 has candidates");
+    for (node, c) in nodes.iter().zip(&response.candidates) {
+        assert_eq!(number(node, "data-index") as u32, c.index);
+        assert!(has_class(node, status_class(c)), "candidate {} is not {}", c.index, status_class(c));
+        let title = node.children().find(|n| n.has_tag_name("title")).expect("a tooltip");
+        assert!(text_of(title).contains(&format!("candidate #{}", c.index)));
+    }
+    let pruned = response.candidates.iter().filter(|c| c.status() == proto::CandidateStatus::Pruned).count();
+    assert_eq!(nodes.iter().filter(|n| has_class(n, "pruned")).count(), pruned);
+
+    // The target, ringed at its position, where the path ends.
+    let Some(Outcome::Target(target)) = &response.outcome else { panic!("fig1 has a target") };
+    let ring_node = by_id(&doc, "target").unwrap();
+    assert_eq!(number(&ring_node, "data-index") as u32, target.index);
+    let pose = target.representative_pose.unwrap();
+    assert!((number(&ring_node, "data-x") - pose.x).abs() < 1e-3);
+    assert!((number(&ring_node, "data-y") - pose.y).abs() < 1e-3);
+    let ring = ring_node.descendants().find(|n| has_class(n, "target-mark")).expect("a ring");
+    let ring_at = (number(&ring, "cx"), number(&ring, "cy"));
+    assert_near(ring_at, to_px(&doc, map, (pose.x, pose.y)), "the target ring");
+    let points = path_points(&doc);
+    assert_eq!(points.len(), response.path.len());
+    assert!(points.len() >= 2);
+    assert_near(*points.last().unwrap(), ring_at, "the end of the path");
+    let robot = graph.keyframes.iter().find(|k| Some(k.id) == graph.robot_keyframe_id).unwrap();
+    let Some(proto::keyframe::Pose::Planar(r)) = robot.pose else { panic!("planar") };
+    let start = to_px(&doc, map, (r.x, r.y));
+    assert!((points[0].0 - start.0).hypot(points[0].1 - start.1) < 10.0, "the path starts at the robot");
+    assert_eq!(number(&by_id(&doc, "robot").unwrap(), "data-id") as u64, robot.id);
+
+    // The graph: a dot per keyframe, odometry edges, no loop closure.
+    let dots = by_id(&doc, "keyframes").unwrap().first_element_child().unwrap();
+    assert_eq!(dots.attribute("d").unwrap().matches('M').count(), graph.keyframes.len());
+    assert!(by_id(&doc, "odometry-edges").unwrap().has_children());
+    assert!(!by_id(&doc, "loop-closure-edges").unwrap().has_children());
+
+    // North up: the map's y axis runs up the page.
+    let [_, _, _, d, _, _] = map_matrix(&doc);
+    assert!(d < 0.0);
+
+    // The key numbers and the legend.
+    let numbers = text_of(by_id(&doc, "key-numbers").unwrap());
+    let reward = target.reward.expect("the target has a reward");
+    assert!(numbers.contains(&format!("{reward:.3}")), "no reward in {numbers}");
+    assert!(numbers.contains(&format!("{:.2} m", target.map_distance.unwrap())), "no l_M in {numbers}");
+    assert!(numbers.contains(&format!("{:.2} m", target.graph_distance)), "no l_G in {numbers}");
+    for symbol in ["l_M", "l_G", "ΔU", "P_LC", "R ", "A* calls"] {
+        assert!(numbers.contains(symbol), "no {symbol} in {numbers}");
+    }
+    let legend = by_id(&doc, "legend").unwrap();
+    assert!(legend.descendants().filter(|n| n.has_tag_name("text")).count() >= 12);
+    assert!(text_of(legend).contains("pruned"));
+    let title = doc.root_element().first_element_child().unwrap();
+    assert_eq!(text_of(title), "Fig. 1 loop");
+}
+
+#[test]
+fn no_target_is_explained() {
+    let mut request = alc_scenarios::fig1_loop();
+    request.parameters = Some(proto::PlannerParameters { min_graph_distance: Some(1e6), ..Default::default() });
+    let response = plan(&request);
+    assert!(matches!(response.outcome, Some(Outcome::NoTargetReason(_))));
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    let doc = parse(&svg);
+    assert!(text_of(by_id(&doc, "key-numbers").unwrap()).contains("NO_CANDIDATES"));
+    assert!(!by_id(&doc, "target").unwrap().has_children());
+    assert!(path_points(&doc).is_empty());
+    assert!(candidate_nodes(&doc).is_empty());
+}
+
+#[test]
+fn warehouse_picture_stays_small() {
+    use alc_scenarios::exploration::{Exploration, ExplorationConfig};
+    let yaml = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/warehouse.yaml"));
+    let grid = alc_formats::ros_map::read_ros_map(yaml).expect("the warehouse map");
+    let config = ExplorationConfig { target_keyframes: 300, ..Default::default() };
+    let run = Exploration::generate(&grid, &config, 1).expect("an exploration");
+    let request = run.request(alc_formats::grid_to_proto(&grid));
+    let response = plan(&request);
+    let options = RenderOptions { title: Some("warehouse, 300 keyframes".to_owned()), ..Default::default() };
+    let svg = render_svg(&request, &response, &options).expect("rendered");
+    keep("warehouse.svg", &svg);
+    eprintln!("warehouse@300: {} bytes, {} candidates", svg.len(), response.candidates.len());
+    assert!(svg.len() < 3_000_000, "{} bytes", svg.len());
+    let doc = parse(&svg);
+    assert_eq!(candidate_nodes(&doc).len(), response.candidates.len());
+    let graph = request.graph.as_ref().unwrap();
+    let loop_closures = graph.edges.iter().filter(|e| e.kind() == proto::EdgeKind::LoopClosure).count();
+    assert_eq!(by_id(&doc, "loop-closure-edges").unwrap().has_children(), loop_closures > 0);
+    let lighthouses = by_id(&doc, "lighthouses").unwrap().children().filter(|n| has_class(n, "lighthouse")).count();
+    assert_eq!(lighthouses, request.lighthouses.len());
+    // The longer side of the map area is the requested 1200 px.
+    let [a, ..] = map_matrix(&doc);
+    let map = request.map.as_ref().unwrap();
+    let longest = f64::from(map.width.max(map.height)) * a;
+    assert!((longest - 1200.0).abs() < 1.0, "longest side {longest} px");
+}
+
+/// A 2000 × 2000 grid of rooms: runs merged across rows keep it small.
+#[test]
+fn large_structured_map_stays_small() {
+    let n = 2000u32;
+    let data: Vec<u8> = (0..n * n)
+        .map(|k| {
+            let (i, j) = (k % n, k / n);
+            let wall = i % 200 < 3 || j % 250 < 3;
+            let door = (i % 200 > 80 && i % 200 < 120) || (j % 250 > 100 && j % 250 < 150);
+            match (wall && !door, i > 1900) {
+                (_, true) => 255,
+                (true, false) => 100,
+                (false, false) => 0,
+            }
+        })
+        .collect();
+    let map = proto::OccupancyGrid { resolution: 0.05, origin: None, width: n, height: n, data };
+    let request = proto::ComputeTargetRequest { graph: Some(Default::default()), map: Some(map), ..Default::default() };
+    let svg = render_svg(&request, &Default::default(), &RenderOptions::default()).expect("rendered");
+    eprintln!("2000 × 2000 rooms: {} bytes", svg.len());
+    assert!(svg.len() < 500_000, "{} bytes", svg.len());
+    parse(&svg);
+}
+
+#[test]
+fn malformed_requests_are_errors() {
+    let good = alc_scenarios::fig1_loop();
+    let response = plan(&good);
+    let options = RenderOptions::default();
+    let with_map = |f: &dyn Fn(&mut proto::OccupancyGrid)| {
+        let mut r = good.clone();
+        f(r.map.as_mut().unwrap());
+        render_svg(&r, &response, &options)
+    };
+
+    let no_map = proto::ComputeTargetRequest { map: None, ..good.clone() };
+    assert_eq!(render_svg(&no_map, &response, &options), Err(RenderError::MissingMap));
+    let no_graph = proto::ComputeTargetRequest { graph: None, ..good.clone() };
+    assert_eq!(render_svg(&no_graph, &response, &options), Err(RenderError::MissingGraph));
+    assert!(matches!(
+        with_map(&|m| {
+            m.data.pop();
+        }),
+        Err(RenderError::MapSizeMismatch { .. })
+    ));
+    assert!(matches!(with_map(&|m| m.width += 1), Err(RenderError::MapSizeMismatch { .. })));
+    assert!(matches!(
+        with_map(&|m| {
+            m.width = 0;
+            m.data.clear()
+        }),
+        Err(RenderError::EmptyMap { .. })
+    ));
+    for resolution in [0.0, -0.1, f64::NAN, f64::INFINITY, 1e300] {
+        let e = with_map(&|m| m.resolution = resolution).expect_err("a bad resolution");
+        assert!(matches!(e, RenderError::BadResolution { .. }));
+        assert!(e.to_string().starts_with("request.map.resolution"), "{e}");
+    }
+    let bad_origin = with_map(&|m| m.origin = Some(proto::Pose2D { x: f64::NAN, y: 0.0, yaw: 0.0 }));
+    assert!(matches!(bad_origin, Err(RenderError::BadOrigin { .. })));
+    // A width × height that overflows 32 bits is a mismatch, not a panic.
+    let huge = with_map(&|m| {
+        m.width = u32::MAX;
+        m.height = u32::MAX
+    });
+    assert!(matches!(huge, Err(RenderError::MapSizeMismatch { .. })));
+}
+
+#[test]
+fn inconsistent_input_still_gives_valid_svg() {
+    let mut request = alc_scenarios::fig1_loop();
+    let mut response = plan(&request);
+    let graph = request.graph.as_mut().unwrap();
+    graph.keyframes[0].pose = Some(proto::keyframe::Pose::Planar(proto::Pose2D { x: f64::NAN, y: 1.0, yaw: 0.0 }));
+    graph.keyframes[1].pose = None;
+    graph.keyframes[2].pose = Some(proto::keyframe::Pose::Planar(proto::Pose2D { x: 1e300, y: -1e300, yaw: f64::NAN }));
+    graph.keyframes[3].pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+        position: Some(proto::Vector3 { x: 2.0, y: f64::INFINITY, z: 0.0 }),
+        orientation: None,
+    }));
+    graph.edges.push(proto::Edge { from_id: 999, to_id: 1, kind: 2, ..Default::default() });
+    graph.edges.push(proto::Edge { from_id: 1, to_id: 5, kind: 77, ..Default::default() });
+    graph.robot_keyframe_id = Some(123_456);
+    let robot = graph.keyframes.last_mut().unwrap();
+    robot.pose = Some(proto::keyframe::Pose::Planar(proto::Pose2D { x: 1.5, y: 4.0, yaw: f64::INFINITY }));
+    request.lighthouses = vec![
+        proto::Lighthouse { id: 7, keyframe_ids: vec![1, 2] },
+        proto::Lighthouse { id: 8, keyframe_ids: vec![] },
+        proto::Lighthouse { id: 9, keyframe_ids: (0..100).collect() },
+    ];
+    request.traversability = Some(proto::Traversability { occupied_threshold: Some(0), ..Default::default() });
+    request.map.as_mut().unwrap().data[5] = 200;
+    for (k, c) in response.candidates.iter_mut().enumerate() {
+        match k % 4 {
+            0 => c.reward = Some(f64::NAN),
+            1 => c.representative_pose = Some(proto::Pose2D { x: f64::NEG_INFINITY, y: 0.0, yaw: 0.0 }),
+            2 => c.status = 42,
+            _ => c.graph_distance = f64::INFINITY,
+        }
+    }
+    response.path.push(proto::Point2D { x: f64::NAN, y: 2.0 });
+    response.statistics = Some(proto::PlanningStatistics { compute_seconds: f64::NAN, ..Default::default() });
+    for max_side_px in [0, 1, u32::MAX] {
+        let options = RenderOptions { max_side_px, title: None };
+        let svg = render_svg(&request, &response, &options).expect("rendered");
+        let doc = parse(&svg);
+        assert_eq!(candidate_nodes(&doc).len(), response.candidates.len());
+    }
+
+    // A response with nothing in it, and a graph with nothing in it.
+    let empty = proto::ComputeTargetRequest { graph: Some(Default::default()), ..request.clone() };
+    let svg = render_svg(&empty, &Default::default(), &RenderOptions::default()).expect("rendered");
+    let doc = parse(&svg);
+    assert!(text_of(by_id(&doc, "key-numbers").unwrap()).contains("no outcome"));
+    assert!(!by_id(&doc, "robot").unwrap().has_children());
+}
+
+#[test]
+fn spatial_poses_and_a_rotated_map_are_drawn() {
+    let mut request = alc_scenarios::fig1_loop();
+    let graph = request.graph.as_mut().unwrap();
+    for k in &mut graph.keyframes {
+        let Some(proto::keyframe::Pose::Planar(p)) = k.pose else { unreachable!() };
+        let (s, c) = (p.yaw / 2.0).sin_cos();
+        k.pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+            position: Some(proto::Vector3 { x: p.x, y: p.y, z: 0.3 }),
+            orientation: Some(proto::Quaternion { x: 0.0, y: 0.0, z: s, w: c }),
+        }));
+    }
+    let response = plan(&request);
+    request.map.as_mut().unwrap().origin = Some(proto::Pose2D { x: 1.0, y: -2.0, yaw: 0.3 });
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    let doc = parse(&svg);
+    let dots = by_id(&doc, "keyframes").unwrap().first_element_child().unwrap();
+    assert_eq!(dots.attribute("d").unwrap().matches('M').count(), request.graph.unwrap().keyframes.len());
+    // The map's corner (0, 0) is drawn at the origin's pixel position.
+    let [_, b, ..] = map_matrix(&doc);
+    assert!(b < 0.0, "a counter-clockwise map rotation turns the grid's x axis up the page");
+}
+
+#[test]
+fn text_is_escaped() {
+    let request = alc_scenarios::fig1_loop();
+    let response = plan(&request);
+    let title = "a <b> & \"c\" 'd' \u{1}\u{7f} ]]> τ*";
+    let options = RenderOptions { title: Some(title.to_owned()), ..Default::default() };
+    let svg = render_svg(&request, &response, &options).expect("rendered");
+    let doc = parse(&svg);
+    let expected = title.replace('\u{1}', "");
+    assert_eq!(text_of(doc.root_element().first_element_child().unwrap()), expected);
+    let heading = doc.descendants().find(|n| has_class(n, "heading")).expect("a heading");
+    assert_eq!(text_of(heading), expected);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Any grid bytes, sizes, resolutions and poses: an error or a valid
+    /// document, never a panic.
+    #[test]
+    fn never_panics(
+        width in 0u32..12,
+        height in 0u32..12,
+        extra in -1i32..2,
+        resolution in prop_oneof![Just(0.0), Just(f64::NAN), -1.0..200.0f64],
+        yaw in prop_oneof![Just(f64::NAN), -10.0..10.0f64],
+        bytes in proptest::collection::vec(any::<u8>(), 0..200),
+        poses in proptest::collection::vec((any::<f64>(), any::<f64>(), any::<u64>()), 0..8),
+        path in proptest::collection::vec((any::<f64>(), any::<f64>()), 0..5),
+    ) {
+        let cells = (width * height) as i64 + i64::from(extra);
+        let data: Vec<u8> = (0..cells.max(0) as usize).map(|k| bytes.get(k).copied().unwrap_or(0)).collect();
+        let map = proto::OccupancyGrid { resolution, origin: Some(proto::Pose2D { x: 0.0, y: 0.0, yaw }), width, height, data };
+        let keyframes = poses
+            .iter()
+            .map(|&(x, y, id)| proto::Keyframe { id: id % 4, pose: Some(proto::keyframe::Pose::Planar(proto::Pose2D { x, y, yaw })), view_score: x })
+            .collect();
+        let edges = (0..4).map(|k| proto::Edge { from_id: k, to_id: (k + 1) % 4, kind: (k % 3) as i32, ..Default::default() }).collect();
+        let graph = proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(1) };
+        let candidates: Vec<proto::Candidate> = poses
+            .iter()
+            .enumerate()
+            .map(|(k, &(x, y, _))| proto::Candidate {
+                index: k as u32,
+                representative_pose: Some(proto::Pose2D { x, y, yaw }),
+                reward: Some(y),
+                status: k as i32 % 5,
+                ..Default::default()
+            })
+            .collect();
+        let response = proto::ComputeTargetResponse {
+            outcome: candidates.first().cloned().map(Outcome::Target),
+            candidates,
+            path: path.iter().map(|&(x, y)| proto::Point2D { x, y }).collect(),
+            ..Default::default()
+        };
+        let request = proto::ComputeTargetRequest { graph: Some(graph), map: Some(map), ..Default::default() };
+        if let Ok(svg) = render_svg(&request, &response, &RenderOptions::default()) {
+            parse(&svg);
+        }
+    }
+}

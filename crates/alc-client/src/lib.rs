@@ -1,0 +1,374 @@
+//! The client a robot links: the generated stub over a tonic channel with
+//! connection options (TLS, mutual TLS, a bearer token, a deadline) and
+//! the retry policy of the README. Requests are the wire types of
+//! [`alc_wire`], re-exported here as [`proto`]; `alc-formats` builds them
+//! from g2o/TORO and ROS map files.
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! use alc_client::{Client, ClientConfig, proto};
+//! let request = proto::ComputeTargetRequest::default(); // graph, map, ...
+//! let mut client = Client::connect(ClientConfig::new("http://localhost:50051")).await?;
+//! let response = client.compute_target(request).await?;
+//! println!("{:?}", response.outcome);
+//! # Ok(()) }
+//! ```
+//!
+//! It must not depend on the server, the planning core, the simulator,
+//! the renderer or the file formats: only the wire types, tonic's channel
+//! and tokio's timer.
+
+pub use alc_wire as proto;
+
+use proto::active_loop_closure_client::ActiveLoopClosureClient;
+use tonic_types::StatusExt;
+use std::future::Future;
+use std::time::Duration;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
+
+/// The server the CLI talks to when none is given.
+pub const DEFAULT_SERVER: &str = "http://localhost:50051";
+
+/// HTTP/2 flow-control window of each stream and of the connection,
+/// bytes: large enough that a multi-megabyte map goes out without waiting
+/// for window updates on a link with some latency.
+pub const WINDOW_BYTES: u32 = 8 * 1024 * 1024;
+
+/// TLS material for the connection, PEM-encoded.
+#[derive(Clone, Default)]
+pub struct ClientTls {
+    /// CA certificate that signed the server's certificate. `None`: the
+    /// operating system's roots are not loaded, so this is needed for any
+    /// server whose CA is not compiled in (always, for a private fleet CA).
+    pub ca: Option<Vec<u8>>,
+    /// Client certificate chain and key, for mutual TLS.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// The name the server's certificate must carry. Default: the host of
+    /// the endpoint.
+    pub domain: Option<String>,
+}
+
+impl std::fmt::Debug for ClientTls {
+    /// Never prints the key.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientTls")
+            .field("ca", &self.ca.is_some())
+            .field("mutual", &self.identity.is_some())
+            .field("domain", &self.domain)
+            .finish()
+    }
+}
+
+/// When and how often a failed call is tried again: exponential backoff
+/// from `initial_backoff`, doubling up to `max_backoff`, for at most
+/// `max_attempts` tries in all. Only [`retryable`] failures are retried;
+/// both planning RPCs are idempotent, so a retry is always safe.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RetryPolicy {
+    /// Tries in all, including the first (1: never retry).
+    pub max_attempts: u32,
+    /// Wait before the second try.
+    pub initial_backoff: Duration,
+    /// Longest wait between tries.
+    pub max_backoff: Duration,
+}
+
+impl Default for RetryPolicy {
+    /// The README's policy: 5 tries, 10 ms doubling, at most 1 s apart.
+    fn default() -> Self {
+        Self { max_attempts: 5, initial_backoff: Duration::from_millis(10), max_backoff: Duration::from_secs(1) }
+    }
+}
+
+impl RetryPolicy {
+    /// Never retry.
+    pub fn none() -> Self {
+        Self { max_attempts: 1, ..Self::default() }
+    }
+
+    /// The wait after failed try number `attempt` (1-based).
+    pub fn backoff(&self, attempt: u32) -> Duration {
+        let doubled = self.initial_backoff.saturating_mul(1u32.checked_shl(attempt.saturating_sub(1)).unwrap_or(u32::MAX));
+        doubled.min(self.max_backoff)
+    }
+
+    /// The wait after failed try number `attempt` when the server asked for
+    /// `hint` (its `RetryInfo`): the longer of the two, still at most
+    /// `max_backoff`.
+    pub fn wait(&self, attempt: u32, hint: Option<Duration>) -> Duration {
+        self.backoff(attempt).max(hint.unwrap_or_default()).min(self.max_backoff)
+    }
+}
+
+/// How to reach a server.
+#[derive(Clone, Debug)]
+pub struct ClientConfig {
+    /// `http://host:port` (plaintext) or `https://host:port` (TLS).
+    pub endpoint: String,
+    /// TLS options; required for `https://` endpoints, since the client
+    /// trusts no CA by default.
+    pub tls: Option<ClientTls>,
+    /// Sent as `authorization: Bearer <token>` with every planning call.
+    pub token: Option<String>,
+    /// Deadline of each try (sent as `grpc-timeout`). Default 60 s.
+    pub timeout: Option<Duration>,
+    /// Longest wait for a connection. Default 5 s.
+    pub connect_timeout: Duration,
+    /// Retries of [`retryable`] failures.
+    pub retry: RetryPolicy,
+    /// Largest message sent or received, bytes. Default: the server's
+    /// default, [`proto::MAX_MESSAGE_BYTES`].
+    pub max_message_bytes: usize,
+}
+
+impl ClientConfig {
+    /// Defaults for `endpoint`: no TLS, no token, 60 s deadline, the
+    /// README's retry policy.
+    pub fn new(endpoint: impl Into<String>) -> Self {
+        Self {
+            endpoint: endpoint.into(),
+            tls: None,
+            token: None,
+            timeout: Some(Duration::from_secs(60)),
+            connect_timeout: Duration::from_secs(5),
+            retry: RetryPolicy::default(),
+            max_message_bytes: proto::MAX_MESSAGE_BYTES,
+        }
+    }
+}
+
+/// Why a client could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The endpoint is not a URI tonic accepts.
+    #[error("server address {endpoint:?}: {reason} (expected e.g. http://localhost:50051)")]
+    Endpoint {
+        /// As given.
+        endpoint: String,
+        /// The parser's reason.
+        reason: String,
+    },
+    /// The TLS options are inconsistent with the endpoint.
+    #[error("server {endpoint}: {reason}")]
+    Tls {
+        /// As given.
+        endpoint: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The token cannot be sent as a header value.
+    #[error("the token is not a valid header value (printable ASCII only)")]
+    Token,
+}
+
+/// Whether a failed call should be tried again: `UNAVAILABLE` (no server
+/// there, or it is shutting down), `RESOURCE_EXHAUSTED` from load shedding
+/// (the server is full; a later try or another replica may have room), or a
+/// connection that broke under the call (tonic reports `UNKNOWN` with the
+/// transport or I/O error as its source). Never `INVALID_ARGUMENT` and the
+/// like: the same request fails the same way.
+///
+/// Shedding is told from a request over a size limit (also
+/// `RESOURCE_EXHAUSTED`, but not worth repeating) by the status details:
+/// a `google.rpc.ErrorInfo` with reason
+/// [`REASON_OVERLOADED`](proto::status::REASON_OVERLOADED), never by the
+/// message text.
+pub fn retryable(s: &tonic::Status) -> bool {
+    match s.code() {
+        tonic::Code::Unavailable => return true,
+        tonic::Code::ResourceExhausted => return reason(s).as_deref() == Some(proto::status::REASON_OVERLOADED),
+        _ => {}
+    }
+    let mut source = std::error::Error::source(s);
+    while let Some(e) = source {
+        if e.is::<tonic::transport::Error>() || e.is::<std::io::Error>() {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
+
+/// The reason of the status's `google.rpc.ErrorInfo`, when it has one from
+/// alc's [domain](proto::status::ERROR_DOMAIN).
+pub fn reason(s: &tonic::Status) -> Option<String> {
+    let details = s.get_error_details();
+    let info = details.error_info()?;
+    (info.domain == proto::status::ERROR_DOMAIN).then(|| info.reason.clone())
+}
+
+/// The wait the server asks for in the status's `google.rpc.RetryInfo`.
+pub fn retry_delay(s: &tonic::Status) -> Option<Duration> {
+    s.get_error_details().retry_info()?.retry_delay
+}
+
+/// A connection to an alc server. Cheap to clone: clones share the
+/// connection (HTTP/2 multiplexes their calls).
+#[derive(Clone, Debug)]
+pub struct Client {
+    inner: ActiveLoopClosureClient<Channel>,
+    channel: Channel,
+    token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+    timeout: Option<Duration>,
+    retry: RetryPolicy,
+}
+
+impl Client {
+    /// Sets up a connection to `config.endpoint`. The connection is made on
+    /// the first call, so a server that is not up yet is retried by the
+    /// retry policy like any `UNAVAILABLE`.
+    pub async fn connect(config: ClientConfig) -> Result<Self, ClientError> {
+        let endpoint_error = |reason: String| ClientError::Endpoint { endpoint: config.endpoint.clone(), reason };
+        let mut endpoint = Endpoint::from_shared(config.endpoint.clone())
+            .map_err(|e| endpoint_error(e.to_string()))?
+            .connect_timeout(config.connect_timeout)
+            .tcp_nodelay(true)
+            .initial_stream_window_size(Some(WINDOW_BYTES))
+            .initial_connection_window_size(Some(WINDOW_BYTES));
+        let https = config.endpoint.starts_with("https://");
+        match (&config.tls, https) {
+            (Some(tls), true) => {
+                let mut t = ClientTlsConfig::new();
+                if let Some(ca) = &tls.ca {
+                    t = t.ca_certificate(Certificate::from_pem(ca));
+                }
+                if let Some((cert, key)) = &tls.identity {
+                    t = t.identity(Identity::from_pem(cert, key));
+                }
+                if let Some(domain) = &tls.domain {
+                    t = t.domain_name(domain.clone());
+                }
+                endpoint = endpoint
+                    .tls_config(t)
+                    .map_err(|e| ClientError::Tls { endpoint: config.endpoint.clone(), reason: e.to_string() })?;
+            }
+            (None, true) => {
+                return Err(ClientError::Tls {
+                    endpoint: config.endpoint.clone(),
+                    reason: "an https:// server needs a CA certificate to trust (--ca)".into(),
+                });
+            }
+            (Some(_), false) => {
+                return Err(ClientError::Tls {
+                    endpoint: config.endpoint.clone(),
+                    reason: "TLS options given for a plaintext http:// server; use https://".into(),
+                });
+            }
+            (None, false) => {}
+        }
+        let token = match &config.token {
+            Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| ClientError::Token)?),
+            None => None,
+        };
+        let channel = endpoint.connect_lazy();
+        let inner = ActiveLoopClosureClient::new(channel.clone())
+            .max_decoding_message_size(config.max_message_bytes)
+            .max_encoding_message_size(config.max_message_bytes);
+        Ok(Self { inner, channel, token, timeout: config.timeout, retry: config.retry })
+    }
+
+    /// The underlying channel, e.g. for the health service.
+    pub fn channel(&self) -> Channel {
+        self.channel.clone()
+    }
+
+    fn request<T>(&self, message: T) -> tonic::Request<T> {
+        let mut request = tonic::Request::new(message);
+        if let Some(t) = &self.token {
+            request.metadata_mut().insert("authorization", t.clone());
+        }
+        if let Some(d) = self.timeout {
+            request.set_timeout(d);
+        }
+        request
+    }
+
+    /// Calls `call` until it succeeds, fails in a way not [`retryable`], or
+    /// the retry policy's tries are used up; returns the last result.
+    async fn with_retries<T, M: Clone, F, Fut>(&mut self, message: M, mut call: F) -> Result<T, tonic::Status>
+    where
+        F: FnMut(ActiveLoopClosureClient<Channel>, tonic::Request<M>) -> Fut,
+        Fut: Future<Output = Result<tonic::Response<T>, tonic::Status>>,
+    {
+        let mut attempt = 1;
+        loop {
+            let result = call(self.inner.clone(), self.request(message.clone())).await;
+            match result {
+                Ok(r) => return Ok(r.into_inner()),
+                Err(s) if attempt < self.retry.max_attempts.max(1) && retryable(&s) => {
+                    tracing::debug!(attempt, code = ?s.code(), "retrying: {}", s.message());
+                    tokio::time::sleep(self.retry.wait(attempt, retry_delay(&s))).await;
+                    attempt += 1;
+                }
+                Err(s) => return Err(s),
+            }
+        }
+    }
+
+    /// `ComputeTarget`, with retries.
+    pub async fn compute_target(&mut self, request: proto::ComputeTargetRequest) -> Result<proto::ComputeTargetResponse, tonic::Status> {
+        self.with_retries(request, |mut c, r| async move { c.compute_target(r).await }).await
+    }
+
+    /// `ShouldTrigger`, with retries.
+    pub async fn should_trigger(&mut self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, tonic::Status> {
+        self.with_retries(request, |mut c, r| async move { c.should_trigger(r).await }).await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_from_the_initial_wait_up_to_the_cap() {
+        let p = RetryPolicy { max_attempts: 10, initial_backoff: Duration::from_millis(10), max_backoff: Duration::from_millis(70) };
+        let waits: Vec<u128> = (1..=6).map(|a| p.backoff(a).as_millis()).collect();
+        assert_eq!(waits, [10, 20, 40, 70, 70, 70]);
+        assert_eq!(p.backoff(1000), Duration::from_millis(70), "no overflow on absurd attempt counts");
+    }
+
+    use std::collections::HashMap;
+    use tonic::{Code, Status};
+    use tonic_types::ErrorDetails;
+
+    fn overloaded(delay: Option<Duration>) -> Status {
+        let mut details = ErrorDetails::with_error_info(proto::status::REASON_OVERLOADED, proto::status::ERROR_DOMAIN, HashMap::new());
+        if delay.is_some() {
+            details.set_retry_info(delay);
+        }
+        Status::with_error_details(Code::ResourceExhausted, "busy", details)
+    }
+
+    #[test]
+    fn the_servers_retry_delay_lengthens_the_wait_up_to_the_cap() {
+        let p = RetryPolicy { max_attempts: 10, initial_backoff: Duration::from_millis(10), max_backoff: Duration::from_millis(500) };
+        let s = overloaded(Some(Duration::from_millis(200)));
+        assert_eq!(retry_delay(&s), Some(Duration::from_millis(200)));
+        assert_eq!(reason(&s).as_deref(), Some("OVERLOADED"));
+        assert_eq!(p.wait(1, retry_delay(&s)), Duration::from_millis(200));
+        assert_eq!(p.wait(6, retry_delay(&s)), Duration::from_millis(320), "the own backoff when longer");
+        assert_eq!(p.wait(1, Some(Duration::from_secs(60))), Duration::from_millis(500), "capped");
+        assert_eq!(p.wait(2, None), Duration::from_millis(20));
+    }
+
+    #[test]
+    fn only_transient_failures_are_retryable() {
+        assert!(retryable(&Status::unavailable("connection refused")));
+        assert!(retryable(&overloaded(None)));
+        assert!(!retryable(&Status::resource_exhausted("map: 20000000 cells exceed the limit")));
+        // The text alone does not make shedding: only the ErrorInfo does.
+        assert!(!retryable(&Status::resource_exhausted("server overloaded")));
+        let foreign = Status::with_error_details(
+            Code::ResourceExhausted,
+            "quota",
+            ErrorDetails::with_error_info(proto::status::REASON_OVERLOADED, "example.com", HashMap::new()),
+        );
+        assert!(!retryable(&foreign), "a reason from another domain");
+        for code in [Code::InvalidArgument, Code::Unauthenticated, Code::DeadlineExceeded, Code::Internal, Code::Unknown] {
+            assert!(!retryable(&Status::new(code, "x")), "{code:?}");
+        }
+        let broken = Status::from_error(Box::new(std::io::Error::new(std::io::ErrorKind::ConnectionReset, "reset")));
+        assert!(retryable(&broken), "a connection reset under the call");
+    }
+}

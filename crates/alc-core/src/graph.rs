@@ -1,0 +1,264 @@
+//! The pose graph `G = (V, E)` and shortest graph distances `l(v_r, ·, G)`
+//! (Sec. III).
+
+use crate::cancel::Cancel;
+use crate::Point2;
+use nalgebra::{Isometry2, Isometry3, Matrix3, Matrix6, Point3};
+use ordered_float::OrderedFloat;
+
+/// A keyframe pose `p_v` in the map frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Pose {
+    /// SE(2): `x, y` in metres, yaw in radians.
+    Planar(Isometry2<f64>),
+    /// SE(3); map distances use its projection on the grid plane `z = 0`.
+    Spatial(Isometry3<f64>),
+}
+
+impl Pose {
+    /// The position in 3D (`z = 0` for planar poses), metres. Graph edge
+    /// lengths are measured between these.
+    pub fn position(&self) -> Point3<f64> {
+        match self {
+            Pose::Planar(p) => Point3::new(p.translation.x, p.translation.y, 0.0),
+            Pose::Spatial(p) => Point3::from(p.translation.vector),
+        }
+    }
+
+    /// The position projected on the grid plane, metres.
+    pub fn planar_position(&self) -> Point2 {
+        let p = self.position();
+        Point2::new(p.x, p.y)
+    }
+
+    /// Heading about +z, radians in (-π, π]. For a 3D pose, the yaw of its
+    /// x axis projected on the grid plane.
+    pub fn yaw(&self) -> f64 {
+        match self {
+            Pose::Planar(p) => p.rotation.angle(),
+            Pose::Spatial(p) => {
+                let x_axis = p.rotation * nalgebra::Vector3::x();
+                x_axis.y.atan2(x_axis.x)
+            }
+        }
+    }
+}
+
+/// A pose graph node `v` with its keyframe.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Keyframe {
+    /// The client's id of the node.
+    pub id: u64,
+    /// Pose `p_v`.
+    pub pose: Pose,
+    /// View score `s_v` in [0, 1] (Sec. V-A).
+    pub view_score: f64,
+}
+
+/// What an edge stands for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EdgeKind {
+    /// Consecutive keyframes linked by odometry.
+    Odometry,
+    /// A loop closure found by the SLAM.
+    LoopClosure,
+    /// A unary prior on one keyframe.
+    Prior,
+}
+
+/// The information matrix of an edge, over the coordinates of g2o's error:
+/// `(x, y, θ)` for SE(2), `(x, y, z, qx, qy, qz)` for SE(3) (the vector part
+/// of the error quaternion, which is half the rotation vector to first
+/// order).
+// The 6×6 matrix is boxed: inline, it made every edge 384 bytes (a
+// million-edge request then needed 384 MB for its edges alone, ~60× its
+// wire size); boxed, an edge is 168 bytes and SE(3) information costs an
+// allocation only where it is sent.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Information {
+    /// 3×3, SE(2).
+    Planar(Matrix3<f64>),
+    /// 6×6, SE(3).
+    Spatial(Box<Matrix6<f64>>),
+}
+
+/// An edge between two keyframes, by their indices in [`PoseGraph::keyframes`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct GraphEdge {
+    /// Index of the first keyframe.
+    pub from: usize,
+    /// Index of the second keyframe (equal to `from` for a prior).
+    pub to: usize,
+    /// What the edge stands for.
+    pub kind: EdgeKind,
+    /// Measured pose of `to` in the frame of `from` (for a prior: the
+    /// absolute pose); `None` means "as the current estimate says".
+    pub measurement: Option<Pose>,
+    /// Information of the measurement; `None` when the client sent none.
+    pub information: Option<Information>,
+}
+
+impl GraphEdge {
+    /// An edge without measurement or information.
+    pub fn new(from: usize, to: usize, kind: EdgeKind) -> Self {
+        Self { from, to, kind, measurement: None, information: None }
+    }
+}
+
+/// Errors in building a [`PoseGraph`] from indices.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum GraphError {
+    /// An edge or the robot refers to a keyframe index that does not exist.
+    #[error("keyframe index {index} out of range (graph has {len} keyframes)")]
+    IndexOutOfRange { index: usize, len: usize },
+}
+
+/// The pose graph with the robot's keyframe `v_r`.
+#[derive(Clone, Debug)]
+pub struct PoseGraph {
+    keyframes: Vec<Keyframe>,
+    edges: Vec<GraphEdge>,
+    robot: usize,
+    /// Undirected adjacency (compressed rows): neighbours of keyframe `i` are
+    /// `adjacency[offsets[i]..offsets[i + 1]]`, with the edge length.
+    offsets: Vec<usize>,
+    adjacency: Vec<(usize, f64)>,
+}
+
+impl PoseGraph {
+    /// Builds the graph. Edge lengths are the Euclidean distances between the
+    /// keyframes' positions; priors carry no length and are left out of the
+    /// adjacency.
+    pub fn new(
+        keyframes: Vec<Keyframe>,
+        edges: Vec<GraphEdge>,
+        robot: usize,
+    ) -> Result<Self, GraphError> {
+        let len = keyframes.len();
+        let check = |index: usize| {
+            if index < len { Ok(()) } else { Err(GraphError::IndexOutOfRange { index, len }) }
+        };
+        check(robot)?;
+        let mut degree = vec![0usize; len + 1];
+        for e in &edges {
+            check(e.from)?;
+            check(e.to)?;
+            if e.kind != EdgeKind::Prior && e.from != e.to {
+                degree[e.from] += 1;
+                degree[e.to] += 1;
+            }
+        }
+        let mut offsets = Vec::with_capacity(len + 1);
+        let mut acc = 0;
+        for d in &degree[..len] {
+            offsets.push(acc);
+            acc += d;
+        }
+        offsets.push(acc);
+        let mut fill = offsets.clone();
+        let mut adjacency = vec![(0usize, 0.0f64); acc];
+        for e in &edges {
+            if e.kind == EdgeKind::Prior || e.from == e.to {
+                continue;
+            }
+            let length = (keyframes[e.from].pose.position() - keyframes[e.to].pose.position()).norm();
+            adjacency[fill[e.from]] = (e.to, length);
+            fill[e.from] += 1;
+            adjacency[fill[e.to]] = (e.from, length);
+            fill[e.to] += 1;
+        }
+        Ok(Self { keyframes, edges, robot, offsets, adjacency })
+    }
+
+    /// All keyframes, in the order the client sent them.
+    pub fn keyframes(&self) -> &[Keyframe] {
+        &self.keyframes
+    }
+
+    /// All edges.
+    pub fn edges(&self) -> &[GraphEdge] {
+        &self.edges
+    }
+
+    /// Index of the robot's keyframe `v_r`.
+    pub fn robot(&self) -> usize {
+        self.robot
+    }
+
+    /// Neighbours of keyframe `i` with the edge lengths, metres.
+    pub fn neighbours(&self, i: usize) -> &[(usize, f64)] {
+        &self.adjacency[self.offsets[i]..self.offsets[i + 1]]
+    }
+
+    /// Shortest graph distances `l(v_r, v, G)` from the robot's keyframe to
+    /// every keyframe, metres, by Dijkstra over the edge lengths. Keyframes
+    /// with no path to `v_r` get `f64::INFINITY`.
+    pub fn distances_from_robot(&self) -> Vec<f64> {
+        self.distances_from_robot_cancellable(&Cancel::new()).unwrap_or_default()
+    }
+
+    /// [`PoseGraph::distances_from_robot`], or `None` soon after `cancel` is
+    /// set: O((n + e) log n) for `n` keyframes and `e` edges, the token
+    /// checked every 1,024 settled keyframes.
+    pub fn distances_from_robot_cancellable(&self, cancel: &Cancel) -> Option<Vec<f64>> {
+        let reached = pathfinding::directed::dijkstra::dijkstra_reach(&self.robot, |&n| {
+            self.neighbours(n).iter().map(|&(m, w)| (m, OrderedFloat(w)))
+        });
+        let mut dist = vec![f64::INFINITY; self.keyframes.len()];
+        for (k, item) in reached.enumerate() {
+            if k.is_multiple_of(1024) && cancel.is_cancelled() {
+                return None;
+            }
+            dist[item.node] = item.total_cost.0;
+        }
+        dist[self.robot] = 0.0;
+        Some(dist)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub(crate) fn planar(id: u64, x: f64, y: f64, s: f64) -> Keyframe {
+        Keyframe { id, pose: Pose::Planar(Isometry2::new(nalgebra::Vector2::new(x, y), 0.0)), view_score: s }
+    }
+
+    pub(crate) fn odom(from: usize, to: usize) -> GraphEdge {
+        GraphEdge::new(from, to, EdgeKind::Odometry)
+    }
+
+    #[test]
+    fn graph_distance_follows_shortest_path_over_edge_lengths() {
+        // A 3-4-5 triangle 0-1-2 plus a detour 0-3-2: 0 (0,0), 1 (3,0),
+        // 2 (3,4), 3 (0,4). Edges 0-1 (3 m), 1-2 (4 m), 0-3 (4 m), 3-2 (3 m),
+        // and a prior on 0 that must not count.
+        let kfs = vec![planar(10, 0., 0., 1.), planar(11, 3., 0., 1.), planar(12, 3., 4., 1.), planar(13, 0., 4., 1.), planar(14, 9., 9., 1.)];
+        let edges = vec![odom(0, 1), odom(1, 2), odom(0, 3), odom(3, 2), GraphEdge::new(0, 0, EdgeKind::Prior)];
+        let g = PoseGraph::new(kfs, edges, 2).unwrap();
+        let d = g.distances_from_robot();
+        assert_eq!(d[2], 0.0);
+        assert!((d[1] - 4.0).abs() < 1e-12);
+        assert!((d[3] - 3.0).abs() < 1e-12);
+        assert!((d[0] - 7.0).abs() < 1e-12);
+        assert!(d[4].is_infinite(), "keyframe 14 has no edge");
+    }
+
+    #[test]
+    fn out_of_range_indices_are_errors_not_panics() {
+        let kfs = vec![planar(1, 0., 0., 1.)];
+        assert_eq!(
+            PoseGraph::new(kfs.clone(), vec![odom(0, 3)], 0).unwrap_err(),
+            GraphError::IndexOutOfRange { index: 3, len: 1 }
+        );
+        assert!(PoseGraph::new(kfs, vec![], 1).is_err());
+    }
+
+    #[test]
+    fn spatial_yaw_is_heading_of_projected_x_axis() {
+        let rot = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 0.7);
+        let p = Pose::Spatial(Isometry3::from_parts(nalgebra::Translation3::new(1.0, 2.0, 3.0), rot));
+        assert!((p.yaw() - 0.7).abs() < 1e-12);
+        assert_eq!(p.planar_position(), Point2::new(1.0, 2.0));
+    }
+}

@@ -1,0 +1,49 @@
+//! The planning core of *Probabilistic Active Loop Closure for Autonomous
+//! Exploration*: plain synchronous Rust over the core's own types.
+//!
+//! It must not depend on protobuf, tokio, tonic or anything of the wire or
+//! the server (its `Cargo.toml` has none of them); the server converts and
+//! validates requests into these types. Work is bounded by [`candidates::WorkLimits`]
+//! and stopped through [`Cancel`].
+//!
+//! Each paper concept lives in the file named after it:
+//!
+//! | concept | paper | file |
+//! | --- | --- | --- |
+//! | pose graph, graph distance `l(v_r, ·, G)` | Sec. III | [`graph`] |
+//! | occupancy grid, obstacle inflation | Sec. III | [`grid`] |
+//! | map distance `l(p_r, p_τ, M)` by A* | Sec. III | [`map_distance`] |
+//! | candidate construction | Alg. 1 | [`candidates`] |
+//! | loop closure probability `P_LC` | Sec. V-B, Eq. 9 | [`probability`] |
+//! | uncertainty reduction `ΔU` | Eq. 8 | [`uncertainty`] |
+//! | reward `R` and its bound `R_ub` | Eq. 10, Sec. V-D.1 | [`reward`] |
+//! | branch and bound, exhaustive search | Alg. 2 | [`selection`] |
+//! | overall target computation | Alg. 3 | [`planner`] |
+//! | trigger threshold | Sec. VI-A | [`trigger`] |
+
+pub mod cancel;
+pub mod candidates;
+pub mod covariance;
+pub mod d_optimality;
+pub mod graph;
+pub mod grid;
+pub mod map_distance;
+pub mod params;
+pub mod planner;
+pub mod probability;
+pub mod reward;
+pub mod selection;
+pub mod trigger;
+pub mod uncertainty;
+
+pub use cancel::Cancel;
+pub use candidates::{Candidate, CandidateSource, Lighthouse};
+pub use graph::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
+pub use grid::{OccupancyGrid, Traversability};
+pub use params::PlannerParams;
+pub use planner::{Decision, NoTargetReason, PlanningProblem, compute_target, should_trigger};
+pub use selection::{CandidateOutcome, SelectionStrategy};
+pub use trigger::{ThresholdSchedule, ThresholdShape};
+
+/// A point on the grid plane, map frame, metres.
+pub type Point2 = nalgebra::Point2<f64>;

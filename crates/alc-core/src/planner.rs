@@ -1,0 +1,514 @@
+//! Alg. 3: the overall target computation, and the trigger decision of
+//! Sec. VI-A built on it.
+
+use crate::Point2;
+use crate::cancel::Cancel;
+use crate::candidates::{
+    Candidate, CandidateError, CandidateSet, Lighthouse, WorkLimits, construct_candidates, construct_candidates_limited,
+};
+use crate::covariance::CovarianceError;
+use crate::graph::PoseGraph;
+use crate::grid::{OccupancyGrid, TraversableGrid, Traversability};
+use crate::map_distance::{Anchor, GridPath, MapDistance, Reach, STEP_STRAIGHT};
+use crate::params::PlannerParams;
+use crate::probability::{LoopClosureModel, TanhExpModel};
+use crate::reward::{Score, Scorer};
+use crate::selection::{
+    CandidateOutcome, Evaluation, Probe, Selection, SelectionStrategy, SweepEvent, refutes, select, select_by_sweep,
+    select_refining,
+};
+use crate::trigger;
+use crate::uncertainty::{DistanceMetric, MetricKind, NeighborDOptimality, UncertaintyMetric};
+use std::time::Instant;
+
+/// Everything one planning request carries, validated.
+#[derive(Clone, Debug)]
+pub struct PlanningProblem {
+    /// The pose graph with `v_r`.
+    pub graph: PoseGraph,
+    /// The occupancy grid `M`.
+    pub grid: OccupancyGrid,
+    /// Which cells can be crossed.
+    pub traversability: Traversability,
+    /// The lighthouses `L`.
+    pub lighthouses: Vec<Lighthouse>,
+    /// Planner parameters.
+    pub params: PlannerParams,
+}
+
+/// Why no target was chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NoTargetReason {
+    /// Alg. 1 built no candidate.
+    NoCandidates,
+    /// No candidate is reachable on the map.
+    NoneReachable,
+    /// The robot stands on no free cell (and none is within the snap
+    /// radius), so no search can start.
+    RobotBlocked,
+}
+
+/// A candidate's evaluation at its map distance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Evaluated {
+    /// `l(p_r, p_τ, M)`, metres.
+    pub map_distance: f64,
+    /// `P_LC`, `ΔU` and `R` at `l_M`.
+    pub score: Score,
+}
+
+/// A candidate with what the planner found about it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CandidateReport {
+    /// The candidate of Alg. 1.
+    pub candidate: Candidate,
+    /// Its score at `d`: `R_ub` (Sec. V-D.1).
+    pub upper_bound: Score,
+    /// What selection did with it.
+    pub outcome: CandidateOutcome<Evaluated>,
+}
+
+/// Work counters of one request.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Statistics {
+    /// `N_τ`.
+    pub candidate_count: usize,
+    /// A* searches (`N_bnb` for branch and bound).
+    pub astar_calls: u32,
+    /// Grid cells expanded by all searches.
+    pub cells_expanded: u64,
+    /// Wall time of the computation, seconds.
+    pub compute_seconds: f64,
+    /// The part of it spent choosing the target (Alg. 3 line 3): anchors,
+    /// searches, and the inflation of the map tiles they touched. Seconds.
+    pub search_seconds: f64,
+    /// Cells walked by straight-path tests (incremental branch and bound),
+    /// not counted in `cells_expanded`.
+    pub cells_line_checked: u64,
+}
+
+/// The answer of Alg. 3.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    /// Every candidate, in construction order.
+    pub candidates: Vec<CandidateReport>,
+    /// Index of τ* in `candidates`, or why there is none.
+    pub target: Result<usize, NoTargetReason>,
+    /// Map-frame waypoints from `p_r` to `p_τ*`; empty without a target.
+    pub path: Vec<Point2>,
+    /// Work done.
+    pub statistics: Statistics,
+    /// Indices of keyframes with no graph path to `v_r`.
+    pub disconnected_keyframes: Vec<usize>,
+    /// Ids of lighthouses none of whose keyframes is connected to `v_r`.
+    pub disconnected_lighthouses: Vec<u64>,
+}
+
+impl Decision {
+    /// The chosen candidate τ* and its evaluation.
+    pub fn target(&self) -> Option<(&CandidateReport, &Evaluated)> {
+        let report = &self.candidates[*self.target.as_ref().ok()?];
+        match &report.outcome {
+            CandidateOutcome::Evaluated(e) => Some((report, e)),
+            _ => None,
+        }
+    }
+}
+
+/// The trigger answer of Sec. VI-A.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TriggerDecision {
+    /// Whether `ΔU(τ*)` exceeds the threshold.
+    pub trigger: bool,
+    /// `θ(t)` in force.
+    pub threshold: f64,
+    /// `ΔU(τ*)`, when there is a target.
+    pub reduction: Option<f64>,
+    /// The target computation.
+    pub decision: Decision,
+}
+
+/// Why a target could not be computed at all.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlanError {
+    /// The covariance metric could not recover `Σ_-`.
+    #[error(transparent)]
+    Covariance(#[from] CovarianceError),
+    /// The caller cancelled the computation ([`Cancel`]); nothing was
+    /// decided.
+    #[error("cancelled")]
+    Cancelled,
+    /// Alg. 1 would build more candidates or members than the
+    /// [`WorkLimits`] allow; nothing was searched.
+    #[error("{0}")]
+    TooLarge(CandidateError),
+}
+
+impl From<CandidateError> for PlanError {
+    fn from(e: CandidateError) -> Self {
+        match e {
+            CandidateError::Cancelled => PlanError::Cancelled,
+            e => PlanError::TooLarge(e),
+        }
+    }
+}
+
+/// Alg. 3 with the metric the parameters choose (Eq. 8 or Eqs. 5-6) and the
+/// paper's probability model (Sec. V-B).
+pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> {
+    compute_target_cancellable(problem, &Cancel::new())
+}
+
+/// [`compute_target`] that stops soon after `cancel` is set, with
+/// [`PlanError::Cancelled`]: the searches check it at every expansion.
+/// Candidate construction is limited by [`WorkLimits::default`].
+pub fn compute_target_cancellable(problem: &PlanningProblem, cancel: &Cancel) -> Result<Decision, PlanError> {
+    compute_target_limited(problem, &WorkLimits::default(), cancel)
+}
+
+/// The graph distances and the candidates of Alg. 3 line 1, within
+/// `limits`, stopping soon after `cancel` is set: the first phases of every
+/// planning call, which the service also uses to bound the response's size
+/// before the search.
+pub fn prepare_candidates(
+    problem: &PlanningProblem,
+    limits: &WorkLimits,
+    cancel: &Cancel,
+) -> Result<(Vec<f64>, CandidateSet), PlanError> {
+    let graph_distance = problem.graph.distances_from_robot_cancellable(cancel).ok_or(PlanError::Cancelled)?;
+    // Alg. 3 line 1 (Alg. 1).
+    let set = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering(), limits, cancel)?;
+    Ok((graph_distance, set))
+}
+
+/// [`compute_target_cancellable`] with explicit work limits.
+pub fn compute_target_limited(problem: &PlanningProblem, limits: &WorkLimits, cancel: &Cancel) -> Result<Decision, PlanError> {
+    let started = Instant::now();
+    let (graph_distance, set) = prepare_candidates(problem, limits, cancel)?;
+    compute_target_prepared(problem, started, graph_distance, set, cancel)
+}
+
+/// Alg. 3 lines 2-3 on candidates from [`prepare_candidates`]; `started` is
+/// when the call began (for [`Statistics::compute_seconds`]).
+pub fn compute_target_prepared(
+    problem: &PlanningProblem,
+    started: Instant,
+    graph_distance: Vec<f64>,
+    set: CandidateSet,
+    cancel: &Cancel,
+) -> Result<Decision, PlanError> {
+    let params = &problem.params;
+    let model = TanhExpModel {
+        view_score_gain: params.view_score_gain,
+        length_scale: params.loop_closure_length_scale,
+    };
+    if cancel.is_cancelled() {
+        return Err(PlanError::Cancelled);
+    }
+    let decision = match params.metric {
+        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel),
+        MetricKind::NeighborDOptimality => {
+            let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
+            let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
+            if reps.is_empty() {
+                plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel)
+            } else {
+                let metric =
+                    NeighborDOptimality::new_cancellable(&problem.graph, &in_component, &reps, params.closure_noise, cancel)
+                        .map_err(|e| match e {
+                            CovarianceError::Cancelled => PlanError::Cancelled,
+                            e => PlanError::Covariance(e),
+                        })?;
+                if cancel.is_cancelled() {
+                    return Err(PlanError::Cancelled);
+                }
+                plan(problem, started, &graph_distance, set, &metric, &model, cancel)
+            }
+        }
+    };
+    // A cancelled search reports its goals unreachable: whatever it
+    // decided is not an answer.
+    if cancel.is_cancelled() {
+        return Err(PlanError::Cancelled);
+    }
+    Ok(decision)
+}
+
+/// Alg. 3 with any uncertainty metric and probability model.
+pub fn compute_target_with(
+    problem: &PlanningProblem,
+    metric: &dyn UncertaintyMetric,
+    model: &dyn LoopClosureModel,
+) -> Decision {
+    let started = Instant::now();
+    let graph_distance = problem.graph.distances_from_robot();
+    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering());
+    plan(problem, started, &graph_distance, set, metric, model, &Cancel::new())
+}
+
+/// Alg. 3 lines 2-3 on the candidates of line 1.
+fn plan(
+    problem: &PlanningProblem,
+    started: Instant,
+    graph_distance: &[f64],
+    set: CandidateSet,
+    metric: &dyn UncertaintyMetric,
+    model: &dyn LoopClosureModel,
+    cancel: &Cancel,
+) -> Decision {
+    let params = &problem.params;
+    let disconnected_keyframes =
+        graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
+    let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
+    // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|). A cancelled
+    // call stops here; its caller discards the decision.
+    let upper: Vec<Score> = set
+        .candidates
+        .iter()
+        .map_while(|c| (!cancel.is_cancelled()).then(|| scorer.upper_bound(c)))
+        .collect();
+    if upper.len() < set.candidates.len() {
+        let statistics = Statistics::default();
+        return Decision {
+            candidates: Vec::new(),
+            target: Err(NoTargetReason::NoCandidates),
+            path: Vec::new(),
+            statistics,
+            disconnected_keyframes,
+            disconnected_lighthouses: set.disconnected_lighthouses,
+        };
+    }
+    let mut statistics = Statistics { candidate_count: set.candidates.len(), ..Default::default() };
+    let finish = |candidates: Vec<Candidate>,
+                  outcomes: Vec<CandidateOutcome<Evaluated>>,
+                  target,
+                  path,
+                  mut statistics: Statistics| {
+        statistics.compute_seconds = started.elapsed().as_secs_f64();
+        Decision {
+            candidates: candidates
+                .into_iter()
+                .zip(upper.iter())
+                .zip(outcomes)
+                .map(|((candidate, &upper_bound), outcome)| CandidateReport { candidate, upper_bound, outcome })
+                .collect(),
+            target,
+            path,
+            statistics,
+            disconnected_keyframes,
+            disconnected_lighthouses: set.disconnected_lighthouses,
+        }
+    };
+    if set.candidates.is_empty() {
+        return finish(set.candidates, Vec::new(), Err(NoTargetReason::NoCandidates), Vec::new(), statistics);
+    }
+
+    // The grid is prepared only once candidates exist.
+    let search_started = Instant::now();
+    let free = TraversableGrid::new(&problem.grid, &problem.traversability);
+    let mut search =
+        MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius).with_cancel(cancel.clone());
+    let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
+    let Some(start) = search.anchor(robot_point) else {
+        let outcomes = set.candidates.iter().map(|_| CandidateOutcome::Unreachable).collect();
+        return finish(set.candidates, outcomes, Err(NoTargetReason::RobotBlocked), Vec::new(), statistics);
+    };
+
+    // Alg. 3 line 3 (Alg. 2, the exhaustive reference, or the sweep).
+    let selection = if params.strategy == SelectionStrategy::IncrementalBranchAndBound {
+        incremental_selection(&search, &start, &set.candidates, &scorer, &upper)
+    } else if params.strategy == SelectionStrategy::DijkstraSweep {
+        sweep_selection(&search, &start, &set.candidates, &scorer, &upper)
+    } else {
+        let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+        select(params.strategy, &bounds, |i| {
+            let candidate = &set.candidates[i];
+            let goal = search.anchor(candidate.position)?;
+            let path = search.shortest_path(&start, &goal)?;
+            let map_distance = path.length.max(candidate.euclidean_distance);
+            let score = clamped_score(&scorer, candidate, map_distance, &upper[i]);
+            Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
+        })
+    };
+    statistics.search_seconds = search_started.elapsed().as_secs_f64();
+    statistics.astar_calls = search.astar_calls();
+    statistics.cells_expanded = search.cells_expanded();
+    statistics.cells_line_checked = search.cells_line_checked();
+    let (target, path) = match selection.best {
+        Some((i, path)) => (Ok(i), search.waypoints(robot_point, &path, set.candidates[i].position)),
+        None => (Err(NoTargetReason::NoneReachable), Vec::new()),
+    };
+    finish(set.candidates, selection.outcomes, target, path, statistics)
+}
+
+/// The score at a map distance, clamped to the score at `d`.
+///
+/// Rounding aside, a path is never shorter than the straight line, and the
+/// caller clamps `map_distance >= d` so that holds exactly. R ≤ R_ub holds
+/// mathematically for every metric; rounding in a metric's arithmetic
+/// (log-determinants, for instance) may break it by an ulp, which could let
+/// branch and bound prune a candidate it must not. So each term is clamped
+/// to its value at `d`.
+fn clamped_score(scorer: &Scorer, candidate: &Candidate, map_distance: f64, upper: &Score) -> Score {
+    scorer.score(candidate, map_distance).at_most(upper)
+}
+
+/// [`SelectionStrategy::IncrementalBranchAndBound`]: [`select_refining`]
+/// with every A* on one search tree from the robot. A probe refutes a
+/// candidate when its score at the length of the cheapest path its A* could
+/// still find (the open list's smallest `g + h`; before any expansion, the
+/// octile distance) falls below the best reward.
+fn incremental_selection(
+    search: &MapDistance,
+    start: &Anchor,
+    candidates: &[Candidate],
+    scorer: &Scorer,
+    upper: &[Score],
+) -> Selection<Evaluated, GridPath> {
+    let mut tree = search.tree(start);
+    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+    let selection = select_refining(&bounds, |i, best| {
+        let candidate = &candidates[i];
+        let Some(goal) = search.anchor(candidate.position) else { return Probe::Unreachable };
+        let d = candidate.euclidean_distance;
+        let score_at = |cost: u64| {
+            let map_distance = search.length(start, cost, &goal).max(d);
+            (map_distance, clamped_score(scorer, candidate, map_distance, &upper[i]))
+        };
+        // The bound only falls as f grows, so it is re-scored once per cell
+        // of growth: the search may run a fraction of a cell longer than it
+        // must, never shorter, and scoring (a sum over the cluster) stays
+        // off the per-expansion path.
+        let mut next_check = 0u64;
+        let refute = |f: u64| {
+            if best.is_none() || f < next_check {
+                return false;
+            }
+            next_check = f.saturating_add(STEP_STRAIGHT);
+            refutes(score_at(f).1.reward, best)
+        };
+        match search.reach(&mut tree, &goal, refute) {
+            Reach::Found(cost) => {
+                let (map_distance, score) = score_at(cost);
+                let path = GridPath { length: search.length(start, cost, &goal), cost, cells: Vec::new() };
+                Probe::Evaluated(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: (goal.cell, path) })
+            }
+            Reach::Unreachable => Probe::Unreachable,
+            Reach::Refuted => Probe::Refuted,
+        }
+    });
+    // The tree keeps every settled cell's parent: τ*'s path costs nothing.
+    let best = selection.best.map(|(i, (cell, mut path))| {
+        path.cells = tree.path(cell);
+        (i, path)
+    });
+    Selection { outcomes: selection.outcomes, best }
+}
+
+/// [`SelectionStrategy::DijkstraSweep`]: one Dijkstra sweep from the robot
+/// feeding [`select_by_sweep`]. A candidate's bound at sweep radius `r` is
+/// its score at `max(d, l)` with `l` the length of a path of grid cost `r`
+/// to its goal cell, the shortest any path it has left can be.
+fn sweep_selection(
+    search: &MapDistance,
+    start: &Anchor,
+    candidates: &[Candidate],
+    scorer: &Scorer,
+    upper: &[Score],
+) -> Selection<Evaluated, GridPath> {
+    let goals: Vec<Option<Anchor>> = candidates.iter().map(|c| search.anchor(c.position)).collect();
+    let unreachable: Vec<bool> = goals.iter().map(Option::is_none).collect();
+    // Goal cells, sorted, for the lookup per settled cell; a bit mask in
+    // front keeps the common case (no goal here) to one load.
+    let mut by_cell: Vec<(usize, usize)> =
+        goals.iter().enumerate().filter_map(|(i, g)| g.map(|g| (g.cell, i))).collect();
+    by_cell.sort_unstable();
+    let mut mask = vec![0u64; search.cell_count().div_ceil(64)];
+    for &(cell, _) in &by_cell {
+        mask[cell / 64] |= 1 << (cell % 64);
+    }
+    let mut next_radius = 0u64;
+    let mut tree = search.tree(start);
+    let events = search.sweep(&mut tree).flat_map(|(cell, cost)| {
+        // Report the radius once per cell of growth: checking more often
+        // would only stop the sweep a fraction of a cell earlier.
+        let radius = (cost >= next_radius).then(|| {
+            next_radius = cost.saturating_add(STEP_STRAIGHT);
+            SweepEvent::Radius(cost)
+        });
+        let here: &[(usize, usize)] = if mask[cell / 64] & (1 << (cell % 64)) != 0 {
+            let lo = by_cell.partition_point(|&(c, _)| c < cell);
+            let hi = by_cell.partition_point(|&(c, _)| c <= cell);
+            &by_cell[lo..hi]
+        } else {
+            &[]
+        };
+        radius.into_iter().chain(here.iter().map(move |&(_, i)| SweepEvent::Reached { candidate: i, cost }))
+    });
+    let length = |i: usize, cost: u64| {
+        // Only candidates with a goal cell are ever reached or bounded.
+        let d = candidates[i].euclidean_distance;
+        goals[i].as_ref().map_or(d, |goal| search.length(start, cost, goal).max(d))
+    };
+    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+    let selection = select_by_sweep(
+        &bounds,
+        &unreachable,
+        events,
+        |i, r| clamped_score(scorer, &candidates[i], length(i, r), &upper[i]).reward,
+        |i, cost| {
+            let map_distance = length(i, cost);
+            let score = clamped_score(scorer, &candidates[i], map_distance, &upper[i]);
+            let path = goals[i].as_ref().map(|g| GridPath { length: search.length(start, cost, g), cost, cells: vec![g.cell] });
+            Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path }
+        },
+    );
+    // The sweep settled τ*'s cell: its parents give the path for free.
+    let best = selection.best.and_then(|(i, path)| {
+        let mut path = path?;
+        path.cells = tree.path(path.cells[0]);
+        Some((i, path))
+    });
+    Selection { outcomes: selection.outcomes, best }
+}
+
+/// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
+/// threshold at `seconds_since_last_loop_closure`.
+pub fn should_trigger(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+) -> Result<TriggerDecision, PlanError> {
+    should_trigger_cancellable(problem, seconds_since_last_loop_closure, &Cancel::new())
+}
+
+/// [`should_trigger`] that stops soon after `cancel` is set.
+pub fn should_trigger_cancellable(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    cancel: &Cancel,
+) -> Result<TriggerDecision, PlanError> {
+    should_trigger_limited(problem, seconds_since_last_loop_closure, &WorkLimits::default(), cancel)
+}
+
+/// [`should_trigger_cancellable`] with explicit work limits.
+pub fn should_trigger_limited(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    limits: &WorkLimits,
+    cancel: &Cancel,
+) -> Result<TriggerDecision, PlanError> {
+    let decision = compute_target_limited(problem, limits, cancel)?;
+    trigger_decision(problem, seconds_since_last_loop_closure, decision)
+}
+
+/// Sec. VI-A on a decision already made.
+pub fn trigger_decision(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    decision: Decision,
+) -> Result<TriggerDecision, PlanError> {
+    let threshold = problem.params.trigger_schedule.threshold(seconds_since_last_loop_closure);
+    let reduction = decision.target().map(|(_, e)| e.score.reduction);
+    let trigger = reduction.is_some_and(|du| trigger::should_trigger(du, threshold));
+    Ok(TriggerDecision { trigger, threshold, reduction, decision })
+}

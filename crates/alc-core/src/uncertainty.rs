@@ -1,0 +1,201 @@
+//! Uncertainty metrics: the predicted reduction `ΔU` of the relative
+//! uncertainty between the robot and a candidate after a loop closure there.
+
+use crate::cancel::Cancel;
+use crate::candidates::Candidate;
+use crate::covariance::{
+    ClosureNoise, CovarianceError, Linearization, ldexp, log_reduction_scaled, relative_covariances_scaled_cancellable,
+};
+use crate::graph::PoseGraph;
+
+/// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
+///
+/// Branch and bound relies on two properties, which every implementation
+/// must keep: the value is >= 0, and it does not increase with `travel`
+/// (the robot's odometry drifts on the way to the candidate).
+///
+/// The metric is chosen per request by [`MetricKind`].
+pub trait UncertaintyMetric: Send + Sync {
+    /// `ΔU` for a loop closure at `candidate` reached after `travel` metres.
+    fn reduction(&self, candidate: &Candidate, travel: f64) -> f64;
+}
+
+/// The distance-based metric (Sec. IV-B, Eq. 8). Graph distance stands for
+/// relative uncertainty (Eq. 7); a loop closure at `p_v` reached after
+/// travelling `l_M` adds a path of that length between `p_r` and `p_v`, so
+/// the new graph distance is `min(l_G, l_M)` and
+/// `ΔU = l(p_r, p_v, G) - l(p_r, p_v, G') = max(0, l_G - l_M)`, metres.
+/// Eq. 8 writes `l_G - l_M`; the `max` is the same formula read on `G'`,
+/// where the shortest path cannot be longer than the old one.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DistanceMetric;
+
+/// Which uncertainty metric a request uses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MetricKind {
+    /// The distance-based metric (Eq. 8).
+    #[default]
+    Distance,
+    /// Neighbor D-optimality (Eqs. 5-6).
+    NeighborDOptimality,
+}
+
+impl UncertaintyMetric for DistanceMetric {
+    fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
+        // Eq. 8.
+        (candidate.graph_distance - travel).max(0.0)
+    }
+}
+
+/// Neighbor D-optimality (Sec. IV-A, Eqs. 5-6): `ΔU = det Σ_- / det Σ_+`
+/// with `Σ_+⁻¹ = Σ_-⁻¹ + Σ_{r,v}(l)⁻¹`, where `Σ_-` is the covariance of
+/// the relative pose between the robot and the candidate, recovered from
+/// the graph's own information ([`covariance`]), and `Σ_{r,v}(l)` the noise
+/// of a loop closure reached after travelling `l` ([`ClosureNoise`]).
+///
+/// `ΔU >= 1` (a loop closure never adds uncertainty) and it falls as `l`
+/// grows, because `Σ_{r,v}(l)` grows: `ΔU = det(I + Σ_- Σ_l⁻¹)`, and
+/// `Σ_l⁻¹` shrinks in the positive semidefinite order. So `R_ub >= R` and
+/// branch and bound stay exact with this metric.
+///
+/// **Exactness against full-graph D-optimality.** Adding the hypothetical
+/// loop closure to the whole graph adds `ΔΛ = Jᵀ Σ_l⁻¹ J` to its
+/// information `Λ`, with `J` the relative-pose Jacobian over `(δ_r, δ_v)`.
+/// By the matrix determinant lemma,
+/// `det(Λ + ΔΛ) / det Λ = det(I + Σ_l⁻¹ J Λ⁻¹ Jᵀ) = det(I + Σ_l⁻¹ Σ_-)`,
+/// because `J Λ⁻¹ Jᵀ` is exactly the relative marginal `Σ_-` computed here.
+/// That is `ΔU`. The full-graph D-optimality of Eq. 11,
+/// `exp(mean log λ(Λ⁻¹))`, therefore falls by the factor `ΔU^{1/N}`
+/// (`N` = dimension of the graph), a monotone function of `ΔU`: both
+/// criteria rank candidates identically, so Neighbor D-optimality makes
+/// exactly the full-graph decision (the paper's Sec. VIII, item 2). The
+/// test `neighbor_d_opt_equals_full_graph_determinant_ratio` and the w100
+/// experiment check it numerically.
+///
+/// **Range.** `Σ_-` is kept as solved from the scaled system
+/// (`2^-k Σ_-`, see [`covariance`]) and `ΔU` computed from it in log
+/// space, so information of any magnitude gives the exact `ΔU` when that is
+/// a double. When it is not — `ΔU` at zero travel (its largest value) above
+/// `f64::MAX`, or a `Σ_-` that is not finite because `Λ` is numerically
+/// singular — [`NeighborDOptimality::new`] fails naming the robot and the
+/// candidate, instead of answering a saturated or collapsed number.
+///
+/// [`covariance`]: crate::covariance
+pub struct NeighborDOptimality {
+    relative: std::collections::HashMap<usize, Relative>,
+    noise: ClosureNoise,
+    dim: usize,
+    scale_exponent: i32,
+}
+
+/// What is kept per representative keyframe.
+struct Relative {
+    /// `2^-k Σ_-`, as solved.
+    scaled: nalgebra::DMatrix<f64>,
+    /// `Σ_-` (`2^k` times `scaled`; may hold infinities when `Σ_-` is
+    /// beyond the double range although `ΔU` is not).
+    sigma_minus: nalgebra::DMatrix<f64>,
+    /// `log ΔU` at zero travel, the largest it can be.
+    log_at_zero: f64,
+}
+
+/// `ln f64::MAX`: the largest `log ΔU` whose `ΔU` is a double.
+pub const MAX_LOG_REDUCTION: f64 = 709.782712893384;
+
+impl NeighborDOptimality {
+    /// Recovers `Σ_-` for each representative keyframe. `in_component[i]`
+    /// says whether keyframe `i` is connected to the robot; only those are
+    /// linearized.
+    ///
+    /// Fails with [`CovarianceError::Unrepresentable`] naming the robot and `v`
+    /// when `ΔU` for `v` is not representable: `Σ_-` not finite, or
+    /// `ΔU(0) > f64::MAX` (the graph's information along the relative pose
+    /// is negligible next to the loop closure's, by more than the double
+    /// range).
+    pub fn new(
+        graph: &PoseGraph,
+        in_component: &[bool],
+        representatives: &[usize],
+        noise: ClosureNoise,
+    ) -> Result<Self, CovarianceError> {
+        Self::new_cancellable(graph, in_component, representatives, noise, &Cancel::new())
+    }
+
+    /// [`NeighborDOptimality::new`] that stops with
+    /// [`CovarianceError::Cancelled`] soon after `cancel` is set: checked
+    /// after the linearization, after the factorization (faer's sparse
+    /// Cholesky, which cannot be interrupted), and before each solve.
+    pub fn new_cancellable(
+        graph: &PoseGraph,
+        in_component: &[bool],
+        representatives: &[usize],
+        noise: ClosureNoise,
+        cancel: &Cancel,
+    ) -> Result<Self, CovarianceError> {
+        let stopped = || if cancel.is_cancelled() { Err(CovarianceError::Cancelled) } else { Ok(()) };
+        let lin = Linearization::new(graph, in_component)?;
+        stopped()?;
+        let factor = lin.factor()?;
+        stopped()?;
+        let mut reps: Vec<usize> = representatives.to_vec();
+        reps.sort_unstable();
+        reps.dedup();
+        let sigmas = relative_covariances_scaled_cancellable(graph, &lin, &factor, &reps, cancel)
+            .ok_or(CovarianceError::Cancelled)?;
+        let k = lin.scale_exponent;
+        let zero = noise.diagonal(lin.dim, 0.0);
+        let robot = graph.robot();
+        let mut relative = std::collections::HashMap::with_capacity(reps.len());
+        for (v, scaled) in reps.into_iter().zip(sigmas) {
+            let log_at_zero = log_reduction_scaled(&scaled, k, &zero);
+            if log_at_zero.is_nan() || log_at_zero > MAX_LOG_REDUCTION {
+                let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
+                return Err(CovarianceError::Unrepresentable { keyframes });
+            }
+            let sigma_minus = scaled.map(|x| ldexp(x, k));
+            relative.insert(v, Relative { scaled, sigma_minus, log_at_zero });
+        }
+        Ok(Self { relative, noise, dim: lin.dim, scale_exponent: k })
+    }
+
+    /// `Σ_-` between the robot and keyframe `v`, if it was recovered.
+    pub fn relative_covariance(&self, v: usize) -> Option<&nalgebra::DMatrix<f64>> {
+        self.relative.get(&v).map(|r| &r.sigma_minus)
+    }
+
+    /// `log ΔU` for keyframe `v` after travelling `travel` metres (Eq. 6 in
+    /// log space), at most [`MAX_LOG_REDUCTION`].
+    pub fn log_reduction(&self, v: usize, travel: f64) -> f64 {
+        match self.relative.get(&v) {
+            // ΔU falls with travel, so its value at zero travel (checked
+            // representable in `new`) bounds it: the `min` only removes
+            // rounding above that bound.
+            Some(r) => log_reduction_scaled(&r.scaled, self.scale_exponent, &self.noise.diagonal(self.dim, travel))
+                .min(r.log_at_zero),
+            None => 0.0,
+        }
+    }
+}
+
+impl UncertaintyMetric for NeighborDOptimality {
+    fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
+        // Eq. 6, from log space. `new` checked that ΔU at zero travel is a
+        // double, so exp can only round past f64::MAX by an ulp.
+        self.log_reduction(candidate.representative, travel).exp().min(f64::MAX)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::candidates::tests::candidate;
+
+    #[test]
+    fn eq8_by_hand() {
+        // l_G = 12.5 m, l_M = 4.25 m: ΔU = 8.25 m.
+        let c = candidate(12.5, 3.0, &[(1.0, 12.5)]);
+        assert_eq!(DistanceMetric.reduction(&c, 4.25), 8.25);
+        // A path longer than the graph distance removes nothing.
+        assert_eq!(DistanceMetric.reduction(&c, 20.0), 0.0);
+    }
+}

@@ -1,0 +1,241 @@
+//! The Fig. 5 experiment: every strategy for N seeds on each map, with the
+//! service in the loop; a CSV of every run, SVG plots (box plots of
+//! exploration speed and ATE per strategy, and the final map of one run with
+//! its trajectories, as Fig. 3), and a summary table.
+
+use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
+use super::plots::{self, Marker, Series, Track};
+use alc_core::grid::OccupancyGrid;
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+
+/// One run of the experiment.
+#[derive(Clone, Debug)]
+pub struct Row {
+    /// The map's name (its file stem).
+    pub map: String,
+    /// What the run measured.
+    pub result: RunResult,
+}
+
+/// Which runs to make.
+#[derive(Clone, Copy, Debug)]
+pub struct Runs<'a> {
+    /// Every strategy...
+    pub strategies: &'a [Strategy],
+    /// ...for every seed...
+    pub seeds: &'a [u64],
+    /// ...up to this many at a time.
+    pub jobs: usize,
+}
+
+/// Makes `runs` on `truth` (named `map`), each thread with a planner from
+/// `planner()`; `progress` sees each row as it completes. Rows come back in
+/// (seed, strategy) order whatever the scheduling.
+pub fn run_all(
+    map: &str,
+    truth: &OccupancyGrid,
+    config: &SimConfig,
+    runs: Runs,
+    planner: &(dyn Fn() -> Box<dyn Planner + Send> + Sync),
+    progress: &(dyn Fn(&Row) + Sync),
+) -> Result<Vec<Row>, SimError> {
+    let Runs { strategies, seeds, jobs } = runs;
+    let work: Vec<(u64, Strategy)> = seeds.iter().flat_map(|&s| strategies.iter().map(move |&k| (s, k))).collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<Option<Result<Row, SimError>>>> = std::sync::Mutex::new(vec![None; work.len()]);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1).min(work.len().max(1)) {
+            scope.spawn(|| {
+                let mut p = planner();
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&(seed, strategy)) = work.get(k) else { break };
+                    let outcome = Simulation::new(truth, config.clone(), strategy, seed)
+                        .and_then(|sim| sim.run(p.as_mut()))
+                        .map(|result| Row { map: map.to_string(), result });
+                    if let Ok(row) = &outcome {
+                        progress(row);
+                    }
+                    results.lock().expect("no panics while holding the lock")[k] = Some(outcome);
+                }
+            });
+        }
+    });
+    results.into_inner().expect("no panics while holding the lock").into_iter().map(|r| r.expect("every run ran")).collect()
+}
+
+/// The CSV header and one line per row.
+pub fn csv(rows: &[Row]) -> String {
+    let mut out = String::from(
+        "map,strategy,seed,explored_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+         triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
+    );
+    for row in rows {
+        let r = &row.result;
+        let _ = writeln!(
+            out,
+            "{},{},{},{:.3},{:.1},{},{:.4},{:.4},{:.4},{},{},{},{:.2},{},{},{:.4}",
+            row.map,
+            r.strategy.name(),
+            r.seed,
+            r.explored_area,
+            r.duration,
+            r.finished,
+            r.speed(),
+            r.ate,
+            r.map_agreement,
+            r.sealed_passages,
+            r.triggers,
+            r.loop_closures,
+            r.distance,
+            r.keyframes,
+            r.service_latencies.len(),
+            r.service_seconds()
+        );
+    }
+    out
+}
+
+/// The median of `v` (NaN when empty).
+pub fn median(v: &[f64]) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    if n % 2 == 1 { s[n / 2] } else { (s[n / 2 - 1] + s[n / 2]) / 2.0 }
+}
+
+fn of<'a>(rows: &'a [Row], map: &'a str, strategy: Strategy) -> impl Iterator<Item = &'a RunResult> + 'a {
+    rows.iter().filter(move |r| r.map == map && r.result.strategy == strategy).map(|r| &r.result)
+}
+
+fn maps(rows: &[Row]) -> Vec<String> {
+    let mut maps: Vec<String> = Vec::new();
+    for r in rows {
+        if !maps.contains(&r.map) {
+            maps.push(r.map.clone());
+        }
+    }
+    maps
+}
+
+fn strategies(rows: &[Row]) -> Vec<Strategy> {
+    let mut s: Vec<Strategy> = rows.iter().map(|r| r.result.strategy).collect();
+    s.sort();
+    s.dedup();
+    s
+}
+
+/// Per map and strategy: runs, median exploration speed, median ATE,
+/// median map agreement, runs with a sealed passage, median triggers and
+/// median service time per call.
+pub fn summary(rows: &[Row]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<10} {:<15} {:>4} {:>13} {:>8} {:>9} {:>14} {:>9} {:>12}",
+        "map", "strategy", "runs", "speed m²/min", "ATE m", "map agr.", "sealed (runs)", "triggers", "service ms"
+    );
+    for map in maps(rows) {
+        for strategy in strategies(rows) {
+            let runs: Vec<&RunResult> = of(rows, &map, strategy).collect();
+            if runs.is_empty() {
+                continue;
+            }
+            let m = |f: &dyn Fn(&RunResult) -> f64| median(&runs.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let sealed_total: usize = runs.iter().map(|r| r.sealed_passages).sum();
+            let sealed_runs = runs.iter().filter(|r| r.sealed_passages > 0).count();
+            let latencies: Vec<f64> = runs.iter().flat_map(|r| r.service_latencies.iter().copied()).collect();
+            let service = if latencies.is_empty() { "-".to_string() } else { format!("{:.1}", median(&latencies) * 1e3) };
+            let _ = writeln!(
+                out,
+                "{:<10} {:<15} {:>4} {:>13.2} {:>8.3} {:>9.3} {:>14} {:>9} {:>12}",
+                map,
+                strategy.name(),
+                runs.len(),
+                m(&|r| r.speed()),
+                m(&|r| r.ate),
+                m(&|r| r.map_agreement),
+                format!("{sealed_total} ({sealed_runs})"),
+                m(&|r| r.triggers as f64),
+                service
+            );
+        }
+    }
+    out
+}
+
+/// Writes, per map, `<map>_speed.svg` and `<map>_ate.svg` (box plots per
+/// strategy, as Fig. 5) and `<map>_<strategy>_seed<seed>_map.svg` (the final
+/// grid of the first seed's run with its trajectories, as Fig. 3) for every
+/// strategy. Returns the files written.
+pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    let mut write = |name: String, svg: String| -> std::io::Result<()> {
+        let path = dir.join(name);
+        std::fs::write(&path, svg)?;
+        written.push(path);
+        Ok(())
+    };
+    for map in maps(rows) {
+        let strategies = strategies(rows);
+        let values = |f: &dyn Fn(&RunResult) -> f64| -> Vec<Vec<f64>> {
+            strategies.iter().map(|&s| of(rows, &map, s).map(f).collect()).collect()
+        };
+        let speed = values(&|r| r.speed());
+        let ate = values(&|r| r.ate);
+        let series = |v: &'_ [Vec<f64>]| -> Vec<(String, Vec<f64>)> {
+            strategies.iter().zip(v).map(|(s, v)| (s.name().to_string(), v.clone())).collect()
+        };
+        for (name, title, label, data) in [
+            ("speed", "exploration speed", "explored area / duration, m²/min", series(&speed)),
+            ("ate", "absolute trajectory error", "ATE (RMSE of keyframe positions), m", series(&ate)),
+        ] {
+            let s: Vec<Series> = data.iter().map(|(l, v)| Series { label: l, values: v }).collect();
+            write(format!("{map}_{name}.svg"), plots::box_plot_svg(&format!("{map}: {title}"), label, &s))?;
+        }
+        for &strategy in &strategies {
+            let Some(run) = of(rows, &map, strategy).min_by_key(|r| r.seed) else { continue };
+            write(format!("{map}_{}_seed{}_map.svg", strategy.name(), run.seed), map_picture(&map, run))?;
+        }
+    }
+    Ok(written)
+}
+
+/// The final grid of `run` with its estimated trajectory, the true one
+/// brought into the estimate's frame, and where active loop closures began.
+pub fn map_picture(map: &str, run: &RunResult) -> String {
+    let from_truth = run.to_truth.inverse();
+    let truth_in_estimate: Vec<_> = run.true_path.iter().map(|p| from_truth * p).collect();
+    let tracks = [
+        Track { label: "estimated trajectory", points: &run.estimated_path, colour: "#1f77b4", dashed: false },
+        Track { label: "true trajectory (aligned)", points: &truth_in_estimate, colour: "#d62728", dashed: true },
+    ];
+    let markers = [Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e" }];
+    let title = format!(
+        "{map}, {}, seed {}: ATE {:.2} m, {} sealed passages, {:.0} m² in {:.0} s",
+        run.strategy.name(),
+        run.seed,
+        run.ate,
+        run.sealed_passages,
+        run.explored_area,
+        run.duration
+    );
+    plots::map_svg(&title, &run.final_grid, &tracks, &markers, 1000)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_of_odd_and_even_samples() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+        assert_eq!(median(&[f64::NAN, 5.0]), 5.0);
+    }
+}

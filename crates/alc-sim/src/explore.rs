@@ -1,0 +1,1053 @@
+//! One robot exploring a ground-truth map: kinematics with drifting
+//! odometry, a narrow depth sensor, a pose-graph SLAM with loop closures
+//! and optimization, a frontier explorer on the robot's own (drift-distorted)
+//! grid, and the active loop closure strategy that decides when to go back.
+//!
+//! Frames: the *truth* is the ground-truth map's frame; the robot's
+//! *estimate* starts equal to the truth at the start pose and drifts. The
+//! robot plans and maps only in its estimate; the world (collisions, what
+//! the sensor sees, which places it revisits) is the truth.
+//!
+//! Time is simulated (fixed steps of `dt`), so a run depends only on the
+//! map, the configuration, the strategy and the seed — never on how fast
+//! the service answers (that is measured separately, as `service_seconds`).
+
+use super::align::{align_rigid, ate_rmse};
+use super::mapping::{GridMapper, map_agreement, sealed_passages};
+use super::optimize::{Constraint, OptimizeOptions, optimize};
+use super::sensor::{DepthSensor, Features, Scan};
+use alc_core::grid::{OccupancyGrid, Traversability, TraversableGrid};
+use alc_core::Point2;
+use alc_wire as proto;
+use nalgebra::{Isometry2, Matrix3, Vector2};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::f64::consts::{PI, TAU};
+
+/// When the robot goes back to close a loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Strategy {
+    /// Frontier exploration only.
+    NoAlc,
+    /// ALCv1 (the paper's [5]): every `alcv1_period`, drive to the nearest
+    /// lighthouse and turn 360° there.
+    AlcV1,
+    /// ALCv2 (this paper) with the distance metric: every
+    /// `trigger_interval`, ask the service `ShouldTrigger`; when told to,
+    /// drive its A* path to the target and turn 360°.
+    AlcV2Distance,
+    /// ALCv2 with Neighbor D-optimality.
+    AlcV2NeighborDOpt,
+}
+
+impl Strategy {
+    /// Every strategy, in the order of the paper's Fig. 5.
+    pub const ALL: [Strategy; 4] = [Strategy::NoAlc, Strategy::AlcV1, Strategy::AlcV2Distance, Strategy::AlcV2NeighborDOpt];
+
+    /// Short name, as the CLI and the CSV spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::NoAlc => "no-alc",
+            Strategy::AlcV1 => "alcv1",
+            Strategy::AlcV2Distance => "alcv2-distance",
+            Strategy::AlcV2NeighborDOpt => "alcv2-neighbor",
+        }
+    }
+
+    /// The strategy named `name` ([`Strategy::name`]).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    /// Whether the strategy asks the service.
+    pub fn uses_service(self) -> bool {
+        matches!(self, Strategy::AlcV2Distance | Strategy::AlcV2NeighborDOpt)
+    }
+}
+
+/// Everything about the robot, its sensor, its SLAM and its explorer.
+/// Lengths in metres, angles in radians, times in simulated seconds.
+#[derive(Clone, Debug)]
+pub struct SimConfig {
+    /// Radius of the round robot.
+    pub robot_radius: f64,
+    /// Forward speed.
+    pub speed: f64,
+    /// Turning rate in place.
+    pub turn_rate: f64,
+    /// Simulation step, s.
+    pub dt: f64,
+    /// The depth sensor.
+    pub sensor: DepthSensor,
+    /// A keyframe after this much travel...
+    pub keyframe_spacing: f64,
+    /// ...or this much turning.
+    pub keyframe_turn: f64,
+    /// Odometry noise: standard deviation of x, y (m) and heading (rad)
+    /// after one metre of travel; variances grow linearly with distance
+    /// (a random walk). Turning in place adds heading noise as if each
+    /// radian were `turn_noise_metres` of travel.
+    pub odometry_sigma: [f64; 3],
+    /// See `odometry_sigma`.
+    pub turn_noise_metres: f64,
+    /// Standard deviation of a loop closure's relative pose: x, y, heading.
+    pub closure_sigma: [f64; 3],
+    /// A keyframe can close a loop with an earlier one at most this far
+    /// (true distance) that it sees...
+    pub closure_range: f64,
+    /// ...facing within this angle of it...
+    pub closure_max_heading: f64,
+    /// ...at least this many keyframes older.
+    pub closure_min_age: usize,
+    /// Loop closure model (Sec. V-B, as in the service): `P = tanh(c_v s_v)
+    /// · exp(−e²/c_l²)` with `e` the position error of the estimated
+    /// relative pose.
+    pub closure_view_gain: f64,
+    /// `c_l` of `closure_view_gain`'s model, m.
+    pub closure_length_scale: f64,
+    /// At most one loop closure per this many keyframes.
+    pub closure_every: usize,
+    /// A 360° rotation makes a lighthouse where the view score is at least
+    /// this...
+    pub lighthouse_min_score: f64,
+    /// ...and the robot drove at least this far since the last one.
+    pub lighthouse_spacing: f64,
+    /// The robot's grid resolution.
+    pub map_resolution: f64,
+    /// A run ends when no frontier is left or at this time.
+    pub time_budget: f64,
+    /// ALCv2 asks `ShouldTrigger` this often.
+    pub trigger_interval: f64,
+    /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
+    /// in metres of ΔU: `(initial, floor, time constant s)`, exponential.
+    pub threshold_distance: (f64, f64, f64),
+    /// The same with Neighbor D-optimality (ΔU is a log-determinant ratio).
+    pub threshold_neighbor: (f64, f64, f64),
+    /// ALCv1 goes to a lighthouse this often.
+    pub alcv1_period: f64,
+    /// The explorer replans after driving this far toward a frontier.
+    pub replan_distance: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            robot_radius: 0.2,
+            speed: 0.5,
+            turn_rate: 0.8,
+            dt: 0.1,
+            sensor: DepthSensor::default(),
+            keyframe_spacing: 0.3,
+            keyframe_turn: 0.5,
+            odometry_sigma: [0.02, 0.02, 0.04],
+            turn_noise_metres: 0.1,
+            closure_sigma: [0.03, 0.03, 0.01],
+            closure_range: 2.0,
+            closure_max_heading: 0.6,
+            closure_min_age: 30,
+            closure_view_gain: 2.0,
+            closure_length_scale: 1.0,
+            closure_every: 5,
+            lighthouse_min_score: 0.5,
+            lighthouse_spacing: 8.0,
+            map_resolution: 0.1,
+            time_budget: 900.0,
+            trigger_interval: 5.0,
+            threshold_distance: (20.0, 5.0, 180.0),
+            threshold_neighbor: (40.0, 10.0, 180.0),
+            alcv1_period: 60.0,
+            replan_distance: 2.0,
+        }
+    }
+}
+
+/// What the simulator asks the service. [`GrpcPlanner`](super::GrpcPlanner)
+/// calls a server over gRPC; tests may call the service in process.
+pub trait Planner {
+    /// `ShouldTrigger`.
+    fn should_trigger(&mut self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String>;
+}
+
+/// A keyframe of the robot's SLAM.
+#[derive(Clone, Debug)]
+pub struct Keyframe {
+    /// Estimated pose (updated by optimization).
+    pub estimate: Isometry2<f64>,
+    /// True pose.
+    pub truth: Isometry2<f64>,
+    /// The scan taken there.
+    pub scan: Scan,
+    /// View score of the scan, [0, 1].
+    pub view_score: f64,
+}
+
+/// What a run measured.
+#[derive(Clone, Debug)]
+pub struct RunResult {
+    /// The strategy.
+    pub strategy: Strategy,
+    /// The seed.
+    pub seed: u64,
+    /// Known area of the robot's final grid, m².
+    pub explored_area: f64,
+    /// Simulated time until no frontier was left or the budget ran out, s.
+    pub duration: f64,
+    /// Whether exploration finished (no frontier left) within the budget.
+    pub finished: bool,
+    /// Absolute trajectory error: RMSE of keyframe positions after rigid
+    /// alignment to the truth, m.
+    pub ate: f64,
+    /// Fraction of known cells of the final grid (aligned) that agree with
+    /// the true map.
+    pub map_agreement: f64,
+    /// Places where the final grid seals a passage the robot drove through.
+    pub sealed_passages: usize,
+    /// Active loop closures started (ALCv1 visits, ALCv2 triggers).
+    pub triggers: usize,
+    /// Loop closures the SLAM accepted.
+    pub loop_closures: usize,
+    /// True distance driven, m.
+    pub distance: f64,
+    /// Wall time of each call to the service, s.
+    pub service_latencies: Vec<f64>,
+    /// Keyframes at the end.
+    pub keyframes: usize,
+    /// Estimated keyframe positions (the estimate's frame).
+    pub estimated_path: Vec<Point2>,
+    /// True keyframe positions.
+    pub true_path: Vec<Point2>,
+    /// Estimated positions where an active loop closure started.
+    pub trigger_points: Vec<Point2>,
+    /// The robot's final grid.
+    pub final_grid: OccupancyGrid,
+    /// The rigid transform from the estimate's frame to the truth's.
+    pub to_truth: Isometry2<f64>,
+}
+
+impl RunResult {
+    /// Wall time spent waiting for the service, s.
+    pub fn service_seconds(&self) -> f64 {
+        self.service_latencies.iter().fold(0.0, |a, b| a + b)
+    }
+
+    /// Exploration speed as in Fig. 5: explored area over duration, m²/min.
+    pub fn speed(&self) -> f64 {
+        if self.duration > 0.0 { self.explored_area / self.duration * 60.0 } else { 0.0 }
+    }
+}
+
+/// Why a run could not start.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum SimError {
+    /// The map has no free place for the robot.
+    #[error("the map has no free cell far enough from obstacles for a robot of radius {0} m")]
+    NoStart(f64),
+    /// A configuration value is out of range.
+    #[error("simulation config: {0}")]
+    Config(String),
+    /// The service failed.
+    #[error("service: {0}")]
+    Service(String),
+}
+
+/// Gaussian sample by Box–Muller (no `rand_distr` dependency).
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    let u: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let v: f64 = rng.random();
+    (-2.0 * u.ln()).sqrt() * (TAU * v).cos()
+}
+
+fn wrap(a: f64) -> f64 {
+    let mut a = a % TAU;
+    if a > PI {
+        a -= TAU;
+    } else if a <= -PI {
+        a += TAU;
+    }
+    a
+}
+
+fn point(p: &Isometry2<f64>) -> Point2 {
+    Point2::new(p.translation.x, p.translation.y)
+}
+
+/// The robot's geometry at `resolution`: an empty grid over the truth's
+/// extent, used for the robot's own map.
+fn robot_frame(truth: &OccupancyGrid, resolution: f64) -> OccupancyGrid {
+    let scale = truth.resolution / resolution;
+    let width = ((truth.width as f64 * scale).ceil() as usize).max(1);
+    let height = ((truth.height as f64 * scale).ceil() as usize).max(1);
+    OccupancyGrid {
+        resolution,
+        origin_x: truth.origin_x,
+        origin_y: truth.origin_y,
+        origin_yaw: truth.origin_yaw,
+        width,
+        height,
+        cells: vec![alc_core::grid::UNKNOWN; width * height],
+    }
+}
+
+/// The path of a breadth-first search on a traversable grid, 8-connected,
+/// from `start` to the first cell where `goal` holds, as cell indices.
+/// Unit cost per step, so diagonal moves are not penalised; the paths are
+/// for driving, where that barely matters.
+fn bfs(grid: &TraversableGrid, width: usize, height: usize, start: usize, goal: &impl Fn(usize) -> bool) -> Option<Vec<usize>> {
+    let mut parent = vec![usize::MAX; width * height];
+    let mut queue = VecDeque::new();
+    parent[start] = start;
+    queue.push_back(start);
+    while let Some(c) = queue.pop_front() {
+        if goal(c) && c != start {
+            let mut path = vec![c];
+            let mut k = c;
+            while parent[k] != k {
+                k = parent[k];
+                path.push(k);
+            }
+            path.reverse();
+            return Some(path);
+        }
+        let (i, j) = ((c % width) as i64, (c / width) as i64);
+        for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+            let (ni, nj) = (i + di, j + dj);
+            if !grid.is_free(ni, nj) {
+                continue;
+            }
+            // No corner cutting past a blocked cell.
+            if di != 0 && dj != 0 && (!grid.is_free(i + di, j) || !grid.is_free(i, j + dj)) {
+                continue;
+            }
+            let n = nj as usize * width + ni as usize;
+            if parent[n] == usize::MAX {
+                parent[n] = c;
+                queue.push_back(n);
+            }
+        }
+    }
+    None
+}
+
+/// What the robot is doing.
+#[derive(Clone, Debug)]
+enum Mode {
+    /// Driving toward a frontier along `path` (estimate frame).
+    Explore { path: Vec<Point2>, driven: f64 },
+    /// Driving to an active loop closure target, then turning 360°.
+    GoBack { path: Vec<Point2> },
+    /// Turning in place; `lighthouse` collects the keyframes of a
+    /// lighthouse rotation.
+    Rotate { remaining: f64, lighthouse: Option<Vec<usize>> },
+}
+
+/// The simulation of one robot.
+pub struct Simulation<'a> {
+    config: SimConfig,
+    truth: &'a OccupancyGrid,
+    /// Where the robot's centre may be, in the truth.
+    truth_free: TraversableGrid<'a>,
+    features: Features,
+    strategy: Strategy,
+    seed: u64,
+    rng: ChaCha8Rng,
+    /// True and estimated robot pose.
+    true_pose: Isometry2<f64>,
+    est_pose: Isometry2<f64>,
+    keyframes: Vec<Keyframe>,
+    constraints: Vec<Constraint>,
+    /// Which constraints are loop closures (the rest are odometry).
+    closure_edges: Vec<bool>,
+    lighthouses: Vec<Vec<usize>>,
+    mapper: GridMapper,
+    /// The robot's grid as last built from the mapper.
+    grid: OccupancyGrid,
+    mode: Mode,
+    time: f64,
+    since_keyframe: (f64, f64),
+    since_lighthouse: f64,
+    last_closure_keyframe: Option<usize>,
+    last_closure_time: f64,
+    last_trigger_check: f64,
+    last_alc: f64,
+    /// When the robot last finished driving to an active loop closure
+    /// target (it then turns 360° there).
+    last_alc_done: f64,
+    /// The target keyframe of the active loop closure under way, with the
+    /// loop closure count when it began.
+    alc_target: Option<(Point2, usize)>,
+    /// Where targets were visited without closing a loop (drift put the
+    /// robot out of sight of the place): targets within
+    /// `closure_range` of one are not tried again until some loop closes.
+    failed_targets: Vec<Point2>,
+    distance: f64,
+    triggers: usize,
+    trigger_points: Vec<Point2>,
+    service_latencies: Vec<f64>,
+    /// Frontier cells (robot grid) given up on: reached but still frontier,
+    /// or unreachable in the truth.
+    abandoned: Vec<bool>,
+    stuck: usize,
+    finished: bool,
+}
+
+impl<'a> Simulation<'a> {
+    /// Places the robot at a seeded free place of `truth`.
+    pub fn new(truth: &'a OccupancyGrid, config: SimConfig, strategy: Strategy, seed: u64) -> Result<Self, SimError> {
+        for (name, v) in [
+            ("robot_radius", config.robot_radius),
+            ("speed", config.speed),
+            ("turn_rate", config.turn_rate),
+            ("dt", config.dt),
+            ("keyframe_spacing", config.keyframe_spacing),
+            ("keyframe_turn", config.keyframe_turn),
+            ("map_resolution", config.map_resolution),
+            ("time_budget", config.time_budget),
+            ("trigger_interval", config.trigger_interval),
+            ("alcv1_period", config.alcv1_period),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SimError::Config(format!("{name} must be > 0, got {v}")));
+            }
+        }
+        let traversability = Traversability { robot_radius: config.robot_radius, ..Default::default() };
+        let truth_free = TraversableGrid::new(truth, &traversability);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // The start: a seeded free cell with room to turn, in the largest
+        // free region (so the robot is not boxed into a closet).
+        let start = start_cell(truth, &truth_free, &mut rng).ok_or(SimError::NoStart(config.robot_radius))?;
+        let c = truth.cell_centre(start);
+        let heading = rng.random::<f64>() * TAU - PI;
+        let pose = Isometry2::new(Vector2::new(c.x, c.y), heading);
+        let frame = robot_frame(truth, config.map_resolution);
+        let cells = frame.width * frame.height;
+        let mapper = GridMapper::new(&frame);
+        Ok(Self {
+            features: Features::new(truth),
+            truth_free,
+            truth,
+            strategy,
+            seed,
+            rng,
+            true_pose: pose,
+            est_pose: pose,
+            keyframes: Vec::new(),
+            constraints: Vec::new(),
+            closure_edges: Vec::new(),
+            lighthouses: Vec::new(),
+            grid: frame,
+            mapper,
+            // Look around first.
+            mode: Mode::Rotate { remaining: TAU, lighthouse: None },
+            time: 0.0,
+            since_keyframe: (0.0, 0.0),
+            since_lighthouse: 0.0,
+            last_closure_keyframe: None,
+            last_closure_time: 0.0,
+            last_trigger_check: 0.0,
+            last_alc: 0.0,
+            last_alc_done: 0.0,
+            alc_target: None,
+            failed_targets: Vec::new(),
+            distance: 0.0,
+            triggers: 0,
+            trigger_points: Vec::new(),
+            service_latencies: Vec::new(),
+            abandoned: vec![false; cells],
+            stuck: 0,
+            finished: false,
+            config,
+        })
+    }
+
+    /// Runs until no frontier is left or the time budget is over.
+    pub fn run(mut self, planner: &mut dyn Planner) -> Result<RunResult, SimError> {
+        self.add_keyframe();
+        while !self.finished && self.time < self.config.time_budget {
+            self.step(planner)?;
+        }
+        Ok(self.result())
+    }
+
+    fn step(&mut self, planner: &mut dyn Planner) -> Result<(), SimError> {
+        if let Mode::Explore { .. } = self.mode {
+            self.maybe_go_back(planner)?;
+        }
+        let (forward, turn) = match &mut self.mode {
+            Mode::Rotate { remaining, .. } => {
+                let turn = (self.config.turn_rate * self.config.dt).min(*remaining);
+                *remaining -= turn;
+                (0.0, turn)
+            }
+            Mode::Explore { path, .. } | Mode::GoBack { path } => follow(path, &self.est_pose, &self.config),
+        };
+        self.time += self.config.dt;
+        if forward == 0.0 && turn == 0.0 {
+            self.arrived();
+            return Ok(());
+        }
+        if !self.drive(forward, turn) {
+            self.stuck += 1;
+            if self.stuck > 20 {
+                // Blocked in the truth where the estimate sees free space:
+                // give up this goal.
+                self.give_up_goal();
+                self.mode = Mode::Rotate { remaining: PI / 2.0, lighthouse: None };
+                self.stuck = 0;
+            }
+            return Ok(());
+        }
+        self.stuck = 0;
+        if let Mode::Explore { driven, .. } = &mut self.mode {
+            *driven += forward;
+            if *driven >= self.config.replan_distance {
+                self.plan_exploration();
+            }
+        }
+        if self.since_keyframe.0 >= self.config.keyframe_spacing || self.since_keyframe.1 >= self.config.keyframe_turn {
+            self.add_keyframe();
+        }
+        if let Mode::Rotate { remaining, .. } = self.mode
+            && remaining <= 1e-12
+        {
+            self.arrived();
+        }
+        Ok(())
+    }
+
+    /// Moves by the commanded `forward` metres and `turn` radians. The
+    /// odometry reports the command; the truth moves by the command plus
+    /// noise. Returns false (and moves neither) when the truth would
+    /// collide.
+    fn drive(&mut self, forward: f64, turn: f64) -> bool {
+        let [sx, sy, sh] = self.config.odometry_sigma;
+        let travel = forward.abs() + self.config.turn_noise_metres * turn.abs();
+        let scale = travel.sqrt();
+        let (nx, ny, nh) = (
+            gaussian(&mut self.rng) * sx * forward.abs().sqrt(),
+            gaussian(&mut self.rng) * sy * forward.abs().sqrt(),
+            gaussian(&mut self.rng) * sh * scale,
+        );
+        let command = Isometry2::new(Vector2::new(forward, 0.0), turn);
+        let actual = Isometry2::new(Vector2::new(forward + nx, ny), turn + nh);
+        let next = self.true_pose * actual;
+        if forward != 0.0 {
+            let (gx, gy) = self.truth.to_grid(point(&next));
+            if !self.truth_free.is_free(gx.floor() as i64, gy.floor() as i64) {
+                return false;
+            }
+        }
+        self.true_pose = next;
+        self.est_pose *= command;
+        self.distance += actual.translation.vector.norm();
+        self.since_keyframe.0 += forward.abs();
+        self.since_keyframe.1 += turn.abs();
+        self.since_lighthouse += forward.abs();
+        true
+    }
+
+    /// Odometry information for a motion of `travel` metres and `turn`
+    /// radians: the inverse of the random walk's covariance.
+    fn odometry_information(&self, travel: f64, turn: f64) -> Matrix3<f64> {
+        let [sx, sy, sh] = self.config.odometry_sigma;
+        let t = travel.max(1e-3);
+        let h = (travel + self.config.turn_noise_metres * turn).max(1e-3);
+        Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0 / (sx * sx * t), 1.0 / (sy * sy * t), 1.0 / (sh * sh * h)))
+    }
+
+    fn add_keyframe(&mut self) {
+        let scan = self.config.sensor.scan(self.truth, &self.true_pose);
+        let view_score = self.config.sensor.view_score_of_scan(&self.features, &self.true_pose, &scan);
+        let k = self.keyframes.len();
+        if let Some(prev) = self.keyframes.last() {
+            let measurement = prev.estimate.inv_mul(&self.est_pose);
+            let information = self.odometry_information(self.since_keyframe.0, self.since_keyframe.1);
+            self.constraints.push(Constraint { from: k - 1, to: k, measurement, information });
+            self.closure_edges.push(false);
+        }
+        self.mapper.integrate(&self.est_pose, &scan);
+        self.keyframes.push(Keyframe { estimate: self.est_pose, truth: self.true_pose, scan, view_score });
+        self.since_keyframe = (0.0, 0.0);
+        if let Mode::Rotate { lighthouse: Some(members), .. } = &mut self.mode {
+            members.push(k);
+        }
+        if self.try_loop_closure(k) {
+            self.optimize_and_remap();
+        } else {
+            self.grid = self.mapper.grid();
+        }
+        // A lighthouse where the view is rich and the last is far.
+        if matches!(self.mode, Mode::Explore { .. })
+            && view_score >= self.config.lighthouse_min_score
+            && self.since_lighthouse >= self.config.lighthouse_spacing
+        {
+            self.since_lighthouse = 0.0;
+            self.mode = Mode::Rotate { remaining: TAU, lighthouse: Some(vec![k]) };
+        }
+    }
+
+    /// Whether keyframe `k` closed a loop (and the constraint was added).
+    fn try_loop_closure(&mut self, k: usize) -> bool {
+        if let Some(last) = self.last_closure_keyframe
+            && k < last + self.config.closure_every
+        {
+            return false;
+        }
+        let kf = &self.keyframes[k];
+        let here = point(&kf.truth);
+        let mut best: Option<(usize, f64)> = None;
+        for (j, old) in self.keyframes.iter().enumerate().take(k.saturating_sub(self.config.closure_min_age)) {
+            let d = (point(&old.truth) - here).norm();
+            if d > self.config.closure_range {
+                continue;
+            }
+            let heading = wrap(old.truth.rotation.angle() - kf.truth.rotation.angle()).abs();
+            if heading > self.config.closure_max_heading {
+                continue;
+            }
+            if !super::sensor::line_of_sight(self.truth, here, point(&old.truth), |v| v >= 65) {
+                continue;
+            }
+            if best.is_none_or(|(_, bd)| d < bd) {
+                best = Some((j, d));
+            }
+        }
+        let Some((j, _)) = best else { return false };
+        let old = &self.keyframes[j];
+        let true_rel = old.truth.inv_mul(&kf.truth);
+        let est_rel = old.estimate.inv_mul(&kf.estimate);
+        let error = (true_rel.translation.vector - est_rel.translation.vector).norm();
+        let p = (self.config.closure_view_gain * old.view_score.min(kf.view_score)).tanh()
+            * (-(error / self.config.closure_length_scale).powi(2)).exp();
+        if self.rng.random::<f64>() >= p {
+            return false;
+        }
+        let [sx, sy, sh] = self.config.closure_sigma;
+        let noise = Isometry2::new(Vector2::new(gaussian(&mut self.rng) * sx, gaussian(&mut self.rng) * sy), gaussian(&mut self.rng) * sh);
+        let information = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0 / (sx * sx), 1.0 / (sy * sy), 1.0 / (sh * sh)));
+        self.constraints.push(Constraint { from: j, to: k, measurement: true_rel * noise, information });
+        self.closure_edges.push(true);
+        self.last_closure_keyframe = Some(k);
+        self.last_closure_time = self.time;
+        self.failed_targets.clear();
+        true
+    }
+
+    /// Pose-graph optimization after a loop closure, then the grid rebuilt
+    /// from the scans at the corrected poses.
+    fn optimize_and_remap(&mut self) {
+        let mut poses: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
+        let options = OptimizeOptions::default();
+        if optimize(&mut poses, &self.constraints, 0, &options).is_err() {
+            // Keep the unoptimized estimate; the graph is always connected
+            // and finite here, so this is not expected.
+            return;
+        }
+        for (kf, p) in self.keyframes.iter_mut().zip(poses) {
+            kf.estimate = p;
+        }
+        // The robot stands at the newest keyframe.
+        self.est_pose = self.keyframes.last().expect("a keyframe was just added").estimate;
+        self.mapper.rebuild(self.keyframes.iter().map(|k| (&k.estimate, &k.scan)));
+        self.grid = self.mapper.grid();
+        // The paths planned in the old estimate are stale.
+        match &self.mode {
+            Mode::Explore { .. } => self.plan_exploration(),
+            Mode::GoBack { .. } => self.mode = Mode::Rotate { remaining: TAU, lighthouse: None },
+            Mode::Rotate { .. } => {}
+        }
+    }
+
+    fn traversability(&self) -> Traversability {
+        Traversability { robot_radius: self.config.robot_radius, ..Default::default() }
+    }
+
+    /// The robot's cell in its grid, if inside.
+    fn robot_cell(&self) -> Option<usize> {
+        let (gx, gy) = self.grid.to_grid(point(&self.est_pose));
+        let (i, j) = (gx.floor(), gy.floor());
+        (i >= 0.0 && j >= 0.0 && (i as usize) < self.grid.width && (j as usize) < self.grid.height)
+            .then(|| j as usize * self.grid.width + i as usize)
+    }
+
+    /// A path on the robot's grid from the robot to the first cell where
+    /// `goal` holds, as map-frame points (estimate).
+    fn plan(&self, goal: impl Fn(usize) -> bool) -> Option<Vec<Point2>> {
+        let start = self.robot_cell()?;
+        // The robot's own cell may read blocked (inflation, or a wall that
+        // drift moved onto it): plan from it anyway, and when even its
+        // neighbours are blocked, with half the clearance.
+        let full = self.traversability();
+        let half = Traversability { robot_radius: full.robot_radius / 2.0, ..full };
+        [full, half].iter().find_map(|t| {
+            let free = TraversableGrid::new(&self.grid, t);
+            let path = bfs(&free, self.grid.width, self.grid.height, start, &goal)?;
+            Some(path.into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
+        })
+    }
+
+    /// Whether robot-grid cell `c` is a frontier: free and next to at least
+    /// two unknown cells.
+    fn is_frontier(&self, c: usize) -> bool {
+        let g = &self.grid;
+        if g.cells[c] == alc_core::grid::UNKNOWN || g.cells[c] >= 65 || self.abandoned[c] {
+            return false;
+        }
+        let (i, j) = ((c % g.width) as i64, (c / g.width) as i64);
+        let mut unknown = 0;
+        for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+            let (ni, nj) = (i + di, j + dj);
+            if ni >= 0 && nj >= 0 && (ni as usize) < g.width && (nj as usize) < g.height && g.cells[nj as usize * g.width + ni as usize] == alc_core::grid::UNKNOWN {
+                unknown += 1;
+            }
+        }
+        unknown >= 2
+    }
+
+    fn plan_exploration(&mut self) {
+        match self.plan(|c| self.is_frontier(c)) {
+            Some(path) => self.mode = Mode::Explore { path, driven: 0.0 },
+            None => self.finished = true,
+        }
+    }
+
+    /// Marks the frontier cells around the current goal as given up.
+    fn give_up_goal(&mut self) {
+        let goal = match &self.mode {
+            Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
+            Mode::Rotate { .. } => None,
+        }
+        .unwrap_or_else(|| point(&self.est_pose));
+        let (gx, gy) = self.grid.to_grid(goal);
+        let r = (0.6 / self.grid.resolution).ceil() as i64;
+        for dj in -r..=r {
+            for di in -r..=r {
+                let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
+                if i >= 0 && j >= 0 && (i as usize) < self.grid.width && (j as usize) < self.grid.height {
+                    self.abandoned[j as usize * self.grid.width + i as usize] = true;
+                }
+            }
+        }
+    }
+
+    /// The current path or rotation is done.
+    fn arrived(&mut self) {
+        match std::mem::replace(&mut self.mode, Mode::Explore { path: Vec::new(), driven: 0.0 }) {
+            Mode::Rotate { lighthouse: Some(members), .. } => {
+                if members.len() >= 2 {
+                    self.lighthouses.push(members);
+                }
+                self.plan_exploration();
+            }
+            Mode::GoBack { .. } => {
+                self.last_alc_done = self.time;
+                self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
+            }
+            Mode::Explore { path, .. } => {
+                // At a frontier that is still a frontier: it cannot be seen
+                // from here (narrow sensor, glass, a gap); give it up.
+                if path.is_empty() {
+                    self.give_up_goal();
+                }
+                self.plan_exploration();
+            }
+            Mode::Rotate { .. } => {
+                // The end of the turn at an active loop closure target:
+                // remember a target that closed nothing.
+                if let Some((target, closures)) = self.alc_target.take()
+                    && self.loop_closures() == closures
+                {
+                    self.failed_targets.push(target);
+                }
+                self.plan_exploration()
+            }
+        }
+    }
+
+    /// The strategy's check: whether to interrupt exploration and go back.
+    fn maybe_go_back(&mut self, planner: &mut dyn Planner) -> Result<(), SimError> {
+        match self.strategy {
+            Strategy::NoAlc => Ok(()),
+            Strategy::AlcV1 => {
+                if self.time - self.last_alc < self.config.alcv1_period || self.lighthouses.is_empty() {
+                    return Ok(());
+                }
+                self.last_alc = self.time;
+                // The nearest lighthouse by path on the robot's grid.
+                let targets: Vec<usize> = self
+                    .lighthouses
+                    .iter()
+                    .filter_map(|members| {
+                        let kf = &self.keyframes[members[0]];
+                        let (gx, gy) = self.grid.to_grid(point(&kf.estimate));
+                        (gx >= 0.0 && gy >= 0.0 && (gx as usize) < self.grid.width && (gy as usize) < self.grid.height)
+                            .then(|| gy as usize * self.grid.width + gx as usize)
+                    })
+                    .collect();
+                if let Some(path) = self.plan(|c| targets.contains(&c)) {
+                    self.start_going_back(path);
+                }
+                Ok(())
+            }
+            Strategy::AlcV2Distance | Strategy::AlcV2NeighborDOpt => {
+                if self.time - self.last_trigger_check < self.config.trigger_interval {
+                    return Ok(());
+                }
+                self.last_trigger_check = self.time;
+                let request = self.trigger_request();
+                let started = std::time::Instant::now();
+                let response = planner.should_trigger(request).map_err(SimError::Service)?;
+                self.service_latencies.push(started.elapsed().as_secs_f64());
+                if !response.trigger {
+                    return Ok(());
+                }
+                let Some(plan) = response.plan else { return Ok(()) };
+                let Some(proto::compute_target_response::Outcome::Target(target)) = &plan.outcome else { return Ok(()) };
+                let at = target.representative_pose.map_or(Point2::origin(), |p| Point2::new(p.x, p.y));
+                if self.failed_targets.iter().any(|f| (f - at).norm() <= self.config.closure_range) {
+                    return Ok(());
+                }
+                let path: Vec<Point2> = plan.path.iter().map(|q| Point2::new(q.x, q.y)).collect();
+                if path.len() >= 2 {
+                    self.alc_target = Some((at, self.loop_closures()));
+                    self.start_going_back(path[1..].to_vec());
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn loop_closures(&self) -> usize {
+        self.closure_edges.iter().filter(|&&c| c).count()
+    }
+
+    fn start_going_back(&mut self, path: Vec<Point2>) {
+        self.triggers += 1;
+        self.trigger_points.push(point(&self.est_pose));
+        self.mode = Mode::GoBack { path: densify(&path, 0.5) };
+    }
+
+    /// The `ShouldTrigger` request of the robot's current state.
+    pub fn trigger_request(&self) -> proto::ShouldTriggerRequest {
+        let keyframes = self
+            .keyframes
+            .iter()
+            .enumerate()
+            .map(|(i, k)| proto::Keyframe {
+                id: i as u64,
+                view_score: k.view_score,
+                pose: Some(proto::keyframe::Pose::Planar(proto::Pose2D {
+                    x: k.estimate.translation.x,
+                    y: k.estimate.translation.y,
+                    yaw: k.estimate.rotation.angle(),
+                })),
+            })
+            .collect();
+        let edges = self
+            .constraints
+            .iter()
+            .zip(&self.closure_edges)
+            .map(|(c, &closure)| {
+                let m = &c.information;
+                proto::Edge {
+                    from_id: c.from as u64,
+                    to_id: c.to as u64,
+                    kind: if closure { proto::EdgeKind::LoopClosure } else { proto::EdgeKind::Odometry } as i32,
+                    // Upper triangle, row by row (g2o order).
+                    information: vec![m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 1)], m[(1, 2)], m[(2, 2)]],
+                    measurement: Some(proto::edge::Measurement::PlanarMeasurement(proto::Pose2D {
+                        x: c.measurement.translation.x,
+                        y: c.measurement.translation.y,
+                        yaw: c.measurement.rotation.angle(),
+                    })),
+                }
+            })
+            .collect();
+        let (metric, (initial, floor, time_constant)) = match self.strategy {
+            Strategy::AlcV2NeighborDOpt => (proto::UncertaintyMetric::NeighborDOpt, self.config.threshold_neighbor),
+            _ => (proto::UncertaintyMetric::Distance, self.config.threshold_distance),
+        };
+        let trigger_schedule = proto::ThresholdSchedule {
+            shape: proto::ThresholdShape::Exponential as i32,
+            initial: Some(initial),
+            floor: Some(floor),
+            time_constant: Some(time_constant),
+        };
+        proto::ShouldTriggerRequest {
+            graph: Some(proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(self.keyframes.len().saturating_sub(1) as u64) }),
+            map: Some(alc_formats::grid_to_proto(&self.grid)),
+            traversability: Some(proto::Traversability { robot_radius: Some(self.config.robot_radius), ..Default::default() }),
+            lighthouses: self
+                .lighthouses
+                .iter()
+                .enumerate()
+                .map(|(i, m)| proto::Lighthouse { id: i as u64, keyframe_ids: m.iter().map(|&k| k as u64).collect() })
+                .collect(),
+            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule: Some(trigger_schedule), ..Default::default() }),
+            // The threshold falls with the time since the last active loop
+            // closure (Sec. VI-A): since the robot last went back, or since
+            // the SLAM last closed a loop on its own, whichever is later. A
+            // visit that closed nothing must not leave the threshold at its
+            // floor, or the robot would go back to the same place again.
+            seconds_since_last_loop_closure: self.time - self.last_closure_time.max(self.last_alc_done),
+        }
+    }
+
+    fn result(self) -> RunResult {
+        let estimated_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.estimate)).collect();
+        let true_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.truth)).collect();
+        let to_truth = align_rigid(&estimated_path, &true_path).unwrap_or_else(Isometry2::identity);
+        let ate = ate_rmse(&estimated_path, &true_path).unwrap_or(0.0);
+        let grid = self.mapper.grid();
+        RunResult {
+            strategy: self.strategy,
+            seed: self.seed,
+            explored_area: self.mapper.known_area(),
+            duration: self.time,
+            finished: self.finished,
+            ate,
+            map_agreement: map_agreement(&grid, self.truth, &to_truth),
+            sealed_passages: sealed_passages(&grid, &estimated_path),
+            triggers: self.triggers,
+            loop_closures: self.loop_closures(),
+            distance: self.distance,
+            service_latencies: self.service_latencies,
+            keyframes: self.keyframes.len(),
+            estimated_path,
+            true_path,
+            trigger_points: self.trigger_points,
+            final_grid: grid,
+            to_truth,
+        }
+    }
+}
+
+/// Points every at most `step` metres along `path`, so the follower's
+/// look-ahead never skips a corner.
+fn densify(path: &[Point2], step: f64) -> Vec<Point2> {
+    let mut out = Vec::with_capacity(path.len());
+    for (k, p) in path.iter().enumerate() {
+        if k > 0 {
+            let q = path[k - 1];
+            let n = ((p - q).norm() / step).ceil() as usize;
+            for s in 1..n {
+                out.push(q + (p - q) * (s as f64 / n as f64));
+            }
+        }
+        out.push(*p);
+    }
+    out
+}
+
+/// The command that follows `path` from `pose`: (forward metres, turn
+/// radians) for one step. Drops waypoints within reach; (0, 0) at the end.
+fn follow(path: &mut Vec<Point2>, pose: &Isometry2<f64>, config: &SimConfig) -> (f64, f64) {
+    let here = point(pose);
+    while let Some(w) = path.first() {
+        if (w - here).norm() < 0.15 {
+            path.remove(0);
+        } else {
+            break;
+        }
+    }
+    let Some(w) = path.first() else { return (0.0, 0.0) };
+    let to = w - here;
+    let heading_error = wrap(to.y.atan2(to.x) - pose.rotation.angle());
+    let max_turn = config.turn_rate * config.dt;
+    if heading_error.abs() > 0.35 {
+        // Turn in place toward the waypoint.
+        return (0.0, heading_error.clamp(-max_turn, max_turn));
+    }
+    let forward = (config.speed * config.dt).min(to.norm());
+    (forward, heading_error.clamp(-max_turn, max_turn) * 0.5)
+}
+
+/// A seeded start cell: free for the robot in the truth, in the largest
+/// free region.
+fn start_cell(truth: &OccupancyGrid, free: &TraversableGrid, rng: &mut ChaCha8Rng) -> Option<usize> {
+    let (w, h) = (truth.width, truth.height);
+    let mut component = vec![u32::MAX; w * h];
+    let mut best: (usize, u32) = (0, u32::MAX);
+    let mut id = 0;
+    for s in 0..w * h {
+        if component[s] != u32::MAX || free.is_blocked(s) {
+            continue;
+        }
+        let mut size = 0;
+        let mut queue = VecDeque::from([s]);
+        component[s] = id;
+        while let Some(c) = queue.pop_front() {
+            size += 1;
+            let (i, j) = ((c % w) as i64, (c / w) as i64);
+            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                if free.is_free(i + di, j + dj) {
+                    let n = (j + dj) as usize * w + (i + di) as usize;
+                    if component[n] == u32::MAX {
+                        component[n] = id;
+                        queue.push_back(n);
+                    }
+                }
+            }
+        }
+        if size > best.0 {
+            best = (size, id);
+        }
+        id += 1;
+    }
+    if best.1 == u32::MAX {
+        return None;
+    }
+    let k = rng.random_range(0..best.0);
+    component.iter().enumerate().filter(|&(_, &c)| c == best.1).nth(k).map(|(i, _)| i)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_follower_turns_toward_a_waypoint_behind_then_drives() {
+        let config = SimConfig::default();
+        let pose = Isometry2::new(Vector2::new(0.0, 0.0), 0.0);
+        let mut path = vec![Point2::new(-1.0, 0.0)];
+        let (f, t) = follow(&mut path, &pose, &config);
+        assert_eq!(f, 0.0);
+        assert!((t.abs() - config.turn_rate * config.dt).abs() < 1e-12);
+        let mut ahead = vec![Point2::new(1.0, 0.0)];
+        let (f, t) = follow(&mut ahead, &pose, &config);
+        assert!((f - config.speed * config.dt).abs() < 1e-12 && t == 0.0);
+        let mut reached = vec![Point2::new(0.1, 0.0)];
+        assert_eq!(follow(&mut reached, &pose, &config), (0.0, 0.0));
+        assert!(reached.is_empty());
+    }
+
+    #[test]
+    fn densify_keeps_the_corners_and_bounds_the_spacing() {
+        let path = [Point2::new(0.0, 0.0), Point2::new(2.0, 0.0), Point2::new(2.0, 1.0)];
+        let d = densify(&path, 0.5);
+        assert_eq!(d.first(), Some(&path[0]));
+        assert!(d.contains(&path[1]) && d.last() == Some(&path[2]));
+        assert!(d.windows(2).all(|w| (w[1] - w[0]).norm() <= 0.5 + 1e-12));
+    }
+
+    #[test]
+    fn odometry_noise_is_a_random_walk_with_the_configured_sigma() {
+        // One metre in 100 steps of 1 cm: the heading error's standard
+        // deviation over many runs is sigma_h · sqrt(1 m).
+        let truth = alc_formats::grid_from_proto(alc_scenarios::walled_grid(40.0, 40.0, 0.1, &[]));
+        let config = SimConfig::default();
+        let mut errors = Vec::new();
+        for seed in 0..400 {
+            let mut sim = Simulation::new(&truth, config.clone(), Strategy::NoAlc, seed).unwrap();
+            sim.true_pose = Isometry2::new(Vector2::new(20.0, 20.0), 0.0);
+            sim.est_pose = sim.true_pose;
+            for _ in 0..100 {
+                assert!(sim.drive(0.01, 0.0));
+            }
+            errors.push(wrap(sim.true_pose.rotation.angle() - sim.est_pose.rotation.angle()));
+        }
+        let sd = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+        let expected = config.odometry_sigma[2];
+        assert!((sd - expected).abs() < 0.15 * expected, "heading sd {sd} vs {expected}");
+    }
+}

@@ -1,0 +1,51 @@
+//! `alc-sim`: a seeded 2D simulation of robots exploring a ground-truth ROS
+//! map, with the alc service in the loop as a robot would call it.
+//!
+//! * [`sensor`] — the narrow depth sensor, ray-cast against the true map,
+//!   and the view score.
+//! * [`mapping`] — the robot's occupancy grid from scans at estimated
+//!   poses; map quality measures.
+//! * [`optimize`] — SE(2) pose-graph optimization (Levenberg–Marquardt over
+//!   the service's sparse Cholesky).
+//! * [`align`] — trajectory alignment and absolute trajectory error.
+//! * [`explore`] — one robot: drift, SLAM, frontier exploration, the
+//!   strategies.
+//! * [`experiment`] — many runs: CSV, plots, summary.
+//! * [`plots`] — SVG box plots and maps.
+//! * [`experiments`] — the paper's W100 experiment: Neighbor D-optimality
+//!   against the full graph's, sparse and dense.
+//!
+//! The `alc-sim` binary runs the server in its own process (the server
+//! package is a dependency for that) and calls it over gRPC.
+
+pub mod align;
+pub mod experiment;
+pub mod experiments;
+pub mod explore;
+pub mod mapping;
+pub mod optimize;
+pub mod plots;
+pub mod sensor;
+
+use alc_wire as proto;
+
+/// [`explore::Planner`] over gRPC: a [`alc_client::Client`] (with its
+/// retries) driven from a simulation thread through a runtime handle.
+pub struct GrpcPlanner {
+    handle: tokio::runtime::Handle,
+    client: alc_client::Client,
+}
+
+impl GrpcPlanner {
+    /// Calls go through `client` on the runtime of `handle`. The simulation
+    /// must not run on that runtime's own threads (it blocks on each call).
+    pub fn new(handle: tokio::runtime::Handle, client: alc_client::Client) -> Self {
+        Self { handle, client }
+    }
+}
+
+impl explore::Planner for GrpcPlanner {
+    fn should_trigger(&mut self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+        self.handle.block_on(self.client.should_trigger(request)).map_err(|s| format!("ShouldTrigger: {:?}: {}", s.code(), s.message()))
+    }
+}

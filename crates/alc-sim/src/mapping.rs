@@ -1,0 +1,738 @@
+//! The robot's map: an occupancy grid built from depth scans at the
+//! *estimated* keyframe poses, so odometry drift distorts it the way the
+//! paper's Fig. 3b shows (doubled walls, walls across corridors), and
+//! measures of how good such a map is against the ground truth.
+//!
+//! # Log-odds
+//!
+//! Each cell holds the log-odds `L = ln(p / (1 - p))` of being occupied, in
+//! fixed point (hundredths) so that integration is exact and order does not
+//! matter up to clamping: a ray's hit cell gains [`LOG_ODDS_HIT`] (+0.85,
+//! p = 0.70 for one hit), every cell the ray crosses before it loses
+//! [`LOG_ODDS_MISS`] (0.40, p = 0.40 for one miss), and `L` stays within
+//! `LOG_ODDS_MIN ..= LOG_ODDS_MAX` = -2.0 ..= +3.5 (p in 0.12 ..= 0.97) so
+//! that a cell can change its mind after a few observations. As a grid
+//! ([`GridMapper::grid`]) a cell is **occupied** (100) when `L > 0`, **free**
+//! (0) when `L <= 0`, and **unknown** ([`UNKNOWN`]) only when no ray ever
+//! reached it.
+
+use alc_core::Point2;
+use alc_core::grid::{OccupancyGrid, UNKNOWN};
+use crate::sensor::{End, Scan, geometry, traverse};
+use nalgebra::Isometry2;
+use pathfinding::prelude::astar;
+
+/// Log-odds gained by a ray's hit cell, hundredths (+0.85).
+pub const LOG_ODDS_HIT: i16 = 85;
+/// Log-odds lost by a cell a ray crosses, hundredths (0.40).
+pub const LOG_ODDS_MISS: i16 = 40;
+/// Lower clamp of the log-odds, hundredths (-2.0).
+pub const LOG_ODDS_MIN: i16 = -200;
+/// Upper clamp of the log-odds, hundredths (+3.5).
+pub const LOG_ODDS_MAX: i16 = 350;
+/// Log-odds of a cell no ray ever reached (a value clamping never makes).
+const NEVER: i16 = i16::MIN;
+
+/// Cells with occupancy >= this percent are obstacles in
+/// [`map_agreement`] and [`sealed_passages`] (map_server's 0.65).
+pub const OCCUPIED_THRESHOLD: u8 = 65;
+
+/// Slack, cells (a millionth of a cell), added to a hit's range so that a
+/// hit reported exactly at a cell boundary of the true map lands in the
+/// cell beyond that boundary here too, despite rounding in range /
+/// resolution.
+const HIT_TOLERANCE: f64 = 1e-6;
+
+/// The robot's occupancy grid, built from scans at estimated keyframe
+/// poses: log-odds per cell (see the module documentation) on a fixed grid
+/// given at construction.
+#[derive(Clone, Debug)]
+pub struct GridMapper {
+    /// Geometry of the grid (no cells).
+    frame: OccupancyGrid,
+    /// Log-odds per cell, hundredths, row-major; [`NEVER`] if unobserved.
+    log_odds: Vec<i16>,
+    /// Cells observed at least once.
+    observed: usize,
+}
+
+impl GridMapper {
+    /// An empty map with the geometry of `frame` (resolution, origin,
+    /// size; its cells are not read).
+    pub fn new(frame: &OccupancyGrid) -> Self {
+        Self { frame: geometry(frame), log_odds: vec![NEVER; frame.width * frame.height], observed: 0 }
+    }
+
+    /// Adds one scan taken at `pose` (map frame): for each ray, the cells it
+    /// crosses up to its hit (or, without a hit, up to `scan.max_range`)
+    /// become more likely free, the cell containing the hit point more
+    /// likely occupied. The hit cell is the cell the ray enters at its
+    /// measured range; parts of rays outside the grid are dropped. Cost:
+    /// one grid traversal per ray.
+    pub fn integrate(&mut self, pose: &Isometry2<f64>, scan: &Scan) {
+        let frame = &self.frame;
+        let start = frame.to_grid(Point2::from(pose.translation.vector));
+        let heading = pose.rotation.angle();
+        let log_odds = &mut self.log_odds;
+        let observed = &mut self.observed;
+        let mut update = |idx: usize, delta: i16| {
+            let l = &mut log_odds[idx];
+            if *l == NEVER {
+                *l = 0;
+                *observed += 1;
+            }
+            *l = (*l + delta).clamp(LOG_ODDS_MIN, LOG_ODDS_MAX);
+        };
+        for (bearing, range) in scan.bearings.iter().zip(&scan.ranges) {
+            let (dy, dx) = (heading + bearing - frame.origin_yaw).sin_cos();
+            let (reach, hit) = match range {
+                Some(r) => (r / frame.resolution + HIT_TOLERANCE, true),
+                None => (scan.max_range / frame.resolution, false),
+            };
+            if !reach.is_finite() {
+                continue;
+            }
+            // Each cell is marked free when the ray moves past it; the
+            // last one, which holds the end point, is decided at the end.
+            let mut last = None;
+            let end = traverse(frame, start, (dx, dy), reach, |idx, _, side| {
+                if !side && let Some(prev) = last.replace(idx) {
+                    update(prev, -LOG_ODDS_MISS);
+                }
+                false
+            });
+            if let Some(last) = last {
+                let hit_here = hit && end == End::Reached;
+                update(last, if hit_here { LOG_ODDS_HIT } else { -LOG_ODDS_MISS });
+            }
+        }
+    }
+
+    /// Forgets everything and integrates all `(pose, scan)` pairs, as after
+    /// a pose-graph optimization moved the poses. Equal to a fresh mapper
+    /// integrating them in the same order.
+    pub fn rebuild<'a>(&mut self, keyframes: impl IntoIterator<Item = (&'a Isometry2<f64>, &'a Scan)>) {
+        self.clear();
+        for (pose, scan) in keyframes {
+            self.integrate(pose, scan);
+        }
+    }
+
+    /// Forgets everything.
+    pub fn clear(&mut self) {
+        self.log_odds.fill(NEVER);
+        self.observed = 0;
+    }
+
+    /// As an occupancy grid with the mapper's geometry: 100 where the
+    /// log-odds are positive (p > 0.5), 0 where they are not, [`UNKNOWN`]
+    /// where no ray ever reached.
+    pub fn grid(&self) -> OccupancyGrid {
+        let cells = self
+            .log_odds
+            .iter()
+            .map(|&l| match l {
+                NEVER => UNKNOWN,
+                l if l > 0 => 100,
+                _ => 0,
+            })
+            .collect();
+        OccupancyGrid { cells, ..geometry(&self.frame) }
+    }
+
+    /// Log-odds of the cell with linear index `idx` (natural units), `None`
+    /// if it was never observed.
+    pub fn log_odds(&self, idx: usize) -> Option<f64> {
+        self.log_odds.get(idx).filter(|&&l| l != NEVER).map(|&l| f64::from(l) / 100.0)
+    }
+
+    /// Explored (observed, free or occupied) area, m².
+    pub fn known_area(&self) -> f64 {
+        self.observed as f64 * self.frame.resolution * self.frame.resolution
+    }
+
+    /// The grid geometry (resolution, origin, size; no cells).
+    pub fn frame(&self) -> &OccupancyGrid {
+        &self.frame
+    }
+}
+
+/// What a cell says, for comparing maps.
+#[derive(Clone, Copy, PartialEq)]
+enum Class {
+    Free,
+    Occupied,
+    Unknown,
+}
+
+fn class(c: u8) -> Class {
+    match c {
+        UNKNOWN => Class::Unknown,
+        c if c >= OCCUPIED_THRESHOLD => Class::Occupied,
+        _ => Class::Free,
+    }
+}
+
+/// Map agreement: the fraction of the cells known in both maps that agree.
+/// Every known cell of `estimate` (free: occupancy < 65 %, occupied: >=
+/// 65 %) is moved by `to_truth` (a rigid transform from the estimate's map
+/// frame to the truth's, e.g. from trajectory alignment; identity when both
+/// share a frame) from its centre into the truth, and compared with the
+/// truth cell there (nearest-cell lookup) if that is inside the truth and
+/// known. `NaN` when no cell is known in both. Mostly free cells in a
+/// building map, so small distortions show as small drops; one pass over
+/// the estimate.
+pub fn map_agreement(estimate: &OccupancyGrid, truth: &OccupancyGrid, to_truth: &Isometry2<f64>) -> f64 {
+    // Estimate cell (i, j) -> truth grid coordinates is affine:
+    // origin + i * step_i + j * step_j, for cell centres.
+    let at = |gx: f64, gy: f64| {
+        let p = to_truth * estimate.to_world(gx, gy);
+        truth.to_grid(p)
+    };
+    let o = at(0.5, 0.5);
+    let ei = at(1.5, 0.5);
+    let ej = at(0.5, 1.5);
+    let (step_i, step_j) = ((ei.0 - o.0, ei.1 - o.1), (ej.0 - o.0, ej.1 - o.1));
+    let (tw, th) = (truth.width as f64, truth.height as f64);
+    let (mut compared, mut agree) = (0usize, 0usize);
+    for j in 0..estimate.height {
+        let row = &estimate.cells[j * estimate.width..(j + 1) * estimate.width];
+        let (rx, ry) = (o.0 + j as f64 * step_j.0, o.1 + j as f64 * step_j.1);
+        for (i, &c) in row.iter().enumerate() {
+            let ce = class(c);
+            if ce == Class::Unknown {
+                continue;
+            }
+            let (x, y) = (rx + i as f64 * step_i.0, ry + i as f64 * step_i.1);
+            if !(x >= 0.0 && y >= 0.0 && x < tw && y < th) {
+                continue;
+            }
+            let ct = class(truth.cells[y as usize * truth.width + x as usize]);
+            if ct == Class::Unknown {
+                continue;
+            }
+            compared += 1;
+            agree += usize::from(ce == ct);
+        }
+    }
+    if compared == 0 { f64::NAN } else { agree as f64 / compared as f64 }
+}
+
+/// Cost of an orthogonal step in [`sealed_passages`]' A*, per cell.
+const STEP: u32 = 100;
+/// Cost of a diagonal step (√2, rounded down: the octile heuristic stays
+/// exact for these costs, hence admissible).
+const DIAGONAL: u32 = 141;
+/// Start and goal cells snap to a free cell within this many cells.
+const SNAP_CELLS: i64 = 2;
+
+/// Sealed passages: the number of places where the robot drove between two
+/// consecutive `trajectory` points (its estimated keyframe positions, in the
+/// estimate's map frame) that the final `estimate` does not connect —
+/// the walls drift draws across corridors the robot drove through.
+///
+/// A pair of points is connected when an 8-connected path through free
+/// cells (occupancy < 65 %; unknown counts as free, the robot may have
+/// driven where it did not look) joins their cells with length at most
+/// `3 × |a - b| + 1 m` (between cell centres; diagonal steps only between
+/// two free orthogonal neighbours, so no wall is crossed at a pixel
+/// corner). A point in an obstacle cell snaps to the nearest free cell
+/// within 2 cells; if there is none the pair is sealed. Pairs with a point
+/// outside the grid are not judged (not sealed). Consecutive sealed pairs
+/// are one sealed place: the result is the number of runs of sealed pairs.
+///
+/// The A* search (pathfinding's `astar`) is confined to the ellipse of
+/// cells whose distance to both ends sums to at most the allowed length, so
+/// a sealed pair costs a search over that ellipse and a connected one
+/// little more than its path.
+pub fn sealed_passages(estimate: &OccupancyGrid, trajectory: &[Point2]) -> usize {
+    let mut runs = 0;
+    let mut in_run = false;
+    for pair in trajectory.windows(2) {
+        let sealed = pair_sealed(estimate, pair[0], pair[1]);
+        if sealed && !in_run {
+            runs += 1;
+        }
+        in_run = sealed;
+    }
+    runs
+}
+
+/// Whether the pair `a`, `b` is sealed (see [`sealed_passages`]).
+fn pair_sealed(grid: &OccupancyGrid, a: Point2, b: Point2) -> bool {
+    let (w, h) = (grid.width as i64, grid.height as i64);
+    let cell = |p: Point2| {
+        let (gx, gy) = grid.to_grid(p);
+        let (i, j) = (gx.floor(), gy.floor());
+        (i >= 0.0 && j >= 0.0 && i < w as f64 && j < h as f64).then_some((i as i64, j as i64))
+    };
+    let free = |(i, j): (i64, i64)| {
+        i >= 0 && j >= 0 && i < w && j < h && {
+            let c = grid.cells[(j * w + i) as usize];
+            c == UNKNOWN || c < OCCUPIED_THRESHOLD
+        }
+    };
+    let (Some(ca), Some(cb)) = (cell(a), cell(b)) else { return false };
+    let snap = |c: (i64, i64)| -> Option<(i64, i64)> {
+        if free(c) {
+            return Some(c);
+        }
+        let mut best: Option<(i64, (i64, i64))> = None;
+        for dj in -SNAP_CELLS..=SNAP_CELLS {
+            for di in -SNAP_CELLS..=SNAP_CELLS {
+                let n = (c.0 + di, c.1 + dj);
+                let d2 = di * di + dj * dj;
+                if d2 <= SNAP_CELLS * SNAP_CELLS * 2 && free(n) && best.is_none_or(|(bd, _)| d2 < bd) {
+                    best = Some((d2, n));
+                }
+            }
+        }
+        best.map(|(_, n)| n)
+    };
+    let (Some(start), Some(goal)) = (snap(ca), snap(cb)) else { return true };
+    if start == goal {
+        return false;
+    }
+    let limit_cells = (3.0 * (b - a).norm() + 1.0) / grid.resolution;
+    let limit = (limit_cells * f64::from(STEP)).floor() as u32;
+    // A path through a cell is at least as long as the straight lines to
+    // both ends (in steps of length 1 and 1.41 ≥ 0.997 · Euclidean).
+    let dist = |p: (i64, i64), q: (i64, i64)| (((p.0 - q.0).pow(2) + (p.1 - q.1).pow(2)) as f64).sqrt();
+    let within = |c: (i64, i64)| 0.997 * (dist(start, c) + dist(c, goal)) <= limit_cells;
+    let octile = |p: (i64, i64)| {
+        let (dx, dy) = ((p.0 - goal.0).unsigned_abs() as u32, (p.1 - goal.1).unsigned_abs() as u32);
+        let (lo, hi) = (dx.min(dy), dx.max(dy));
+        DIAGONAL * lo + STEP * (hi - lo)
+    };
+    if octile(start) > limit {
+        return true;
+    }
+    let result = astar(
+        &start,
+        |&(i, j)| {
+            // Orthogonal neighbours first: a diagonal step needs both of
+            // the orthogonal ones it passes between.
+            let side = [(1, 0), (-1, 0), (0, 1), (0, -1)].map(|(di, dj)| free((i + di, j + dj)));
+            let orthogonal = [(1, 0, 0), (-1, 0, 1), (0, 1, 2), (0, -1, 3)]
+                .map(|(di, dj, k)| (side[k] && within((i + di, j + dj))).then_some(((i + di, j + dj), STEP)));
+            let diagonal = [(1, 1, 0, 2), (1, -1, 0, 3), (-1, 1, 1, 2), (-1, -1, 1, 3)].map(|(di, dj, a, b)| {
+                let n = (i + di, j + dj);
+                (side[a] && side[b] && free(n) && within(n)).then_some((n, DIAGONAL))
+            });
+            orthogonal.into_iter().chain(diagonal).flatten()
+        },
+        |&c| octile(c),
+        |&c| c == goal,
+    );
+    result.is_none_or(|(_, cost)| cost > limit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alc_formats::ros_map::read_ros_map;
+    use crate::sensor::DepthSensor;
+    use nalgebra::Vector2;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use std::f64::consts::PI;
+
+    const WAREHOUSE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/warehouse.yaml");
+    const DEPOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/depot.yaml");
+
+    use crate::sensor::tests::{grid, set};
+
+    fn pose(x: f64, y: f64, yaw: f64) -> Isometry2<f64> {
+        Isometry2::new(Vector2::new(x, y), yaw)
+    }
+
+    /// A room of `w × h` cells whose border cells are walls.
+    fn room(w: usize, h: usize, resolution: f64) -> OccupancyGrid {
+        let mut g = grid(w, h, resolution);
+        for j in 0..h {
+            for i in 0..w {
+                if i == 0 || j == 0 || i == w - 1 || j == h - 1 {
+                    set(&mut g, i, j, 100);
+                }
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn a_scan_marks_ray_cells_free_and_the_hit_occupied() {
+        // A 0.1 m room 2 m × 1 m; one ray along +x from (0.55, 0.55): it
+        // crosses columns 5..=18 of row 5 and hits the wall, column 19.
+        let truth = room(20, 10, 0.1);
+        let sensor = DepthSensor { rays: 1, ..Default::default() };
+        let p = pose(0.55, 0.55, 0.0);
+        let scan = sensor.scan(&truth, &p);
+        assert!((scan.ranges[0].unwrap() - 1.35).abs() < 1e-9);
+        let mut m = GridMapper::new(&truth);
+        assert_eq!(m.known_area(), 0.0);
+        assert!(m.grid().cells.iter().all(|&c| c == UNKNOWN));
+        m.integrate(&p, &scan);
+        let g = m.grid();
+        for i in 0..20 {
+            let expected = match i {
+                5..=18 => 0,
+                19 => 100,
+                _ => UNKNOWN,
+            };
+            assert_eq!(g.cells[5 * 20 + i], expected, "column {i}");
+        }
+        assert_eq!(g.cells.iter().filter(|&&c| c != UNKNOWN).count(), 15);
+        assert!((m.known_area() - 15.0 * 0.01).abs() < 1e-12);
+        assert_eq!(m.log_odds(5 * 20 + 19), Some(0.85));
+        assert_eq!(m.log_odds(5 * 20 + 7), Some(-0.4));
+        assert_eq!(m.log_odds(0), None);
+        // A ray without a hit: free up to the range, nothing occupied.
+        let short = DepthSensor { rays: 1, range: 0.5, ..Default::default() };
+        let scan = short.scan(&truth, &p);
+        assert_eq!(scan.ranges[0], None);
+        let mut m = GridMapper::new(&truth);
+        m.integrate(&p, &scan);
+        let g = m.grid();
+        // (0.55 .. 1.05): columns 5..=10, the last entered at 1.0.
+        let known: Vec<usize> = (0..200).filter(|&c| g.cells[c] != UNKNOWN).collect();
+        assert_eq!(known, (5..=10).map(|i| 5 * 20 + i).collect::<Vec<_>>());
+        assert!(known.iter().all(|&c| g.cells[c] == 0));
+        // Repeated hits saturate at the clamp; misses pull it down.
+        let mut m = GridMapper::new(&truth);
+        let scan = sensor.scan(&truth, &p);
+        for _ in 0..10 {
+            m.integrate(&p, &scan);
+        }
+        assert_eq!(m.log_odds(5 * 20 + 19), Some(3.5));
+        assert_eq!(m.log_odds(5 * 20 + 10), Some(-2.0));
+    }
+
+    #[test]
+    fn scans_at_a_drifted_pose_draw_drifted_walls() {
+        // A wall at x = 2.0 m (column 20), seen from 1.45 m; the scan
+        // integrated at a pose 0.3 m further along x draws it at 2.3 m.
+        let mut truth = room(30, 10, 0.1);
+        for j in 1..9 {
+            set(&mut truth, 20, j, 100);
+        }
+        let sensor = DepthSensor { rays: 1, ..Default::default() };
+        let scan = sensor.scan(&truth, &pose(0.55, 0.55, 0.0));
+        assert!((scan.ranges[0].unwrap() - 1.45).abs() < 1e-9);
+        let mut m = GridMapper::new(&truth);
+        m.integrate(&pose(0.85, 0.55, 0.0), &scan);
+        let g = m.grid();
+        assert_eq!(g.cells[5 * 30 + 23], 100);
+        assert_eq!(g.cells[5 * 30 + 22], 0);
+        assert_eq!(g.cells[5 * 30 + 20], 0);
+        assert_eq!(g.cells[5 * 30 + 24], UNKNOWN);
+        // And a hit beyond the grid marks nothing occupied.
+        let mut m = GridMapper::new(&truth);
+        m.integrate(&pose(1.85, 0.55, 0.0), &scan);
+        assert!(m.grid().cells.iter().all(|&c| c != 100));
+    }
+
+    /// `n` scans on `truth` along a random walk over free cells, with the
+    /// poses they were taken at, and the poses perturbed by `noise` metres.
+    fn scans(truth: &OccupancyGrid, n: usize, seed: u64) -> Vec<(Isometry2<f64>, Scan)> {
+        let sensor = DepthSensor::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut out = Vec::new();
+        while out.len() < n {
+            let idx = rng.random_range(0..truth.cells.len());
+            if truth.cells[idx] != 0 {
+                continue;
+            }
+            let c = truth.cell_centre(idx);
+            let p = pose(c.x, c.y, rng.random_range(-PI..PI));
+            out.push((p, sensor.scan(truth, &p)));
+        }
+        out
+    }
+
+    #[test]
+    fn rebuild_equals_incremental_integration() {
+        let truth = read_ros_map(std::path::Path::new(DEPOT)).unwrap();
+        let kfs = scans(&truth, 300, 1);
+        let mut incremental = GridMapper::new(&truth);
+        for (p, s) in &kfs {
+            incremental.integrate(p, s);
+        }
+        // A mapper that saw other things first, then rebuilt.
+        let mut rebuilt = GridMapper::new(&truth);
+        for (p, s) in scans(&truth, 50, 2).iter() {
+            rebuilt.integrate(&pose(p.translation.x + 0.3, p.translation.y, 0.2), s);
+        }
+        rebuilt.rebuild(kfs.iter().map(|(p, s)| (p, s)));
+        assert_eq!(rebuilt.grid().cells, incremental.grid().cells);
+        assert_eq!(rebuilt.log_odds, incremental.log_odds);
+        assert_eq!(rebuilt.known_area(), incremental.known_area());
+        // Scans at the true poses map the truth: the known cells agree.
+        let agreement = map_agreement(&incremental.grid(), &truth, &Isometry2::identity());
+        println!("depot, 300 random true-pose scans: agreement {agreement:.4}, known {:.1} m²", incremental.known_area());
+        assert!(agreement > 0.97, "{agreement}");
+    }
+
+    #[test]
+    fn known_area_of_a_fully_observed_room() {
+        // A 2 m × 1 m room (walls included) at 0.05 m, scanned by full turns
+        // from a few places: every cell but the 4 corner cells of the wall
+        // ring (rays cannot reach them) is observed.
+        let truth = room(40, 20, 0.05);
+        let sensor = DepthSensor { rays: 720, fov: 2.0 * PI, ..Default::default() };
+        let mut m = GridMapper::new(&truth);
+        for x in [0.3, 0.7, 1.0, 1.3, 1.7] {
+            for y in [0.3, 0.5, 0.7] {
+                let p = pose(x, y, 0.1);
+                m.integrate(&p, &sensor.scan(&truth, &p));
+            }
+        }
+        let area = m.known_area();
+        println!("known area of the 2 m × 1 m room: {area} m²");
+        assert!((area - (2.0 - 4.0 * 0.0025)).abs() < 1e-9, "{area}");
+        let g = m.grid();
+        assert_eq!(map_agreement(&g, &truth, &Isometry2::identity()), 1.0);
+        assert_eq!(g.cells.iter().filter(|&&c| c == 100).count(), 2 * 40 + 2 * 18 - 4);
+    }
+
+    #[test]
+    fn map_agreement_of_truth_and_shifted_truth() {
+        let truth = read_ros_map(std::path::Path::new(WAREHOUSE)).unwrap();
+        assert_eq!(map_agreement(&truth, &truth, &Isometry2::identity()), 1.0);
+        for shift in [0.03, 0.1, 0.3, 1.0] {
+            let a = map_agreement(&truth, &truth, &Isometry2::translation(shift, 0.0));
+            println!("warehouse against itself shifted {shift} m: agreement {a:.4}");
+            assert!(a < 0.995, "{shift}: {a}");
+        }
+        // A shifted copy of the grid (origin moved), aligned back by the
+        // inverse shift, agrees exactly again.
+        let mut moved = truth.clone();
+        moved.origin_x += 2.0;
+        assert!(map_agreement(&moved, &truth, &Isometry2::identity()) < 0.99);
+        assert_eq!(map_agreement(&moved, &truth, &Isometry2::translation(-2.0, 0.0)), 1.0);
+        // Rotated by 90° about the origin of a rotated copy: aligned back.
+        let mut turned = truth.clone();
+        turned.origin_yaw = PI / 2.0;
+        turned.origin_x = 0.0;
+        turned.origin_y = 0.0;
+        let back = Isometry2::new(Vector2::new(truth.origin_x, truth.origin_y), -PI / 2.0);
+        assert!(map_agreement(&turned, &truth, &back) > 0.9999);
+        // Nothing known in common.
+        let unknown = OccupancyGrid { cells: vec![UNKNOWN; truth.cells.len()], ..truth.clone() };
+        assert!(map_agreement(&unknown, &truth, &Isometry2::identity()).is_nan());
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            map_agreement(&truth, &truth, &Isometry2::translation(0.3, 0.1));
+        }
+        println!("map_agreement on warehouse: {:.2} ms", t.elapsed().as_secs_f64() * 100.0);
+    }
+
+    /// A 0.1 m grid, 20 m × 3 m: a corridor between walls at rows 5 and
+    /// 25, unknown outside.
+    fn corridor() -> OccupancyGrid {
+        let mut g = grid(200, 30, 0.1);
+        for j in 0..30 {
+            for i in 0..200 {
+                let v = match j {
+                    5 | 25 => 100,
+                    6..=24 => 0,
+                    _ => UNKNOWN,
+                };
+                set(&mut g, i, j, v);
+            }
+        }
+        g
+    }
+
+    fn along(xs: &[f64]) -> Vec<Point2> {
+        xs.iter().map(|&x| Point2::new(x, 1.55)).collect()
+    }
+
+    fn wall_across(g: &mut OccupancyGrid, i: usize) {
+        for j in 5..=25 {
+            set(g, i, j, 100);
+        }
+    }
+
+    #[test]
+    fn sealed_passages_counts_walls_across_the_corridor() {
+        let mut g = corridor();
+        let trajectory = along(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]);
+        assert_eq!(sealed_passages(&g, &trajectory), 0);
+        assert_eq!(sealed_passages(&g, &[]), 0);
+        assert_eq!(sealed_passages(&g, &trajectory[..1]), 0);
+        // A wall at x = 4.5 m, between the 4th and 5th points.
+        wall_across(&mut g, 45);
+        assert_eq!(sealed_passages(&g, &trajectory), 1);
+        // A second wall, at 7.05 m: two places.
+        wall_across(&mut g, 70);
+        assert_eq!(sealed_passages(&g, &trajectory), 2);
+        // Two walls between the same keyframes... and pairs sealed in a row
+        // (the trajectory goes back and forth through one wall): one place
+        // per run of sealed pairs.
+        let mut g = corridor();
+        wall_across(&mut g, 45);
+        assert_eq!(sealed_passages(&g, &along(&[4.0, 5.0, 4.0, 5.0, 6.0, 5.0])), 1);
+        assert_eq!(sealed_passages(&g, &along(&[4.0, 5.0, 6.0, 5.0, 4.0])), 2);
+    }
+
+    #[test]
+    fn sealed_passages_allows_short_detours_only() {
+        // A wall across the corridor with a gap at its top: from 1 m either
+        // side of it, just below the wall's middle, the detour is short.
+        let mut g = corridor();
+        wall_across(&mut g, 100);
+        for j in 22..=24 {
+            set(&mut g, 100, j, 0);
+        }
+        // 1 m either side, mid-corridor: about 2.4 m through the gap, of
+        // 3 × 2 + 1 = 7 m allowed.
+        assert_eq!(sealed_passages(&g, &along(&[9.0, 11.0])), 0);
+        // 0.3 m either side: about 1.5 m, of 2.8 m allowed.
+        assert_eq!(sealed_passages(&g, &along(&[9.7, 10.3])), 0);
+        // On the bottom row of the corridor, 0.2 m apart: up 1.6 m to the
+        // gap and down again, more than the 1.6 m allowed: sealed.
+        let bottom = |x: f64| Point2::new(x, 0.65);
+        assert_eq!(sealed_passages(&g, &[bottom(9.95), bottom(10.15)]), 1);
+        // Without the gap nothing connects even 1 m either side.
+        wall_across(&mut g, 100);
+        assert_eq!(sealed_passages(&g, &along(&[9.0, 11.0])), 1);
+    }
+
+    #[test]
+    fn sealed_passages_snaps_points_in_walls() {
+        // The corridor with solid walls below it (rows 0..=5).
+        let mut g = corridor();
+        for j in 0..5 {
+            for i in 0..200 {
+                set(&mut g, i, j, 100);
+            }
+        }
+        // A trajectory point in the wall's top row (row 5) snaps to row 6,
+        // the nearest free cell; one 0.4 m deep (row 1) has no free cell
+        // within 2 cells: sealed.
+        assert_eq!(sealed_passages(&g, &[Point2::new(1.0, 0.55), Point2::new(3.0, 1.5)]), 0);
+        assert_eq!(sealed_passages(&g, &[Point2::new(1.0, 0.15), Point2::new(3.0, 1.5)]), 1);
+        // Points outside the grid are not judged.
+        assert_eq!(sealed_passages(&g, &[Point2::new(-1.0, 1.5), Point2::new(3.0, 1.5)]), 0);
+        // Unknown cells count as free: an unknown corridor is open.
+        let open = OccupancyGrid { cells: vec![UNKNOWN; 200 * 30], ..corridor() };
+        assert_eq!(sealed_passages(&open, &along(&[1.0, 5.0, 9.0])), 0);
+    }
+
+    #[test]
+    fn diagonal_walls_are_not_crossed_at_pixel_corners() {
+        // A one-cell staircase wall from the bottom to the top of a 0.1 m
+        // box, 8-connected: an 8-connected search could slip through its
+        // pixel corners, this one cannot.
+        let mut g = grid(40, 40, 0.1);
+        for k in 0..40 {
+            set(&mut g, k, k, 100);
+        }
+        assert_eq!(sealed_passages(&g, &[Point2::new(3.05, 0.95), Point2::new(0.95, 3.05)]), 1);
+        // With one pixel removed there is a real (orthogonal) gap: open.
+        set(&mut g, 20, 20, 0);
+        assert_eq!(sealed_passages(&g, &[Point2::new(2.55, 1.55), Point2::new(1.55, 2.55)]), 0);
+    }
+
+    #[test]
+    fn mapping_timings() {
+        let truth = read_ros_map(std::path::Path::new(WAREHOUSE)).unwrap();
+        let kfs = scans(&truth, 1000, 5);
+        let mut m = GridMapper::new(&truth);
+        let t = std::time::Instant::now();
+        for (p, s) in &kfs {
+            m.integrate(p, s);
+        }
+        let integrate_us = t.elapsed().as_secs_f64() * 1e6 / kfs.len() as f64;
+        let t = std::time::Instant::now();
+        m.rebuild(kfs.iter().map(|(p, s)| (p, s)));
+        let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
+        let g = m.grid();
+        let grid_ms = t.elapsed().as_secs_f64() * 1e3;
+        // A trajectory of 1000 short hops (0.3 m) through the free space of
+        // the map, with some walls drawn across by a drifted rebuild.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let start = loop {
+            let idx = rng.random_range(0..truth.cells.len());
+            if truth.cells[idx] == 0 {
+                break truth.cell_centre(idx);
+            }
+        };
+        let mut trajectory = vec![start];
+        for _ in 0..1_000_000 {
+            if trajectory.len() == 1000 {
+                break;
+            }
+            let last = *trajectory.last().unwrap();
+            let a: f64 = rng.random_range(-PI..PI);
+            let next = Point2::new(last.x + 0.3 * a.cos(), last.y + 0.3 * a.sin());
+            let (gx, gy) = truth.to_grid(next);
+            if gx >= 0.0 && gy >= 0.0 && (gx as usize) < truth.width && (gy as usize) < truth.height {
+                let c = truth.cells[gy as usize * truth.width + gx as usize];
+                if c == 0 && crate::sensor::line_of_sight(&truth, last, next, |c| c == UNKNOWN || c >= 65) {
+                    trajectory.push(next);
+                }
+            }
+        }
+        // Drift as a random walk over the keyframes (which are spread over
+        // the whole map): walls everywhere, many passages sealed.
+        let (mut dx, mut dy, mut da) = (0.0, 0.0, 0.0);
+        let drifted: Vec<(Isometry2<f64>, Scan)> = kfs
+            .iter()
+            .map(|(p, s)| {
+                dx += rng.random_range(-0.03..0.03);
+                dy += rng.random_range(-0.03..0.03);
+                da += rng.random_range(-0.003..0.003);
+                (pose(p.translation.x + dx, p.translation.y + dy, p.rotation.angle() + da), s.clone())
+            })
+            .collect();
+        let mut d = GridMapper::new(&truth);
+        d.rebuild(drifted.iter().map(|(p, s)| (p, s)));
+        let dg = d.grid();
+        let t = std::time::Instant::now();
+        let sealed_truth = sealed_passages(&truth, &trajectory);
+        let sealed_truth_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
+        let sealed_drifted = sealed_passages(&dg, &trajectory);
+        let sealed_drifted_ms = t.elapsed().as_secs_f64() * 1e3;
+        // Worst case: the truth moved by 0.45 m under the trajectory, so
+        // the walls cut across it in many places.
+        let mut moved = truth.clone();
+        moved.origin_x += 0.45;
+        moved.origin_y -= 0.2;
+        let t = std::time::Instant::now();
+        let sealed_moved = sealed_passages(&moved, &trajectory);
+        let sealed_moved_ms = t.elapsed().as_secs_f64() * 1e3;
+        let sealed_pairs = trajectory.windows(2).filter(|p| pair_sealed(&moved, p[0], p[1])).count();
+        let t = std::time::Instant::now();
+        let agreement = map_agreement(&dg, &truth, &Isometry2::identity());
+        let agreement_ms = t.elapsed().as_secs_f64() * 1e3;
+        println!(
+            "warehouse {}x{}: integrate {integrate_us:.1} µs/scan, rebuild of 1000 scans {rebuild_ms:.1} ms, grid() {grid_ms:.2} ms, \
+             known {:.0} m²; sealed_passages over 1000 points: truth {sealed_truth} in {sealed_truth_ms:.1} ms, \
+             drifted map {sealed_drifted} in {sealed_drifted_ms:.1} ms, moved truth {sealed_moved} ({sealed_pairs} pairs) \
+             in {sealed_moved_ms:.1} ms; \
+             drifted agreement {agreement:.4} ({agreement_ms:.1} ms)",
+            truth.width, truth.height, m.known_area()
+        );
+        assert_eq!(sealed_truth, 0);
+        assert_eq!(g.cells.len(), truth.cells.len());
+
+        // The worst case: every pair sealed, 0.5 m and 1 m apart across a
+        // wall in a 500 × 600 open map at 0.05 m (each search fills its
+        // ellipse).
+        let mut open = grid(500, 600, 0.05);
+        for i in 0..500 {
+            set(&mut open, i, 300, 100);
+        }
+        for hop in [0.5, 1.0] {
+            let zigzag: Vec<Point2> =
+                (0..1000).map(|k| Point2::new(2.0 + 0.02 * k as f64, 15.025 + if k % 2 == 0 { -hop / 2.0 } else { hop / 2.0 })).collect();
+            let t = std::time::Instant::now();
+            let sealed = sealed_passages(&open, &zigzag);
+            println!("sealed_passages, 999 sealed pairs {hop} m apart on a 500 × 600 map: {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
+            assert_eq!(sealed, 1);
+        }
+    }
+}
