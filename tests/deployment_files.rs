@@ -120,3 +120,32 @@ fn compose_and_dockerfiles_run_the_server_with_room_to_drain() {
     let scratch = read("docker/Dockerfile.scratch");
     assert!(scratch.contains("FROM scratch") && scratch.contains("USER 65532"), "scratch image, non-root");
 }
+
+/// The build stage of `docker/Dockerfile` copies every top-level path the
+/// workspace needs: cargo reads all members' manifests (and checks their
+/// declared targets exist) even to build `alc-server` alone.
+#[test]
+fn the_dockerfile_copies_the_whole_workspace() {
+    let dockerfile = read("docker/Dockerfile");
+    let copied: BTreeSet<&str> = dockerfile
+        .lines()
+        .filter_map(|l| l.strip_prefix("COPY "))
+        .filter(|l| !l.starts_with("--from"))
+        .flat_map(|l| {
+            let words: Vec<&str> = l.split_whitespace().collect();
+            words[..words.len() - 1].to_vec()
+        })
+        .collect();
+    let manifest: toml_edit::DocumentMut = read("Cargo.toml").parse().expect("Cargo.toml is TOML");
+    let mut needed: BTreeSet<String> = ["Cargo.toml", "Cargo.lock", "proto", "src", "tests", "examples"].map(String::from).into();
+    for member in manifest["workspace"]["members"].as_array().expect("workspace members").iter() {
+        needed.insert(member.as_str().unwrap().split('/').next().unwrap().to_string());
+    }
+    if manifest.get("bench").is_some() {
+        needed.insert("benches".into());
+    }
+    needed.remove(".");
+    for path in &needed {
+        assert!(copied.contains(path.as_str()), "docker/Dockerfile does not COPY {path} (copies {copied:?})");
+    }
+}
