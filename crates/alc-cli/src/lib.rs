@@ -1,6 +1,8 @@
 //! The `alc` command line's library: decisions as readable tables
 //! ([`table`]) and drawn as SVG in the style of the paper's Fig. 2
-//! ([`render`]). The binary (`src/main.rs`) builds requests from files
+//! ([`render`]), with the SVG helpers the simulator's figures share
+//! ([`svg`]: the map-to-pixel frame, escaping, grid cells merged into
+//! rectangles). The binary (`src/main.rs`) builds requests from files
 //! with `alc-formats`, asks a server through `alc-client`, or plans in
 //! process with the server's service (`--local`).
 //!
@@ -8,4 +10,5 @@
 //! planning core, so that what it draws is what the server sent.
 
 pub mod render;
+pub mod svg;
 pub mod table;

@@ -8,8 +8,8 @@
 //!   obstacles (occupancy ≥ the request's `occupied_threshold`, default
 //!   65 %) dark. Free and occupied cells are drawn as rectangles, one per
 //!   horizontal run of equal cells, and a run that repeats unchanged on the
-//!   rows above grows into one taller rectangle, so walls and corridors cost
-//!   a few rectangles each even on a 2000 × 2000 grid;
+//!   rows above grows into one taller rectangle ([`merged_runs`]), so walls
+//!   and corridors cost a few rectangles each even on a 2000 × 2000 grid;
 //! * the pose graph `G`: odometry edges as thin blue lines, loop closures as
 //!   dashed green lines, keyframes as dots (a 3D pose is drawn at its `x`,
 //!   `y`);
@@ -55,6 +55,7 @@
 //! are never written: a point with a non-finite coordinate is left out, a
 //! number shows as `—`.
 
+use crate::svg::{Esc, Frame, Xy, merged_runs};
 use alc_wire::limits::{MAX_COORDINATE, MAX_RESOLUTION};
 use alc_wire::{self as proto, compute_target_response::Outcome};
 use std::collections::HashMap;
@@ -166,9 +167,6 @@ const BOX_HEADING: f64 = 30.0;
 const LEGEND_ROW: f64 = 22.0;
 /// Height of a key-number line, pixels.
 const NUMBER_LINE: f64 = 19.0;
-/// Pixel coordinates are clamped to ±this, so a far-away point stays a
-/// short number.
-const MAX_PX: f64 = 1e7;
 /// Reward colour ramp, low to high (ColorBrewer YlOrRd).
 const RAMP: [(u8, u8, u8); 3] = [(0xfe, 0xd9, 0x76), (0xfd, 0x8d, 0x3c), (0xbd, 0x00, 0x26)];
 /// Radius of an evaluated candidate: this plus [`CANDIDATE_RADIUS_GAIN`]
@@ -203,9 +201,6 @@ text{font-family:'DejaVu Sans',Arial,sans-serif;font-size:13px;fill:#222}
 .path-mark{fill:none;stroke:#e7298a;stroke-width:2.5;stroke-linejoin:round;stroke-linecap:round;stroke-opacity:0.85}
 .robot-mark{fill:#111;stroke:#fff;stroke-width:1.5;stroke-linejoin:round}
 ";
-
-/// A point of the map frame, metres, or of the picture, pixels.
-pub(crate) type Xy = (f64, f64);
 
 /// A keyframe's pose on the grid plane.
 #[derive(Clone, Copy, Debug)]
@@ -311,89 +306,12 @@ impl<'a> Grid<'a> {
     }
 }
 
-/// The map-frame-to-pixel transform of a map area (north up). Shared with
-/// the simulator's plots.
-pub struct Frame {
-    /// Smallest map-frame x of the area, metres.
-    pub min_x: f64,
-    /// Largest map-frame y of the area, metres.
-    pub max_y: f64,
-    /// Pixels per metre.
-    pub scale: f64,
-    /// Pixel position of the map area's top-left corner.
-    pub left: f64,
-    /// See `left`.
-    pub top: f64,
-    /// Size of the map area, pixels.
-    pub width: f64,
-    /// See `width`.
-    pub height: f64,
-}
-
-impl Frame {
-    /// The frame that fits `points` (those within ±[`MAX_COORDINATE`]) in a
-    /// map area whose longer side is `side` pixels, with its top-left
-    /// corner at (`left`, `top`).
-    pub fn fit(points: impl IntoIterator<Item = Xy>, side: f64, left: f64, top: f64) -> Self {
-        let (mut min_x, mut min_y, mut max_x, mut max_y) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for (x, y) in points {
-            if x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE {
-                (min_x, min_y, max_x, max_y) = (min_x.min(x), min_y.min(y), max_x.max(x), max_y.max(y));
-            }
-        }
-        if min_x > max_x {
-            (min_x, min_y, max_x, max_y) = (0.0, 0.0, 1.0, 1.0);
-        }
-        let longest = (max_x - min_x).max(max_y - min_y).max(1e-9);
-        let scale = side / longest;
-        Self { min_x, max_y, scale, left, top, width: (max_x - min_x) * scale, height: (max_y - min_y) * scale }
-    }
-
-    /// The pixel position of a map-frame point, clamped to ±[`MAX_PX`];
-    /// `None` when it is not finite.
-    pub fn px(&self, (x, y): Xy) -> Option<Xy> {
-        let px = self.left + (x - self.min_x) * self.scale;
-        let py = self.top + (self.max_y - y) * self.scale;
-        (px.is_finite() && py.is_finite()).then(|| (px.clamp(-MAX_PX, MAX_PX), py.clamp(-MAX_PX, MAX_PX)))
-    }
-
-    /// The SVG `matrix(a b c d e f)` taking grid coordinates (cells) of a
-    /// grid with this origin (map frame, metres and radians) and
-    /// resolution to pixels.
-    pub fn grid_matrix(&self, (ox, oy, yaw): (f64, f64, f64), resolution: f64) -> [f64; 6] {
-        let (s, c) = yaw.sin_cos();
-        let k = self.scale * resolution;
-        [k * c, -k * s, -k * s, -k * c, self.left + (ox - self.min_x) * self.scale, self.top + (self.max_y - oy) * self.scale]
-    }
-}
-
 /// A pixel position written `x,y` with one decimal.
 struct Px(Xy);
 
 impl Display for Px {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{:.1},{:.1}", self.0.0, self.0.1)
-    }
-}
-
-/// Text written XML-escaped, without the characters XML 1.0 forbids.
-pub struct Esc<'a>(pub &'a str);
-
-impl Display for Esc<'_> {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        for ch in self.0.chars() {
-            match ch {
-                '&' => f.write_str("&amp;")?,
-                '<' => f.write_str("&lt;")?,
-                '>' => f.write_str("&gt;")?,
-                '"' => f.write_str("&quot;")?,
-                '\'' => f.write_str("&apos;")?,
-                '\t' | '\n' | '\r' => f.write_char(ch)?,
-                '\u{0}'..='\u{1f}' | '\u{fffe}' | '\u{ffff}' => {}
-                _ => f.write_char(ch)?,
-            }
-        }
-        Ok(())
     }
 }
 
@@ -1023,86 +941,18 @@ fn write_list(out: &mut String, ids: &[u64]) -> fmt::Result {
     Ok(())
 }
 
-/// An open run of equal cells: columns `start..end` from row `row` on.
-#[derive(Clone, Copy)]
-struct Run {
-    start: usize,
-    end: usize,
-    row: usize,
-}
-
-/// The cells of `grid` drawn as `kind`, as `<rect>`s in cell units: one per
-/// horizontal run of such cells, and a run repeated unchanged on the
-/// following rows is one rectangle over all of them.
+/// The cells of `grid` drawn as `kind`, as `<rect>`s in cell units: the
+/// rectangles of [`merged_runs`].
 fn write_runs(out: &mut String, grid: &Grid, kind: Cell) -> fmt::Result {
-    let emit = |out: &mut String, r: Run, row_end: usize| {
-        writeln!(
-            out,
-            r#"<rect x="{}" y="{}" width="{}" height="{}"/>"#,
-            r.start,
-            r.row,
-            r.end - r.start,
-            row_end - r.row
-        )
-    };
-    // Open runs, sorted by start and disjoint, as the runs of a row are.
-    let mut open: Vec<Run> = Vec::new();
-    let mut next: Vec<Run> = Vec::new();
-    for (j, row) in grid.cells.chunks_exact(grid.width).enumerate() {
-        let mut k = 0;
-        for (start, end) in row_runs(row, |b| grid.cell(b) == kind) {
-            // Open runs starting left of this one cannot continue: the
-            // rest of this row starts further right.
-            while k < open.len() && open[k].start < start {
-                emit(out, open[k], j)?;
-                k += 1;
-            }
-            if k < open.len() && open[k].start == start {
-                if open[k].end == end {
-                    next.push(open[k]);
-                    k += 1;
-                    continue;
-                }
-                emit(out, open[k], j)?;
-                k += 1;
-            }
-            next.push(Run { start, end, row: j });
-        }
-        for &r in &open[k..] {
-            emit(out, r, j)?;
-        }
-        std::mem::swap(&mut open, &mut next);
-        next.clear();
-    }
-    for &r in &open {
-        emit(out, r, grid.height)?;
+    for r in merged_runs(grid.cells, grid.width, |b| grid.cell(b) == kind) {
+        writeln!(out, r#"<rect x="{}" y="{}" width="{}" height="{}"/>"#, r.x, r.y, r.width, r.height)?;
     }
     Ok(())
-}
-
-/// The maximal runs `start..end` of a row's cells for which `is` holds.
-fn row_runs(row: &[u8], is: impl Fn(u8) -> bool) -> impl Iterator<Item = (usize, usize)> {
-    let mut i = 0;
-    std::iter::from_fn(move || {
-        while i < row.len() && !is(row[i]) {
-            i += 1;
-        }
-        let start = i;
-        while i < row.len() && is(row[i]) {
-            i += 1;
-        }
-        (start < i).then_some((start, i))
-    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn escapes_markup_and_drops_forbidden_characters() {
-        assert_eq!(Esc("a<&>\"'\u{1}\u{fffe}\tb").to_string(), "a&lt;&amp;&gt;&quot;&apos;\tb");
-    }
 
     #[test]
     fn ramp_ends_at_its_stops() {

@@ -10,13 +10,13 @@
 //! characters XML 1.0 forbids are dropped), and no non-finite number is
 //! ever written: a non-finite sample or point is left out.
 //!
-//! The escaping and the run-merging of grid cells follow the private
-//! helpers of [`alc_cli::render`]; they are repeated here (compactly) because
-//! that module exposes none of them.
+//! The map-to-pixel frame, the escaping and the merging of grid cells into
+//! rectangles are those of the decision renderer, from [`alc_cli::svg`].
 
-use alc_cli::render::{Esc, Frame};
+use alc_cli::svg::{Esc, Frame, clamp_px, merged_runs};
 use alc_core::Point2;
 use alc_core::grid::OccupancyGrid;
+use alc_wire::limits::MAX_COORDINATE;
 use std::fmt::{self, Display, Write};
 
 /// The fixed colour palette of the box plot (series `k` gets
@@ -36,11 +36,6 @@ const MIN_WALL_PX: f64 = 1.3;
 const MARGIN: f64 = 24.0;
 /// Height of the title band, pixels.
 const TITLE_HEIGHT: f64 = 40.0;
-/// Pixel coordinates are clamped to ±this, so a far-away point stays a
-/// short number.
-const MAX_PX: f64 = 1e7;
-/// Map-frame coordinates beyond ±this (metres) do not widen the map area.
-const MAX_COORDINATE: f64 = 1e9;
 /// Estimated advance of a character of 13 px text, pixels (DejaVu Sans
 /// averages about 0.58 em).
 const CHAR_WIDTH: f64 = 7.6;
@@ -211,14 +206,15 @@ fn nice_step(raw: f64) -> f64 {
     nice * mag
 }
 
-/// A pixel coordinate with one decimal, clamped to ±[`MAX_PX`]; `0` in
-/// place of NaN (never reached: callers skip non-finite points).
+/// A pixel coordinate with one decimal, clamped to
+/// ±[`MAX_PX`](alc_cli::svg::MAX_PX); `0` in place of NaN (never reached:
+/// callers skip non-finite points).
 #[derive(Clone, Copy)]
 struct P(f64);
 
 impl Display for P {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let v = if self.0.is_nan() { 0.0 } else { self.0.clamp(-MAX_PX, MAX_PX) };
+        let v = if self.0.is_nan() { 0.0 } else { clamp_px(self.0) };
         // `+ 0.0` turns -0 into 0.
         write!(f, "{:.1}", (v * 10.0).round() / 10.0 + 0.0)
     }
@@ -738,64 +734,13 @@ fn write_grid(out: &mut String, grid: &OccupancyGrid, rows: usize, frame: &Frame
     )
 }
 
-/// An open run of cells: columns `start..end` from row `row` on.
-#[derive(Clone, Copy)]
-struct Run {
-    start: usize,
-    end: usize,
-    row: usize,
-}
-
 /// The cells for which `is` holds as path data of rectangles in cell units
-/// (`Mx yhwvhh-wz`): one per horizontal run, a run repeated unchanged on
-/// the following rows being one rectangle over all of them (the merging
-/// `alc_cli::render` does, written as one path rather than `<rect>`s, about
-/// a third of the bytes).
+/// (`Mx yhwvhh-wz`), the rectangles of [`merged_runs`]: written as one path
+/// rather than `<rect>`s, about a third of the bytes.
 fn write_runs(out: &mut String, cells: &[u8], width: usize, is: impl Fn(u8) -> bool) -> fmt::Result {
-    let emit = |out: &mut String, r: Run, row_end: usize| {
-        let w = r.end - r.start;
-        write!(out, "M{} {}h{w}v{}h-{w}z", r.start, r.row, row_end - r.row)
-    };
-    let mut open: Vec<Run> = Vec::new();
-    let mut next: Vec<Run> = Vec::new();
-    let mut rows = 0;
-    for (j, row) in cells.chunks_exact(width).enumerate() {
-        rows = j + 1;
-        let mut k = 0;
-        let mut i = 0;
-        while i < width {
-            if !is(row[i]) {
-                i += 1;
-                continue;
-            }
-            let start = i;
-            while i < width && is(row[i]) {
-                i += 1;
-            }
-            // Open runs starting further left cannot continue.
-            while k < open.len() && open[k].start < start {
-                emit(out, open[k], j)?;
-                k += 1;
-            }
-            if k < open.len() && open[k].start == start {
-                let r = open[k];
-                k += 1;
-                if r.end == i {
-                    next.push(r);
-                    continue;
-                }
-                emit(out, r, j)?;
-            }
-            next.push(Run { start, end: i, row: j });
-        }
-        for &r in &open[k..] {
-            emit(out, r, j)?;
-        }
-        std::mem::swap(&mut open, &mut next);
-        next.clear();
-    }
-    for &r in &open {
-        emit(out, r, rows)?;
+    for r in merged_runs(cells, width, is) {
+        let w = r.width;
+        write!(out, "M{} {}h{w}v{}h-{w}z", r.x, r.y, r.height)?;
     }
     Ok(())
 }
