@@ -90,29 +90,70 @@ fn id(file: &str, line: usize, what: &str, token: &str) -> Result<u64, FileError
     token.parse().map_err(|_| at(file, Some(line), format!("{what} {token:?} is not a non-negative integer")))
 }
 
+/// Marks a record's id as taken; fails if an earlier record took it.
+type Claim<'a> = dyn FnMut(u64) -> Result<(), FileError> + 'a;
+
+/// Reads the [`records`] of a file in which each record has an id, each
+/// with `parse(line, fields, claim)`. `parse` calls `claim(id)` where a
+/// repeated id is to be blamed (before or after checking the rest of the
+/// line, as the file's format has it); the claim fails with
+/// `duplicate(id, first_line)`, the line of the earlier record with that
+/// id. Stops at the first error.
+fn keyed_records<T>(
+    text: &str,
+    name: &str,
+    duplicate: impl Fn(u64, usize) -> String,
+    mut parse: impl FnMut(usize, &[&str], &mut Claim) -> Result<T, FileError>,
+) -> Result<Vec<T>, FileError> {
+    let mut first_lines: HashMap<u64, usize> = HashMap::new();
+    records(text)
+        .map(|(line, fields)| {
+            let mut claim = |key| match first_lines.get(&key) {
+                Some(&first) => Err(at(name, Some(line), duplicate(key, first))),
+                None => {
+                    first_lines.insert(key, line);
+                    Ok(())
+                }
+            };
+            parse(line, &fields, &mut claim)
+        })
+        .collect()
+}
+
+/// The text [`records`] reads back: the comment line `# {header}`, then one
+/// line per record with its fields separated by spaces.
+fn format_records<R: IntoIterator<Item: fmt::Display>>(header: &str, records: impl IntoIterator<Item = R>) -> String {
+    let mut out = format!("# {header}\n");
+    for record in records {
+        let mut separator = "";
+        for field in record {
+            out.push_str(separator);
+            out.push_str(&field.to_string());
+            separator = " ";
+        }
+        out.push('\n');
+    }
+    out
+}
+
 /// Parses a lighthouse file (see the module doc); `name` is used in errors.
 pub fn parse_lighthouses(text: &str, name: &str) -> Result<Vec<proto::Lighthouse>, FileError> {
-    let mut seen = HashMap::new();
-    let mut out = Vec::new();
-    for (line, fields) in records(text) {
+    let duplicate = |lighthouse, first| format!("lighthouse {lighthouse} is already defined on line {first}");
+    keyed_records(text, name, duplicate, |line, fields, claim| {
         let lighthouse = id(name, line, "lighthouse id", fields[0])?;
-        if let Some(first) = seen.insert(lighthouse, line) {
-            return Err(at(name, Some(line), format!("lighthouse {lighthouse} is already defined on line {first}")));
-        }
+        claim(lighthouse)?;
         if fields.len() < 2 {
             return Err(at(name, Some(line), format!("lighthouse {lighthouse} lists no keyframes (expected `id keyframe_id...`)")));
         }
         let keyframe_ids = fields[1..].iter().map(|t| id(name, line, "keyframe id", t)).collect::<Result<_, _>>()?;
-        out.push(proto::Lighthouse { id: lighthouse, keyframe_ids });
-    }
-    Ok(out)
+        Ok(proto::Lighthouse { id: lighthouse, keyframe_ids })
+    })
 }
 
 /// Parses a view score file (see the module doc); `name` is used in errors.
 pub fn parse_view_scores(text: &str, name: &str) -> Result<HashMap<u64, f64>, FileError> {
-    let mut scores = HashMap::new();
-    let mut lines = HashMap::new();
-    for (line, fields) in records(text) {
+    let duplicate = |keyframe, first| format!("keyframe {keyframe} already has a view score on line {first}");
+    let scores = keyed_records(text, name, duplicate, |line, fields, claim| {
         if fields.len() != 2 {
             return Err(at(name, Some(line), format!("expected `keyframe_id view_score`, got {} fields", fields.len())));
         }
@@ -122,36 +163,21 @@ pub fn parse_view_scores(text: &str, name: &str) -> Result<HashMap<u64, f64>, Fi
             .ok()
             .filter(|s: &f64| (0.0..=1.0).contains(s))
             .ok_or_else(|| at(name, Some(line), format!("view score {:?} is not a number in [0, 1]", fields[1])))?;
-        if let Some(first) = lines.insert(keyframe, line) {
-            return Err(at(name, Some(line), format!("keyframe {keyframe} already has a view score on line {first}")));
-        }
-        scores.insert(keyframe, score);
-    }
-    Ok(scores)
+        claim(keyframe)?;
+        Ok((keyframe, score))
+    })?;
+    Ok(scores.into_iter().collect())
 }
 
 /// The lighthouse file format of [`parse_lighthouses`].
 pub fn format_lighthouses(lighthouses: &[proto::Lighthouse]) -> String {
-    let mut out = String::from("# lighthouse_id keyframe_id...\n");
-    for l in lighthouses {
-        out.push_str(&l.id.to_string());
-        for k in &l.keyframe_ids {
-            out.push(' ');
-            out.push_str(&k.to_string());
-        }
-        out.push('\n');
-    }
-    out
+    format_records("lighthouse_id keyframe_id...", lighthouses.iter().map(|l| std::iter::once(&l.id).chain(&l.keyframe_ids)))
 }
 
 /// The view score file format of [`parse_view_scores`], every keyframe of
 /// `graph` in order.
 pub fn format_view_scores(graph: &proto::PoseGraph) -> String {
-    let mut out = String::from("# keyframe_id view_score\n");
-    for k in &graph.keyframes {
-        out.push_str(&format!("{} {}\n", k.id, k.view_score));
-    }
-    out
+    format_records("keyframe_id view_score", graph.keyframes.iter().map(|k| [k.id.to_string(), k.view_score.to_string()]))
 }
 
 /// Parses proto3 JSON text (see [`alc_wire::json`]) as the message
@@ -307,6 +333,34 @@ mod tests {
         for (text, message) in cases {
             assert_eq!(parse_view_scores(text, "v.txt").unwrap_err().to_string(), message, "{text:?}");
         }
+    }
+
+    #[test]
+    fn files_are_written_exactly() {
+        let lighthouses = [
+            proto::Lighthouse { id: 0, keyframe_ids: vec![4, 5, 6] },
+            proto::Lighthouse { id: 7, keyframe_ids: vec![8] },
+            proto::Lighthouse { id: 9, keyframe_ids: vec![] },
+        ];
+        assert_eq!(format_lighthouses(&lighthouses), "# lighthouse_id keyframe_id...\n0 4 5 6\n7 8\n9\n");
+        assert_eq!(format_lighthouses(&[]), "# lighthouse_id keyframe_id...\n");
+        let keyframe = |id, view_score| proto::Keyframe { id, view_score, pose: None };
+        let graph = proto::PoseGraph { keyframes: vec![keyframe(3, 0.5), keyframe(1, 1.0), keyframe(2, 0.125), keyframe(0, 0.0)], ..Default::default() };
+        let text = format_view_scores(&graph);
+        assert_eq!(text, "# keyframe_id view_score\n3 0.5\n1 1\n2 0.125\n0 0\n");
+        assert_eq!(parse_view_scores(&text, "v.txt").unwrap(), HashMap::from([(3, 0.5), (1, 1.0), (2, 0.125), (0, 0.0)]));
+    }
+
+    #[test]
+    fn each_file_checks_a_line_in_its_own_order() {
+        // A repeated lighthouse id is blamed before the rest of its line...
+        assert_eq!(parse_lighthouses("0 1\n0\n", "l.txt").unwrap_err().to_string(), "l.txt:2: lighthouse 0 is already defined on line 1");
+        assert_eq!(parse_lighthouses("0 1\n0 x\n", "l.txt").unwrap_err().to_string(), "l.txt:2: lighthouse 0 is already defined on line 1");
+        // ...a repeated keyframe of a view score file after it.
+        assert_eq!(parse_view_scores("1 0.5\n1\n", "v.txt").unwrap_err().to_string(), "v.txt:2: expected `keyframe_id view_score`, got 1 fields");
+        assert_eq!(parse_view_scores("1 0.5\n1 2\n", "v.txt").unwrap_err().to_string(), "v.txt:2: view score \"2\" is not a number in [0, 1]");
+        // The first error in the file wins.
+        assert_eq!(parse_lighthouses("0 1\n0 2\n0 3\n", "l.txt").unwrap_err().to_string(), "l.txt:2: lighthouse 0 is already defined on line 1");
     }
 
     #[test]

@@ -65,34 +65,49 @@ pub fn run_all(
     results.into_inner().expect("no panics while holding the lock").into_iter().map(|r| r.expect("every run ran")).collect()
 }
 
-/// The CSV header and one line per row.
+/// How [`Row::line`] writes a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LineStyle {
+    /// A line of [`csv`], under its header.
+    Csv,
+    /// In words, as the `alc-sim` binary prints each run.
+    Words,
+}
+
+impl Row {
+    /// This run on one line (without the newline): the same measures in
+    /// either style, the CSV with more digits.
+    pub fn line(&self, style: LineStyle) -> String {
+        let r = &self.result;
+        let RunResult { seed, explored_area, duration, finished, ate, map_agreement, sealed_passages, triggers, loop_closures, distance, keyframes, .. } = r;
+        let (map, strategy, speed, service_calls, service_seconds) = (&self.map, r.strategy.name(), r.speed(), r.service_latencies.len(), r.service_seconds());
+        match style {
+            LineStyle::Csv => format!(
+                "{map},{strategy},{seed},{explored_area:.3},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
+                 {sealed_passages},{triggers},{loop_closures},{distance:.2},{keyframes},{service_calls},{service_seconds:.4}"
+            ),
+            LineStyle::Words => {
+                let end = if *finished { "no frontier left" } else { "time budget over" };
+                format!(
+                    "{map} {strategy} seed {seed}: explored {explored_area:.0} m² in {duration:.0} s ({end}) = {speed:.2} m²/min; \
+                     ATE {ate:.3} m; map agreement {map_agreement:.3}; sealed passages {sealed_passages}; \
+                     {triggers} active loop closures, {loop_closures} loop closures; {distance:.0} m driven; \
+                     {keyframes} keyframes; service {service_calls} calls, {service_seconds:.2} s"
+                )
+            }
+        }
+    }
+}
+
+/// The CSV header and one line per row ([`Row::line`]).
 pub fn csv(rows: &[Row]) -> String {
     let mut out = String::from(
         "map,strategy,seed,explored_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
          triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
     );
     for row in rows {
-        let r = &row.result;
-        let _ = writeln!(
-            out,
-            "{},{},{},{:.3},{:.1},{},{:.4},{:.4},{:.4},{},{},{},{:.2},{},{},{:.4}",
-            row.map,
-            r.strategy.name(),
-            r.seed,
-            r.explored_area,
-            r.duration,
-            r.finished,
-            r.speed(),
-            r.ate,
-            r.map_agreement,
-            r.sealed_passages,
-            r.triggers,
-            r.loop_closures,
-            r.distance,
-            r.keyframes,
-            r.service_latencies.len(),
-            r.service_seconds()
-        );
+        out.push_str(&row.line(LineStyle::Csv));
+        out.push('\n');
     }
     out
 }
@@ -230,6 +245,7 @@ pub fn map_picture(map: &str, run: &RunResult) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::explore::Strategy;
 
     #[test]
     fn median_of_odd_and_even_samples() {
@@ -237,5 +253,53 @@ mod tests {
         assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
         assert!(median(&[]).is_nan());
         assert_eq!(median(&[f64::NAN, 5.0]), 5.0);
+    }
+
+    /// A run with every measure set, the values chosen to show each one's rounding.
+    fn sample(finished: bool) -> Row {
+        let grid = OccupancyGrid { resolution: 0.05, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 0, height: 0, cells: Vec::new() };
+        Row {
+            map: "depot".to_string(),
+            result: RunResult {
+                strategy: Strategy::AlcV2Distance,
+                seed: 7,
+                explored_area: 1234.5678,
+                duration: 321.25,
+                finished,
+                ate: 0.123456,
+                map_agreement: 0.987654,
+                sealed_passages: 2,
+                triggers: 3,
+                loop_closures: 11,
+                distance: 456.789,
+                service_latencies: vec![0.0125, 0.25, 0.00375],
+                keyframes: 42,
+                estimated_path: Vec::new(),
+                true_path: Vec::new(),
+                trigger_points: Vec::new(),
+                final_grid: grid,
+                to_truth: nalgebra::Isometry2::identity(),
+            },
+        }
+    }
+
+    #[test]
+    fn csv_and_words_give_each_run_exactly() {
+        let rows = [sample(true), sample(false)];
+        assert_eq!(
+            csv(&rows),
+            "map,strategy,seed,explored_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+             triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n\
+             depot,alcv2-distance,7,1234.568,321.2,true,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n\
+             depot,alcv2-distance,7,1234.568,321.2,false,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n"
+        );
+        let words = |end: &str| {
+            format!(
+                "depot alcv2-distance seed 7: explored 1235 m² in 321 s ({end}) = 230.58 m²/min; ATE 0.123 m; map agreement 0.988; \
+                 sealed passages 2; 3 active loop closures, 11 loop closures; 457 m driven; 42 keyframes; service 3 calls, 0.27 s"
+            )
+        };
+        assert_eq!(rows[0].line(LineStyle::Words), words("no frontier left"));
+        assert_eq!(rows[1].line(LineStyle::Words), words("time budget over"));
     }
 }

@@ -3,7 +3,7 @@
 //! and active loop closure, with the alc service in the loop over gRPC.
 
 use alc_client::{Client, ClientConfig};
-use alc_sim::experiment::{self, Row};
+use alc_sim::experiment::{self, LineStyle, Row};
 use alc_sim::explore::{Planner, SimConfig, Simulation, Strategy};
 use alc_sim::GrpcPlanner;
 use clap::{Args, Parser, Subcommand};
@@ -187,27 +187,8 @@ fn planner_factory(runtime: &tokio::runtime::Runtime, url: &str) -> Result<impl 
     Ok(move || Box::new(GrpcPlanner::new(handle.clone(), client.clone())) as Box<dyn Planner + Send>)
 }
 
-fn print_run(map: &str, r: &alc_sim::explore::RunResult) {
-    println!(
-        "{map} {} seed {}: explored {:.0} m² in {:.0} s ({}) = {:.2} m²/min; ATE {:.3} m; map agreement {:.3}; \
-         sealed passages {}; {} active loop closures, {} loop closures; {:.0} m driven; {} keyframes; \
-         service {} calls, {:.2} s",
-        r.strategy.name(),
-        r.seed,
-        r.explored_area,
-        r.duration,
-        if r.finished { "no frontier left" } else { "time budget over" },
-        r.speed(),
-        r.ate,
-        r.map_agreement,
-        r.sealed_passages,
-        r.triggers,
-        r.loop_closures,
-        r.distance,
-        r.keyframes,
-        r.service_latencies.len(),
-        r.service_seconds()
-    );
+fn print_run(row: &Row) {
+    println!("{}", row.line(LineStyle::Words));
 }
 
 fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String> {
@@ -219,10 +200,10 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let factory = planner_factory(runtime, &service.url)?;
             let mut planner = factory();
             let result = Simulation::new(&truth, config, strategy, seed).map_err(|e| e.to_string())?.run(planner.as_mut()).map_err(|e| e.to_string())?;
-            let name = map_name(&map);
-            print_run(&name, &result);
+            let row = Row { map: map_name(&map), result };
+            print_run(&row);
             if let Some(path) = svg {
-                std::fs::write(&path, experiment::map_picture(&name, &result)).map_err(|e| format!("{}: {e}", path.display()))?;
+                std::fs::write(&path, experiment::map_picture(&row.map, &row.result)).map_err(|e| format!("{}: {e}", path.display()))?;
                 eprintln!("alc-sim: wrote {}", path.display());
             }
             Ok(())
@@ -238,7 +219,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             for path in &maps {
                 let truth = read_map(path)?;
                 let name = map_name(path);
-                let progress = |row: &Row| print_run(&row.map, &row.result);
+                let progress = |row: &Row| print_run(row);
                 rows.extend(experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
             }
             let csv = out.join("results.csv");
@@ -256,7 +237,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let seeds: Vec<u64> = (1..=robots).collect();
             let started = std::time::Instant::now();
             let name = map_name(&map);
-            let progress = |row: &Row| print_run(&row.map, &row.result);
+            let progress = |row: &Row| print_run(row);
             let rows = experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &[strategy], seeds: &seeds, jobs: robots as usize }, &factory, &progress).map_err(|e| e.to_string())?;
             let mut latencies: Vec<f64> = rows.iter().flat_map(|r| r.result.service_latencies.iter().copied()).collect();
             latencies.sort_by(f64::total_cmp);
