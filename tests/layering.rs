@@ -48,7 +48,7 @@ fn the_client_a_robot_links_is_lean() {
         "alc-client",
         &[
             "alc", "alc-core", "alc-formats", "alc-scenarios", "alc-sim", "alc-cli", "faer", "nalgebra", "image", "axum", "prometheus-client",
-            "tonic-health", "tonic-reflection", "tracing-subscriber", "clap", "indicatif", "pathfinding",
+            "tonic-health", "tonic-reflection", "tracing-subscriber", "clap", "indicatif", "pathfinding", "prost-reflect", "serde_json",
         ],
     );
 }

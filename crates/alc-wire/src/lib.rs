@@ -5,7 +5,7 @@
 //!   `active_loop_closure_client`, …), and the encoded descriptor set
 //!   ([`FILE_DESCRIPTOR_SET`]) for gRPC reflection.
 //! * Their canonical proto3 JSON mapping, as grpcurl reads and writes it
-//!   ([`json`]).
+//!   (`json`, with the feature of that name).
 //! * The protocol's constants that both sides need: the bounds the server
 //!   validates against ([`limits`]), and how a status says why it was
 //!   refused and whether to retry ([`status`]).
@@ -20,10 +20,11 @@ mod generated {
 }
 pub use generated::*;
 
+#[cfg(feature = "json")]
 pub mod json;
 
 /// Encoded descriptor set of the proto, served by gRPC reflection and read
-/// by the [`json`] mapping.
+/// by the `json` mapping.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("alc_descriptor");
 
 /// The gRPC service name of the planning API.
