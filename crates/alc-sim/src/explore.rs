@@ -30,7 +30,7 @@ use std::f64::consts::{PI, TAU};
 pub enum Strategy {
     /// Frontier exploration only.
     NoAlc,
-    /// ALCv1 (the paper's [5]): every `alcv1_period`, drive to the nearest
+    /// ALCv1 (the paper's \[5\]): every `alcv1_period`, drive to the nearest
     /// lighthouse and turn 360° there.
     AlcV1,
     /// ALCv2 (this paper) with the distance metric: every
