@@ -15,7 +15,7 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
-use std::sync::atomic::{AtomicBool, AtomicI64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -39,7 +39,7 @@ struct Metrics {
 }
 
 /// Calls admitted past load shedding and not yet answered.
-static ADMITTED: AtomicI64 = AtomicI64::new(0);
+static ADMITTED: AtomicUsize = AtomicUsize::new(0);
 
 fn metrics() -> &'static Metrics {
     static METRICS: OnceLock<Metrics> = OnceLock::new();
@@ -93,26 +93,38 @@ pub fn shed() {
     metrics().shed.inc();
 }
 
+/// Counts itself in `count` from creation until dropped, however the
+/// holder ends (answered, cancelled, panicked).
+struct Held(&'static AtomicUsize);
+
+impl Held {
+    fn new(count: &'static AtomicUsize) -> Self {
+        count.fetch_add(1, Ordering::Relaxed);
+        Self(count)
+    }
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 /// A call passed load shedding; dropped when it is answered (or abandoned).
-pub struct Admitted(());
+pub struct Admitted {
+    _held: Held,
+}
 
 impl Admitted {
     /// Counts one more admitted call.
     pub fn new() -> Self {
-        ADMITTED.fetch_add(1, Ordering::Relaxed);
-        Self(())
+        Self { _held: Held::new(&ADMITTED) }
     }
 }
 
 impl Default for Admitted {
     fn default() -> Self {
         Self::new()
-    }
-}
-
-impl Drop for Admitted {
-    fn drop(&mut self) {
-        ADMITTED.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -127,28 +139,23 @@ static RUNNING: AtomicUsize = AtomicUsize::new(0);
 /// Counts a job in [`running_jobs`] from its start until it is dropped,
 /// however the job ends. The service holds it inside the job's slot, so
 /// the count never exceeds the slots.
-pub struct Running(());
+pub struct Running {
+    _held: Held,
+}
 
 impl Running {
     /// Counts one more running job.
     pub fn start() -> Self {
-        RUNNING.fetch_add(1, Ordering::Relaxed);
-        Running(())
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        RUNNING.fetch_sub(1, Ordering::Relaxed);
+        Self { _held: Held::new(&RUNNING) }
     }
 }
 
 /// The metrics in Prometheus text format.
 pub fn render() -> String {
     let m = metrics();
-    let running = running_jobs() as i64;
-    m.running.set(running);
-    m.queued.set((ADMITTED.load(Ordering::Relaxed) - running).max(0));
+    let running = running_jobs();
+    m.running.set(running as i64);
+    m.queued.set(ADMITTED.load(Ordering::Relaxed).saturating_sub(running) as i64);
     let mut out = String::new();
     // Writing to a String cannot fail.
     let _ = prometheus_client::encoding::text::encode(&mut out, &m.registry);

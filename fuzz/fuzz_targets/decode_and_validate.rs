@@ -19,13 +19,13 @@ fuzz_target!(|data: &[u8]| {
         && problem.grid.cells.len() <= 1 << 16
         && problem.graph.keyframes().len() <= 256
     {
-        let _ = alc::core::compute_target(&problem);
+        let _ = alc_core::compute_target(&problem);
     }
     if let Ok(r) = proto::ShouldTriggerRequest::decode(data)
         && let Ok((problem, seconds)) = alc::api::convert::should_trigger_problem(r)
         && problem.grid.cells.len() <= 1 << 16
         && problem.graph.keyframes().len() <= 256
     {
-        let _ = alc::core::should_trigger(&problem, seconds);
+        let _ = alc_core::should_trigger(&problem, seconds);
     }
 });
