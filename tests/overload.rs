@@ -67,6 +67,10 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
     let shed = c.compute_target(light.clone()).await.expect_err("shed");
     assert_eq!(shed.code(), Code::ResourceExhausted, "{shed:?}");
     assert!(shed.message().contains("overloaded"), "{}", shed.message());
+    // Clients tell shedding by its details, not its text.
+    assert_eq!(alc_client::reason(&shed).as_deref(), Some(alc_wire::status::REASON_OVERLOADED), "{shed:?}");
+    assert_eq!(alc_client::retry_delay(&shed), Some(alc::server::SHED_RETRY_DELAY));
+    assert!(alc_client::retryable(&shed));
     // Health and reflection are not behind the queue.
     let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
     let h = health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("health");
@@ -94,6 +98,8 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
     assert!(cells > 10_000, "the scenario must exceed the test limit");
     let status = client.compute_target(request.clone()).await.expect_err("too many cells");
     assert_eq!(status.code(), Code::ResourceExhausted);
+    assert_eq!(alc_client::reason(&status), None, "a size limit is no shedding");
+    assert!(!alc_client::retryable(&status), "retrying a request over a limit fails again");
     assert!(status.message().starts_with("map: ") && status.message().contains("--max-grid-cells"), "{}", status.message());
 
     let mut small_map = request.clone();
@@ -170,6 +176,7 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
         let status = refused.expect_err("a new call was served during the drain");
         assert_eq!(status.code(), Code::Unavailable, "{which}: {status:?}");
         assert_eq!(status.message(), alc::server::SHUTTING_DOWN, "{which}");
+        assert_eq!(alc_client::reason(&status).as_deref(), Some(alc_wire::status::REASON_SHUTTING_DOWN), "{which}");
     }
     for (which, channel) in [("a new connection", fresh), ("a connection opened before", before)] {
         let check = tokio::time::timeout(sanity, HealthClient::new(channel).check(health_request())).await.expect("health hung");
