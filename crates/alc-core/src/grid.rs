@@ -1,8 +1,10 @@
-//! The occupancy grid `M` (nav_msgs/OccupancyGrid semantics) and the
-//! traversable-cell mask the A* searches run on.
+//! The occupancy grid `M` (nav_msgs/OccupancyGrid semantics), the
+//! traversable-cell mask the A* searches run on, and the walk over the
+//! cells a segment crosses ([`traverse`]).
 
 use crate::Point2;
 use std::cell::OnceCell;
+use std::ops::ControlFlow;
 
 /// Value of an unknown cell in the int8 encoding (-1 as a byte).
 pub const UNKNOWN: u8 = 0xFF;
@@ -69,6 +71,145 @@ impl OccupancyGrid {
     pub fn cell_centre(&self, idx: usize) -> Point2 {
         let (i, j) = (idx % self.width, idx / self.width);
         self.to_world(i as f64 + 0.5, j as f64 + 0.5)
+    }
+}
+
+/// One cell visited by [`traverse`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellVisit {
+    /// Column.
+    pub i: usize,
+    /// Row.
+    pub j: usize,
+    /// Linear index, `j * width + i`.
+    pub index: usize,
+    /// Where the path enters the cell: at the point `start + t * dir`
+    /// (0 for the start cell).
+    pub t: f64,
+    /// Whether this is one of the two cells beside a cell corner that the
+    /// path passes exactly through: the path only touches it at that
+    /// corner, on its way to the diagonal cell.
+    pub corner: bool,
+}
+
+/// How a [`traverse`] ended.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Traversal<B> {
+    /// The visitor stopped it, with this value.
+    Stopped(B),
+    /// The path left the grid (the first cell outside it is not visited),
+    /// or started outside it, or the input was not finite.
+    LeftGrid,
+    /// The path ends before its next cell boundary (beyond `max_t`).
+    Reached,
+}
+
+/// Relative tolerance under which the path's next crossings of a column
+/// boundary and of a row boundary count as one: it passes through a cell
+/// corner.
+const CORNER_TOLERANCE: f64 = 1e-9;
+
+/// Visits, in order, the cells of a `width` × `height` grid that the path
+/// `start + t * dir`, `0 <= t <= max_t`, passes through: Amanatides & Woo's
+/// traversal, in continuous grid coordinates (cell `(i, j)` spans
+/// `[i, i+1) × [j, j+1)`, as [`OccupancyGrid::to_grid`] gives them).
+///
+/// `visit` gets the start cell first (`t` = 0), then every cell the path
+/// enters, with the `t` at which it enters it, while that `t <= max_t`.
+/// `dir` need not be a unit vector: for a unit `dir`, `t` is a distance in
+/// cells; with `dir = b - start` and `max_t` = 1 the path is the closed
+/// segment from `start` to `b`. `max_t` may be infinite; the traversal then
+/// runs until `visit` stops it or the path leaves the grid.
+///
+/// Corner rule: where the path passes exactly through a cell corner (its
+/// next column and row boundary crossings, `tx` and `ty`, agree to
+/// `|tx - ty| <= 1e-9 · (1 + t)`), the two cells beside the corner are
+/// visited first (`corner` = true, the same `t`, those inside the grid:
+/// first the one across the column boundary, then the one across the row
+/// boundary), then the diagonal cell. So every cell whose closed square the
+/// path crosses or touches at a corner is visited, and a path cannot slip
+/// between two cells that meet only at a corner. (A path starting on, or
+/// running exactly along, a cell boundary is in the cell whose half-open
+/// square holds it: its cells across that boundary are not visited.)
+///
+/// Ends with [`Traversal::Stopped`] as soon as `visit` breaks (nothing
+/// after that cell is visited); [`Traversal::Reached`] when the next cell
+/// boundary lies beyond `max_t` (tested before the grid's edge: a path that
+/// ends inside the grid has reached, however close to the edge), or for a
+/// zero `dir` after the start cell; [`Traversal::LeftGrid`] when the next
+/// cell is outside the grid. A start outside the grid, a non-finite `start`
+/// or `dir`, or a NaN `max_t` visits nothing and is `LeftGrid`.
+///
+/// Cost: O(1) per cell visited, so O(cells crossed): from cell `(i, j)` to
+/// cell `(i + Δi, j + Δj)`, `1 + |Δi| + |Δj|` cells, one more per corner
+/// passed through. No allocation.
+pub fn traverse<B>(
+    width: usize,
+    height: usize,
+    start: (f64, f64),
+    dir: (f64, f64),
+    max_t: f64,
+    mut visit: impl FnMut(CellVisit) -> ControlFlow<B>,
+) -> Traversal<B> {
+    let (gx, gy) = start;
+    let (dx, dy) = dir;
+    if !(gx.is_finite() && gy.is_finite() && dx.is_finite() && dy.is_finite()) || max_t.is_nan() {
+        return Traversal::LeftGrid;
+    }
+    let cell = |i: i64, j: i64, t: f64, corner: bool| {
+        (i >= 0 && j >= 0 && (i as u64) < width as u64 && (j as u64) < height as u64).then(|| {
+            let (i, j) = (i as usize, j as usize);
+            CellVisit { i, j, index: j * width + i, t, corner }
+        })
+    };
+    let (mut i, mut j) = (gx.floor() as i64, gy.floor() as i64);
+    let Some(mut here) = cell(i, j, 0.0, false) else { return Traversal::LeftGrid };
+    let (si, sj) = (if dx > 0.0 { 1 } else { -1 }, if dy > 0.0 { 1 } else { -1 });
+    // Parameter between consecutive column (row) boundaries, and up to the
+    // first one.
+    let delta = |d: f64| if d != 0.0 { 1.0 / d.abs() } else { f64::INFINITY };
+    let first = |p: f64, d: f64| {
+        if d > 0.0 {
+            (p.floor() + 1.0 - p) / d
+        } else if d < 0.0 {
+            (p - p.floor()) / -d
+        } else {
+            f64::INFINITY
+        }
+    };
+    let (tdx, tdy) = (delta(dx), delta(dy));
+    let (mut tx, mut ty) = (first(gx, dx), first(gy, dy));
+    loop {
+        if let ControlFlow::Break(b) = visit(here) {
+            return Traversal::Stopped(b);
+        }
+        let next = tx.min(ty);
+        if next > max_t || next == f64::INFINITY {
+            return Traversal::Reached;
+        }
+        if (tx - ty).abs() <= CORNER_TOLERANCE * (1.0 + next) {
+            for (ci, cj) in [(i + si, j), (i, j + sj)] {
+                if let Some(side) = cell(ci, cj, next, true)
+                    && let ControlFlow::Break(b) = visit(side)
+                {
+                    return Traversal::Stopped(b);
+                }
+            }
+            i += si;
+            j += sj;
+            tx += tdx;
+            ty += tdy;
+        } else if tx < ty {
+            i += si;
+            tx += tdx;
+        } else {
+            j += sj;
+            ty += tdy;
+        }
+        match cell(i, j, next, false) {
+            Some(c) => here = c,
+            None => return Traversal::LeftGrid,
+        }
     }
 }
 
@@ -559,5 +700,225 @@ mod tests {
         let (gx, gy) = g.to_grid(Point2::new(0.7, -1.5));
         let back = g.to_world(gx, gy);
         assert!((back.x - 0.7).abs() < 1e-12 && (back.y - -1.5).abs() < 1e-12);
+    }
+
+    /// A visit as `(i, j, t, corner)`.
+    type Visit = (usize, usize, f64, bool);
+
+    /// Every visit of a traversal that is never stopped, and how it ended.
+    fn walk(w: usize, h: usize, start: (f64, f64), dir: (f64, f64), max_t: f64) -> (Vec<Visit>, Traversal<()>) {
+        let mut seen = Vec::new();
+        let end = traverse(w, h, start, dir, max_t, |c| {
+            assert_eq!(c.index, c.j * w + c.i);
+            seen.push((c.i, c.j, c.t, c.corner));
+            ControlFlow::Continue(())
+        });
+        (seen, end)
+    }
+
+    #[test]
+    fn traverse_a_horizontal_ray() {
+        // From (0.5, 2.5) along +x: the column boundaries x = 1, 2, 3 at
+        // t = 0.5, 1.5, 2.5; x = 4 at t = 3.5 is beyond 3.2.
+        let (seen, end) = walk(10, 5, (0.5, 2.5), (1.0, 0.0), 3.2);
+        assert_eq!(seen, [(0, 2, 0.0, false), (1, 2, 0.5, false), (2, 2, 1.5, false), (3, 2, 2.5, false)]);
+        assert_eq!(end, Traversal::Reached);
+        // A boundary exactly at max_t is crossed.
+        let (seen, end) = walk(10, 5, (0.5, 2.5), (1.0, 0.0), 1.5);
+        assert_eq!(seen.last(), Some(&(2, 2, 1.5, false)));
+        assert_eq!(end, Traversal::Reached);
+        // Leftwards from x = 2.25: x = 2 at t = 0.25, x = 1 at t = 1.25.
+        let (seen, end) = walk(10, 5, (2.25, 2.5), (-1.0, 0.0), 1.5);
+        assert_eq!(seen, [(2, 2, 0.0, false), (1, 2, 0.25, false), (0, 2, 1.25, false)]);
+        assert_eq!(end, Traversal::Reached);
+        // `dir` is not normalized: t is in units of it. Up (0, 4) from
+        // y = 0.5 to y = 4.5 (t = 1): rows 1..=4 at t = 1/8, 3/8, 5/8, 7/8.
+        let (seen, end) = walk(10, 5, (3.5, 0.5), (0.0, 4.0), 1.0);
+        assert_eq!(seen, [(3, 0, 0.0, false), (3, 1, 0.125, false), (3, 2, 0.375, false), (3, 3, 0.625, false), (3, 4, 0.875, false)]);
+        assert_eq!(end, Traversal::Reached);
+    }
+
+    #[test]
+    fn traverse_a_diagonal_through_corners() {
+        // From the centre of (0, 0) along (1, 1): through the corners (1, 1)
+        // at t = 0.5 and (2, 2) at t = 1.5. At each, the cell across the
+        // column boundary, then the one across the row boundary (both
+        // `corner`), then the diagonal cell.
+        let (seen, end) = walk(10, 10, (0.5, 0.5), (1.0, 1.0), 2.0);
+        assert_eq!(
+            seen,
+            [
+                (0, 0, 0.0, false),
+                (1, 0, 0.5, true),
+                (0, 1, 0.5, true),
+                (1, 1, 0.5, false),
+                (2, 1, 1.5, true),
+                (1, 2, 1.5, true),
+                (2, 2, 1.5, false),
+            ]
+        );
+        assert_eq!(end, Traversal::Reached);
+        // Down and left along the unit diagonal (t in cells): the corner
+        // (2, 2) at t = 0.5·√2; the next, (1, 1), at 1.5·√2 > 2.
+        let d = std::f64::consts::FRAC_1_SQRT_2;
+        let (seen, end) = walk(10, 10, (2.5, 2.5), (-d, -d), 2.0);
+        let t = 0.5 / d;
+        assert_eq!(seen, [(2, 2, 0.0, false), (1, 2, t, true), (2, 1, t, true), (1, 1, t, false)]);
+        assert_eq!(end, Traversal::Reached);
+        // Off the corner by 1e-6 of a cell, more than the tolerance: the
+        // row boundary first, then the column boundary, no corner cells.
+        let (seen, _) = walk(10, 10, (0.5, 0.500001), (1.0, 1.0), 0.9);
+        let cells: Vec<_> = seen.iter().map(|&(i, j, _, c)| (i, j, c)).collect();
+        assert_eq!(cells, [(0, 0, false), (0, 1, false), (1, 1, false)]);
+        assert!((seen[1].2 - 0.499999).abs() < 1e-12 && seen[2].2 == 0.5);
+        // Off by 1e-12, within it: a corner.
+        let (seen, _) = walk(10, 10, (0.5, 0.5 + 1e-12), (1.0, 1.0), 0.9);
+        let cells: Vec<_> = seen.iter().map(|&(i, j, _, c)| (i, j, c)).collect();
+        assert_eq!(cells, [(0, 0, false), (1, 0, true), (0, 1, true), (1, 1, false)]);
+    }
+
+    #[test]
+    fn traverse_stops_where_the_visitor_says() {
+        // Stopping at a corner cell: nothing after it is visited.
+        let mut seen = Vec::new();
+        let end = traverse(10, 10, (0.5, 0.5), (1.0, 1.0), 5.0, |c| {
+            seen.push((c.i, c.j));
+            if (c.i, c.j) == (0, 1) { ControlFlow::Break(c.t) } else { ControlFlow::Continue(()) }
+        });
+        assert_eq!(end, Traversal::Stopped(0.5));
+        assert_eq!(seen, [(0, 0), (1, 0), (0, 1)]);
+        // Stopping at the start cell.
+        let end = traverse(10, 10, (4.5, 4.5), (1.0, 0.0), 5.0, |c| ControlFlow::Break(c.index));
+        assert_eq!(end, Traversal::Stopped(44));
+    }
+
+    #[test]
+    fn traverse_within_one_cell() {
+        // From (3.2, 1.7) to (3.8, 1.1): the next boundaries are at t = 4/3
+        // (x = 4) and 7/6 (y = 1), both beyond the end.
+        let (seen, end) = walk(10, 10, (3.2, 1.7), (0.6, -0.6), 1.0);
+        assert_eq!(seen, [(3, 1, 0.0, false)]);
+        assert_eq!(end, Traversal::Reached);
+        // A zero direction, even with no end: the start cell only.
+        for max_t in [0.0, 1.0, f64::INFINITY] {
+            let (seen, end) = walk(10, 10, (3.2, 1.7), (0.0, 0.0), max_t);
+            assert_eq!(seen, [(3, 1, 0.0, false)]);
+            assert_eq!(end, Traversal::Reached);
+        }
+    }
+
+    #[test]
+    fn traverse_a_ray_leaving_the_grid() {
+        // Along +x from (8.5, 1.5) in a 10-wide grid: x = 10 at t = 1.5.
+        let (seen, end) = walk(10, 5, (8.5, 1.5), (1.0, 0.0), 5.0);
+        assert_eq!(seen, [(8, 1, 0.0, false), (9, 1, 0.5, false)]);
+        assert_eq!(end, Traversal::LeftGrid);
+        // Ending just short of the edge is reaching, not leaving.
+        let (seen, end) = walk(10, 5, (8.5, 1.5), (1.0, 0.0), 1.4);
+        assert_eq!(seen.len(), 2);
+        assert_eq!(end, Traversal::Reached);
+        // Infinite: until the edge.
+        let (seen, end) = walk(10, 5, (8.5, 1.5), (-1.0, 0.0), f64::INFINITY);
+        assert_eq!(seen.len(), 9);
+        assert_eq!(end, Traversal::LeftGrid);
+        // Out through the grid's corner: the corner cells outside are not
+        // visited.
+        let (seen, end) = walk(10, 10, (8.5, 8.5), (1.0, 1.0), 5.0);
+        assert_eq!(seen, [(8, 8, 0.0, false), (9, 8, 0.5, true), (8, 9, 0.5, true), (9, 9, 0.5, false)]);
+        assert_eq!(end, Traversal::LeftGrid);
+        // Through a corner on the bottom edge: the corner cell inside is.
+        let (seen, end) = walk(10, 10, (8.5, 0.5), (1.0, -1.0), 5.0);
+        assert_eq!(seen, [(8, 0, 0.0, false), (9, 0, 0.5, true)]);
+        assert_eq!(end, Traversal::LeftGrid);
+        // Starting outside (even towards the grid) or on bad input: nothing.
+        for (start, dir, max_t) in [
+            ((-0.5, 3.0), (1.0, 0.0), 5.0),
+            ((3.0, 10.0), (0.0, -1.0), 5.0),
+            ((f64::NAN, 3.0), (1.0, 0.0), 5.0),
+            ((3.0, 3.0), (f64::INFINITY, 0.0), 5.0),
+            ((3.0, 3.0), (1.0, 0.0), f64::NAN),
+        ] {
+            assert_eq!(walk(10, 10, start, dir, max_t), (vec![], Traversal::LeftGrid), "{start:?} {dir:?} {max_t}");
+        }
+        // An empty grid has no inside.
+        assert_eq!(walk(0, 0, (0.0, 0.0), (1.0, 0.0), 5.0), (vec![], Traversal::LeftGrid));
+    }
+
+    /// Every cell of the grid whose closed square the segment
+    /// `start + t·dir`, `0 <= t <= max_t`, meets, with the least such `t`
+    /// (slab test), by linear index.
+    fn squares_met(w: usize, h: usize, start: (f64, f64), dir: (f64, f64), max_t: f64) -> Vec<(usize, f64)> {
+        let mut out = Vec::new();
+        for idx in 0..w * h {
+            let (lo_x, lo_y) = ((idx % w) as f64, (idx / w) as f64);
+            let (mut t0, mut t1) = (0.0f64, max_t);
+            for (p, d, lo) in [(start.0, dir.0, lo_x), (start.1, dir.1, lo_y)] {
+                if d == 0.0 {
+                    if p < lo || p > lo + 1.0 {
+                        t0 = f64::INFINITY;
+                    }
+                } else {
+                    let (a, b) = ((lo - p) / d, (lo + 1.0 - p) / d);
+                    t0 = t0.max(a.min(b));
+                    t1 = t1.min(a.max(b));
+                }
+            }
+            if t0 <= t1 {
+                out.push((idx, t0));
+            }
+        }
+        out
+    }
+
+    /// The traversal's cells (by linear index, each once) are exactly the
+    /// squares the segment meets, in the order it meets them, each with
+    /// the `t` it meets it at.
+    fn assert_traversal_is_squares_met(w: usize, h: usize, start: (f64, f64), dir: (f64, f64), max_t: f64) {
+        let (seen, _) = walk(w, h, start, dir, max_t);
+        let mut got: Vec<(usize, f64)> = seen.iter().map(|&(i, j, t, _)| (j * w + i, t)).collect();
+        assert!(got.windows(2).all(|p| p[0].1 <= p[1].1), "t goes down: {got:?}");
+        got.sort_by_key(|&(idx, _)| idx);
+        let expected = squares_met(w, h, start, dir, max_t);
+        let ids = |v: &[(usize, f64)]| v.iter().map(|&(idx, _)| idx).collect::<Vec<_>>();
+        assert_eq!(ids(&got), ids(&expected), "{w}x{h} from {start:?} along {dir:?} to {max_t}");
+        for (&(idx, a), &(_, b)) in got.iter().zip(&expected) {
+            assert!((a - b).abs() <= 1e-9 * (1.0 + b), "cell {idx}: t {a} against {b}");
+        }
+    }
+
+    #[test]
+    fn traverse_visits_the_squares_a_random_segment_meets() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        for _ in 0..3000 {
+            let (w, h) = (rng.random_range(1..30usize), rng.random_range(1..30usize));
+            let start = (rng.random_range(0.0..w as f64), rng.random_range(0.0..h as f64));
+            let angle = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            // A unit direction (t in cells) or any length of one.
+            let scale = if rng.random::<bool>() { 1.0 } else { rng.random_range(0.01..50.0) };
+            let dir = (scale * angle.cos(), scale * angle.sin());
+            let max_t = rng.random_range(0.0..40.0) / scale;
+            assert_traversal_is_squares_met(w, h, start, dir, max_t);
+        }
+    }
+
+    #[test]
+    fn traverse_visits_the_squares_a_centre_to_centre_segment_meets() {
+        // Whole-cell offsets between centres pass through corners exactly
+        // (wherever the offset has a common odd factor, e.g. (3, 3) or
+        // (1, 3)); the corner cells are the squares the segment touches
+        // only there.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(18);
+        let mut corners = 0;
+        for _ in 0..3000 {
+            let (w, h) = (rng.random_range(1..20usize), rng.random_range(1..20usize));
+            let start = (rng.random_range(0..w) as f64 + 0.5, rng.random_range(0..h) as f64 + 0.5);
+            let dir = (rng.random_range(-25..=25) as f64, rng.random_range(-25..=25) as f64);
+            let (seen, _) = walk(w, h, start, dir, 1.0);
+            corners += seen.iter().filter(|v| v.3).count();
+            assert_traversal_is_squares_met(w, h, start, dir, 1.0);
+        }
+        assert!(corners > 1000, "{corners} corner cells");
     }
 }

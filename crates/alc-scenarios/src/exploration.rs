@@ -40,13 +40,14 @@
 //! closure detection) and the measurement noise, so turning the noise off
 //! changes nothing but the measurements.
 
-use alc_core::grid::{OccupancyGrid, TraversableGrid, Traversability, UNKNOWN};
+use alc_core::grid::{self, OccupancyGrid, TraversableGrid, Traversability, Traversal, UNKNOWN};
 use alc_wire as proto;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
+use std::ops::ControlFlow;
 
 /// How the exploration is simulated. Every field has a default
 /// ([`ExplorationConfig::default`]); lengths are metres, angles radians.
@@ -634,56 +635,28 @@ impl Search {
 
 /// Whether the segment from `a` to `b` (planning-cell coordinates) crosses
 /// only `ok` cells, counting a pass exactly through a cell corner as
-/// touching all four cells there (so no corner is cut). Amanatides & Woo's
-/// traversal.
+/// touching all four cells there (so no corner is cut). Walks the cells
+/// from `a` until the one holding `b`.
 fn line_of_sight(plan: &PlanGrid, ok: &[bool], a: (f64, f64), b: (f64, f64)) -> bool {
-    let (mut i, mut j) = (a.0.floor() as i64, a.1.floor() as i64);
-    let (ei, ej) = (b.0.floor() as i64, b.1.floor() as i64);
-    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-    let (si, sj) = (if dx > 0.0 { 1 } else { -1 }, if dy > 0.0 { 1 } else { -1 });
-    let delta = |d: f64| if d != 0.0 { 1.0 / d.abs() } else { f64::INFINITY };
-    let first = |p: f64, d: f64| {
-        if d > 0.0 {
-            (p.floor() + 1.0 - p) / d
-        } else if d < 0.0 {
-            (p - p.floor()) / -d
-        } else {
-            f64::INFINITY
-        }
-    };
-    let (tdx, tdy) = (delta(dx), delta(dy));
-    let (mut tx, mut ty) = (first(a.0, dx), first(a.1, dy));
-    let is_ok = |i: i64, j: i64| plan.index(i, j).is_some_and(|c| ok[c]);
+    let end = (b.0.floor() as i64, b.1.floor() as i64);
     // Each step moves one cell closer in i or j; more steps than that means
     // rounding took us past the end.
-    let mut budget = (ei - i).abs() + (ej - j).abs() + 2;
-    loop {
-        if !is_ok(i, j) {
-            return false;
+    let mut budget = (end.0 - a.0.floor() as i64).abs() + (end.1 - a.1.floor() as i64).abs() + 2;
+    let walk = grid::traverse(plan.width, plan.height, a, (b.0 - a.0, b.1 - a.1), f64::INFINITY, |c| {
+        if !ok[c.index] {
+            return ControlFlow::Break(false);
         }
-        if (i, j) == (ei, ej) {
-            return true;
+        if c.corner {
+            return ControlFlow::Continue(());
+        }
+        if (c.i as i64, c.j as i64) == end {
+            return ControlFlow::Break(true);
         }
         budget -= 1;
-        if budget < 0 {
-            return false;
-        }
-        if (tx - ty).abs() < 1e-9 {
-            if !is_ok(i + si, j) || !is_ok(i, j + sj) {
-                return false;
-            }
-            i += si;
-            j += sj;
-            tx += tdx;
-            ty += tdy;
-        } else if tx < ty {
-            i += si;
-            tx += tdx;
-        } else {
-            j += sj;
-            ty += tdy;
-        }
-    }
+        if budget < 0 { ControlFlow::Break(false) } else { ControlFlow::Continue(()) }
+    });
+    // Leaving the grid (or the walk not getting anywhere) blocks the sight.
+    walk == Traversal::Stopped(true)
 }
 
 /// A recorded keyframe, as the simulation needs it.

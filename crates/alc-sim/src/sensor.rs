@@ -48,8 +48,9 @@
 //! blank wall, 1 facing a scene with `saturation` or more distinct corners.
 
 use alc_core::Point2;
-use alc_core::grid::{OccupancyGrid, UNKNOWN};
+use alc_core::grid::{OccupancyGrid, Traversal, UNKNOWN};
 use nalgebra::Isometry2;
+use std::ops::ControlFlow;
 
 /// Default field of view, radians: 87°, the depth field of view of an
 /// Intel RealSense D435.
@@ -147,7 +148,7 @@ impl DepthSensor {
         for k in 0..self.rays {
             let (dy, dx) = (heading + self.bearing(k) - truth.origin_yaw).sin_cos();
             let end = traverse(truth, (gx, gy), (dx, dy), max_t, |idx, _, _| blocked(truth.cells[idx]));
-            if let End::Stopped(idx, _) = end {
+            if let End::Stopped((idx, _)) = end {
                 features.collect_near(idx, &mut seen);
             }
         }
@@ -353,7 +354,7 @@ pub fn cast_ray(grid: &OccupancyGrid, from: Point2, angle: f64, range: f64, bloc
     let start = grid.to_grid(from);
     let (dy, dx) = (angle - grid.origin_yaw).sin_cos();
     match traverse(grid, start, (dx, dy), range / grid.resolution, |idx, _, _| blocked(grid.cells[idx])) {
-        End::Stopped(_, t) => Some((t * grid.resolution).min(range)),
+        End::Stopped((_, t)) => Some((t * grid.resolution).min(range)),
         End::LeftGrid | End::Reached => None,
     }
 }
@@ -379,30 +380,17 @@ pub fn line_of_sight(grid: &OccupancyGrid, a: Point2, b: Point2, blocked: impl F
     }
 }
 
-/// How a traversal ended.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) enum End {
-    /// The visitor stopped at this cell (linear index), entered at this
-    /// distance (cells).
-    Stopped(usize, f64),
-    /// The ray left the grid (or started outside it).
-    LeftGrid,
-    /// The next cell boundary is beyond the maximum distance.
-    Reached,
-}
+/// How a traversal ended: stopped at a cell (linear index), entered at
+/// this distance (cells); left the grid; or reached the maximum distance.
+pub(crate) type End = Traversal<(usize, f64)>;
 
-/// Relative tolerance, in cells, under which the two next boundary
-/// crossings of a ray count as one: the ray passes through a cell corner.
-const CORNER_TOLERANCE: f64 = 1e-9;
-
-/// Amanatides & Woo's traversal of the grid from continuous grid
-/// coordinates `start` along the unit direction `dir` (grid frame), up to
-/// the distance `max_t` (cells). Calls `visit(idx, t, side)` for every cell
+/// [`alc_core::grid::traverse`] over `grid`, from continuous grid
+/// coordinates `start` along the unit direction `dir` (grid frame) up to
+/// the distance `max_t` (cells): calls `visit(idx, t, side)` for every cell
 /// the ray passes through, in order, with the distance `t` at which the ray
-/// enters it (0 for the start cell); at a cell corner it first visits the
-/// two cells beside the corner (`side` = true, same `t`, those inside the
-/// grid) and then the diagonal cell. Stops when `visit` returns true.
-/// Cells entered at `t <= max_t` are visited.
+/// enters it (0 for the start cell; `side` for the cells beside a corner it
+/// passes through, before the diagonal cell), and stops at the cell where
+/// `visit` returns true.
 pub(crate) fn traverse(
     grid: &OccupancyGrid,
     start: (f64, f64),
@@ -410,60 +398,9 @@ pub(crate) fn traverse(
     max_t: f64,
     mut visit: impl FnMut(usize, f64, bool) -> bool,
 ) -> End {
-    let (gx, gy) = start;
-    let (dx, dy) = dir;
-    if !(gx.is_finite() && gy.is_finite() && dx.is_finite() && dy.is_finite()) || max_t.is_nan() {
-        return End::LeftGrid;
-    }
-    let (mut i, mut j) = (gx.floor() as i64, gy.floor() as i64);
-    let Some(mut idx) = cell_index(grid, i, j) else { return End::LeftGrid };
-    let (si, sj) = (if dx > 0.0 { 1 } else { -1 }, if dy > 0.0 { 1 } else { -1 });
-    let delta = |d: f64| if d != 0.0 { 1.0 / d.abs() } else { f64::INFINITY };
-    let first = |p: f64, d: f64| {
-        if d > 0.0 {
-            (p.floor() + 1.0 - p) / d
-        } else if d < 0.0 {
-            (p - p.floor()) / -d
-        } else {
-            f64::INFINITY
-        }
-    };
-    let (tdx, tdy) = (delta(dx), delta(dy));
-    let (mut tx, mut ty) = (first(gx, dx), first(gy, dy));
-    let mut t = 0.0;
-    loop {
-        if visit(idx, t, false) {
-            return End::Stopped(idx, t);
-        }
-        let next = tx.min(ty);
-        if next > max_t {
-            return End::Reached;
-        }
-        if (tx - ty).abs() <= CORNER_TOLERANCE * (1.0 + next) {
-            for (ci, cj) in [(i + si, j), (i, j + sj)] {
-                if let Some(side) = cell_index(grid, ci, cj)
-                    && visit(side, next, true)
-                {
-                    return End::Stopped(side, next);
-                }
-            }
-            i += si;
-            j += sj;
-            tx += tdx;
-            ty += tdy;
-        } else if tx < ty {
-            i += si;
-            tx += tdx;
-        } else {
-            j += sj;
-            ty += tdy;
-        }
-        t = next;
-        match cell_index(grid, i, j) {
-            Some(n) => idx = n,
-            None => return End::LeftGrid,
-        }
-    }
+    alc_core::grid::traverse(grid.width, grid.height, start, dir, max_t, |c| {
+        if visit(c.index, c.t, c.corner) { ControlFlow::Break((c.index, c.t)) } else { ControlFlow::Continue(()) }
+    })
 }
 
 #[cfg(test)]
