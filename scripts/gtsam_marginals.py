@@ -2,7 +2,7 @@
 """GTSAM side of `cargo bench --bench marginals`.
 
 Reads the linear system that the bench exported (the whitened factors of
-`alc::core::covariance::Linearization`, zero right-hand side), builds a
+`alc_core::covariance::Linearization`, zero right-hand side), builds a
 `gtsam.GaussianFactorGraph` of `JacobianFactor`s from it, computes
 `gtsam.Marginals` and, for every candidate `v`, the joint marginal
 covariance of the robot's block `r` and `v`. From the blocks it forms the

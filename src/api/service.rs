@@ -57,7 +57,7 @@ impl Default for Limits {
             max_candidates: work.max_candidates,
             max_cluster_members: work.max_cluster_members,
             max_member_ids: 1_000,
-            max_response_bytes: crate::server::MAX_MESSAGE_BYTES,
+            max_response_bytes: alc_wire::MAX_MESSAGE_BYTES,
         }
     }
 }

@@ -1,4 +1,4 @@
-//! The SVG drawing of a decision (`alc::render`): its structure on real
+//! The SVG drawing of a decision (`alc_cli::render`): its structure on real
 //! scenarios, its size on a large map, and its robustness to bad input.
 
 use alc_wire::{self as proto, compute_target_response::Outcome};

@@ -143,7 +143,7 @@ mod tests {
         };
         let text = write_g2o(&graph).unwrap();
         assert!(text.contains("FIX 0\n"), "{text}");
-        let read = super::super::parse_graph(&text, "s.g2o").unwrap().to_proto_graph(1, |_| 1.0);
+        let read = crate::parse_graph(&text, "s.g2o").unwrap().to_proto_graph(1, |_| 1.0);
         assert_eq!(read.keyframes, graph.keyframes);
         assert_eq!(read.edges, graph.edges);
     }
