@@ -9,7 +9,9 @@
 //! * [`metrics`] — Prometheus metrics and their HTTP endpoint.
 //!
 //! Clients link `alc-client` instead; nothing here is needed to call the
-//! service.
+//! service. The server must not depend on the client, the file formats,
+//! the scenario generator, the simulator or the renderer (`tests/layering.rs`
+//! checks the resolved dependency graph); its tests use them.
 
 pub mod api;
 pub mod metrics;

@@ -16,7 +16,9 @@
 //!   against the full graph's, sparse and dense.
 //!
 //! The `alc-sim` binary runs the server in its own process (the server
-//! package is a dependency for that) and calls it over gRPC.
+//! package is a dependency for that) and calls it over gRPC, through
+//! `alc-client`, as a robot would. This crate is the top of the
+//! workspace: nothing else may depend on it.
 
 pub mod align;
 pub mod experiment;
