@@ -110,7 +110,12 @@ impl GraphEdge {
 pub enum GraphError {
     /// An edge or the robot refers to a keyframe index that does not exist.
     #[error("keyframe index {index} out of range (graph has {len} keyframes)")]
-    IndexOutOfRange { index: usize, len: usize },
+    IndexOutOfRange {
+        /// The index given.
+        index: usize,
+        /// How many keyframes the graph has.
+        len: usize,
+    },
 }
 
 /// The pose graph with the robot's keyframe `v_r`.
