@@ -25,6 +25,11 @@ struct CallLabels {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct EncodingLabels {
+    encoding: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct MethodLabels {
     method: &'static str,
 }
@@ -36,6 +41,9 @@ struct Metrics {
     shed: Counter,
     running: Gauge,
     queued: Gauge,
+    compressed: Family<EncodingLabels, Counter>,
+    compressed_bytes: Family<EncodingLabels, Counter>,
+    decompressed_bytes: Family<EncodingLabels, Counter>,
 }
 
 /// Calls admitted past load shedding and not yet answered.
@@ -55,7 +63,11 @@ fn metrics() -> &'static Metrics {
         registry.register("alc_shed", "Calls refused because every worker was busy and the queue full", shed.clone());
         registry.register("alc_jobs_running", "Planning jobs running now", running.clone());
         registry.register("alc_queue_depth", "Planning calls admitted and waiting for a worker", queued.clone());
-        Metrics { registry, requests, durations, shed, running, queued }
+        let (compressed, compressed_bytes, decompressed_bytes) = (Family::default(), Family::default(), Family::default());
+        registry.register("alc_compressed_requests", "Planning requests received compressed, by grpc-encoding", compressed.clone());
+        registry.register("alc_compressed_request_bytes", "Bytes of compressed planning requests as received", compressed_bytes.clone());
+        registry.register("alc_decompressed_request_bytes", "Bytes of those requests once decompressed", decompressed_bytes.clone());
+        Metrics { registry, requests, durations, shed, running, queued, compressed, compressed_bytes, decompressed_bytes }
     })
 }
 
@@ -86,6 +98,21 @@ pub(crate) async fn recorded<F: std::future::Future>(call: F) -> (F::Output, boo
     let flag = Arc::new(AtomicBool::new(false));
     let output = RECORDED.scope(flag.clone(), call).await;
     (output, flag.load(Ordering::Relaxed))
+}
+
+/// Records a planning request received compressed with `encoding`:
+/// `sent` bytes on the wire, `plain` once decompressed.
+pub fn request_decompressed(encoding: &'static str, sent: usize, plain: usize) {
+    let m = metrics();
+    let labels = EncodingLabels { encoding };
+    m.compressed.get_or_create(&labels).inc();
+    m.compressed_bytes.get_or_create(&labels).inc_by(sent as u64);
+    m.decompressed_bytes.get_or_create(&labels).inc_by(plain as u64);
+}
+
+/// Planning requests received compressed with `encoding` so far.
+pub fn compressed_requests(encoding: &'static str) -> u64 {
+    metrics().compressed.get_or_create(&EncodingLabels { encoding }).get()
 }
 
 /// Records a shed call.

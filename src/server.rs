@@ -26,6 +26,7 @@ use tonic::codegen::{BoxFuture, http};
 use tonic::server::NamedService;
 use tower::{BoxError, Service, ServiceBuilder};
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosureServer};
+use tonic::codec::CompressionEncoding;
 use std::future::Future;
 use std::net::SocketAddr;
 use tokio::net::TcpListener;
@@ -280,9 +281,16 @@ pub async fn serve_with_health(
     // its dropped request still counts against --max-jobs.
     let limits = Limits { max_response_bytes: config.max_message_bytes.min(config.limits.max_response_bytes), ..config.limits };
     let service = AlcService::with_resources(limits, config.max_concurrent_jobs.max(1), config.max_memory);
+    // gzip and zstd both ways: requests so compressed are decompressed
+    // (bounded) by the wire scan in front; responses are compressed when
+    // the client's grpc-accept-encoding asks for one of them.
     let planner = ActiveLoopClosureServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
-        .max_encoding_message_size(config.max_message_bytes);
+        .max_encoding_message_size(config.max_message_bytes)
+        .accept_compressed(CompressionEncoding::Zstd)
+        .accept_compressed(CompressionEncoding::Gzip)
+        .send_compressed(CompressionEncoding::Zstd)
+        .send_compressed(CompressionEncoding::Gzip);
     let planner = layers::Refusals(planner);
     // The wire scan sits inside admission, where tonic would read the
     // body anyway: the request bytes buffered at once stay bounded by the

@@ -195,8 +195,12 @@ async fn python_client_agrees_with_the_rust_client() {
     // Provision first, so that the pip install does not eat into any deadline.
     blocking(python).await;
     let server = TestServer::start().await;
+    let gzip_before = alc::metrics::compressed_requests("gzip");
     let out = run_client_async(vec!["--server".into(), server.addr.to_string(), "--json".into()]).await;
     assert!(out.success, "alc_client.py failed:\n{}{}", out.stdout, out.stderr);
+    // Both of its calls came gzip-compressed (the other test here only
+    // adds to the count).
+    assert!(alc::metrics::compressed_requests("gzip") >= gzip_before + 2, "alc_client.py did not send gzip");
     let json: serde_json::Value =
         serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", out.stdout));
 

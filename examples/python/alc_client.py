@@ -171,6 +171,9 @@ def parse_args(argv):
     p.add_argument("--token", help="bearer token, sent as `authorization: Bearer TOKEN` metadata")
     p.add_argument("--stubs-dir", type=Path,
                    help="generate the Python stubs here and reuse them (default: a temporary directory)")
+    p.add_argument("--compression", choices=["gzip", "none"], default="gzip",
+                   help="compression of the requests on the wire (default %(default)s; the server also "
+                        "accepts zstd, which grpcio does not offer)")
     p.add_argument("--json", action="store_true",
                    help="print both responses as one JSON object (proto field names) instead of a summary")
     args = p.parse_args(argv)
@@ -195,7 +198,8 @@ def run(args, stubs_dir: Path) -> int:
                ("grpc.min_reconnect_backoff_ms", 100),
                ("grpc.max_reconnect_backoff_ms", 1000)]
     call = dict(timeout=args.timeout, metadata=metadata, retries=args.retries)
-    with grpc.insecure_channel(args.server, options=options) as channel:
+    compression = grpc.Compression.Gzip if args.compression == "gzip" else grpc.Compression.NoCompression
+    with grpc.insecure_channel(args.server, options=options, compression=compression) as channel:
         stub = pb2_grpc.ActiveLoopClosureStub(channel)
         name = "ComputeTarget"
         try:

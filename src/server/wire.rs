@@ -214,12 +214,17 @@ const PREFIX: usize = 5;
 /// over a limit, and otherwise passes the call on with a body that replays
 /// the collected bytes and then the rest of the original.
 ///
+/// A message compressed with gzip or zstd (`grpc-encoding`) is
+/// decompressed here, on the blocking pool and at most `max_message_bytes`
+/// of it (RESOURCE_EXHAUSTED beyond), scanned like any other, and passed
+/// on uncompressed, so it is decompressed once.
+///
 /// Left to tonic, untouched, so that its answers stay as they are: a
 /// message whose prefix announces more than `max_message_bytes` (tonic
 /// answers OUT_OF_RANGE from the prefix alone, before reading the body), a
-/// compressed message (the server enables no compression, so tonic
-/// refuses it; were compression enabled, it would pass unscanned), and a
-/// body that ends, fails or sends trailers before its message is complete.
+/// message compressed with an encoding the server does not accept (tonic
+/// answers UNIMPLEMENTED), and a body that ends, fails or sends trailers
+/// before its message is complete.
 #[derive(Clone)]
 pub(crate) struct WireLimits<S> {
     inner: S,
@@ -258,18 +263,97 @@ where
         let (limits, max) = (self.limits, self.max_message_bytes);
         Box::pin(async move {
             let method = super::layers::method_of(request.uri().path());
-            let (parts, body) = request.into_parts();
-            let (replay, message) = collect(body, max).await;
-            if let Some(message) = message {
-                let counts = scan(&replay.head[PREFIX..PREFIX + message], limits.max_lighthouse_keyframes);
+            let (mut parts, body) = request.into_parts();
+            let encoding = parts.headers.get("grpc-encoding").and_then(|v| v.to_str().ok()).and_then(Encoding::parse);
+            let (mut replay, message) = collect(body, max, encoding.is_some()).await;
+            if let Some(length) = message {
+                let compressed = replay.head[0] != 0;
+                let plain = match encoding.filter(|_| compressed) {
+                    Some(encoding) => {
+                        let data = replay.head[PREFIX..PREFIX + length].to_vec();
+                        let inflated = tokio::task::spawn_blocking(move || encoding.decompress(&data, max)).await;
+                        match inflated {
+                            Ok(Ok(plain)) => {
+                                crate::metrics::request_decompressed(encoding.name(), length, plain.len());
+                                Some(plain)
+                            }
+                            Ok(Err(status)) => {
+                                tracing::info!(method, "refused before decoding: {}", status.message());
+                                crate::metrics::call_refused(method, status.code());
+                                return Ok(status.into_http());
+                            }
+                            Err(e) => {
+                                let status = tonic::Status::internal(format!("decompressing the request failed: {e}"));
+                                return Ok(status.into_http());
+                            }
+                        }
+                    }
+                    None => None,
+                };
+                let bytes = plain.as_deref().unwrap_or(&replay.head[PREFIX..PREFIX + length]);
+                let counts = scan(bytes, limits.max_lighthouse_keyframes);
                 if let Some(why) = limits.refusal(&counts) {
                     tracing::info!(method, "refused before decoding: {why}");
                     crate::metrics::call_refused(method, tonic::Code::ResourceExhausted);
                     return Ok(tonic::Status::resource_exhausted(why).into_http());
                 }
+                if let Some(plain) = plain {
+                    // Decompressed once, here: tonic gets the message as if
+                    // it had been sent uncompressed. The response's
+                    // compression follows grpc-accept-encoding, untouched.
+                    replay.replace_first(length, plain);
+                    parts.headers.remove("grpc-encoding");
+                }
             }
             inner.call(HttpRequest::from_parts(parts, Body::new(replay.into_body()))).await
         })
+    }
+}
+
+/// A request compression the server accepts (`grpc-encoding`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Encoding {
+    Gzip,
+    Zstd,
+}
+
+impl Encoding {
+    fn parse(name: &str) -> Option<Self> {
+        match name {
+            "gzip" => Some(Self::Gzip),
+            "zstd" => Some(Self::Zstd),
+            _ => None,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Gzip => "gzip",
+            Self::Zstd => "zstd",
+        }
+    }
+
+    /// `data` decompressed, at most `max` bytes of it: a message that
+    /// inflates beyond is refused as soon as it passes `max` (memory stays
+    /// within `max` plus the decoder's window), and corrupt data is
+    /// INTERNAL, as tonic answers it.
+    fn decompress(self, data: &[u8], max: usize) -> Result<Vec<u8>, tonic::Status> {
+        use std::io::Read;
+        let mut out = Vec::with_capacity(data.len().saturating_mul(4).min(max));
+        let limit = max as u64 + 1;
+        let read = match self {
+            Self::Gzip => flate2::read::GzDecoder::new(data).take(limit).read_to_end(&mut out),
+            Self::Zstd => zstd::stream::read::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
+        };
+        match read {
+            Err(e) => Err(tonic::Status::internal(format!("request: not valid {} data: {e}", self.name()))),
+            Ok(_) if out.len() > max => Err(tonic::Status::resource_exhausted(format!(
+                "request: more than {max} bytes once decompressed from {} ({} bytes sent); the limit is --max-message-bytes",
+                self.name(),
+                data.len()
+            ))),
+            Ok(_) => Ok(out),
+        }
     }
 }
 
@@ -285,9 +369,9 @@ struct Replay {
 }
 
 /// Reads `body` until its first message is complete; with the message's
-/// length when it is (uncompressed, at most `max` bytes), to be scanned at
-/// `head[PREFIX..PREFIX + length]`.
-async fn collect(body: Body, max: usize) -> (Replay, Option<usize>) {
+/// length when it is (at most `max` bytes; compressed only when
+/// `compressed_ok`), found at `head[PREFIX..PREFIX + length]`.
+async fn collect(body: Body, max: usize, compressed_ok: bool) -> (Replay, Option<usize>) {
     let mut replay = Replay { head: Vec::new(), held: None, rest: Some(body) };
     let mut wanted = PREFIX;
     let mut length = None;
@@ -298,7 +382,7 @@ async fn collect(body: Body, max: usize) -> (Replay, Option<usize>) {
             }
             let prefix = &replay.head[..PREFIX];
             let n = u32::from_be_bytes([prefix[1], prefix[2], prefix[3], prefix[4]]) as usize;
-            if prefix[0] != 0 || n > max {
+            if !(prefix[0] == 0 || (prefix[0] == 1 && compressed_ok)) || n > max {
                 return (replay, None);
             }
             // As tonic does, room for the announced length at once, which
@@ -328,6 +412,18 @@ async fn collect(body: Body, max: usize) -> (Replay, Option<usize>) {
 }
 
 impl Replay {
+    /// Puts `plain`, uncompressed, in place of the first message (`length`
+    /// bytes after its prefix).
+    fn replace_first(&mut self, length: usize, plain: Vec<u8>) {
+        let rest = self.head.split_off(PREFIX + length);
+        let mut head = Vec::with_capacity(PREFIX + plain.len() + rest.len());
+        head.push(0);
+        head.extend_from_slice(&(plain.len() as u32).to_be_bytes());
+        head.extend_from_slice(&plain);
+        head.extend_from_slice(&rest);
+        self.head = head;
+    }
+
     fn into_body(self) -> ReplayBody {
         let head = (!self.head.is_empty()).then(|| Bytes::from(self.head));
         ReplayBody { head, held: self.held, rest: self.rest }

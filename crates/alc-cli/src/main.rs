@@ -168,6 +168,21 @@ struct Server {
     /// retry); waits 10 ms, doubling, at most 1 s between tries.
     #[arg(long, default_value_t = RetryPolicy::default().max_attempts, value_parser = clap::value_parser!(u32).range(1..=100))]
     attempts: u32,
+    /// How the request is compressed on the wire (the response comes back
+    /// the same way).
+    #[arg(long, env = "ALC_COMPRESSION", value_enum, default_value_t = WireCompression::Zstd)]
+    compression: WireCompression,
+}
+
+/// `--compression`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum WireCompression {
+    /// zstd (default): a map shrinks about 100×, a whole request about 14×.
+    Zstd,
+    /// gzip, for servers or proxies without zstd.
+    Gzip,
+    /// Uncompressed.
+    None,
 }
 
 #[derive(Debug, Args)]
@@ -281,6 +296,11 @@ impl Server {
         let mut config = ClientConfig::new(self.server.clone());
         config.timeout = Some(Duration::from_secs_f64(self.timeout));
         config.retry.max_attempts = self.attempts;
+        config.compression = match self.compression {
+            WireCompression::Zstd => Some(alc_client::Compression::Zstd),
+            WireCompression::Gzip => Some(alc_client::Compression::Gzip),
+            WireCompression::None => None,
+        };
         if self.ca.is_some() || self.cert.is_some() {
             config.tls = Some(ClientTls {
                 ca: self.ca.as_deref().map(|p| read("CA certificate", p)).transpose()?,

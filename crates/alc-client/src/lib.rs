@@ -119,11 +119,19 @@ pub struct ClientConfig {
     /// Largest message sent or received, bytes. Default: the server's
     /// default, [`proto::MAX_MESSAGE_BYTES`].
     pub max_message_bytes: usize,
+    /// How requests are compressed (`grpc-encoding`); `None` sends them
+    /// as they are. Default zstd: a map shrinks about 100×, a whole
+    /// request about 14×. Responses come compressed the same way (the
+    /// client accepts zstd and gzip).
+    pub compression: Option<Compression>,
 }
+
+/// A compression of gRPC messages that alc servers accept and send.
+pub use tonic::codec::CompressionEncoding as Compression;
 
 impl ClientConfig {
     /// Defaults for `endpoint`: no TLS, no token, 60 s deadline, the
-    /// README's retry policy.
+    /// README's retry policy, zstd.
     pub fn new(endpoint: impl Into<String>) -> Self {
         Self {
             endpoint: endpoint.into(),
@@ -133,6 +141,7 @@ impl ClientConfig {
             connect_timeout: Duration::from_secs(5),
             retry: RetryPolicy::default(),
             max_message_bytes: proto::MAX_MESSAGE_BYTES,
+            compression: Some(Compression::Zstd),
         }
     }
 }
@@ -261,9 +270,14 @@ impl Client {
             None => None,
         };
         let channel = endpoint.connect_lazy();
-        let inner = ActiveLoopClosureClient::new(channel.clone())
+        let mut inner = ActiveLoopClosureClient::new(channel.clone())
             .max_decoding_message_size(config.max_message_bytes)
-            .max_encoding_message_size(config.max_message_bytes);
+            .max_encoding_message_size(config.max_message_bytes)
+            .accept_compressed(Compression::Zstd)
+            .accept_compressed(Compression::Gzip);
+        if let Some(c) = config.compression {
+            inner = inner.send_compressed(c);
+        }
         Ok(Self { inner, channel, token, timeout: config.timeout, retry: config.retry })
     }
 
