@@ -97,6 +97,7 @@
 //! machine; the planning runs on tokio's blocking pool as in production.
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
+use tonic::codec::CompressionEncoding;
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
 use prost::Message;
@@ -246,6 +247,10 @@ fn with_strategy(
     r
 }
 
+/// The compressions compared, with their `grpc-encoding` names.
+const COMPRESSIONS: [(Option<CompressionEncoding>, &str); 3] =
+    [(None, "none"), (Some(CompressionEncoding::Gzip), "gzip"), (Some(CompressionEncoding::Zstd), "zstd")];
+
 async fn client(addr: std::net::SocketAddr) -> ActiveLoopClosureClient<Channel> {
     let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
     ActiveLoopClosureClient::new(channel)
@@ -363,6 +368,7 @@ fn main() {
 
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("tokio runtime");
     let mut expected: Option<Decided> = None;
+    let mut compressed: Vec<(&str, u64, Grpc)> = Vec::new();
     let grpc: Vec<Grpc> = runtime.block_on(async {
         let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().expect("addr")).await.expect("bind");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -380,6 +386,19 @@ fn main() {
             out.push(run_grpc(&mut client, request, &args, &mut expected, label(s)).await);
         }
         drop(client);
+        // The default strategy again, compressed each way, side by side.
+        for (encoding, name) in COMPRESSIONS {
+            eprintln!("grpc_e2e: gRPC compressed with {name} ...");
+            let mut c = client(addr).await;
+            if let Some(e) = encoding {
+                c = c.send_compressed(e).accept_compressed(e);
+            }
+            let sent_before = alc::metrics::compressed_request_bytes(name);
+            let calls = u64::from(args.warmup + args.iterations);
+            let g = run_grpc(&mut c, &requests[0], &args, &mut expected, name).await;
+            let sent = (alc::metrics::compressed_request_bytes(name) - sent_before) / calls.max(1);
+            compressed.push((name, sent, g));
+        }
         let _ = stop.send(());
         server.await.expect("server task");
         out
@@ -504,6 +523,23 @@ fn main() {
             pct(share),
             pct(aggregate),
             pct(OUTSIDE_CORE_FLOOR),
+        );
+    }
+
+    println!();
+    println!("compression (default strategy, same server, one run): request bytes on the wire per call, round trip, ms");
+    println!("{:<8} {:>12} {:>9} {:>9} {:>9} {:>9}", "encoding", "req bytes", "ratio", "rtt p50", "rtt p99", "core p50");
+    let full = requests[0].encoded_len() as u64;
+    for (name, sent, g) in &compressed {
+        let bytes = if *name == "none" { full } else { *sent };
+        println!(
+            "{:<8} {:>12} {:>8.1}x {:>9.3} {:>9.3} {:>9.3}",
+            name,
+            bytes,
+            full as f64 / bytes.max(1) as f64,
+            ms(median(&g.rtt)),
+            ms(percentile(&g.rtt, 0.99)),
+            ms(median(&g.core)),
         );
     }
 }

@@ -115,6 +115,12 @@ pub fn compressed_requests(encoding: &'static str) -> u64 {
     metrics().compressed.get_or_create(&EncodingLabels { encoding }).get()
 }
 
+/// Bytes of planning requests received compressed with `encoding` so
+/// far, as sent.
+pub fn compressed_request_bytes(encoding: &'static str) -> u64 {
+    metrics().compressed_bytes.get_or_create(&EncodingLabels { encoding }).get()
+}
+
 /// Records a shed call.
 pub fn shed() {
     metrics().shed.inc();
