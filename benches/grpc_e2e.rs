@@ -389,7 +389,7 @@ fn main() {
         // The default strategy again, compressed each way, side by side.
         for (encoding, name) in COMPRESSIONS {
             eprintln!("grpc_e2e: gRPC compressed with {name} ...");
-            let mut c = client(addr).await;
+            let mut c = crate::client(addr).await;
             if let Some(e) = encoding {
                 c = c.send_compressed(e).accept_compressed(e);
             }
