@@ -12,6 +12,7 @@
 
 #[path = "common/adversarial.rs"]
 mod adversarial;
+mod common;
 
 use std::time::Duration;
 use tonic::Code;
@@ -106,4 +107,35 @@ async fn a_pile_up_of_abandoned_slow_calls_never_runs_more_jobs_than_slots() {
     assert!(server.healthy().await, "the server stopped answering after the pile-up");
     assert_eq!(adversarial::jobs_running(&server.metrics), Some(0));
     assert!(server.stop().is_none(), "the server died during the pile-up");
+}
+
+/// A zstd bomb: 2 GiB of zeros in about 64 KB, sent as a compressed
+/// planning request to a server under an address-space limit sized for the
+/// bytes sent. The server stops inflating at `--max-message-bytes` (64 MiB
+/// by default), refuses the call and keeps serving; inflating it whole
+/// would abort the process on the limit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_compression_bomb_is_refused_within_the_address_space_limit() {
+    use std::io::Read;
+    let mut compressed = Vec::new();
+    zstd::stream::copy_encode(std::io::repeat(0).take(2 << 30), &mut compressed, 1).expect("zstd");
+    let mut body = vec![1u8];
+    body.extend_from_slice(&(compressed.len() as u32).to_be_bytes());
+    body.extend_from_slice(&compressed);
+    let limit = adversarial::as_limit(body.len());
+    let mut server = adversarial::Server::start(&[], Some(limit));
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.expect("connect");
+    let request = http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{}/alc.v1.ActiveLoopClosure/ComputeTarget", server.addr))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("grpc-encoding", "zstd");
+    let status = common::raw_http(channel, request, body.clone()).await;
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("once decompressed"), "{}", status.message());
+    assert!(server.healthy().await, "the server did not survive {} bytes that inflate to 2 GiB under prlimit --as {} MiB", body.len(), limit >> 20);
+    let (peak_rss, _, _) = server.memory();
+    eprintln!("zstd bomb: {} bytes sent, refused: {}; server peak RSS {} MiB under --as {} MiB", body.len(), status.message(), peak_rss >> 20, limit >> 20);
+    assert!(server.stop().is_none(), "the server exited");
 }

@@ -9,7 +9,7 @@ mod common;
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient};
 use alc::server::ServerConfig;
 use alc_client::{Client, ClientConfig, Compression};
-use common::{RawCodec, TestServer};
+use common::{RawCodec, TestServer, raw_http};
 use tonic::Code;
 
 /// The response without its timings, which differ between calls.
@@ -117,19 +117,4 @@ async fn a_request_that_inflates_past_the_message_limit_is_refused() {
     let answer = ActiveLoopClosureClient::new(server.channel().await).compute_target(alc_scenarios::fig1_loop()).await;
     assert!(answer.is_ok(), "{answer:?}");
     server.stop().await;
-}
-
-/// Sends `body` (gRPC frames as they are) with the given headers and reads
-/// the status from the response.
-async fn raw_http(channel: tonic::transport::Channel, builder: http::request::Builder, body: Vec<u8>) -> tonic::Status {
-    use tower::ServiceExt;
-    let request = builder.body(tonic::body::Body::new(http_body_util::Full::new(bytes::Bytes::from(body)))).unwrap();
-    let response = channel.oneshot(request).await.expect("HTTP/2 exchange");
-    let (parts, body) = response.into_parts();
-    if let Some(status) = tonic::Status::from_header_map(&parts.headers) {
-        return status;
-    }
-    let collected = http_body_util::BodyExt::collect(body).await.expect("body");
-    let trailers = collected.trailers().cloned().unwrap_or_default();
-    tonic::Status::from_header_map(&trailers).unwrap_or_else(|| tonic::Status::ok("no status"))
 }
