@@ -12,7 +12,8 @@
 
 #[path = "common/adversarial.rs"]
 mod adversarial;
-mod common;
+#[path = "common/framed.rs"]
+mod framed;
 
 use std::time::Duration;
 use tonic::Code;
@@ -119,19 +120,10 @@ async fn a_compression_bomb_is_refused_within_the_address_space_limit() {
     use std::io::Read;
     let mut compressed = Vec::new();
     zstd::stream::copy_encode(std::io::repeat(0).take(2 << 30), &mut compressed, 1).expect("zstd");
-    let mut body = vec![1u8];
-    body.extend_from_slice(&(compressed.len() as u32).to_be_bytes());
-    body.extend_from_slice(&compressed);
+    let body = framed::frame(true, &compressed);
     let limit = adversarial::as_limit(body.len());
     let mut server = adversarial::Server::start(&[], Some(limit));
-    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.expect("connect");
-    let request = http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{}/alc.v1.ActiveLoopClosure/ComputeTarget", server.addr))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .header("grpc-encoding", "zstd");
-    let status = common::raw_http(channel, request, body.clone()).await;
+    let status = framed::compute_target_framed(&server.addr, Some("zstd"), body.clone()).await;
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
     assert!(status.message().contains("once decompressed"), "{}", status.message());
     assert!(server.healthy().await, "the server did not survive {} bytes that inflate to 2 GiB under prlimit --as {} MiB", body.len(), limit >> 20);

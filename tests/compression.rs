@@ -9,7 +9,10 @@ mod common;
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient};
 use alc::server::ServerConfig;
 use alc_client::{Client, ClientConfig, Compression};
-use common::{RawCodec, TestServer, raw_http};
+use common::{RawCodec, TestServer};
+
+#[path = "common/framed.rs"]
+mod framed;
 use tonic::Code;
 
 /// The response without its timings, which differ between calls.
@@ -104,14 +107,7 @@ async fn a_request_that_inflates_past_the_message_limit_is_refused() {
         );
     }
     // Corrupt data is INTERNAL, as tonic answers it, and the server goes on.
-    let request = http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{}/alc.v1.ActiveLoopClosure/ComputeTarget", server.addr))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .header("grpc-encoding", "zstd");
-    let garbage: Vec<u8> = [&[1u8, 0, 0, 0, 8][..], &[0xde, 0xad, 0xbe, 0xef, 1, 2, 3, 4]].concat();
-    let status = raw_http(server.channel().await, request, garbage).await;
+    let status = framed::compute_target_framed(&server.addr.to_string(), Some("zstd"), framed::frame(true, &[0xde, 0xad, 0xbe, 0xef, 1, 2, 3, 4])).await;
     assert_eq!(status.code(), Code::Internal, "{status:?}");
     assert!(status.message().contains("not valid zstd data"), "{}", status.message());
     let answer = ActiveLoopClosureClient::new(server.channel().await).compute_target(alc_scenarios::fig1_loop()).await;

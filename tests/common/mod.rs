@@ -155,18 +155,3 @@ pub async fn call_raw(channel: Channel, body: &[u8]) -> Result<Vec<u8>, tonic::S
     let path = http::uri::PathAndQuery::from_static("/alc.v1.ActiveLoopClosure/ComputeTarget");
     grpc.unary(tonic::Request::new(body.to_vec()), path, RawCodec).await.map(tonic::Response::into_inner)
 }
-
-/// Sends `body` (gRPC frames as they are) with the given headers and reads
-/// the status from the response.
-pub async fn raw_http(channel: tonic::transport::Channel, builder: http::request::Builder, body: Vec<u8>) -> tonic::Status {
-    use tower::ServiceExt;
-    let request = builder.body(tonic::body::Body::new(http_body_util::Full::new(bytes::Bytes::from(body)))).unwrap();
-    let response = channel.oneshot(request).await.expect("HTTP/2 exchange");
-    let (parts, body) = response.into_parts();
-    if let Some(status) = tonic::Status::from_header_map(&parts.headers) {
-        return status;
-    }
-    let collected = http_body_util::BodyExt::collect(body).await.expect("body");
-    let trailers = collected.trailers().cloned().unwrap_or_default();
-    tonic::Status::from_header_map(&trailers).unwrap_or_else(|| tonic::Status::ok("no status"))
-}
