@@ -71,6 +71,27 @@ fn target_of(r: &proto::ComputeTargetResponse) -> &proto::Candidate {
     }
 }
 
+/// `--compression` picks the request's encoding; the answer is the same.
+/// (Only this test sends gzip, so its count is exact; the others send the
+/// default zstd.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_compression_flag_picks_the_encoding() {
+    let server = TestServer::start().await;
+    let url = format!("http://{}", server.addr);
+    let mut answers = Vec::new();
+    for (flag, gzip_calls) in [("gzip", 1), ("none", 0), ("zstd", 0)] {
+        let before = alc::metrics::compressed_requests("gzip");
+        let json = stdout(&alc(with(command("target"), &["--server", &url, "--json", "--compression", flag])).await);
+        assert_eq!(alc::metrics::compressed_requests("gzip") - before, gzip_calls, "--compression {flag}");
+        let got: proto::ComputeTargetResponse = files::from_json(&json, "alc.v1.ComputeTargetResponse", "stdout").unwrap();
+        answers.push(target_of(&got).clone());
+    }
+    assert!(answers.windows(2).all(|w| w[0] == w[1]), "{answers:?}");
+    let bad = alc(with(command("target"), &["--server", &url, "--compression", "brotli"])).await;
+    assert_eq!(bad.status.code(), Some(2), "a bad flag exits 2");
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn target_and_trigger_answer_as_the_library_client_does() {
     let server = TestServer::start().await;
