@@ -273,9 +273,9 @@ where
                         let data = replay.head[PREFIX..PREFIX + length].to_vec();
                         let inflated = tokio::task::spawn_blocking(move || encoding.decompress(&data, max)).await;
                         match inflated {
-                            Ok(Ok(plain)) => {
-                                crate::metrics::request_decompressed(encoding.name(), length, plain.len());
-                                Some(plain)
+                            Ok(Ok(framed)) => {
+                                crate::metrics::request_decompressed(encoding.name(), length, framed.len() - PREFIX);
+                                Some(framed)
                             }
                             Ok(Err(status)) => {
                                 tracing::info!(method, "refused before decoding: {}", status.message());
@@ -290,18 +290,18 @@ where
                     }
                     None => None,
                 };
-                let bytes = plain.as_deref().unwrap_or(&replay.head[PREFIX..PREFIX + length]);
+                let bytes = plain.as_deref().map_or(&replay.head[PREFIX..PREFIX + length], |framed| &framed[PREFIX..]);
                 let counts = scan(bytes, limits.max_lighthouse_keyframes);
                 if let Some(why) = limits.refusal(&counts) {
                     tracing::info!(method, "refused before decoding: {why}");
                     crate::metrics::call_refused(method, tonic::Code::ResourceExhausted);
                     return Ok(tonic::Status::resource_exhausted(why).into_http());
                 }
-                if let Some(plain) = plain {
+                if let Some(framed) = plain {
                     // Decompressed once, here: tonic gets the message as if
                     // it had been sent uncompressed. The response's
                     // compression follows grpc-accept-encoding, untouched.
-                    replay.replace_first(length, plain);
+                    replay.replace_first(length, framed);
                     parts.headers.remove("grpc-encoding");
                 }
             }
@@ -333,26 +333,34 @@ impl Encoding {
         }
     }
 
-    /// `data` decompressed, at most `max` bytes of it: a message that
-    /// inflates beyond is refused as soon as it passes `max` (memory stays
-    /// within `max` plus the decoder's window), and corrupt data is
-    /// INTERNAL, as tonic answers it.
+    /// `data` decompressed, at most `max` bytes of it, as an uncompressed
+    /// gRPC frame (the prefix, then the message): a message that inflates
+    /// beyond is refused as soon as it passes `max` (memory stays within
+    /// `max` plus the decoder's window), and corrupt data is INTERNAL, as
+    /// tonic answers it.
     fn decompress(self, data: &[u8], max: usize) -> Result<Vec<u8>, tonic::Status> {
         use std::io::Read;
-        let mut out = Vec::with_capacity(data.len().saturating_mul(4).min(max));
+        let mut out = Vec::with_capacity(PREFIX + data.len().saturating_mul(4).min(max));
+        out.resize(PREFIX, 0);
         let limit = max as u64 + 1;
         let read = match self {
             Self::Gzip => flate2::read::GzDecoder::new(data).take(limit).read_to_end(&mut out),
             Self::Zstd => zstd::stream::read::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
         };
+        let plain = out.len() - PREFIX;
         match read {
             Err(e) => Err(tonic::Status::internal(format!("request: not valid {} data: {e}", self.name()))),
-            Ok(_) if out.len() > max => Err(tonic::Status::resource_exhausted(format!(
+            Ok(_) if plain > max => Err(tonic::Status::resource_exhausted(format!(
                 "request: more than {max} bytes once decompressed from {} ({} bytes sent); the limit is --max-message-bytes",
                 self.name(),
                 data.len()
             ))),
-            Ok(_) => Ok(out),
+            Ok(_) => {
+                // plain <= max <= 2 GiB (--max-message-bytes), so the
+                // frame's u32 length holds it.
+                out[1..PREFIX].copy_from_slice(&(plain as u32).to_be_bytes());
+                Ok(out)
+            }
         }
     }
 }
@@ -412,16 +420,12 @@ async fn collect(body: Body, max: usize, compressed_ok: bool) -> (Replay, Option
 }
 
 impl Replay {
-    /// Puts `plain`, uncompressed, in place of the first message (`length`
-    /// bytes after its prefix).
-    fn replace_first(&mut self, length: usize, plain: Vec<u8>) {
-        let rest = self.head.split_off(PREFIX + length);
-        let mut head = Vec::with_capacity(PREFIX + plain.len() + rest.len());
-        head.push(0);
-        head.extend_from_slice(&(plain.len() as u32).to_be_bytes());
-        head.extend_from_slice(&plain);
-        head.extend_from_slice(&rest);
-        self.head = head;
+    /// Puts `framed` (a whole uncompressed frame, prefix included) in
+    /// place of the first message (`length` bytes after its prefix); its
+    /// buffer becomes the head, so the message is not copied again.
+    fn replace_first(&mut self, length: usize, mut framed: Vec<u8>) {
+        framed.extend_from_slice(&self.head[PREFIX + length..]);
+        self.head = framed;
     }
 
     fn into_body(self) -> ReplayBody {

@@ -177,7 +177,7 @@ struct Server {
 /// `--compression`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum WireCompression {
-    /// zstd (default): a map shrinks about 100×, a whole request about 14×.
+    /// zstd (default): the benchmarks' warehouse request goes out 15× smaller.
     Zstd,
     /// gzip, for servers or proxies without zstd.
     Gzip,

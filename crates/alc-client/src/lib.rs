@@ -120,9 +120,9 @@ pub struct ClientConfig {
     /// default, [`proto::MAX_MESSAGE_BYTES`].
     pub max_message_bytes: usize,
     /// How requests are compressed (`grpc-encoding`); `None` sends them
-    /// as they are. Default zstd: a map shrinks about 100×, a whole
-    /// request about 14×. Responses come compressed the same way (the
-    /// client accepts zstd and gzip).
+    /// as they are. Default zstd: the benchmarks' warehouse request
+    /// (2,000 keyframes) goes out 15× smaller. Responses come compressed
+    /// the same way (the client accepts zstd and gzip).
     pub compression: Option<Compression>,
 }
 
