@@ -370,6 +370,7 @@ fn main() {
     let mut expected: Option<Decided> = None;
     let mut compressed: Vec<(&str, u64, Grpc)> = Vec::new();
     let mut referenced: Vec<(&str, usize, u64, Grpc)> = Vec::new();
+    let mut empty_call: Vec<f64> = Vec::new();
     let grpc: Vec<Grpc> = runtime.block_on(async {
         let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().expect("addr")).await.expect("bind");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -459,6 +460,19 @@ fn main() {
                 referenced.push(("update, +1 keyframe", update.encoded_len(), sent, g));
             }
             None => eprintln!("grpc_e2e: the last keyframe's edges are not the graph's last ({n} keyframes): no update row"),
+        }
+        // The cost of a call that does no work: grpc.health.v1 Check on the
+        // same server, over a channel with the same compression.
+        let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel)
+            .send_compressed(CompressionEncoding::Zstd)
+            .accept_compressed(CompressionEncoding::Zstd);
+        for i in 0..args.warmup + args.iterations {
+            let t = Instant::now();
+            health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("Check");
+            if i >= args.warmup {
+                empty_call.push(t.elapsed().as_secs_f64());
+            }
         }
         let _ = stop.send(());
         server.await.expect("server task");
@@ -611,6 +625,7 @@ fn main() {
         "request", "enc bytes", "wire bytes", "rtt p50", "rtt p99", "core p50", "rtt/core", "vs full"
     );
     let zstd_full = compressed.iter().find(|c| c.0 == "zstd").map(|c| median(&c.2.rtt)).unwrap_or(f64::NAN);
+    let empty = median(&empty_call);
     for (name, encoded, sent, g) in &referenced {
         println!(
             "{:<22} {:>10} {:>10} {:>9.3} {:>9.3} {:>9.3} {:>8.2}x {:>9.2}x",
@@ -622,6 +637,24 @@ fn main() {
             ms(median(&g.core)),
             median(&g.rtt) / median(&g.core),
             zstd_full / median(&g.rtt),
+        );
+    }
+    println!(
+        "{:<22} {:>10} {:>10} {:>9.3} {:>9.3} {:>9}   (grpc.health.v1 Check, same server, zstd: the fixed cost of a call here)",
+        "empty call",
+        "",
+        "",
+        ms(empty),
+        ms(percentile(&empty_call, 0.99)),
+        "",
+    );
+    for (name, _, _, g) in &referenced {
+        let rtt = median(&g.rtt);
+        println!(
+            "{name}: rtt - empty call = {:.3} ms against a core of {:.3} ms ({:.2}x)",
+            ms(rtt - empty),
+            ms(median(&g.core)),
+            (rtt - empty) / median(&g.core)
         );
     }
 }

@@ -9,7 +9,12 @@
 //!   linearized and factored again;
 //! * full, to a server that holds the state (it is recognized by its
 //!   digest, with the linearization and factorization a call kept);
-//! * reference: the held state by digest.
+//! * reference: the held state by digest;
+//! * 800 keyframes moved by 1 mm (what a SLAM's re-optimization sends, no
+//!   new edge): a new state whose `Λ` keeps its pattern, so the base's
+//!   symbolic analysis of the Cholesky factorization is reused with the
+//!   factors of the edges that did not move (its answer is checked against
+//!   a fresh server's answer to the moved state in full).
 //!
 //! Each is timed as the median of N calls (`ALC_BENCH_RUNS`, default 21)
 //! of the service's handler, from the decoded request to the response;
@@ -73,6 +78,16 @@ fn main() {
     g.edges.truncate(g.edges.len() - added_edges.len());
     g.robot_keyframe_id = g.keyframes.iter().map(|k| k.id).max();
 
+    // The SLAM moved the first 800 keyframes by 1 mm along x.
+    let mut moved_keyframes = full.graph.as_ref().unwrap().keyframes[..800].to_vec();
+    for k in &mut moved_keyframes {
+        if let Some(proto::keyframe::Pose::Spatial(p)) = &mut k.pose {
+            p.position.as_mut().unwrap().x += 1e-3;
+        }
+    }
+    let mut moved_full = full.clone();
+    moved_full.graph.as_mut().unwrap().keyframes[..800].clone_from_slice(&moved_keyframes);
+
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     runtime.block_on(async {
         let service = AlcService::default();
@@ -85,6 +100,7 @@ fn main() {
             }
         };
         let (_, first) = call(full.clone()).await;
+        let moved_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(moved_full.clone())).await.expect("moved").into_inner());
         let plan = first.plan.clone().unwrap();
         let held = service
             .cache()
@@ -105,11 +121,12 @@ fn main() {
         );
         println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
         // Each row: a server holding what the row says, then the timed call.
-        let rows: [(&str, u8); 4] = [
+        let rows: [(&str, u8); 5] = [
             ("full, state new to the server", 0),
             ("+1 keyframe, new state (base held)", 1),
             ("full, state held", 2),
             ("reference, state held", 3),
+            ("800 keyframes moved, new state (base held)", 4),
         ];
         let mut cold = 0.0;
         for (name, kind) in rows {
@@ -136,14 +153,31 @@ fn main() {
                         }
                     }
                     2 => full.clone(),
-                    _ => reference.clone(),
+                    3 => reference.clone(),
+                    _ => {
+                        // The base is held with the factorization its call made.
+                        fresh.should_trigger(tonic::Request::new(full.clone())).await.expect("base");
+                        proto::ShouldTriggerRequest {
+                            graph: None,
+                            map: None,
+                            graph_update: Some(proto::GraphUpdate {
+                                base_digest: plan.graph_digest.clone(),
+                                updated_keyframes: moved_keyframes.clone(),
+                                robot_keyframe_id: Some(last),
+                                ..Default::default()
+                            }),
+                            map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
+                            ..full.clone()
+                        }
+                    }
                 };
-                let s = if kind >= 2 { service.clone() } else { fresh };
+                let s = if kind == 2 || kind == 3 { service.clone() } else { fresh };
                 bytes = request.encoded_len();
                 let t = Instant::now();
                 let out = s.should_trigger(tonic::Request::new(request)).await.expect("ShouldTrigger").into_inner();
                 wall.push(t.elapsed().as_secs_f64());
-                assert_eq!(untimed(out.clone()), untimed(first.clone()), "{name}: another answer");
+                let expected = if kind == 4 { moved_answer.clone() } else { untimed(first.clone()) };
+                assert_eq!(untimed(out.clone()), expected, "{name}: another answer");
                 core.push(out.plan.unwrap().statistics.unwrap().compute_seconds);
             }
             let (w, c) = (median(wall) * 1e3, median(core) * 1e3);

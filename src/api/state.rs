@@ -492,15 +492,15 @@ impl GraphState {
     }
 
     /// Bytes it holds, as the cache counts them (an upper estimate of the
-    /// keyframes, edges with their information, adjacency, id index and
-    /// lighthouses).
+    /// keyframes, edges with their information, adjacency, id index,
+    /// remembered graph distances and lighthouses).
     pub fn bytes(&self) -> u64 {
         let kfs = self.graph.keyframes().len() as u64;
         let edges = self.graph.edges();
         let info: u64 = edges.iter().map(|e| if matches!(e.information, Some(Information::Spatial(_))) { 304 } else { 0 }).sum();
         let ids: u64 = self.lighthouses.iter().map(|l| 8 * l.keyframes.len() as u64 + 64).sum();
         let leaves: u64 = self.leaves.iter().map(|l| 32 * l.len() as u64).sum();
-        1024 + kfs * (std::mem::size_of::<Keyframe>() as u64 + 8 + 8 + 48)
+        1024 + kfs * (std::mem::size_of::<Keyframe>() as u64 + 8 + 8 + 8 + 48)
             + edges.len() as u64 * (std::mem::size_of::<GraphEdge>() as u64 + 32)
             + info
             + ids

@@ -250,10 +250,53 @@ pub fn relative_jacobian_spatial(a: &Isometry3<f64>, b: &Isometry3<f64>) -> Matr
     j
 }
 
+/// The symbolic analysis of a sparse Cholesky factorization (faer's AMD
+/// ordering, elimination tree and column counts, simplicial or supernodal
+/// as faer chooses) together with the pattern it was made for. It is a
+/// function of the pattern only, so a matrix with the same pattern and other
+/// values (poses moved, `λ` changed) is factored with it exactly as it
+/// would be with a fresh analysis, bit for bit, without the analysis's cost
+/// (≈ 2 ms of 3.4 ms at 2,000 planar poses; see `alc-sim`'s optimizer).
+pub struct CholeskyAnalysis {
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    symbolic: SymbolicCholesky<usize>,
+}
+
+impl CholeskyAnalysis {
+    /// Analyzes the pattern of `upper`, the upper triangle of a symmetric
+    /// matrix.
+    pub fn new(upper: &SparseColMat<usize, f64>) -> Result<Self, FactorError> {
+        let symbolic = sp_cholesky::factorize_symbolic_cholesky(
+            upper.symbolic(),
+            Side::Upper,
+            Default::default(),
+            Default::default(),
+        )
+        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        Ok(Self { col_ptr: upper.symbolic().col_ptr().to_vec(), row_idx: upper.symbolic().row_idx().to_vec(), symbolic })
+    }
+
+    /// Whether `upper` has exactly the pattern this analysis was made for.
+    pub fn fits(&self, upper: &SparseColMat<usize, f64>) -> bool {
+        let s = upper.symbolic();
+        s.nrows() == self.symbolic.nrows()
+            && s.col_nnz().is_none()
+            && s.col_ptr() == self.col_ptr.as_slice()
+            && s.row_idx() == self.row_idx.as_slice()
+    }
+
+    /// Bytes it holds: the pattern, twice the permutation and at most as
+    /// many row indices as the factor has values.
+    pub fn bytes(&self) -> usize {
+        8 * (self.col_ptr.len() + self.row_idx.len() + 2 * self.symbolic.nrows() + self.symbolic.len_val())
+    }
+}
+
 /// A sparse symmetric positive definite matrix factored as `P Λ Pᵀ = L Lᵀ`
 /// by faer (AMD ordering, simplicial or supernodal as faer chooses).
 pub struct SparseCholesky {
-    symbolic: SymbolicCholesky<usize>,
+    analysis: std::sync::Arc<CholeskyAnalysis>,
     values: Vec<f64>,
 }
 
@@ -262,13 +305,15 @@ impl SparseCholesky {
     /// non-positive pivot, returns the index of the failing column in the
     /// original (unpermuted) numbering.
     pub fn factor(upper: &SparseColMat<usize, f64>) -> Result<Self, FactorError> {
-        let symbolic = sp_cholesky::factorize_symbolic_cholesky(
-            upper.symbolic(),
-            Side::Upper,
-            Default::default(),
-            Default::default(),
-        )
-        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        Self::factor_with(upper, std::sync::Arc::new(CholeskyAnalysis::new(upper)?))
+    }
+
+    /// [`SparseCholesky::factor`] with an analysis made before: the given
+    /// one when `upper` has its pattern ([`CholeskyAnalysis::fits`]), else a
+    /// new one. The factor is the same either way.
+    pub fn factor_with(upper: &SparseColMat<usize, f64>, analysis: std::sync::Arc<CholeskyAnalysis>) -> Result<Self, FactorError> {
+        let analysis = if analysis.fits(upper) { analysis } else { std::sync::Arc::new(CholeskyAnalysis::new(upper)?) };
+        let symbolic = &analysis.symbolic;
         let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
         let mut mem = MemBuffer::try_new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()))
@@ -289,20 +334,26 @@ impl SparseCholesky {
                 return Err(FactorError::NotPositiveDefinite { column: original });
             }
         }
-        Ok(Self { symbolic, values })
+        Ok(Self { analysis, values })
     }
 
-    /// Bytes the factor holds, an upper estimate: its values and as many
-    /// row indices (faer's supernodal structure holds fewer).
+    /// The analysis it was factored with, to factor another matrix of the
+    /// same pattern.
+    pub fn analysis(&self) -> &std::sync::Arc<CholeskyAnalysis> {
+        &self.analysis
+    }
+
+    /// Bytes the factor holds, an upper estimate: its values and its
+    /// analysis (counted in full by each factor that shares it).
     pub fn bytes(&self) -> usize {
-        16 * self.values.len()
+        8 * self.values.len() + self.analysis.bytes()
     }
 
     /// Solves `Λ X = B` in place for every column of `rhs`.
     pub fn solve_in_place(&self, rhs: MatMut<'_, f64>) {
         let par = Par::Seq;
-        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(rhs.ncols(), par));
-        LltRef::<'_, usize, f64>::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+        let mut mem = MemBuffer::new(self.analysis.symbolic.solve_in_place_scratch::<f64>(rhs.ncols(), par));
+        LltRef::<'_, usize, f64>::new(&self.analysis.symbolic, &self.values).solve_in_place_with_conj(
             Conj::No,
             rhs,
             par,
@@ -321,8 +372,8 @@ impl SparseCholesky {
     /// against `4 nnz(L) · n` for solving `Λ X = I`. A supernodal factor
     /// solves `Λ X = I` (dense blocks, BLAS-3).
     pub fn inverse(&self) -> faer::Mat<f64> {
-        let n = self.symbolic.nrows();
-        let SymbolicCholeskyRaw::Simplicial(s) = self.symbolic.raw() else {
+        let n = self.analysis.symbolic.nrows();
+        let SymbolicCholeskyRaw::Simplicial(s) = self.analysis.symbolic.raw() else {
             let mut x = faer::Mat::<f64>::identity(n, n);
             self.solve_in_place(x.as_mut());
             return x;
@@ -363,7 +414,7 @@ impl SparseCholesky {
             }
             z[j * n + j] = diag * inv;
         }
-        match self.symbolic.perm() {
+        match self.analysis.symbolic.perm() {
             // Σ_ab = Z_{inv[a], inv[b]}.
             Some(p) => {
                 let inv = p.arrays().1;
@@ -376,7 +427,7 @@ impl SparseCholesky {
     /// `log det Λ = 2 Σ log L_kk`.
     pub fn log_det(&self) -> f64 {
         let mut sum = 0.0;
-        match self.symbolic.raw() {
+        match self.analysis.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(s) => {
                 let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
                 let (col_ptr, row_idx) = (s.col_ptr(), s.row_idx());
@@ -662,7 +713,18 @@ impl Linearization {
 
     /// Factors `Λ`, naming the keyframe whose block is singular on failure.
     pub fn factor(&self) -> Result<SparseCholesky, CovarianceError> {
-        SparseCholesky::factor(&self.upper).map_err(|e| match e {
+        self.factor_with(None)
+    }
+
+    /// [`Linearization::factor`] with the analysis of an earlier factor,
+    /// used when `Λ` has the pattern it was made for (the same edges
+    /// between the same variable blocks: only poses moved).
+    pub fn factor_with(&self, analysis: Option<std::sync::Arc<CholeskyAnalysis>>) -> Result<SparseCholesky, CovarianceError> {
+        let factored = match analysis {
+            Some(a) => SparseCholesky::factor_with(&self.upper, a),
+            None => SparseCholesky::factor(&self.upper),
+        };
+        factored.map_err(|e| match e {
             FactorError::NotPositiveDefinite { column } => {
                 let block = column / self.dim;
                 let keyframes = self
@@ -771,7 +833,7 @@ impl FactorCache {
             Some((seed, b)) => {
                 let edges = graph.edges();
                 let unchanged = |k: usize| k < seed.edges && !seed.moved[edges[k].from] && !seed.moved[edges[k].to];
-                std::sync::Arc::new(factored_reusing(graph, in_component, Some((&b.lin, &unchanged)), cancel)?)
+                std::sync::Arc::new(factored_reusing(graph, in_component, Some((&b.lin, &unchanged, &b.factor)), cancel)?)
             }
             None => std::sync::Arc::new(factored(graph, in_component, cancel)?),
         };
@@ -788,17 +850,19 @@ pub fn factored(graph: &PoseGraph, in_component: &[bool], cancel: &Cancel) -> Re
 }
 
 /// [`factored`] with [`Linearization::new_reusing`].
+/// When `previous` is given, its unchanged edges' factors are copied and,
+/// when `Λ` keeps its pattern, its factor's analysis is reused.
 fn factored_reusing(
     graph: &PoseGraph,
     in_component: &[bool],
-    previous: Option<(&Linearization, &dyn Fn(usize) -> bool)>,
+    previous: Option<(&Linearization, &dyn Fn(usize) -> bool, &SparseCholesky)>,
     cancel: &Cancel,
 ) -> Result<Factored, CovarianceError> {
-    let lin = Linearization::new_reusing(graph, in_component, previous)?;
+    let lin = Linearization::new_reusing(graph, in_component, previous.map(|(l, u, _)| (l, u)))?;
     if cancel.is_cancelled() {
         return Err(CovarianceError::Cancelled);
     }
-    let factor = lin.factor()?;
+    let factor = lin.factor_with(previous.map(|(_, _, f)| f.analysis().clone()))?;
     Ok(Factored { in_component: in_component.to_vec(), lin, factor })
 }
 
@@ -991,8 +1055,8 @@ impl SparseCholesky {
     /// The elimination tree of `L` over its (super)nodes: the parent of a
     /// node is the node of the first row below its diagonal block.
     pub fn elimination_tree(&self) -> EliminationTree {
-        let n = self.symbolic.nrows();
-        match self.symbolic.raw() {
+        let n = self.analysis.symbolic.nrows();
+        match self.analysis.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(s) => {
                 let (col_ptr, row_idx) = (s.col_ptr(), s.row_idx());
                 let parent = (0..n)
@@ -1019,7 +1083,7 @@ impl SparseCholesky {
     /// be non-zero).
     pub fn forward_columns(&self, tree: &EliminationTree, columns: &[usize], ws: &mut ForwardWorkspace) -> SparseColumns {
         let m = columns.len();
-        let permuted: Vec<usize> = match self.symbolic.perm() {
+        let permuted: Vec<usize> = match self.analysis.symbolic.perm() {
             Some(p) => columns.iter().map(|&c| p.arrays().1[c]).collect(),
             None => columns.to_vec(),
         };
@@ -1039,7 +1103,7 @@ impl SparseCholesky {
         for &k in &nodes {
             ws.mark[k] = false;
         }
-        let node_range = |k: usize| match self.symbolic.raw() {
+        let node_range = |k: usize| match self.analysis.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(_) => k..k + 1,
             SymbolicCholeskyRaw::Supernodal(s) => s.supernode_begin()[k]..s.supernode_end()[k],
         };
@@ -1061,7 +1125,7 @@ impl SparseCholesky {
             assert!(p != usize::MAX, "row {row} off the elimination-tree path");
             p
         };
-        match self.symbolic.raw() {
+        match self.analysis.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(s) => {
                 let l = simplicial::SimplicialLltRef::<'_, usize, f64>::new(s, &self.values);
                 let (col_ptr, row_idx, lv) = (s.col_ptr(), s.row_idx(), l.values());
@@ -1495,6 +1559,63 @@ mod tests {
         let all = |_: usize| true;
         let stale = Linearization::new_reusing(&moved, &[true; 4], Some((&first, &all))).unwrap();
         assert_eq!(stale.factors, first.factors);
+    }
+
+    /// A graph state made from a held one by moving poses (no new edge)
+    /// factors with the base's analysis and gets the fresh factor; one that
+    /// appends an edge needs a new analysis.
+    #[test]
+    fn an_update_that_only_moves_poses_reuses_the_analysis() {
+        let g = square();
+        let cancel = Cancel::new();
+        let base = FactorCache::new(usize::MAX);
+        let held = base.get_or_compute(&g, &[true; 4], &cancel).unwrap();
+        let mut kfs = g.keyframes().to_vec();
+        kfs[2] = planar(12, 2.2, 1.9, 3.0);
+        let moved = PoseGraph::new(kfs.clone(), g.edges().to_vec(), 2).unwrap();
+        let mut which = vec![false; 4];
+        which[2] = true;
+        let update = FactorCache::updated_from(usize::MAX, &base, which.clone(), 4);
+        let got = update.get_or_compute(&moved, &[true; 4], &cancel).unwrap();
+        assert!(std::sync::Arc::ptr_eq(got.factor.analysis(), held.factor.analysis()));
+        let fresh = factored(&moved, &[true; 4], &cancel).unwrap();
+        assert_eq!(got.factor.values, fresh.factor.values);
+        // A second loop closure 11-13 changes the pattern.
+        let mut edges = g.edges().to_vec();
+        let mut e = edges[3].clone();
+        (e.from, e.to) = (1, 3);
+        edges.push(e);
+        let closed = PoseGraph::new(kfs, edges, 2).unwrap();
+        let update = FactorCache::updated_from(usize::MAX, &base, which, 4);
+        let got = update.get_or_compute(&closed, &[true; 4], &cancel).unwrap();
+        assert!(!std::sync::Arc::ptr_eq(got.factor.analysis(), held.factor.analysis()));
+        assert_eq!(got.factor.values, factored(&closed, &[true; 4], &cancel).unwrap().factor.values);
+    }
+
+    /// A factor made with the analysis of another matrix of the same
+    /// pattern is the factor made afresh, bit for bit; an analysis of
+    /// another pattern is not used (a new one is made).
+    #[test]
+    fn an_analysis_is_reused_only_for_its_own_pattern() {
+        let g = square();
+        let first = Linearization::new(&g, &[true; 4]).unwrap().factor().unwrap();
+        let mut kfs = g.keyframes().to_vec();
+        kfs[2] = planar(12, 2.2, 1.9, 3.0);
+        let moved = Linearization::new(&PoseGraph::new(kfs, g.edges().to_vec(), 2).unwrap(), &[true; 4]).unwrap();
+        let reused = moved.factor_with(Some(first.analysis().clone())).unwrap();
+        let fresh = moved.factor().unwrap();
+        assert!(std::sync::Arc::ptr_eq(reused.analysis(), first.analysis()));
+        assert!(!std::sync::Arc::ptr_eq(fresh.analysis(), first.analysis()));
+        assert_eq!(reused.values, fresh.values);
+        assert_ne!(reused.values, first.values, "the values did change");
+        // Without edge 1 (11-12) the pattern loses a block off the diagonal.
+        let edges = [0, 2, 3].map(|k| g.edges()[k].clone()).to_vec();
+        let open = PoseGraph::new(g.keyframes().to_vec(), edges, 2).unwrap();
+        let open = Linearization::new(&open, &[true; 4]).unwrap();
+        assert!(!first.analysis().fits(&open.upper));
+        let other = open.factor_with(Some(first.analysis().clone())).unwrap();
+        assert!(!std::sync::Arc::ptr_eq(other.analysis(), first.analysis()));
+        assert_eq!(other.values, open.factor().unwrap().values);
     }
 
     #[test]

@@ -137,6 +137,10 @@ struct GraphData {
     /// `adjacency[offsets[i]..offsets[i + 1]]`, with the edge length.
     offsets: Vec<usize>,
     adjacency: Vec<(usize, f64)>,
+    /// The distances from the last robot keyframe they were asked for:
+    /// calls on one shared graph (a server's held state: ShouldTrigger,
+    /// then ComputeTarget from the same keyframe) run Dijkstra once.
+    distances: std::sync::Mutex<Option<(usize, std::sync::Arc<[f64]>)>>,
 }
 
 impl PoseGraph {
@@ -181,7 +185,7 @@ impl PoseGraph {
             adjacency[fill[e.to]] = (e.from, length);
             fill[e.to] += 1;
         }
-        Ok(Self { data: std::sync::Arc::new(GraphData { keyframes, edges, offsets, adjacency }), robot })
+        Ok(Self { data: std::sync::Arc::new(GraphData { keyframes, edges, offsets, adjacency, distances: Default::default() }), robot })
     }
 
     /// The same graph with `robot` as `v_r`, sharing its data: O(1).
@@ -224,7 +228,21 @@ impl PoseGraph {
     /// [`PoseGraph::distances_from_robot`], or `None` soon after `cancel` is
     /// set: O((n + e) log n) for `n` keyframes and `e` edges, the token
     /// checked every 1,024 settled keyframes.
+    ///
+    /// The graph remembers the distances from the last robot keyframe it
+    /// was asked for (8 bytes per keyframe, shared by the copies that share
+    /// the graph); asking again from that keyframe is a copy.
     pub fn distances_from_robot_cancellable(&self, cancel: &Cancel) -> Option<Vec<f64>> {
+        let memo = self.data.distances.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        if let Some((_, d)) = memo.filter(|(r, _)| *r == self.robot) {
+            return Some(d.to_vec());
+        }
+        let dist = self.dijkstra(cancel)?;
+        *self.data.distances.lock().unwrap_or_else(|e| e.into_inner()) = Some((self.robot, dist.as_slice().into()));
+        Some(dist)
+    }
+
+    fn dijkstra(&self, cancel: &Cancel) -> Option<Vec<f64>> {
         let reached = pathfinding::directed::dijkstra::dijkstra_reach(&self.robot, |&n| {
             self.neighbours(n).iter().map(|&(m, w)| (m, OrderedFloat(w)))
         });
@@ -250,6 +268,23 @@ pub(crate) mod tests {
 
     pub(crate) fn odom(from: usize, to: usize) -> GraphEdge {
         GraphEdge::new(from, to, EdgeKind::Odometry)
+    }
+
+    /// Copies sharing one graph remember distances by robot keyframe: each
+    /// gets its own robot's, whatever was asked before.
+    #[test]
+    fn remembered_distances_belong_to_the_robot_they_were_asked_for() {
+        let kfs = vec![planar(10, 0., 0., 1.), planar(11, 3., 0., 1.), planar(12, 3., 4., 1.)];
+        let g = PoseGraph::new(kfs, vec![odom(0, 1), odom(1, 2)], 2).unwrap();
+        let from_2 = g.distances_from_robot();
+        assert_eq!(from_2, [7.0, 4.0, 0.0]);
+        let g0 = g.with_robot(0).unwrap();
+        assert_eq!(g0.distances_from_robot(), [0.0, 3.0, 7.0]);
+        assert_eq!(g.distances_from_robot(), from_2);
+        assert_eq!(g.distances_from_robot(), from_2, "from the memo");
+        let cancelled = Cancel::new();
+        cancelled.cancel();
+        assert_eq!(g.distances_from_robot_cancellable(&cancelled), Some(from_2), "a remembered answer needs no work");
     }
 
     #[test]

@@ -63,13 +63,13 @@
 //!
 //! On 2,000 poses and 2,533 constraints (the ignored test
 //! `timing_2000_poses`, release), one iteration is ≈ 4.5 ms: linearization
-//! 0.8 ms, factorization 3.4 ms (of which ≈ 2 ms is the symbolic AMD
-//! analysis that [`SparseCholesky::factor`] redoes on every call although the
-//! pattern never changes), solve and `χ²` the rest. A warm re-solve takes
+//! 0.8 ms, factorization 3.4 ms (of which ≈ 2 ms was the symbolic AMD
+//! analysis, which is now made once per solve and reused by every later
+//! factorization: [`CholeskyAnalysis`]), solve and `χ²` the rest. A warm re-solve takes
 //! 1 iteration (≈ 5 ms), adding 100 odometry-chained poses with their
 //! closures 4 (≈ 19 ms).
 
-use alc_core::covariance::{FactorError, SparseCholesky, between_jacobians};
+use alc_core::covariance::{CholeskyAnalysis, FactorError, SparseCholesky, between_jacobians};
 use alc_core::graph::Pose;
 use faer::Mat;
 use faer::sparse::{SparseColMat, SymbolicSparseColMat};
@@ -278,6 +278,9 @@ struct NormalEquations {
     gradient: Vec<f64>,
     /// `diag(H)`, undamped, of the last linearization.
     h_diagonal: Vec<f64>,
+    /// The symbolic analysis of `upper`'s pattern, made by the first
+    /// factorization and reused by every later one (the pattern is fixed).
+    analysis: Option<std::sync::Arc<CholeskyAnalysis>>,
 }
 
 impl NormalEquations {
@@ -346,6 +349,7 @@ impl NormalEquations {
             slots,
             gradient: vec![0.0; n],
             h_diagonal: vec![0.0; n],
+            analysis: None,
         }
     }
 
@@ -418,7 +422,14 @@ impl NormalEquations {
         for (&d, &p) in self.h_diagonal.iter().zip(&self.diagonal) {
             vals[p] = d * (1.0 + lambda);
         }
-        SparseCholesky::factor(&self.upper).map_err(|e| match e {
+        let factored = match self.analysis.clone() {
+            Some(a) => SparseCholesky::factor_with(&self.upper, a),
+            None => SparseCholesky::factor(&self.upper),
+        };
+        if let Ok(f) = &factored {
+            self.analysis = Some(f.analysis().clone());
+        }
+        factored.map_err(|e| match e {
             FactorError::NotPositiveDefinite { column } => {
                 OptimizeError::NotPositiveDefinite { pose: self.owner.get(column / 3).copied().unwrap_or(column / 3) }
             }
