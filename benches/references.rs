@@ -128,11 +128,14 @@ fn main() {
             ("reference, state held", 3),
             ("800 keyframes moved, new state (base held)", 4),
         ];
-        let mut cold = 0.0;
-        for (name, kind) in rows {
-            use prost::Message;
-            let (mut wall, mut core, mut bytes) = (Vec::new(), Vec::new(), 0);
-            for _ in 0..runs {
+        // The rows take turns, run after run, so that whatever else the
+        // machine does falls on all of them alike.
+        let mut wall = vec![Vec::new(); rows.len()];
+        let mut core = vec![Vec::new(); rows.len()];
+        let mut bytes = vec![0; rows.len()];
+        for _ in 0..runs {
+            for (row, (name, kind)) in rows.iter().copied().enumerate() {
+                use prost::Message;
                 let fresh = AlcService::default();
                 let request = match kind {
                     0 => full.clone(),
@@ -172,19 +175,19 @@ fn main() {
                     }
                 };
                 let s = if kind == 2 || kind == 3 { service.clone() } else { fresh };
-                bytes = request.encoded_len();
+                bytes[row] = request.encoded_len();
                 let t = Instant::now();
                 let out = s.should_trigger(tonic::Request::new(request)).await.expect("ShouldTrigger").into_inner();
-                wall.push(t.elapsed().as_secs_f64());
+                wall[row].push(t.elapsed().as_secs_f64());
                 let expected = if kind == 4 { moved_answer.clone() } else { untimed(first.clone()) };
                 assert_eq!(untimed(out.clone()), expected, "{name}: another answer");
-                core.push(out.plan.unwrap().statistics.unwrap().compute_seconds);
+                core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
             }
-            let (w, c) = (median(wall) * 1e3, median(core) * 1e3);
-            if kind == 0 {
-                cold = w;
-            }
-            println!("{name:<40} {bytes:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row", cold / w);
+        }
+        let cold = median(wall[0].clone()) * 1e3;
+        for (row, (name, _)) in rows.iter().enumerate() {
+            let (w, c) = (median(wall[row].clone()) * 1e3, median(core[row].clone()) * 1e3);
+            println!("{name:<40} {:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row", bytes[row], cold / w);
         }
     });
 }

@@ -61,7 +61,7 @@ use alc_core::grid::TraversableGrid;
 use alc_core::map_distance::MapDistance;
 use alc_core::reward::Score;
 use alc_core::selection::{Evaluation, select};
-use alc_core::uncertainty::{MetricKind, NeighborDOptimality};
+use alc_core::uncertainty::{DOptScale, MetricKind, NeighborDOptimality};
 use alc_core::*;
 use nalgebra::{
     DMatrix, Isometry2, Isometry3, Matrix3, Matrix6, Translation3, UnitQuaternion, Vector2, Vector3,
@@ -172,6 +172,9 @@ fn params_strategy() -> impl Strategy<Value = (PlannerParams, Traversability)> {
                 view_score_gain: c_v,
                 loop_closure_length_scale: c_l,
                 travel_cost_weight: c_t,
+                // The references are one level: the height filter has its
+                // own tests (tests/floors.rs).
+                max_height_difference: f64::INFINITY,
                 ..PlannerParams::default()
             },
             Traversability { occupied_threshold: thr, allow_unknown: unk, robot_radius: rr, snap_radius: snap },
@@ -361,7 +364,7 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
     let graph = PoseGraph::new(keyframes, edges, robot).expect("indices are in range");
     PlanningProblem {
         graph,
-        grid: grid.into(),
+        grid: Some(grid.into()),
         tiles: None,
         factors: None,
         traversability: spec.traversability,
@@ -559,6 +562,8 @@ fn build_scenario(s: &Scenario, strategy: SelectionStrategy) -> PlanningProblem 
         p.lighthouses.push(Lighthouse { id: 10_000, keyframes: vec![robot] });
     }
     p.params.metric = MetricKind::NeighborDOptimality;
+    // The references compute the paper's ratio (Eq. 6).
+    p.params.d_optimality_scale = DOptScale::Ratio;
     p.params.closure_noise = cov.noise;
     p
 }
@@ -780,14 +785,14 @@ struct Reference {
 fn reference(p: &PlanningProblem) -> Reference {
     let graph_distance = reference_graph_distances(&p.graph);
     let (candidates, disconnected_lighthouses) = reference_candidates(p, &graph_distance);
-    let blocked = reference_blocked(&p.grid, &p.traversability);
+    let blocked = reference_blocked(p.grid.as_deref().expect("a map"), &p.traversability);
     let snap = p.traversability.snap_radius;
     let kfs = p.graph.keyframes();
-    let robot_anchor = reference_anchor(&p.grid, &blocked, snap, kfs[p.graph.robot()].pose.planar_position());
-    let grid_distance = robot_anchor.map(|(c, _)| reference_grid_distances(&p.grid, &blocked, c));
+    let robot_anchor = reference_anchor(p.grid.as_deref().expect("a map"), &blocked, snap, kfs[p.graph.robot()].pose.planar_position());
+    let grid_distance = robot_anchor.map(|(c, _)| reference_grid_distances(p.grid.as_deref().expect("a map"), &blocked, c));
     let goal_anchor: Vec<_> = candidates
         .iter()
-        .map(|c| reference_anchor(&p.grid, &blocked, snap, kfs[c.representative].pose.planar_position()))
+        .map(|c| reference_anchor(p.grid.as_deref().expect("a map"), &blocked, snap, kfs[c.representative].pose.planar_position()))
         .collect();
     let map_length = goal_anchor
         .iter()
@@ -1295,7 +1300,7 @@ fn check_path(s: &Scenario) -> Result<(), TestCaseError> {
         prop_assert!(d.target.is_err());
         return Ok(());
     };
-    let grid = &problem.grid;
+    let grid = problem.grid.as_deref().expect("a map");
     let robot = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
     let path = &d.path;
     prop_assert!(path.len() >= 2 || (path.len() == 1 && robot == report.candidate.position));
@@ -1422,7 +1427,7 @@ fn check_select(ub: &[i8], gap: &[Option<u8>]) -> Result<(), TestCaseError> {
 /// and off the grid) match the brute-force references.
 fn check_mask_and_anchors(spec: &Spec, points: &[(f64, f64)]) -> Result<(), TestCaseError> {
     let problem = build(spec, SelectionStrategy::BranchAndBound);
-    let (grid, t) = (&problem.grid, &problem.traversability);
+    let (grid, t) = (problem.grid.as_deref().expect("a map"), &problem.traversability);
     let blocked = reference_blocked(grid, t);
     let free = TraversableGrid::new(grid, t);
     for (c, &b) in blocked.iter().enumerate() {
@@ -1567,7 +1572,7 @@ fn square_loop(strategy: SelectionStrategy) -> PlanningProblem {
     let graph = PoseGraph::new(kfs, edges, n - 1).unwrap();
     PlanningProblem {
         graph,
-        grid: grid.into(),
+        grid: Some(grid.into()),
         tiles: None,
         factors: None,
         traversability: Traversability { robot_radius: 0.2, snap_radius: 0.3, ..Default::default() },

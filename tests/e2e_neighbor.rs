@@ -8,8 +8,15 @@ use alc_scenarios as scenarios;
 use common::{TestServer, target, to_spatial};
 use std::path::Path;
 
+/// Neighbor D-optimality as the paper's ratio (Eq. 6), which these tests
+/// check; `the_default_scale_is_the_log_ratio_per_degree_of_freedom`
+/// relates it to the default.
 fn neighbor_params() -> proto::PlannerParameters {
-    proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt.into(), ..Default::default() }
+    proto::PlannerParameters {
+        metric: proto::UncertaintyMetric::NeighborDOpt.into(),
+        d_optimality_scale: proto::DOptimalityScale::Ratio.into(),
+        ..Default::default()
+    }
 }
 
 /// Gives every edge of the Fig. 1 loop an information matrix (odometry
@@ -206,4 +213,53 @@ async fn information_of_any_scale_gives_the_exact_reduction_or_names_the_graph()
         }
     }
     server.stop().await;
+}
+
+/// The default scale, `D_OPTIMALITY_SCALE_LOG_PER_DOF`, is
+/// `ln(det Σ_- / det Σ_+) / n` with `n` = 3 in SE(2) and 6 in SE(3): the
+/// same search as the paper's ratio (Eq. 6), every ΔU its log per degree
+/// of freedom, R (Eq. 10) with that ΔU and its default `c_t` = 0.01 per m,
+/// and the trigger thresholds (Sec. VI-A) on that scale: θ(0) = 2.0 nats
+/// per degree of freedom, falling to 0.5.
+#[tokio::test]
+async fn the_default_scale_is_the_log_ratio_per_degree_of_freedom() {
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    for (spatial, dof) in [(false, 3.0), (true, 6.0)] {
+        let mut ratio = fig1_neighbor(spatial);
+        ratio.parameters.as_mut().unwrap().strategy = proto::SelectionStrategy::Exhaustive.into();
+        let mut log = ratio.clone();
+        log.parameters.as_mut().unwrap().d_optimality_scale = proto::DOptimalityScale::Unspecified.into();
+        let a = client.compute_target(ratio.clone()).await.unwrap().into_inner();
+        let b = client.compute_target(log.clone()).await.unwrap().into_inner();
+        assert_eq!(a.candidates.len(), b.candidates.len());
+        let mut evaluated = 0;
+        for (x, y) in a.candidates.iter().zip(&b.candidates) {
+            assert_eq!((x.index, x.map_distance, x.loop_closure_probability), (y.index, y.map_distance, y.loop_closure_probability));
+            let (Some(r), Some(l)) = (x.uncertainty_reduction, y.uncertainty_reduction) else { continue };
+            evaluated += 1;
+            assert!((l - r.ln() / dof).abs() <= 1e-12 * (1.0 + l.abs()), "spatial = {spatial}: {l} vs ln({r}) / {dof}");
+            let (p, m) = (y.loop_closure_probability.unwrap(), y.map_distance.unwrap());
+            let want = p * l - 0.01 * m;
+            assert!((y.reward.unwrap() - want).abs() <= 1e-12 * (1.0 + want.abs()), "R {:?} vs {want}", y.reward);
+        }
+        assert!(evaluated > 3, "{evaluated}");
+        // Readable magnitudes: the 3D ratio is in the thousands or more,
+        // its log per degree of freedom of order 1.
+        let best = target(&b).uncertainty_reduction.unwrap();
+        assert!((0.1..5.0).contains(&best), "spatial = {spatial}: ΔU {best}");
+
+        // The default schedule on this scale: right after a loop closure
+        // (t = 0) the threshold is 2.0 and this loop does not trigger; long
+        // after, it falls to 0.5, and the loop's gain does.
+        let now = client.should_trigger(log.should_trigger_request(0.0)).await.unwrap().into_inner();
+        assert_eq!(now.threshold, 2.0);
+        assert!(!now.trigger, "spatial = {spatial}: triggered at t = 0 with ΔU {:?}", now.uncertainty_reduction);
+        let later = client.should_trigger(log.should_trigger_request(3600.0)).await.unwrap().into_inner();
+        assert!((later.threshold - 0.5).abs() < 1e-9, "{}", later.threshold);
+        assert!(later.trigger, "spatial = {spatial}: ΔU {:?}", later.uncertainty_reduction);
+        // The paper's ratio keeps the distance metric's schedule, 10 at t = 0.
+        let paper = client.should_trigger(ratio.should_trigger_request(0.0)).await.unwrap().into_inner();
+        assert_eq!(paper.threshold, 10.0);
+    }
 }

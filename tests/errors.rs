@@ -175,6 +175,18 @@ fn cases() -> Vec<(&'static str, Mutation)> {
         ("parameters.trigger_schedule.shape: unknown value -1", Box::new(|r| {
             params(r).trigger_schedule = Some(proto::ThresholdSchedule { shape: -1, ..Default::default() })
         })),
+        ("parameters.d_optimality_scale: unknown value 7", Box::new(|r| params(r).d_optimality_scale = 7)),
+        ("parameters.max_height_difference: must be > 0, got 0", Box::new(|r| params(r).max_height_difference = Some(0.0))),
+        ("parameters.level.max_z: must be >= level.min_z (3), got 1", Box::new(|r| {
+            params(r).level = Some(proto::HeightBand { min_z: 3.0, max_z: 1.0 })
+        })),
+        ("parameters.level.min_z: must be a finite number", Box::new(|r| {
+            params(r).level = Some(proto::HeightBand { min_z: f64::NAN, max_z: 1.0 })
+        })),
+        ("parameters.level: the robot's keyframe", Box::new(|r| {
+            params(r).level = Some(proto::HeightBand { min_z: 3.0, max_z: 6.0 })
+        })),
+        ("map: must be unset with graph_only", Box::new(|r| r.graph_only = true)),
     ]
 }
 

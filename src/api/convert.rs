@@ -8,7 +8,7 @@ use alc_core::{
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
 use alc_core::covariance::{ClosureNoise, equilibrated_cholesky};
-use alc_core::uncertainty::MetricKind;
+use alc_core::uncertainty::{DOptScale, MetricKind};
 use crate::proto;
 use nalgebra::{DMatrix, Isometry2, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
 use std::collections::HashMap;
@@ -38,6 +38,7 @@ struct Parts {
     traversability: Option<proto::Traversability>,
     lighthouses: Vec<proto::Lighthouse>,
     parameters: Option<proto::PlannerParameters>,
+    graph_only: bool,
 }
 
 /// Validates a ComputeTarget request. The map cells are moved, not copied.
@@ -61,6 +62,7 @@ pub fn compute_target_problem_cancellable(r: proto::ComputeTargetRequest, cancel
         traversability: r.traversability,
         lighthouses: r.lighthouses,
         parameters: r.parameters,
+        graph_only: r.graph_only,
     }, cancel)
 }
 
@@ -82,6 +84,7 @@ pub fn should_trigger_problem_cancellable(r: proto::ShouldTriggerRequest, cancel
         traversability: r.traversability,
         lighthouses: r.lighthouses,
         parameters: r.parameters,
+        graph_only: r.graph_only,
     }, cancel)?;
     Ok((p, seconds))
 }
@@ -89,14 +92,34 @@ pub fn should_trigger_problem_cancellable(r: proto::ShouldTriggerRequest, cancel
 fn problem(parts: Parts, cancel: &Cancel) -> Checked<PlanningProblem> {
     let graph = parts.graph.ok_or_else(|| FieldError::new("graph", "required"))?;
     let (graph, ids) = pose_graph(graph, cancel).map_err(|e| e.within("graph"))?;
-    let map = parts.map.ok_or_else(|| FieldError::new("map", "required"))?;
-    let grid = occupancy_grid(map).map_err(|e| e.within("map"))?;
+    let grid = match (parts.map, parts.graph_only) {
+        (Some(_), true) => return Err(FieldError::new("map", "must be unset with graph_only (planning without a map)")),
+        (None, true) => None,
+        (Some(map), false) => Some(std::sync::Arc::new(occupancy_grid(map).map_err(|e| e.within("map"))?)),
+        (None, false) => return Err(FieldError::new("map", "required (or graph_only to plan without a map)")),
+    };
     let traversability =
         traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
     let lighthouses = lighthouses(&parts.lighthouses, &ids, cancel)?;
     let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
     information_required(&graph, &params, |k| format!("graph.edges[{k}].information"))?;
-    Ok(PlanningProblem { graph, grid: std::sync::Arc::new(grid), tiles: None, factors: None, traversability, lighthouses, params })
+    level_holds_robot(&graph, graph.robot(), &params)?;
+    Ok(PlanningProblem { graph, grid, tiles: None, factors: None, traversability, lighthouses, params })
+}
+
+/// The robot's keyframe must lie in the level the request gives
+/// (`parameters.level`): the map is its floor.
+pub(crate) fn level_holds_robot(graph: &PoseGraph, robot: usize, params: &PlannerParams) -> Checked<()> {
+    if let Some((lo, hi)) = params.height_band {
+        let z = graph.keyframes()[robot].pose.position().z;
+        if !(lo..=hi).contains(&z) {
+            return Err(FieldError::new(
+                "parameters.level",
+                format!("the robot's keyframe {} is at z = {} m, outside the band [{}, {}] m", graph.keyframes()[robot].id, num(z), num(lo), num(hi)),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// With Neighbor D-optimality every edge but a prior needs its
@@ -411,7 +434,6 @@ pub(crate) fn lighthouse(l: &proto::Lighthouse, ids: &IdIndex) -> Checked<Lighth
 }
 
 pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> {
-    let d = PlannerParams::default();
     let strategy = match proto::SelectionStrategy::try_from(p.strategy) {
         Ok(proto::SelectionStrategy::Unspecified) => SelectionStrategy::default(),
         Ok(proto::SelectionStrategy::BranchAndBound) => SelectionStrategy::BranchAndBound,
@@ -424,6 +446,24 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
         Ok(proto::UncertaintyMetric::Unspecified | proto::UncertaintyMetric::Distance) => MetricKind::Distance,
         Ok(proto::UncertaintyMetric::NeighborDOpt) => MetricKind::NeighborDOptimality,
         Err(_) => return Err(FieldError::new("metric", format!("unknown value {}", p.metric))),
+    };
+    let d_optimality_scale = match proto::DOptimalityScale::try_from(p.d_optimality_scale) {
+        Ok(proto::DOptimalityScale::Unspecified | proto::DOptimalityScale::LogPerDof) => DOptScale::LogPerDof,
+        Ok(proto::DOptimalityScale::Ratio) => DOptScale::Ratio,
+        Err(_) => return Err(FieldError::new("d_optimality_scale", format!("unknown value {}", p.d_optimality_scale))),
+    };
+    // The defaults of c_t and the schedule follow the metric's units.
+    let d = PlannerParams::defaults_for(metric, d_optimality_scale);
+    let height_band = match &p.level {
+        None => None,
+        Some(b) => {
+            let lo = coordinate("level.min_z", b.min_z)?;
+            let hi = coordinate("level.max_z", b.max_z)?;
+            if hi < lo {
+                return Err(FieldError::new("level.max_z", format!("must be >= level.min_z ({}), got {}", num(lo), num(hi))));
+            }
+            Some((lo, hi))
+        }
     };
     let downsample_stride = match p.downsample_stride {
         None => d.downsample_stride,
@@ -455,8 +495,15 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
             |v| (0.0..=PlannerParams::MAX_TRAVEL_COST_WEIGHT).contains(&v),
         )?,
         strategy,
-        trigger_schedule: schedule(p.trigger_schedule.unwrap_or_default()).map_err(|e| e.within("trigger_schedule"))?,
+        trigger_schedule: schedule(p.trigger_schedule.unwrap_or_default(), &d.trigger_schedule).map_err(|e| e.within("trigger_schedule"))?,
         metric,
+        d_optimality_scale,
+        max_height_difference: match param("max_height_difference", p.max_height_difference, d.max_height_difference, "> 0", |v| v > 0.0)? {
+            // Beyond every height a valid request can hold: no filter.
+            v if v > 2e9 => f64::INFINITY,
+            v => v,
+        },
+        height_band,
         closure_noise: closure_noise(p.closure_noise.unwrap_or_default()).map_err(|e| e.within("closure_noise"))?,
     })
 }
@@ -492,8 +539,7 @@ fn closure_noise(n: proto::ClosureNoise) -> Checked<ClosureNoise> {
     })
 }
 
-fn schedule(s: proto::ThresholdSchedule) -> Checked<ThresholdSchedule> {
-    let d = ThresholdSchedule::default();
+fn schedule(s: proto::ThresholdSchedule, d: &ThresholdSchedule) -> Checked<ThresholdSchedule> {
     let shape = match proto::ThresholdShape::try_from(s.shape) {
         Ok(proto::ThresholdShape::Unspecified | proto::ThresholdShape::Exponential) => ThresholdShape::Exponential,
         Ok(proto::ThresholdShape::Linear) => ThresholdShape::Linear,

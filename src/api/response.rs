@@ -27,6 +27,10 @@ fn reported(c: &Candidate, cap: usize) -> impl Iterator<Item = usize> + '_ {
 /// characters each.
 const DIGEST_BYTES: usize = 2 * (1 + 1 + 71);
 
+/// The level (tag, length, two doubles with their tags) and the count of
+/// keyframes on other levels (tag and a varint).
+const LEVEL_BYTES: usize = 2 + 2 * 9 + 1 + 10;
+
 /// An upper bound on the encoded size of the response to candidates `set`
 /// on `graph`, reporting at most `max_member_ids` ids per candidate, for
 /// either RPC, except for the path of τ* (at most one point per cell of its
@@ -47,7 +51,9 @@ pub fn size_bound(graph: &PoseGraph, graph_distance: &[f64], set: &CandidateSet,
         .map(|(_, k)| encoded_len_varint(k.id))
         .sum::<usize>();
     let lighthouses: usize = set.disconnected_lighthouses.iter().map(|&id| encoded_len_varint(id)).sum();
+    let other_level: usize = set.other_level_lighthouses.iter().map(|&id| encoded_len_varint(id)).sum();
     FIXED_BYTES + entries.iter().sum::<usize>() + target + 6 + disconnected + 6 + lighthouses + DIGEST_BYTES
+        + LEVEL_BYTES + 6 + other_level
 }
 
 /// RESOURCE_EXHAUSTED for a response over the limit. Only the path can
@@ -109,6 +115,9 @@ fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::Compu
         // Set by the service, which knows the state's digests.
         map_digest: String::new(),
         graph_digest: String::new(),
+        level: d.level.map(|(min_z, max_z)| proto::HeightBand { min_z, max_z }),
+        other_level_keyframe_count: d.other_level_keyframes as u64,
+        other_level_lighthouse_ids: d.other_level_lighthouses.clone(),
     }
 }
 

@@ -165,6 +165,8 @@ pub struct Parts {
     pub lighthouses: Vec<proto::Lighthouse>,
     /// Planner parameters.
     pub parameters: Option<proto::PlannerParameters>,
+    /// Plan without a map.
+    pub graph_only: bool,
 }
 
 impl From<proto::ComputeTargetRequest> for Parts {
@@ -177,6 +179,7 @@ impl From<proto::ComputeTargetRequest> for Parts {
             traversability: r.traversability,
             lighthouses: r.lighthouses,
             parameters: r.parameters,
+            graph_only: r.graph_only,
         }
     }
 }
@@ -192,6 +195,7 @@ impl Parts {
             traversability: r.traversability,
             lighthouses: r.lighthouses,
             parameters: r.parameters,
+            graph_only: r.graph_only,
         };
         (parts, seconds)
     }
@@ -552,12 +556,17 @@ fn resolve(
         (None, Some(u), Some(base)) => State::New(base.update(u, cancel)?),
         _ => return Err(FieldError::new("graph", "required (or graph_update)")),
     };
+    if p.graph_only && (p.map.is_some() || p.map_update.is_some()) {
+        let field = if p.map.is_some() { "map" } else { "map_update" };
+        return Err(FieldError::new(field, "must be unset with graph_only (planning without a map)"));
+    }
     let map = match (p.map, &p.map_update, &bases.map) {
-        (Some(m), _, _) => State::New(MapState::new(convert::occupancy_grid(m).map_err(|e| e.within("map"))?)),
+        _ if p.graph_only => None,
+        (Some(m), _, _) => Some(State::New(MapState::new(convert::occupancy_grid(m).map_err(|e| e.within("map"))?))),
         // The base itself: nothing to build or hash.
-        (None, Some(u), Some(base)) if u.resize.is_none() && u.patches.is_empty() => State::Held(base.clone()),
-        (None, Some(u), Some(base)) => State::New(base.update(u, cancel)?),
-        _ => return Err(FieldError::new("map", "required (or map_update)")),
+        (None, Some(u), Some(base)) if u.resize.is_none() && u.patches.is_empty() => Some(State::Held(base.clone())),
+        (None, Some(u), Some(base)) => Some(State::New(base.update(u, cancel)?)),
+        _ => return Err(FieldError::new("map", "required (or map_update, or graph_only to plan without a map)")),
     };
     let traversability = convert::traversability(p.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
     let params = convert::parameters(p.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
@@ -570,19 +579,24 @@ fn resolve(
     // Everything is valid: keep the new states (an equal one already held
     // is used instead, with what it derived, such as inflated tiles).
     let robot = held_robot.unwrap_or_else(|| graph.get().graph.robot());
-    let map = match map {
+    convert::level_holds_robot(&graph.get().graph, robot, &params)?;
+    let map = map.map(|map| match map {
         State::New(m) => cache.maps.insert(tenant, m.digest, Arc::new(m)),
         State::Held(m) => m,
-    };
+    });
     let graph = match graph {
         State::New(g) => cache.graphs.insert(tenant, g.digest, Arc::new(g)),
         State::Held(g) => g,
     };
-    let digests = Digests { graph_key: graph.digest, map: map.digest.to_string(), graph: graph.digest.to_string() };
+    let digests = Digests {
+        graph_key: graph.digest,
+        map: map.as_ref().map_or_else(String::new, |m| m.digest.to_string()),
+        graph: graph.digest.to_string(),
+    };
     let problem = alc_core::PlanningProblem {
         graph: graph.graph.with_robot(robot).map_err(|e| crate::api::FieldError::new("graph", format!("inconsistent graph: {e}")))?,
-        grid: map.grid.clone(),
-        tiles: Some(map.tiles.clone()),
+        grid: map.as_ref().map(|m| m.grid.clone()),
+        tiles: map.as_ref().map(|m| m.tiles.clone()),
         factors: Some(graph.factors.clone()),
         traversability,
         lighthouses: graph.lighthouses.clone(),
@@ -915,7 +929,7 @@ fn planned(method: &'static str, p: &alc_core::PlanningProblem, d: &alc_core::De
         method,
         keyframes = p.graph.keyframes().len(),
         edges = p.graph.edges().len(),
-        cells = p.grid.cells.len(),
+        cells = p.grid.as_ref().map_or(0, |g| g.cells.len()),
         candidates = d.statistics.candidate_count,
         astar_calls = d.statistics.astar_calls,
         cells_expanded = d.statistics.cells_expanded,

@@ -207,6 +207,12 @@ pub struct CandidateSet {
     /// Lighthouses none of whose keyframes is connected to `v_r`; they
     /// cannot be candidates.
     pub disconnected_lighthouses: Vec<u64>,
+    /// Keyframes connected to `v_r` but outside the robot's level
+    /// ([`ClusterParams::level`]): no candidates, no members.
+    pub other_level_keyframes: usize,
+    /// Lighthouses with keyframes connected to `v_r`, none of them on the
+    /// robot's level; they are not candidates.
+    pub other_level_lighthouses: Vec<u64>,
 }
 
 impl CandidateSet {
@@ -230,6 +236,10 @@ pub struct ClusterParams {
     pub downsample_stride: usize,
     /// Neighbourhood radius of a cluster, metres.
     pub cluster_radius: f64,
+    /// The robot's level: the band `[min, max]` of heights (map-frame z,
+    /// metres) a keyframe must lie in to be a candidate or a member of
+    /// one. `None`: every height (planar graphs).
+    pub level: Option<(f64, f64)>,
 }
 
 /// Alg. 1 without limits or cancellation; see [`construct_candidates_limited`].
@@ -261,7 +271,13 @@ pub fn construct_candidates_limited(
 ) -> Result<CandidateSet, CandidateError> {
     let kfs = graph.keyframes();
     let robot = kfs[graph.robot()].pose.planar_position();
-    let connected = |i: usize| graph_distance[i].is_finite();
+    let on_level = |i: usize| params.level.is_none_or(|(lo, hi)| (lo..=hi).contains(&kfs[i].pose.position().z));
+    // Connected to v_r and on its level: the keyframes Alg. 1 may use.
+    let connected = |i: usize| graph_distance[i].is_finite() && on_level(i);
+    let other_level_keyframes = match params.level {
+        None => 0,
+        Some(_) => (0..kfs.len()).filter(|&i| graph_distance[i].is_finite() && !on_level(i)).count(),
+    };
 
     // Alg. 1 lines 5-7: the seeds, known before any cluster is built so
     // that the candidate limit costs nothing to check.
@@ -290,6 +306,7 @@ pub fn construct_candidates_limited(
     // Per candidate: source, representative, and its range in `indices`.
     let mut built: Vec<(CandidateSource, usize, usize, usize)> = Vec::with_capacity(total);
     let mut disconnected_lighthouses = Vec::new();
+    let mut other_level_lighthouses = Vec::new();
     let too_many = |count: usize, built: usize| CandidateError::TooManyMembers {
         count,
         limit: limits.max_cluster_members,
@@ -321,6 +338,7 @@ pub fn construct_candidates_limited(
         }
         match indices.get(start) {
             Some(&rep) => built.push((CandidateSource::Lighthouse(lh.id), rep as usize, start, indices.len())),
+            None if lh.keyframes.iter().any(|&k| graph_distance[k].is_finite()) => other_level_lighthouses.push(lh.id),
             None => disconnected_lighthouses.push(lh.id),
         }
     }
@@ -328,7 +346,7 @@ pub fn construct_candidates_limited(
 
     // Alg. 1 lines 8-14.
     if !seeds.is_empty() {
-        let neighbourhood = Neighbourhood::new(graph, graph_distance, params.cluster_radius);
+        let neighbourhood = Neighbourhood::new(graph, &connected, params.cluster_radius);
         let mut found = Vec::new();
         for &seed in &seeds {
             if cancel.is_cancelled() {
@@ -366,7 +384,7 @@ pub fn construct_candidates_limited(
             }
         })
         .collect();
-    Ok(CandidateSet { candidates, disconnected_lighthouses })
+    Ok(CandidateSet { candidates, disconnected_lighthouses, other_level_keyframes, other_level_lighthouses })
 }
 
 /// Connected keyframes bucketed in square cells of the cluster radius, so a
@@ -380,12 +398,13 @@ struct Neighbourhood<'a> {
 }
 
 impl<'a> Neighbourhood<'a> {
-    fn new(graph: &'a PoseGraph, graph_distance: &[f64], radius: f64) -> Self {
+    /// Buckets the keyframes `usable` accepts.
+    fn new(graph: &'a PoseGraph, usable: &dyn Fn(usize) -> bool, radius: f64) -> Self {
         // A zero radius still needs a positive bucket size.
         let cell = radius.max(1e-3);
         let mut buckets: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
         for (i, kf) in graph.keyframes().iter().enumerate() {
-            if graph_distance[i].is_finite() {
+            if usable(i) {
                 let p = kf.pose.planar_position();
                 buckets.entry(Self::key(p, cell)).or_default().push(i as u32);
             }
@@ -461,6 +480,7 @@ pub(crate) mod tests {
             min_view_score: 0.5,
             downsample_stride: 4,
             cluster_radius: 1.0,
+            level: None,
         };
         let lh = [Lighthouse { id: 7, keyframes: vec![20, 3, 4, 3] }];
         let set = construct_candidates(&g, &d, &lh, &params);

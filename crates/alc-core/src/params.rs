@@ -4,7 +4,7 @@
 use crate::candidates::ClusterParams;
 use crate::covariance::ClosureNoise;
 use crate::selection::SelectionStrategy;
-use crate::uncertainty::MetricKind;
+use crate::uncertainty::{DOptScale, MetricKind};
 use crate::trigger::ThresholdSchedule;
 
 /// Parameters of candidate construction (Alg. 1), `P_LC` (Sec. V-B), the
@@ -33,6 +33,15 @@ pub struct PlannerParams {
     pub trigger_schedule: ThresholdSchedule,
     /// The uncertainty metric giving `ΔU`.
     pub metric: MetricKind,
+    /// The scale of `ΔU` for Neighbor D-optimality.
+    pub d_optimality_scale: DOptScale,
+    /// Without a height band: keyframes whose height differs from the
+    /// robot's by more than this are on another level and no candidates,
+    /// metres (infinite: no filter).
+    pub max_height_difference: f64,
+    /// The height band `[min, max]` of the map's level, metres: keyframes
+    /// outside it are no candidates; it replaces `max_height_difference`.
+    pub height_band: Option<(f64, f64)>,
     /// Noise model of a hypothetical loop closure (Neighbor D-optimality).
     pub closure_noise: ClosureNoise,
 }
@@ -66,7 +75,51 @@ impl PlannerParams {
             min_view_score: self.min_view_score,
             downsample_stride: self.downsample_stride,
             cluster_radius: self.cluster_radius,
+            level: None,
         }
+    }
+
+    /// [`Self::clustering`] with the robot's level in `graph`: the
+    /// height band when one is given, else for a graph with SE(3) poses
+    /// the robot's height ± `max_height_difference` (when finite), else
+    /// none (a planar graph is one level).
+    pub fn clustering_for(&self, graph: &crate::graph::PoseGraph) -> ClusterParams {
+        ClusterParams { level: self.level(graph), ..self.clustering() }
+    }
+
+    /// The band of heights [`Self::clustering_for`] uses, metres.
+    pub fn level(&self, graph: &crate::graph::PoseGraph) -> Option<(f64, f64)> {
+        if let Some(band) = self.height_band {
+            return Some(band);
+        }
+        let spatial = graph.keyframes().iter().any(|k| matches!(k.pose, crate::graph::Pose::Spatial(_)));
+        if !spatial || !self.max_height_difference.is_finite() {
+            return None;
+        }
+        let z = graph.keyframes()[graph.robot()].pose.position().z;
+        Some((z - self.max_height_difference, z + self.max_height_difference))
+    }
+
+    /// The defaults for a metric and scale: those of [`Default`] for the
+    /// distance metric (metres of `ΔU`) and for Neighbor D-optimality as a
+    /// ratio (the paper's Eq. 6 as the service has always read it), and,
+    /// for Neighbor D-optimality in nats per degree of freedom
+    /// ([`DOptScale::LogPerDof`]):
+    ///
+    /// * `c_t = 0.01` per metre: 10 m of travel cost 0.1 nat, about a
+    ///   tenth of a typical gain (as 10 m cost 1 m of a typical 10 m gain
+    ///   with the distance metric's 0.1);
+    /// * `θ(t)` from 2.0 at `t = 0` (each axis's variance shrunk by
+    ///   `e² ≈ 7.4`: a relative standard deviation about 2.5 times the
+    ///   loop closure's) down to 0.5 (variance shrunk by 1.65: relative
+    ///   uncertainty about that of the loop closure), time constant 120 s.
+    pub fn defaults_for(metric: MetricKind, scale: DOptScale) -> Self {
+        let mut p = Self { metric, d_optimality_scale: scale, ..Self::default() };
+        if metric == MetricKind::NeighborDOptimality && scale == DOptScale::LogPerDof {
+            p.travel_cost_weight = 0.01;
+            p.trigger_schedule = ThresholdSchedule { initial: 2.0, floor: 0.5, ..ThresholdSchedule::default() };
+        }
+        p
     }
 }
 
@@ -84,6 +137,9 @@ impl Default for PlannerParams {
             strategy: SelectionStrategy::IncrementalBranchAndBound,
             trigger_schedule: ThresholdSchedule::default(),
             metric: MetricKind::Distance,
+            d_optimality_scale: DOptScale::LogPerDof,
+            max_height_difference: 1.0,
+            height_band: None,
             closure_noise: ClosureNoise::default(),
         }
     }

@@ -27,7 +27,11 @@ pub struct PlanningProblem {
     /// The pose graph with `v_r`.
     pub graph: PoseGraph,
     /// The occupancy grid `M` (shared: a server keeps recent maps).
-    pub grid: std::sync::Arc<OccupancyGrid>,
+    /// `None` plans on the graph alone: the travel to a candidate is the
+    /// straight line, `l_M = d` (as in the paper's w100 experiment, which
+    /// has no map), and the path is the robot's and the target's
+    /// positions.
+    pub grid: Option<std::sync::Arc<OccupancyGrid>>,
     /// Inflated tiles of `grid` kept from earlier requests on it, if any
     /// (they must be `grid`'s: see [`TileCache`]).
     pub tiles: Option<std::sync::Arc<TileCache>>,
@@ -109,6 +113,13 @@ pub struct Decision {
     pub disconnected_keyframes: Vec<usize>,
     /// Ids of lighthouses none of whose keyframes is connected to `v_r`.
     pub disconnected_lighthouses: Vec<u64>,
+    /// The robot's level (heights, metres) candidates had to lie in, if
+    /// any ([`PlannerParams::level`]).
+    pub level: Option<(f64, f64)>,
+    /// Keyframes connected to `v_r` outside that level.
+    pub other_level_keyframes: usize,
+    /// Lighthouses whose connected keyframes all lie outside it.
+    pub other_level_lighthouses: Vec<u64>,
 }
 
 impl Decision {
@@ -184,7 +195,7 @@ pub fn prepare_candidates(
 ) -> Result<(Vec<f64>, CandidateSet), PlanError> {
     let graph_distance = problem.graph.distances_from_robot_cancellable(cancel).ok_or(PlanError::Cancelled)?;
     // Alg. 3 line 1 (Alg. 1).
-    let set = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering(), limits, cancel)?;
+    let set = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering_for(&problem.graph), limits, cancel)?;
     Ok((graph_distance, set))
 }
 
@@ -231,7 +242,8 @@ pub fn compute_target_prepared(
                         .map_err(|e| match e {
                             CovarianceError::Cancelled => PlanError::Cancelled,
                             e => PlanError::Covariance(e),
-                        })?;
+                        })?
+                        .with_scale(params.d_optimality_scale);
                 if cancel.is_cancelled() {
                     return Err(PlanError::Cancelled);
                 }
@@ -255,7 +267,7 @@ pub fn compute_target_with(
 ) -> Decision {
     let started = Instant::now();
     let graph_distance = problem.graph.distances_from_robot();
-    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering());
+    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering_for(&problem.graph));
     plan(problem, started, &graph_distance, set, metric, model, &Cancel::new())
 }
 
@@ -273,6 +285,7 @@ fn plan(
     let disconnected_keyframes =
         graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
     let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
+    let level = params.level(&problem.graph);
     // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|). A cancelled
     // call stops here; its caller discards the decision.
     let upper: Vec<Score> = set
@@ -289,6 +302,9 @@ fn plan(
             statistics,
             disconnected_keyframes,
             disconnected_lighthouses: set.disconnected_lighthouses,
+            level,
+            other_level_keyframes: set.other_level_keyframes,
+            other_level_lighthouses: set.other_level_lighthouses,
         };
     }
     let mut statistics = Statistics { candidate_count: set.candidates.len(), ..Default::default() };
@@ -310,21 +326,41 @@ fn plan(
             statistics,
             disconnected_keyframes,
             disconnected_lighthouses: set.disconnected_lighthouses,
+            level,
+            other_level_keyframes: set.other_level_keyframes,
+            other_level_lighthouses: set.other_level_lighthouses,
         }
     };
     if set.candidates.is_empty() {
         return finish(set.candidates, Vec::new(), Err(NoTargetReason::NoCandidates), Vec::new(), statistics);
     }
 
-    // The grid is prepared only once candidates exist.
-    let search_started = Instant::now();
-    let free = match &problem.tiles {
-        Some(cache) => TraversableGrid::with_cache(&problem.grid, &problem.traversability, cache),
-        None => TraversableGrid::new(&problem.grid, &problem.traversability),
-    };
-    let mut search =
-        MapDistance::new(&problem.grid, &free, problem.traversability.snap_radius).with_cancel(cancel.clone());
     let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
+    let search_started = Instant::now();
+    let Some(grid) = &problem.grid else {
+        // Graph-only planning: l_M = d for every candidate, so R = R_ub
+        // and τ* is the candidate with the largest bound, chosen by the same
+        // selection (and tie rule) as with a map; no search runs.
+        let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
+        let selection = select(SelectionStrategy::BranchAndBound, &bounds, |i| {
+            let candidate = &set.candidates[i];
+            let map_distance = candidate.euclidean_distance;
+            let score = clamped_score(&scorer, candidate, map_distance, &upper[i]);
+            Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: () })
+        });
+        statistics.search_seconds = search_started.elapsed().as_secs_f64();
+        let (target, path) = match selection.best {
+            Some((i, ())) => (Ok(i), vec![robot_point, set.candidates[i].position]),
+            None => (Err(NoTargetReason::NoneReachable), Vec::new()),
+        };
+        return finish(set.candidates, selection.outcomes, target, path, statistics);
+    };
+    // The grid is prepared only once candidates exist.
+    let free = match &problem.tiles {
+        Some(cache) => TraversableGrid::with_cache(grid, &problem.traversability, cache),
+        None => TraversableGrid::new(grid, &problem.traversability),
+    };
+    let mut search = MapDistance::new(grid, &free, problem.traversability.snap_radius).with_cancel(cancel.clone());
     let Some(start) = search.anchor(robot_point) else {
         let outcomes = set.candidates.iter().map(|_| CandidateOutcome::Unreachable).collect();
         return finish(set.candidates, outcomes, Err(NoTargetReason::RobotBlocked), Vec::new(), statistics);

@@ -30,6 +30,42 @@ pub trait UncertaintyMetric: Send + Sync {
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct DistanceMetric;
 
+/// How Neighbor D-optimality reports `ΔU`.
+///
+/// The paper's `ΔU = det Σ_- / det Σ_+` (Eq. 6) is a ratio of
+/// determinants: it multiplies over the `n` degrees of freedom of a pose
+/// (3 in 2D, 6 in 3D), so it spans many orders of magnitude (1e18 on a 3D
+/// graph with loose information is ordinary), and its scale depends on the
+/// dimension. Its mean logarithm per degree of freedom,
+/// `ln(det Σ_- / det Σ_+) / n = (1/n) Σ_k ln(1 + λ_k(Σ_- Σ_l⁻¹))`, is the
+/// average over the relative pose's axes of how much the loop closure
+/// shrinks the variance, in nats: 0 for no gain, `ln 2 ≈ 0.69` when the
+/// relative uncertainty equals the loop closure's noise on every axis, the
+/// same number in 2D and 3D. It is a monotone function of the ratio, so it
+/// keeps the ratio's order over candidates at equal travel; in the reward
+/// (Eq. 10) it is a different, better scaled utility.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DOptScale {
+    /// `ln(det Σ_- / det Σ_+) / n`, nats per degree of freedom (the default).
+    #[default]
+    LogPerDof,
+    /// The paper's ratio `det Σ_- / det Σ_+` (Eq. 6), `>= 1`.
+    Ratio,
+}
+
+impl DOptScale {
+    /// `ΔU` on this scale from `ln(det Σ_- / det Σ_+)` for a pose of `dim`
+    /// degrees of freedom.
+    pub fn from_log(self, log_ratio: f64, dim: usize) -> f64 {
+        match self {
+            // Eq. 6, from log space: `new` checked that ΔU at zero travel
+            // is a double, so exp can only round past f64::MAX by an ulp.
+            DOptScale::Ratio => log_ratio.exp().min(f64::MAX),
+            DOptScale::LogPerDof => log_ratio / dim as f64,
+        }
+    }
+}
+
 /// Which uncertainty metric a request uses.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MetricKind {
@@ -86,6 +122,7 @@ pub struct NeighborDOptimality {
     noise: ClosureNoise,
     dim: usize,
     scale_exponent: i32,
+    scale: DOptScale,
 }
 
 /// What is kept per representative keyframe.
@@ -172,7 +209,18 @@ impl NeighborDOptimality {
             let sigma_minus = scaled.map(|x| ldexp(x, k));
             relative.insert(v, Relative { scaled, sigma_minus, log_at_zero });
         }
-        Ok(Self { relative, noise, dim: lin.dim, scale_exponent: k })
+        Ok(Self { relative, noise, dim: lin.dim, scale_exponent: k, scale: DOptScale::default() })
+    }
+
+    /// The same metric reporting `ΔU` on `scale`.
+    pub fn with_scale(mut self, scale: DOptScale) -> Self {
+        self.scale = scale;
+        self
+    }
+
+    /// Degrees of freedom of a pose: 3 (SE(2)) or 6 (SE(3)).
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     /// `Σ_-` between the robot and keyframe `v`, if it was recovered.
@@ -196,9 +244,8 @@ impl NeighborDOptimality {
 
 impl UncertaintyMetric for NeighborDOptimality {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
-        // Eq. 6, from log space. `new` checked that ΔU at zero travel is a
-        // double, so exp can only round past f64::MAX by an ulp.
-        self.log_reduction(candidate.representative, travel).exp().min(f64::MAX)
+        // Eq. 6 on the requested scale.
+        self.scale.from_log(self.log_reduction(candidate.representative, travel), self.dim)
     }
 }
 
@@ -206,6 +253,22 @@ impl UncertaintyMetric for NeighborDOptimality {
 mod tests {
     use super::*;
     use crate::candidates::tests::candidate;
+
+    #[test]
+    fn eq6_scales_by_hand() {
+        // det Σ_- / det Σ_+ = 8 in 2D (3 degrees of freedom): ln 8 / 3 =
+        // ln 2 = 0.6931471805599453 nats per degree of freedom; the ratio
+        // scale gives 8 back.
+        let log = 8f64.ln();
+        assert!((DOptScale::LogPerDof.from_log(log, 3) - std::f64::consts::LN_2).abs() < 1e-15);
+        assert!((DOptScale::Ratio.from_log(log, 3) - 8.0).abs() < 1e-13);
+        // The same per-axis gain in 3D: ratio 64 = 2^6, again ln 2 per
+        // degree of freedom, where the ratio has squared.
+        assert!((DOptScale::LogPerDof.from_log(64f64.ln(), 6) - std::f64::consts::LN_2).abs() < 1e-15);
+        // No gain is 0 on the log scale, 1 as a ratio.
+        assert_eq!(DOptScale::LogPerDof.from_log(0.0, 6), 0.0);
+        assert_eq!(DOptScale::Ratio.from_log(0.0, 6), 1.0);
+    }
 
     #[test]
     fn eq8_by_hand() {

@@ -120,10 +120,12 @@ pub struct SimConfig {
     /// ALCv2 asks `ShouldTrigger` this often.
     pub trigger_interval: f64,
     /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
-    /// in metres of ΔU: `(initial, floor, time constant s)`, exponential.
-    pub threshold_distance: (f64, f64, f64),
-    /// The same with Neighbor D-optimality (ΔU is a log-determinant ratio).
-    pub threshold_neighbor: (f64, f64, f64),
+    /// in metres of ΔU: `(initial, floor, time constant s)`, exponential;
+    /// `None` sends none, so the service's default for the metric applies.
+    pub threshold_distance: Option<(f64, f64, f64)>,
+    /// The same with Neighbor D-optimality, in the service's default scale
+    /// (nats per degree of freedom); `None`: the service's default.
+    pub threshold_neighbor: Option<(f64, f64, f64)>,
     /// ALCv1 goes to a lighthouse this often.
     pub alcv1_period: f64,
     /// The explorer replans after driving this far toward a frontier.
@@ -154,8 +156,8 @@ impl Default for SimConfig {
             map_resolution: 0.1,
             time_budget: 900.0,
             trigger_interval: 5.0,
-            threshold_distance: (20.0, 5.0, 180.0),
-            threshold_neighbor: (40.0, 10.0, 180.0),
+            threshold_distance: Some((20.0, 5.0, 180.0)),
+            threshold_neighbor: None,
             alcv1_period: 60.0,
             replan_distance: 2.0,
         }
@@ -896,16 +898,16 @@ impl<'a> Simulation<'a> {
                 }
             })
             .collect();
-        let (metric, (initial, floor, time_constant)) = match self.strategy {
+        let (metric, schedule) = match self.strategy {
             Strategy::AlcV2NeighborDOpt => (proto::UncertaintyMetric::NeighborDOpt, self.config.threshold_neighbor),
             _ => (proto::UncertaintyMetric::Distance, self.config.threshold_distance),
         };
-        let trigger_schedule = proto::ThresholdSchedule {
+        let trigger_schedule = schedule.map(|(initial, floor, time_constant)| proto::ThresholdSchedule {
             shape: proto::ThresholdShape::Exponential as i32,
             initial: Some(initial),
             floor: Some(floor),
             time_constant: Some(time_constant),
-        };
+        });
         proto::ShouldTriggerRequest {
             graph: Some(proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(self.keyframes.len().saturating_sub(1) as u64) }),
             map: Some(alc_formats::grid_to_proto(&self.grid)),
@@ -916,7 +918,7 @@ impl<'a> Simulation<'a> {
                 .enumerate()
                 .map(|(i, m)| proto::Lighthouse { id: i as u64, keyframe_ids: m.iter().map(|&k| k as u64).collect() })
                 .collect(),
-            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule: Some(trigger_schedule), ..Default::default() }),
+            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule, ..Default::default() }),
             // The threshold falls with the time since the last active loop
             // closure (Sec. VI-A): since the robot last went back, or since
             // the SLAM last closed a loop on its own, whichever is later. A

@@ -90,6 +90,7 @@ impl ComputeTargetRequest {
             parameters: self.parameters,
             seconds_since_last_loop_closure,
             graph_update: self.graph_update.clone(),
+            graph_only: self.graph_only,
             map_update: self.map_update.clone(),
         }
     }

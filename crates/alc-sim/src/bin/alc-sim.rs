@@ -168,6 +168,32 @@ struct Common {
     /// Sensor range, metres.
     #[arg(long, default_value_t = SimConfig::default().sensor.range)]
     range: f64,
+    /// ALCv2-distance's trigger schedule θ(t) (Sec. VI-A) as
+    /// `initial,floor,time_constant` (metres, metres, seconds), or
+    /// `service` for the service's default.
+    #[arg(long, default_value = "20,5,180", value_parser = schedule)]
+    threshold_distance: Threshold,
+    /// ALCv2-neighbor's, in nats per degree of freedom, or `service`
+    /// (the default: 2.0 falling to 0.5 in 120 s).
+    #[arg(long, default_value = "service", value_parser = schedule)]
+    threshold_neighbor: Threshold,
+}
+
+/// A trigger schedule flag: `None` is the service's default.
+#[derive(Debug, Clone, Copy)]
+struct Threshold(Option<(f64, f64, f64)>);
+
+fn schedule(s: &str) -> Result<Threshold, String> {
+    if s == "service" {
+        return Ok(Threshold(None));
+    }
+    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}"))).collect::<Result<_, _>>()?;
+    match v[..] {
+        [initial, floor, tau] if initial.is_finite() && floor.is_finite() && tau > 0.0 && tau.is_finite() && floor <= initial => {
+            Ok(Threshold(Some((initial, floor, tau))))
+        }
+        _ => Err(format!("expected `service` or initial,floor,time_constant with floor <= initial and time_constant > 0, got {s:?}")),
+    }
 }
 
 fn strategy(s: &str) -> Result<Strategy, String> {
@@ -199,6 +225,8 @@ impl Common {
         c.sensor.fov = self.fov.to_radians();
         c.sensor.range = self.range;
         c.odometry_sigma[2] = self.heading_noise;
+        c.threshold_distance = self.threshold_distance.0;
+        c.threshold_neighbor = self.threshold_neighbor.0;
         Ok(c)
     }
 }
