@@ -219,7 +219,7 @@ async fn information_of_any_scale_gives_the_exact_reduction_or_names_the_graph()
 /// `ln(det Σ_- / det Σ_+) / n` with `n` = 3 in SE(2) and 6 in SE(3): the
 /// same search as the paper's ratio (Eq. 6), every ΔU its log per degree
 /// of freedom, R (Eq. 10) with that ΔU and its default `c_t` = 0.01 per m,
-/// and the trigger thresholds (Sec. VI-A) on that scale: θ(0) = 2.0 nats
+/// and the trigger thresholds (Sec. VI-A) on that scale: θ(0) = 1.25 nats
 /// per degree of freedom, falling to 0.5.
 #[tokio::test]
 async fn the_default_scale_is_the_log_ratio_per_degree_of_freedom() {
@@ -250,10 +250,10 @@ async fn the_default_scale_is_the_log_ratio_per_degree_of_freedom() {
         assert!((0.1..5.0).contains(&best), "spatial = {spatial}: ΔU {best}");
 
         // The default schedule on this scale: right after a loop closure
-        // (t = 0) the threshold is 2.0 and this loop does not trigger; long
+        // (t = 0) the threshold is 1.25 and this loop does not trigger; long
         // after, it falls to 0.5, and the loop's gain does.
         let now = client.should_trigger(log.should_trigger_request(0.0)).await.unwrap().into_inner();
-        assert_eq!(now.threshold, 2.0);
+        assert_eq!(now.threshold, 1.25);
         assert!(!now.trigger, "spatial = {spatial}: triggered at t = 0 with ΔU {:?}", now.uncertainty_reduction);
         let later = client.should_trigger(log.should_trigger_request(3600.0)).await.unwrap().into_inner();
         assert!((later.threshold - 0.5).abs() < 1e-9, "{}", later.threshold);

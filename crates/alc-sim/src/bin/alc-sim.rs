@@ -174,7 +174,7 @@ struct Common {
     #[arg(long, default_value = "20,5,180", value_parser = schedule)]
     threshold_distance: Threshold,
     /// ALCv2-neighbor's, in nats per degree of freedom, or `service`
-    /// (the default: 2.0 falling to 0.5 in 120 s).
+    /// (the default: 1.25 falling to 0.5 in 120 s).
     #[arg(long, default_value = "service", value_parser = schedule)]
     threshold_neighbor: Threshold,
 }
