@@ -87,8 +87,11 @@ struct Inputs {
     #[arg(long, value_name = "FILE")]
     graph: PathBuf,
     /// ROS map_server YAML (its image, PGM or PNG, is found relative to it).
+    /// Without one, the plan is made on the graph alone: the travel cost
+    /// l_M is the straight-line distance d (the paper's w100 experiment)
+    /// and no path is returned.
     #[arg(long, value_name = "FILE")]
-    map: PathBuf,
+    map: Option<PathBuf>,
     /// Lighthouse file: one per line, `lighthouse_id keyframe_id...`.
     #[arg(long, value_name = "FILE")]
     lighthouses: Option<PathBuf>,
@@ -277,7 +280,10 @@ impl Inputs {
     /// Reads the files, with a spinner for big ones.
     async fn compute_target_request(&self) -> Result<proto::ComputeTargetRequest, String> {
         let files = self.request_files()?;
-        let bar = step(format!("reading {} and {}", self.graph.display(), self.map.display()));
+        let bar = step(match &self.map {
+            Some(map) => format!("reading {} and {}", self.graph.display(), map.display()),
+            None => format!("reading {}", self.graph.display()),
+        });
         let request = tokio::task::spawn_blocking(move || files.compute_target_request())
             .await
             .map_err(|e| format!("reading the files failed: {e}"))?

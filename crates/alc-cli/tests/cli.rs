@@ -240,3 +240,27 @@ async fn server_errors_say_what_failed_and_what_to_do() {
     assert!(e.contains("InvalidArgument") && e.contains("travel_cost_weight"), "{e}");
     server.stop().await;
 }
+
+/// No `--map`: a graph-only request, planned with `l_M = d` and no search,
+/// as the paper's w100 experiment; public pose-graph data sets have no map.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_map_the_plan_is_made_on_the_graph_alone() {
+    let server = TestServer::start().await;
+    let url = format!("http://{}", server.addr);
+    let graph = repo("data/graphs/intel.g2o");
+    let json = stdout(&alc(vec!["request".into(), "--graph".into(), graph.clone()]).await);
+    let request: proto::ComputeTargetRequest = files::from_json(&json, "alc.v1.ComputeTargetRequest", "stdout").unwrap();
+    assert!(request.graph_only && request.map.is_none());
+
+    let json = stdout(&alc(vec!["target".into(), "--graph".into(), graph, "--server".into(), url, "--json".into()]).await);
+    let got: proto::ComputeTargetResponse = files::from_json(&json, "alc.v1.ComputeTargetResponse", "stdout").unwrap();
+    let t = target_of(&got);
+    assert_eq!(t.map_distance, Some(t.euclidean_distance));
+    assert_eq!(got.path.len(), 2);
+    assert_eq!(got.statistics.unwrap().astar_calls, 0);
+    assert!(got.map_digest.is_empty());
+    let want = server.client().await.compute_target(request).await.unwrap().into_inner();
+    assert_eq!(target_of(&got), target_of(&want), "the CLI's answer is the library's");
+    assert_eq!((got.candidates.len(), &got.path), (want.candidates.len(), &want.path));
+    server.stop().await;
+}

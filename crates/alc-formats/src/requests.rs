@@ -196,8 +196,9 @@ pub fn read_json<M: prost::Message + Default>(path: &Path, full_name: &str) -> R
 pub struct RequestFiles {
     /// Pose graph: g2o (SE(2) or SE(3)) or TORO.
     pub graph: PathBuf,
-    /// ROS map_server YAML; its image is found relative to it.
-    pub map: PathBuf,
+    /// ROS map_server YAML; its image is found relative to it. `None`:
+    /// plan without a map (`graph_only`: `l_M` is the straight-line `d`).
+    pub map: Option<PathBuf>,
     /// Optional lighthouse file.
     pub lighthouses: Option<PathBuf>,
     /// Optional view score file.
@@ -218,7 +219,7 @@ impl RequestFiles {
     pub fn new(graph: impl Into<PathBuf>, map: impl Into<PathBuf>) -> Self {
         Self {
             graph: graph.into(),
-            map: map.into(),
+            map: Some(map.into()),
             lighthouses: None,
             view_scores: None,
             default_view_score: 1.0,
@@ -234,8 +235,8 @@ impl RequestFiles {
     /// the server checks the rest.
     pub fn compute_target_request(&self) -> Result<proto::ComputeTargetRequest, FileError> {
         let graph = crate::read_graph(&self.graph)?;
-        let grid = crate::ros_map::read_ros_map(&self.map)?;
-        self.request_from(&graph, &grid)
+        let grid = self.map.as_deref().map(crate::ros_map::read_ros_map).transpose()?;
+        self.request_from(&graph, grid.as_ref())
     }
 
     /// [`Self::compute_target_request`] with the time since the last loop
@@ -245,8 +246,9 @@ impl RequestFiles {
     }
 
     /// The request from a graph and grid already in memory, with this
-    /// struct's lighthouse and view score files and options.
-    pub fn request_from(&self, graph: &GraphFile, grid: &alc_core::grid::OccupancyGrid) -> Result<proto::ComputeTargetRequest, FileError> {
+    /// struct's lighthouse and view score files and options; without a
+    /// grid, a `graph_only` request.
+    pub fn request_from(&self, graph: &GraphFile, grid: Option<&alc_core::grid::OccupancyGrid>) -> Result<proto::ComputeTargetRequest, FileError> {
         let graph_name = self.graph.display().to_string();
         let ids: HashSet<u64> = graph.vertices.iter().map(|v| v.id).collect();
         let robot = match self.robot_keyframe {
@@ -287,7 +289,8 @@ impl RequestFiles {
         let default = self.default_view_score;
         Ok(proto::ComputeTargetRequest {
             graph: Some(graph.to_proto_graph(robot, |id| scores.get(&id).copied().unwrap_or(default))),
-            map: Some(crate::grid_to_proto(grid)),
+            map: grid.map(crate::grid_to_proto),
+            graph_only: grid.is_none(),
             traversability: self.traversability,
             lighthouses,
             parameters: self.parameters,
