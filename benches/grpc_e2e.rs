@@ -462,11 +462,10 @@ fn main() {
             None => eprintln!("grpc_e2e: the last keyframe's edges are not the graph's last ({n} keyframes): no update row"),
         }
         // The cost of a call that does no work: grpc.health.v1 Check on the
-        // same server, over a channel with the same compression.
+        // same server (uncompressed: its messages are a few bytes, and the
+        // health service takes no compressed calls).
         let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
-        let mut health = tonic_health::pb::health_client::HealthClient::new(channel)
-            .send_compressed(CompressionEncoding::Zstd)
-            .accept_compressed(CompressionEncoding::Zstd);
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
         for i in 0..args.warmup + args.iterations {
             let t = Instant::now();
             health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("Check");
@@ -640,7 +639,7 @@ fn main() {
         );
     }
     println!(
-        "{:<22} {:>10} {:>10} {:>9.3} {:>9.3} {:>9}   (grpc.health.v1 Check, same server, zstd: the fixed cost of a call here)",
+        "{:<22} {:>10} {:>10} {:>9.3} {:>9.3} {:>9}   (grpc.health.v1 Check, same server, uncompressed: the fixed cost of a call here)",
         "empty call",
         "",
         "",
