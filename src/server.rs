@@ -1,18 +1,20 @@
 //! The gRPC server: the planning service with the standard health and
 //! reflection services, and a clean shutdown.
 //!
-//! A planning call passes, from the outside in: `Draining`
+//! A planning call passes, from the outside in: `Observe` (request id,
+//! tracing span, and the count and duration of every call), `Draining`
 //! (UNAVAILABLE once shutdown began), `Deadline`
 //! (DEADLINE_EXCEEDED), the router, `Authenticated`
 //! (UNAUTHENTICATED, before any slot is taken), `Shed` (RESOURCE_EXHAUSTED
 //! when every job slot is busy and the queue full), `WireLimits`
 //! (RESOURCE_EXHAUSTED for a request over the per-request limits, from its
 //! wire bytes, before prost decodes and allocates it), `Refusals`
-//! (logs and counts what tonic refuses before the handler), and the
+//! (logs what tonic refuses before the handler), and the
 //! generated server with the handler.
 
 mod drain;
 mod layers;
+pub mod observe;
 pub mod wire;
 
 pub use drain::SHUTTING_DOWN;
@@ -363,6 +365,7 @@ pub async fn serve_with_health(
     // No `builder.timeout(..)`: tonic's timeout answers CANCELLED; the
     // Deadline layer answers DEADLINE_EXCEEDED.
     let served = builder
+        .layer(observe::ObserveLayer)
         .layer(drain::DrainLayer(drain))
         .layer(layers::DeadlineLayer(config.default_deadline))
         // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB

@@ -1,6 +1,8 @@
 //! Prometheus metrics on their own HTTP port: request counts by method and
-//! code, latency histograms, shed count, jobs running and queue depth. Its
-//! own test binary: the metrics are per process.
+//! canonical gRPC code (refused calls included), latency, queue and decode
+//! histograms, shed count, jobs running, queue depth and process metrics,
+//! in the format the scrape asks for. Its own test binary: the metrics are
+//! per process.
 
 mod common;
 
@@ -9,14 +11,34 @@ use common::{TestServer, eventually, slow_request};
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-async fn scrape(addr: std::net::SocketAddr) -> String {
+/// Prometheus 2's scrape `Accept` header.
+const PROMETHEUS_ACCEPT: &str = "application/openmetrics-text;version=1.0.0,application/openmetrics-text;version=0.0.1;q=0.75,\
+                                 text/plain;version=0.0.4;q=0.5,*/*;q=0.1";
+
+/// `GET /metrics` with `accept` (none when `None`): the response's
+/// `Content-Type` and body.
+async fn get_metrics(addr: std::net::SocketAddr, accept: Option<&str>) -> (String, String) {
     let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics port");
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: alc\r\nConnection: close\r\n\r\n").await.unwrap();
+    let accept = accept.map_or(String::new(), |a| format!("Accept: {a}\r\n"));
+    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: alc\r\n{accept}Connection: close\r\n\r\n").as_bytes()).await.unwrap();
     let mut out = String::new();
     s.read_to_string(&mut out).await.unwrap();
     assert!(out.starts_with("HTTP/1.1 200"), "{out}");
-    assert!(out.contains("text/plain; version=0.0.4"), "{out}");
-    out
+    let (head, body) = out.split_once("\r\n\r\n").expect("a body");
+    let content_type = head
+        .lines()
+        .find_map(|l| l.split_once(':').filter(|(k, _)| k.eq_ignore_ascii_case("content-type")).map(|(_, v)| v.trim().to_string()))
+        .expect("a Content-Type");
+    (content_type, body.to_string())
+}
+
+/// A scrape as Prometheus makes it: OpenMetrics, with its content type and
+/// the `# EOF` it requires.
+async fn scrape(addr: std::net::SocketAddr) -> String {
+    let (content_type, body) = get_metrics(addr, Some(PROMETHEUS_ACCEPT)).await;
+    assert_eq!(content_type, "application/openmetrics-text; version=1.0.0; charset=utf-8");
+    assert!(body.ends_with("# EOF\n"), "{body}");
+    body
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -50,11 +72,11 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     let _ = slow.await.unwrap();
 
     // The slow call was dropped by its deadline: counted as
-    // DeadlineExceeded once the server has seen the drop (its deadline
+    // DEADLINE_EXCEEDED once the server has seen the drop (its deadline
     // layer fires just before the client's own timer; were the client's
-    // reset first, the call would count as Cancelled: either, once).
-    let expired = r#"alc_requests_total{method="ComputeTarget",code="DeadlineExceeded"} 1"#;
-    let cancelled = r#"alc_requests_total{method="ComputeTarget",code="Cancelled"} 1"#;
+    // reset first, the call would count as CANCELLED: either, once).
+    let expired = r#"alc_requests_total{method="ComputeTarget",code="DEADLINE_EXCEEDED"} 1"#;
+    let cancelled = r#"alc_requests_total{method="ComputeTarget",code="CANCELLED"} 1"#;
     let mut text = scrape(metrics_addr).await;
     for _ in 0..100 {
         if text.contains(expired) || text.contains(cancelled) {
@@ -65,13 +87,18 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     }
     assert!(
         text.contains(expired) != text.contains(cancelled),
-        "the dropped call counts once, as DeadlineExceeded (or Cancelled): {text}"
+        "the dropped call counts once, as DEADLINE_EXCEEDED (or CANCELLED): {text}"
     );
     for line in [
-        r#"alc_requests_total{method="ComputeTarget",code="Ok"} 1"#,
-        r#"alc_requests_total{method="ComputeTarget",code="InvalidArgument"} 1"#,
-        r#"alc_requests_total{method="ShouldTrigger",code="Ok"} 1"#,
-        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 3"#,
+        r#"alc_requests_total{method="ComputeTarget",code="OK"} 1"#,
+        r#"alc_requests_total{method="ComputeTarget",code="INVALID_ARGUMENT"} 1"#,
+        r#"alc_requests_total{method="ShouldTrigger",code="OK"} 1"#,
+        // The shed call is counted too, and its duration.
+        r#"alc_requests_total{method="ComputeTarget",code="RESOURCE_EXHAUSTED"} 1"#,
+        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 4"#,
+        // Queue and decode times of the calls that got a worker slot.
+        r#"alc_request_queue_seconds_count{method="ComputeTarget"} 3"#,
+        r#"alc_request_decode_seconds_count{method="ComputeTarget"} 3"#,
         "alc_shed_total 1",
         "# TYPE alc_request_duration_seconds histogram",
         "# TYPE alc_queue_depth gauge",
@@ -85,15 +112,59 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     let garbage = common::call_raw(server.channel().await, common::GARBAGE).await.expect_err("undecodable");
     assert_eq!(garbage.code(), tonic::Code::Internal, "{garbage:?}");
     assert!(garbage.message().contains("decode"), "{}", garbage.message());
-    client.compute_target(good).await.expect("served after the undecodable call");
+    client.compute_target(good.clone()).await.expect("served after the undecodable call");
     let text = scrape(metrics_addr).await;
     for line in [
-        r#"alc_requests_total{method="ComputeTarget",code="Internal"} 1"#,
-        r#"alc_requests_total{method="ComputeTarget",code="Ok"} 2"#,
-        // Nothing ran on a worker for the undecodable call.
-        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 4"#,
+        r#"alc_requests_total{method="ComputeTarget",code="INTERNAL"} 1"#,
+        r#"alc_requests_total{method="ComputeTarget",code="OK"} 2"#,
+        // The undecodable call's duration counts; it got a worker slot
+        // (its bytes are read there) but never reached the handler.
+        r#"alc_request_duration_seconds_count{method="ComputeTarget"} 6"#,
+        r#"alc_request_queue_seconds_count{method="ComputeTarget"} 5"#,
+        r#"alc_request_decode_seconds_count{method="ComputeTarget"} 4"#,
     ] {
         assert!(text.contains(line), "missing {line:?} in\n{text}");
     }
+    // No Rust-style code name is left.
+    assert!(!text.contains(r#"code="Ok""#) && !text.contains("InvalidArgument"), "{text}");
+    // The standard process metrics, read from /proc.
+    #[cfg(target_os = "linux")]
+    for name in ["process_cpu_seconds_total", "process_resident_memory_bytes", "process_open_fds", "process_start_time_seconds"] {
+        let value: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')))
+            .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+            .parse()
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(value > 0.0, "{name} {value}");
+    }
     server.stop().await;
+
+    // Calls refused by the bearer-token check never reach admission, and
+    // count as UNAUTHENTICATED.
+    let locked = TestServer::start_with(ServerConfig { auth_token: Some("s3cret".into()), ..Default::default() }).await;
+    let refused = locked.client().await.should_trigger(good.should_trigger_request(30.0)).await.expect_err("no token");
+    assert_eq!(refused.code(), tonic::Code::Unauthenticated);
+    let text = scrape(metrics_addr).await;
+    assert!(text.contains(r#"alc_requests_total{method="ShouldTrigger",code="UNAUTHENTICATED"} 1"#), "{text}");
+    locked.stop().await;
+}
+
+/// Without an OpenMetrics `Accept` (curl, older agents), `/metrics` is the
+/// Prometheus text format 0.0.4, which has no `# EOF` and names counters by
+/// their `_total` samples; either way the content type says what it is.
+#[tokio::test]
+async fn the_content_type_names_the_format_served() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(alc::metrics::serve(listener, std::future::pending()));
+    for accept in [None, Some("*/*"), Some("text/plain;version=0.0.4")] {
+        let (content_type, body) = get_metrics(addr, accept).await;
+        assert_eq!(content_type, "text/plain; version=0.0.4; charset=utf-8", "{accept:?}");
+        assert!(!body.contains("# EOF"), "{accept:?}: {body}");
+        assert!(body.contains("# TYPE alc_shed_total counter\n"), "{accept:?}: {body}");
+    }
+    let (content_type, body) = get_metrics(addr, Some("application/openmetrics-text; version=1.0.0")).await;
+    assert_eq!(content_type, "application/openmetrics-text; version=1.0.0; charset=utf-8");
+    assert!(body.ends_with("# EOF\n") && body.contains("# TYPE alc_shed counter\n"), "{body}");
 }

@@ -74,8 +74,8 @@ where
     fn call(&mut self, request: HttpRequest) -> Self::Future {
         if !self.admits(request.headers()) {
             let method = method_of(request.uri().path());
+            // Counted (UNAUTHENTICATED) by the outermost layer.
             tracing::info!(method, "refused: missing or wrong bearer token");
-            crate::metrics::call_refused(method, tonic::Code::Unauthenticated);
             let status = tonic::Status::unauthenticated("missing or wrong bearer token (metadata `authorization: Bearer <token>`)");
             return Box::pin(async { Ok(status.into_http()) });
         }
@@ -192,9 +192,9 @@ fn grpc_timeout(headers: &tonic::codegen::http::HeaderMap) -> Option<Duration> {
 /// Around the generated planning server: a call that tonic answers before
 /// the handler runs (undecodable request bytes: INTERNAL; a message over
 /// `--max-message-bytes`: OUT_OF_RANGE; an unknown method: UNIMPLEMENTED)
-/// would otherwise leave no log line and no metric, since the handler's
-/// record is where calls are logged and counted. Such a call gets a warn
-/// line and counts in `alc_requests_total` under its code.
+/// would otherwise leave no log line but the outermost layer's, since the
+/// handler is where calls are logged. Such a call gets a warn line saying
+/// why; it is counted, like every call, by the outermost layer.
 #[derive(Clone)]
 pub(crate) struct Refusals<S>(pub(crate) S);
 
@@ -213,17 +213,20 @@ where
 
     fn call(&mut self, request: HttpRequest) -> Self::Future {
         let method = method_of(request.uri().path());
-        let call = crate::metrics::recorded(self.0.call(request));
+        let call = self.0.call(request);
         Box::pin(async move {
-            let (response, recorded) = call.await;
-            let response = response?;
+            let response = call.await?;
             // A refusal is trailers-only: its status is in the headers.
-            if !recorded
+            if crate::metrics::current_call_handled().is_none()
                 && let Some(status) = tonic::Status::from_header_map(response.headers())
                 && status.code() != tonic::Code::Ok
             {
-                tracing::warn!(method, code = ?status.code(), error = status.message(), "refused before planning: the request could not be decoded, was too large, or named no method");
-                crate::metrics::call_refused(method, status.code());
+                tracing::warn!(
+                    method,
+                    code = crate::metrics::code_name(status.code()),
+                    error = status.message(),
+                    "refused before planning: the request could not be decoded, was too large, or named no method"
+                );
             }
             Ok(response)
         })

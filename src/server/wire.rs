@@ -330,6 +330,12 @@ where
         if !is_planning(request.uri().path()) {
             return Box::pin(self.inner.call(request));
         }
+        // Called once a planning worker slot is free (inside the
+        // concurrency limit): the call's wait in the queue ends here, and
+        // its decoding (reading, decompressing, scanning) begins.
+        if let Some(record) = request.extensions().get::<std::sync::Arc<crate::metrics::CallRecord>>() {
+            record.left_queue();
+        }
         // The service that was made ready goes with the call (the body is
         // read before it is called); a clone takes its place here.
         let clone = self.inner.clone();
@@ -353,7 +359,6 @@ where
                             }
                             Ok(Err(status)) => {
                                 tracing::info!(method, "refused before decoding: {}", status.message());
-                                crate::metrics::call_refused(method, status.code());
                                 return Ok(status.into_http());
                             }
                             Err(e) => {
@@ -368,7 +373,6 @@ where
                 let counts = scan(bytes, limits.max_lighthouse_keyframes);
                 if let Some(why) = limits.refusal(&counts) {
                     tracing::info!(method, "refused before decoding: {why}");
-                    crate::metrics::call_refused(method, tonic::Code::ResourceExhausted);
                     return Ok(tonic::Status::resource_exhausted(why).into_http());
                 }
                 if let Some(framed) = plain {
