@@ -27,8 +27,9 @@ RUN RUSTFLAGS="-C target-feature=+crt-static" \
 FROM gcr.io/distroless/static-debian12:nonroot
 COPY --from=build /alc-server /usr/local/bin/alc-server
 USER nonroot:nonroot
-EXPOSE 50051
-ENV ALC_LISTEN=[::]:50051 ALC_LOG_FORMAT=json
+# gRPC, and Prometheus metrics (GET /metrics).
+EXPOSE 50051 9464
+ENV ALC_LISTEN=[::]:50051 ALC_LOG_FORMAT=json ALC_METRICS_LISTEN=[::]:9464
 HEALTHCHECK --interval=10s --timeout=3s --start-period=5s --retries=3 \
   CMD ["/usr/local/bin/alc-server", "--health-check"]
 STOPSIGNAL SIGTERM

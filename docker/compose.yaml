@@ -18,6 +18,9 @@ services:
       replicas: 3
     environment:
       ALC_LISTEN: "[::]:50051"
+      # Prometheus metrics (GET /metrics) of each replica, on the compose
+      # network (alc:9464); not published, as there are several replicas.
+      ALC_METRICS_LISTEN: "[::]:9464"
       ALC_LOG_FORMAT: json
       ALC_MAX_JOBS: "2"
       ALC_QUEUE: "4"

@@ -3,7 +3,11 @@
 //! Kubernetes objects select the same pods, the probes check the port the
 //! container serves, the grace periods leave room for the drain, Envoy
 //! keeps each robot on one replica (consistent hashing on the header the
-//! client sends), and the memory limit holds the caches.
+//! client sends), the memory limit holds the caches, and the metrics port
+//! is served, exposed and announced for scraping. The Kubernetes files are
+//! checked against the API's own schemas with `kubernetes-validate` (from
+//! PyPI, installed once under `$CARGO_TARGET_TMPDIR`, or
+//! `$ALC_KUBERNETES_VALIDATE` when set).
 //! (No container engine or cluster runs here; `docker/buildah-scratch.sh`
 //! runs the `FROM scratch` image for real.)
 
@@ -212,4 +216,116 @@ fn envoy_keeps_each_robot_on_one_replica() {
         assert_eq!(headers, [alc_client::ROBOT_ID_HEADER], "the route hashes the robot id header the client sends");
         assert!(action["retry_policy"]["retry_on"].as_str().unwrap().contains("unavailable"));
     }
+}
+
+/// The port of a `[::]:PORT` listen address.
+fn listen_port(addr: &str) -> u64 {
+    u64::from(addr.parse::<std::net::SocketAddr>().unwrap_or_else(|e| panic!("{addr:?}: {e}")).port())
+}
+
+/// Every pod serves metrics on one port, which the container exposes under
+/// the name `metrics`, the Service names, the pod's `prometheus.io`
+/// annotations announce, and the images and compose set and expose.
+#[test]
+fn the_metrics_port_is_served_exposed_and_announced_for_scraping() {
+    let deployment = yaml("docker/k8s/deployment.yaml");
+    let template = &deployment["spec"]["template"];
+    let container = &template["spec"]["containers"][0];
+    let listen = container["env"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .find(|e| e["name"] == "ALC_METRICS_LISTEN")
+        .and_then(|e| e["value"].as_str())
+        .expect("the Deployment sets ALC_METRICS_LISTEN");
+    let port = listen_port(listen);
+    let ports = container["ports"].as_sequence().unwrap();
+    let named = ports.iter().find(|p| p["name"] == "metrics").expect("a container port named metrics");
+    assert_eq!(named["containerPort"].as_u64(), Some(port), "the metrics container port is the one alc-server listens on");
+    let annotations = &template["metadata"]["annotations"];
+    assert_eq!(annotations["prometheus.io/scrape"], "true");
+    assert_eq!(annotations["prometheus.io/port"].as_str(), Some(port.to_string().as_str()));
+    assert_eq!(annotations["prometheus.io/path"], "/metrics");
+    let service = yaml("docker/k8s/service.yaml");
+    let service_ports = service["spec"]["ports"].as_sequence().unwrap();
+    assert!(service_ports.iter().any(|p| p["targetPort"] == "metrics" && p["port"].as_u64() == Some(port)), "{service_ports:?}");
+
+    let compose = yaml("docker/compose.yaml");
+    assert_eq!(compose["services"]["alc"]["environment"]["ALC_METRICS_LISTEN"].as_str().map(listen_port), Some(port));
+    for file in ["docker/Dockerfile", "docker/Dockerfile.scratch"] {
+        let text = read(file);
+        let exposed: Vec<u64> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("EXPOSE "))
+            .flat_map(|l| l.split_whitespace().map(|p| p.parse::<u64>().unwrap()))
+            .collect();
+        assert!(exposed.contains(&port), "{file} does not EXPOSE {port}: {exposed:?}");
+        let set = text.lines().filter(|l| l.starts_with("ENV ")).flat_map(|l| l.split_whitespace()).find_map(|w| w.strip_prefix("ALC_METRICS_LISTEN="));
+        assert_eq!(set.map(listen_port), Some(port), "{file}");
+    }
+}
+
+/// `kubernetes-validate`'s command, installed once per test process (see
+/// the module comment); panics with what to install when it cannot be.
+fn kubernetes_validate() -> std::process::Command {
+    use std::process::Command;
+    if let Some(exe) = std::env::var_os("ALC_KUBERNETES_VALIDATE") {
+        return Command::new(exe);
+    }
+    const PACKAGE: &str = "kubernetes-validate==1.37.0";
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("kubernetes-validate-1.37.0");
+    let command = |dir: &Path| {
+        let mut c = Command::new("python3");
+        c.args(["-m", "kubernetes_validate"]).env("PYTHONPATH", dir);
+        c
+    };
+    let works = |dir: &Path| command(dir).arg("--version").output().is_ok_and(|o| o.status.success());
+    if !works(&dir) {
+        // Installed into a directory of its own, then renamed into place:
+        // a concurrent test process never sees a half-made one.
+        let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let pip = Command::new("python3")
+            .args(["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "--no-warn-script-location", "--target"])
+            .arg(&tmp)
+            .arg(PACKAGE)
+            .output()
+            .unwrap_or_else(|e| panic!("python3 did not start ({e}): kubernetes-validate needs Python 3 with pip"));
+        assert!(
+            pip.status.success(),
+            "pip install {PACKAGE} failed (Python 3 with pip and PyPI are needed, or set ALC_KUBERNETES_VALIDATE):\n{}",
+            String::from_utf8_lossy(&pip.stderr)
+        );
+        if std::fs::rename(&tmp, &dir).is_err() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        assert!(works(&dir), "{PACKAGE} was installed into {} but does not run", dir.display());
+    }
+    command(&dir)
+}
+
+/// The Kubernetes files are valid objects of the API (strict: no unknown
+/// field) for the oldest version the Deployment supports (gRPC probes
+/// are GA since 1.27), and the validator does reject a broken one.
+#[test]
+fn kubernetes_files_validate_against_the_api_schemas() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let files: Vec<_> = ["deployment", "service", "hpa", "pdb"].iter().map(|f| root.join(format!("docker/k8s/{f}.yaml"))).collect();
+    for version in ["1.27.0", "1.33.0"] {
+        let out = kubernetes_validate().args(["--strict", "--kubernetes-version", version]).args(&files).output().expect("kubernetes-validate");
+        assert!(
+            out.status.success(),
+            "against Kubernetes {version}:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    // A misspelt field in the container: the same check fails.
+    let broken = read("docker/k8s/deployment.yaml").replace("containerPort: 9464", "containerPrt: 9464");
+    assert!(broken.contains("containerPrt"), "the Deployment no longer has the metrics port this check breaks");
+    let path = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("broken-deployment-{}.yaml", std::process::id()));
+    std::fs::write(&path, broken).unwrap();
+    let out = kubernetes_validate().args(["--strict", "--kubernetes-version", "1.33.0"]).arg(&path).output().expect("kubernetes-validate");
+    let _ = std::fs::remove_file(&path);
+    assert!(!out.status.success(), "a misspelt field passed: {}", String::from_utf8_lossy(&out.stdout));
 }

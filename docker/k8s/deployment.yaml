@@ -16,6 +16,11 @@
 # With TLS (ALC_TLS_CERT/ALC_TLS_KEY from a Secret), kubelet's gRPC probes
 # cannot check the TLS port: set ALC_HEALTH_LISTEN to "[::]:50052" and point
 # both probes at port 50052, which serves health alone in plaintext.
+#
+# Metrics: each pod serves Prometheus metrics on port 9464 (`metrics`,
+# plain HTTP, GET /metrics), announced by the prometheus.io/* annotations
+# that Prometheus' kubernetes_sd pod scrape configs (and most agents) read.
+# With the Prometheus Operator, a PodMonitor on port `metrics` does the same.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -28,6 +33,10 @@ spec:
   template:
     metadata:
       labels: { app.kubernetes.io/name: alc-server }
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 20
       securityContext:
@@ -40,6 +49,7 @@ spec:
           args: []
           env:
             - { name: ALC_LISTEN, value: "[::]:50051" }
+            - { name: ALC_METRICS_LISTEN, value: "[::]:9464" }
             - { name: ALC_LOG_FORMAT, value: json }
             - { name: ALC_GRACE_PERIOD, value: "15" }
             - { name: ALC_MAX_JOBS, value: "2" }
@@ -53,6 +63,7 @@ spec:
             - { name: ALC_GRAPH_CACHE_BYTES, value: 128MiB }
           ports:
             - { name: grpc, containerPort: 50051 }
+            - { name: metrics, containerPort: 9464 }
           readinessProbe:
             grpc: { port: 50051, service: alc.v1.ActiveLoopClosure }
             periodSeconds: 5

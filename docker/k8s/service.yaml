@@ -53,3 +53,6 @@ spec:
   selector: { app.kubernetes.io/name: alc-server }
   ports:
     - { name: grpc, port: 50051, targetPort: grpc, appProtocol: grpc }
+    # For a ServiceMonitor (Prometheus Operator); plain scrape configs use
+    # the pods' prometheus.io annotations (deployment.yaml).
+    - { name: metrics, port: 9464, targetPort: metrics, appProtocol: http }
