@@ -47,6 +47,13 @@ async fn the_request_id_is_in_the_response_and_every_log_line() {
     let ids: Vec<String> = futures_ids(&mut client, &good).await;
     assert!(ids.iter().all(|id| id.len() == 32 && id != trace) && ids[0] != ids[1], "{ids:?}");
     server.stop().await;
+    // A call refused before planning (here by the bearer-token check) has
+    // its id too, in the header and in the refusal's log line.
+    let locked = TestServer::start_with(alc::server::ServerConfig { auth_token: Some("s3cret".into()), ..Default::default() }).await;
+    let unauthenticated = locked.client().await.compute_target(with_trace(good.clone())).await.expect_err("no token");
+    assert_eq!(unauthenticated.code(), tonic::Code::Unauthenticated);
+    assert_eq!(unauthenticated.metadata().get("x-request-id").and_then(|v| v.to_str().ok()), Some(trace));
+    locked.stop().await;
 
     let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
     let lines: Vec<&str> = text.lines().filter(|l| l.contains("ComputeTarget")).collect();
@@ -57,6 +64,8 @@ async fn the_request_id_is_in_the_response_and_every_log_line() {
     let traced: Vec<&&str> = lines.iter().filter(|l| l.contains(&format!("request_id={trace}"))).collect();
     assert!(traced.iter().any(|l| l.contains("finished") && l.contains("outcome")), "{text}");
     assert!(traced.iter().any(|l| l.contains("invalid argument")), "{text}");
+    assert!(traced.iter().any(|l| l.contains("missing or wrong bearer token")), "{text}");
+    assert!(traced.iter().any(|l| l.contains("finished before planning") && l.contains("UNAUTHENTICATED")), "{text}");
     for id in &ids {
         assert!(lines.iter().any(|l| l.contains(&format!("request_id={id}")) && l.contains("finished")), "{id}: {text}");
     }
