@@ -65,7 +65,7 @@ async fn the_request_id_is_in_the_response_and_every_log_line() {
     assert!(traced.iter().any(|l| l.contains("finished") && l.contains("outcome")), "{text}");
     assert!(traced.iter().any(|l| l.contains("invalid argument")), "{text}");
     assert!(traced.iter().any(|l| l.contains("missing or wrong bearer token")), "{text}");
-    assert!(traced.iter().any(|l| l.contains("finished before planning") && l.contains("UNAUTHENTICATED")), "{text}");
+    assert!(traced.iter().any(|l| l.contains("finished before planning") && l.contains("outcome=Unauthenticated")), "{text}");
     for id in &ids {
         assert!(lines.iter().any(|l| l.contains(&format!("request_id={id}")) && l.contains("finished")), "{id}: {text}");
     }

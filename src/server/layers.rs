@@ -221,12 +221,8 @@ where
                 && let Some(status) = tonic::Status::from_header_map(response.headers())
                 && status.code() != tonic::Code::Ok
             {
-                tracing::warn!(
-                    method,
-                    code = crate::metrics::code_name(status.code()),
-                    error = status.message(),
-                    "refused before planning: the request could not be decoded, was too large, or named no method"
-                );
+                // tonic's names, as the handler's `finished` lines have them.
+                tracing::warn!(method, code = ?status.code(), error = status.message(), "refused before planning: the request could not be decoded, was too large, or named no method");
             }
             Ok(response)
         })

@@ -157,9 +157,9 @@ struct Finish {
 impl Finish {
     fn finish(&self, code: tonic::Code) {
         if self.record.finish(code) && self.record.handled().is_none() && self.record.counted() {
-            // The handler logged its own `finished` line; this call never
-            // reached it.
-            tracing::info!(parent: &self.span, outcome = crate::metrics::code_name(code), "finished before planning");
+            // The handler logs its own `finished` line; this call never
+            // reached it. Its outcome in tonic's names, as the handler's.
+            tracing::info!(parent: &self.span, outcome = ?code, "finished before planning");
         }
     }
 }
