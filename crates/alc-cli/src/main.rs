@@ -99,7 +99,9 @@ struct Inputs {
     /// View score of keyframes the view score file does not list.
     #[arg(long, default_value_t = 1.0, value_parser = unit_interval)]
     view_score: f64,
-    /// The robot's keyframe id. Default: the graph's highest id.
+    /// The robot's keyframe id. Default: the highest id that has a vertex
+    /// record in the graph file (never a vertex chained from edges);
+    /// required for a file of edges only.
     #[arg(long, value_name = "ID")]
     robot: Option<u64>,
     /// Planner parameters as proto3 JSON (alc.v1.PlannerParameters, e.g.

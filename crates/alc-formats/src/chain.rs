@@ -48,13 +48,15 @@ fn list_ids(ids: &[u64]) -> String {
 /// Derives the vertices that edges name but that have no record, checks the
 /// `FIX` ids, and sorts.
 ///
-/// Roots are the vertices with a record (their file poses); in a file with
-/// no vertex records, the lowest edge id at the identity. A breadth-first
+/// In a file with vertex records, an edge naming a vertex without one is an
+/// error at that edge's line (a typo in an id must not invent a keyframe).
+/// Only a file of edges alone is chained: the lowest edge id is placed at
+/// the identity, and a breadth-first
 /// search over the edges, in either direction, gives every other vertex the
 /// pose of the vertex it was reached from composed with the measurement
 /// (inverted when the edge is traversed from `to` to `from`).
 pub(super) fn assemble(records: Records, file: &str) -> Result<GraphFile, GraphFileError> {
-    let Records { kind, vertices, edges, fixed } = records;
+    let Records { kind, vertices, edges, fixed, tags: (vertex_tag, edge_tag) } = records;
 
     // Every id in the graph, with its pose if it has one.
     let mut poses: BTreeMap<u64, Option<Pose>> = vertices.iter().map(|v| (v.id, Some(v.pose))).collect();
@@ -69,6 +71,12 @@ pub(super) fn assemble(records: Records, file: &str) -> Result<GraphFile, GraphF
     }
     let mut derived = Vec::new();
 
+    if !vertices.is_empty()
+        && let Some((&id, &line)) = first_mention.iter().min_by_key(|&(&id, &line)| (line, id))
+    {
+        return Err(GraphFileError::at(file, line, format!("`{edge_tag}` names vertex {id}, which has no `{vertex_tag}` record")));
+    }
+
     if !first_mention.is_empty() {
         let index: HashMap<u64, usize> = poses.keys().enumerate().map(|(i, &id)| (id, i)).collect();
         let ids: Vec<u64> = poses.keys().copied().collect();
@@ -80,13 +88,10 @@ pub(super) fn assemble(records: Records, file: &str) -> Result<GraphFile, GraphF
                 adjacency[b].push((k, false));
             }
         }
-        let mut queue: VecDeque<usize> = (0..ids.len()).filter(|&i| known[i].is_some()).collect();
-        let chained_from_identity = queue.is_empty();
-        if chained_from_identity {
-            // No vertex records at all: the lowest id anchors the chain.
-            known[0] = Some(identity(kind));
-            queue.push_back(0);
-        }
+        // No vertex records at all (else the check above failed): the
+        // lowest id anchors the chain.
+        known[0] = Some(identity(kind));
+        let mut queue = VecDeque::from([0]);
         while let Some(u) = queue.pop_front() {
             let Some(base) = known[u] else { continue };
             for &(k, forward) in &adjacency[u] {
@@ -110,20 +115,14 @@ pub(super) fn assemble(records: Records, file: &str) -> Result<GraphFile, GraphF
         let unreached: Vec<u64> = (0..ids.len()).filter(|&i| known[i].is_none()).map(|i| ids[i]).collect();
         if !unreached.is_empty() {
             let line = unreached.iter().filter_map(|id| first_mention.get(id)).min().copied().unwrap_or(0);
-            let (plural, have) = if unreached.len() == 1 { ("vertex", "has") } else { ("vertices", "have") };
-            let message = if chained_from_identity {
-                format!(
-                    "{plural} {} named by edges cannot be placed: the file has no vertex records and no chain of \
-                     edges joins them to vertex {}, where chaining starts",
-                    list_ids(&unreached),
-                    ids[0]
-                )
-            } else {
-                format!(
-                    "{plural} {} named by edges {have} no vertex record and no chain of edges to a vertex that has one",
-                    list_ids(&unreached)
-                )
-            };
+            let plural = if unreached.len() == 1 { "vertex" } else { "vertices" };
+            // Only files without vertex records get here (see above).
+            let message = format!(
+                "{plural} {} named by edges cannot be placed: the file has no vertex records and no chain of \
+                 edges joins them to vertex {}, where chaining starts",
+                list_ids(&unreached),
+                ids[0]
+            );
             return Err(GraphFileError::at(file, line, message));
         }
         for (i, id) in ids.iter().enumerate() {

@@ -29,10 +29,12 @@
 //! order (row by row), which is also the proto's: TORO's entries are
 //! reordered.
 //!
-//! Vertices that have no `VERTEX` record but appear in edges get their pose
-//! by chaining measurements from the vertices that have one (or, in a file
-//! with no vertex records at all, from the lowest id placed at the
-//! identity); see [`Vertex::line`].
+//! In a file with vertex records, an edge that names a vertex without one
+//! is an error naming the file and the edge's line (`graph.g2o:17:
+//! `EDGE_SE2` names vertex 9999, which has no `VERTEX_SE2` record`): a typo
+//! in an id must not invent a keyframe. A file of edges alone (no vertex
+//! records) gets its poses by chaining the measurements from the lowest id,
+//! placed at the identity; see [`Vertex::line`].
 
 mod chain;
 mod wire;

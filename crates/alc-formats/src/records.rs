@@ -51,6 +51,9 @@ pub(super) struct Records {
     pub edges: Vec<FileEdge>,
     /// `(id, line)` of every id named by a `FIX` record.
     pub fixed: Vec<(u64, usize)>,
+    /// The file's vertex and edge tags (`VERTEX_SE2`, `EDGE_SE2`, …), for
+    /// messages.
+    pub tags: (&'static str, &'static str),
 }
 
 /// A token for an error message: escaped and cut to a readable length.
@@ -291,5 +294,10 @@ pub(super) fn parse_records(text: &str, file: &str) -> Result<Records, GraphFile
     let Some((kind, _, _)) = kind else {
         return Err(GraphFileError::whole(file, "no vertex or edge records: not a pose graph file"));
     };
-    Ok(Records { kind, vertices, edges, fixed })
+    let tags = match (dialect.map(|(d, _, _)| d), kind) {
+        (Some(Dialect::Toro), _) => ("VERTEX2", "EDGE2"),
+        (_, PoseKind::Planar) => ("VERTEX_SE2", "EDGE_SE2"),
+        (_, PoseKind::Spatial) => ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT"),
+    };
+    Ok(Records { kind, vertices, edges, fixed, tags })
 }

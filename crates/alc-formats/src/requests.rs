@@ -205,7 +205,9 @@ pub struct RequestFiles {
     /// View score of keyframes the view score file does not list (or of
     /// all, without one). Default 1.0.
     pub default_view_score: f64,
-    /// The robot's keyframe. Default: the graph's highest id.
+    /// The robot's keyframe. Default: the highest id that has a vertex
+    /// record in the graph file, never a vertex chained from edges; a file
+    /// of edges alone has no default (an error asks for one).
     pub robot_keyframe: Option<u64>,
     /// Traversability options; `None`: the server's defaults.
     pub traversability: Option<proto::Traversability>,
@@ -252,7 +254,18 @@ impl RequestFiles {
         let robot = match self.robot_keyframe {
             Some(r) if ids.contains(&r) => r,
             Some(r) => return Err(at(&graph_name, None, format!("the robot keyframe {r} is not in the pose graph"))),
-            None => graph.vertices.iter().map(|v| v.id).max().ok_or_else(|| at(&graph_name, None, "the pose graph has no vertices"))?,
+            // Never a vertex whose pose was chained from edges: in a file
+            // with vertex records there are none (a dangling edge id is an
+            // error), and a file of edges alone has no recorded vertex to
+            // default to.
+            None => graph.vertices.iter().filter(|v| v.line.is_some()).map(|v| v.id).max().ok_or_else(|| {
+                at(
+                    &graph_name,
+                    None,
+                    "the pose graph has no vertex records (its poses are chained from its edges), so there is no default \
+                     robot keyframe: name one",
+                )
+            })?,
         };
         let check = |file: &Path, text: &str, what: &str, keyframes: &mut dyn Iterator<Item = u64>| -> Result<(), FileError> {
             for k in keyframes {

@@ -20,8 +20,11 @@
 //!
 //! # Pixels to cells
 //!
-//! The image may be any PNM (binary or ASCII PGM/PPM/PBM, PAM) or PNG the
-//! `image` crate decodes, 8 or 16 bits per channel. For each pixel, with the
+//! The image may be any PNM (binary or ASCII PGM/PPM/PBM, PAM), PNG, BMP,
+//! JPEG, GIF or TIFF the `image` crate decodes (the formats map_server,
+//! through GraphicsMagick, loads that it has decoders for; the format is
+//! told from the bytes, not the name), 8 or 16 bits per channel, or float
+//! (TIFF), taken at 16 bits. For each pixel, with the
 //! channels scaled to [0, 1] by their full-scale value:
 //!
 //! * `shade` is the mean of red, green and blue (a grey pixel counts its
@@ -138,8 +141,8 @@ pub enum RosMapError {
         /// What is wrong with its value.
         reason: String,
     },
-    /// The image is not a PNM or PNG the `image` crate can decode (unknown
-    /// format, truncated, corrupt).
+    /// The image is not a PNM, PNG, BMP, JPEG, GIF or TIFF the `image`
+    /// crate can decode (unknown format, truncated, corrupt).
     #[error("{file}: cannot decode image: {reason}")]
     Image {
         /// The image file.
@@ -364,8 +367,7 @@ impl RosMapMetadata {
                 65535,
                 &mut b.as_raw().chunks_exact(3).map(|p| (p.iter().map(|&c| u32::from(c)).sum(), 65535)),
             ),
-            // RGBA16 and the float layouts, which neither PNM nor PNG decode
-            // to today but a future `image` might.
+            // RGBA16 and the float layouts (float TIFF), at 16 bits.
             other => {
                 let b = other.to_rgba16();
                 fill(

@@ -322,26 +322,25 @@ fn chaining_planar_edges_only_reproduces_vertices() {
 }
 
 #[test]
-fn chaining_fills_in_missing_vertices_from_the_given_ones() {
-    // Only vertex 7 (not the lowest, not at the identity) has a record: all
-    // others are chained from it, in absolute coordinates.
-    let offset = Isometry2::new(Vector2::new(10.0, -4.0), 0.8);
-    let poses: Vec<_> = hand_made_planar().into_iter().map(|(id, p)| (id, offset * p)).collect();
-    let v7 = poses[3].1;
-    let text = format!(
-        "# a comment\nVERTEX_SE2 7 {} {} {}\n\n{}",
-        v7.translation.x,
-        v7.translation.y,
-        v7.rotation.angle(),
-        planar_edges(&poses, PAIRS, false)
-    );
-    let g = parse_graph(&text, "partial").unwrap();
-    assert_eq!(g.vertices.len(), 6);
-    for (v, (id, p)) in g.vertices.iter().zip(&poses) {
-        assert_eq!(v.id, *id);
-        assert_eq!(v.line, if *id == 7 { Some(2) } else { None });
-        assert_same_pose(&v.pose, &Pose::Planar(*p), 1e-9, &format!("vertex {id}"));
-    }
+fn an_edge_naming_a_vertex_without_a_record_is_an_error_when_the_file_has_vertex_records() {
+    // The case: vertex records, and one edge with a typo in an id.
+    let text = format!("{V0}{V1}EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 1 9999 1 0 0 1 0 0 1 0 1\n");
+    let e = error(&text);
+    assert_eq!(e.to_string(), "bad.g2o:4: `EDGE_SE2` names vertex 9999, which has no `VERTEX_SE2` record");
+    // The first such edge is named, even when a later one names a lower id.
+    let text = format!("{V0}{V1}EDGE_SE2 0 50 1 0 0 1 0 0 1 0 1\nEDGE_SE2 7 1 1 0 0 1 0 0 1 0 1\n");
+    assert_error(&text, 3, "names vertex 50, which has no");
+    // TORO and SE(3) name their own tags.
+    let toro = "VERTEX2 0 0 0 0\nEDGE2 0 3 1 0 0 1 0 1 1 0 0\n";
+    assert_eq!(error(toro).to_string(), "bad.g2o:2: `EDGE2` names vertex 3, which has no `VERTEX2` record");
+    let se3 = format!("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 5 1 0 0 0 0 0 1{}\n", " 1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1");
+    assert_error(&se3, 2, "`EDGE_SE3:QUAT` names vertex 5, which has no `VERTEX_SE3:QUAT` record");
+    // The real intel.g2o with one edge's id mistyped: refused at its line.
+    let intel = std::fs::read_to_string(data("intel.g2o")).unwrap();
+    let (n, edge) = intel.lines().enumerate().find(|(_, l)| l.starts_with("EDGE_SE2 100 101 ")).expect("edge 100-101");
+    let typo = intel.replacen(edge, &edge.replacen("EDGE_SE2 100 101 ", "EDGE_SE2 100 9999 ", 1), 1);
+    let e = parse_graph(&typo, "intel.g2o").unwrap_err();
+    assert_eq!(e.to_string(), format!("intel.g2o:{}: `EDGE_SE2` names vertex 9999, which has no `VERTEX_SE2` record", n + 1));
 }
 
 #[test]
@@ -465,26 +464,21 @@ fn quaternions_near_unit_norm_are_normalised() {
 
 #[test]
 fn unplaceable_vertices_are_errors_naming_them() {
-    // Vertices given, but vertex 7 is joined only to vertex 8, which has no
-    // record either.
-    let text = format!("{V0}{V1}EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 7 8 1 0 0 1 0 0 1 0 1\n");
-    assert_error(&text, 4, "vertices 7, 8 named by edges have no vertex record");
-    // By contrast, a vertex without a record that an edge joins to a vertex
-    // with one is derived, not an error.
+    // Vertices given, and an edge joins vertex 1 to vertex 9, which has no
+    // record: an error, not a derived keyframe.
     let text = format!("{V0}{V1}EDGE_SE2 1 9 1 0 0 1 0 0 1 0 1\n");
-    let g = parse_graph(&text, "ok").unwrap();
-    assert_eq!(g.vertices.iter().map(|v| (v.id, v.line)).collect::<Vec<_>>(), [(0, Some(1)), (1, Some(2)), (9, None)]);
-    assert_eq!(planar(&g.vertices[2].pose).translation.x, 2.0);
+    assert_error(&text, 3, "`EDGE_SE2` names vertex 9, which has no `VERTEX_SE2` record");
     // Edges only, two components: chaining starts at vertex 2.
     let text = "EDGE_SE2 2 3 1 0 0 1 0 0 1 0 1\nEDGE_SE2 10 11 1 0 0 1 0 0 1 0 1\nEDGE_SE2 11 12 1 0 0 1 0 0 1 0 1\n";
     assert_error(text, 2, "vertices 10, 11, 12 named by edges cannot be placed");
     assert!(error(text).message.contains("to vertex 2, where chaining starts"));
-    // Many unplaceable vertices are listed briefly.
-    let mut text = String::from(V0);
+    // Many unplaceable vertices are listed briefly (edges only: chaining
+    // starts at vertex 100 and reaches 101 alone).
+    let mut text = String::new();
     for k in 0..30 {
         text += &format!("EDGE_SE2 {} {} 1 0 0 1 0 0 1 0 1\n", 100 + 2 * k, 101 + 2 * k);
     }
-    assert_error(&text, 2, "and 50 more");
+    assert_error(&text, 2, "and 48 more");
 }
 
 #[test]
@@ -553,15 +547,21 @@ fn seeds() -> Vec<String> {
     let head = |name: &str, vertices: usize, edges: usize| {
         let t = text(name);
         let lines: Vec<&str> = t.lines().collect();
-        let first_edge = lines.iter().position(|l| l.starts_with("EDGE")).unwrap();
         let mut s: String = lines[..vertices].iter().map(|l| format!("{l}\n")).collect();
-        s += &lines[first_edge..first_edge + edges].iter().map(|l| format!("{l}\n")).collect::<String>();
+        // With vertex records, only edges between them (a dangling id is an
+        // error); without, the first edges.
+        let within = |l: &&&str| {
+            vertices == 0 || l.split_whitespace().skip(1).take(2).all(|id| id.parse::<usize>().is_ok_and(|id| id < vertices))
+        };
+        let kept: Vec<&&str> = lines.iter().filter(|l| l.starts_with("EDGE")).filter(within).take(edges).collect();
+        assert_eq!(kept.len(), edges, "{name}");
+        s += &kept.iter().map(|l| format!("{l}\n")).collect::<String>();
         s
     };
     vec![
-        head("w100.graph", 6, 8) + "EQUIV 21 1\n",
-        head("intel.g2o", 6, 8) + "FIX 0\n",
-        head("sphere2500.g2o", 6, 8) + "FIX 0 3\n",
+        head("w100.graph", 10, 8) + "EQUIV 21 1\n",
+        head("intel.g2o", 10, 8) + "FIX 0\n",
+        head("sphere2500.g2o", 10, 8) + "FIX 0 3\n",
         head("intel.g2o", 0, 8),
         head("sphere2500.g2o", 0, 8),
     ]
