@@ -22,12 +22,14 @@
 //! | trigger threshold | Sec. VI-A | [`trigger`] |
 
 pub mod cancel;
+pub mod consistency;
 pub mod candidates;
 pub mod covariance;
 pub mod d_optimality;
 pub mod graph;
 pub mod grid;
 pub mod map_distance;
+pub mod optimize;
 pub mod params;
 pub mod planner;
 pub mod probability;
