@@ -47,7 +47,39 @@ pub fn size_bound(graph: &PoseGraph, graph_distance: &[f64], set: &CandidateSet,
         .map(|(_, k)| encoded_len_varint(k.id))
         .sum::<usize>();
     let lighthouses: usize = set.disconnected_lighthouses.iter().map(|&id| encoded_len_varint(id)).sum();
-    FIXED_BYTES + entries.iter().sum::<usize>() + target + 6 + disconnected + 6 + lighthouses + DIGEST_BYTES
+    FIXED_BYTES + entries.iter().sum::<usize>() + target + 6 + disconnected + 6 + lighthouses + DIGEST_BYTES + CONSISTENCY_BYTES
+}
+
+/// Most bytes of `consistency`: two `EdgeResiduals` (count 6, four doubles
+/// 36, tag and length 2), the worst edge (two ids 22, two doubles 18, a
+/// bool 2, tag and length 2), and the field's own tag and length 3.
+const CONSISTENCY_BYTES: usize = 2 * 44 + 44 + 3;
+
+/// The graph's edge residuals ([`alc_core::consistency`]), O(edges).
+fn consistency(graph: &PoseGraph) -> proto::GraphConsistency {
+    let c = alc_core::consistency::consistency(graph);
+    let stats = |s: &alc_core::consistency::ResidualStats| proto::EdgeResiduals {
+        count: u32::try_from(s.count).unwrap_or(u32::MAX),
+        median_translation: s.median_translation,
+        max_translation: s.max_translation,
+        median_rotation: s.median_rotation,
+        max_rotation: s.max_rotation,
+    };
+    let (kfs, edges) = (graph.keyframes(), graph.edges());
+    proto::GraphConsistency {
+        loop_closures: Some(stats(&c.loop_closures)),
+        odometry: Some(stats(&c.odometry)),
+        worst_edge: c.worst.map(|w| {
+            let e = &edges[w.edge];
+            proto::WorstEdge {
+                from_keyframe_id: kfs[e.from].id,
+                to_keyframe_id: kfs[e.to].id,
+                translation: w.translation,
+                rotation: w.rotation,
+                loop_closure: e.kind == alc_core::EdgeKind::LoopClosure,
+            }
+        }),
+    }
 }
 
 /// RESOURCE_EXHAUSTED for a response over the limit. Only the path can
@@ -109,6 +141,7 @@ fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::Compu
         // Set by the service, which knows the state's digests.
         map_digest: String::new(),
         graph_digest: String::new(),
+        consistency: Some(consistency(graph)),
     }
 }
 

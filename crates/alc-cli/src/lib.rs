@@ -12,3 +12,4 @@
 pub mod render;
 pub mod svg;
 pub mod table;
+pub mod optimize;

@@ -76,7 +76,25 @@ enum Command {
         #[arg(long, default_value_t = alc_cli::render::RenderOptions::default().max_side_px)]
         size: u32,
     },
+    /// Optimize a pose graph file (Levenberg–Marquardt on SE(2) or SE(3),
+    /// the first FIXed or lowest-id vertex held fixed) and write it in the
+    /// same format: only the vertices' poses change.
+    Optimize {
+        /// Pose graph: g2o (SE(2) or SE(3)) or TORO.
+        #[arg(long, value_name = "FILE")]
+        graph: PathBuf,
+        /// Where to write the optimized graph; stdout when omitted.
+        #[arg(long, short, value_name = "FILE")]
+        output: Option<PathBuf>,
+        /// Most Levenberg–Marquardt iterations.
+        #[arg(long, default_value_t = OPTIMIZE_ITERATIONS, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+        max_iterations: u32,
+    },
 }
+
+/// Iterations of `alc optimize` and `--optimize` unless told: the public
+/// graphs' initial guesses converge in at most 20 (README).
+const OPTIMIZE_ITERATIONS: u32 = 100;
 
 /// The files a request is built from.
 #[derive(Debug, Args)]
@@ -118,6 +136,9 @@ struct Inputs {
     /// Let paths cross unknown cells.
     #[arg(long)]
     allow_unknown: bool,
+    /// Optimize the pose graph (as `alc optimize`) before planning on it.
+    #[arg(long)]
+    optimize: bool,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -278,12 +299,32 @@ impl Inputs {
     async fn compute_target_request(&self) -> Result<proto::ComputeTargetRequest, String> {
         let files = self.request_files()?;
         let bar = step(format!("reading {} and {}", self.graph.display(), self.map.display()));
-        let request = tokio::task::spawn_blocking(move || files.compute_target_request())
-            .await
-            .map_err(|e| format!("reading the files failed: {e}"))?
-            .map_err(|e| e.to_string());
+        let optimize = self.optimize;
+        let request = tokio::task::spawn_blocking(move || {
+            if optimize { optimized_request(&files) } else { files.compute_target_request().map_err(|e| e.to_string()) }
+        })
+        .await
+            .map_err(|e| format!("reading the files failed: {e}"))?;
         bar.finish_and_clear();
         request
+    }
+}
+
+/// `--optimize`: the request from the files, with the graph optimized.
+fn optimized_request(files: &RequestFiles) -> Result<proto::ComputeTargetRequest, String> {
+    let name = files.graph.display().to_string();
+    let mut graph = alc_formats::read_graph(&files.graph).map_err(|e| e.to_string())?;
+    let options = alc_core::optimize::OptimizeOptions { max_iterations: OPTIMIZE_ITERATIONS as usize, ..Default::default() };
+    let summary = alc_cli::optimize::optimize_graph(&mut graph, &name, &options)?;
+    eprintln!("alc: {}", alc_cli::optimize::describe(&name, &summary));
+    let grid = alc_formats::ros_map::read_ros_map(&files.map).map_err(|e| e.to_string())?;
+    files.request_from(&graph, &grid).map_err(|e| e.to_string())
+}
+
+/// Prints the consistency warning, if any, to stderr.
+fn warn_consistency(c: Option<&proto::GraphConsistency>) {
+    if let Some(w) = alc_cli::table::consistency_warning(c) {
+        eprintln!("alc: {w}");
     }
 }
 
@@ -375,6 +416,7 @@ async fn run(command: Command) -> Result<(), String> {
     match command {
         Command::Target { inputs, server, output } => {
             let response = server.compute_target(inputs.compute_target_request().await?).await?;
+            warn_consistency(response.consistency.as_ref());
             let text = if output.json {
                 json::to_json(&response, "alc.v1.ComputeTargetResponse") + "\n"
             } else {
@@ -385,6 +427,7 @@ async fn run(command: Command) -> Result<(), String> {
         Command::Trigger { inputs, since, server, output } => {
             let request = inputs.compute_target_request().await?.should_trigger_request(since);
             let response = server.should_trigger(request).await?;
+            warn_consistency(response.plan.as_ref().and_then(|p| p.consistency.as_ref()));
             let text = if output.json {
                 json::to_json(&response, "alc.v1.ShouldTriggerResponse") + "\n"
             } else {
@@ -403,6 +446,7 @@ async fn run(command: Command) -> Result<(), String> {
         Command::Render { inputs, server, output, title, size } => {
             let request = inputs.compute_target_request().await?;
             let response = server.compute_target(request.clone()).await?;
+            warn_consistency(response.consistency.as_ref());
             let bar = step(format!("drawing {}", output.display()));
             let options = alc_cli::render::RenderOptions { max_side_px: size, title };
             let svg = alc_cli::render::render_svg(&request, &response, &options).map_err(|e| e.to_string());
@@ -410,6 +454,23 @@ async fn run(command: Command) -> Result<(), String> {
             std::fs::write(&output, svg?).map_err(|e| format!("{}: cannot write: {e}", output.display()))?;
             eprintln!("alc: wrote {}", output.display());
             Ok(())
+        }
+        Command::Optimize { graph, output, max_iterations } => {
+            let name = graph.display().to_string();
+            let bar = step(format!("optimizing {name}"));
+            let done = tokio::task::spawn_blocking(move || -> Result<(String, String), String> {
+                let text = String::from_utf8(read("pose graph", &graph)?).map_err(|_| format!("{name}: the pose graph is not UTF-8"))?;
+                let mut file = alc_formats::parse_graph(&text, &name).map_err(|e| e.to_string())?;
+                let options = alc_core::optimize::OptimizeOptions { max_iterations: max_iterations as usize, ..Default::default() };
+                let summary = alc_cli::optimize::optimize_graph(&mut file, &name, &options)?;
+                Ok((alc_cli::optimize::rewrite(&text, &file), alc_cli::optimize::describe(&name, &summary)))
+            })
+            .await
+            .map_err(|e| format!("optimizing failed: {e}"))?;
+            bar.finish_and_clear();
+            let (text, summary) = done?;
+            eprintln!("alc: {summary}");
+            write_output(output.as_deref(), &text)
         }
     }
 }

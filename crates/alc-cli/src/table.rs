@@ -148,6 +148,32 @@ pub fn trigger(r: &proto::ShouldTriggerResponse, all: bool) -> String {
     out
 }
 
+/// Median loop-closure translation residual, metres, above which `alc`
+/// warns that the graph looks unoptimized. The README's measurements: the
+/// optimized public graphs have medians of centimetres, their initial
+/// guesses of tens of metres; a SLAM that runs its optimizer leaves its
+/// closures at the noise of its scan matcher, well under this.
+pub const INCONSISTENT_LOOP_CLOSURE_M: f64 = 0.5;
+
+/// The warning for a graph whose loop closures disagree with its poses by
+/// a median of more than [`INCONSISTENT_LOOP_CLOSURE_M`]; `None` otherwise
+/// (or without the field: an older server).
+pub fn consistency_warning(c: Option<&proto::GraphConsistency>) -> Option<String> {
+    let lc = c?.loop_closures.as_ref()?;
+    if lc.count == 0 || lc.median_translation.is_nan() || lc.median_translation <= INCONSISTENT_LOOP_CLOSURE_M {
+        return None;
+    }
+    let worst = c?.worst_edge.as_ref().map_or_else(String::new, |w| {
+        format!(" (worst: edge {} -> {}, {:.2} m, {:.3} rad)", w.from_keyframe_id, w.to_keyframe_id, w.translation, w.rotation)
+    });
+    Some(format!(
+        "warning: the graph looks unoptimized: its {} loop closures disagree with the poses by a median of {:.2} m \
+         (max {:.2} m){worst}, more than {INCONSISTENT_LOOP_CLOSURE_M} m; distances are planned on these poses. \
+         Optimize it first: pass --optimize, or run `alc optimize`.",
+        lc.count, lc.median_translation, lc.max_translation
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,5 +220,21 @@ mod tests {
         let text = trigger(&t, true);
         assert!(text.starts_with("trigger: no, keep exploring  (ΔU - vs threshold 2.000)"), "{text}");
         assert!(text.contains("no target: no candidate is reachable on the map"), "{text}");
+    }
+
+    #[test]
+    fn the_consistency_warning_needs_a_large_median() {
+        let with = |median: f64, count: u32| proto::GraphConsistency {
+            loop_closures: Some(proto::EdgeResiduals { count, median_translation: median, max_translation: 2.0 * median, ..Default::default() }),
+            odometry: Some(proto::EdgeResiduals::default()),
+            worst_edge: Some(proto::WorstEdge { from_keyframe_id: 7, to_keyframe_id: 3, translation: 2.0 * median, rotation: 0.25, loop_closure: true }),
+        };
+        let text = consistency_warning(Some(&with(72.0, 40))).expect("a warning");
+        assert!(text.contains("40 loop closures") && text.contains("median of 72.00 m") && text.contains("--optimize"), "{text}");
+        assert!(text.contains("edge 7 -> 3, 144.00 m"), "{text}");
+        assert_eq!(consistency_warning(Some(&with(0.5, 40))), None);
+        assert_eq!(consistency_warning(Some(&with(0.02, 40))), None);
+        assert_eq!(consistency_warning(Some(&with(9.0, 0))), None);
+        assert_eq!(consistency_warning(None), None);
     }
 }
