@@ -13,10 +13,11 @@
 //! comment. Vertices the file had no record for (derived by chaining edges)
 //! get a record, in the file's vertex tag, before the first edge.
 
-use alc_core::Pose;
-use alc_core::optimize::{OptimizeOptions, OptimizeReport, se2, se3};
+use alc_core::consistency::Consistency;
+use alc_core::{Cancel, EdgeKind, Pose};
+use alc_core::optimize::{Constraint, OptimizeOptions, OptimizeReport, PoseGroup, levenberg_marquardt, se3};
 use alc_formats::{GraphFile, PoseKind};
-use nalgebra::{Isometry2, Isometry3, Matrix3, Matrix6};
+use nalgebra::{Isometry2, Isometry3, SMatrix};
 use std::collections::HashMap;
 use std::fmt::Write;
 use std::time::{Duration, Instant};
@@ -26,15 +27,34 @@ use std::time::{Duration, Instant};
 pub struct Summary {
     /// The optimizer's report.
     pub report: OptimizeReport,
+    /// The edge residuals of the poses before ([`file_consistency`]).
+    pub before: Consistency,
+    /// The edge residuals of the optimized poses.
+    pub after: Consistency,
     /// Wall time of the optimization.
     pub elapsed: Duration,
     /// Id of the vertex held fixed.
     pub fixed_id: u64,
 }
 
+/// The edge residuals of a graph file ([`alc_core::consistency`]), with
+/// the edge kinds the request gets
+/// ([`GraphFile::to_proto_graph`]: consecutive ids are odometry, other
+/// pairs loop closures), so that they match the server's `consistency`.
+/// `FIX` priors are left out, as there. O(edges).
+pub fn file_consistency(graph: &GraphFile) -> Consistency {
+    let index: HashMap<u64, &Pose> = graph.vertices.iter().map(|v| (v.id, &v.pose)).collect();
+    let edges = graph.edges.iter().map(|e| {
+        let kind = if e.from.abs_diff(e.to) == 1 { EdgeKind::Odometry } else { EdgeKind::LoopClosure };
+        let ends = index.get(&e.from).copied().zip(index.get(&e.to).copied());
+        (kind, ends, Some(&e.measurement))
+    });
+    alc_core::consistency::summarize(edges, &Cancel::new()).unwrap_or_default()
+}
+
 /// The symmetric matrix from its upper triangle, row by row.
-fn symmetric<const D: usize>(upper: &[f64]) -> nalgebra::SMatrix<f64, D, D> {
-    let mut m = nalgebra::SMatrix::<f64, D, D>::zeros();
+fn symmetric<const D: usize>(upper: &[f64]) -> SMatrix<f64, D, D> {
+    let mut m = SMatrix::<f64, D, D>::zeros();
     let mut k = 0;
     for r in 0..D {
         for c in r..D {
@@ -57,12 +77,6 @@ pub fn optimize_graph(graph: &mut GraphFile, name: &str, options: &OptimizeOptio
     };
     let fixed_id = graph.fixed.first().copied().unwrap_or(first.id);
     let fixed = index.get(&fixed_id).copied().ok_or_else(|| format!("{name}: the fixed vertex {fixed_id} has no pose"))?;
-    let ends = |e: &alc_formats::FileEdge| -> Result<(usize, usize), String> {
-        match (index.get(&e.from), index.get(&e.to)) {
-            (Some(&a), Some(&b)) => Ok((a, b)),
-            _ => Err(format!("{name}:{}: the edge names a vertex without a pose", e.line)),
-        }
-    };
     let explain = |e: alc_core::optimize::OptimizeError| -> String {
         use alc_core::optimize::OptimizeError as E;
         match e {
@@ -83,68 +97,79 @@ pub fn optimize_graph(graph: &mut GraphFile, name: &str, options: &OptimizeOptio
             other => format!("{name}: {other}"),
         }
     };
+    let before = file_consistency(graph);
+    let cancel = Cancel::new();
     let start = Instant::now();
-    let report = match graph.kind {
+    let (report, optimized): (OptimizeReport, Vec<Pose>) = match graph.kind {
         PoseKind::Planar => {
-            let mut poses: Vec<Isometry2<f64>> = Vec::with_capacity(graph.vertices.len());
-            for v in &graph.vertices {
-                match v.pose {
-                    Pose::Planar(p) => poses.push(p),
-                    Pose::Spatial(_) => return Err(format!("{name}: vertex {} is SE(3) in an SE(2) graph", v.id)),
-                }
-            }
-            let mut constraints = Vec::with_capacity(graph.edges.len());
-            for e in &graph.edges {
-                let (from, to) = ends(e)?;
-                let Pose::Planar(measurement) = e.measurement else {
-                    return Err(format!("{name}:{}: an SE(3) edge in an SE(2) graph", e.line));
-                };
-                let information: Matrix3<f64> = symmetric::<3>(&e.information_upper);
-                constraints.push(se2::Constraint { from, to, measurement, information });
-            }
-            let report = se2::optimize(&mut poses, &constraints, fixed, options).map_err(explain)?;
-            for (v, p) in graph.vertices.iter_mut().zip(poses) {
-                v.pose = Pose::Planar(p);
-            }
-            report
+            let planar = |p: &Pose| match p {
+                Pose::Planar(p) => Some(*p),
+                Pose::Spatial(_) => None,
+            };
+            let (mut poses, constraints) = problem::<Isometry2<f64>, 3>(graph, name, &index, planar, symmetric::<3>)?;
+            let report = levenberg_marquardt(&mut poses, &constraints, fixed, options, &cancel).map_err(explain)?;
+            (report, poses.into_iter().map(Pose::Planar).collect())
         }
         PoseKind::Spatial => {
-            let mut poses: Vec<Isometry3<f64>> = Vec::with_capacity(graph.vertices.len());
-            for v in &graph.vertices {
-                match v.pose {
-                    Pose::Spatial(p) => poses.push(p),
-                    Pose::Planar(_) => return Err(format!("{name}: vertex {} is SE(2) in an SE(3) graph", v.id)),
-                }
-            }
-            let mut constraints = Vec::with_capacity(graph.edges.len());
-            for e in &graph.edges {
-                let (from, to) = ends(e)?;
-                let Pose::Spatial(measurement) = e.measurement else {
-                    return Err(format!("{name}:{}: an SE(2) edge in an SE(3) graph", e.line));
-                };
-                let information: Matrix6<f64> = se3::information_from_g2o(&symmetric::<6>(&e.information_upper));
-                constraints.push(se3::Constraint { from, to, measurement, information });
-            }
-            let mut report = se3::optimize(&mut poses, &constraints, fixed, options).map_err(explain)?;
+            let spatial = |p: &Pose| match p {
+                Pose::Spatial(p) => Some(*p),
+                Pose::Planar(_) => None,
+            };
+            let information = |upper: &[f64]| se3::information_from_g2o(&symmetric::<6>(upper));
+            let (mut poses, constraints) = problem::<Isometry3<f64>, 6>(graph, name, &index, spatial, information)?;
             // Report g2o's χ² (quaternion-vector error), comparable with
             // g2o's and published values.
-            let before: Vec<Isometry3<f64>> = graph
-                .vertices
-                .iter()
-                .map(|v| match v.pose {
-                    Pose::Spatial(p) => p,
-                    Pose::Planar(_) => Isometry3::identity(),
-                })
-                .collect();
-            report.initial_chi2 = se3::g2o_chi2(&before, &constraints);
+            let initial_chi2 = se3::g2o_chi2(&poses, &constraints);
+            let mut report = levenberg_marquardt(&mut poses, &constraints, fixed, options, &cancel).map_err(explain)?;
+            report.initial_chi2 = initial_chi2;
             report.final_chi2 = se3::g2o_chi2(&poses, &constraints);
-            for (v, p) in graph.vertices.iter_mut().zip(poses) {
-                v.pose = Pose::Spatial(p);
-            }
-            report
+            (report, poses.into_iter().map(Pose::Spatial).collect())
         }
     };
-    Ok(Summary { report, elapsed: start.elapsed(), fixed_id })
+    let elapsed = start.elapsed();
+    for (v, p) in graph.vertices.iter_mut().zip(optimized) {
+        v.pose = p;
+    }
+    Ok(Summary { report, before, after: file_consistency(graph), elapsed, fixed_id })
+}
+
+/// The poses and constraints of `graph` in the group `P`: `pose` takes a
+/// pose of that kind (`None` for the other), `information` maps an edge's
+/// g2o information triangle onto the optimizer's coordinates. Errors name
+/// the vertex or the edge's line; an information matrix must be positive
+/// definite.
+fn problem<P: PoseGroup<D>, const D: usize>(
+    graph: &GraphFile,
+    name: &str,
+    index: &HashMap<u64, usize>,
+    pose: fn(&Pose) -> Option<P>,
+    information: fn(&[f64]) -> SMatrix<f64, D, D>,
+) -> Result<(Vec<P>, Vec<Constraint<P, D>>), String> {
+    let group = if D == 3 { "SE(2)" } else { "SE(3)" };
+    let poses = graph
+        .vertices
+        .iter()
+        .map(|v| pose(&v.pose).ok_or_else(|| format!("{name}: vertex {} is not {group} as the graph is", v.id)))
+        .collect::<Result<Vec<P>, String>>()?;
+    let constraints = graph
+        .edges
+        .iter()
+        .map(|e| {
+            let (Some(&from), Some(&to)) = (index.get(&e.from), index.get(&e.to)) else {
+                return Err(format!("{name}:{}: the edge names a vertex without a pose", e.line));
+            };
+            let measurement =
+                pose(&e.measurement).ok_or_else(|| format!("{name}:{}: the edge is not {group} as the graph is", e.line))?;
+            let information = information(&e.information_upper);
+            // A semidefinite information leaves a direction without
+            // curvature: refused here, by line, before the factorization.
+            if information.iter().all(|v| v.is_finite()) && information.cholesky().is_none() {
+                return Err(format!("{name}:{}: the edge's information matrix is not positive definite", e.line));
+            }
+            Ok(Constraint { from, to, measurement, information })
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    Ok((poses, constraints))
 }
 
 /// The numbers of a vertex record for `pose`, at full precision (`{}` on
@@ -213,17 +238,30 @@ pub fn rewrite(original: &str, optimized: &GraphFile) -> String {
     out
 }
 
-/// A one-line account of an optimization, for stderr.
+/// `median m / max m over count` of one kind of edge's translation
+/// residuals.
+fn residuals(s: &alc_core::consistency::ResidualStats) -> String {
+    format!("median {:.3} m, max {:.3} m over {}", s.median_translation, s.max_translation, s.count)
+}
+
+/// A two-line account of an optimization, for stderr: iterations, time,
+/// χ², and the translation residuals of loop closures and odometry before
+/// and after.
 pub fn describe(name: &str, s: &Summary) -> String {
     let r = &s.report;
     format!(
-        "{name}: optimized in {} iteration{} ({:.0} ms{}), chi2 {:.6e} -> {:.6e}, vertex {} fixed",
+        "{name}: optimized in {} iteration{} ({:.0} ms{}), chi2 {:.6e} -> {:.6e}, vertex {} fixed\n  \
+         loop-closure residuals {} -> {}; odometry residuals {} -> {}",
         r.iterations,
         if r.iterations == 1 { "" } else { "s" },
         s.elapsed.as_secs_f64() * 1e3,
         if r.converged { "" } else { ", stopped at the iteration limit before converging" },
         r.initial_chi2,
         r.final_chi2,
-        s.fixed_id
+        s.fixed_id,
+        residuals(&s.before.loop_closures),
+        residuals(&s.after.loop_closures),
+        residuals(&s.before.odometry),
+        residuals(&s.after.odometry),
     )
 }

@@ -111,21 +111,36 @@ pub fn consistency(graph: &PoseGraph) -> Consistency {
 /// 65,536 edges). O(edges) time, two `f64` per such edge of memory.
 pub fn consistency_cancellable(graph: &PoseGraph, cancel: &Cancel) -> Option<Consistency> {
     let kfs = graph.keyframes();
+    let edges = graph.edges().iter().map(|e| {
+        let ends = kfs.get(e.from).zip(kfs.get(e.to)).map(|(a, b)| (&a.pose, &b.pose));
+        (e.kind, ends, e.measurement.as_ref())
+    });
+    summarize(edges, cancel)
+}
+
+/// The summary of edges given as `(kind, Some((p_i, p_j)), Some(Z))`, for
+/// graphs held in another form than [`PoseGraph`] (a file's); the index of
+/// [`Consistency::worst`] is the position in `edges`. Edges without both
+/// poses or without a measurement, priors, and edges whose poses' kinds
+/// differ are skipped. `None` when `cancel` was set. O(edges).
+pub fn summarize<'a>(
+    edges: impl IntoIterator<Item = (EdgeKind, Option<(&'a Pose, &'a Pose)>, Option<&'a Pose>)>,
+    cancel: &Cancel,
+) -> Option<Consistency> {
     let mut lc = (Vec::new(), Vec::new());
     let mut odo = (Vec::new(), Vec::new());
     let mut worst: Option<EdgeResidual> = None;
-    for (k, e) in graph.edges().iter().enumerate() {
+    for (k, (kind, ends, measurement)) in edges.into_iter().enumerate() {
         if k % CHECK_EVERY == 0 && cancel.is_cancelled() {
             return None;
         }
-        let Some(z) = &e.measurement else { continue };
-        let bucket = match e.kind {
+        let bucket = match kind {
             EdgeKind::LoopClosure => &mut lc,
             EdgeKind::Odometry => &mut odo,
             EdgeKind::Prior => continue,
         };
-        let (Some(a), Some(b)) = (kfs.get(e.from), kfs.get(e.to)) else { continue };
-        let Some((t, r)) = residual(&a.pose, &b.pose, z) else { continue };
+        let (Some((a, b)), Some(z)) = (ends, measurement) else { continue };
+        let Some((t, r)) = residual(a, b, z) else { continue };
         bucket.0.push(t);
         bucket.1.push(r);
         if worst.is_none_or(|w| t > w.translation) {
