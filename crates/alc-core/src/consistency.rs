@@ -171,7 +171,7 @@ mod tests {
     fn square(pose: fn(f64, f64, f64) -> Pose, ahead: f64, turn: f64) -> PoseGraph {
         let poses = [pose(0.0, 0.0, 0.0), pose(1.0, 0.0, FRAC_PI_2), pose(1.0, 1.0, 2.0 * FRAC_PI_2), pose(0.0, 1.0, 3.0 * FRAC_PI_2)];
         let keyframes: Vec<Keyframe> =
-            poses.iter().enumerate().map(|(i, p)| Keyframe { id: 10 + i as u64, pose: p.clone(), view_score: 1.0 }).collect();
+            poses.iter().enumerate().map(|(i, p)| Keyframe { id: 10 + i as u64, pose: *p, view_score: 1.0 }).collect();
         let mut edges: Vec<GraphEdge> = (0..3)
             .map(|i| GraphEdge { measurement: Some(pose(1.0, 0.0, FRAC_PI_2)), ..GraphEdge::new(i, i + 1, EdgeKind::Odometry) })
             .collect();
