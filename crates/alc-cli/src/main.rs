@@ -58,7 +58,7 @@ enum Command {
         #[arg(long, short, value_name = "FILE")]
         output: Option<PathBuf>,
     },
-    /// Ask for the target and draw the decision as SVG (the paper's Fig. 2):
+    /// Ask for the target and draw the decision as SVG or PNG (the paper's Fig. 2):
     /// map, pose graph, lighthouses, every candidate by reward, the target
     /// and its A* path.
     Render {
@@ -66,9 +66,14 @@ enum Command {
         inputs: Inputs,
         #[command(flatten)]
         server: Server,
-        /// The SVG file to write.
+        /// The file to write: SVG, or PNG when it ends in `.png` (or with
+        /// `--format png`).
         #[arg(long, short, value_name = "FILE")]
         output: PathBuf,
+        /// Picture format. Default: from the extension of --output (`.png`
+        /// is PNG, anything else SVG).
+        #[arg(long, value_enum)]
+        format: Option<PictureFormat>,
         /// Title printed above the picture.
         #[arg(long)]
         title: Option<String>,
@@ -76,6 +81,15 @@ enum Command {
         #[arg(long, default_value_t = alc_cli::render::RenderOptions::default().max_side_px)]
         size: u32,
     },
+}
+
+/// `alc render --format`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum PictureFormat {
+    /// SVG 1.1, with tooltips and element ids.
+    Svg,
+    /// PNG, rasterised from the SVG (text needs a system font).
+    Png,
 }
 
 /// The files a request is built from.
@@ -400,14 +414,27 @@ async fn run(command: Command) -> Result<(), String> {
             };
             write_output(output.as_deref(), &(json + "\n"))
         }
-        Command::Render { inputs, server, output, title, size } => {
+        Command::Render { inputs, server, output, format, title, size } => {
+            let png = match format {
+                Some(f) => f == PictureFormat::Png,
+                None => output.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")),
+            };
             let request = inputs.compute_target_request().await?;
             let response = server.compute_target(request.clone()).await?;
             let bar = step(format!("drawing {}", output.display()));
             let options = alc_cli::render::RenderOptions { max_side_px: size, title };
-            let svg = alc_cli::render::render_svg(&request, &response, &options).map_err(|e| e.to_string());
+            let picture = alc_cli::render::render_svg(&request, &response, &options).map_err(|e| e.to_string()).and_then(|svg| {
+                if !png {
+                    return Ok(svg.into_bytes());
+                }
+                let rasterizer = alc_cli::png::Rasterizer::with_system_fonts();
+                if rasterizer.font_count() == 0 {
+                    eprintln!("alc: no system font found: the PNG has no text (install e.g. fonts-dejavu, or write SVG)");
+                }
+                rasterizer.png(&svg).map_err(|e| format!("{}: {e}", output.display()))
+            });
             bar.finish_and_clear();
-            std::fs::write(&output, svg?).map_err(|e| format!("{}: cannot write: {e}", output.display()))?;
+            std::fs::write(&output, picture?).map_err(|e| format!("{}: cannot write: {e}", output.display()))?;
             eprintln!("alc: wrote {}", output.display());
             Ok(())
         }

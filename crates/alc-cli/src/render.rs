@@ -2,7 +2,8 @@
 //!
 //! [`render_svg`] draws a ComputeTarget request together with the response
 //! the planner gave it, as one standalone SVG 1.1 document. There is no
-//! raster image and no script, just shapes, text and a small stylesheet:
+//! raster image and no script, just shapes, text and a small stylesheet
+//! ([`crate::png`] rasterises it):
 //!
 //! * the occupancy grid `M`: unknown space light grey, free space white,
 //!   obstacles (occupancy ≥ the request's `occupied_threshold`, default
@@ -10,9 +11,14 @@
 //!   horizontal run of equal cells, and a run that repeats unchanged on the
 //!   rows above grows into one taller rectangle ([`merged_runs`]), so walls
 //!   and corridors cost a few rectangles each even on a 2000 × 2000 grid;
-//! * the pose graph `G`: odometry edges as thin blue lines, loop closures as
-//!   dashed green lines, keyframes as dots (a 3D pose is drawn at its `x`,
-//!   `y`);
+//! * the pose graph `G`: odometry edges as thin blue polylines (a point
+//!   within 1.5 px of the previous one is left out), loop closures as
+//!   green lines, those drawn shorter than [`SHORT_LOOP_CLOSURE_PX`] with a
+//!   green ring at their middle so that they show at any length, keyframes
+//!   as dots (a 3D pose is drawn at its `x`, `y`). Loop closures with the
+//!   same end pixels (3 px cells) are drawn once, and past one per
+//!   [`LOOP_CLOSURE_AREA_PX`] square pixels of the map area an even sample
+//!   of them is drawn; the legend then says how many of how many;
 //! * the lighthouses as yellow stars, at the mean position of their
 //!   keyframes, labelled `L<id>`;
 //! * every candidate τ at its representative pose: evaluated candidates as
@@ -20,17 +26,28 @@
 //!   the reward `R`, normalised over the evaluated candidates; pruned ones
 //!   as dashed grey rings; unreachable ones as red crosses. Each carries a
 //!   `<title>` tooltip with its numbers;
-//! * the target τ* as a pink ring labelled `τ*`, and the A* path from the
-//!   robot to it as a pink line;
+//! * the target τ* as a hollow pink ring labelled `τ*`, and over it the A*
+//!   path from the robot as a pink line on a white casing, with a dot at
+//!   each end, so a path shorter than the ring still shows;
 //! * the robot `v_r` (the graph's `robot_keyframe_id`, else its last
 //!   keyframe) as a black arrowhead pointing along its heading;
 //! * beside the map, a legend and the key numbers of τ* (`l_M`, `l_G`, `d`,
 //!   `ΔU`, `P_LC`, `R`) with the work statistics, or why there is no target.
+//!   Numbers have thousands separators and turn to scientific notation
+//!   when they would not fit ([`crate::fmt_number`], the formatter of the
+//!   CLI's tables too).
 //!
 //! North (map +y) is up: the map frame's y axis is flipped onto the SVG's
-//! downward y. The longer side of the map area is
-//! [`RenderOptions::max_side_px`] pixels; the legend panel adds about 340
-//! pixels on the right.
+//! downward y. The map area is cropped to the bounding box of the known
+//! (free or occupied) cells, the keyframes, the candidates and the path,
+//! with [`CROP_PAD`] pixels around it so no mark is cut; the rest of the
+//! grid is clipped. Its longer side is [`RenderOptions::max_side_px`]
+//! pixels; the legend panel adds about 370 pixels on the right.
+//!
+//! Labels (`τ*`, `robot`, `L<id>`) are placed greedily around their marks
+//! so that no two overlap and none covers a star, the robot or the ring
+//! ([`crate::labels`]); a label with no room is left off, counted in the
+//! legend, and its id stays in the star's tooltip.
 //!
 //! # Element ids and classes
 //!
@@ -39,22 +56,28 @@
 //!
 //! | id                   | contents |
 //! |----------------------|----------|
-//! | `map`                | the grid, in cell units under a `matrix` transform: `rect.unknown` (the whole grid), `g.free` and `g.occupied` with one `<rect>` per merged run |
-//! | `odometry-edges`     | one `<path>` with every odometry edge |
-//! | `loop-closure-edges` | one `<path>` with every loop-closure edge |
+//! | `map`                | the grid, in cell units under a `matrix` transform (inside a group clipped to the `map-area` clip path, the map area's rectangle): `rect.unknown` (the whole grid), `g.free` and `g.occupied` with one `<rect>` per merged run |
+//! | `odometry-edges`     | one `<path>` with every odometry polyline |
+//! | `loop-closure-edges` | one `<path>` with every loop closure drawn, and a `path.loop-closure-ring` with the rings of the short ones; `data-drawn` and `data-total` count them |
 //! | `keyframes`          | one `<path>` with a dot per keyframe |
-//! | `path`               | one `<polyline>` with a point per point of the response's A* `path` |
-//! | `lighthouses`        | a `g.lighthouse` per drawn lighthouse, with `data-id` |
+//! | `lighthouses`        | a `g.lighthouse` per drawn lighthouse, with `data-id` and its keyframes in the tooltip |
 //! | `candidates`         | a `g.candidate` per response candidate, in order, with a second class `evaluated`, `pruned`, `unreachable` or `unspecified`, and `data-index`, `data-x`, `data-y` (map frame, metres) |
 //! | `target`             | τ*: a `circle.target-mark` at the target's position, with `data-index`, `data-x`, `data-y` |
+//! | `path`               | two `<polyline>`s (the casing, then the line) with a point per point of the response's A* `path`, and `circle.path-start`, `circle.path-end` |
 //! | `robot`              | the robot's marker, with `data-id` (its keyframe id) |
+//! | `labels`             | a `text.label` per label placed, each with a `<title>` |
 //! | `legend`             | the legend |
 //! | `key-numbers`        | the numbers of τ* and the statistics |
+//!
+//! The groups come in that order, so the path and the labels are drawn
+//! over the target ring and the marks.
 //!
 //! Text from the request or options is XML-escaped, and non-finite numbers
 //! are never written: a point with a non-finite coordinate is left out, a
 //! number shows as `—`.
 
+use crate::fmt_number;
+use crate::labels::{LabelBox, Placed, Placer};
 use crate::svg::{Esc, Frame, Xy, merged_runs};
 use alc_wire::limits::{MAX_COORDINATE, MAX_RESOLUTION};
 use alc_wire::{self as proto, compute_target_response::Outcome};
@@ -158,7 +181,29 @@ const TITLE_HEIGHT: f64 = 32.0;
 /// Gap between the map area and the panel, pixels.
 const PANEL_GAP: f64 = 24.0;
 /// Width of the legend and key-number boxes, pixels.
-const PANEL_WIDTH: f64 = 296.0;
+const PANEL_WIDTH: f64 = 320.0;
+/// Space between the map area's edge and the outermost point it must
+/// show, pixels: room for the marks around the points and their labels.
+pub const CROP_PAD: f64 = 28.0;
+/// The crop box is at least this many grid cells a side.
+const MIN_CROP_CELLS: f64 = 40.0;
+/// Height of a note line of the legend, pixels.
+const NOTE_LINE: f64 = 17.0;
+/// Longest note of the panel, characters (12 px text in the box).
+const NOTE_CHARS: usize = 44;
+/// Longest bold heading of the key-number box, characters.
+const HEADING_CHARS: usize = 36;
+/// An odometry polyline point closer than this to the last one written
+/// is left out, pixels.
+const ODOMETRY_STEP_PX: f64 = 1.5;
+/// A loop closure drawn shorter than this gets a ring at its middle,
+/// pixels.
+pub const SHORT_LOOP_CLOSURE_PX: f64 = 12.0;
+/// Radius of that ring, pixels.
+const LOOP_RING_RADIUS: f64 = 4.5;
+/// At most one loop closure is drawn per this many square pixels of the
+/// map area (see [`loop_closure_cap`]).
+pub const LOOP_CLOSURE_AREA_PX: f64 = 400.0;
 /// Gap between the legend and the key-number box, pixels.
 const BOX_GAP: f64 = 16.0;
 /// Height of a box's heading, pixels.
@@ -191,14 +236,19 @@ text{font-family:'DejaVu Sans',Arial,sans-serif;font-size:13px;fill:#222}
 .occupied{fill:#2b2b2b}
 .swatch{stroke:#777;stroke-width:0.5}
 .odometry{fill:none;stroke:#2c7fd0;stroke-width:1.4;stroke-linejoin:round;stroke-linecap:round}
-.loop-closure{fill:none;stroke:#11a83c;stroke-width:2.8;stroke-dasharray:4 2;stroke-linecap:butt}
+.loop-closure{fill:none;stroke:#0f9d3a;stroke-width:2.2;stroke-linecap:round;stroke-opacity:0.9}
+.loop-closure-ring{fill:none;stroke:#0f9d3a;stroke-width:1.8}
+.map-frame{fill:none;stroke:#999;stroke-width:1}
 .keyframe{fill:none;stroke:#0b2a4a;stroke-width:2.6;stroke-linecap:round}
 .lighthouse-mark{fill:#ffd92f;stroke:#333;stroke-width:1}
 .evaluated-mark{stroke:#222;stroke-width:0.9}
 .pruned-mark{fill:none;stroke:#444;stroke-width:1.5;stroke-dasharray:2.5 1.8}
 .unreachable-mark{fill:none;stroke:#c51b2b;stroke-width:2;stroke-linecap:round}
 .target-mark{fill:none;stroke:#e7298a;stroke-width:3.5}
-.path-mark{fill:none;stroke:#e7298a;stroke-width:2.5;stroke-linejoin:round;stroke-linecap:round;stroke-opacity:0.85}
+.path-mark{fill:none;stroke:#e7298a;stroke-width:3;stroke-linejoin:round;stroke-linecap:round}
+.path-casing{stroke:#fff;stroke-width:6}
+.path-start{fill:#e7298a;stroke:#fff;stroke-width:1}
+.path-end{fill:#e7298a;stroke:#fff;stroke-width:1.5}
 .robot-mark{fill:#111;stroke:#fff;stroke-width:1.5;stroke-linejoin:round}
 ";
 
@@ -299,6 +349,23 @@ impl<'a> Grid<'a> {
         (self.origin.x + c * u - s * v, self.origin.y + s * u + c * v)
     }
 
+    /// The bounds `(i0, j0, i1, j1)` of the known (free or occupied)
+    /// cells: columns `i0..i1` of rows `j0..j1`; `None` when every cell is
+    /// unknown.
+    fn known_cells(&self) -> Option<(usize, usize, usize, usize)> {
+        let known = |&b: &u8| self.cell(b) != Cell::Unknown;
+        let mut bounds: Option<(usize, usize, usize, usize)> = None;
+        for (j, row) in self.cells.chunks_exact(self.width).enumerate() {
+            let Some(first) = row.iter().position(known) else { continue };
+            let end = row.iter().rposition(known).map_or(first + 1, |k| k + 1);
+            bounds = Some(match bounds {
+                None => (first, j, end, j + 1),
+                Some((i0, j0, i1, _)) => (i0.min(first), j0, i1.max(end), j + 1),
+            });
+        }
+        bounds
+    }
+
     /// The four corners of the grid, map frame.
     fn corners(&self) -> [Xy; 4] {
         let (w, h) = (self.width as f64, self.height as f64);
@@ -316,10 +383,10 @@ impl Display for Px {
 }
 
 /// `v` with `decimals` decimals and `unit`, or `—` when unset or not
-/// finite.
+/// finite, formatted by [`fmt_number::number`].
 fn number(v: Option<f64>, decimals: usize, unit: &str) -> String {
     match v.filter(|v| v.is_finite()) {
-        Some(v) => format!("{v:.decimals$}{unit}"),
+        Some(v) => format!("{}{unit}", fmt_number::number(v, decimals)),
         None => "—".to_owned(),
     }
 }
@@ -457,6 +524,8 @@ enum NumberLine {
 /// Where the parts go, pixels.
 struct Layout {
     frame: Frame,
+    /// The map area: the crop drawn (the grid is clipped to it).
+    area: LabelBox,
     panel_x: f64,
     legend_y: f64,
     legend_height: f64,
@@ -466,35 +535,70 @@ struct Layout {
     height: f64,
 }
 
+/// The map frame fitted to the crop box `(min, max)` and the map area
+/// around it, [`CROP_PAD`] pixels wider on each side.
+fn map_frame(options: &RenderOptions, (min, max): (Xy, Xy)) -> (Frame, LabelBox) {
+    let top = MARGIN + if options.title.is_some() { TITLE_HEIGHT } else { 0.0 };
+    let side = f64::from(options.max_side_px.clamp(200, 16384)) - 2.0 * CROP_PAD;
+    let frame = Frame::fit([min, max], side, MARGIN + CROP_PAD, top + CROP_PAD);
+    let area = LabelBox {
+        x0: MARGIN,
+        y0: top,
+        x1: MARGIN + frame.width + 2.0 * CROP_PAD,
+        y1: top + frame.height + 2.0 * CROP_PAD,
+    };
+    (frame, area)
+}
+
 impl Layout {
-    /// The map area fitted to `points` and the panel beside it, for a
-    /// legend of `legend_rows` rows and `number_lines` key-number lines.
-    fn new(options: &RenderOptions, points: impl Iterator<Item = Xy>, legend_rows: usize, number_lines: usize) -> Self {
-        let top = MARGIN + if options.title.is_some() { TITLE_HEIGHT } else { 0.0 };
-        let side = f64::from(options.max_side_px.clamp(200, 16384));
-        let frame = Frame::fit(points, side, MARGIN, top);
-        let panel_x = frame.left + frame.width + PANEL_GAP;
+    /// The panel beside the map area, for a legend of `legend_rows` rows
+    /// and `legend_notes` notes and `number_lines` key-number lines.
+    fn new(frame: Frame, area: LabelBox, legend_rows: usize, legend_notes: usize, number_lines: usize) -> Self {
+        let top = area.y0;
+        let panel_x = area.x1 + PANEL_GAP;
         // One row more than the marks: the reward ramp.
-        let legend_height = BOX_HEADING + LEGEND_ROW * (legend_rows as f64 + 1.0);
+        let legend_height = BOX_HEADING + LEGEND_ROW * (legend_rows as f64 + 1.0) + NOTE_LINE * legend_notes as f64;
         let numbers_y = top + legend_height + BOX_GAP;
         let numbers_height = BOX_HEADING + NUMBER_LINE * number_lines as f64;
         let width = panel_x + PANEL_WIDTH + MARGIN;
-        let height = (frame.top + frame.height).max(numbers_y + numbers_height) + MARGIN;
-        Self { frame, panel_x, legend_y: top, legend_height, numbers_y, numbers_height, width, height }
+        let height = area.y1.max(numbers_y + numbers_height) + MARGIN;
+        Self { frame, area, panel_x, legend_y: top, legend_height, numbers_y, numbers_height, width, height }
     }
 }
 
-/// Every map-frame point the map area must show: the grid's corners, the
-/// keyframes, the candidates and the path.
-fn extent_points<'a>(
-    grid: &Grid,
-    poses: &'a HashMap<u64, Pose>,
-    response: &'a proto::ComputeTargetResponse,
-) -> impl Iterator<Item = Xy> + 'a {
+/// The part of the map frame the picture shows, `(min, max)` corners in
+/// metres: the bounding box of the known (free or occupied) cells, the
+/// keyframes, the candidates, the A* path and the robot, at least
+/// [`MIN_CROP_CELLS`] cells a side. With none of those, the whole grid.
+/// Points beyond ±[`MAX_COORDINATE`] are left out.
+fn crop_box(grid: &Grid, poses: &HashMap<u64, Pose>, response: &proto::ComputeTargetResponse) -> (Xy, Xy) {
     let keyframes = poses.values().map(|p| (p.x, p.y));
     let candidates = response.candidates.iter().filter_map(|c| pose2d_point(c.representative_pose.as_ref()));
-    let path = response.path.iter().map(|p| (p.x, p.y)).filter(|p| p.0.is_finite() && p.1.is_finite());
-    grid.corners().into_iter().chain(keyframes).chain(candidates).chain(path)
+    let path = response.path.iter().map(|p| (p.x, p.y));
+    let known = grid.known_cells().map(|(i0, j0, i1, j1)| {
+        [(i0, j0), (i1, j0), (i0, j1), (i1, j1)].map(|(i, j)| grid.to_map((i as f64, j as f64)))
+    });
+    let points = known.into_iter().flatten().chain(keyframes).chain(candidates).chain(path);
+    let in_range = |&(x, y): &Xy| x.is_finite() && y.is_finite() && x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE;
+    let bbox = points.filter(in_range).fold(None, |b: Option<(Xy, Xy)>, (x, y)| {
+        Some(b.map_or(((x, y), (x, y)), |((x0, y0), (x1, y1))| ((x0.min(x), y0.min(y)), (x1.max(x), y1.max(y)))))
+    });
+    let ((x0, y0), (x1, y1)) = bbox.unwrap_or_else(|| {
+        let c = grid.corners();
+        let xs = c.map(|p| p.0);
+        let ys = c.map(|p| p.1);
+        let min = |v: [f64; 4]| v.into_iter().fold(f64::MAX, f64::min);
+        let max = |v: [f64; 4]| v.into_iter().fold(f64::MIN, f64::max);
+        ((min(xs), min(ys)), (max(xs), max(ys)))
+    });
+    // Grow a box thinner than MIN_CROP_CELLS about its centre.
+    let least = MIN_CROP_CELLS * grid.resolution;
+    let grow = |lo: f64, hi: f64| {
+        let extra = (least - (hi - lo)).max(0.0) / 2.0;
+        (lo - extra, hi + extra)
+    };
+    let ((x0, x1), (y0, y1)) = (grow(x0, x1), grow(y0, y1));
+    ((x0, y0), (x1, y1))
 }
 
 /// The target τ*, if the response has one.
@@ -513,7 +617,7 @@ fn legend_rows(occupied_threshold: u8) -> Vec<(Mark, String)> {
         (Mark::Swatch("free"), "free space"),
         (Mark::Swatch("occupied"), occupied.as_str()),
         (Mark::Line("odometry"), "odometry edge"),
-        (Mark::Line("loop-closure"), "loop-closure edge"),
+        (Mark::Line("loop-closure"), "loop closure (ringed if < 12 px)"),
         (Mark::Keyframe, "keyframe"),
         (Mark::Lighthouse, "lighthouse L_i"),
         (Mark::Robot(0.0), "robot v_r"),
@@ -554,12 +658,12 @@ fn number_lines(response: &proto::ComputeTargetResponse, delta_u_unit: &str) -> 
     let count = |class: &str| response.candidates.iter().filter(|c| status_class(c) == class).count();
     let stats = response.statistics.unwrap_or_default();
     lines.push(Heading("Statistics".to_owned()));
-    lines.push(value("candidates N_τ", stats.candidate_count.to_string()));
+    lines.push(value("candidates N_τ", fmt_number::count(u64::from(stats.candidate_count))));
     for class in ["evaluated", "pruned", "unreachable"] {
-        lines.push(value(&format!("{class} candidates"), count(class).to_string()));
+        lines.push(value(&format!("{class} candidates"), fmt_number::count(count(class) as u64)));
     }
-    lines.push(value("A* calls", stats.astar_calls.to_string()));
-    lines.push(value("cells expanded", stats.cells_expanded.to_string()));
+    lines.push(value("A* calls", fmt_number::count(u64::from(stats.astar_calls))));
+    lines.push(value("cells expanded", fmt_number::count(stats.cells_expanded)));
     lines.push(value("compute time", number(Some(stats.compute_seconds * 1e3), 1, " ms")));
     lines
 }
@@ -568,20 +672,33 @@ fn number_lines(response: &proto::ComputeTargetResponse, delta_u_unit: &str) -> 
 struct Scene<'a> {
     response: &'a proto::ComputeTargetResponse,
     options: &'a RenderOptions,
-    graph: &'a proto::PoseGraph,
     lighthouses: &'a [proto::Lighthouse],
     grid: Grid<'a>,
-    /// Poses of the keyframes with a finite position, by id.
-    poses: HashMap<u64, Pose>,
     /// The robot's keyframe id and pose.
     robot: Option<(u64, Pose)>,
+    /// Pixel position of each lighthouse (the mean of its keyframes), in
+    /// the request's order.
+    lighthouse_px: Vec<Option<Xy>>,
     rewards: Option<RewardScale>,
     /// Unit of `ΔU`: metres for the distance metric, none (a ratio) for
     /// neighbor D-optimality.
     delta_u_unit: &'static str,
+    edges: Edges,
+    /// Pixel positions of the keyframe dots, one per pixel.
+    keyframe_px: Vec<Xy>,
+    labels: Vec<Label>,
     legend: Vec<(Mark, String)>,
+    legend_notes: Vec<String>,
     numbers: Vec<NumberLine>,
     layout: Layout,
+}
+
+/// A label placed on the map.
+struct Label {
+    text: String,
+    /// Its tooltip.
+    title: String,
+    at: Placed,
 }
 
 impl<'a> Scene<'a> {
@@ -601,20 +718,64 @@ impl<'a> Scene<'a> {
         let metric = request.parameters.map(|p| p.metric());
         let delta_u_unit = if metric == Some(proto::UncertaintyMetric::NeighborDOpt) { "" } else { " m" };
         let rewards = RewardScale::of(&response.candidates);
+        let (frame, area) = map_frame(options, crop_box(&grid, &poses, response));
+        let at = |p: &Pose| frame.px((p.x, p.y));
+        let edges = Edges::new(graph, &poses, &frame, &area);
+        let keyframe_px = {
+            let mut seen = std::collections::HashSet::new();
+            let dots = graph.keyframes.iter().filter_map(keyframe_pose).filter_map(|p| at(&p));
+            dots.filter(|&(x, y)| seen.insert(((x * 2.0).round() as i64, (y * 2.0).round() as i64))).collect()
+        };
+        let lighthouse_px: Vec<Option<Xy>> = request
+            .lighthouses
+            .iter()
+            .map(|l| {
+                let found: Vec<&Pose> = l.keyframe_ids.iter().filter_map(|id| poses.get(id)).collect();
+                let n = found.len() as f64;
+                frame.px((found.iter().map(|p| p.x).sum::<f64>() / n, found.iter().map(|p| p.y).sum::<f64>() / n))
+            })
+            .collect();
+        let target_px = target(response).and_then(|t| pose2d_point(t.representative_pose.as_ref())).and_then(|p| frame.px(p));
+        let robot_px = robot.and_then(|(_, p)| at(&p));
+        let (labels, labels_left_off) =
+            place_labels(&area, target_px, robot.zip(robot_px).map(|((id, _), px)| (id, px)), &request.lighthouses, &lighthouse_px);
         let legend = legend_rows(grid.occupied_threshold);
+        let mut legend_notes = Vec::new();
+        let (low, high) = rewards.map_or((None, None), |s| (Some(s.min), Some(s.max)));
+        legend_notes.push(format!("R from {} to {}", number(low, 2, ""), number(high, 2, "")));
+        if edges.loop_drawn < edges.loop_total {
+            legend_notes.push(format!(
+                "loop closures: {} of {} drawn",
+                fmt_number::count(edges.loop_drawn as u64),
+                fmt_number::count(edges.loop_total as u64)
+            ));
+            legend_notes.push("(overlapping or sampled evenly)".to_owned());
+        }
+        if labels_left_off > 0 {
+            let n = request.lighthouses.len();
+            legend_notes.push(format!(
+                "{} of {} lighthouse labels left off",
+                fmt_number::count(labels_left_off as u64),
+                fmt_number::count(n as u64)
+            ));
+            legend_notes.push("(no room; ids in the stars' tooltips)".to_owned());
+        }
         let numbers = number_lines(response, delta_u_unit);
-        let layout = Layout::new(options, extent_points(&grid, &poses, response), legend.len(), numbers.len());
+        let layout = Layout::new(frame, area, legend.len(), legend_notes.len(), numbers.len());
         Self {
             response,
             options,
-            graph,
             lighthouses: &request.lighthouses,
             grid,
-            poses,
             robot,
+            lighthouse_px,
             rewards,
             delta_u_unit,
+            edges,
+            keyframe_px,
+            labels,
             legend,
+            legend_notes,
             numbers,
             layout,
         }
@@ -625,24 +786,26 @@ impl<'a> Scene<'a> {
         target(self.response)
     }
 
-    /// Writes the whole document.
+    /// Writes the whole document: the grid, the graph, the marks, the A*
+    /// path over the target ring, the robot, then the labels on top.
     fn write(&self, out: &mut String) -> fmt::Result {
         self.write_header(out)?;
         self.write_map(out)?;
         self.write_edges(out)?;
         self.write_keyframes(out)?;
-        self.write_path(out)?;
         self.write_lighthouses(out)?;
         self.write_candidates(out)?;
         self.write_target(out)?;
+        self.write_path(out)?;
         self.write_robot(out)?;
+        self.write_labels(out)?;
         self.write_legend(out)?;
         self.write_numbers(out)?;
         out.write_str("</svg>\n")
     }
 
     fn write_header(&self, out: &mut String) -> fmt::Result {
-        let Layout { width, height, .. } = self.layout;
+        let Layout { width, height, area, .. } = self.layout;
         let title = self.options.title.as_deref().unwrap_or("Active loop closure decision");
         writeln!(out, r#"<?xml version="1.0" encoding="UTF-8" standalone="no"?>"#)?;
         writeln!(
@@ -656,7 +819,15 @@ impl<'a> Scene<'a> {
             let t = k as f64 / (RAMP.len() - 1) as f64;
             write!(out, r#"<stop offset="{t}" stop-color="{}"/>"#, ramp(t))?;
         }
-        writeln!(out, "</linearGradient></defs>")?;
+        out.write_str("</linearGradient>")?;
+        writeln!(
+            out,
+            r#"<clipPath id="map-area"><rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}"/></clipPath></defs>"#,
+            area.x0,
+            area.y0,
+            area.x1 - area.x0,
+            area.y1 - area.y0
+        )?;
         writeln!(out, r##"<rect width="100%" height="100%" fill="#fff"/>"##)?;
         if let Some(heading) = &self.options.title {
             writeln!(out, r#"<text class="heading" x="{MARGIN}" y="{:.1}">{}</text>"#, MARGIN + 18.0, Esc(heading))?;
@@ -664,11 +835,23 @@ impl<'a> Scene<'a> {
         Ok(())
     }
 
-    /// The grid, in cell units: the unknown background, then the free and
-    /// the occupied runs.
+    /// The grid, in cell units and clipped to the map area: the unknown
+    /// background, then the free and the occupied runs, and the area's
+    /// outline.
     fn write_map(&self, out: &mut String) -> fmt::Result {
         let g = &self.grid;
+        let a = &self.layout.area;
         let m = self.layout.frame.grid_matrix((g.origin.x, g.origin.y, g.origin.yaw), g.resolution);
+        // Unknown space beyond the grid is unknown too.
+        writeln!(
+            out,
+            r#"<rect class="unknown" x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}"/>"#,
+            a.x0,
+            a.y0,
+            a.x1 - a.x0,
+            a.y1 - a.y0
+        )?;
+        writeln!(out, r#"<g clip-path="url(#map-area)">"#)?;
         writeln!(out, r#"<g id="map" transform="matrix({} {} {} {} {} {})">"#, m[0], m[1], m[2], m[3], m[4], m[5])?;
         writeln!(out, r#"<rect class="unknown" width="{}" height="{}"/>"#, g.width, g.height)?;
         for (class, cell) in [("free", Cell::Free), ("occupied", Cell::Occupied)] {
@@ -676,75 +859,74 @@ impl<'a> Scene<'a> {
             write_runs(out, g, cell)?;
             writeln!(out, "</g>")?;
         }
+        writeln!(out, "</g></g>")?;
+        writeln!(
+            out,
+            r#"<rect class="map-frame" x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}"/>"#,
+            a.x0,
+            a.y0,
+            a.x1 - a.x0,
+            a.y1 - a.y0
+        )
+    }
+
+    /// The odometry edges as polylines; the loop closures, each short one
+    /// with a ring at its middle.
+    fn write_edges(&self, out: &mut String) -> fmt::Result {
+        let e = &self.edges;
+        write_group(out, "odometry-edges", "odometry", &e.odometry, |out, d| write!(out, r#"<path d="{d}"/>"#))?;
+        write!(
+            out,
+            r#"<g id="loop-closure-edges" class="loop-closure" data-drawn="{}" data-total="{}">"#,
+            e.loop_drawn, e.loop_total
+        )?;
+        if !e.loop_closures.is_empty() {
+            write!(out, r#"<path d="{}"/>"#, e.loop_closures)?;
+        }
+        if !e.short_rings.is_empty() {
+            write!(out, r#"<path class="loop-closure-ring" d="{}"/>"#, e.short_rings)?;
+        }
         writeln!(out, "</g>")
     }
 
-    /// The odometry and the loop-closure edges, one path per kind.
-    fn write_edges(&self, out: &mut String) -> fmt::Result {
-        let kinds = [
-            ("odometry-edges", "odometry", proto::EdgeKind::Odometry),
-            ("loop-closure-edges", "loop-closure", proto::EdgeKind::LoopClosure),
-        ];
-        for (id, class, kind) in kinds {
-            let d = self.edge_path(kind)?;
-            write_group(out, id, class, &d, |out, d| write!(out, r#"<path d="{d}"/>"#))?;
-        }
-        Ok(())
-    }
-
-    /// Path data of the edges of `kind`: an edge that starts where the
-    /// previous one ended continues its subpath.
-    fn edge_path(&self, kind: proto::EdgeKind) -> Result<String, fmt::Error> {
-        let frame = &self.layout.frame;
-        let at = |id: u64| self.poses.get(&id).and_then(|p| frame.px((p.x, p.y)));
-        let mut d = String::new();
-        let mut last = None;
-        for e in self.graph.edges.iter().filter(|e| e.kind == kind as i32) {
-            let (Some(from), Some(to)) = (at(e.from_id), at(e.to_id)) else { continue };
-            if last != Some(e.from_id) {
-                write!(d, "M{}", Px(from))?;
-            }
-            write!(d, "L{}", Px(to))?;
-            last = Some(e.to_id);
-        }
-        Ok(d)
-    }
-
-    /// A dot per keyframe.
+    /// A dot per keyframe (keyframes drawn on the same pixel share one).
     fn write_keyframes(&self, out: &mut String) -> fmt::Result {
         let mut d = String::new();
-        for p in self.graph.keyframes.iter().filter_map(keyframe_pose) {
-            if let Some(at) = self.layout.frame.px((p.x, p.y)) {
-                write!(d, "M{}h0", Px(at))?;
-            }
+        for &at in &self.keyframe_px {
+            write!(d, "M{}h0", Px(at))?;
         }
         write_group(out, "keyframes", "keyframe", &d, |out, d| write!(out, r#"<path d="{d}"/>"#))
     }
 
-    /// The A* path from the robot to τ*.
+    /// The A* path from the robot to τ*, over the target ring: a white
+    /// casing, the line, and a dot at each end.
     fn write_path(&self, out: &mut String) -> fmt::Result {
+        let at: Vec<Xy> = self.response.path.iter().filter_map(|p| self.layout.frame.px((p.x, p.y))).collect();
         let mut points = String::new();
-        for p in &self.response.path {
-            if let Some(at) = self.layout.frame.px((p.x, p.y)) {
-                write!(points, "{}{}", if points.is_empty() { "" } else { " " }, Px(at))?;
-            }
+        for &p in &at {
+            write!(points, "{}{}", if points.is_empty() { "" } else { " " }, Px(p))?;
         }
-        write_group(out, "path", "path-mark", &points, |out, p| write!(out, r#"<polyline points="{p}"/>"#))
+        write_group(out, "path", "path-mark", &points, |out, p| {
+            write!(out, r#"<polyline class="path-casing" points="{p}"/><polyline points="{p}"/>"#)?;
+            if let (Some(&(x0, y0)), Some(&(x1, y1))) = (at.first(), at.last()) {
+                write!(out, r#"<circle class="path-start" cx="{x0:.1}" cy="{y0:.1}" r="2.5"/>"#)?;
+                write!(out, r#"<circle class="path-end" cx="{x1:.1}" cy="{y1:.1}" r="3.5"/>"#)?;
+            }
+            Ok(())
+        })
     }
 
+    /// A star per lighthouse with its keyframes in the tooltip; the labels
+    /// come with [`Scene::write_labels`].
     fn write_lighthouses(&self, out: &mut String) -> fmt::Result {
         writeln!(out, r#"<g id="lighthouses">"#)?;
-        for l in self.lighthouses {
-            let found: Vec<&Pose> = l.keyframe_ids.iter().filter_map(|id| self.poses.get(id)).collect();
-            let n = found.len() as f64;
-            let mean = (found.iter().map(|p| p.x).sum::<f64>() / n, found.iter().map(|p| p.y).sum::<f64>() / n);
-            let Some(at) = self.layout.frame.px(mean) else { continue };
+        for (l, at) in self.lighthouses.iter().zip(&self.lighthouse_px) {
+            let Some(at) = *at else { continue };
             write!(out, r#"<g class="lighthouse" data-id="{}"><title>lighthouse L{}: keyframes "#, l.id, l.id)?;
             write_list(out, &l.keyframe_ids)?;
             out.write_str("</title>")?;
             Mark::Lighthouse.write(out, at)?;
-            // Upper right, clear of a target ring around the same spot.
-            writeln!(out, r#"<text class="label" x="{:.1}" y="{:.1}">L{}</text></g>"#, at.0 + 12.0, at.1 - 12.0, l.id)?;
+            writeln!(out, "</g>")?;
         }
         writeln!(out, "</g>")
     }
@@ -809,9 +991,6 @@ impl<'a> Scene<'a> {
         )?;
         if let Some(at) = pose2d_point(t.representative_pose.as_ref()).and_then(|p| self.layout.frame.px(p)) {
             Mark::Target(TARGET_RADIUS).write(out, at)?;
-            // Upper left: a lighthouse's label goes upper right.
-            let label = (at.0 - TARGET_RADIUS * 0.8, at.1 - TARGET_RADIUS * 0.8);
-            write!(out, r#"<text class="label end" x="{:.1}" y="{:.1}">τ*</text>"#, label.0, label.1)?;
         }
         writeln!(out, "</g>")
     }
@@ -821,7 +1000,23 @@ impl<'a> Scene<'a> {
         write!(out, r#"<g id="robot" data-id="{id}"><title>robot v_r: keyframe {id}</title>"#)?;
         if let Some(at) = self.layout.frame.px((pose.x, pose.y)) {
             Mark::Robot(pose.yaw).write(out, at)?;
-            write!(out, r#"<text class="label" x="{:.1}" y="{:.1}">robot</text>"#, at.0 + 10.0, at.1 + 16.0)?;
+        }
+        writeln!(out, "</g>")
+    }
+
+    /// The labels of τ*, the robot and the lighthouses, where
+    /// [`place_labels`] found room, each with its tooltip.
+    fn write_labels(&self, out: &mut String) -> fmt::Result {
+        writeln!(out, r#"<g id="labels">"#)?;
+        for l in &self.labels {
+            writeln!(
+                out,
+                r#"<text class="label" x="{:.1}" y="{:.1}"><title>{}</title>{}</text>"#,
+                l.at.x,
+                l.at.baseline,
+                Esc(&l.title),
+                Esc(&l.text)
+            )?;
         }
         writeln!(out, "</g>")
     }
@@ -836,16 +1031,19 @@ impl<'a> Scene<'a> {
             writeln!(out, r#"<text x="48" y="{:.1}">{}</text>"#, y + 4.5, Esc(label))?;
             y += LEGEND_ROW;
         }
-        // The reward ramp of the evaluated candidates, with its range.
-        let (low, high) = self.rewards.map_or((None, None), |s| (Some(s.min), Some(s.max)));
+        // The reward ramp of the evaluated candidates; its range is the
+        // first note.
         writeln!(
             out,
-            r#"<rect x="14" y="{:.1}" width="60" height="10" fill="url(#reward-ramp)" class="swatch"/><text x="82" y="{:.1}" class="note">colour, size: R from {} to {}</text>"#,
+            r#"<rect x="14" y="{:.1}" width="20" height="10" fill="url(#reward-ramp)" class="swatch"/><text x="48" y="{:.1}">colour, size: reward R</text>"#,
             y - 5.0,
-            y + 4.0,
-            number(low, 2, ""),
-            number(high, 2, "")
+            y + 4.5,
         )?;
+        y += LEGEND_ROW / 2.0 + NOTE_LINE * 0.6;
+        for note in &self.legend_notes {
+            writeln!(out, r#"<text class="note" x="14" y="{y:.1}">{}</text>"#, Esc(&fit(note, NOTE_CHARS)))?;
+            y += NOTE_LINE;
+        }
         writeln!(out, "</g>")
     }
 
@@ -857,9 +1055,11 @@ impl<'a> Scene<'a> {
         for line in &self.numbers {
             match line {
                 NumberLine::Heading(s) => {
-                    writeln!(out, r#"<text class="box-heading" x="12" y="{y:.1}">{}</text>"#, Esc(s))?
+                    writeln!(out, r#"<text class="box-heading" x="12" y="{y:.1}">{}</text>"#, Esc(&fit(s, HEADING_CHARS)))?
                 }
-                NumberLine::Note(s) => writeln!(out, r#"<text class="note" x="12" y="{y:.1}">{}</text>"#, Esc(s))?,
+                NumberLine::Note(s) => {
+                    writeln!(out, r#"<text class="note" x="12" y="{y:.1}">{}</text>"#, Esc(&fit(s, NOTE_CHARS)))?
+                }
                 NumberLine::Value(label, value) => writeln!(
                     out,
                     r#"<text x="12" y="{y:.1}">{}</text><text class="end" x="{:.1}" y="{y:.1}">{}</text>"#,
@@ -872,6 +1072,136 @@ impl<'a> Scene<'a> {
         }
         writeln!(out, "</g>")
     }
+}
+
+/// `s` cut to `max` characters, the last one `…` when cut.
+fn fit(s: &str, max: usize) -> String {
+    if s.chars().count() <= max {
+        return s.to_owned();
+    }
+    let mut out: String = s.chars().take(max.saturating_sub(1)).collect();
+    out.push('…');
+    out
+}
+
+/// The labels of τ* (`τ*`), the robot (`robot`) and the lighthouses
+/// (`L<id>`, by id), placed greedily in that order around their marks
+/// (see [`crate::labels`]) so that none overlaps another or a star, the
+/// robot or the ring; with the number of lighthouse labels left off.
+fn place_labels(
+    area: &LabelBox,
+    target: Option<Xy>,
+    robot: Option<(u64, Xy)>,
+    lighthouses: &[proto::Lighthouse],
+    lighthouse_px: &[Option<Xy>],
+) -> (Vec<Label>, usize) {
+    let mut placer = Placer::new(*area);
+    if let Some(at) = target {
+        placer.block(LabelBox::around(at, TARGET_RADIUS + 2.0));
+    }
+    if let Some((_, at)) = robot {
+        placer.block(LabelBox::around(at, 11.0));
+    }
+    for at in lighthouse_px.iter().flatten() {
+        placer.block(LabelBox::around(*at, 9.0));
+    }
+    let mut labels = Vec::new();
+    if let Some(at) = target {
+        if let Some(placed) = placer.place("τ*", at, TARGET_RADIUS + 3.0) {
+            labels.push(Label { text: "τ*".to_owned(), title: "target τ*".to_owned(), at: placed });
+        }
+    }
+    if let Some((id, at)) = robot {
+        if let Some(placed) = placer.place("robot", at, 12.0) {
+            labels.push(Label { text: "robot".to_owned(), title: format!("robot v_r: keyframe {id}"), at: placed });
+        }
+    }
+    let mut order: Vec<(u64, Xy)> =
+        lighthouses.iter().zip(lighthouse_px).filter_map(|(l, at)| Some((l.id, (*at)?))).collect();
+    order.sort_by_key(|&(id, _)| id);
+    let mut left_off = 0;
+    for (id, at) in order {
+        let text = format!("L{id}");
+        match placer.place(&text, at, 10.0) {
+            Some(placed) => labels.push(Label { text, title: format!("lighthouse L{id}"), at: placed }),
+            None => left_off += 1,
+        }
+    }
+    (labels, left_off)
+}
+
+/// The edges as drawn: odometry merged into polylines, loop closures
+/// deduplicated and, past a cap, sampled.
+struct Edges {
+    /// Path data of the odometry polylines.
+    odometry: String,
+    /// Path data of the drawn loop closures.
+    loop_closures: String,
+    /// Path data of the rings marking loop closures shorter than
+    /// [`SHORT_LOOP_CLOSURE_PX`].
+    short_rings: String,
+    /// Loop closures in the graph with both ends drawn.
+    loop_total: usize,
+    /// Loop closures drawn.
+    loop_drawn: usize,
+}
+
+impl Edges {
+    fn new(graph: &proto::PoseGraph, poses: &HashMap<u64, Pose>, frame: &Frame, area: &LabelBox) -> Self {
+        let at = |id: u64| poses.get(&id).and_then(|p| frame.px((p.x, p.y)));
+        // Odometry: an edge that starts where the previous one ended
+        // continues its polyline; a point within a pixel and a half of
+        // the last one written adds nothing visible and is left out.
+        let mut odometry = String::new();
+        let (mut last_id, mut last_px): (Option<u64>, Xy) = (None, (f64::NAN, f64::NAN));
+        for e in graph.edges.iter().filter(|e| e.kind == proto::EdgeKind::Odometry as i32) {
+            let (Some(from), Some(to)) = (at(e.from_id), at(e.to_id)) else { continue };
+            if last_id != Some(e.from_id) {
+                write!(odometry, "M{}", Px(from)).ok();
+                last_px = from;
+            }
+            if (to.0 - last_px.0).hypot(to.1 - last_px.1) >= ODOMETRY_STEP_PX {
+                write!(odometry, "L{}", Px(to)).ok();
+                last_px = to;
+            }
+            last_id = Some(e.to_id);
+        }
+        // Loop closures: one per pair of end pixels (3 px cells), then an
+        // even sample when more remain than the area can show.
+        let mut seen = std::collections::HashSet::new();
+        let q = |(x, y): Xy| ((x / 3.0).round() as i64, (y / 3.0).round() as i64);
+        let mut total = 0;
+        let mut segments = Vec::new();
+        for e in graph.edges.iter().filter(|e| e.kind == proto::EdgeKind::LoopClosure as i32) {
+            let (Some(from), Some(to)) = (at(e.from_id), at(e.to_id)) else { continue };
+            total += 1;
+            let (a, b) = (q(from), q(to));
+            if seen.insert(if a <= b { (a, b) } else { (b, a) }) {
+                segments.push((from, to));
+            }
+        }
+        let cap = loop_closure_cap(area);
+        let n = segments.len();
+        let drawn: Vec<(Xy, Xy)> =
+            if n <= cap { segments } else { (0..cap).map(|k| segments[k * n / cap]).collect() };
+        let (mut loop_closures, mut short_rings) = (String::new(), String::new());
+        for &(from, to) in &drawn {
+            write!(loop_closures, "M{}L{}", Px(from), Px(to)).ok();
+            if (to.0 - from.0).hypot(to.1 - from.1) < SHORT_LOOP_CLOSURE_PX {
+                let (x, y) = ((from.0 + to.0) / 2.0, (from.1 + to.1) / 2.0);
+                let r = LOOP_RING_RADIUS;
+                write!(short_rings, "M{}a{r},{r} 0 1,0 {},0a{r},{r} 0 1,0 {},0", Px((x + r, y)), -2.0 * r, 2.0 * r).ok();
+            }
+        }
+        Self { odometry, loop_closures, short_rings, loop_total: total, loop_drawn: drawn.len() }
+    }
+}
+
+/// How many loop closures a map area can show: one per
+/// [`LOOP_CLOSURE_AREA_PX`] square pixels, 100 to 20,000.
+fn loop_closure_cap(area: &LabelBox) -> usize {
+    let px = (area.x1 - area.x0) * (area.y1 - area.y0);
+    ((px / LOOP_CLOSURE_AREA_PX) as usize).clamp(100, 20_000)
 }
 
 /// `data-x` and `data-y` of a candidate's representative pose, metres, when
@@ -959,6 +1289,50 @@ mod tests {
         assert_eq!(ramp(0.0), "#fed976");
         assert_eq!(ramp(1.0), "#bd0026");
         assert_eq!(ramp(f64::NAN), "#fed976");
+    }
+
+    #[test]
+    fn panel_numbers_carry_their_unit_and_notes_are_cut() {
+        assert_eq!(number(Some(1e18), 3, " m"), "1.00e18 m");
+        assert_eq!(number(Some(1234.5), 1, " ms"), "1,234.5 ms");
+        assert_eq!(number(None, 3, " m"), "—");
+        assert_eq!(number(Some(f64::NAN), 3, " m"), "—");
+        assert_eq!(fit("abcdef", 4), "abc…");
+        assert_eq!(fit("abc", 4), "abc");
+    }
+
+    #[test]
+    fn the_crop_holds_the_known_cells_and_the_keyframes() {
+        // 100 × 100 cells of 1 m, unknown but for a free block at columns
+        // 10..20 of rows 30..35; a keyframe far right at (90, 50).
+        let mut data = vec![255u8; 100 * 100];
+        for j in 30..35 {
+            for i in 10..20 {
+                data[j * 100 + i] = 0;
+            }
+        }
+        let map = proto::OccupancyGrid { resolution: 1.0, origin: None, width: 100, height: 100, data };
+        let grid = Grid::new(&map, 65).unwrap();
+        assert_eq!(grid.known_cells(), Some((10, 30, 20, 35)));
+        let poses = HashMap::from([(1, Pose { x: 90.0, y: 50.0, yaw: 0.0 })]);
+        let response = proto::ComputeTargetResponse::default();
+        let ((x0, y0), (x1, y1)) = crop_box(&grid, &poses, &response);
+        assert_eq!((x0, x1), (10.0, 90.0));
+        // 20 m high, grown about its centre to 40 cells.
+        assert_eq!((y0, y1), (20.0, 60.0));
+        // Nothing known and no point: the whole grid.
+        let empty = proto::OccupancyGrid { data: vec![255; 100 * 100], ..map.clone() };
+        let grid = Grid::new(&empty, 65).unwrap();
+        assert_eq!(grid.known_cells(), None);
+        assert_eq!(crop_box(&grid, &HashMap::new(), &response), ((0.0, 0.0), (100.0, 100.0)));
+    }
+
+    #[test]
+    fn the_loop_closure_cap_grows_with_the_area() {
+        let area = |w: f64, h: f64| LabelBox { x0: 0.0, y0: 0.0, x1: w, y1: h };
+        assert_eq!(loop_closure_cap(&area(1200.0, 800.0)), 2400);
+        assert_eq!(loop_closure_cap(&area(10.0, 10.0)), 100);
+        assert_eq!(loop_closure_cap(&area(1e6, 1e6)), 20_000);
     }
 
     #[test]

@@ -4,13 +4,18 @@
 //! NEIGHBOR_D_OPT).
 
 use alc_wire::{self as proto, candidate::Source, compute_target_response::Outcome};
+use crate::fmt_number;
 use std::fmt::Write;
 
 /// How many candidates a table lists unless asked for all.
 pub const TOP: usize = 10;
 
 fn opt(v: Option<f64>, decimals: usize) -> String {
-    v.map_or_else(|| "-".into(), |v| format!("{v:.decimals$}"))
+    fmt_number::optional(v, decimals, "-")
+}
+
+fn num(v: f64, decimals: usize) -> String {
+    fmt_number::number(v, decimals)
 }
 
 fn source(c: &proto::Candidate) -> String {
@@ -48,15 +53,15 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
             let p = t.representative_pose.unwrap_or_default();
             let _ = writeln!(
                 out,
-                "target: candidate {} ({}), keyframe {} at x {:.2} m, y {:.2} m",
+                "target: candidate {} ({}), keyframe {} at x {} m, y {} m",
                 t.index,
                 source(t),
                 t.representative_keyframe_id,
-                p.x,
-                p.y
+                num(p.x, 2),
+                num(p.y, 2)
             );
             let _ = writeln!(out, "  l_M   map distance (A*)        {} m", opt(t.map_distance, 2));
-            let _ = writeln!(out, "  l_G   graph distance           {:.2} m", t.graph_distance);
+            let _ = writeln!(out, "  l_G   graph distance           {} m", num(t.graph_distance, 2));
             let _ = writeln!(out, "  P_LC  loop closure probability {}", opt(t.loop_closure_probability, 3));
             let _ = writeln!(out, "  ΔU    uncertainty reduction    {}", opt(t.uncertainty_reduction, 3));
             let _ = writeln!(out, "  R     reward                   {}", opt(t.reward, 3));
@@ -95,16 +100,16 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
         for c in &order[..shown] {
             let _ = writeln!(
                 out,
-                "{:>5}  {:<20} {:>9} {:>9} {:>9.2} {:>6} {:>8} {:>8} {:>8.3}  {}",
+                "{:>5}  {:<20} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>8}  {}",
                 c.index,
                 source(c),
                 c.representative_keyframe_id,
                 opt(c.map_distance, 2),
-                c.graph_distance,
+                num(c.graph_distance, 2),
                 opt(c.loop_closure_probability, 3),
                 opt(c.uncertainty_reduction, 3),
                 opt(c.reward, 3),
-                c.reward_upper_bound,
+                num(c.reward_upper_bound, 3),
                 status(c)
             );
         }
@@ -115,12 +120,12 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
     if let Some(s) = &r.statistics {
         let _ = writeln!(
             out,
-            "\nwork: {} A* searches, {} cells expanded, {} walked on straight lines; planning {:.2} ms (search {:.2} ms)",
-            s.astar_calls,
-            s.cells_expanded,
-            s.cells_line_checked,
-            s.compute_seconds * 1e3,
-            s.search_seconds * 1e3
+            "\nwork: {} A* searches, {} cells expanded, {} walked on straight lines; planning {} ms (search {} ms)",
+            fmt_number::count(u64::from(s.astar_calls)),
+            fmt_number::count(s.cells_expanded),
+            fmt_number::count(s.cells_line_checked),
+            num(s.compute_seconds * 1e3, 2),
+            num(s.search_seconds * 1e3, 2)
         );
     }
     if !r.disconnected_keyframe_ids.is_empty() || !r.disconnected_lighthouse_ids.is_empty() {
@@ -137,10 +142,10 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
 /// The trigger decision, then the plan behind it as [`target`] prints it.
 pub fn trigger(r: &proto::ShouldTriggerResponse, all: bool) -> String {
     let mut out = format!(
-        "trigger: {}  (ΔU {} vs threshold {:.3})\n\n",
+        "trigger: {}  (ΔU {} vs threshold {})\n\n",
         if r.trigger { "YES, go to the target now" } else { "no, keep exploring" },
         opt(r.uncertainty_reduction, 3),
-        r.threshold
+        num(r.threshold, 3)
     );
     if let Some(plan) = &r.plan {
         out.push_str(&target(plan, all));

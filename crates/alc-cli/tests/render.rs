@@ -2,13 +2,15 @@
 //! scenarios, its size on a large map, and its robustness to bad input.
 
 use alc_wire::{self as proto, compute_target_response::Outcome};
-use alc_cli::render::{RenderError, RenderOptions, render_svg};
+use alc_cli::labels::{LabelBox, label_box};
+use alc_cli::fmt_number::MAX_NUMBER_CHARS;
+use alc_cli::render::{CROP_PAD, LOOP_CLOSURE_AREA_PX, RenderError, RenderOptions, render_svg};
 use proptest::prelude::*;
 use roxmltree::{Document, Node};
 use std::path::Path;
 
 /// Every id the module documents.
-const IDS: [&str; 11] = [
+const IDS: [&str; 12] = [
     "map",
     "odometry-edges",
     "loop-closure-edges",
@@ -18,6 +20,7 @@ const IDS: [&str; 11] = [
     "candidates",
     "target",
     "robot",
+    "labels",
     "legend",
     "key-numbers",
 ];
@@ -34,7 +37,36 @@ fn plan(request: &proto::ComputeTargetRequest) -> proto::ComputeTargetResponse {
 fn keep(name: &str, svg: &str) {
     if let Some(dir) = std::env::var_os("ALC_RENDER_DIR") {
         std::fs::write(Path::new(&dir).join(name), svg).expect("write the SVG");
+        let png = alc_cli::png::Rasterizer::with_system_fonts().png(svg).expect("a PNG");
+        std::fs::write(Path::new(&dir).join(name).with_extension("png"), png).expect("write the PNG");
     }
+}
+
+/// The map area: the rectangle of the `map-area` clip path.
+fn map_area(doc: &Document) -> LabelBox {
+    let clip = by_id(doc, "map-area").expect("a map-area clip path");
+    let rect = clip.first_element_child().expect("a rect");
+    let (x, y) = (number(&rect, "x"), number(&rect, "y"));
+    LabelBox { x0: x, y0: y, x1: x + number(&rect, "width"), y1: y + number(&rect, "height") }
+}
+
+/// Whether `p` lies in `area` at least `inset` pixels from its edges.
+fn inside(area: &LabelBox, p: (f64, f64), inset: f64) -> bool {
+    p.0 >= area.x0 + inset && p.0 <= area.x1 - inset && p.1 >= area.y0 + inset && p.1 <= area.y1 - inset
+}
+
+/// The boxes of the texts in the `labels` group, with their texts.
+fn label_boxes(doc: &Document) -> Vec<(String, LabelBox)> {
+    let group = by_id(doc, "labels").unwrap();
+    group
+        .children()
+        .filter(|n| n.has_tag_name("text"))
+        .map(|t| {
+            let text: String = t.children().filter(|n| n.is_text()).filter_map(|n| n.text()).collect();
+            let b = label_box(&text, number(&t, "x"), number(&t, "y"));
+            (text, b)
+        })
+        .collect()
 }
 
 /// Parses `svg`, checks it is an SVG document with every documented id, and
@@ -232,11 +264,230 @@ fn warehouse_picture_stays_small() {
     assert_eq!(by_id(&doc, "loop-closure-edges").unwrap().has_children(), loop_closures > 0);
     let lighthouses = by_id(&doc, "lighthouses").unwrap().children().filter(|n| has_class(n, "lighthouse")).count();
     assert_eq!(lighthouses, request.lighthouses.len());
-    // The longer side of the map area is the requested 1200 px.
-    let [a, ..] = map_matrix(&doc);
-    let map = request.map.as_ref().unwrap();
-    let longest = f64::from(map.width.max(map.height)) * a;
+    // The longer side of the map area is the requested 1200 px, and it
+    // holds every keyframe, candidate and path point away from its edges.
+    let area = map_area(&doc);
+    let longest = (area.x1 - area.x0).max(area.y1 - area.y0);
     assert!((longest - 1200.0).abs() < 1.0, "longest side {longest} px");
+    let map = request.map.as_ref().unwrap();
+    for k in &graph.keyframes {
+        let Some(proto::keyframe::Pose::Planar(p)) = k.pose else { panic!("planar") };
+        assert!(inside(&area, to_px(&doc, map, (p.x, p.y)), CROP_PAD - 0.5), "keyframe {} is cut", k.id);
+    }
+    for c in &response.candidates {
+        let p = c.representative_pose.unwrap();
+        assert!(inside(&area, to_px(&doc, map, (p.x, p.y)), CROP_PAD - 0.5), "candidate {} is cut", c.index);
+    }
+    for p in &response.path {
+        assert!(inside(&area, to_px(&doc, map, (p.x, p.y)), CROP_PAD - 0.5), "path point {p:?} is cut");
+    }
+}
+
+/// A small run in a big, mostly unknown map: the picture shows the run
+/// and the known cells, not the unknown rest.
+#[test]
+fn sparse_map_is_cropped() {
+    let mut request = alc_scenarios::fig1_loop();
+    // The 20 m × 12 m fig1 grid (0.1 m cells) in the corner of a 200 m ×
+    // 200 m unknown one.
+    let small = request.map.take().unwrap();
+    let n = 2000u32;
+    let mut data = vec![255u8; (n * n) as usize];
+    for j in 0..small.height as usize {
+        let row = &small.data[j * small.width as usize..(j + 1) * small.width as usize];
+        data[j * n as usize..j * n as usize + row.len()].copy_from_slice(row);
+    }
+    let big = proto::OccupancyGrid { width: n, height: n, data, ..small.clone() };
+    request.map = Some(small);
+    let response = plan(&request);
+    request.map = Some(big);
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    keep("sparse.svg", &svg);
+    let doc = parse(&svg);
+    let area = map_area(&doc);
+    let map = request.map.as_ref().unwrap();
+    // The known 20 m × 12 m fill the area but for the padding: at least
+    // 95 % of its width.
+    let (left, right) = (to_px(&doc, map, (0.0, 0.0)), to_px(&doc, map, (20.0, 12.0)));
+    let shown = (right.0 - left.0) / (area.x1 - area.x0 - 2.0 * CROP_PAD);
+    assert!(shown > 0.95, "the known cells take {shown} of the width");
+    assert!((area.x1 - area.x0 - 1200.0).abs() < 1.0);
+    assert!(inside(&area, left, CROP_PAD - 0.5) && inside(&area, right, CROP_PAD - 0.5));
+    // Before the crop the grid's 200 m took the 1200 px: 6 px per metre.
+    let [a, ..] = map_matrix(&doc);
+    assert!(a / map.resolution > 50.0, "{} px per metre", a / map.resolution);
+}
+
+#[test]
+fn the_path_is_drawn_over_the_target_ring() {
+    let request = alc_scenarios::fig1_loop();
+    let response = plan(&request);
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    let doc = parse(&svg);
+    let order = |id: &str| doc.descendants().position(|n| n.attribute("id") == Some(id)).unwrap();
+    assert!(order("path") > order("target") && order("target") > order("candidates"));
+    assert!(order("labels") > order("path") && order("labels") > order("robot"));
+    let ring = by_id(&doc, "target").unwrap().descendants().find(|n| has_class(n, "target-mark")).unwrap();
+    let end = by_id(&doc, "path").unwrap().descendants().find(|n| has_class(n, "path-end")).expect("a path end");
+    assert_near((number(&end, "cx"), number(&end, "cy")), (number(&ring, "cx"), number(&ring, "cy")), "the path end");
+    assert_eq!(ring.attribute("class"), Some("target-mark"));
+    assert!(svg.contains(".target-mark{fill:none"), "the ring is hollow");
+}
+
+/// Forty lighthouses on the few keyframes of one corner: labels never
+/// overlap, those without room are left off and counted, every star keeps
+/// its tooltip.
+#[test]
+fn crowded_lighthouse_labels_do_not_overlap() {
+    let mut request = alc_scenarios::fig1_loop();
+    let graph = request.graph.as_ref().unwrap();
+    let ids: Vec<u64> = graph.keyframes.iter().map(|k| k.id).take(6).collect();
+    request.lighthouses =
+        (0..40u64).map(|k| proto::Lighthouse { id: 1000 + k, keyframe_ids: vec![ids[k as usize % 6], ids[(k as usize / 6) % 6]] }).collect();
+    let response = plan(&request);
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    keep("lighthouses.svg", &svg);
+    let doc = parse(&svg);
+    let labels = label_boxes(&doc);
+    let area = map_area(&doc);
+    for (i, (text, a)) in labels.iter().enumerate() {
+        assert!(a.x0 >= area.x0 && a.x1 <= area.x1 && a.y0 >= area.y0 && a.y1 <= area.y1, "{text} leaves the map");
+        for (other, b) in &labels[i + 1..] {
+            assert!(!a.overlaps(b), "{text} {a:?} overlaps {other} {b:?}");
+        }
+    }
+    let lighthouse_labels = labels.iter().filter(|(t, _)| t.starts_with('L')).count();
+    assert!(lighthouse_labels >= 3 && lighthouse_labels < 40, "{lighthouse_labels} lighthouse labels");
+    assert!(labels.iter().any(|(t, _)| t == "τ*") && labels.iter().any(|(t, _)| t == "robot"));
+    let legend = text_of(by_id(&doc, "legend").unwrap());
+    assert!(legend.contains(&format!("{} of 40 lighthouse labels left off", 40 - lighthouse_labels)), "{legend}");
+    let stars: Vec<_> = by_id(&doc, "lighthouses").unwrap().children().filter(|n| has_class(n, "lighthouse")).collect();
+    assert_eq!(stars.len(), 40);
+    for star in stars {
+        let id = number(&star, "data-id");
+        assert!(text_of(star).contains(&format!("lighthouse L{id}")));
+    }
+}
+
+/// 10,000 loop closures: at most the cap drawn, said in the legend; a loop
+/// closure a pixel long gets its ring.
+#[test]
+fn dense_loop_closures_are_thinned() {
+    let mut request = alc_scenarios::fig1_loop();
+    let graph = request.graph.as_mut().unwrap();
+    let n = graph.keyframes.len() as u64;
+    let first = graph.keyframes[0].id;
+    let mut state = 12345u64;
+    for _ in 0..10_000 {
+        state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        let (a, b) = ((state >> 20) % n, (state >> 40) % n);
+        graph.edges.push(proto::Edge { from_id: first + a, to_id: first + b, kind: proto::EdgeKind::LoopClosure as i32, ..Default::default() });
+    }
+    let svg = render_svg(&request, &Default::default(), &RenderOptions::default()).expect("rendered");
+    keep("loop-closures.svg", &svg);
+    let doc = parse(&svg);
+    let group = by_id(&doc, "loop-closure-edges").unwrap();
+    let (drawn, total) = (number(&group, "data-drawn") as usize, number(&group, "data-total") as usize);
+    let area = map_area(&doc);
+    let cap = ((area.x1 - area.x0) * (area.y1 - area.y0) / LOOP_CLOSURE_AREA_PX) as usize;
+    assert_eq!(total, 10_000);
+    assert!(drawn <= cap && drawn > cap / 2, "{drawn} drawn, cap {cap}");
+    let lines = group.children().find(|n| n.has_tag_name("path") && n.attribute("class").is_none()).unwrap();
+    assert_eq!(lines.attribute("d").unwrap().matches('M').count(), drawn);
+    let legend = text_of(by_id(&doc, "legend").unwrap());
+    assert!(legend.contains(&format!("loop closures: {} of 10,000 drawn", group_digits(drawn))), "{legend}");
+    assert!(svg.len() < 1_000_000, "{} bytes", svg.len());
+
+    // One loop closure of length zero: drawn, and ringed.
+    let mut request = alc_scenarios::fig1_loop();
+    let graph = request.graph.as_mut().unwrap();
+    graph.edges.push(proto::Edge { from_id: first + 3, to_id: first + 3, kind: proto::EdgeKind::LoopClosure as i32, ..Default::default() });
+    let svg = render_svg(&request, &Default::default(), &RenderOptions::default()).expect("rendered");
+    let doc = parse(&svg);
+    let group = by_id(&doc, "loop-closure-edges").unwrap();
+    assert_eq!(number(&group, "data-drawn"), 1.0);
+    let ring = group.children().find(|n| has_class(n, "loop-closure-ring")).expect("a ring");
+    assert_eq!(ring.attribute("d").unwrap().matches('M').count(), 1);
+}
+
+fn group_digits(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (k, ch) in s.chars().enumerate() {
+        if k > 0 && (s.len() - k) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}
+
+/// Neighbor D-opt sized numbers (1e18) and the largest counts stay short.
+#[test]
+fn huge_numbers_fit_the_panel() {
+    let mut request = alc_scenarios::fig1_loop();
+    request.parameters =
+        Some(proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt as i32, ..Default::default() });
+    let mut response = plan(&alc_scenarios::fig1_loop());
+    let Some(Outcome::Target(t)) = &mut response.outcome else { panic!("a target") };
+    t.uncertainty_reduction = Some(1.234e18);
+    t.reward = Some(-9.87e21);
+    t.graph_distance = 123_456.789;
+    t.map_distance = Some(4.5e-7);
+    response.statistics = Some(proto::PlanningStatistics {
+        candidate_count: u32::MAX,
+        astar_calls: 1_234_567,
+        cells_expanded: u64::MAX,
+        compute_seconds: 12_345.0,
+        ..Default::default()
+    });
+    let svg = render_svg(&request, &response, &RenderOptions::default()).expect("rendered");
+    keep("huge-numbers.svg", &svg);
+    let doc = parse(&svg);
+    let numbers = by_id(&doc, "key-numbers").unwrap();
+    let values: Vec<String> = numbers.descendants().filter(|n| has_class(n, "end")).map(text_of).collect();
+    assert!(values.len() >= 10);
+    for v in &values {
+        assert!(v.chars().count() <= MAX_NUMBER_CHARS + 3, "{v:?} is too long");
+    }
+    let all = values.join(" | ");
+    for expected in ["1.23e18", "-9.87e21", "123,456.79 m", "4.50e-7 m", "4.29e9", "1,234,567", "1.84e19", "1.23e7 ms"] {
+        assert!(all.contains(expected), "no {expected} in {all}");
+    }
+}
+
+/// The PNG of a decision: a PNG file of the SVG's size with a picture in
+/// it.
+#[test]
+fn png_of_a_decision() {
+    let request = alc_scenarios::fig1_loop();
+    let response = plan(&request);
+    let svg = render_svg(&request, &response, &RenderOptions { max_side_px: 600, title: Some("fig1".into()) }).unwrap();
+    let rasterizer = alc_cli::png::Rasterizer::with_system_fonts();
+    let png = rasterizer.png(&svg).expect("a PNG");
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(png.len() > 5_000, "{} bytes", png.len());
+    let image = image::load_from_memory_with_format(&png, image::ImageFormat::Png).expect("decodes").to_rgba8();
+    let doc = parse(&svg);
+    let root = doc.root_element();
+    assert_eq!(f64::from(image.width()), number(&root, "width"));
+    assert_eq!(f64::from(image.height()), number(&root, "height"));
+    let colours: std::collections::HashSet<[u8; 4]> = image.pixels().map(|p| p.0).collect();
+    assert!(colours.len() > 20, "{} colours", colours.len());
+    // The target ring's pink is painted where the ring is.
+    let ring = by_id(&doc, "target").unwrap().descendants().find(|n| has_class(n, "target-mark")).unwrap();
+    let (cx, cy, r) = (number(&ring, "cx"), number(&ring, "cy"), number(&ring, "r"));
+    let pink = (0..64).any(|k| {
+        let a = f64::from(k) / 64.0 * std::f64::consts::TAU;
+        let p = image.get_pixel((cx + r * a.cos()).round() as u32, (cy + r * a.sin()).round() as u32).0;
+        p[0] > 200 && p[1] < 100 && p[2] > 100
+    });
+    assert!(pink, "no pink on the target ring");
+    if rasterizer.font_count() > 0 {
+        // Text is drawn: the heading's row has dark pixels left of the map.
+        let dark = (0..200).any(|x| (20..50).any(|y| image.get_pixel(x, y).0[0] < 80));
+        assert!(dark, "no heading text");
+    }
 }
 
 /// A 2000 × 2000 grid of rooms: runs merged across rows keep it small.
