@@ -2,7 +2,9 @@
 //!
 //! Each label is tried at a few positions around its anchor (upper right
 //! first, then right, lower right, upper left, left, lower left, above,
-//! below); the first position whose box stays inside the map area and
+//! below; next to the mark, then one label height further out, clear of
+//! a larger mark on the same spot such as the target ring); the first
+//! position whose box stays inside the map area and
 //! overlaps neither a label placed before nor an obstacle (a mark that
 //! must stay readable: a lighthouse star, the robot, the target ring) is
 //! taken. A label with no free position is left off; the caller keeps its
@@ -117,7 +119,7 @@ impl Placer {
     }
 
     /// Places `text` next to the mark at `anchor` whose half-size is `gap`:
-    /// the first free position of the eight, which is then taken; `None`
+    /// the first free position of the sixteen, which is then taken; `None`
     /// when none is free.
     pub fn place(&mut self, text: &str, anchor: (f64, f64), gap: f64) -> Option<Placed> {
         if !(anchor.0.is_finite() && anchor.1.is_finite()) {
@@ -126,23 +128,26 @@ impl Placer {
         let probe = label_box(text, 0.0, 0.0);
         let (w, h) = (probe.x1 - probe.x0, probe.y1 - probe.y0);
         let (x, y) = anchor;
-        // Top-left corners of the box, in order of preference.
-        let corners = [
-            (x + gap, y - gap - h),
-            (x + gap + 2.0, y - h / 2.0),
-            (x + gap, y + gap),
-            (x - gap - w, y - gap - h),
-            (x - gap - 2.0 - w, y - h / 2.0),
-            (x - gap - w, y + gap),
-            (x - w / 2.0, y - gap - 2.0 - h),
-            (x - w / 2.0, y + gap + 2.0),
-        ];
-        for (x0, y0) in corners {
-            let placed = Placed { x: x0 + 1.0, baseline: y0 + LABEL_BASELINE_PX };
-            let b = label_box(text, placed.x, placed.baseline);
-            if self.is_free(&b) {
-                self.block(b);
-                return Some(placed);
+        // Top-left corners of the box, in order of preference: next to the
+        // mark, then one label height further out.
+        for gap in [gap, gap + LABEL_HEIGHT_PX] {
+            let corners = [
+                (x + gap, y - gap - h),
+                (x + gap + 2.0, y - h / 2.0),
+                (x + gap, y + gap),
+                (x - gap - w, y - gap - h),
+                (x - gap - 2.0 - w, y - h / 2.0),
+                (x - gap - w, y + gap),
+                (x - w / 2.0, y - gap - 2.0 - h),
+                (x - w / 2.0, y + gap + 2.0),
+            ];
+            for (x0, y0) in corners {
+                let placed = Placed { x: x0 + 1.0, baseline: y0 + LABEL_BASELINE_PX };
+                let b = label_box(text, placed.x, placed.baseline);
+                if self.is_free(&b) {
+                    self.block(b);
+                    return Some(placed);
+                }
             }
         }
         None
@@ -199,5 +204,11 @@ mod tests {
         let b = label_box("L2", placed.x, placed.baseline);
         assert!(!b.overlaps(&LabelBox { x0: 100.0, y0: 50.0, x1: 160.0, y1: 95.0 }));
         assert_eq!(p.place("x", (f64::NAN, 1.0), 5.0), None);
+        // A mark under a larger one (a star under the target ring): the
+        // label goes one ring further out.
+        let ring = LabelBox::around((300.0, 200.0), 14.0);
+        p.block(ring);
+        let placed = p.place("L4", (300.0, 200.0), 10.0).expect("room further out");
+        assert!(!label_box("L4", placed.x, placed.baseline).overlaps(&ring));
     }
 }

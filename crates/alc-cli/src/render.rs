@@ -16,9 +16,11 @@
 //!   green lines, those drawn shorter than [`SHORT_LOOP_CLOSURE_PX`] with a
 //!   green ring at their middle so that they show at any length, keyframes
 //!   as dots (a 3D pose is drawn at its `x`, `y`). Loop closures with the
-//!   same end pixels (3 px cells) are drawn once, and past one per
-//!   [`LOOP_CLOSURE_AREA_PX`] square pixels of the map area an even sample
-//!   of them is drawn; the legend then says how many of how many;
+//!   same end pixels (3 px cells) are drawn once. Loop closures may cover
+//!   at most [`LOOP_INK_FRACTION`] of the map area: past that they are
+//!   drawn thin and translucent, and past that again an even sample of
+//!   them ([`thin_loop_closures`]); the legend then says how many of how
+//!   many;
 //! * the lighthouses as yellow stars, at the mean position of their
 //!   keyframes, labelled `L<id>`;
 //! * every candidate τ at its representative pose: evaluated candidates as
@@ -57,8 +59,8 @@
 //! | id                   | contents |
 //! |----------------------|----------|
 //! | `map`                | the grid, in cell units under a `matrix` transform (inside a group clipped to the `map-area` clip path, the map area's rectangle): `rect.unknown` (the whole grid), `g.free` and `g.occupied` with one `<rect>` per merged run |
+//! | `loop-closure-edges` | class `loop-closure`, or `loop-closure-dense` when drawn thin: one `<path>` with every loop closure drawn, and a `path.loop-closure-ring` with the rings of the short ones; `data-drawn` and `data-total` count them |
 //! | `odometry-edges`     | one `<path>` with every odometry polyline |
-//! | `loop-closure-edges` | one `<path>` with every loop closure drawn, and a `path.loop-closure-ring` with the rings of the short ones; `data-drawn` and `data-total` count them |
 //! | `keyframes`          | one `<path>` with a dot per keyframe |
 //! | `lighthouses`        | a `g.lighthouse` per drawn lighthouse, with `data-id` and its keyframes in the tooltip |
 //! | `candidates`         | a `g.candidate` per response candidate, in order, with a second class `evaluated`, `pruned`, `unreachable` or `unspecified`, and `data-index`, `data-x`, `data-y` (map frame, metres) |
@@ -201,9 +203,14 @@ const ODOMETRY_STEP_PX: f64 = 1.5;
 pub const SHORT_LOOP_CLOSURE_PX: f64 = 12.0;
 /// Radius of that ring, pixels.
 const LOOP_RING_RADIUS: f64 = 4.5;
-/// At most one loop closure is drawn per this many square pixels of the
-/// map area (see [`loop_closure_cap`]).
-pub const LOOP_CLOSURE_AREA_PX: f64 = 400.0;
+/// The loop closures drawn cover at most this part of the map area (the
+/// sum of their lengths times their width; see [`thin_loop_closures`]).
+pub const LOOP_INK_FRACTION: f64 = 0.2;
+/// Width of a loop closure, pixels (the stylesheet's `.loop-closure`).
+const LOOP_WIDTH: f64 = 2.2;
+/// Width of a loop closure when they are dense, pixels
+/// (`.loop-closure-dense`).
+pub const LOOP_DENSE_WIDTH: f64 = 1.0;
 /// Gap between the legend and the key-number box, pixels.
 const BOX_GAP: f64 = 16.0;
 /// Height of a box's heading, pixels.
@@ -237,7 +244,9 @@ text{font-family:'DejaVu Sans',Arial,sans-serif;font-size:13px;fill:#222}
 .swatch{stroke:#777;stroke-width:0.5}
 .odometry{fill:none;stroke:#2c7fd0;stroke-width:1.4;stroke-linejoin:round;stroke-linecap:round}
 .loop-closure{fill:none;stroke:#0f9d3a;stroke-width:2.2;stroke-linecap:round;stroke-opacity:0.9}
+.loop-closure-dense{fill:none;stroke:#0f9d3a;stroke-width:1;stroke-linecap:round;stroke-opacity:0.45}
 .loop-closure-ring{fill:none;stroke:#0f9d3a;stroke-width:1.8}
+.loop-closure-dense .loop-closure-ring{stroke-width:1}
 .map-frame{fill:none;stroke:#999;stroke-width:1}
 .keyframe{fill:none;stroke:#0b2a4a;stroke-width:2.6;stroke-linecap:round}
 .lighthouse-mark{fill:#ffd92f;stroke:#333;stroke-width:1}
@@ -749,7 +758,17 @@ impl<'a> Scene<'a> {
                 fmt_number::count(edges.loop_drawn as u64),
                 fmt_number::count(edges.loop_total as u64)
             ));
-            legend_notes.push("(overlapping or sampled evenly)".to_owned());
+            legend_notes.push(
+                if edges.loop_drawn < edges.loop_distinct {
+                    "(an even sample; overlapping ones merged)"
+                } else {
+                    "(the others overlap ones drawn)"
+                }
+                .to_owned(),
+            );
+        }
+        if edges.loop_dense {
+            legend_notes.push("loop closures thin: too dense for full width".to_owned());
         }
         if labels_left_off > 0 {
             let n = request.lighthouses.len();
@@ -870,15 +889,16 @@ impl<'a> Scene<'a> {
         )
     }
 
-    /// The odometry edges as polylines; the loop closures, each short one
-    /// with a ring at its middle.
+    /// The loop closures, each short one with a ring at its middle; over
+    /// them the odometry edges as polylines.
     fn write_edges(&self, out: &mut String) -> fmt::Result {
         let e = &self.edges;
-        write_group(out, "odometry-edges", "odometry", &e.odometry, |out, d| write!(out, r#"<path d="{d}"/>"#))?;
         write!(
             out,
-            r#"<g id="loop-closure-edges" class="loop-closure" data-drawn="{}" data-total="{}">"#,
-            e.loop_drawn, e.loop_total
+            r#"<g id="loop-closure-edges" class="{}" data-drawn="{}" data-total="{}">"#,
+            if e.loop_dense { "loop-closure-dense" } else { "loop-closure" },
+            e.loop_drawn,
+            e.loop_total
         )?;
         if !e.loop_closures.is_empty() {
             write!(out, r#"<path d="{}"/>"#, e.loop_closures)?;
@@ -886,7 +906,9 @@ impl<'a> Scene<'a> {
         if !e.short_rings.is_empty() {
             write!(out, r#"<path class="loop-closure-ring" d="{}"/>"#, e.short_rings)?;
         }
-        writeln!(out, "</g>")
+        writeln!(out, "</g>")?;
+        // The run over its loop closures, so that dense ones do not hide it.
+        write_group(out, "odometry-edges", "odometry", &e.odometry, |out, d| write!(out, r#"<path d="{d}"/>"#))
     }
 
     /// A dot per keyframe (keyframes drawn on the same pixel share one).
@@ -1131,7 +1153,7 @@ fn place_labels(
 }
 
 /// The edges as drawn: odometry merged into polylines, loop closures
-/// deduplicated and, past a cap, sampled.
+/// deduplicated and, past the ink budget, thinned.
 struct Edges {
     /// Path data of the odometry polylines.
     odometry: String,
@@ -1142,8 +1164,13 @@ struct Edges {
     short_rings: String,
     /// Loop closures in the graph with both ends drawn.
     loop_total: usize,
+    /// Loop closures with distinct end pixels (3 px cells).
+    loop_distinct: usize,
     /// Loop closures drawn.
     loop_drawn: usize,
+    /// The loop closures are drawn thin and translucent: too many for the
+    /// full width.
+    loop_dense: bool,
 }
 
 impl Edges {
@@ -1166,8 +1193,8 @@ impl Edges {
             }
             last_id = Some(e.to_id);
         }
-        // Loop closures: one per pair of end pixels (3 px cells), then an
-        // even sample when more remain than the area can show.
+        // Loop closures: one per pair of end pixels (3 px cells), then
+        // thinned to the ink budget.
         let mut seen = std::collections::HashSet::new();
         let q = |(x, y): Xy| ((x / 3.0).round() as i64, (y / 3.0).round() as i64);
         let mut total = 0;
@@ -1180,12 +1207,10 @@ impl Edges {
                 segments.push((from, to));
             }
         }
-        let cap = loop_closure_cap(area);
-        let n = segments.len();
-        let drawn: Vec<(Xy, Xy)> =
-            if n <= cap { segments } else { (0..cap).map(|k| segments[k * n / cap]).collect() };
+        let thinned = thin_loop_closures(&segments, loop_ink_budget(area));
         let (mut loop_closures, mut short_rings) = (String::new(), String::new());
-        for &(from, to) in &drawn {
+        for &k in &thinned.drawn {
+            let (from, to) = segments[k];
             write!(loop_closures, "M{}L{}", Px(from), Px(to)).ok();
             if (to.0 - from.0).hypot(to.1 - from.1) < SHORT_LOOP_CLOSURE_PX {
                 let (x, y) = ((from.0 + to.0) / 2.0, (from.1 + to.1) / 2.0);
@@ -1193,15 +1218,63 @@ impl Edges {
                 write!(short_rings, "M{}a{r},{r} 0 1,0 {},0a{r},{r} 0 1,0 {},0", Px((x + r, y)), -2.0 * r, 2.0 * r).ok();
             }
         }
-        Self { odometry, loop_closures, short_rings, loop_total: total, loop_drawn: drawn.len() }
+        let loop_drawn = thinned.drawn.len();
+        let loop_distinct = segments.len();
+        Self { odometry, loop_closures, short_rings, loop_total: total, loop_distinct, loop_drawn, loop_dense: thinned.dense }
     }
 }
 
-/// How many loop closures a map area can show: one per
-/// [`LOOP_CLOSURE_AREA_PX`] square pixels, 100 to 20,000.
-fn loop_closure_cap(area: &LabelBox) -> usize {
-    let px = (area.x1 - area.x0) * (area.y1 - area.y0);
-    ((px / LOOP_CLOSURE_AREA_PX) as usize).clamp(100, 20_000)
+/// Which loop closures are drawn, and how.
+#[derive(Debug, PartialEq)]
+struct Thinned {
+    /// Indices of the segments drawn, ascending.
+    drawn: Vec<usize>,
+    /// Drawn thin and translucent ([`LOOP_DENSE_WIDTH`]).
+    dense: bool,
+}
+
+/// The ink of a loop closure from `from` to `to` drawn `width` pixels
+/// wide, square pixels, with its ring when it is short.
+fn loop_ink((from, to): (Xy, Xy), width: f64) -> f64 {
+    let length = (to.0 - from.0).hypot(to.1 - from.1);
+    let ring = if length < SHORT_LOOP_CLOSURE_PX { std::f64::consts::TAU * LOOP_RING_RADIUS } else { 0.0 };
+    (length + ring + width) * width
+}
+
+/// At most how much ink the loop closures may use: [`LOOP_INK_FRACTION`]
+/// of the map area, square pixels.
+fn loop_ink_budget(area: &LabelBox) -> f64 {
+    (area.x1 - area.x0) * (area.y1 - area.y0) * LOOP_INK_FRACTION
+}
+
+/// The loop closures drawn: all of them at full width when their ink fits
+/// `budget`; else all of them thin and translucent when that fits; else,
+/// thin, the longest prefix of an evenly spread order (segment `k` ranked
+/// by the fractional part of `k·φ`, φ the golden ratio: every prefix is
+/// spread over the whole list, so over the whole run, not its start)
+/// whose ink fits. Deterministic: the same graph gives the same picture.
+fn thin_loop_closures(segments: &[(Xy, Xy)], budget: f64) -> Thinned {
+    let all = || (0..segments.len()).collect::<Vec<_>>();
+    let ink = |width: f64| segments.iter().map(|&s| loop_ink(s, width)).sum::<f64>();
+    if ink(LOOP_WIDTH) <= budget {
+        return Thinned { drawn: all(), dense: false };
+    }
+    if ink(LOOP_DENSE_WIDTH) <= budget {
+        return Thinned { drawn: all(), dense: true };
+    }
+    const PHI: f64 = 0.618_033_988_749_894_9;
+    let mut order = all();
+    order.sort_by(|&a, &b| ((a as f64 * PHI).fract()).total_cmp(&(b as f64 * PHI).fract()));
+    let mut used = 0.0;
+    let mut drawn: Vec<usize> = order
+        .into_iter()
+        .take_while(|&k| {
+            used += loop_ink(segments[k], LOOP_DENSE_WIDTH);
+            used <= budget
+        })
+        .collect();
+    drawn.sort_unstable();
+    Thinned { drawn, dense: true }
 }
 
 /// `data-x` and `data-y` of a candidate's representative pose, metres, when
@@ -1328,11 +1401,26 @@ mod tests {
     }
 
     #[test]
-    fn the_loop_closure_cap_grows_with_the_area() {
-        let area = |w: f64, h: f64| LabelBox { x0: 0.0, y0: 0.0, x1: w, y1: h };
-        assert_eq!(loop_closure_cap(&area(1200.0, 800.0)), 2400);
-        assert_eq!(loop_closure_cap(&area(10.0, 10.0)), 100);
-        assert_eq!(loop_closure_cap(&area(1e6, 1e6)), 20_000);
+    fn loop_closures_are_thinned_to_the_ink_budget() {
+        // 100 horizontal segments of 100 px: 100 × (100 + w) × w of ink.
+        let segments: Vec<(Xy, Xy)> = (0..100).map(|k| ((0.0, f64::from(k)), (100.0, f64::from(k)))).collect();
+        let full = 100.0 * (100.0 + LOOP_WIDTH) * LOOP_WIDTH;
+        let thin = 100.0 * (100.0 + LOOP_DENSE_WIDTH) * LOOP_DENSE_WIDTH;
+        let all: Vec<usize> = (0..100).collect();
+        assert_eq!(thin_loop_closures(&segments, full + 1e-6), Thinned { drawn: all.clone(), dense: false });
+        assert_eq!(thin_loop_closures(&segments, full - 1.0), Thinned { drawn: all, dense: true });
+        // Room for 25 thin ones: 25, spread over the whole list.
+        let t = thin_loop_closures(&segments, thin / 4.0 + 1.0);
+        assert!(t.dense);
+        assert_eq!(t.drawn.len(), 25);
+        assert!(t.drawn.windows(2).all(|w| w[0] < w[1] && w[1] - w[0] <= 8), "{:?}", t.drawn);
+        assert!(t.drawn[0] < 8 && t.drawn[24] > 91, "{:?}", t.drawn);
+        assert_eq!(t, thin_loop_closures(&segments, thin / 4.0 + 1.0));
+        // A segment of length zero still has ink (its ring and cap).
+        assert!(loop_ink(((5.0, 5.0), (5.0, 5.0)), LOOP_WIDTH) > 60.0);
+        assert!(thin_loop_closures(&[], 0.0).drawn.is_empty());
+        let area = LabelBox { x0: 0.0, y0: 0.0, x1: 1000.0, y1: 500.0 };
+        assert_eq!(loop_ink_budget(&area), 500_000.0 * LOOP_INK_FRACTION);
     }
 
     #[test]

@@ -3,8 +3,8 @@
 
 use alc_wire::{self as proto, compute_target_response::Outcome};
 use alc_cli::labels::{LabelBox, label_box};
-use alc_cli::fmt_number::MAX_NUMBER_CHARS;
-use alc_cli::render::{CROP_PAD, LOOP_CLOSURE_AREA_PX, RenderError, RenderOptions, render_svg};
+use alc_cli::fmt_number::{MAX_NUMBER_CHARS, count};
+use alc_cli::render::{CROP_PAD, LOOP_DENSE_WIDTH, LOOP_INK_FRACTION, RenderError, RenderOptions, render_svg};
 use proptest::prelude::*;
 use roxmltree::{Document, Node};
 use std::path::Path;
@@ -369,8 +369,9 @@ fn crowded_lighthouse_labels_do_not_overlap() {
     }
 }
 
-/// 10,000 loop closures: at most the cap drawn, said in the legend; a loop
-/// closure a pixel long gets its ring.
+/// 10,000 loop closures across the run: drawn thin, an even sample within
+/// the ink budget, said in the legend, and not a solid mass in the PNG; a
+/// loop closure of length zero gets its ring.
 #[test]
 fn dense_loop_closures_are_thinned() {
     let mut request = alc_scenarios::fig1_loop();
@@ -387,39 +388,60 @@ fn dense_loop_closures_are_thinned() {
     keep("loop-closures.svg", &svg);
     let doc = parse(&svg);
     let group = by_id(&doc, "loop-closure-edges").unwrap();
+    assert_eq!(group.attribute("class"), Some("loop-closure-dense"));
     let (drawn, total) = (number(&group, "data-drawn") as usize, number(&group, "data-total") as usize);
-    let area = map_area(&doc);
-    let cap = ((area.x1 - area.x0) * (area.y1 - area.y0) / LOOP_CLOSURE_AREA_PX) as usize;
     assert_eq!(total, 10_000);
-    assert!(drawn <= cap && drawn > cap / 2, "{drawn} drawn, cap {cap}");
+    assert!(drawn > 50 && drawn < 2_000, "{drawn} drawn");
+    // The drawn lines' ink (length × width) is within the budget.
     let lines = group.children().find(|n| n.has_tag_name("path") && n.attribute("class").is_none()).unwrap();
-    assert_eq!(lines.attribute("d").unwrap().matches('M').count(), drawn);
+    let d = lines.attribute("d").unwrap();
+    let mut ink = 0.0;
+    for segment in d.split('M').filter(|s| !s.is_empty()) {
+        let xy: Vec<f64> = segment.split(['L', ',']).map(|v| v.parse().unwrap()).collect();
+        ink += ((xy[2] - xy[0]).hypot(xy[3] - xy[1]) + LOOP_DENSE_WIDTH) * LOOP_DENSE_WIDTH;
+    }
+    let area = map_area(&doc);
+    let budget = (area.x1 - area.x0) * (area.y1 - area.y0) * LOOP_INK_FRACTION;
+    assert_eq!(d.matches('M').count(), drawn);
+    assert!(ink <= budget && ink > budget * 0.9, "ink {ink}, budget {budget}");
     let legend = text_of(by_id(&doc, "legend").unwrap());
-    assert!(legend.contains(&format!("loop closures: {} of 10,000 drawn", group_digits(drawn))), "{legend}");
+    assert!(legend.contains(&format!("loop closures: {} of 10,000 drawn", count(drawn as u64))), "{legend}");
+    assert!(legend.contains("an even sample") && legend.contains("loop closures thin"), "{legend}");
     assert!(svg.len() < 1_000_000, "{} bytes", svg.len());
+    // In the PNG, green covers well under half of the run's rectangle
+    // (2 m to 18 m by 2 m to 10 m), where every loop closure lies.
+    let image = png_image(&svg);
+    let map = request.map.as_ref().unwrap();
+    let (a, b) = (to_px(&doc, map, (2.0, 2.0)), to_px(&doc, map, (18.0, 10.0)));
+    let (mut green, mut all) = (0, 0);
+    for x in a.0 as u32..b.0 as u32 {
+        for y in b.1 as u32..a.1 as u32 {
+            let [r, g, b, _] = image.get_pixel(x, y).0;
+            all += 1;
+            if g > r.saturating_add(40) && g > b.saturating_add(40) {
+                green += 1;
+            }
+        }
+    }
+    assert!(f64::from(green) < 0.5 * f64::from(all), "{green} of {all} pixels green");
 
-    // One loop closure of length zero: drawn, and ringed.
+    // One loop closure of length zero: drawn, at full width, and ringed.
     let mut request = alc_scenarios::fig1_loop();
     let graph = request.graph.as_mut().unwrap();
     graph.edges.push(proto::Edge { from_id: first + 3, to_id: first + 3, kind: proto::EdgeKind::LoopClosure as i32, ..Default::default() });
     let svg = render_svg(&request, &Default::default(), &RenderOptions::default()).expect("rendered");
     let doc = parse(&svg);
     let group = by_id(&doc, "loop-closure-edges").unwrap();
+    assert_eq!(group.attribute("class"), Some("loop-closure"));
     assert_eq!(number(&group, "data-drawn"), 1.0);
     let ring = group.children().find(|n| has_class(n, "loop-closure-ring")).expect("a ring");
     assert_eq!(ring.attribute("d").unwrap().matches('M').count(), 1);
 }
 
-fn group_digits(n: usize) -> String {
-    let s = n.to_string();
-    let mut out = String::new();
-    for (k, ch) in s.chars().enumerate() {
-        if k > 0 && (s.len() - k) % 3 == 0 {
-            out.push(',');
-        }
-        out.push(ch);
-    }
-    out
+/// `svg` as a PNG, decoded.
+fn png_image(svg: &str) -> image::RgbaImage {
+    let png = alc_cli::png::Rasterizer::with_system_fonts().png(svg).expect("a PNG");
+    image::load_from_memory_with_format(&png, image::ImageFormat::Png).expect("decodes").to_rgba8()
 }
 
 /// Neighbor D-opt sized numbers (1e18) and the largest counts stay short.
