@@ -59,10 +59,10 @@
 //! | id                   | contents |
 //! |----------------------|----------|
 //! | `map`                | the grid, in cell units under a `matrix` transform (inside a group clipped to the `map-area` clip path, the map area's rectangle): `rect.unknown` (the whole grid), `g.free` and `g.occupied` with one `<rect>` per merged run |
-//! | `loop-closure-edges` | class `loop-closure`, or `loop-closure-dense` when drawn thin: one `<path>` with every loop closure drawn, and a `path.loop-closure-ring` with the rings of the short ones; `data-drawn` and `data-total` count them |
 //! | `odometry-edges`     | one `<path>` with every odometry polyline |
 //! | `keyframes`          | one `<path>` with a dot per keyframe |
 //! | `lighthouses`        | a `g.lighthouse` per drawn lighthouse, with `data-id` and its keyframes in the tooltip |
+//! | `loop-closure-edges` | class `loop-closure`, or `loop-closure-dense` when drawn thin: one `<path>` with every loop closure drawn, and a `path.loop-closure-ring` with the rings of the short ones; `data-drawn` and `data-total` count them |
 //! | `candidates`         | a `g.candidate` per response candidate, in order, with a second class `evaluated`, `pruned`, `unreachable` or `unspecified`, and `data-index`, `data-x`, `data-y` (map frame, metres) |
 //! | `target`             | τ*: a `circle.target-mark` at the target's position, with `data-index`, `data-x`, `data-y` |
 //! | `path`               | two `<polyline>`s (the casing, then the line) with a point per point of the response's A* `path`, and `circle.path-start`, `circle.path-end` |
@@ -71,8 +71,9 @@
 //! | `legend`             | the legend |
 //! | `key-numbers`        | the numbers of τ* and the statistics |
 //!
-//! The groups come in that order, so the path and the labels are drawn
-//! over the target ring and the marks.
+//! The groups come in that order, so the loop closures are drawn over the
+//! run and the stars, and the path and the labels over the target ring and
+//! the marks.
 //!
 //! Text from the request or options is XML-escaped, and non-finite numbers
 //! are never written: a point with a non-finite coordinate is left out, a
@@ -810,9 +811,10 @@ impl<'a> Scene<'a> {
     fn write(&self, out: &mut String) -> fmt::Result {
         self.write_header(out)?;
         self.write_map(out)?;
-        self.write_edges(out)?;
+        self.write_odometry(out)?;
         self.write_keyframes(out)?;
         self.write_lighthouses(out)?;
+        self.write_loop_closures(out)?;
         self.write_candidates(out)?;
         self.write_target(out)?;
         self.write_path(out)?;
@@ -889,9 +891,15 @@ impl<'a> Scene<'a> {
         )
     }
 
-    /// The loop closures, each short one with a ring at its middle; over
-    /// them the odometry edges as polylines.
-    fn write_edges(&self, out: &mut String) -> fmt::Result {
+    /// The odometry edges as polylines.
+    fn write_odometry(&self, out: &mut String) -> fmt::Result {
+        write_group(out, "odometry-edges", "odometry", &self.edges.odometry, |out, d| write!(out, r#"<path d="{d}"/>"#))
+    }
+
+    /// The loop closures, each short one with a ring at its middle: over
+    /// the run and the lighthouse stars, which sit where loop closures are
+    /// and would hide the short ones.
+    fn write_loop_closures(&self, out: &mut String) -> fmt::Result {
         let e = &self.edges;
         write!(
             out,
@@ -906,9 +914,7 @@ impl<'a> Scene<'a> {
         if !e.short_rings.is_empty() {
             write!(out, r#"<path class="loop-closure-ring" d="{}"/>"#, e.short_rings)?;
         }
-        writeln!(out, "</g>")?;
-        // The run over its loop closures, so that dense ones do not hide it.
-        write_group(out, "odometry-edges", "odometry", &e.odometry, |out, d| write!(out, r#"<path d="{d}"/>"#))
+        writeln!(out, "</g>")
     }
 
     /// A dot per keyframe (keyframes drawn on the same pixel share one).

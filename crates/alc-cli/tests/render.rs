@@ -326,6 +326,7 @@ fn the_path_is_drawn_over_the_target_ring() {
     let doc = parse(&svg);
     let order = |id: &str| doc.descendants().position(|n| n.attribute("id") == Some(id)).unwrap();
     assert!(order("path") > order("target") && order("target") > order("candidates"));
+    assert!(order("loop-closure-edges") > order("lighthouses") && order("lighthouses") > order("odometry-edges"));
     assert!(order("labels") > order("path") && order("labels") > order("robot"));
     let ring = by_id(&doc, "target").unwrap().descendants().find(|n| has_class(n, "target-mark")).unwrap();
     let end = by_id(&doc, "path").unwrap().descendants().find(|n| has_class(n, "path-end")).expect("a path end");
