@@ -1134,15 +1134,15 @@ fn place_labels(
         placer.block(LabelBox::around(*at, 9.0));
     }
     let mut labels = Vec::new();
-    if let Some(at) = target {
-        if let Some(placed) = placer.place("τ*", at, TARGET_RADIUS + 3.0) {
-            labels.push(Label { text: "τ*".to_owned(), title: "target τ*".to_owned(), at: placed });
-        }
+    if let Some(at) = target
+        && let Some(placed) = placer.place("τ*", at, TARGET_RADIUS + 3.0)
+    {
+        labels.push(Label { text: "τ*".to_owned(), title: "target τ*".to_owned(), at: placed });
     }
-    if let Some((id, at)) = robot {
-        if let Some(placed) = placer.place("robot", at, 12.0) {
-            labels.push(Label { text: "robot".to_owned(), title: format!("robot v_r: keyframe {id}"), at: placed });
-        }
+    if let Some((id, at)) = robot
+        && let Some(placed) = placer.place("robot", at, 12.0)
+    {
+        labels.push(Label { text: "robot".to_owned(), title: format!("robot v_r: keyframe {id}"), at: placed });
     }
     let mut order: Vec<(u64, Xy)> =
         lighthouses.iter().zip(lighthouse_px).filter_map(|(l, at)| Some((l.id, (*at)?))).collect();

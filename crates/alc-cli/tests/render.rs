@@ -358,7 +358,7 @@ fn crowded_lighthouse_labels_do_not_overlap() {
         }
     }
     let lighthouse_labels = labels.iter().filter(|(t, _)| t.starts_with('L')).count();
-    assert!(lighthouse_labels >= 3 && lighthouse_labels < 40, "{lighthouse_labels} lighthouse labels");
+    assert!((3..40).contains(&lighthouse_labels), "{lighthouse_labels} lighthouse labels");
     assert!(labels.iter().any(|(t, _)| t == "τ*") && labels.iter().any(|(t, _)| t == "robot"));
     let legend = text_of(by_id(&doc, "legend").unwrap());
     assert!(legend.contains(&format!("{} of 40 lighthouse labels left off", 40 - lighthouse_labels)), "{legend}");
