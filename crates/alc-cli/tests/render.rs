@@ -715,3 +715,46 @@ proptest! {
         }
     }
 }
+
+/// `alc render --local` on the committed warehouse example: `.png` (or
+/// `--format png` whatever the extension) writes a PNG of the SVG's size,
+/// `.svg` an SVG; a bad `--format` is a usage error (exit 2).
+#[test]
+fn the_cli_writes_png_by_extension_or_flag() {
+    let repo = |p: &str| Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p).display().to_string();
+    let dir = std::env::temp_dir().join(format!("alc-render-png-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let render = |out: &Path, more: &[&str]| {
+        let mut args: Vec<String> = ["render", "--local", "--size", "500", "-o"].map(String::from).to_vec();
+        args.push(out.display().to_string());
+        for (flag, path) in [
+            ("--graph", "examples/warehouse/run.g2o"),
+            ("--map", "data/maps/warehouse.yaml"),
+            ("--lighthouses", "examples/warehouse/lighthouses.txt"),
+        ] {
+            args.extend([flag.to_owned(), repo(path)]);
+        }
+        args.extend(more.iter().map(|s| s.to_string()));
+        std::process::Command::new(env!("CARGO_BIN_EXE_alc")).args(args).output().unwrap()
+    };
+    let svg_path = dir.join("decision.svg");
+    assert!(render(&svg_path, &[]).status.success());
+    let svg = std::fs::read_to_string(&svg_path).unwrap();
+    let doc = parse(&svg);
+    let (width, height) = (number(&doc.root_element(), "width"), number(&doc.root_element(), "height"));
+    for (name, more) in [("decision.png", &[][..]), ("decision.PNG", &[][..]), ("decision.out", &["--format", "png"][..])] {
+        let out = render(&dir.join(name), more);
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        let png = std::fs::read(dir.join(name)).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}");
+        let image = image::load_from_memory_with_format(&png, image::ImageFormat::Png).expect("decodes");
+        assert_eq!((f64::from(image.width()), f64::from(image.height())), (width, height), "{name}");
+    }
+    // `--format svg` wins over a `.png` extension.
+    assert!(render(&dir.join("forced.png"), &["--format", "svg"]).status.success());
+    assert!(std::fs::read_to_string(dir.join("forced.png")).unwrap().starts_with("<?xml"));
+    let bad = render(&dir.join("x.png"), &["--format", "gif"]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--format"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
