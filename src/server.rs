@@ -238,6 +238,18 @@ fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic
     }
 }
 
+/// The descriptors reflection serves: alc's proto, the health service,
+/// and google/rpc/error_details.proto and status.proto with their imports
+/// (any.proto, duration.proto), so that grpcurl and other reflection
+/// clients can decode the `google.rpc.BadRequest`, `ErrorInfo` and
+/// `RetryInfo` details of our errors (`grpc-status-details-bin`).
+fn reflection() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_types::pb::FILE_DESCRIPTOR_SET)
+}
+
 /// Serves `alc.v1.ActiveLoopClosure`, `grpc.health.v1.Health` and gRPC
 /// reflection (v1 and v1alpha) on `listener` until `shutdown` completes.
 /// Health reports SERVING while the server runs. Once shutdown begins it
@@ -279,14 +291,8 @@ pub async fn serve_with_health(
         )
     });
     health.set_serving::<ActiveLoopClosureServer<AlcService>>().await;
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()?;
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
     // The response limit is the message limit; the job slots are held by
     // the planning work itself (see `AlcService`), so a job that outlives
     // its dropped request still counts against --max-jobs.
