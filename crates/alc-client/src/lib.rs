@@ -153,7 +153,8 @@ impl RetryPolicy {
 /// How to reach a server.
 #[derive(Clone, Debug)]
 pub struct ClientConfig {
-    /// `http://host:port` (plaintext) or `https://host:port` (TLS).
+    /// `host:port` or `http://host:port` (plaintext), or
+    /// `https://host:port` (TLS); see [`endpoint_uri`].
     pub endpoint: String,
     /// TLS options; required for `https://` endpoints, since the client
     /// trusts no CA by default.
@@ -211,8 +212,9 @@ impl ClientConfig {
 /// Why a client could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    /// The endpoint is not a URI tonic accepts.
-    #[error("server address {endpoint:?}: {reason} (expected e.g. http://localhost:50051)")]
+    /// The endpoint is neither `host:port` nor an `http://` or `https://`
+    /// URI.
+    #[error("server address {endpoint:?}: {reason} (expected host:port such as localhost:50051, or http://host:port, or https://host:port for TLS)")]
     Endpoint {
         /// As given.
         endpoint: String,
@@ -233,6 +235,54 @@ pub enum ClientError {
     /// The robot id cannot be sent as a header value.
     #[error("the robot id is not a valid header value (printable ASCII only)")]
     RobotId,
+}
+
+/// The URI of a server address as people write it: `host:port` (the form
+/// grpcurl, `alc-server --listen` and the Python client use) is plaintext,
+/// `http://host:port`; `http://` and `https://` URIs are taken as they are.
+/// The host may be a name, an IPv4 address or a bracketed IPv6 address
+/// (`[::1]:50051`). Anything else is [`ClientError::Endpoint`] saying what
+/// is wrong: another scheme, no port, a port that is not a number in
+/// 1..=65535, no host, spaces, a path.
+pub fn endpoint_uri(address: &str) -> Result<String, ClientError> {
+    let error = |reason: String| ClientError::Endpoint { endpoint: address.to_string(), reason };
+    if address.is_empty() {
+        return Err(error("empty".into()));
+    }
+    if let Some(c) = address.chars().find(|c| c.is_whitespace() || c.is_control()) {
+        return Err(error(format!("contains {c:?}")));
+    }
+    if let Some((scheme, rest)) = address.split_once("://") {
+        if !matches!(scheme, "http" | "https") {
+            return Err(error(format!("unsupported scheme {scheme:?}: use http:// (plaintext) or https:// (TLS)")));
+        }
+        let authority = rest.split_once('/').map_or(rest, |(a, _)| a);
+        if authority.is_empty() {
+            return Err(error("no host after the scheme".into()));
+        }
+        let uri: tonic::codegen::http::Uri = address.parse().map_err(|e| error(format!("not a URI: {e}")))?;
+        if uri.host().is_none_or(str::is_empty) {
+            return Err(error("no host".into()));
+        }
+        return Ok(address.to_string());
+    }
+    let Some((host, port)) = address.rsplit_once(':') else {
+        return Err(error("no port: write host:port".into()));
+    };
+    if host.is_empty() {
+        return Err(error("no host before the port".into()));
+    }
+    let ipv6 = host.starts_with('[') && host.ends_with(']') && host[1..host.len() - 1].parse::<std::net::Ipv6Addr>().is_ok();
+    if !ipv6 && (host.contains(':') || host.contains('[') || host.contains(']')) {
+        return Err(error("an IPv6 address goes in brackets, as in [::1]:50051".into()));
+    }
+    if !ipv6 && !host.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_')) {
+        return Err(error(format!("{host:?} is not a host name or address")));
+    }
+    match port.parse::<u16>() {
+        Ok(p) if p > 0 => Ok(format!("http://{host}:{p}")),
+        _ => Err(error(format!("port {port:?} is not a number in 1..=65535"))),
+    }
 }
 
 /// Whether a failed call should be tried again: `UNAVAILABLE` (no server
@@ -293,14 +343,14 @@ impl Client {
     /// the first call, so a server that is not up yet is retried by the
     /// retry policy like any `UNAVAILABLE`.
     pub async fn connect(config: ClientConfig) -> Result<Self, ClientError> {
-        let endpoint_error = |reason: String| ClientError::Endpoint { endpoint: config.endpoint.clone(), reason };
-        let mut endpoint = Endpoint::from_shared(config.endpoint.clone())
-            .map_err(|e| endpoint_error(e.to_string()))?
+        let uri = endpoint_uri(&config.endpoint)?;
+        let https = uri.starts_with("https://");
+        let mut endpoint = Endpoint::from_shared(uri)
+            .map_err(|e| ClientError::Endpoint { endpoint: config.endpoint.clone(), reason: e.to_string() })?
             .connect_timeout(config.connect_timeout)
             .tcp_nodelay(true)
             .initial_stream_window_size(Some(WINDOW_BYTES))
             .initial_connection_window_size(Some(WINDOW_BYTES));
-        let https = config.endpoint.starts_with("https://");
         match (&config.tls, https) {
             (Some(tls), true) => {
                 let mut t = ClientTlsConfig::new();
@@ -326,7 +376,7 @@ impl Client {
             (Some(_), false) => {
                 return Err(ClientError::Tls {
                     endpoint: config.endpoint.clone(),
-                    reason: "TLS options given for a plaintext http:// server; use https://".into(),
+                    reason: "TLS options given for a plaintext server (host:port or http://); use https://".into(),
                 });
             }
             (None, false) => {}
@@ -477,6 +527,50 @@ mod tests {
         }
         let broken = Status::from_error(Box::new(std::io::Error::new(std::io::ErrorKind::ConnectionReset, "reset")));
         assert!(retryable(&broken), "a connection reset under the call");
+    }
+
+    #[test]
+    fn host_port_is_plaintext_and_urls_are_kept() {
+        assert_eq!(endpoint_uri("localhost:50051").unwrap(), "http://localhost:50051");
+        assert_eq!(endpoint_uri("127.0.0.1:50051").unwrap(), "http://127.0.0.1:50051");
+        assert_eq!(endpoint_uri("[::1]:50051").unwrap(), "http://[::1]:50051");
+        assert_eq!(endpoint_uri("alc-server.fleet.svc:443").unwrap(), "http://alc-server.fleet.svc:443");
+        assert_eq!(endpoint_uri("http://localhost:50051").unwrap(), "http://localhost:50051");
+        assert_eq!(endpoint_uri("https://alc.example.com:8443").unwrap(), "https://alc.example.com:8443");
+    }
+
+    #[test]
+    fn nonsense_addresses_say_what_is_wrong() {
+        for (address, reason) in [
+            ("", "empty"),
+            ("localhost", "no port"),
+            ("localhost:", "port \"\" is not a number"),
+            ("localhost:http", "port \"http\" is not a number"),
+            ("localhost:99999", "port \"99999\""),
+            ("localhost:0", "port \"0\""),
+            (":50051", "no host"),
+            ("::1:50051", "IPv6 address goes in brackets"),
+            ("local host:50051", "contains ' '"),
+            ("localhost/alc:50051", "is not a host name"),
+            ("ftp://localhost:50051", "unsupported scheme \"ftp\""),
+            ("grpc://localhost:50051", "unsupported scheme"),
+            ("http://", "no host"),
+            ("http://:50051", "no host"),
+        ] {
+            let e = endpoint_uri(address).expect_err(address).to_string();
+            assert!(e.contains(reason), "{address:?}: {e}");
+            assert!(e.contains("expected host:port"), "{address:?}: {e}");
+        }
+    }
+
+    #[tokio::test]
+    async fn connect_refuses_a_nonsense_address_before_any_call() {
+        let e = Client::connect(ClientConfig::new("localhost")).await.expect_err("no port");
+        assert!(matches!(e, ClientError::Endpoint { .. }), "{e}");
+        let mut config = ClientConfig::new("localhost:50051");
+        config.tls = Some(ClientTls::default());
+        let e = Client::connect(config).await.expect_err("TLS options for host:port").to_string();
+        assert!(e.contains("use https://"), "{e}");
     }
 
     fn lazy_channel() -> Channel {

@@ -129,18 +129,40 @@ impl proto::active_loop_closure_server::ActiveLoopClosure for Fake {
     }
 }
 
-/// A fake server on a free port and a session to it.
-async fn start(references: bool) -> (Fake, Session) {
+/// A fake server on a free port of 127.0.0.1.
+async fn serve() -> (Fake, std::net::SocketAddr) {
     let fake = Fake::default();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let service = proto::active_loop_closure_server::ActiveLoopClosureServer::new(fake.clone());
     tokio::spawn(tonic::transport::Server::builder().add_service(service).serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener)));
+    (fake, address)
+}
+
+/// A fake server on a free port and a session to it.
+async fn start(references: bool) -> (Fake, Session) {
+    let (fake, address) = serve().await;
     let mut config = ClientConfig::new(format!("http://{address}"));
     config.retry = RetryPolicy { max_attempts: 20, ..RetryPolicy::default() };
     config.compression = None;
     let client = Client::connect(config).await.unwrap();
     (fake, Session::with_references(client, references))
+}
+
+/// `host:port` (as grpcurl and `alc-server --listen` write it) reaches
+/// the server in plaintext, as `http://host:port` does.
+#[tokio::test]
+async fn host_port_and_http_urls_both_reach_the_server() {
+    let (fake, address) = serve().await;
+    for endpoint in [address.to_string(), format!("localhost:{}", address.port()), format!("http://{address}")] {
+        let mut config = ClientConfig::new(endpoint.clone());
+        config.retry = RetryPolicy { max_attempts: 20, ..RetryPolicy::default() };
+        config.compression = None;
+        let mut client = Client::connect(config).await.unwrap_or_else(|e| panic!("{endpoint}: {e}"));
+        let response = client.compute_target(full_request(0)).await;
+        assert!(response.is_ok(), "{endpoint}: {response:?}");
+    }
+    assert_eq!(fake.0.lock().unwrap().seen.len(), 3, "three calls arrived");
 }
 
 fn keyframe(id: u64, x: f64) -> proto::Keyframe {
