@@ -12,3 +12,22 @@
 pub mod render;
 pub mod svg;
 pub mod table;
+
+/// `message` as `alc --json` prints it, and as the Python example's
+/// `--json` does: the canonical proto3 JSON mapping (lowerCamelCase names,
+/// the names grpcurl and every protobuf library print; 64-bit integers as
+/// strings; enums by name), with every field that has no presence included
+/// also at its default (`"index": 0`, `"trigger": false`) so that scripts
+/// find every key; fields declared `optional` appear only when set.
+/// `full_name` is the message's proto name, e.g.
+/// `alc.v1.ComputeTargetResponse`.
+pub fn to_json<M: prost::Message>(message: &M, full_name: &str) -> String {
+    use prost_reflect::{DynamicMessage, SerializeOptions};
+    let dynamic = DynamicMessage::decode(alc_wire::json::descriptor(full_name), message.encode_to_vec().as_slice())
+        .expect("a message decodes under its own descriptor");
+    let mut out = serde_json::Serializer::new(Vec::new());
+    dynamic
+        .serialize_with_options(&mut out, &SerializeOptions::new().skip_default_fields(false))
+        .expect("a dynamic message serializes");
+    String::from_utf8(out.into_inner()).expect("JSON is UTF-8")
+}

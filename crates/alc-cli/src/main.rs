@@ -143,12 +143,16 @@ enum Metric {
 /// Where the request goes.
 #[derive(Debug, Args)]
 struct Server {
-    /// The alc server: http://host:port, or https://host:port for TLS.
+    /// The alc server: host:port or http://host:port (plaintext), or
+    /// https://host:port for TLS.
     #[arg(long, env = "ALC_SERVER", default_value = alc_client::DEFAULT_SERVER)]
     server: String,
-    /// Plan in this process instead of asking a server.
+    /// Plan in this process instead of asking a server, within the limits
+    /// below (the --max-* flags, the defaults of alc-server's).
     #[arg(long, conflicts_with_all = ["ca", "cert", "token_file"])]
     local: bool,
+    #[command(flatten)]
+    limits: LocalLimits,
     /// PEM CA certificate the server's certificate must be signed by.
     #[arg(long, env = "ALC_CA", value_name = "FILE")]
     ca: Option<PathBuf>,
@@ -174,6 +178,68 @@ struct Server {
     compression: WireCompression,
 }
 
+/// What `--local` plans, by the names and defaults of alc-server's flags
+/// so that a refusal names a flag of `alc`. Nothing goes over a wire, so
+/// there is no message size limit.
+#[derive(Debug, Args)]
+struct LocalLimits {
+    /// With --local: most map cells (width × height).
+    #[arg(long, requires = "local", default_value_t = server_limits().max_grid_cells)]
+    max_grid_cells: u64,
+    /// With --local: most keyframes in the graph.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_keyframes)]
+    max_keyframes: usize,
+    /// With --local: most edges in the graph.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_edges)]
+    max_edges: usize,
+    /// With --local: most lighthouses.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_lighthouses)]
+    max_lighthouses: usize,
+    /// With --local: most keyframe ids of one lighthouse.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_lighthouse_keyframes)]
+    max_lighthouse_keyframes: usize,
+    /// With --local: most candidates that pass the filters of Alg. 1.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_candidates)]
+    max_candidates: usize,
+    /// With --local: most cluster members over all candidates.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_cluster_members)]
+    max_cluster_members: usize,
+    /// With --local: member ids listed per candidate.
+    #[arg(long, requires = "local", default_value_t = server_limits().max_member_ids)]
+    max_member_ids: usize,
+    /// With --local: working memory for planning, bytes or with a
+    /// KiB/MiB/GiB suffix. Default: 3/4 of the cgroup memory limit, or of
+    /// the machine's memory.
+    #[arg(long, requires = "local", value_parser = bytes)]
+    max_memory: Option<u64>,
+}
+
+/// alc-server's default limits.
+fn server_limits() -> alc::api::service::Limits {
+    alc::api::service::Limits::default()
+}
+
+impl LocalLimits {
+    /// The in-process service these limits bound.
+    fn service(&self) -> alc::api::AlcService {
+        let limits = alc::api::service::Limits {
+            max_grid_cells: self.max_grid_cells,
+            max_keyframes: self.max_keyframes,
+            max_edges: self.max_edges,
+            max_lighthouses: self.max_lighthouses,
+            max_lighthouse_keyframes: self.max_lighthouse_keyframes,
+            max_candidates: self.max_candidates,
+            max_cluster_members: self.max_cluster_members,
+            max_member_ids: self.max_member_ids,
+            max_response_bytes: usize::MAX,
+            ..server_limits()
+        };
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let memory = self.max_memory.unwrap_or_else(alc::api::service::MemoryBudget::default_bytes);
+        alc::api::AlcService::with_resources(limits, cpus, memory)
+    }
+}
+
 /// `--compression`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum WireCompression {
@@ -187,7 +253,9 @@ enum WireCompression {
 
 #[derive(Debug, Args)]
 struct Output {
-    /// Print the response as proto3 JSON instead of a table.
+    /// Print the response as proto3 JSON instead of a table: canonical
+    /// names (lowerCamelCase, as grpcurl prints them), fields without
+    /// presence also at their defaults.
     #[arg(long)]
     json: bool,
     /// List every candidate, not only the ten best.
@@ -209,6 +277,26 @@ fn positive(s: &str) -> Result<f64, String> {
 
 fn unit_interval(s: &str) -> Result<f64, String> {
     parse_f64(s).and_then(|v| if (0.0..=1.0).contains(&v) { Ok(v) } else { Err(format!("expected a number in [0, 1], got {s}")) })
+}
+
+/// A byte count: digits with an optional B, KiB, MiB, GiB or TiB suffix.
+fn bytes(s: &str) -> Result<u64, String> {
+    let split = s.find(|c: char| !c.is_ascii_digit()).unwrap_or(s.len());
+    let (digits, unit) = s.split_at(split);
+    let shift = match unit {
+        "" | "B" => 0,
+        "KiB" => 10,
+        "MiB" => 20,
+        "GiB" => 30,
+        "TiB" => 40,
+        _ => return Err(format!("expected bytes such as 1048576, 512MiB or 2GiB, got {s:?}")),
+    };
+    digits
+        .parse::<u64>()
+        .ok()
+        .and_then(|v| v.checked_mul(1 << shift))
+        .filter(|&v| v > 0)
+        .ok_or_else(|| format!("expected bytes > 0 such as 1048576, 512MiB or 2GiB, got {s:?}"))
 }
 
 fn main() -> ExitCode {
@@ -338,8 +426,7 @@ impl Server {
     ) -> Result<T, String> {
         let bar = step(if self.local { "planning".into() } else { format!("asking {}", self.server) });
         let result = if self.local {
-            let service = alc::api::AlcService::new(Default::default());
-            local(service, tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
+            local(self.limits.service(), tonic::Request::new(request)).await.map(|r| r.into_inner()).map_err(|s| format!("{:?}: {}", s.code(), s.message()))
         } else {
             remote(self.client().await?, request).await.map_err(|s| self.explain(s))
         };
@@ -376,7 +463,7 @@ async fn run(command: Command) -> Result<(), String> {
         Command::Target { inputs, server, output } => {
             let response = server.compute_target(inputs.compute_target_request().await?).await?;
             let text = if output.json {
-                json::to_json(&response, "alc.v1.ComputeTargetResponse") + "\n"
+                alc_cli::to_json(&response, "alc.v1.ComputeTargetResponse") + "\n"
             } else {
                 alc_cli::table::target(&response, output.all)
             };
@@ -386,7 +473,7 @@ async fn run(command: Command) -> Result<(), String> {
             let request = inputs.compute_target_request().await?.should_trigger_request(since);
             let response = server.should_trigger(request).await?;
             let text = if output.json {
-                json::to_json(&response, "alc.v1.ShouldTriggerResponse") + "\n"
+                alc_cli::to_json(&response, "alc.v1.ShouldTriggerResponse") + "\n"
             } else {
                 alc_cli::table::trigger(&response, output.all)
             };
@@ -411,5 +498,106 @@ async fn run(command: Command) -> Result<(), String> {
             eprintln!("alc: wrote {}", output.display());
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    fn parse(args: &[&str]) -> Result<Cli, clap::Error> {
+        let mut all = vec!["alc", "target", "--graph", "run.g2o", "--map", "map.yaml"];
+        all.extend(args);
+        Cli::try_parse_from(all)
+    }
+
+    fn server_of(args: &[&str]) -> Server {
+        match parse(args).unwrap().command {
+            Command::Target { server, .. } => server,
+            other => panic!("{other:?}"),
+        }
+    }
+
+    fn example<M: prost::Message + Default>(file: &str, name: &str) -> M {
+        files::read_json(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/requests").join(file), name).unwrap()
+    }
+
+    /// Asserts that every `--max-…` flag `message` names is a flag of `alc target`.
+    fn names_only_flags_of_alc(message: &str) {
+        let cli = Cli::command();
+        let target = cli.find_subcommand("target").unwrap();
+        let named: Vec<&str> = message.split(|c: char| !(c.is_ascii_alphanumeric() || c == '-')).filter(|w| w.starts_with("--")).collect();
+        assert!(!named.is_empty(), "the message names no flag: {message}");
+        for flag in named {
+            assert!(target.get_arguments().any(|a| a.get_long() == Some(&flag[2..])), "{flag} is not a flag of alc: {message}");
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn local_refuses_a_huge_site_naming_a_flag_alc_has() {
+        // 250 m × 200 m at 5 cm: 5,000 × 4,000 = 20,000,000 cells, over
+        // alc-server's default of 4096 × 4096.
+        let mut request: proto::ComputeTargetRequest = example("compute_target.json", "alc.v1.ComputeTargetRequest");
+        let map = request.map.as_mut().unwrap();
+        (map.resolution, map.width, map.height) = (0.05, 5_000, 4_000);
+        map.data = vec![0u8; 20_000_000].into();
+        let e = server_of(&["--local"]).compute_target(request).await.unwrap_err();
+        assert!(e.contains("20000000 cells") && e.contains("--max-grid-cells"), "{e}");
+        names_only_flags_of_alc(&e);
+        assert_eq!(server_of(&["--local"]).limits.max_grid_cells, server_limits().max_grid_cells, "the server's default");
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn local_limits_are_alcs_flags_and_bound_the_local_plan() {
+        let request: proto::ComputeTargetRequest = example("compute_target.json", "alc.v1.ComputeTargetRequest");
+        assert!(server_of(&["--local"]).compute_target(request.clone()).await.is_ok(), "within the defaults");
+        for (flag, value, says) in [
+            ("--max-grid-cells", "100", "3840 cells"),
+            ("--max-keyframes", "3", "keyframes is more than"),
+            ("--max-edges", "3", "edges is more than"),
+            ("--max-candidates", "1", "candidates pass the filters"),
+            ("--max-cluster-members", "1", "cluster_radius"),
+            ("--max-memory", "1KiB", "memory budget"),
+        ] {
+            let e = server_of(&["--local", flag, value]).compute_target(request.clone()).await.unwrap_err();
+            assert!(e.contains("ResourceExhausted") && e.contains(says) && e.contains(flag), "{flag} {value}: {e}");
+            names_only_flags_of_alc(&e);
+        }
+        let e = parse(&["--max-grid-cells", "100"]).unwrap_err();
+        assert_eq!(e.kind(), clap::error::ErrorKind::MissingRequiredArgument, "a server's limits are its own: {e}");
+        for bad in ["0", "12 MiB", "1.5GiB", "5PiB", "-1"] {
+            assert!(bytes(bad).is_err(), "{bad}");
+        }
+        assert_eq!((bytes("512MiB"), bytes("1048576")), (Ok(512 << 20), Ok(1 << 20)));
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn server_takes_host_port_and_urls_and_explains_nonsense() {
+        let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        tokio::spawn(async move {
+            let config = alc::server::ServerConfig::default();
+            alc::server::serve_with(listener, &config, std::future::pending::<()>()).await
+        });
+        let request: proto::ShouldTriggerRequest = example("should_trigger.json", "alc.v1.ShouldTriggerRequest");
+        for address in [addr.to_string(), format!("localhost:{}", addr.port()), format!("http://{addr}")] {
+            let response = server_of(&["--server", &address]).should_trigger(request.clone()).await;
+            assert!(response.is_ok(), "--server {address}: {response:?}");
+        }
+        for (address, says) in [("localhost", "no port"), ("ftp://localhost:50051", "unsupported scheme"), ("localhost:http", "port")] {
+            let e = server_of(&["--server", address]).should_trigger(request.clone()).await.unwrap_err();
+            assert!(e.contains(says) && e.contains("expected host:port"), "--server {address}: {e}");
+        }
+    }
+
+    #[test]
+    fn json_is_canonical_with_the_defaults() {
+        let response = proto::ShouldTriggerResponse { trigger: false, threshold: 10.0, ..Default::default() };
+        let json: serde_json::Value = serde_json::from_str(&alc_cli::to_json(&response, "alc.v1.ShouldTriggerResponse")).unwrap();
+        assert_eq!(json["trigger"], false, "a default is printed: {json}");
+        assert!(json.get("uncertaintyReduction").is_none(), "an unset optional field is not: {json}");
+        let target = proto::Candidate { representative_keyframe_id: 7, ..Default::default() };
+        let json: serde_json::Value = serde_json::from_str(&alc_cli::to_json(&target, "alc.v1.Candidate")).unwrap();
+        assert_eq!((&json["representativeKeyframeId"], &json["index"]), (&"7".into(), &0.into()), "{json}");
     }
 }
