@@ -6,11 +6,12 @@
 //! The Python interpreter is `$ALC_PYTHON` when set (used as is). Otherwise
 //! the test makes a venv once at `$CARGO_TARGET_TMPDIR/python-venv` with
 //! `python3 -m venv` and installs examples/python/requirements.txt into it
-//! (needs Python 3 with venv and pip, and PyPI). It is built in a directory
-//! of its own and renamed into place, so concurrent test processes never see
-//! a half-made venv. When this fails, the test fails and says what to install.
+//! (needs Python 3 with venv and pip, and PyPI; see tests/common/venv.rs).
+//! When this fails, the test fails and says what to install.
 
 mod common;
+#[path = "common/venv.rs"]
+mod venv;
 
 use alc::proto::{self, compute_target_response::Outcome};
 use common::TestServer;
@@ -20,113 +21,17 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-const VENV: &str = concat!(env!("CARGO_TARGET_TMPDIR"), "/python-venv");
 
 /// A committed proto3 JSON request.
 fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
     alc_formats::requests::read_json(&Path::new(ROOT).join(path), name).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// Runs a command to completion; Err with its output when it cannot start
-/// or exits non-zero.
-fn run(cmd: &mut Command) -> Result<(), String> {
-    match cmd.stdin(Stdio::null()).output() {
-        Ok(o) if o.status.success() => Ok(()),
-        Ok(o) => Err(format!(
-            "{cmd:?} exited with {}:\n{}{}",
-            o.status,
-            String::from_utf8_lossy(&o.stdout),
-            String::from_utf8_lossy(&o.stderr)
-        )),
-        Err(e) => Err(format!("{cmd:?} did not start: {e}")),
-    }
-}
-
-/// Whether `python` can import the client's packages.
-fn has_grpc(python: &Path) -> Result<(), String> {
-    run(Command::new(python).args(["-c", "import grpc, grpc_tools, google.protobuf"]))
-}
-
-fn venv_python(venv: &Path) -> PathBuf {
-    venv.join("bin/python")
-}
-
-/// Makes the venv at VENV (see the module comment).
-fn provision_venv() -> Result<PathBuf, String> {
-    let venv = Path::new(VENV);
-    if has_grpc(&venv_python(venv)).is_ok() {
-        return Ok(venv_python(venv));
-    }
-    let requirements = Path::new(ROOT).join("examples/python/requirements.txt");
-    // A venv that is there but can no longer import grpc (an interrupted
-    // install into it, a removed base interpreter): install into it when
-    // its Python runs, else move it aside and start over.
-    if venv.exists() {
-        let py = venv_python(venv);
-        if run(Command::new(&py).args(["-c", "pass"])).is_ok() {
-            let pip = Command::new(&py)
-                .args(["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "-r"])
-                .arg(&requirements)
-                .output();
-            if pip.is_ok_and(|o| o.status.success()) && has_grpc(&py).is_ok() {
-                return Ok(py);
-            }
-        }
-        let aside = PathBuf::from(format!("{VENV}.broken-{}", std::process::id()));
-        if std::fs::rename(venv, &aside).is_ok() {
-            let _ = std::fs::remove_dir_all(&aside);
-        }
-    }
-    let tmp = PathBuf::from(format!("{VENV}.tmp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let started = Instant::now();
-    let built = (|| {
-        run(Command::new("python3").args(["-m", "venv"]).arg(&tmp))?;
-        run(Command::new(venv_python(&tmp))
-            .args(["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "-r"])
-            .arg(&requirements))?;
-        has_grpc(&venv_python(&tmp))
-    })();
-    if let Err(e) = built {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
-    eprintln!("python_client: made {VENV} in {:.1} s", started.elapsed().as_secs_f64());
-    // Renaming onto an existing non-empty directory fails: another test
-    // process was faster, and its venv is as good as this one.
-    if std::fs::rename(&tmp, venv).is_err() {
-        let _ = std::fs::remove_dir_all(&tmp);
-    }
-    has_grpc(&venv_python(venv))?;
-    Ok(venv_python(venv))
-}
-
 /// The interpreter for the client, provisioned once per test process;
 /// panics with what to install when there is none.
 fn python() -> PathBuf {
     static PYTHON: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let found = PYTHON.get_or_init(|| match std::env::var_os("ALC_PYTHON") {
-        Some(p) => {
-            let p = PathBuf::from(p);
-            has_grpc(&p).map(|()| p.clone()).map_err(|e| {
-                format!(
-                    "ALC_PYTHON={0} cannot import grpc: {e}\n\
-                     install the client's packages into it: {0} -m pip install -r {ROOT}/examples/python/requirements.txt",
-                    p.display()
-                )
-            })
-        }
-        None => provision_venv().map_err(|e| {
-            format!(
-                "cannot provision the Python venv {VENV}: {e}\n\
-                 this test needs `python3` (3.10 or newer) on PATH with the venv module and pip \
-                 (Debian/Ubuntu: apt-get install python3 python3-venv python3-pip) and access to PyPI; \
-                 or set ALC_PYTHON to an interpreter that has run \
-                 `pip install -r examples/python/requirements.txt`"
-            )
-        }),
-    });
-    match found {
+    match PYTHON.get_or_init(venv::client_python) {
         Ok(p) => p.clone(),
         Err(e) => panic!("{e}"),
     }
@@ -210,24 +115,56 @@ async fn python_client_agrees_with_the_rust_client() {
         from_json("alc.v1.ComputeTargetRequest", "examples/requests/compute_target.json");
     let rust = client.compute_target(request).await.unwrap().into_inner();
     let Some(Outcome::Target(t)) = &rust.outcome else { panic!("Rust client: {:?}", rust.outcome) };
-    let py = &json["compute_target"]["target"];
+    let py = &json["computeTarget"]["target"];
     assert_eq!(py["index"].as_u64(), Some(u64::from(t.index)), "index; Python target: {py}");
     // uint64 is a string in proto3 JSON.
     assert_eq!(
-        py["representative_keyframe_id"].as_str(),
+        py["representativeKeyframeId"].as_str(),
         Some(t.representative_keyframe_id.to_string().as_str()),
         "representative keyframe; Python target: {py}"
     );
     let (py_reward, reward) = (py["reward"].as_f64().expect("reward"), t.reward.expect("reward"));
     assert!((py_reward - reward).abs() <= 1e-9 * reward.abs().max(1.0), "reward {py_reward} vs {reward}");
+    same_keys(&json["computeTarget"], &alc_cli::to_json(&rust, "alc.v1.ComputeTargetResponse"));
 
     let request: proto::ShouldTriggerRequest =
         from_json("alc.v1.ShouldTriggerRequest", "examples/requests/should_trigger.json");
     let rust = client.should_trigger(request).await.unwrap().into_inner();
-    let py = &json["should_trigger"];
+    let py = &json["shouldTrigger"];
     assert_eq!(py["trigger"].as_bool(), Some(rust.trigger), "trigger; Python: {}", py["trigger"]);
     assert!((py["threshold"].as_f64().expect("threshold") - rust.threshold).abs() < 1e-9);
+    same_keys(py, &alc_cli::to_json(&rust, "alc.v1.ShouldTriggerResponse"));
     server.stop().await;
+}
+
+/// Every key path of a JSON value (`target.representativeKeyframeId`,
+/// `candidates[].index`, ...), over all elements of arrays.
+fn key_paths(value: &serde_json::Value, prefix: &str, out: &mut std::collections::BTreeSet<String>) {
+    match value {
+        serde_json::Value::Object(map) => {
+            for (key, v) in map {
+                let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                out.insert(path.clone());
+                key_paths(v, &path, out);
+            }
+        }
+        serde_json::Value::Array(items) => items.iter().for_each(|v| key_paths(v, &format!("{prefix}[]"), out)),
+        _ => {}
+    }
+}
+
+/// One JSON dialect: the Python client's `--json` has the same keys as
+/// `alc --json` (alc_cli::to_json) for the same response, lowerCamelCase.
+fn same_keys(python: &serde_json::Value, alc: &str) {
+    let alc: serde_json::Value = serde_json::from_str(alc).unwrap();
+    let (mut py_keys, mut alc_keys) = (Default::default(), Default::default());
+    key_paths(python, "", &mut py_keys);
+    key_paths(&alc, "", &mut alc_keys);
+    assert!(!alc_keys.is_empty());
+    let only_py: Vec<_> = py_keys.difference(&alc_keys).collect();
+    let only_alc: Vec<_> = alc_keys.difference(&py_keys).collect();
+    assert!(only_py.is_empty() && only_alc.is_empty(), "keys only in Python's JSON: {only_py:?}; only in alc's: {only_alc:?}");
+    assert!(alc_keys.iter().all(|k| !k.contains('_')), "not lowerCamelCase: {alc_keys:?}");
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -244,7 +181,7 @@ async fn python_client_sends_the_bearer_token() {
     let out = run_client_async(vec!["--server".into(), addr, "--json".into(), "--token".into(), "t0ken".into()]).await;
     assert!(out.success, "failed with the token:\n{}{}", out.stdout, out.stderr);
     let json: serde_json::Value = serde_json::from_str(&out.stdout).expect("JSON on stdout");
-    assert!(json["compute_target"]["target"].is_object(), "no target: {json}");
+    assert!(json["computeTarget"]["target"].is_object(), "no target: {json}");
     server.stop().await;
 }
 
@@ -257,12 +194,12 @@ async fn python_client_sends_later_calls_by_reference() {
     let out = run_client_async(args.iter().map(|a| a.to_string()).collect()).await;
     assert!(out.success, "alc_client.py --repeat 3 failed:\n{}{}", out.stdout, out.stderr);
     let json: serde_json::Value = serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", out.stdout));
-    assert!(json["compute_target"]["target"].is_object(), "no target: {json}");
+    assert!(json["computeTarget"]["target"].is_object(), "no target: {json}");
     let calls = json["calls"].as_array().unwrap_or_else(|| panic!("no calls: {json}"));
     // ComputeTarget and ShouldTrigger, three times each.
     assert_eq!(calls.len(), 6, "{calls:?}");
-    let parts = |c: &serde_json::Value| c["by_reference"].as_array().unwrap().iter().map(|p| p.as_str().unwrap().to_string()).collect::<Vec<_>>();
-    let sent = |c: &serde_json::Value| c["bytes_sent"].as_u64().unwrap();
+    let parts = |c: &serde_json::Value| c["byReference"].as_array().unwrap().iter().map(|p| p.as_str().unwrap().to_string()).collect::<Vec<_>>();
+    let sent = |c: &serde_json::Value| c["bytesSent"].as_u64().unwrap();
     assert_eq!(calls[0]["rpc"], "ComputeTarget");
     assert!(parts(&calls[0]).is_empty(), "the first call goes in full: {}", calls[0]);
     for c in &calls[1..] {

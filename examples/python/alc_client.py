@@ -283,8 +283,8 @@ def call_by_reference(method, full, held: References, digests, *, name, call):
     and a record of the call: the parts sent by reference, the encoded
     bytes sent (before compression), and the miss and resend if any."""
     request, parts = held.request(full)
-    record = {"rpc": name, "by_reference": parts, "bytes_sent": request.ByteSize(), "miss": None,
-              "resent_bytes": None}
+    record = {"rpc": name, "byReference": parts, "bytesSent": request.ByteSize(), "miss": None,
+              "resentBytes": None}
     try:
         response = call_with_retry(method, request, name=name, **call)
     except grpc.RpcError as e:
@@ -292,7 +292,7 @@ def call_by_reference(method, full, held: References, digests, *, name, call):
         if not parts or reason is None:
             raise
         held.forget()
-        record["miss"], record["resent_bytes"] = reason, full.ByteSize()
+        record["miss"], record["resentBytes"] = reason, full.ByteSize()
         response = call_with_retry(method, full, name=name, **call)
     held.answered(full, *digests(response))
     return response, record
@@ -300,23 +300,23 @@ def call_by_reference(method, full, held: References, digests, *, name, call):
 
 def describe_call(record, number, total) -> str:
     """One line on what a call sent."""
-    parts = record["by_reference"]
+    parts = record["byReference"]
     what = ", ".join(f"{part} {'by reference' if part in parts else 'in full'}" for part in ("map", "graph"))
-    line = f"{record['rpc']} call {number}/{total}: {record['bytes_sent']} bytes sent ({what})"
+    line = f"{record['rpc']} call {number}/{total}: {record['bytesSent']} bytes sent ({what})"
     if record["miss"]:
-        line += f"; {record['miss']}: resent in full, {record['resent_bytes']} bytes"
+        line += f"; {record['miss']}: resent in full, {record['resentBytes']} bytes"
     return line
 
 
 def to_dict(message):
-    """The message as proto3 JSON with proto field names, defaults included
-    (so that e.g. candidate index 0 and trigger false are not left out)."""
+    """The message as `alc --json` prints it: canonical proto3 JSON
+    (lowerCamelCase names, as grpcurl prints them), with every field without
+    presence included also at its default (so that e.g. candidate index 0
+    and trigger false are not left out; unset `optional` fields stay out)."""
     try:
-        return json_format.MessageToDict(message, preserving_proto_field_name=True,
-                                         always_print_fields_with_no_presence=True)
+        return json_format.MessageToDict(message, always_print_fields_with_no_presence=True)
     except TypeError:  # protobuf < 5.26 names the option differently
-        return json_format.MessageToDict(message, preserving_proto_field_name=True,
-                                         including_default_value_fields=True)
+        return json_format.MessageToDict(message, including_default_value_fields=True)
 
 
 def optional(message, field, fmt="{:.3f}", unit=""):
@@ -378,7 +378,9 @@ def parse_args(argv):
                    help="compression of the requests on the wire (default %(default)s; the server also "
                         "accepts zstd, which grpcio does not offer)")
     p.add_argument("--json", action="store_true",
-                   help="print both responses as one JSON object (proto field names) instead of a summary")
+                   help="print both responses as one JSON object instead of a summary: computeTarget and "
+                        "shouldTrigger as `alc --json` prints them (lowerCamelCase proto3 JSON, fields without "
+                        "presence also at their defaults), and calls")
     args = p.parse_args(argv)
     if not args.timeout > 0:
         p.error("--timeout must be > 0")
@@ -431,7 +433,7 @@ def run(args, stubs_dir: Path) -> int:
             return 1
     target, trigger = responses["ComputeTarget"], responses["ShouldTrigger"]
     if args.json:
-        print(json.dumps({"compute_target": to_dict(target), "should_trigger": to_dict(trigger), "calls": calls},
+        print(json.dumps({"computeTarget": to_dict(target), "shouldTrigger": to_dict(trigger), "calls": calls},
                          indent=2))
     else:
         print_summary(pb2, args.request, target, args.trigger_request, trigger)

@@ -12,6 +12,8 @@
 //! up front and passes them as `$ALC_PYTHON` and `$ALC_GRPCURL`, which the
 //! tests then use as they are.
 
+#![allow(dead_code)] // each test uses one of the venvs.
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
