@@ -76,11 +76,18 @@ fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
     alc_formats::requests::read_json(&Path::new(ROOT).join(path), name).unwrap_or_else(|e| panic!("{e}"))
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn grpcurl_lists_and_describes_by_reflection() {
+/// grpcurl (provisioned first, so that pip does not eat into any
+/// deadline) and a live server with its address.
+async fn start() -> (TestServer, String) {
     tokio::task::spawn_blocking(grpcurl_binary).await.unwrap();
     let server = TestServer::start().await;
     let addr = server.addr.to_string();
+    (server, addr)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn grpcurl_lists_and_describes_by_reflection() {
+    let (server, addr) = start().await;
 
     let list = ok(&grpcurl(args(&[&addr, "list"]), None).await);
     let services: Vec<&str> = list.lines().collect();
@@ -109,9 +116,7 @@ async fn grpcurl_lists_and_describes_by_reflection() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn grpcurl_calls_both_rpcs_with_the_committed_requests() {
-    tokio::task::spawn_blocking(grpcurl_binary).await.unwrap();
-    let server = TestServer::start().await;
-    let addr = server.addr.to_string();
+    let (server, addr) = start().await;
     let mut client = server.client().await;
 
     let out = ok(&grpcurl(args(&["-d", "@", &addr, "alc.v1.ActiveLoopClosure/ComputeTarget"]), Some(Input::File("examples/requests/compute_target.json"))).await);
@@ -140,14 +145,13 @@ async fn grpcurl_calls_both_rpcs_with_the_committed_requests() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn grpcurl_reads_the_bad_request_detail_of_an_invalid_argument() {
-    tokio::task::spawn_blocking(grpcurl_binary).await.unwrap();
-    let server = TestServer::start().await;
-    let addr = server.addr.to_string();
+    let (server, addr) = start().await;
     let mut request = json(&std::fs::read_to_string(Path::new(ROOT).join("examples/requests/should_trigger.json")).unwrap());
     request["parameters"] = serde_json::json!({"travelCostWeight": -1});
     let request = request.to_string();
 
-    // As the README shows it: the status as JSON, the details decoded.
+    // With -format-error (as the README shows it): the status as JSON, the
+    // details decoded.
     let out = grpcurl(args(&["-format-error", "-d", "@", &addr, "alc.v1.ActiveLoopClosure/ShouldTrigger"]), Some(Input::Text(request.clone()))).await;
     assert!(!out.status.success(), "an invalid request succeeded");
     // grpcurl prints the status on stderr, and exits with 64 + the code.

@@ -541,7 +541,7 @@ mod tests {
         let mut request: proto::ComputeTargetRequest = example("compute_target.json", "alc.v1.ComputeTargetRequest");
         let map = request.map.as_mut().unwrap();
         (map.resolution, map.width, map.height) = (0.05, 5_000, 4_000);
-        map.data = vec![0u8; 20_000_000].into();
+        map.data = vec![0u8; 20_000_000];
         let e = server_of(&["--local"]).compute_target(request).await.unwrap_err();
         assert!(e.contains("20000000 cells") && e.contains("--max-grid-cells"), "{e}");
         names_only_flags_of_alc(&e);
