@@ -167,14 +167,49 @@ pub fn render_svg(
     response: &proto::ComputeTargetResponse,
     options: &RenderOptions,
 ) -> Result<String, RenderError> {
-    let map = request.map.as_ref().ok_or(RenderError::MissingMap)?;
     let graph = request.graph.as_ref().ok_or(RenderError::MissingGraph)?;
+    let blank;
+    let map = match (&request.map, request.graph_only) {
+        (Some(map), _) => map,
+        // Planned without a map: the graph on a free (white) sheet.
+        (None, true) => {
+            blank = blank_sheet(graph);
+            &blank
+        }
+        (None, false) => return Err(RenderError::MissingMap),
+    };
     let threshold = request.traversability.and_then(|t| t.occupied_threshold).unwrap_or(65);
     let grid = Grid::new(map, threshold)?;
     let scene = Scene::new(request, response, options, graph, grid);
     let mut out = String::with_capacity(64 * 1024);
     scene.write(&mut out)?;
     Ok(out)
+}
+
+/// A free grid under the graph's keyframes with a 2 m margin, for a
+/// graph-only request: at most 2,000 cells a side, at least 5 cm each.
+fn blank_sheet(graph: &proto::PoseGraph) -> proto::OccupancyGrid {
+    let points: Vec<(f64, f64)> = graph.keyframes.iter().filter_map(keyframe_pose).map(|p| (p.x, p.y)).collect();
+    let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+    for &(x, y) in points.iter().filter(|(x, y)| x.abs() <= MAX_COORDINATE && y.abs() <= MAX_COORDINATE) {
+        lo = (lo.0.min(x), lo.1.min(y));
+        hi = (hi.0.max(x), hi.1.max(y));
+    }
+    if !lo.0.is_finite() {
+        (lo, hi) = ((0.0, 0.0), (1.0, 1.0));
+    }
+    let (x0, y0) = (lo.0 - 2.0, lo.1 - 2.0);
+    let extent = (hi.0 - lo.0).max(hi.1 - lo.1) + 4.0;
+    let resolution = (extent / 2000.0).max(0.05);
+    let cells = |d: f64| ((d + 4.0) / resolution).ceil().clamp(1.0, 2000.0) as u32;
+    let (width, height) = (cells(hi.0 - lo.0), cells(hi.1 - lo.1));
+    proto::OccupancyGrid {
+        resolution,
+        origin: Some(proto::Pose2D { x: x0, y: y0, yaw: 0.0 }),
+        width,
+        height,
+        data: vec![0; width as usize * height as usize],
+    }
 }
 
 /// Blank space around the map area, pixels.

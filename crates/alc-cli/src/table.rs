@@ -136,6 +136,16 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
             r.disconnected_lighthouse_ids.len()
         );
     }
+    if let Some(level) = r.level {
+        let _ = writeln!(
+            out,
+            "level: candidates lie at z in [{}, {}] m; {} keyframes and {} lighthouses on other levels are not candidates",
+            num(level.min_z, 2),
+            num(level.max_z, 2),
+            fmt_number::count(r.other_level_keyframe_count),
+            r.other_level_lighthouse_ids.len()
+        );
+    }
     out
 }
 

@@ -264,3 +264,16 @@ async fn without_a_map_the_plan_is_made_on_the_graph_alone() {
     assert_eq!((got.candidates.len(), &got.path), (want.candidates.len(), &want.path));
     server.stop().await;
 }
+
+/// `alc render` without `--map` draws the graph on a blank sheet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn render_without_a_map_draws_the_graph_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("intel.svg");
+    let args = vec!["render".into(), "--local".into(), "--graph".into(), repo("data/graphs/intel.g2o"), "-o".into(), out.display().to_string()];
+    let o = alc(args).await;
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let svg = std::fs::read_to_string(&out).unwrap();
+    roxmltree::Document::parse(&svg).expect("well-formed SVG");
+    assert!(svg.contains("τ*"), "the target is drawn");
+}
