@@ -5,7 +5,7 @@
 
 use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
 use super::plots::{self, Marker, Series, Track};
-use alc_core::grid::OccupancyGrid;
+use super::world::World;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
@@ -34,7 +34,7 @@ pub struct Runs<'a> {
 /// (seed, strategy) order whatever the scheduling.
 pub fn run_all(
     map: &str,
-    truth: &OccupancyGrid,
+    truth: &World,
     config: &SimConfig,
     runs: Runs,
     planner: &(dyn Fn() -> Box<dyn Planner + Send> + Sync),
@@ -79,17 +79,21 @@ impl Row {
     /// either style, the CSV with more digits.
     pub fn line(&self, style: LineStyle) -> String {
         let r = &self.result;
-        let RunResult { seed, explored_area, duration, finished, ate, map_agreement, sealed_passages, triggers, loop_closures, distance, keyframes, .. } = r;
+        let RunResult {
+            seed, explored_area, coverage, reachable_area, duration, finished, ate, map_agreement, sealed_passages, triggers, loop_closures, distance, keyframes, ..
+        } = r;
         let (map, strategy, speed, service_calls, service_seconds) = (&self.map, r.strategy.name(), r.speed(), r.service_latencies.len(), r.service_seconds());
         match style {
             LineStyle::Csv => format!(
-                "{map},{strategy},{seed},{explored_area:.3},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
+                "{map},{strategy},{seed},{explored_area:.3},{coverage:.4},{reachable_area:.2},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
                  {sealed_passages},{triggers},{loop_closures},{distance:.2},{keyframes},{service_calls},{service_seconds:.4}"
             ),
             LineStyle::Words => {
+                let coverage_pct = coverage * 100.0;
                 let end = if *finished { "no frontier left" } else { "time budget over" };
                 format!(
                     "{map} {strategy} seed {seed}: explored {explored_area:.0} m² in {duration:.0} s ({end}) = {speed:.2} m²/min; \
+                     coverage {coverage_pct:.1} % of {reachable_area:.0} m²; \
                      ATE {ate:.3} m; map agreement {map_agreement:.3}; sealed passages {sealed_passages}; \
                      {triggers} active loop closures, {loop_closures} loop closures; {distance:.0} m driven; \
                      {keyframes} keyframes; service {service_calls} calls, {service_seconds:.2} s"
@@ -102,7 +106,7 @@ impl Row {
 /// The CSV header and one line per row ([`Row::line`]).
 pub fn csv(rows: &[Row]) -> String {
     let mut out = String::from(
-        "map,strategy,seed,explored_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+        "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
          triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
     );
     for row in rows {
@@ -246,6 +250,7 @@ pub fn map_picture(map: &str, run: &RunResult) -> String {
 mod tests {
     use super::*;
     use crate::explore::Strategy;
+    use alc_core::grid::OccupancyGrid;
 
     #[test]
     fn median_of_odd_and_even_samples() {
@@ -290,7 +295,7 @@ mod tests {
         let rows = [sample(true), sample(false)];
         assert_eq!(
             csv(&rows),
-            "map,strategy,seed,explored_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+            "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
              triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n\
              depot,alcv2-distance,7,1234.568,321.2,true,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n\
              depot,alcv2-distance,7,1234.568,321.2,false,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n"

@@ -15,7 +15,8 @@
 use super::align::{align_rigid, ate_rmse};
 use super::mapping::{GridMapper, map_agreement, sealed_passages};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
-use super::sensor::{DepthSensor, Features, Scan};
+use super::sensor::{DepthSensor, Scan};
+use super::world::World;
 use alc_core::grid::{OccupancyGrid, Traversability, TraversableGrid};
 use alc_core::Point2;
 use alc_wire as proto;
@@ -72,6 +73,10 @@ impl Strategy {
 pub struct SimConfig {
     /// Radius of the round robot.
     pub robot_radius: f64,
+    /// Extra distance the robot keeps from obstacles (and from unknown
+    /// space) when it plans, m: half a cell of its grid, so that a wall
+    /// anywhere inside an occupied cell is at least the radius away.
+    pub clearance: f64,
     /// Forward speed.
     pub speed: f64,
     /// Turning rate in place.
@@ -132,10 +137,18 @@ pub struct SimConfig {
     pub replan_distance: f64,
 }
 
+impl SimConfig {
+    /// The radius the robot plans with: `robot_radius + clearance`, m.
+    pub fn planning_radius(&self) -> f64 {
+        self.robot_radius + self.clearance
+    }
+}
+
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
             robot_radius: 0.2,
+            clearance: 0.05,
             speed: 0.5,
             turn_rate: 0.8,
             dt: 0.1,
@@ -203,6 +216,11 @@ pub struct RunResult {
     pub seed: u64,
     /// Known area of the robot's final grid, m².
     pub explored_area: f64,
+    /// Fraction of the world's reachable free area the sensor saw from the
+    /// true poses ([`World::coverage`]), in `[0, 1]`.
+    pub coverage: f64,
+    /// The world's reachable free area, m².
+    pub reachable_area: f64,
     /// Simulated time until no frontier was left or the budget ran out, s.
     pub duration: f64,
     /// Whether exploration finished (no frontier left) within the budget.
@@ -257,9 +275,9 @@ impl RunResult {
 /// Why a run could not start.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SimError {
-    /// The map has no free place for the robot.
-    #[error("the map has no free cell far enough from obstacles for a robot of radius {0} m")]
-    NoStart(f64),
+    /// The map cannot be a world (no room for the robot, bad options).
+    #[error(transparent)]
+    World(#[from] super::world::WorldError),
     /// A configuration value is out of range.
     #[error("simulation config: {0}")]
     Config(String),
@@ -346,6 +364,56 @@ fn bfs(grid: &TraversableGrid, width: usize, height: usize, start: usize, goal: 
     None
 }
 
+/// Longest straight segment of a smoothed path, m.
+const MAX_SEGMENT: f64 = 2.0;
+
+/// The cells of `path` (cell indices of `grid`, from a grid search) that a
+/// robot following straight lines between them needs: from each kept cell,
+/// the farthest later cell (at most `max_segment` metres away) whose
+/// straight segment from the kept one crosses only cells free in `free`
+/// (every cell the segment passes through, both cells beside a corner it
+/// passes exactly through). The first and last cells are kept. A grid
+/// search's staircase becomes a few straight legs, so the robot turns at
+/// corners instead of at every cell. Cost: O(path × segment cells).
+fn pull_string(grid: &OccupancyGrid, free: &TraversableGrid, path: &[usize], max_segment: f64) -> Vec<usize> {
+    let Some(&first) = path.first() else { return Vec::new() };
+    let clear = |a: usize, b: usize| {
+        let (ai, aj) = ((a % grid.width) as f64 + 0.5, (a / grid.width) as f64 + 0.5);
+        let (bi, bj) = ((b % grid.width) as f64 + 0.5, (b / grid.width) as f64 + 0.5);
+        let (ex, ey) = (bi - ai, bj - aj);
+        let len = ex.hypot(ey);
+        if len == 0.0 {
+            return true;
+        }
+        matches!(
+            alc_core::grid::traverse(grid.width, grid.height, (ai, aj), (ex / len, ey / len), len, |c| {
+                if free.is_blocked(c.index) { std::ops::ControlFlow::Break(()) } else { std::ops::ControlFlow::Continue(()) }
+            }),
+            alc_core::grid::Traversal::Reached
+        )
+    };
+    let max_cells = max_segment / grid.resolution;
+    let mut out = vec![first];
+    let mut k = 0;
+    while k + 1 < path.len() {
+        let from = path[k];
+        let (fi, fj) = ((from % grid.width) as f64, (from / grid.width) as f64);
+        let mut next = k + 1;
+        for (m, &c) in path.iter().enumerate().skip(k + 2) {
+            let (ci, cj) = ((c % grid.width) as f64, (c / grid.width) as f64);
+            if (ci - fi).hypot(cj - fj) > max_cells {
+                break;
+            }
+            if clear(from, c) {
+                next = m;
+            }
+        }
+        out.push(path[next]);
+        k = next;
+    }
+    out
+}
+
 /// What the robot is doing.
 #[derive(Clone, Debug)]
 enum Mode {
@@ -361,10 +429,14 @@ enum Mode {
 /// The simulation of one robot.
 pub struct Simulation<'a> {
     config: SimConfig,
+    world: &'a World,
+    /// The world's grid (solid, cleaned truth).
     truth: &'a OccupancyGrid,
     /// Where the robot's centre may be, in the truth.
     truth_free: TraversableGrid<'a>,
-    features: Features,
+    /// Cells of the truth some ray of a keyframe's scan crossed, from the
+    /// true pose (for coverage).
+    seen: Vec<bool>,
     strategy: Strategy,
     seed: u64,
     rng: ChaCha8Rng,
@@ -406,13 +478,24 @@ pub struct Simulation<'a> {
     /// Frontier cells (robot grid) given up on: reached but still frontier,
     /// or unreachable in the truth.
     abandoned: Vec<bool>,
+    /// Where the robot last turned to look at a frontier it had reached.
+    looked_from: Option<Point2>,
     stuck: usize,
     finished: bool,
 }
 
 impl<'a> Simulation<'a> {
-    /// Places the robot at a seeded free place of `truth`.
-    pub fn new(truth: &'a OccupancyGrid, config: SimConfig, strategy: Strategy, seed: u64) -> Result<Self, SimError> {
+    /// Places the robot at a seeded cell of `world`'s region (its largest
+    /// free area). The world must be made for the configured robot radius.
+    pub fn new(world: &'a World, config: SimConfig, strategy: Strategy, seed: u64) -> Result<Self, SimError> {
+        let truth = &world.grid;
+        if world.robot_radius != config.planning_radius() {
+            return Err(SimError::Config(format!(
+                "the world was made for a planning radius of {} m, the configuration's is {} m",
+                world.robot_radius,
+                config.planning_radius()
+            )));
+        }
         for (name, v) in [
             ("robot_radius", config.robot_radius),
             ("speed", config.speed),
@@ -434,7 +517,7 @@ impl<'a> Simulation<'a> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // The start: a seeded free cell with room to turn, in the largest
         // free region (so the robot is not boxed into a closet).
-        let start = start_cell(truth, &truth_free, &mut rng).ok_or(SimError::NoStart(config.robot_radius))?;
+        let start = world.start_cell(&mut rng);
         let c = truth.cell_centre(start);
         let heading = rng.random::<f64>() * TAU - PI;
         let pose = Isometry2::new(Vector2::new(c.x, c.y), heading);
@@ -442,7 +525,8 @@ impl<'a> Simulation<'a> {
         let cells = frame.width * frame.height;
         let mapper = GridMapper::new(&frame);
         Ok(Self {
-            features: Features::new(truth),
+            world,
+            seen: vec![false; truth.width * truth.height],
             truth_free,
             truth,
             strategy,
@@ -475,6 +559,7 @@ impl<'a> Simulation<'a> {
             traffic: Vec::new(),
             answers: Vec::new(),
             abandoned: vec![false; cells],
+            looked_from: None,
             stuck: 0,
             finished: false,
             config,
@@ -497,7 +582,7 @@ impl<'a> Simulation<'a> {
         }
         let (forward, turn) = match &mut self.mode {
             Mode::Rotate { remaining, .. } => {
-                let turn = (self.config.turn_rate * self.config.dt).min(*remaining);
+                let turn = (self.config.turn_rate * self.config.dt).min(remaining.abs()).copysign(*remaining);
                 *remaining -= turn;
                 (0.0, turn)
             }
@@ -508,7 +593,13 @@ impl<'a> Simulation<'a> {
             self.arrived();
             return Ok(());
         }
+        if std::env::var_os("ALC_SIM_DEBUG").is_some() {
+            let k = match &self.mode { Mode::Explore { .. } => 0, Mode::GoBack { .. } => 1, Mode::Rotate { lighthouse: Some(_), .. } => 2, Mode::Rotate { .. } => 3 };
+            DEBUG_MODES.with(|d| d.borrow_mut()[k] += 1);
+            if forward == 0.0 { DEBUG_MODES.with(|d| d.borrow_mut()[4] += 1); }
+        }
         if !self.drive(forward, turn) {
+            DEBUG_MODES.with(|d| d.borrow_mut()[5] += 1);
             self.stuck += 1;
             if self.stuck > 20 {
                 // Blocked in the truth where the estimate sees free space:
@@ -530,7 +621,7 @@ impl<'a> Simulation<'a> {
             self.add_keyframe();
         }
         if let Mode::Rotate { remaining, .. } = self.mode
-            && remaining <= 1e-12
+            && remaining.abs() <= 1e-12
         {
             self.arrived();
         }
@@ -579,7 +670,8 @@ impl<'a> Simulation<'a> {
 
     fn add_keyframe(&mut self) {
         let scan = self.config.sensor.scan(self.truth, &self.true_pose);
-        let view_score = self.config.sensor.view_score_of_scan(&self.features, &self.true_pose, &scan);
+        let view_score = self.config.sensor.view_score_of_scan(&self.world.features, &self.true_pose, &scan);
+        self.mark_seen(&scan);
         let k = self.keyframes.len();
         if let Some(prev) = self.keyframes.last() {
             let measurement = prev.estimate.inv_mul(&self.est_pose);
@@ -605,6 +697,25 @@ impl<'a> Simulation<'a> {
         {
             self.since_lighthouse = 0.0;
             self.mode = Mode::Rotate { remaining: TAU, lighthouse: Some(vec![k]) };
+        }
+    }
+
+    /// Marks the truth cells the rays of `scan` (taken at the true pose)
+    /// crossed, up to and including the cell each hit.
+    fn mark_seen(&mut self, scan: &Scan) {
+        let truth = self.truth;
+        let start = truth.to_grid(point(&self.true_pose));
+        let heading = self.true_pose.rotation.angle();
+        for (b, r) in scan.bearings.iter().zip(&scan.ranges) {
+            let (dy, dx) = (heading + b - truth.origin_yaw).sin_cos();
+            let reach = r.unwrap_or(scan.max_range) / truth.resolution + 1e-6;
+            let seen = &mut self.seen;
+            super::sensor::traverse(truth, start, (dx, dy), reach, |idx, _, side| {
+                if !side {
+                    seen[idx] = true;
+                }
+                false
+            });
         }
     }
 
@@ -680,8 +791,10 @@ impl<'a> Simulation<'a> {
         }
     }
 
+    /// How the robot plans on its grid: obstacles and unknown space kept
+    /// `planning_radius` away.
     fn traversability(&self) -> Traversability {
-        Traversability { robot_radius: self.config.robot_radius, ..Default::default() }
+        Traversability { robot_radius: self.config.planning_radius(), ..Default::default() }
     }
 
     /// The robot's cell in its grid, if inside.
@@ -696,15 +809,21 @@ impl<'a> Simulation<'a> {
     /// `goal` holds, as map-frame points (estimate).
     fn plan(&self, goal: impl Fn(usize) -> bool) -> Option<Vec<Point2>> {
         let start = self.robot_cell()?;
+        // Unknown space is planned around like an obstacle (the robot has
+        // not seen what is there), with the same inflation.
+        let solid = OccupancyGrid {
+            cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN && std::env::var_os("X_NOINF").is_none() { 100 } else { c }).collect(),
+            ..super::sensor::geometry(&self.grid)
+        };
         // The robot's own cell may read blocked (inflation, or a wall that
         // drift moved onto it): plan from it anyway, and when even its
         // neighbours are blocked, with half the clearance.
         let full = self.traversability();
         let half = Traversability { robot_radius: full.robot_radius / 2.0, ..full };
         [full, half].iter().find_map(|t| {
-            let free = TraversableGrid::new(&self.grid, t);
+            let free = TraversableGrid::new(&solid, t);
             let path = bfs(&free, self.grid.width, self.grid.height, start, &goal)?;
-            Some(path.into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
+            Some(if std::env::var_os("X_NOPULL").is_some() { path } else { pull_string(&self.grid, &free, &path, MAX_SEGMENT) }.into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
         })
     }
 
@@ -726,8 +845,72 @@ impl<'a> Simulation<'a> {
         unknown >= 2
     }
 
+    /// Cells within reach of a frontier: at most `planning_radius` + two
+    /// cells (8-connected steps) from a frontier cell, so that a cell the
+    /// robot can stand on (kept `planning_radius` from unknown space) is a
+    /// goal when the frontier it looks at is within its sensor's range.
+    fn frontier_goals(&self) -> Vec<bool> {
+        let g = &self.grid;
+        let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
+        let mut steps = vec![u32::MAX; g.width * g.height];
+        let mut queue = VecDeque::new();
+        for c in 0..g.width * g.height {
+            if self.is_frontier(c) {
+                steps[c] = 0;
+                queue.push_back(c);
+            }
+        }
+        while let Some(c) = queue.pop_front() {
+            if steps[c] >= reach {
+                continue;
+            }
+            let (i, j) = ((c % g.width) as i64, (c / g.width) as i64);
+            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                let (ni, nj) = (i + di, j + dj);
+                if ni < 0 || nj < 0 || ni as usize >= g.width || nj as usize >= g.height {
+                    continue;
+                }
+                let n = nj as usize * g.width + ni as usize;
+                let cell = g.cells[n];
+                if steps[n] == u32::MAX && cell != alc_core::grid::UNKNOWN && cell < 65 {
+                    steps[n] = steps[c] + 1;
+                    queue.push_back(n);
+                }
+            }
+        }
+        steps.into_iter().map(|s| s != u32::MAX).collect()
+    }
+
+    /// The direction (map-frame angle) from the robot to the nearest
+    /// frontier cell within `radius` metres, if any.
+    fn nearest_frontier_bearing(&self, radius: f64) -> Option<f64> {
+        let g = &self.grid;
+        let here = point(&self.est_pose);
+        let (gx, gy) = g.to_grid(here);
+        let r = (radius / g.resolution).ceil() as i64;
+        let mut best: Option<(f64, Point2)> = None;
+        for dj in -r..=r {
+            for di in -r..=r {
+                let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
+                if i < 0 || j < 0 || i as usize >= g.width || j as usize >= g.height {
+                    continue;
+                }
+                let c = j as usize * g.width + i as usize;
+                if self.is_frontier(c) {
+                    let p = g.cell_centre(c);
+                    let d = (p - here).norm();
+                    if d <= radius && best.is_none_or(|(bd, _)| d < bd) {
+                        best = Some((d, p));
+                    }
+                }
+            }
+        }
+        best.map(|(_, p)| (p.y - here.y).atan2(p.x - here.x))
+    }
+
     fn plan_exploration(&mut self) {
-        match self.plan(|c| self.is_frontier(c)) {
+        let goals = self.frontier_goals();
+        match self.plan(|c| goals[c]) {
             Some(path) => self.mode = Mode::Explore { path, driven: 0.0 },
             None => self.finished = true,
         }
@@ -735,13 +918,14 @@ impl<'a> Simulation<'a> {
 
     /// Marks the frontier cells around the current goal as given up.
     fn give_up_goal(&mut self) {
+        DEBUG_MODES.with(|d| d.borrow_mut()[6] += 1);
         let goal = match &self.mode {
             Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
             Mode::Rotate { .. } => None,
         }
         .unwrap_or_else(|| point(&self.est_pose));
         let (gx, gy) = self.grid.to_grid(goal);
-        let r = (0.6 / self.grid.resolution).ceil() as i64;
+        let r = ((self.config.planning_radius() + 0.4) / self.grid.resolution).ceil() as i64;
         for dj in -r..=r {
             for di in -r..=r {
                 let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
@@ -765,12 +949,23 @@ impl<'a> Simulation<'a> {
                 self.last_alc_done = self.time;
                 self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
             }
-            Mode::Explore { path, .. } => {
-                // At a frontier that is still a frontier: it cannot be seen
-                // from here (narrow sensor, glass, a gap); give it up.
-                if path.is_empty() {
-                    self.give_up_goal();
+            Mode::Explore { .. } => {
+                // Near a frontier that is still a frontier. Turn to face it
+                // once (the narrow sensor may not have looked); if it is
+                // still there when the robot arrives here again, it cannot
+                // be seen from here (glass, a gap): give it up.
+                let here = point(&self.est_pose);
+                let reach = self.config.planning_radius() + 3.0 * self.grid.resolution;
+                let looked = self.looked_from.is_some_and(|p| (p - here).norm() < 0.3);
+                if !looked && std::env::var_os("X_NOLOOK").is_none() && let Some(bearing) = self.nearest_frontier_bearing(reach) {
+                    let turn = wrap(bearing - self.est_pose.rotation.angle());
+                    if turn.abs() > self.config.sensor.fov / 4.0 {
+                        self.looked_from = Some(here);
+                        self.mode = Mode::Rotate { remaining: turn, lighthouse: None };
+                        return;
+                    }
                 }
+                self.give_up_goal();
                 self.plan_exploration();
             }
             Mode::Rotate { .. } => {
@@ -911,7 +1106,7 @@ impl<'a> Simulation<'a> {
         proto::ShouldTriggerRequest {
             graph: Some(proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(self.keyframes.len().saturating_sub(1) as u64) }),
             map: Some(alc_formats::grid_to_proto(&self.grid)),
-            traversability: Some(proto::Traversability { robot_radius: Some(self.config.robot_radius), ..Default::default() }),
+            traversability: Some(proto::Traversability { robot_radius: Some(self.config.planning_radius()), ..Default::default() }),
             lighthouses: self
                 .lighthouses
                 .iter()
@@ -930,6 +1125,9 @@ impl<'a> Simulation<'a> {
     }
 
     fn result(self) -> RunResult {
+        if std::env::var_os("ALC_SIM_DEBUG").is_some() {
+            DEBUG_MODES.with(|d| eprintln!("modes explore/goback/lighthouse/rotate, turning-in-place, stuck-steps, giveups, arrived-empty: {:?}", d.borrow()));
+        }
         let estimated_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.estimate)).collect();
         let true_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.truth)).collect();
         let to_truth = align_rigid(&estimated_path, &true_path).unwrap_or_else(Isometry2::identity);
@@ -939,6 +1137,8 @@ impl<'a> Simulation<'a> {
             strategy: self.strategy,
             seed: self.seed,
             explored_area: self.mapper.known_area(),
+            coverage: self.world.coverage(&self.seen),
+            reachable_area: self.world.reachable_area(),
             duration: self.time,
             finished: self.finished,
             ate,
@@ -959,6 +1159,8 @@ impl<'a> Simulation<'a> {
         }
     }
 }
+
+thread_local! { pub static DEBUG_MODES: std::cell::RefCell<[usize; 8]> = const { std::cell::RefCell::new([0; 8]) }; }
 
 /// Points every at most `step` metres along `path`, so the follower's
 /// look-ahead never skips a corner.
@@ -1000,45 +1202,6 @@ fn follow(path: &mut Vec<Point2>, pose: &Isometry2<f64>, config: &SimConfig) -> 
     (forward, heading_error.clamp(-max_turn, max_turn) * 0.5)
 }
 
-/// A seeded start cell: free for the robot in the truth, in the largest
-/// free region.
-fn start_cell(truth: &OccupancyGrid, free: &TraversableGrid, rng: &mut ChaCha8Rng) -> Option<usize> {
-    let (w, h) = (truth.width, truth.height);
-    let mut component = vec![u32::MAX; w * h];
-    let mut best: (usize, u32) = (0, u32::MAX);
-    let mut id = 0;
-    for s in 0..w * h {
-        if component[s] != u32::MAX || free.is_blocked(s) {
-            continue;
-        }
-        let mut size = 0;
-        let mut queue = VecDeque::from([s]);
-        component[s] = id;
-        while let Some(c) = queue.pop_front() {
-            size += 1;
-            let (i, j) = ((c % w) as i64, (c / w) as i64);
-            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-                if free.is_free(i + di, j + dj) {
-                    let n = (j + dj) as usize * w + (i + di) as usize;
-                    if component[n] == u32::MAX {
-                        component[n] = id;
-                        queue.push_back(n);
-                    }
-                }
-            }
-        }
-        if size > best.0 {
-            best = (size, id);
-        }
-        id += 1;
-    }
-    if best.1 == u32::MAX {
-        return None;
-    }
-    let k = rng.random_range(0..best.0);
-    component.iter().enumerate().filter(|&(_, &c)| c == best.1).nth(k).map(|(i, _)| i)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1074,6 +1237,7 @@ mod tests {
         // deviation over many runs is sigma_h · sqrt(1 m).
         let truth = alc_formats::grid_from_proto(alc_scenarios::walled_grid(40.0, 40.0, 0.1, &[]));
         let config = SimConfig::default();
+        let truth = World::new(&truth, config.planning_radius(), &Default::default()).unwrap();
         let mut errors = Vec::new();
         for seed in 0..400 {
             let mut sim = Simulation::new(&truth, config.clone(), Strategy::NoAlc, seed).unwrap();

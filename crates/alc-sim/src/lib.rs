@@ -8,6 +8,8 @@
 //! * [`optimize`] — SE(2) pose-graph optimization (Levenberg–Marquardt over
 //!   the service's sparse Cholesky).
 //! * [`align`] — trajectory alignment and absolute trajectory error.
+//! * [`world`] — the ground truth as the robot's world: unknown is solid,
+//!   SLAM speckle and one-cell gaps cleaned, the reachable free area.
 //! * [`explore`] — one robot: drift, SLAM, frontier exploration, the
 //!   strategies.
 //! * [`experiment`] — many runs: CSV, plots, summary.
@@ -36,6 +38,7 @@ pub mod optimize;
 pub mod plots;
 pub mod sensor;
 pub mod traffic;
+pub mod world;
 
 use alc_wire as proto;
 pub use traffic::{CallTraffic, SessionPlanner, Traffic};

@@ -16,7 +16,8 @@ use alc_sim::{SessionPlanner, Traffic};
 /// One run of `strategy` on the warehouse map through a session.
 fn explore(client: Client, handle: tokio::runtime::Handle, references: bool, strategy: Strategy) -> (RunResult, alc_client::SessionStats) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/warehouse.yaml");
-    let truth = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
+    let map = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
+    let truth = alc_sim::world::World::new(&map, SimConfig::default().planning_radius(), &Default::default()).unwrap();
     let mut planner = SessionPlanner::new(handle, client, references);
     let config = SimConfig { time_budget: 900.0, ..SimConfig::default() };
     let result = Simulation::new(&truth, config, strategy, 1).unwrap().run(&mut planner).unwrap();

@@ -10,6 +10,14 @@ mod common;
 use alc_client::{Client, ClientConfig};
 use alc_sim::GrpcPlanner;
 use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy};
+use alc_sim::world::World;
+
+/// The depot's world for the default robot.
+fn depot() -> World {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/depot.yaml");
+    let map = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
+    World::new(&map, SimConfig::default().planning_radius(), &Default::default()).unwrap()
+}
 
 /// A planner for strategies that must never ask.
 struct Never;
@@ -20,7 +28,7 @@ impl Planner for Never {
     }
 }
 
-fn run(truth: &alc_core::grid::OccupancyGrid, strategy: Strategy, seed: u64, planner: &mut dyn Planner) -> RunResult {
+fn run(truth: &World, strategy: Strategy, seed: u64, planner: &mut dyn Planner) -> RunResult {
     let config = SimConfig { time_budget: 400.0, ..SimConfig::default() };
     Simulation::new(truth, config, strategy, seed).unwrap().run(planner).unwrap()
 }
@@ -31,8 +39,7 @@ async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
     let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
     let handle = tokio::runtime::Handle::current();
     let results = tokio::task::spawn_blocking(move || {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/depot.yaml");
-        let truth = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
+        let truth = depot();
         let mut planner = GrpcPlanner::new(handle, client);
         (1..=3)
             .map(|seed| (run(&truth, Strategy::NoAlc, seed, &mut Never), run(&truth, Strategy::AlcV2NeighborDOpt, seed, &mut planner)))
@@ -59,8 +66,7 @@ async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
 
 #[test]
 fn the_same_seed_gives_the_same_run() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/maps/depot.yaml");
-    let truth = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
+    let truth = depot();
     let config = SimConfig { time_budget: 120.0, ..SimConfig::default() };
     let a = Simulation::new(&truth, config.clone(), Strategy::AlcV1, 7).unwrap().run(&mut Never).unwrap();
     let b = Simulation::new(&truth, config, Strategy::AlcV1, 7).unwrap().run(&mut Never).unwrap();

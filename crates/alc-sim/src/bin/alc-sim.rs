@@ -5,6 +5,7 @@
 use alc_client::{Client, ClientConfig, Compression};
 use alc_sim::experiment::{self, LineStyle, Row};
 use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy};
+use alc_sim::world::{World, WorldOptions};
 use alc_sim::{SessionPlanner, Traffic};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -157,7 +158,7 @@ struct Common {
     #[arg(long, default_value_t = SimConfig::default().odometry_sigma[2])]
     heading_noise: f64,
     /// Robot radius, metres.
-    #[arg(long, default_value_t = SimConfig::default().robot_radius)]
+    #[arg(long, default_value_t = SimConfig::default().planning_radius())]
     radius: f64,
     /// Robot speed, metres per second.
     #[arg(long, default_value_t = SimConfig::default().speed)]
@@ -266,6 +267,12 @@ fn read_map(path: &Path) -> Result<alc_core::grid::OccupancyGrid, String> {
     alc_formats::ros_map::read_ros_map(path).map_err(|e| e.to_string())
 }
 
+/// The world of the map at `path` for the configured robot.
+fn read_world(path: &Path, config: &SimConfig) -> Result<World, String> {
+    let map = read_map(path)?;
+    World::new(&map, config.planning_radius(), &WorldOptions::default()).map_err(|e| format!("{}: {e}", path.display()))
+}
+
 fn map_name(path: &Path) -> String {
     path.file_stem().map_or_else(|| path.display().to_string(), |s| s.to_string_lossy().into_owned())
 }
@@ -345,7 +352,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
     match command {
         Command::Run { map, strategy, seed, svg, common } => {
             let config = common.config()?;
-            let truth = read_map(&map)?;
+            let truth = read_world(&map, &config)?;
             let service = runtime.block_on(service(&common.server, common.queue))?;
             let factory = planner_factory(runtime, &service.url, common.protocol, common.compression)?;
             let mut planner = factory();
@@ -371,7 +378,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let seeds: Vec<u64> = (1..=seeds).collect();
             let mut rows: Vec<Row> = Vec::new();
             for path in &maps {
-                let truth = read_map(path)?;
+                let truth = read_world(path, &config)?;
                 let name = map_name(path);
                 let progress = |row: &Row| print_run(row);
                 rows.extend(experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
@@ -385,7 +392,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
         }
         Command::Fleet { map, robots, strategy, common } => {
             let config = common.config()?;
-            let truth = read_map(&map)?;
+            let truth = read_world(&map, &config)?;
             // Each robot has at most one call in flight: a queue of one per
             // robot never sheds.
             let queue = common.queue.unwrap_or(0).max(alc::server::ServerConfig::default().queue).max(robots as usize);
@@ -440,7 +447,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let config = common.config()?;
             let service = runtime.block_on(service(&common.server, common.queue))?;
             for path in &maps {
-                let truth = read_map(path)?;
+                let truth = read_world(path, &config)?;
                 let name = map_name(path);
                 let mut runs = Vec::new();
                 for (protocol, codec) in MODES {
