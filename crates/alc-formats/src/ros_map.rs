@@ -1,5 +1,6 @@
 //! ROS `map_server` maps: a YAML file beside an image, read into an
-//! [`OccupancyGrid`].
+//! [`OccupancyGrid`] ([`read_ros_map`], [`parse_ros_map`]) and written
+//! from one ([`write_ros_map`], [`format_ros_map`]: trinary, P5 PGM).
 //!
 //! The YAML keys are those of ROS 1 `map_server` and Nav2
 //! `nav2_map_server`:
@@ -450,6 +451,148 @@ impl RosMapMetadata {
     }
 }
 
+/// Grey level [`format_ros_map`] writes for a free cell.
+pub const FREE_LEVEL: u8 = 254;
+/// Grey level [`format_ros_map`] writes for an occupied cell.
+pub const OCCUPIED_LEVEL: u8 = 0;
+/// Grey level [`format_ros_map`] writes for an unknown cell.
+pub const UNKNOWN_LEVEL: u8 = 205;
+
+/// Occupancy, percent, at and above which [`format_ros_map`] writes a cell
+/// as occupied: the written `occupied_thresh` (0.65) as a percentage.
+pub const WRITE_OCCUPIED_PERCENT: u8 = 65;
+/// Occupancy, percent, at and below which [`format_ros_map`] writes a cell
+/// as free: the written `free_thresh` (0.196) as a percentage, rounded down.
+pub const WRITE_FREE_PERCENT: u8 = 19;
+
+/// Why a grid cannot be written as a map_server map.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum WriteRosMapError {
+    /// The grid is not a map a reader could load back: no cells, cells
+    /// that do not match its size, or a resolution or origin that is not a
+    /// finite number (resolution > 0).
+    #[error("cannot write the map: {0}")]
+    InvalidGrid(String),
+    /// A file could not be written.
+    #[error("{file}: cannot write: {reason}")]
+    Write {
+        /// The path.
+        file: String,
+        /// The operating system's reason.
+        reason: String,
+    },
+}
+
+/// A map_server map as text and bytes, what [`format_ros_map`] returns.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RosMapFiles {
+    /// The YAML file's text.
+    pub yaml: String,
+    /// The image: a binary PGM (P5, maxval 255).
+    pub pgm: Vec<u8>,
+}
+
+/// Formats a grid as a map_server map whose YAML names `image_file_name`
+/// (relative to the YAML's directory): `resolution`, `origin` `[x, y, yaw]`
+/// (metres, metres, radians), `negate: 0`, `occupied_thresh: 0.65`,
+/// `free_thresh: 0.196`, `mode: trinary`, and a P5 PGM whose first row is
+/// the grid's last (highest y), as [`parse_ros_map`] reads it.
+///
+/// Cells are written as three levels, as `map_saver` does with these
+/// thresholds: occupancy 0..=19 % as free ([`FREE_LEVEL`], 254),
+/// 65..=100 % as occupied ([`OCCUPIED_LEVEL`], 0), anything else —
+/// unknown, 20..=64 %, or a byte above 100 that is not [`UNKNOWN`] — as
+/// unknown ([`UNKNOWN_LEVEL`], 205). So a grid of 0, 100 and [`UNKNOWN`]
+/// cells reads back exactly as it was; other occupancies read back as 0,
+/// 100 or unknown. Numbers are written in full precision (the shortest
+/// text that reads back as the same `f64`).
+pub fn format_ros_map(grid: &OccupancyGrid, image_file_name: &str) -> Result<RosMapFiles, WriteRosMapError> {
+    let invalid = |reason: String| Err(WriteRosMapError::InvalidGrid(reason));
+    let (w, h) = (grid.width, grid.height);
+    if w == 0 || h == 0 {
+        return invalid(format!("the grid is {w} × {h} cells; a map needs at least one"));
+    }
+    if w.checked_mul(h) != Some(grid.cells.len()) {
+        return invalid(format!("the grid is {w} × {h} cells but holds {} cells", grid.cells.len()));
+    }
+    if !(grid.resolution.is_finite() && grid.resolution > 0.0) {
+        return invalid(format!("resolution {} m is not a finite length > 0", grid.resolution));
+    }
+    for (name, v) in [("x", grid.origin_x), ("y", grid.origin_y), ("yaw", grid.origin_yaw)] {
+        if !v.is_finite() {
+            return invalid(format!("origin {name} {v} is not a finite number"));
+        }
+    }
+    if image_file_name.is_empty() || image_file_name.contains(['\n', '\r']) {
+        return invalid(format!("{image_file_name:?} is not an image file name"));
+    }
+    let yaml = format!(
+        "image: {}\nmode: trinary\nresolution: {}\norigin: [{}, {}, {}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+        yaml_string(image_file_name),
+        yaml_number(grid.resolution),
+        yaml_number(grid.origin_x),
+        yaml_number(grid.origin_y),
+        yaml_number(grid.origin_yaw),
+    );
+    let mut pgm = format!("P5\n{w} {h}\n255\n").into_bytes();
+    pgm.reserve(w * h);
+    for row in grid.cells.chunks_exact(w).rev() {
+        pgm.extend(row.iter().map(|&c| match c {
+            0..=WRITE_FREE_PERCENT => FREE_LEVEL,
+            WRITE_OCCUPIED_PERCENT..=100 => OCCUPIED_LEVEL,
+            _ => UNKNOWN_LEVEL,
+        }));
+    }
+    Ok(RosMapFiles { yaml, pgm })
+}
+
+/// Writes a grid as a map_server map: the YAML at `yaml_path` and the PGM
+/// as `image_file_name` in the YAML's directory (see [`format_ros_map`]).
+/// The directory must exist. Errors name the file that could not be
+/// written.
+pub fn write_ros_map(grid: &OccupancyGrid, yaml_path: &Path, image_file_name: &str) -> Result<(), WriteRosMapError> {
+    let files = format_ros_map(grid, image_file_name)?;
+    let image_path = match yaml_path.parent() {
+        Some(dir) => dir.join(image_file_name),
+        None => PathBuf::from(image_file_name),
+    };
+    let write = |path: &Path, bytes: &[u8]| {
+        std::fs::write(path, bytes)
+            .map_err(|e| WriteRosMapError::Write { file: path.display().to_string(), reason: e.to_string() })
+    };
+    write(&image_path, &files.pgm)?;
+    write(yaml_path, files.yaml.as_bytes())
+}
+
+/// `{}` on f64 is the shortest decimal text that reads back as the same
+/// number and never uses an exponent; a `.0` keeps integral values floats.
+fn yaml_number(v: f64) -> String {
+    let s = v.to_string();
+    if s.contains('.') { s } else { s + ".0" }
+}
+
+/// A file name as a YAML scalar: plain when that reads back as the same
+/// string, else double-quoted.
+fn yaml_string(s: &str) -> String {
+    let plain = s.chars().all(|c| c.is_ascii_alphanumeric() || "._-/".contains(c))
+        && s.starts_with(|c: char| c.is_ascii_alphanumeric() || c == '_' || c == '/' || c == '.')
+        && serde_yaml_ng::from_str::<Value>(s).ok().and_then(|v| v.as_str().map(str::to_owned)).as_deref() == Some(s);
+    if plain {
+        return s.to_owned();
+    }
+    let mut out = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if c.is_control() => out.push_str(&format!("\\u{:04x}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
 /// Key lookup with errors that name the file and key.
 struct Keys<'a> {
     map: &'a serde_yaml_ng::Mapping,
@@ -554,6 +697,97 @@ mod tests {
     /// (unknown).
     const TOP: [u8; 3] = [0, 254, 205];
     const BOTTOM: [u8; 3] = [255, 100, 128];
+
+    /// The fields of a grid, to compare two grids exactly.
+    fn fields(g: &OccupancyGrid) -> (f64, f64, f64, f64, usize, usize, &[u8]) {
+        (g.resolution, g.origin_x, g.origin_y, g.origin_yaw, g.width, g.height, &g.cells)
+    }
+
+    fn round_trip(g: &OccupancyGrid, image: &str) -> OccupancyGrid {
+        let files = format_ros_map(g, image).unwrap();
+        let meta = RosMapMetadata::from_yaml(&files.yaml).unwrap();
+        assert_eq!(meta.image, PathBuf::from(image));
+        assert_eq!((meta.negate, meta.occupied_thresh, meta.free_thresh, meta.mode), (false, 0.65, 0.196, MapMode::Trinary));
+        parse_ros_map(&files.yaml, &files.pgm).unwrap()
+    }
+
+    #[test]
+    fn written_maps_read_back_exactly() {
+        // All three classes, every row different, so a flip would show.
+        let g = OccupancyGrid {
+            resolution: 0.05,
+            origin_x: -15.1,
+            origin_y: 0.0,
+            origin_yaw: 0.1 + 0.2,
+            width: 3,
+            height: 3,
+            cells: vec![0, 100, U, U, 0, 0, 100, 100, U],
+        };
+        let files = format_ros_map(&g, "room.pgm").unwrap();
+        assert_eq!(
+            files.yaml,
+            "image: room.pgm\nmode: trinary\nresolution: 0.05\norigin: [-15.1, 0.0, 0.30000000000000004]\nnegate: 0\n\
+             occupied_thresh: 0.65\nfree_thresh: 0.196\n"
+        );
+        // Image row 0 is the grid's top row (highest y).
+        assert_eq!(files.pgm, [b"P5\n3 3\n255\n".as_slice(), &[0, 0, 205, 205, 254, 254, 254, 0, 205]].concat());
+        assert_eq!(fields(&round_trip(&g, "room.pgm")), fields(&g));
+
+        // Non-square, both ways round, with a 1-cell-wide and a 1-cell-high grid.
+        for (w, h) in [(5, 2), (2, 7), (1, 4), (6, 1)] {
+            let cells = (0..w * h).map(|k| [0, 100, U][(k * 7 + k / 3) % 3]).collect();
+            let g = OccupancyGrid { resolution: 0.03, origin_x: 1.5, origin_y: -25.0, origin_yaw: 0.0, width: w, height: h, cells };
+            assert_eq!(fields(&round_trip(&g, "maps/x_slam.pgm")), fields(&g), "{w} × {h}");
+        }
+    }
+
+    #[test]
+    fn written_levels_follow_map_saver_and_odd_names_are_quoted() {
+        let g = OccupancyGrid {
+            resolution: 1.0,
+            origin_x: 0.0,
+            origin_y: 0.0,
+            origin_yaw: 0.0,
+            width: 8,
+            height: 1,
+            cells: vec![0, 19, 20, 64, 65, 100, 101, U],
+        };
+        let files = format_ros_map(&g, "a map: #1.pgm").unwrap();
+        assert_eq!(&files.pgm[11..], [254, 254, 205, 205, 0, 0, 205, 205]);
+        assert_eq!(cells(&files.yaml, &files.pgm), [0, 0, U, U, 100, 100, U, U]);
+        assert_eq!(RosMapMetadata::from_yaml(&files.yaml).unwrap().image, PathBuf::from("a map: #1.pgm"));
+        for name in ["true", "1.5", "null", "~", "-x.pgm", "x\"y\\z.pgm"] {
+            let files = format_ros_map(&g, name).unwrap();
+            assert_eq!(RosMapMetadata::from_yaml(&files.yaml).unwrap().image, PathBuf::from(name), "{}", files.yaml);
+        }
+    }
+
+    #[test]
+    fn unwritable_grids_are_errors() {
+        let good = OccupancyGrid {
+            resolution: 0.05,
+            origin_x: 0.0,
+            origin_y: 0.0,
+            origin_yaw: 0.0,
+            width: 2,
+            height: 2,
+            cells: vec![0; 4],
+        };
+        let bad = [
+            OccupancyGrid { width: 0, height: 0, cells: vec![], ..good.clone() },
+            OccupancyGrid { cells: vec![0; 3], ..good.clone() },
+            OccupancyGrid { resolution: 0.0, ..good.clone() },
+            OccupancyGrid { resolution: f64::NAN, ..good.clone() },
+            OccupancyGrid { origin_yaw: f64::INFINITY, ..good.clone() },
+        ];
+        for g in &bad {
+            assert!(matches!(format_ros_map(g, "m.pgm"), Err(WriteRosMapError::InvalidGrid(_))), "{g:?}");
+        }
+        assert!(matches!(format_ros_map(&good, ""), Err(WriteRosMapError::InvalidGrid(_))));
+        let missing = Path::new("no/such/dir/m.yaml");
+        let e = write_ros_map(&good, missing, "m.pgm").unwrap_err();
+        assert!(matches!(&e, WriteRosMapError::Write { file, .. } if file.ends_with("m.pgm")), "{e}");
+    }
 
     #[test]
     fn trinary_p5_with_row_flip_and_geometry() {
@@ -805,6 +1039,24 @@ mod tests {
         fn drop(&mut self) {
             let _ = std::fs::remove_dir_all(&self.0);
         }
+    }
+
+    #[test]
+    fn write_ros_map_writes_both_files_beside_each_other() {
+        let tmp = TempDir::new("write");
+        let g = OccupancyGrid {
+            resolution: 0.1,
+            origin_x: -1.0,
+            origin_y: 2.5,
+            origin_yaw: 0.0,
+            width: 4,
+            height: 3,
+            cells: vec![U, 0, 100, 0, 0, 0, U, 100, 100, U, 0, 0],
+        };
+        let yaml = tmp.0.join("out.yaml");
+        write_ros_map(&g, &yaml, "out.pgm").unwrap();
+        assert!(tmp.0.join("out.pgm").is_file());
+        assert_eq!(fields(&read_ros_map(&yaml).unwrap()), fields(&g));
     }
 
     #[test]
