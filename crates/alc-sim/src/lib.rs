@@ -12,6 +12,9 @@
 //!   strategies.
 //! * [`experiment`] — many runs: CSV, plots, summary.
 //! * [`plots`] — SVG box plots and maps.
+//! * [`slam_style`] — SLAM-style variants of a ground-truth map: walls as
+//!   unknown borders with scattered hits, speckle, and free space leaking
+//!   through doors and windows.
 //! * [`traffic`] — requests through an `alc_client::Session`, and what
 //!   they cost on the wire.
 //! * [`experiments`] — the paper's W100 experiment: Neighbor D-optimality
@@ -34,6 +37,7 @@ pub mod explore;
 pub mod mapping;
 pub mod optimize;
 pub mod plots;
+pub mod slam_style;
 pub mod sensor;
 pub mod traffic;
 
