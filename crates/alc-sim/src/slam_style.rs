@@ -19,7 +19,9 @@
 //!    wall. This is what a laser seeing through a window or an open door
 //!    leaves: free space the robot cannot drive to. A ray that meets
 //!    unknown before a wall, or a wall thicker than
-//!    [`SlamStyleOptions::leak_max_wall`], leaves nothing.
+//!    [`SlamStyleOptions::leak_max_wall`], leaves nothing, and a fan is only
+//!    placed where one of its rays gets well into the truth's unknown (else
+//!    another start is drawn, up to [`LEAK_ATTEMPTS`] times).
 //! 3. **Speckle.** Small unknown blobs (never-observed cells, as behind
 //!    chair legs) inside free space.
 //! 4. **Clutter.** Single occupied cells inside free space.
@@ -42,6 +44,13 @@ use std::ops::ControlFlow;
 /// map_server `occupied_thresh` of 0.65.)
 pub const OCCUPIED_PERCENT: u8 = 65;
 
+/// Start cells [`slam_style`] draws for one leak fan before it gives the
+/// fan up: a fan is placed only where one of its rays gets half the
+/// shortest fan length ([`SlamStyleOptions::leak_min_length`] / 2, at least
+/// one cell) into the truth's unknown beyond a wall (a leak into known free
+/// space would not show, nor one into a chair's unknown middle).
+pub const LEAK_ATTEMPTS: usize = 32;
+
 /// Most rays one leak fan may have: larger [`SlamStyleOptions::leak_rays`]
 /// are taken as this.
 pub const MAX_LEAK_RAYS: u32 = 360;
@@ -59,20 +68,20 @@ pub struct SlamStyleOptions {
     /// Longest run of kept wall hits along a wall, metres; each run's length
     /// is drawn uniformly from one cell to this. Default 0.3 m.
     pub wall_hit_run: f64,
-    /// Unknown speckle blobs per square metre of free area. Default 0.1.
+    /// Unknown speckle blobs per square metre of free area. Default 0.3.
     pub speckle_density: f64,
     /// Largest extent of a speckle blob, metres: a blob lies in a square of
     /// side 1 cell to `max(1, floor(speckle_size / resolution))` cells
     /// (drawn uniformly), each of whose cells is unknown with probability
     /// 0.6 (its first always). Default 0.1 m.
     pub speckle_size: f64,
-    /// Single occupied cells per square metre of free area. Default 0.03.
+    /// Single occupied cells per square metre of free area. Default 0.1.
     pub clutter_density: f64,
-    /// Door and window leak fans per 100 m² of free area. Default 1.5.
+    /// Door and window leak fans per 100 m² of free area. Default 3.
     pub leak_density: f64,
-    /// Rays per leak fan, at most [`MAX_LEAK_RAYS`]. Default 5.
+    /// Rays per leak fan, at most [`MAX_LEAK_RAYS`]. Default 7.
     pub leak_rays: u32,
-    /// Angle between a fan's outermost rays, degrees. Default 6°.
+    /// Angle between a fan's outermost rays, degrees. Default 10°.
     pub leak_spread: f64,
     /// Largest angle between a fan's middle ray and the wall's outward
     /// normal, degrees (drawn uniformly in ± this). Default 35°.
@@ -80,7 +89,7 @@ pub struct SlamStyleOptions {
     /// Shortest fan length, metres, from its start cell. Default 1 m.
     pub leak_min_length: f64,
     /// Longest fan length, metres; a fan's length is drawn uniformly
-    /// between the two, and each of its rays is 0.6 to 1 times that.
+    /// between the two, and each of its rays is 0.4 to 1 times that.
     /// Default 6 m.
     pub leak_max_length: f64,
     /// Thickest wall a leak ray goes through, metres along the ray.
@@ -93,12 +102,12 @@ impl Default for SlamStyleOptions {
         Self {
             wall_hit_fraction: 0.15,
             wall_hit_run: 0.3,
-            speckle_density: 0.1,
+            speckle_density: 0.3,
             speckle_size: 0.1,
-            clutter_density: 0.03,
-            leak_density: 1.5,
-            leak_rays: 5,
-            leak_spread: 6.0,
+            clutter_density: 0.1,
+            leak_density: 3.0,
+            leak_rays: 7,
+            leak_spread: 10.0,
             leak_tilt: 35.0,
             leak_min_length: 1.0,
             leak_max_length: 6.0,
@@ -122,9 +131,10 @@ pub struct SlamStyleStats {
     pub free_cells_before: usize,
     /// Free cells of the result.
     pub free_cells_after: usize,
-    /// Leak fans drawn.
+    /// Leak fans asked for (the density times the free area).
     pub leaks_tried: usize,
-    /// Leak fans with at least one ray through a wall.
+    /// Leak fans placed: with a ray through a wall well into the truth's
+    /// unknown (see [`LEAK_ATTEMPTS`]).
     pub leaks: usize,
     /// Rays through a wall, over all fans.
     pub leak_rays: usize,
@@ -335,8 +345,8 @@ impl Variant<'_> {
         }
     }
 
-    /// Step 2: leak fans through walls. Returns (fans drawn, fans with a
-    /// ray through a wall, rays through a wall).
+    /// Step 2: leak fans through walls. Returns (fans asked for, fans
+    /// placed, their rays through a wall).
     fn leaks(&mut self, o: &Sanitized, free_area: f64, free_cells: usize, rng: &mut ChaCha8Rng) -> (usize, usize, usize) {
         let (w, h) = (self.truth.width, self.truth.height);
         let truth = &self.truth.cells;
@@ -349,44 +359,55 @@ impl Variant<'_> {
         }
         let (mut leaks, mut rays_through) = (0, 0);
         let max_wall_cells = (o.leak_max_wall / self.res).ceil() as usize + 1;
-        let mut marks = Vec::new();
+        // How far into the unknown one ray of a placed fan must get, cells.
+        let deep = ((0.5 * o.leak_min / self.res).ceil() as usize).max(1);
+        let (mut marks, mut fan) = (Vec::new(), Vec::new());
         for _ in 0..fans {
-            let s = starts[rng.random_range(0..starts.len())];
-            let (si, sj) = ((s % w) as i64, (s / w) as i64);
-            // The wall's outward normal: towards the walls around the start.
-            let (mut nx, mut ny) = (0.0, 0.0);
-            for dj in -2..=2_i64 {
-                for di in -2..=2_i64 {
-                    let (x, y) = (si + di, sj + dj);
-                    if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h && is_wall(truth[y as usize * w + x as usize]) {
-                        nx += di as f64;
-                        ny += dj as f64;
+            for _ in 0..LEAK_ATTEMPTS {
+                let s = starts[rng.random_range(0..starts.len())];
+                let (si, sj) = ((s % w) as i64, (s / w) as i64);
+                // The wall's outward normal: towards the walls around the start.
+                let (mut nx, mut ny) = (0.0, 0.0);
+                for dj in -2..=2_i64 {
+                    for di in -2..=2_i64 {
+                        let (x, y) = (si + di, sj + dj);
+                        if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h && is_wall(truth[y as usize * w + x as usize]) {
+                            nx += di as f64;
+                            ny += dj as f64;
+                        }
                     }
                 }
-            }
-            let tilt = uniform(rng, -o.leak_tilt, o.leak_tilt);
-            let length = uniform(rng, o.leak_min, o.leak_max);
-            if nx == 0.0 && ny == 0.0 {
-                // Walls all round (a one-cell hole): no outside to point at.
-                continue;
-            }
-            let middle = ny.atan2(nx) + tilt;
-            let start = ((si as f64) + 0.5, (sj as f64) + 0.5);
-            let mut through = 0;
-            for r in 0..o.leak_rays {
-                let offset = if o.leak_rays > 1 { o.leak_spread * (f64::from(r) / f64::from(o.leak_rays - 1) - 0.5) } else { 0.0 };
-                let reach = length * uniform(rng, 0.6, 1.0) / self.res;
-                let angle = middle + offset;
-                marks.clear();
-                if self.ray(start, (angle.cos(), angle.sin()), reach, max_wall_cells, &mut marks) {
-                    through += 1;
-                    for &k in &marks {
+                let tilt = uniform(rng, -o.leak_tilt, o.leak_tilt);
+                let length = uniform(rng, o.leak_min, o.leak_max);
+                if nx == 0.0 && ny == 0.0 {
+                    // Walls all round (a one-cell hole): no outside to point at.
+                    continue;
+                }
+                let middle = ny.atan2(nx) + tilt;
+                let start = ((si as f64) + 0.5, (sj as f64) + 0.5);
+                let (mut through, mut outside) = (0, false);
+                fan.clear();
+                for r in 0..o.leak_rays {
+                    let offset =
+                        if o.leak_rays > 1 { o.leak_spread * (f64::from(r) / f64::from(o.leak_rays - 1) - 0.5) } else { 0.0 };
+                    let reach = length * uniform(rng, 0.4, 1.0) / self.res;
+                    let angle = middle + offset;
+                    marks.clear();
+                    if self.ray(start, (angle.cos(), angle.sin()), reach, max_wall_cells, &mut marks) {
+                        through += 1;
+                        outside |= marks.iter().filter(|&&k| truth[k] == UNKNOWN).count() >= deep;
+                        fan.extend_from_slice(&marks);
+                    }
+                }
+                if outside {
+                    for &k in &fan {
                         self.cells[k] = 0;
                     }
+                    leaks += 1;
+                    rays_through += through;
+                    break;
                 }
             }
-            leaks += usize::from(through > 0);
-            rays_through += through;
         }
         (fans, leaks, rays_through)
     }
@@ -540,21 +561,23 @@ mod tests {
         let free_area = free_before as f64 * 0.05 * 0.05;
         assert_eq!(s.free_cells_before, free_before);
         assert_eq!(free_before, 236 * 156);
-        // Speckle: 0.1 per m² of the 92.04 m² → 9 blobs of at most 2 × 2
-        // cells at 0.05 m; clutter 0.03 per m² → 3 cells.
-        assert_eq!((s.speckles, s.clutter_cells), (9, 3));
+        // Speckle: 0.3 per m² of the 92.04 m² → 28 blobs of at most 2 × 2
+        // cells at 0.05 m; clutter 0.1 per m² → 9 cells (fewer if one
+        // lands on another).
+        assert_eq!(s.speckles, 28);
+        assert!((8..=9).contains(&s.clutter_cells), "{s:?}");
         let lost = truth.cells.iter().zip(&g.cells).filter(|&(&t, &c)| t == 0 && c != 0).count();
         assert_eq!(lost, s.speckle_cells + s.clutter_cells);
         assert!(s.speckle_cells >= s.speckles && s.speckle_cells <= 4 * s.speckles, "{s:?}");
         let max_lost = (o.speckle_density * free_area).round() * 4.0 + (o.clutter_density * free_area).round();
         assert!(lost as f64 <= max_lost);
-        // Leaks: 1.5 per 100 m² → 1 fan of 5 rays, each at most 6 m long,
+        // Leaks: 3 per 100 m² → 3 fans of 7 rays, each at most 6 m long,
         // so at most 2 · 120 + 2 cells each (a 4-connected walk).
-        assert_eq!(s.leaks_tried, 1);
+        assert_eq!((s.leaks_tried, s.leaks), (3, 3));
         let gained = truth.cells.iter().zip(&g.cells).filter(|&(&t, &c)| t != 0 && c == 0).count();
         assert_eq!(gained, s.leak_cells);
         let per_ray = 2.0 * o.leak_max_length / 0.05 + 2.0;
-        assert!(gained as f64 <= f64::from(o.leak_rays) * s.leaks_tried as f64 * per_ray, "{gained}");
+        assert!(gained > 0 && gained as f64 <= f64::from(o.leak_rays) * s.leaks as f64 * per_ray, "{gained}");
         assert_eq!(s.free_cells_after, free_before - lost + gained);
         assert_eq!(g.cells.iter().filter(|&&c| c == 0).count(), s.free_cells_after);
         // No speckle or clutter without the options; the free area then only grows.
@@ -581,7 +604,7 @@ mod tests {
         let o = SlamStyleOptions { leak_density: 20.0, ..SlamStyleOptions::default() };
         let (g, s) = slam_style_with_stats(&truth, 5, &o);
         assert_eq!(s.leaks_tried, 18);
-        assert!(s.leaks >= 12, "{s:?}");
+        assert_eq!(s.leaks, 18, "{s:?}");
         let leaked: Vec<usize> = (0..g.cells.len()).filter(|&k| truth.cells[k] != 0 && g.cells[k] == 0).collect();
         assert_eq!(leaked.len(), s.leak_cells);
         let out: Vec<usize> = leaked.iter().copied().filter(|&k| outside(&g, k, 3.0)).collect();

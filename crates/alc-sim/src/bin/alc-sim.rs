@@ -5,6 +5,7 @@
 use alc_client::{Client, ClientConfig, Compression};
 use alc_sim::experiment::{self, LineStyle, Row};
 use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy};
+use alc_sim::slam_style::{SlamStyleOptions, slam_style_with_stats};
 use alc_sim::{SessionPlanner, Traffic};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -85,6 +86,83 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
+    /// A SLAM-style variant of a ground-truth map (walls as unknown borders
+    /// with scattered hits, speckle, free space leaking through doors and
+    /// windows), written as a map_server YAML with a PGM of the same stem
+    /// beside it.
+    SlamStyle {
+        /// Ground-truth ROS map (YAML).
+        #[arg(long)]
+        map: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The variant's YAML; the PGM goes beside it (`x.yaml` → `x.pgm`).
+        /// Its directory is created if missing.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        #[command(flatten)]
+        options: SlamFlags,
+    },
+}
+
+/// The options of `alc-sim slam-style` (see `alc_sim::slam_style`).
+#[derive(Debug, Args)]
+struct SlamFlags {
+    /// Fraction (0..=1) of the free-side wall cells kept occupied.
+    #[arg(long, default_value_t = SlamStyleOptions::default().wall_hit_fraction)]
+    wall_hit_fraction: f64,
+    /// Longest run of kept wall hits along a wall, metres.
+    #[arg(long, default_value_t = SlamStyleOptions::default().wall_hit_run)]
+    wall_hit_run: f64,
+    /// Unknown speckle blobs per m² of free area.
+    #[arg(long, default_value_t = SlamStyleOptions::default().speckle_density)]
+    speckle_density: f64,
+    /// Largest extent of a speckle blob, metres.
+    #[arg(long, default_value_t = SlamStyleOptions::default().speckle_size)]
+    speckle_size: f64,
+    /// Single occupied cells per m² of free area.
+    #[arg(long, default_value_t = SlamStyleOptions::default().clutter_density)]
+    clutter_density: f64,
+    /// Door/window leak fans per 100 m² of free area.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_density)]
+    leak_density: f64,
+    /// Rays per leak fan.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_rays)]
+    leak_rays: u32,
+    /// Angle between a fan's outermost rays, degrees.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_spread)]
+    leak_spread: f64,
+    /// Largest angle between a fan and the wall's normal, degrees.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_tilt)]
+    leak_tilt: f64,
+    /// Shortest leak fan, metres.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_min_length)]
+    leak_min_length: f64,
+    /// Longest leak fan, metres.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_max_length)]
+    leak_max_length: f64,
+    /// Thickest wall a leak ray goes through, metres.
+    #[arg(long, default_value_t = SlamStyleOptions::default().leak_max_wall)]
+    leak_max_wall: f64,
+}
+
+impl SlamFlags {
+    fn options(&self) -> SlamStyleOptions {
+        SlamStyleOptions {
+            wall_hit_fraction: self.wall_hit_fraction,
+            wall_hit_run: self.wall_hit_run,
+            speckle_density: self.speckle_density,
+            speckle_size: self.speckle_size,
+            clutter_density: self.clutter_density,
+            leak_density: self.leak_density,
+            leak_rays: self.leak_rays,
+            leak_spread: self.leak_spread,
+            leak_tilt: self.leak_tilt,
+            leak_min_length: self.leak_min_length,
+            leak_max_length: self.leak_max_length,
+            leak_max_wall: self.leak_max_wall,
+        }
+    }
 }
 
 /// How requests carry the map and the pose graph.
@@ -270,8 +348,53 @@ fn map_name(path: &Path) -> String {
     path.file_stem().map_or_else(|| path.display().to_string(), |s| s.to_string_lossy().into_owned())
 }
 
+/// `alc-sim slam-style`: the variant, its files, and a line of what it did.
+fn write_slam_style(map: &Path, seed: u64, out: &Path, options: &SlamStyleOptions) -> Result<(), String> {
+    let truth = read_map(map)?;
+    let (variant, s) = slam_style_with_stats(&truth, seed, options);
+    let Some(stem) = out.file_stem().filter(|_| out.extension().is_some_and(|e| e == "yaml")) else {
+        return Err(format!("--out {}: expected a file name ending in .yaml", out.display()));
+    };
+    let image = format!("{}.pgm", stem.to_string_lossy());
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    alc_formats::ros_map::write_ros_map(&variant, out, &image).map_err(|e| e.to_string())?;
+    let m2 = |cells: usize| cells as f64 * truth.resolution * truth.resolution;
+    println!(
+        "{}: free {:.1} m² → {:.1} m²; wall cells {} ({} on the free side), {} kept occupied ({:.1} %); \
+         {} leaks of {} drawn ({} rays, {:.1} m² made free); {} speckles ({:.2} m²); {} clutter cells",
+        map_name(map),
+        m2(s.free_cells_before),
+        m2(s.free_cells_after),
+        s.wall_cells,
+        s.free_side_wall_cells,
+        s.wall_cells_kept,
+        100.0 * s.wall_cells_kept as f64 / s.free_side_wall_cells.max(1) as f64,
+        s.leaks,
+        s.leaks_tried,
+        s.leak_rays,
+        m2(s.leak_cells),
+        s.speckles,
+        m2(s.speckle_cells),
+        s.clutter_cells,
+    );
+    eprintln!("alc-sim: wrote {} and {image}", out.display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Map work needs no runtime.
+    if let Command::SlamStyle { map, seed, out, options } = &cli.command {
+        return match write_slam_style(map, *seed, out, &options.options()) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("alc-sim: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {
@@ -343,6 +466,7 @@ fn print_run(row: &Row) {
 
 fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String> {
     match command {
+        Command::SlamStyle { map, seed, out, options } => write_slam_style(&map, seed, &out, &options.options()),
         Command::Run { map, strategy, seed, svg, common } => {
             let config = common.config()?;
             let truth = read_map(&map)?;
