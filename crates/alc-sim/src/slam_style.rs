@@ -355,7 +355,7 @@ impl Variant<'_> {
             .collect();
         let fans = how_many(o.leak_density / 100.0, free_area, free_cells);
         if starts.is_empty() || o.leak_rays == 0 || o.leak_max <= 0.0 {
-            return (0, 0, 0);
+            return (fans, 0, 0);
         }
         let (mut leaks, mut rays_through) = (0, 0);
         let max_wall_cells = (o.leak_max_wall / self.res).ceil() as usize + 1;
@@ -629,7 +629,7 @@ mod tests {
         assert_eq!(slam_style(&unknown, 1, &o).cells, unknown.cells);
         let open = OccupancyGrid { width: 300, height: 200, cells: vec![0; 60_000], ..base.clone() };
         let (g, s) = slam_style_with_stats(&open, 1, &o);
-        assert_eq!((s.wall_cells, s.leaks_tried, s.leak_cells), (0, 0, 0));
+        assert_eq!((s.wall_cells, s.leaks_tried, s.leaks, s.leak_cells), (0, 5, 0, 0));
         assert!(s.speckles > 0 && g.cells.iter().all(|&c| c == 0 || c == 100 || c == UNKNOWN));
         let walls = OccupancyGrid { width: 5, height: 5, cells: vec![100; 25], ..base.clone() };
         assert_eq!(slam_style(&walls, 1, &o).cells, vec![UNKNOWN; 25]);

@@ -363,7 +363,7 @@ fn write_slam_style(map: &Path, seed: u64, out: &Path, options: &SlamStyleOption
     let m2 = |cells: usize| cells as f64 * truth.resolution * truth.resolution;
     println!(
         "{}: free {:.1} m² → {:.1} m²; wall cells {} ({} on the free side), {} kept occupied ({:.1} %); \
-         {} leaks of {} drawn ({} rays, {:.1} m² made free); {} speckles ({:.2} m²); {} clutter cells",
+         {} leak fans placed of {} asked for ({} rays, {:.1} m² made free); {} speckles ({:.2} m²); {} clutter cells",
         map_name(map),
         m2(s.free_cells_before),
         m2(s.free_cells_after),
