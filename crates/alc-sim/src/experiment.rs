@@ -4,7 +4,7 @@
 //! its trajectories, as Fig. 3), and a summary table.
 
 use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
-use super::plots::{self, Marker, Series, Track};
+use super::plots::{self, Marker, Series, Shape, Track, WallOverlay};
 use alc_core::grid::OccupancyGrid;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
@@ -185,9 +185,11 @@ pub fn summary(rows: &[Row]) -> String {
 
 /// Writes, per map, `<map>_speed.svg` and `<map>_ate.svg` (box plots per
 /// strategy, as Fig. 5) and `<map>_<strategy>_seed<seed>_map.svg` (the final
-/// grid of the first seed's run with its trajectories, as Fig. 3) for every
-/// strategy. Returns the files written.
-pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+/// grid of the first seed's run with its trajectories, as Fig. 3, see
+/// [`map_picture`]) for every strategy. `truths` gives each map's true grid
+/// by name; a map of `rows` without one is an `InvalidInput` error. Returns
+/// the files written.
+pub fn write_plots(rows: &[Row], truths: &[(&str, &OccupancyGrid)], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut write = |name: String, svg: String| -> std::io::Result<()> {
         let path = dir.join(name);
@@ -196,6 +198,9 @@ pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         Ok(())
     };
     for map in maps(rows) {
+        let Some(&(_, truth)) = truths.iter().find(|(name, _)| *name == map) else {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("no true map for {map}")));
+        };
         let strategies = strategies(rows);
         let values = |f: &dyn Fn(&RunResult) -> f64| -> Vec<Vec<f64>> {
             strategies.iter().map(|&s| of(rows, &map, s).map(f).collect()).collect()
@@ -214,22 +219,33 @@ pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         }
         for &strategy in &strategies {
             let Some(run) = of(rows, &map, strategy).min_by_key(|r| r.seed) else { continue };
-            write(format!("{map}_{}_seed{}_map.svg", strategy.name(), run.seed), map_picture(&map, run))?;
+            write(format!("{map}_{}_seed{}_map.svg", strategy.name(), run.seed), map_picture(&map, run, truth))?;
         }
     }
     Ok(written)
 }
 
-/// The final grid of `run` with its estimated trajectory, the true one
-/// brought into the estimate's frame, and where active loop closures began.
-pub fn map_picture(map: &str, run: &RunResult) -> String {
+/// Colour of the sealed-passage markers: a magenta apart from the tracks'
+/// blue and red and the triggers' orange.
+const SEALED_COLOUR: &str = "#d4007f";
+
+/// The final grid of `run` with the walls of `truth` (the run's true map)
+/// and the true trajectory brought into the estimate's frame (by the
+/// inverse of `run.to_truth`), the estimated trajectory, where active loop
+/// closures began and the sealed passages (`run.sealed_points`). A drifted
+/// map shows doubled walls against the true ones.
+pub fn map_picture(map: &str, run: &RunResult, truth: &OccupancyGrid) -> String {
     let from_truth = run.to_truth.inverse();
     let truth_in_estimate: Vec<_> = run.true_path.iter().map(|p| from_truth * p).collect();
     let tracks = [
         Track { label: "estimated trajectory", points: &run.estimated_path, colour: "#1f77b4", dashed: false },
         Track { label: "true trajectory (aligned)", points: &truth_in_estimate, colour: "#d62728", dashed: true },
     ];
-    let markers = [Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e" }];
+    let markers = [
+        Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e", shape: None },
+        Marker { label: "sealed passage", points: &run.sealed_points, colour: SEALED_COLOUR, shape: Some(Shape::CrossedRing) },
+    ];
+    let overlay = WallOverlay { label: "true walls (aligned)", grid: truth, to_map: from_truth, colour: "" };
     let title = format!(
         "{map}, {}, seed {}: ATE {:.2} m, {} sealed passages, {:.0} m² in {:.0} s",
         run.strategy.name(),
@@ -239,7 +255,7 @@ pub fn map_picture(map: &str, run: &RunResult) -> String {
         run.explored_area,
         run.duration
     );
-    plots::map_svg(&title, &run.final_grid, &tracks, &markers, 1000)
+    plots::map_svg(&title, &run.final_grid, Some(&overlay), &tracks, &markers, 1000)
 }
 
 #[cfg(test)]
@@ -269,6 +285,7 @@ mod tests {
                 ate: 0.123456,
                 map_agreement: 0.987654,
                 sealed_passages: 2,
+                sealed_points: Vec::new(),
                 triggers: 3,
                 loop_closures: 11,
                 distance: 456.789,

@@ -215,6 +215,8 @@ pub struct RunResult {
     pub map_agreement: f64,
     /// Places where the final grid seals a passage the robot drove through.
     pub sealed_passages: usize,
+    /// Where they are: a point per sealed passage (estimate's frame).
+    pub sealed_points: Vec<Point2>,
     /// Active loop closures started (ALCv1 visits, ALCv2 triggers).
     pub triggers: usize,
     /// Loop closures the SLAM accepted.
@@ -944,6 +946,7 @@ impl<'a> Simulation<'a> {
             ate,
             map_agreement: map_agreement(&grid, self.truth, &to_truth),
             sealed_passages: sealed_passages(&grid, &estimated_path),
+            sealed_points: super::mapping::sealed_points(&grid, &estimated_path),
             triggers: self.triggers,
             loop_closures: self.loop_closures(),
             distance: self.distance,

@@ -245,17 +245,69 @@ const SNAP_CELLS: i64 = 2;
 /// cells whose distance to both ends sums to at most the allowed length, so
 /// a sealed pair costs a search over that ellipse and a connected one
 /// little more than its path.
+///
+/// The number of [`sealed_points`], which says where the places are.
 pub fn sealed_passages(estimate: &OccupancyGrid, trajectory: &[Point2]) -> usize {
-    let mut runs = 0;
+    sealed_points(estimate, trajectory).len()
+}
+
+/// Where the sealed passages of [`sealed_passages`] are: one point per run
+/// of consecutive sealed pairs, in order along `trajectory` (estimate's map
+/// frame, metres), so `sealed_points(..).len() == sealed_passages(..)`.
+///
+/// The point is the centre of the blocking cell (occupancy ≥ 65 %) nearest
+/// to the segment between the run's first sealed pair of points, the one
+/// nearest to the segment's midpoint among equally near ones, searched
+/// within 1 m of the segment's bounding box (in cells); the segment's
+/// midpoint if there is no blocking cell there.
+pub fn sealed_points(estimate: &OccupancyGrid, trajectory: &[Point2]) -> Vec<Point2> {
+    let mut points = Vec::new();
     let mut in_run = false;
     for pair in trajectory.windows(2) {
         let sealed = pair_sealed(estimate, pair[0], pair[1]);
         if sealed && !in_run {
-            runs += 1;
+            points.push(blocking_cell(estimate, pair[0], pair[1]));
         }
         in_run = sealed;
     }
-    runs
+    points
+}
+
+/// How far around a sealed pair's segment [`sealed_points`] looks for the
+/// blocking cell, m.
+const BLOCK_SEARCH: f64 = 1.0;
+
+/// The centre of the blocking cell nearest to the segment `a`–`b` (see
+/// [`sealed_points`]), or the segment's midpoint.
+fn blocking_cell(grid: &OccupancyGrid, a: Point2, b: Point2) -> Point2 {
+    let mid = Point2::from((a.coords + b.coords) / 2.0);
+    let ((ax, ay), (bx, by)) = (grid.to_grid(a), grid.to_grid(b));
+    let margin = BLOCK_SEARCH / grid.resolution;
+    // Cell index bounds, clamped to the grid (NaN clamps to 0).
+    let bound = |v: f64, n: usize| v.clamp(0.0, n as f64) as usize;
+    let (i0, i1) = (bound((ax.min(bx) - margin).floor(), grid.width), bound((ax.max(bx) + margin).ceil(), grid.width));
+    let (j0, j1) = (bound((ay.min(by) - margin).floor(), grid.height), bound((ay.max(by) + margin).ceil(), grid.height));
+    let ab = b - a;
+    let to_segment = |p: Point2| {
+        let t = if ab.norm_squared() > 0.0 { ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
+        (p - (a + ab * t)).norm()
+    };
+    let mut best: Option<((f64, f64), Point2)> = None;
+    for j in j0..j1 {
+        for i in i0..i1 {
+            let idx = j * grid.width + i;
+            let c = grid.cells.get(idx).copied().unwrap_or(UNKNOWN);
+            if c == UNKNOWN || c < OCCUPIED_THRESHOLD {
+                continue;
+            }
+            let p = grid.cell_centre(idx);
+            let key = (to_segment(p), (p - mid).norm());
+            if best.is_none_or(|(k, _)| key < k) {
+                best = Some((key, p));
+            }
+        }
+    }
+    best.map_or(mid, |(_, p)| p)
 }
 
 /// Whether the pair `a`, `b` is sealed (see [`sealed_passages`]).
@@ -573,6 +625,44 @@ mod tests {
         wall_across(&mut g, 45);
         assert_eq!(sealed_passages(&g, &along(&[4.0, 5.0, 4.0, 5.0, 6.0, 5.0])), 1);
         assert_eq!(sealed_passages(&g, &along(&[4.0, 5.0, 6.0, 5.0, 4.0])), 2);
+    }
+
+    #[test]
+    fn sealed_points_are_at_the_walls_across_the_corridor() {
+        let mut g = corridor();
+        let trajectory = along(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]);
+        assert!(sealed_points(&g, &trajectory).is_empty());
+        // A wall across at column 45 (x in 4.5 ..= 4.6 m): one point, the
+        // wall's cell on the trajectory's row (15, y = 1.55 m).
+        wall_across(&mut g, 45);
+        let points = sealed_points(&g, &trajectory);
+        assert_eq!(points.len(), 1);
+        assert!((points[0] - Point2::new(4.55, 1.55)).norm() < 1e-9, "{:?}", points[0]);
+        // A second wall at column 70: a second point, there, in order.
+        wall_across(&mut g, 70);
+        let points = sealed_points(&g, &trajectory);
+        assert_eq!(points.len(), sealed_passages(&g, &trajectory));
+        assert_eq!(points.len(), 2);
+        assert!((points[1] - Point2::new(7.05, 1.55)).norm() < 1e-9, "{:?}", points[1]);
+        // Back and forth through one wall: one run, one point, at the wall
+        // between the run's first pair.
+        let mut g = corridor();
+        wall_across(&mut g, 45);
+        let points = sealed_points(&g, &along(&[4.0, 5.0, 4.0, 5.0, 6.0]));
+        assert_eq!(points.len(), 1);
+        assert!((points[0] - Point2::new(4.55, 1.55)).norm() < 1e-9);
+        // A wall across the trajectory off the corridor's middle row, on a
+        // slant: the point is on the wall, next to the segment.
+        let mut g = corridor();
+        for j in 6..=24 {
+            set(&mut g, 50 + (j - 6) / 4, j, 100);
+        }
+        let (a, b) = (Point2::new(4.5, 2.05), Point2::new(5.8, 2.05));
+        let points = sealed_points(&g, &[a, b]);
+        assert_eq!(points.len(), 1);
+        let (gx, gy) = g.to_grid(points[0]);
+        assert_eq!(g.cells[gy as usize * 200 + gx as usize], 100);
+        assert!((points[0].y - 2.05).abs() <= 0.05 + 1e-9, "{:?}", points[0]);
     }
 
     #[test]

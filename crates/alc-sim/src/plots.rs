@@ -3,7 +3,9 @@
 //! * [`box_plot_svg`]: one box per strategy (Fig. 5, exploration speed per
 //!   strategy), every sample drawn over its box as a jittered dot;
 //! * [`map_svg`]: a final occupancy grid with trajectories and marker
-//!   points such as the ALC trigger locations (Fig. 3).
+//!   points such as the ALC trigger locations (Fig. 3), optionally with
+//!   another grid's walls drawn over it ([`WallOverlay`], e.g. the ground
+//!   truth's, aligned, which shows a drifted map's doubled walls).
 //!
 //! Both give a standalone SVG 1.1 document: shapes, text and a small
 //! stylesheet, no script, no raster image. Text is XML-escaped (and the
@@ -17,6 +19,7 @@ use alc_cli::svg::{Esc, Frame, clamp_px, merged_runs};
 use alc_core::Point2;
 use alc_core::grid::OccupancyGrid;
 use alc_wire::limits::MAX_COORDINATE;
+use nalgebra::Isometry2;
 use std::fmt::{self, Display, Write};
 
 /// The fixed colour palette of the box plot (series `k` gets
@@ -64,6 +67,10 @@ text{font-family:'DejaVu Sans',Arial,Helvetica,sans-serif;font-size:13px;fill:#2
 .track{fill:none;stroke-width:2.2;stroke-linejoin:round;stroke-linecap:round;stroke-opacity:0.92}
 .dashed{stroke-dasharray:7 4;stroke-linecap:butt}
 .marker-mark{stroke:#fff;stroke-width:1.3}
+.halo{fill:none;stroke:#fff;stroke-width:5.5;stroke-linecap:round}
+.ring{fill:none;stroke-width:2.6;stroke-linecap:round}
+.walls{fill:none;stroke-linecap:square}
+.ring-count{font-size:13px;font-weight:bold;stroke:#fff;stroke-width:3;paint-order:stroke}
 .legend-box{fill:#fff;stroke:#999;stroke-width:1}
 .legend-heading{font-weight:bold}
 .scale-bar{stroke:#222;stroke-width:2;fill:none}
@@ -492,24 +499,128 @@ pub struct Marker<'a> {
     pub points: &'a [Point2],
     /// Any SVG colour (empty: [`PALETTE`] by position, after the tracks).
     pub colour: &'a str,
+    /// How each point is drawn; `None`: by the set's position among the
+    /// markers, cycling circle, square, triangle, diamond.
+    pub shape: Option<Shape>,
 }
 
-/// Shape of marker set `k`: circle, square, triangle, diamond, cycling.
-fn marker_shape(out: &mut String, k: usize, (x, y): (f64, f64)) -> fmt::Result {
-    match k % 4 {
-        0 => write!(out, r#"<circle cx="{}" cy="{}" r="5"/>"#, P(x), P(y)),
-        1 => write!(out, r#"<path d="M{},{}h9v9h-9Z"/>"#, P(x - 4.5), P(y - 4.5)),
-        2 => write!(out, r#"<path d="M{},{}l5.5,9.5h-11Z"/>"#, P(x), P(y - 6.0)),
-        _ => write!(out, r#"<path d="M{},{}l6,6l-6,6l-6,-6Z"/>"#, P(x), P(y - 6.0)),
+/// A marker's shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shape {
+    /// A filled circle, 10 px across.
+    Circle,
+    /// A filled square, 9 px.
+    Square,
+    /// A filled triangle, point up.
+    Triangle,
+    /// A filled diamond.
+    Diamond,
+    /// A ring 18 px across with a cross in it, on a white halo: stands out
+    /// on walls and tracks, e.g. for a problem found at a place (a sealed
+    /// passage). Each point is a `g.crossed-ring`, except that points
+    /// within [`RING_MERGE_PX`] pixels of an earlier one of the set are
+    /// drawn with it, as one ring with their count beside it (`×2`, in
+    /// `text.ring-count`; `data-count` on the group).
+    CrossedRing,
+}
+
+impl Shape {
+    /// The shape of marker set `k` without one of its own.
+    fn cycling(k: usize) -> Self {
+        [Self::Circle, Self::Square, Self::Triangle, Self::Diamond][k % 4]
+    }
+}
+
+/// Points of a [`Shape::CrossedRing`] set closer than this, pixels, are
+/// one ring.
+pub const RING_MERGE_PX: f64 = 10.0;
+
+/// The marker set's points, pixels, each with the number of points drawn
+/// there: [`Shape::CrossedRing`] points within [`RING_MERGE_PX`] of an
+/// earlier one join it, others are one each.
+fn marker_places(points: impl Iterator<Item = (f64, f64)>, shape: Shape) -> Vec<((f64, f64), usize)> {
+    let mut places: Vec<((f64, f64), usize)> = Vec::new();
+    for at in points {
+        let near = |(p, _): &&mut ((f64, f64), usize)| (p.0 - at.0).hypot(p.1 - at.1) < RING_MERGE_PX;
+        match places.iter_mut().find(near) {
+            Some(place) if shape == Shape::CrossedRing => place.1 += 1,
+            _ => places.push((at, 1)),
+        }
+    }
+    places
+}
+
+/// One marker of `shape` in `colour` at pixel `(x, y)`; the filled shapes
+/// take their fill from the enclosing group.
+fn marker_shape(out: &mut String, shape: Shape, colour: &str, (x, y): (f64, f64), count: usize) -> fmt::Result {
+    match shape {
+        Shape::Circle => write!(out, r#"<circle cx="{}" cy="{}" r="5"/>"#, P(x), P(y)),
+        Shape::Square => write!(out, r#"<path d="M{},{}h9v9h-9Z"/>"#, P(x - 4.5), P(y - 4.5)),
+        Shape::Triangle => write!(out, r#"<path d="M{},{}l5.5,9.5h-11Z"/>"#, P(x), P(y - 6.0)),
+        Shape::Diamond => write!(out, r#"<path d="M{},{}l6,6l-6,6l-6,-6Z"/>"#, P(x), P(y - 6.0)),
+        Shape::CrossedRing => {
+            let cross = format!("M{},{}l10,10m0,-10l-10,10", P(x - 5.0), P(y - 5.0));
+            if count > 1 {
+                write!(out, r#"<g class="crossed-ring" data-count="{count}">"#)?;
+            } else {
+                out.write_str(r#"<g class="crossed-ring">"#)?;
+            }
+            write!(
+                out,
+                r#"<circle class="halo" cx="{x}" cy="{y}" r="9"/><path class="halo" d="{cross}"/><circle class="ring" stroke="{colour}" cx="{x}" cy="{y}" r="9"/><path class="ring" stroke="{colour}" d="{cross}"/>"#,
+                x = P(x),
+                y = P(y),
+            )?;
+            if count > 1 {
+                write!(out, r#"<text class="ring-count" x="{}" y="{}" style="fill:{colour}">×{count}</text>"#, P(x + 12.0), P(y - 6.0))?;
+            }
+            out.write_str("</g>")
+        }
+    }
+}
+
+/// Another grid's walls drawn over the map, in the map's frame: the
+/// boundaries of its free space (where a free cell, occupancy < 65 %, meets
+/// an occupied or unknown cell or the edge of the grid) as thin
+/// semi-transparent lines, with a legend entry. Over an estimated map, the
+/// ground truth brought into the estimate's frame shows drift at a glance:
+/// a drifted map's walls are doubled against these.
+#[derive(Clone, Copy, Debug)]
+pub struct WallOverlay<'a> {
+    /// Legend text, e.g. "true walls (aligned)".
+    pub label: &'a str,
+    /// The grid whose walls are drawn.
+    pub grid: &'a OccupancyGrid,
+    /// From `grid`'s map frame to the drawn map's: a point `p` of `grid`'s
+    /// frame is drawn at `to_map * p`.
+    pub to_map: Isometry2<f64>,
+    /// Any SVG colour (empty: a cyan that stands out from dark walls and
+    /// the palette).
+    pub colour: &'a str,
+}
+
+/// Colour of a [`WallOverlay`] without one of its own.
+const OVERLAY_COLOUR: &str = "#00a5d6";
+/// Width of an overlay's lines, pixels, and their opacity.
+const OVERLAY_PX: f64 = 1.5;
+const OVERLAY_OPACITY: f64 = 0.7;
+
+impl WallOverlay<'_> {
+    /// The grid's origin in the drawn map's frame: `(x, y, yaw)`.
+    fn origin(&self) -> (f64, f64, f64) {
+        let g = self.grid;
+        let pose = self.to_map * Isometry2::new(nalgebra::Vector2::new(g.origin_x, g.origin_y), g.origin_yaw);
+        (pose.translation.x, pose.translation.y, pose.rotation.angle())
     }
 }
 
 /// A map with trajectories (Fig. 3 style): the occupancy grid (unknown
-/// light grey, free white, occupied, i.e. ≥ 65 %, dark; north up), any
-/// number of polylines in the map frame, optional marker points (e.g. ALC
-/// trigger locations), a legend with a scale bar beside the map, and a
-/// title. The map area's longer side is `max_side_px` pixels (clamped to
-/// 200..=16384) and fits the grid and every finite point.
+/// light grey, free white, occupied, i.e. ≥ 65 %, dark; north up), an
+/// optional [`WallOverlay`] over it, any number of polylines in the map
+/// frame, optional marker points (e.g. ALC trigger locations), a legend
+/// with a scale bar beside the map, and a title. The map area's longer side
+/// is `max_side_px` pixels (clamped to 200..=16384) and fits the grid and
+/// every finite point; the overlay is clipped to the map area.
 ///
 /// The grid is drawn as rectangles in cell units under one `matrix`
 /// transform (walls are outlined to stay at least 1.3 px thick when a cell
@@ -522,6 +633,12 @@ fn marker_shape(out: &mut String, k: usize, (x, y): (f64, f64)) -> fmt::Result {
 /// # Elements
 /// * `g#map`: `rect.unknown` (the whole grid), then `path.free` and
 ///   `path.occupied`, a rectangle subpath per merged run;
+/// * `g#overlay` (with an overlay whose grid can be drawn), with
+///   `data-label` and a clip to the map area, holding a `g` with a
+///   `matrix` transform from the overlay grid's cells to pixels and in it one `path.walls` of horizontal (`Mi jhn`) and
+///   vertical (`Mi jvn`) segments in cell units, each a maximal run of
+///   boundary edges, so its size grows with the length of the walls, not
+///   with the number of cells;
 /// * `g#tracks`: one `polyline.track` per track, in order, with
 ///   `data-label` and a point per finite point (none for a track without
 ///   one);
@@ -529,10 +646,17 @@ fn marker_shape(out: &mut String, k: usize, (x, y): (f64, f64)) -> fmt::Result {
 ///   element per finite point;
 /// * `g#legend`, `text#title`.
 #[must_use]
-pub fn map_svg(title: &str, grid: &OccupancyGrid, tracks: &[Track], markers: &[Marker], max_side_px: u32) -> String {
+pub fn map_svg(
+    title: &str,
+    grid: &OccupancyGrid,
+    overlay: Option<&WallOverlay>,
+    tracks: &[Track],
+    markers: &[Marker],
+    max_side_px: u32,
+) -> String {
     let mut out = String::with_capacity(64 * 1024);
     // Writing into a String cannot fail.
-    let _ = write_map_svg(&mut out, title, grid, tracks, markers, max_side_px);
+    let _ = write_map_svg(&mut out, title, grid, overlay, tracks, markers, max_side_px);
     out
 }
 
@@ -555,6 +679,7 @@ fn write_map_svg(
     out: &mut String,
     title: &str,
     grid: &OccupancyGrid,
+    overlay: Option<&WallOverlay>,
     tracks: &[Track],
     markers: &[Marker],
     max_side_px: u32,
@@ -578,11 +703,12 @@ fn write_map_svg(
     // Legend: three swatches, the tracks, the markers, the scale bar.
     let labels = ["unknown", "free", "occupied (≥ 65 %)"]
         .into_iter()
+        .chain(overlay.map(|o| o.label))
         .chain(tracks.iter().map(|t| t.label))
         .chain(markers.iter().map(|m| m.label));
     let longest = labels.map(text_width).fold(0.0, f64::max);
     let legend_width = (56.0 + longest + 16.0).max(180.0);
-    let legend_rows = 3 + tracks.len() + markers.len() + 1;
+    let legend_rows = 3 + usize::from(overlay.is_some()) + tracks.len() + markers.len() + 1;
     let legend_height = LEGEND_HEADING + LEGEND_ROW * legend_rows as f64 + 4.0;
     let legend_x = frame.left + frame.width + LEGEND_GAP;
     let width = (legend_x + legend_width + MARGIN).max(MARGIN + text_width(title) * 1.35 + MARGIN);
@@ -590,6 +716,9 @@ fn write_map_svg(
     write_header(out, width, height, title)?;
 
     write_grid(out, grid, rows, &frame)?;
+    if let Some(o) = overlay {
+        write_overlay(out, o, &frame)?;
+    }
 
     let pick = |given: &str, k: usize| -> String {
         if given.trim().is_empty() { PALETTE[k % PALETTE.len()].to_owned() } else { Esc(given).to_string() }
@@ -621,8 +750,9 @@ fn write_map_svg(
             Esc(m.label),
             pick(m.colour, tracks.len() + k)
         )?;
-        for at in m.points.iter().filter_map(|p| frame.px((p.x, p.y))) {
-            marker_shape(out, k, at)?;
+        let (shape, colour) = (m.shape.unwrap_or(Shape::cycling(k)), pick(m.colour, tracks.len() + k));
+        for (at, count) in marker_places(m.points.iter().filter_map(|p| frame.px((p.x, p.y))), shape) {
+            marker_shape(out, shape, &colour, at, count)?;
         }
         writeln!(out, "</g></g>")?;
     }
@@ -640,6 +770,17 @@ fn write_map_svg(
         text(out, y, label)?;
         y += LEGEND_ROW;
     }
+    if let Some(o) = overlay {
+        writeln!(
+            out,
+            r#"<path class="walls" stroke="{}" stroke-opacity="{OVERLAY_OPACITY}" stroke-width="2" d="M14,{}h24M14,{}h24"/>"#,
+            overlay_colour(o),
+            P(y - 3.0),
+            P(y + 3.0)
+        )?;
+        text(out, y, o.label)?;
+        y += LEGEND_ROW;
+    }
     for (k, t) in tracks.iter().enumerate() {
         let class = if t.dashed { "track dashed" } else { "track" };
         writeln!(out, r#"<path class="{class}" stroke="{}" d="M12,{}h28"/>"#, pick(t.colour, k), P(y))?;
@@ -647,8 +788,9 @@ fn write_map_svg(
         y += LEGEND_ROW;
     }
     for (k, m) in markers.iter().enumerate() {
-        write!(out, r#"<g class="marker-mark" fill="{}">"#, pick(m.colour, tracks.len() + k))?;
-        marker_shape(out, k, (26.0, y))?;
+        let colour = pick(m.colour, tracks.len() + k);
+        write!(out, r#"<g class="marker-mark" fill="{colour}">"#)?;
+        marker_shape(out, m.shape.unwrap_or(Shape::cycling(k)), &colour, (26.0, y), 1)?;
         writeln!(out, "</g>")?;
         text(out, y, m.label)?;
         y += LEGEND_ROW;
@@ -732,6 +874,91 @@ fn write_grid(out: &mut String, grid: &OccupancyGrid, rows: usize, frame: &Frame
         P(d.0),
         P(d.1)
     )
+}
+
+/// The overlay's colour, escaped.
+fn overlay_colour(o: &WallOverlay) -> String {
+    if o.colour.trim().is_empty() { OVERLAY_COLOUR.to_owned() } else { Esc(o.colour).to_string() }
+}
+
+/// The overlay's walls: its grid's free-space boundaries as one path in
+/// cell units under the overlay grid's cell-to-pixel matrix, the line width
+/// given in cell units so that it is [`OVERLAY_PX`] pixels.
+fn write_overlay(out: &mut String, o: &WallOverlay, frame: &Frame) -> fmt::Result {
+    let g = o.grid;
+    let rows = drawable_rows(g);
+    let m = frame.grid_matrix(o.origin(), g.resolution);
+    let k = frame.scale * g.resolution;
+    if rows == 0 || m.iter().any(|v| !v.is_finite()) || !(k.is_finite() && k > 0.0) {
+        return Ok(());
+    }
+    writeln!(
+        out,
+        r#"<clipPath id="overlay-clip"><rect x="{}" y="{}" width="{}" height="{}"/></clipPath>"#,
+        P(frame.left),
+        P(frame.top),
+        P(frame.width),
+        P(frame.height)
+    )?;
+    writeln!(
+        out,
+        r#"<g id="overlay" data-label="{}" clip-path="url(#overlay-clip)"><g transform="matrix({} {} {} {} {} {})">"#,
+        Esc(o.label),
+        m[0],
+        m[1],
+        m[2],
+        m[3],
+        m[4],
+        m[5]
+    )?;
+    write!(
+        out,
+        r#"<path class="walls" stroke="{}" stroke-opacity="{OVERLAY_OPACITY}" stroke-width="{:.4}" d=""#,
+        overlay_colour(o),
+        OVERLAY_PX / k
+    )?;
+    write_boundaries(out, &g.cells[..g.width * rows], g.width)?;
+    writeln!(out, "\"/>\n</g></g>")
+}
+
+/// The boundaries of the free space (cells below [`OCCUPIED_THRESHOLD`];
+/// outside the grid is not free) of the `width`-wide `cells` as path data
+/// in cell units: first the horizontal segments, row line by row line
+/// (`Mi jhn`: from corner `(i, j)` over `n` cells), then the vertical ones,
+/// column line by column line (`Mi jvn`), each a maximal run of edges
+/// between a free and a non-free cell.
+fn write_boundaries(out: &mut String, cells: &[u8], width: usize) -> fmt::Result {
+    let rows = cells.len() / width.max(1);
+    let free = |i: usize, j: usize| cells[j * width + i] < OCCUPIED_THRESHOLD;
+    // Edge `k` of a line of `n` edges lies between the cells `before(k)`
+    // and `after(k)`: runs of edges where exactly one of them is free.
+    let mut runs = |n: usize, edge: &dyn Fn(usize) -> bool, at: &dyn Fn(usize) -> (usize, usize), dir: char| -> fmt::Result {
+        let mut k = 0;
+        while k < n {
+            if !edge(k) {
+                k += 1;
+                continue;
+            }
+            let start = k;
+            while k < n && edge(k) {
+                k += 1;
+            }
+            let (i, j) = at(start);
+            write!(out, "M{i} {j}{dir}{}", k - start)?;
+        }
+        Ok(())
+    };
+    for j in 0..=rows {
+        let below = |i: usize| j > 0 && free(i, j - 1);
+        let above = |i: usize| j < rows && free(i, j);
+        runs(width, &|i| below(i) != above(i), &|i| (i, j), 'h')?;
+    }
+    for i in 0..=width {
+        let left = |j: usize| i > 0 && free(i - 1, j);
+        let right = |j: usize| i < width && free(i, j);
+        runs(rows, &|j| left(j) != right(j), &|j| (i, j), 'v')?;
+    }
+    Ok(())
 }
 
 /// The cells for which `is` holds as path data of rectangles in cell units
@@ -908,8 +1135,8 @@ mod tests {
             Track { label: "true trajectory <aligned>", points: &truth, colour: "", dashed: true },
             Track { label: "none", points: &[], colour: "red\"", dashed: false },
         ];
-        let markers = [Marker { label: "ALC triggered", points: &triggers, colour: "#c44e52" }];
-        let svg = map_svg("Map & trajectory", &grid, &tracks, &markers, 600);
+        let markers = [Marker { label: "ALC triggered", points: &triggers, colour: "#c44e52", shape: None }];
+        let svg = map_svg("Map & trajectory", &grid, None, &tracks, &markers, 600);
         assert_finite_numbers(&svg);
         let d = doc(&svg);
         let lines: Vec<_> = by_id(&d, "tracks").children().filter(|n| n.has_tag_name("polyline")).collect();
@@ -951,13 +1178,13 @@ mod tests {
         grid.resolution = f64::NAN;
         let pts = [Point2::new(1.0, 1.0), Point2::new(2.0, 3.0)];
         let tracks = [Track { label: "t", points: &pts, colour: "", dashed: false }];
-        let svg = map_svg("t", &grid, &tracks, &[], 300);
+        let svg = map_svg("t", &grid, None, &tracks, &[], 300);
         assert_finite_numbers(&svg);
         let d = doc(&svg);
         assert_eq!(by_id(&d, "map").children().count(), 0);
         grid = small_grid();
         grid.cells.truncate(7);
-        let d2 = map_svg("t", &grid, &[], &[], 300);
+        let d2 = map_svg("t", &grid, None, &[], &[], 300);
         let d2 = doc(&d2);
         assert_eq!(by_id(&d2, "map").children().filter(|n| has_class(n, "unknown")).count(), 1);
     }
@@ -1007,8 +1234,8 @@ mod tests {
             Track { label: "estimated trajectory", points: &est, colour: PALETTE[0], dashed: false },
             Track { label: "true trajectory aligned", points: &truth, colour: PALETTE[1], dashed: true },
         ];
-        let markers = [Marker { label: "ALC triggered", points: &triggers, colour: PALETTE[3] }];
-        let svg = map_svg("warehouse: ALCv2 distance, run 1", &grid, &tracks, &markers, 900);
+        let markers = [Marker { label: "ALC triggered", points: &triggers, colour: PALETTE[3], shape: None }];
+        let svg = map_svg("warehouse: ALCv2 distance, run 1", &grid, None, &tracks, &markers, 900);
         std::fs::write(dir.join("alc_map.svg"), &svg).unwrap();
     }
 }

@@ -357,7 +357,7 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
                 println!("{}", traffic_line(&Traffic::of(&row.result.traffic), common.protocol, common.compression, wire));
             }
             if let Some(path) = svg {
-                std::fs::write(&path, experiment::map_picture(&row.map, &row.result)).map_err(|e| format!("{}: {e}", path.display()))?;
+                std::fs::write(&path, experiment::map_picture(&row.map, &row.result, &truth)).map_err(|e| format!("{}: {e}", path.display()))?;
                 eprintln!("alc-sim: wrote {}", path.display());
             }
             Ok(())
@@ -370,15 +370,17 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let seeds: Vec<u64> = (1..=seeds).collect();
             let mut rows: Vec<Row> = Vec::new();
+            let mut truths = Vec::new();
             for path in &maps {
                 let truth = read_map(path)?;
                 let name = map_name(path);
                 let progress = |row: &Row| print_run(row);
                 rows.extend(experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
+                truths.push((name, truth));
             }
             let csv = out.join("results.csv");
             std::fs::write(&csv, experiment::csv(&rows)).map_err(|e| format!("{}: {e}", csv.display()))?;
-            let plots = experiment::write_plots(&rows, &out).map_err(|e| format!("{}: {e}", out.display()))?;
+            let plots = experiment::write_plots(&rows, &truths.iter().map(|(n, t)| (n.as_str(), t)).collect::<Vec<_>>(), &out).map_err(|e| format!("{}: {e}", out.display()))?;
             println!("\n{}", experiment::summary(&rows));
             println!("wrote {} and {} plots in {}", csv.display(), plots.len(), out.display());
             Ok(())
