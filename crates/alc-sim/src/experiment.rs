@@ -247,11 +247,12 @@ pub fn map_picture(map: &str, run: &RunResult, truth: &OccupancyGrid) -> String 
     ];
     let overlay = WallOverlay { label: "true walls (aligned)", grid: truth, to_map: from_truth, colour: "" };
     let title = format!(
-        "{map}, {}, seed {}: ATE {:.2} m, {} sealed passages, {:.0} m² in {:.0} s",
+        "{map}, {}, seed {}: ATE {:.2} m, {} sealed passage{}, {:.0} m² in {:.0} s",
         run.strategy.name(),
         run.seed,
         run.ate,
         run.sealed_passages,
+        if run.sealed_passages == 1 { "" } else { "s" },
         run.explored_area,
         run.duration
     );
@@ -300,6 +301,45 @@ mod tests {
                 to_truth: nalgebra::Isometry2::identity(),
             },
         }
+    }
+
+    #[test]
+    fn map_picture_marks_sealed_passages_and_the_true_walls() {
+        use alc_core::Point2;
+        // A 10 × 4 true map at 0.5 m: a free corridor (rows 1 and 2)
+        // between walls; the estimate is the same grid, the truth 1 m to
+        // the right of it (to_truth moves the estimate by +1 m in x).
+        let mut cells = vec![100; 40];
+        cells[10..30].fill(0);
+        let truth = OccupancyGrid { resolution: 0.5, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 10, height: 4, cells };
+        let mut row = sample(true);
+        let r = &mut row.result;
+        r.final_grid = truth.clone();
+        r.to_truth = nalgebra::Isometry2::translation(1.0, 0.0);
+        r.estimated_path = vec![Point2::new(0.5, 1.0), Point2::new(4.5, 1.0)];
+        r.true_path = r.estimated_path.iter().map(|p| Point2::new(p.x + 1.0, p.y)).collect();
+        r.sealed_points = vec![Point2::new(2.25, 1.0), Point2::new(3.75, 1.25)];
+        let svg = map_picture("depot", &row.result, &truth);
+        let d = roxmltree::Document::parse(&svg).unwrap();
+        let by_id = |id: &str| d.descendants().find(|n| n.attribute("id") == Some(id)).unwrap();
+        let legend = by_id("legend");
+        for label in ["true walls (aligned)", "sealed passage", "estimated trajectory", "true trajectory (aligned)", "active loop closure started"] {
+            assert!(legend.descendants().any(|n| n.text() == Some(label)), "{label} not in the legend");
+        }
+        let sealed = by_id("markers").children().find(|n| n.attribute("data-label") == Some("sealed passage")).unwrap();
+        let rings = sealed.descendants().filter(|n| n.attribute("class") == Some("crossed-ring")).count();
+        assert_eq!(rings, 2);
+        // The true walls are drawn 1 m to the left of the estimate's.
+        let matrix = |n: roxmltree::Node| -> Vec<f64> {
+            let t = n.attribute("transform").unwrap();
+            t.trim_start_matches("matrix(").trim_end_matches(')').split_whitespace().map(|x| x.parse().unwrap()).collect()
+        };
+        let own = matrix(by_id("map"));
+        let overlay = matrix(by_id("overlay").children().find(|n| n.has_tag_name("g")).unwrap());
+        let px_per_m = own[0] / 0.5;
+        assert!((overlay[4] - (own[4] - px_per_m)).abs() < 1e-9 && (overlay[5] - own[5]).abs() < 1e-9, "{own:?} {overlay:?}");
+        assert_eq!(&overlay[..4], &own[..4]);
+        assert!(svg.contains("<title>depot, alcv2-distance, seed 7: ATE 0.12 m, 2 sealed passages"));
     }
 
     #[test]

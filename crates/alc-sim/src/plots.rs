@@ -532,8 +532,8 @@ impl Shape {
 }
 
 /// Points of a [`Shape::CrossedRing`] set closer than this, pixels, are
-/// one ring.
-pub const RING_MERGE_PX: f64 = 10.0;
+/// one ring: the ring's diameter, so that rings never overlap.
+pub const RING_MERGE_PX: f64 = 18.0;
 
 /// The marker set's points, pixels, each with the number of points drawn
 /// there: [`Shape::CrossedRing`] points within [`RING_MERGE_PX`] of an
@@ -1161,6 +1161,115 @@ mod tests {
         assert_eq!(rects("free"), "M0 0h2v1h-2zM0 1h3v1h-3z");
         assert_eq!(rects("occupied"), "M0 2h4v1h-4z");
         assert_eq!(by_id(&d, "title").text(), Some("Map & trajectory"));
+    }
+
+    /// The six numbers of an element's `matrix(...)` transform.
+    fn matrix(n: &roxmltree::Node) -> [f64; 6] {
+        let t = n.attribute("transform").unwrap();
+        let inner = t.strip_prefix("matrix(").and_then(|t| t.strip_suffix(')')).unwrap();
+        let v: Vec<f64> = inner.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        v.try_into().unwrap()
+    }
+
+    fn apply(m: &[f64; 6], (x, y): (f64, f64)) -> (f64, f64) {
+        (m[0] * x + m[2] * y + m[4], m[1] * x + m[3] * y + m[5])
+    }
+
+    #[test]
+    fn boundaries_are_merged_runs_between_free_and_the_rest() {
+        // 3 × 2, row 0 first: free, unknown, occupied / free, free,
+        // occupied; outside the grid is not free.
+        let cells = [0, 0xFF, 100, 0, 0, 100];
+        let mut out = String::new();
+        write_boundaries(&mut out, &cells, 3).unwrap();
+        assert_eq!(out, "M0 0h1M1 1h1M0 2h2M0 0v2M1 0v1M2 1v1");
+        // No free cell, no boundary; all free: the outline only.
+        out.clear();
+        write_boundaries(&mut out, &[100, 0xFF, 100, 100], 2).unwrap();
+        assert_eq!(out, "");
+        write_boundaries(&mut out, &[0; 6], 3).unwrap();
+        assert_eq!(out, "M0 0h3M0 2h3M0 0v2M3 0v2");
+    }
+
+    #[test]
+    fn overlay_draws_the_other_grids_walls_moved_into_the_map_frame() {
+        // The map: x -1 ..= 1 m, y 2 ..= 3.5 m; 600 px for its 2 m width:
+        // 300 px/m, top-left corner of the map area at (24, 64), so
+        // (x, y) is drawn at (24 + 300 (x + 1), 64 + 300 (3.5 − y)).
+        let grid = small_grid();
+        // The other grid: 3 × 3 at 0.5 m, one free cell in the middle
+        // (its walls: the square from corner (1, 1) to (2, 2)).
+        let truth = OccupancyGrid {
+            resolution: 0.5,
+            origin_x: 0.0,
+            origin_y: 0.0,
+            origin_yaw: 0.0,
+            width: 3,
+            height: 3,
+            cells: vec![100, 100, 100, 100, 0, 100, 100, 100, 100],
+        };
+        // Turned by 90° and moved by (0.5, 2.5): its corner (1, 1), at
+        // (0.5, 0.5) m, lands at (0, 3) m, pixel (324, 214); corner (2, 1),
+        // (1, 0.5) m, at (0, 3.5) m, pixel (324, 64).
+        let to_map = Isometry2::new(nalgebra::Vector2::new(0.5, 2.5), std::f64::consts::FRAC_PI_2);
+        let overlay = WallOverlay { label: "true walls (aligned)", grid: &truth, to_map, colour: "" };
+        let svg = map_svg("t", &grid, Some(&overlay), &[], &[], 600);
+        assert_finite_numbers(&svg);
+        let d = doc(&svg);
+        let group = by_id(&d, "overlay");
+        assert_eq!(group.attribute("data-label"), Some("true walls (aligned)"));
+        assert_eq!(group.attribute("clip-path"), Some("url(#overlay-clip)"));
+        let inner = group.children().find(|n| n.has_tag_name("g")).unwrap();
+        let path = inner.children().find(|n| has_class(n, "walls")).unwrap();
+        assert_eq!(path.attribute("d"), Some("M1 1h1M1 2h1M1 1v1M2 1v1"));
+        assert_eq!(path.attribute("stroke"), Some(OVERLAY_COLOUR));
+        // 1.5 px at 150 px per cell.
+        assert_eq!(path.attribute("stroke-width"), Some("0.0100"));
+        let m = matrix(&inner);
+        let close = |(x, y): (f64, f64), (ex, ey): (f64, f64)| (x - ex).abs() < 1e-9 && (y - ey).abs() < 1e-9;
+        let (a, b) = (apply(&m, (1.0, 1.0)), apply(&m, (2.0, 1.0)));
+        assert!(close(a, (324.0, 214.0)) && close(b, (324.0, 64.0)), "{a:?} {b:?}");
+        // Every corner where the map's own matrix puts the same point.
+        let own = matrix(&by_id(&d, "map"));
+        for (i, j) in [(1.0, 1.0), (2.0, 1.0), (2.0, 2.0), (1.0, 2.0)] {
+            let at = grid.to_grid(to_map * truth.to_world(i, j));
+            assert!(close(apply(&m, (i, j)), apply(&own, at)), "corner {i} {j}");
+        }
+        let legend = by_id(&d, "legend");
+        assert!(legend.descendants().any(|n| n.text() == Some("true walls (aligned)")));
+        assert!(legend.descendants().any(|n| has_class(&n, "walls")));
+        // Without an overlay, none.
+        let plain = map_svg("t", &grid, None, &[], &[], 600);
+        assert!(!plain.contains("overlay") && !plain.contains("true walls"));
+    }
+
+    #[test]
+    fn crossed_rings_merge_points_at_one_place() {
+        let grid = small_grid();
+        let sealed = [Point2::new(0.0, 2.5), Point2::new(0.01, 2.5), Point2::new(-0.5, 3.0), Point2::new(f64::NAN, 3.0)];
+        let triggers = [Point2::new(0.0, 2.5), Point2::new(0.0, 2.5)];
+        let markers = [
+            Marker { label: "triggers", points: &triggers, colour: "", shape: None },
+            Marker { label: "sealed passage", points: &sealed, colour: "#d4007f", shape: Some(Shape::CrossedRing) },
+        ];
+        let svg = map_svg("t", &grid, None, &[], &markers, 600);
+        assert_finite_numbers(&svg);
+        let d = doc(&svg);
+        let sets: Vec<_> = by_id(&d, "markers").children().filter(|n| has_class(n, "marker")).collect();
+        // Other shapes are drawn once per point.
+        assert_eq!(sets[0].descendants().filter(|n| n.has_tag_name("circle")).count(), 2);
+        assert_eq!(sets[1].attribute("data-label"), Some("sealed passage"));
+        let rings: Vec<_> = sets[1].descendants().filter(|n| has_class(n, "crossed-ring")).collect();
+        assert_eq!(rings.len(), 2);
+        assert_eq!(rings[0].attribute("data-count"), Some("2"));
+        assert!(rings[0].descendants().any(|n| has_class(&n, "ring-count") && n.text() == Some("×2")));
+        assert_eq!(rings[1].attribute("data-count"), None);
+        // Ring at (0, 2.5) m: pixel (324, 364).
+        let ring = rings[0].children().find(|n| has_class(n, "ring") && n.has_tag_name("circle")).unwrap();
+        assert_eq!((ring.attribute("cx"), ring.attribute("cy"), ring.attribute("stroke")), (Some("324.0"), Some("364.0"), Some("#d4007f")));
+        let legend = by_id(&d, "legend");
+        assert!(legend.descendants().any(|n| n.text() == Some("sealed passage")));
+        assert_eq!(legend.descendants().filter(|n| has_class(n, "crossed-ring")).count(), 1);
     }
 
     #[test]
