@@ -539,12 +539,15 @@ pub const RING_MERGE_PX: f64 = 18.0;
 /// there: [`Shape::CrossedRing`] points within [`RING_MERGE_PX`] of an
 /// earlier one join it, others are one each.
 fn marker_places(points: impl Iterator<Item = (f64, f64)>, shape: Shape) -> Vec<((f64, f64), usize)> {
+    if shape != Shape::CrossedRing {
+        return points.map(|at| (at, 1)).collect();
+    }
     let mut places: Vec<((f64, f64), usize)> = Vec::new();
     for at in points {
         let near = |(p, _): &&mut ((f64, f64), usize)| (p.0 - at.0).hypot(p.1 - at.1) < RING_MERGE_PX;
         match places.iter_mut().find(near) {
-            Some(place) if shape == Shape::CrossedRing => place.1 += 1,
-            _ => places.push((at, 1)),
+            Some(place) => place.1 += 1,
+            None => places.push((at, 1)),
         }
     }
     places
