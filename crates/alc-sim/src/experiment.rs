@@ -4,8 +4,9 @@
 //! its trajectories, as Fig. 3), and a summary table.
 
 use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
-use super::plots::{self, Marker, Series, Track};
+use super::plots::{self, Marker, Series, Shape, Track, WallOverlay};
 use super::world::World;
+use alc_core::grid::OccupancyGrid;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
@@ -189,9 +190,11 @@ pub fn summary(rows: &[Row]) -> String {
 
 /// Writes, per map, `<map>_speed.svg` and `<map>_ate.svg` (box plots per
 /// strategy, as Fig. 5) and `<map>_<strategy>_seed<seed>_map.svg` (the final
-/// grid of the first seed's run with its trajectories, as Fig. 3) for every
-/// strategy. Returns the files written.
-pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+/// grid of the first seed's run with its trajectories, as Fig. 3, see
+/// [`map_picture`]) for every strategy. `truths` gives each map's true grid
+/// by name; a map of `rows` without one is an `InvalidInput` error. Returns
+/// the files written.
+pub fn write_plots(rows: &[Row], truths: &[(&str, &OccupancyGrid)], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut write = |name: String, svg: String| -> std::io::Result<()> {
         let path = dir.join(name);
@@ -200,6 +203,9 @@ pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         Ok(())
     };
     for map in maps(rows) {
+        let Some(&(_, truth)) = truths.iter().find(|(name, _)| *name == map) else {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("no true map for {map}")));
+        };
         let strategies = strategies(rows);
         let values = |f: &dyn Fn(&RunResult) -> f64| -> Vec<Vec<f64>> {
             strategies.iter().map(|&s| of(rows, &map, s).map(f).collect()).collect()
@@ -218,39 +224,50 @@ pub fn write_plots(rows: &[Row], dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         }
         for &strategy in &strategies {
             let Some(run) = of(rows, &map, strategy).min_by_key(|r| r.seed) else { continue };
-            write(format!("{map}_{}_seed{}_map.svg", strategy.name(), run.seed), map_picture(&map, run))?;
+            write(format!("{map}_{}_seed{}_map.svg", strategy.name(), run.seed), map_picture(&map, run, truth))?;
         }
     }
     Ok(written)
 }
 
-/// The final grid of `run` with its estimated trajectory, the true one
-/// brought into the estimate's frame, and where active loop closures began.
-pub fn map_picture(map: &str, run: &RunResult) -> String {
+/// Colour of the sealed-passage markers: a magenta apart from the tracks'
+/// blue and red and the triggers' orange.
+const SEALED_COLOUR: &str = "#d4007f";
+
+/// The final grid of `run` with the walls of `truth` (the run's true map)
+/// and the true trajectory brought into the estimate's frame (by the
+/// inverse of `run.to_truth`), the estimated trajectory, where active loop
+/// closures began and the sealed passages (`run.sealed_points`). A drifted
+/// map shows doubled walls against the true ones.
+pub fn map_picture(map: &str, run: &RunResult, truth: &OccupancyGrid) -> String {
     let from_truth = run.to_truth.inverse();
     let truth_in_estimate: Vec<_> = run.true_path.iter().map(|p| from_truth * p).collect();
     let tracks = [
         Track { label: "estimated trajectory", points: &run.estimated_path, colour: "#1f77b4", dashed: false },
         Track { label: "true trajectory (aligned)", points: &truth_in_estimate, colour: "#d62728", dashed: true },
     ];
-    let markers = [Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e" }];
+    let markers = [
+        Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e", shape: None },
+        Marker { label: "sealed passage", points: &run.sealed_points, colour: SEALED_COLOUR, shape: Some(Shape::CrossedRing) },
+    ];
+    let overlay = WallOverlay { label: "true walls (aligned)", grid: truth, to_map: from_truth, colour: "" };
     let title = format!(
-        "{map}, {}, seed {}: ATE {:.2} m, {} sealed passages, {:.0} m² in {:.0} s",
+        "{map}, {}, seed {}: ATE {:.2} m, {} sealed passage{}, {:.0} m² in {:.0} s",
         run.strategy.name(),
         run.seed,
         run.ate,
         run.sealed_passages,
+        if run.sealed_passages == 1 { "" } else { "s" },
         run.explored_area,
         run.duration
     );
-    plots::map_svg(&title, &run.final_grid, &tracks, &markers, 1000)
+    plots::map_svg(&title, &run.final_grid, Some(&overlay), &tracks, &markers, 1000)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::explore::Strategy;
-    use alc_core::grid::OccupancyGrid;
 
     #[test]
     fn median_of_odd_and_even_samples() {
@@ -274,6 +291,7 @@ mod tests {
                 ate: 0.123456,
                 map_agreement: 0.987654,
                 sealed_passages: 2,
+                sealed_points: Vec::new(),
                 triggers: 3,
                 loop_closures: 11,
                 distance: 456.789,
@@ -288,6 +306,45 @@ mod tests {
                 to_truth: nalgebra::Isometry2::identity(),
             },
         }
+    }
+
+    #[test]
+    fn map_picture_marks_sealed_passages_and_the_true_walls() {
+        use alc_core::Point2;
+        // A 10 × 4 true map at 0.5 m: a free corridor (rows 1 and 2)
+        // between walls; the estimate is the same grid, the truth 1 m to
+        // the right of it (to_truth moves the estimate by +1 m in x).
+        let mut cells = vec![100; 40];
+        cells[10..30].fill(0);
+        let truth = OccupancyGrid { resolution: 0.5, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 10, height: 4, cells };
+        let mut row = sample(true);
+        let r = &mut row.result;
+        r.final_grid = truth.clone();
+        r.to_truth = nalgebra::Isometry2::translation(1.0, 0.0);
+        r.estimated_path = vec![Point2::new(0.5, 1.0), Point2::new(4.5, 1.0)];
+        r.true_path = r.estimated_path.iter().map(|p| Point2::new(p.x + 1.0, p.y)).collect();
+        r.sealed_points = vec![Point2::new(2.25, 1.0), Point2::new(3.75, 1.25)];
+        let svg = map_picture("depot", &row.result, &truth);
+        let d = roxmltree::Document::parse(&svg).unwrap();
+        let by_id = |id: &str| d.descendants().find(|n| n.attribute("id") == Some(id)).unwrap();
+        let legend = by_id("legend");
+        for label in ["true walls (aligned)", "sealed passage", "estimated trajectory", "true trajectory (aligned)", "active loop closure started"] {
+            assert!(legend.descendants().any(|n| n.text() == Some(label)), "{label} not in the legend");
+        }
+        let sealed = by_id("markers").children().find(|n| n.attribute("data-label") == Some("sealed passage")).unwrap();
+        let rings = sealed.descendants().filter(|n| n.attribute("class") == Some("crossed-ring")).count();
+        assert_eq!(rings, 2);
+        // The true walls are drawn 1 m to the left of the estimate's.
+        let matrix = |n: roxmltree::Node| -> Vec<f64> {
+            let t = n.attribute("transform").unwrap();
+            t.trim_start_matches("matrix(").trim_end_matches(')').split_whitespace().map(|x| x.parse().unwrap()).collect()
+        };
+        let own = matrix(by_id("map"));
+        let overlay = matrix(by_id("overlay").children().find(|n| n.has_tag_name("g")).unwrap());
+        let px_per_m = own[0] / 0.5;
+        assert!((overlay[4] - (own[4] - px_per_m)).abs() < 1e-9 && (overlay[5] - own[5]).abs() < 1e-9, "{own:?} {overlay:?}");
+        assert_eq!(&overlay[..4], &own[..4]);
+        assert!(svg.contains("<title>depot, alcv2-distance, seed 7: ATE 0.12 m, 2 sealed passages"));
     }
 
     #[test]
