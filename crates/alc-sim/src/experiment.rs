@@ -81,13 +81,27 @@ impl Row {
     pub fn line(&self, style: LineStyle) -> String {
         let r = &self.result;
         let RunResult {
-            seed, explored_area, coverage, reachable_area, duration, finished, ate, map_agreement, sealed_passages, triggers, loop_closures, distance, keyframes, ..
+            seed,
+            explored_area,
+            coverage,
+            reachable_area,
+            duration,
+            finished,
+            ate,
+            map_agreement,
+            sealed_passages,
+            triggers,
+            going_back_seconds,
+            loop_closures,
+            distance,
+            keyframes,
+            ..
         } = r;
         let (map, strategy, speed, service_calls, service_seconds) = (&self.map, r.strategy.name(), r.speed(), r.service_latencies.len(), r.service_seconds());
         match style {
             LineStyle::Csv => format!(
                 "{map},{strategy},{seed},{explored_area:.3},{coverage:.4},{reachable_area:.2},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
-                 {sealed_passages},{triggers},{loop_closures},{distance:.2},{keyframes},{service_calls},{service_seconds:.4}"
+                 {sealed_passages},{triggers},{going_back_seconds:.1},{loop_closures},{distance:.2},{keyframes},{service_calls},{service_seconds:.4}"
             ),
             LineStyle::Words => {
                 let coverage_pct = coverage * 100.0;
@@ -108,7 +122,7 @@ impl Row {
 pub fn csv(rows: &[Row]) -> String {
     let mut out = String::from(
         "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
-         triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
+         triggers,going_back_s,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
     );
     for row in rows {
         out.push_str(&row.line(LineStyle::Csv));
@@ -149,42 +163,121 @@ fn strategies(rows: &[Row]) -> Vec<Strategy> {
     s
 }
 
-/// Per map and strategy: runs, median exploration speed, median ATE,
-/// median map agreement, runs with a sealed passage, median triggers and
-/// median service time per call.
+/// The worst run of `runs`: the lowest coverage, ties to the largest ATE.
+pub fn worst<'a>(runs: &[&'a RunResult]) -> Option<&'a RunResult> {
+    runs.iter().copied().min_by(|a, b| a.coverage.total_cmp(&b.coverage).then(b.ate.total_cmp(&a.ate)))
+}
+
+fn worst_words(r: &RunResult) -> String {
+    format!("seed {} {:.1}% ATE {} trig {}", r.seed, r.coverage * 100.0, fmt3(r.ate), r.triggers)
+}
+
+fn fmt3(v: f64) -> String {
+    if v.is_finite() { format!("{v:.3}") } else { "-".to_string() }
+}
+
+/// Per map and strategy: runs, coverage (median and lowest, percent of the
+/// reachable free area), median exploration speed, ATE (median and
+/// largest), median map agreement, sealed passages (total and runs with
+/// any), triggers (median and largest), median service time per call, and
+/// the worst run ([`worst`]). Then one line per strategy over every map,
+/// and the issue's floors checked on these runs.
 pub fn summary(rows: &[Row]) -> String {
     let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "{:<10} {:<15} {:>4} {:>13} {:>8} {:>9} {:>14} {:>9} {:>12}",
-        "map", "strategy", "runs", "speed m²/min", "ATE m", "map agr.", "sealed (runs)", "triggers", "service ms"
-    );
-    for map in maps(rows) {
+    let header = |out: &mut String, first: &str| {
+        let _ = writeln!(
+            out,
+            "{:<18} {:<15} {:>4} {:>13} {:>7} {:>15} {:>6} {:>10} {:>9} {:>8} {:>30}",
+            first, "strategy", "runs", "coverage %", "speed", "ATE m (max)", "agr.", "sealed", "triggers", "serv ms", "worst run"
+        );
+    };
+    header(&mut out, "map");
+    let line = |out: &mut String, first: &str, strategy: Strategy, runs: &[&RunResult]| {
+        let m = |f: &dyn Fn(&RunResult) -> f64| median(&runs.iter().map(|r| f(r)).collect::<Vec<_>>());
+        let max = |f: &dyn Fn(&RunResult) -> f64| runs.iter().map(|r| f(r)).fold(f64::NEG_INFINITY, f64::max);
+        let min = |f: &dyn Fn(&RunResult) -> f64| runs.iter().map(|r| f(r)).fold(f64::INFINITY, f64::min);
+        let sealed_total: usize = runs.iter().map(|r| r.sealed_passages).sum();
+        let sealed_runs = runs.iter().filter(|r| r.sealed_passages > 0).count();
+        let latencies: Vec<f64> = runs.iter().flat_map(|r| r.service_latencies.iter().copied()).collect();
+        let service = if latencies.is_empty() { "-".to_string() } else { format!("{:.1}", median(&latencies) * 1e3) };
+        let _ = writeln!(
+            out,
+            "{:<18} {:<15} {:>4} {:>13} {:>7.2} {:>15} {:>6.3} {:>10} {:>9} {:>8} {:>30}",
+            first,
+            strategy.name(),
+            runs.len(),
+            format!("{:.1} ({:.1})", m(&|r| r.coverage) * 100.0, min(&|r| r.coverage) * 100.0),
+            m(&|r| r.speed()),
+            format!("{} ({})", fmt3(m(&|r| r.ate)), fmt3(max(&|r| r.ate))),
+            m(&|r| r.map_agreement),
+            format!("{sealed_total} ({sealed_runs})"),
+            format!("{} ({})", m(&|r| r.triggers as f64), max(&|r| r.triggers as f64)),
+            service,
+            worst(runs).map_or_else(String::new, worst_words),
+        );
+    };
+    let all_maps = maps(rows);
+    for map in &all_maps {
         for strategy in strategies(rows) {
-            let runs: Vec<&RunResult> = of(rows, &map, strategy).collect();
-            if runs.is_empty() {
-                continue;
+            let runs: Vec<&RunResult> = of(rows, map, strategy).collect();
+            if !runs.is_empty() {
+                line(&mut out, map, strategy, &runs);
             }
-            let m = |f: &dyn Fn(&RunResult) -> f64| median(&runs.iter().map(|r| f(r)).collect::<Vec<_>>());
-            let sealed_total: usize = runs.iter().map(|r| r.sealed_passages).sum();
-            let sealed_runs = runs.iter().filter(|r| r.sealed_passages > 0).count();
-            let latencies: Vec<f64> = runs.iter().flat_map(|r| r.service_latencies.iter().copied()).collect();
-            let service = if latencies.is_empty() { "-".to_string() } else { format!("{:.1}", median(&latencies) * 1e3) };
-            let _ = writeln!(
-                out,
-                "{:<10} {:<15} {:>4} {:>13.2} {:>8.3} {:>9.3} {:>14} {:>9} {:>12}",
-                map,
-                strategy.name(),
-                runs.len(),
-                m(&|r| r.speed()),
-                m(&|r| r.ate),
-                m(&|r| r.map_agreement),
-                format!("{sealed_total} ({sealed_runs})"),
-                m(&|r| r.triggers as f64),
-                service
-            );
         }
     }
+    let _ = writeln!(out);
+    header(&mut out, "all maps");
+    for strategy in strategies(rows) {
+        let runs: Vec<&RunResult> = rows.iter().filter(|r| r.result.strategy == strategy).map(|r| &r.result).collect();
+        line(&mut out, &format!("{} maps", all_maps.len()), strategy, &runs);
+    }
+    let _ = writeln!(out);
+    out.push_str(&floors(rows));
+    out
+}
+
+/// The floors of the experiment, checked on `rows`: every run covers at
+/// least 90 % of the reachable free area; on each map where no ALC's median
+/// ATE exceeds 0.3 m, ALCv2 (either metric) has a lower median ATE; and
+/// ALCv2-distance explores at least as fast as ALCv1 (median speed) on a
+/// majority of maps. One line each, with the counts.
+pub fn floors(rows: &[Row]) -> String {
+    let mut out = String::new();
+    let total = rows.len();
+    let covered = rows.iter().filter(|r| r.result.coverage >= 0.9).count();
+    let below: Vec<String> = rows
+        .iter()
+        .filter(|r| r.result.coverage < 0.9)
+        .map(|r| format!("{} {} seed {} ({:.1}%)", r.map, r.result.strategy.name(), r.result.seed, r.result.coverage * 100.0))
+        .collect();
+    let _ = writeln!(
+        out,
+        "coverage >= 90 %: {covered} of {total} runs{}",
+        if below.is_empty() { String::new() } else { format!("; below: {}", below.join(", ")) }
+    );
+    let med = |map: &str, strategy: Strategy, f: &dyn Fn(&RunResult) -> f64| median(&of(rows, map, strategy).map(f).collect::<Vec<_>>());
+    let (mut drifting, mut better) = (Vec::new(), 0);
+    let (mut compared, mut faster) = (0, 0);
+    for map in maps(rows) {
+        let none = med(&map, Strategy::NoAlc, &|r| r.ate);
+        if none > 0.3 {
+            let alc = med(&map, Strategy::AlcV2Distance, &|r| r.ate).min(med(&map, Strategy::AlcV2NeighborDOpt, &|r| r.ate));
+            drifting.push(format!("{map} ({} vs {})", fmt3(alc), fmt3(none)));
+            better += usize::from(alc < none);
+        }
+        let (v2, v1) = (med(&map, Strategy::AlcV2Distance, &|r| r.speed()), med(&map, Strategy::AlcV1, &|r| r.speed()));
+        if v2.is_finite() && v1.is_finite() {
+            compared += 1;
+            faster += usize::from(v2 >= v1);
+        }
+    }
+    let _ = writeln!(
+        out,
+        "ALCv2 median ATE below no ALC's where no ALC's exceeds 0.3 m: {better} of {} maps{}",
+        drifting.len(),
+        if drifting.is_empty() { String::new() } else { format!(" (best ALCv2 vs no ALC: {})", drifting.join(", ")) }
+    );
+    let _ = writeln!(out, "ALCv2-distance median speed >= ALCv1's: {faster} of {compared} maps");
     out
 }
 
@@ -286,6 +379,8 @@ mod tests {
                 strategy: Strategy::AlcV2Distance,
                 seed: 7,
                 explored_area: 1234.5678,
+                coverage: 0.91234,
+                reachable_area: 1300.25,
                 duration: 321.25,
                 finished,
                 ate: 0.123456,
@@ -293,6 +388,7 @@ mod tests {
                 sealed_passages: 2,
                 sealed_points: Vec::new(),
                 triggers: 3,
+                going_back_seconds: 12.5,
                 loop_closures: 11,
                 distance: 456.789,
                 service_latencies: vec![0.0125, 0.25, 0.00375],
@@ -353,17 +449,56 @@ mod tests {
         assert_eq!(
             csv(&rows),
             "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
-             triggers,loop_closures,distance_m,keyframes,service_calls,service_seconds\n\
-             depot,alcv2-distance,7,1234.568,321.2,true,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n\
-             depot,alcv2-distance,7,1234.568,321.2,false,230.5808,0.1235,0.9877,2,3,11,456.79,42,3,0.2662\n"
+             triggers,going_back_s,loop_closures,distance_m,keyframes,service_calls,service_seconds\n\
+             depot,alcv2-distance,7,1234.568,0.9123,1300.25,321.2,true,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n\
+             depot,alcv2-distance,7,1234.568,0.9123,1300.25,321.2,false,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n"
         );
         let words = |end: &str| {
             format!(
-                "depot alcv2-distance seed 7: explored 1235 m² in 321 s ({end}) = 230.58 m²/min; ATE 0.123 m; map agreement 0.988; \
+                "depot alcv2-distance seed 7: explored 1235 m² in 321 s ({end}) = 230.58 m²/min; coverage 91.2 % of 1300 m²; \
+                 ATE 0.123 m; map agreement 0.988; \
                  sealed passages 2; 3 active loop closures, 11 loop closures; 457 m driven; 42 keyframes; service 3 calls, 0.27 s"
             )
         };
         assert_eq!(rows[0].line(LineStyle::Words), words("no frontier left"));
         assert_eq!(rows[1].line(LineStyle::Words), words("time budget over"));
+    }
+
+    #[test]
+    fn the_floors_count_what_they_say() {
+        let run = |map: &str, strategy: Strategy, seed: u64, coverage: f64, ate: f64, speed: f64| {
+            let mut row = sample(true);
+            row.map = map.to_string();
+            let r = &mut row.result;
+            (r.strategy, r.seed, r.coverage, r.ate) = (strategy, seed, coverage, ate);
+            r.duration = 60.0;
+            r.explored_area = speed;
+            row
+        };
+        let rows = [
+            // a: no ALC drifts (0.5 m), ALCv2-neighbor is better; v2-distance faster than v1.
+            run("a", Strategy::NoAlc, 1, 0.95, 0.5, 30.0),
+            run("a", Strategy::AlcV1, 1, 0.95, 0.2, 20.0),
+            run("a", Strategy::AlcV2Distance, 1, 0.95, 0.6, 25.0),
+            run("a", Strategy::AlcV2NeighborDOpt, 1, 0.85, 0.1, 10.0),
+            // b: no ALC does not drift; v2-distance slower than v1.
+            run("b", Strategy::NoAlc, 1, 0.99, 0.1, 30.0),
+            run("b", Strategy::AlcV1, 1, 0.99, 0.1, 20.0),
+            run("b", Strategy::AlcV2Distance, 1, 0.99, 0.1, 19.0),
+            run("b", Strategy::AlcV2NeighborDOpt, 1, 0.99, 0.1, 10.0),
+        ];
+        let text = floors(&rows);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "coverage >= 90 %: 7 of 8 runs; below: a alcv2-neighbor seed 1 (85.0%)");
+        assert_eq!(lines[1], "ALCv2 median ATE below no ALC's where no ALC's exceeds 0.3 m: 1 of 1 maps (best ALCv2 vs no ALC: a (0.100 vs 0.500))");
+        assert_eq!(lines[2], "ALCv2-distance median speed >= ALCv1's: 1 of 2 maps");
+        let all: Vec<&RunResult> = rows.iter().map(|r| &r.result).collect();
+        assert_eq!(worst(&all).map(|r| (r.strategy, r.coverage)), Some((Strategy::AlcV2NeighborDOpt, 0.85)));
+        // The summary has a line per map and strategy, one per strategy
+        // over all maps, and the floors.
+        let summary = summary(&rows);
+        assert_eq!(summary.lines().filter(|l| l.starts_with("a ") || l.starts_with("b ")).count(), 8);
+        assert_eq!(summary.lines().filter(|l| l.starts_with("2 maps")).count(), 4);
+        assert!(summary.ends_with(&text));
     }
 }

@@ -120,17 +120,31 @@ pub struct SimConfig {
     pub lighthouse_spacing: f64,
     /// The robot's grid resolution.
     pub map_resolution: f64,
-    /// A run ends when no frontier is left or at this time.
+    /// A run ends when no frontier is left or when its time budget is over:
+    /// this many seconds, or [`SimConfig::time_per_area`] times the world's
+    /// reachable free area if that is longer ([`SimConfig::budget`]).
     pub time_budget: f64,
+    /// Seconds of budget per m² of reachable free area (default 6: twice
+    /// what the slowest strategy needed on the slowest map of
+    /// `data/maps`, the bookstore, whose 154 m² took up to 1,300 s).
+    pub time_per_area: f64,
+    /// The strategies may spend at most this fraction of the time so far
+    /// going back (driving to an active loop closure target and turning
+    /// there); while over it, ALCv1 skips its visits and ALCv2 does not ask.
+    /// Bounds the cost of a strategy that would go back again and again.
+    pub going_back_share: f64,
+    /// The trigger rule's acceptance level: ALCv2 goes back once a loop
+    /// closure over the odometry it would remove is expected to be accepted
+    /// with this probability or less ([`SimConfig::drift_horizon`]).
+    pub rule_acceptance: f64,
     /// ALCv2 asks `ShouldTrigger` this often.
     pub trigger_interval: f64,
     /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
-    /// in metres of ΔU: `(initial, floor, time constant s)`, exponential;
-    /// `None` sends none, so the service's default for the metric applies.
-    pub threshold_distance: Option<(f64, f64, f64)>,
+    /// in metres of ΔU.
+    pub threshold_distance: Threshold,
     /// The same with Neighbor D-optimality, in the service's default scale
-    /// (nats per degree of freedom); `None`: the service's default.
-    pub threshold_neighbor: Option<(f64, f64, f64)>,
+    /// (nats per degree of freedom).
+    pub threshold_neighbor: Threshold,
     /// ALCv1 goes to a lighthouse this often.
     pub alcv1_period: f64,
     /// The explorer replans after driving this far toward a frontier.
@@ -142,6 +156,102 @@ impl SimConfig {
     pub fn planning_radius(&self) -> f64 {
         self.robot_radius + self.clearance
     }
+
+    /// The time budget of a run in `world`, s: `max(time_budget,
+    /// time_per_area × reachable free area)`.
+    pub fn budget(&self, world: &World) -> f64 {
+        self.time_budget.max(self.time_per_area * world.reachable_area())
+    }
+
+    /// The drift horizon `D*`, m: the odometry distance after which the
+    /// robot's own drift model makes a loop closure with an old place
+    /// accepted with probability [`SimConfig::rule_acceptance`] (3/4) or
+    /// less under its own loop-closure model.
+    ///
+    /// After `D` metres of odometry the position error relative to where
+    /// the robot was is Gaussian with variance `σ_x² D` along the way and
+    /// `σ_y² D + σ_h² D³/3` across it (the heading random walk, integrated;
+    /// [`SimConfig::drift_covariance`]). The loop-closure model accepts
+    /// with probability `exp(−|e|²/c_l²)` (`closure_length_scale`), whose
+    /// mean over that Gaussian is `1/√((1 + 2σ_∥²/c_l²)(1 + 2σ_⊥²/c_l²))`.
+    /// `D*` is where that mean is `rule_acceptance`, found by bisection.
+    /// With the defaults (0.02 m and 0.04 rad per √m, `c_l` = 1 m, 3/4):
+    /// 8.92 m.
+    pub fn drift_horizon(&self) -> f64 {
+        let c2 = self.closure_length_scale * self.closure_length_scale;
+        let mean_acceptance = |d: f64| {
+            let cov = self.drift_covariance(d);
+            1.0 / ((1.0 + 2.0 * cov[(0, 0)] / c2) * (1.0 + 2.0 * cov[(1, 1)] / c2)).sqrt()
+        };
+        let level = self.rule_acceptance;
+        let (mut lo, mut hi) = (0.0, 1.0);
+        while mean_acceptance(hi) > level && hi < 1e6 {
+            hi *= 2.0;
+        }
+        for _ in 0..100 {
+            let mid = 0.5 * (lo + hi);
+            if mean_acceptance(mid) > level { lo = mid } else { hi = mid }
+        }
+        0.5 * (lo + hi)
+    }
+
+    /// Covariance of the relative pose `(x, y, θ)` after `d` metres of
+    /// straight odometry (the robot's drift model, `odometry_sigma`): the
+    /// random walk `σ_x² d`, `σ_h² d` plus the lateral error the heading
+    /// walk integrates, `σ_y² d + σ_h² d³/3`, correlated with the heading
+    /// by `σ_h² d²/2`.
+    pub fn drift_covariance(&self, d: f64) -> Matrix3<f64> {
+        let [sx, sy, sh] = self.odometry_sigma;
+        let (vx, vy, vh) = (sx * sx, sy * sy, sh * sh);
+        Matrix3::new(vx * d, 0.0, 0.0, 0.0, vy * d + vh * d.powi(3) / 3.0, vh * d * d / 2.0, 0.0, vh * d * d / 2.0, vh * d)
+    }
+
+    /// The robot's own loop-closure noise and its growth with travel, as the
+    /// service's `closure_noise` (Neighbor D-optimality's `Σ_l`): the
+    /// translation and rotation variances of `closure_sigma`, and the
+    /// odometry's variance per metre (`odometry_sigma`).
+    pub fn closure_noise(&self) -> proto::ClosureNoise {
+        let [cx, cy, ch] = self.closure_sigma;
+        let [sx, sy, sh] = self.odometry_sigma;
+        proto::ClosureNoise {
+            translation_variance: Some(cx.max(cy).powi(2)),
+            rotation_variance: Some(ch * ch),
+            translation_variance_per_metre: Some(sx.max(sy).powi(2)),
+            rotation_variance_per_metre: Some(sh * sh),
+        }
+    }
+
+    /// The threshold the rule gives for `metric` (see [`Threshold::Rule`]):
+    /// `D*` for the distance metric; for Neighbor D-optimality the `ΔU` of
+    /// a loop closing `D*` of odometry, `ln det(I + Σ_l⁻¹ Σ(D*)) / 3` with
+    /// `Σ(D*)` the drift covariance and `Σ_l` the closure noise at zero
+    /// travel. Defaults: 8.92 m and 3.76 nats per degree of freedom.
+    pub fn rule_threshold(&self, metric: proto::UncertaintyMetric) -> f64 {
+        let horizon = self.drift_horizon();
+        match metric {
+            proto::UncertaintyMetric::NeighborDOpt => {
+                let noise = self.closure_noise();
+                let (t, r) = (noise.translation_variance.unwrap_or(0.0), noise.rotation_variance.unwrap_or(0.0));
+                let inverse = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0 / t, 1.0 / t, 1.0 / r));
+                (Matrix3::identity() + inverse * self.drift_covariance(horizon)).determinant().ln() / 3.0
+            }
+            _ => horizon,
+        }
+    }
+}
+
+/// How ALCv2 sets its trigger threshold θ(t) (Sec. VI-A).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Threshold {
+    /// The same rule on every map, from what the robot knows about itself
+    /// (the default): a constant `θ` = the gain of closing a loop over the
+    /// drift horizon `D*` ([`SimConfig::rule_threshold`]), and the robot's
+    /// own loop-closure noise sent as `closure_noise`.
+    Rule,
+    /// The service's default schedule for the metric.
+    Service,
+    /// An exponential schedule `(initial, floor, time constant s)`.
+    Schedule(f64, f64, f64),
 }
 
 impl Default for SimConfig {
@@ -168,9 +278,12 @@ impl Default for SimConfig {
             lighthouse_spacing: 8.0,
             map_resolution: 0.1,
             time_budget: 900.0,
+            time_per_area: 6.0,
+            going_back_share: 1.0 / 3.0,
+            rule_acceptance: 0.75,
             trigger_interval: 5.0,
-            threshold_distance: Some((20.0, 5.0, 180.0)),
-            threshold_neighbor: None,
+            threshold_distance: Threshold::Rule,
+            threshold_neighbor: Threshold::Rule,
             alcv1_period: 60.0,
             replan_distance: 2.0,
         }
@@ -237,6 +350,9 @@ pub struct RunResult {
     pub sealed_points: Vec<Point2>,
     /// Active loop closures started (ALCv1 visits, ALCv2 triggers).
     pub triggers: usize,
+    /// Simulated time spent going back (driving to active loop closure
+    /// targets and turning there), s.
+    pub going_back_seconds: f64,
     /// Loop closures the SLAM accepted.
     pub loop_closures: usize,
     /// True distance driven, m.
@@ -472,6 +588,9 @@ pub struct Simulation<'a> {
     /// `closure_range` of one are not tried again until some loop closes.
     failed_targets: Vec<Point2>,
     distance: f64,
+    /// Simulated time spent going back (driving to active loop closure
+    /// targets and turning there), s.
+    going_back_time: f64,
     triggers: usize,
     trigger_points: Vec<Point2>,
     service_latencies: Vec<f64>,
@@ -480,8 +599,6 @@ pub struct Simulation<'a> {
     /// Frontier cells (robot grid) given up on: reached but still frontier,
     /// or unreachable in the truth.
     abandoned: Vec<bool>,
-    /// Where the robot last turned to look at a frontier it had reached.
-    looked_from: Option<Point2>,
     stuck: usize,
     finished: bool,
 }
@@ -555,13 +672,13 @@ impl<'a> Simulation<'a> {
             alc_target: None,
             failed_targets: Vec::new(),
             distance: 0.0,
+            going_back_time: 0.0,
             triggers: 0,
             trigger_points: Vec::new(),
             service_latencies: Vec::new(),
             traffic: Vec::new(),
             answers: Vec::new(),
             abandoned: vec![false; cells],
-            looked_from: None,
             stuck: 0,
             finished: false,
             config,
@@ -572,7 +689,8 @@ impl<'a> Simulation<'a> {
     pub fn run(mut self, planner: &mut dyn Planner) -> Result<RunResult, SimError> {
         planner.new_robot();
         self.add_keyframe();
-        while !self.finished && self.time < self.config.time_budget {
+        let budget = self.config.budget(self.world);
+        while !self.finished && self.time < budget {
             self.step(planner)?;
         }
         Ok(self.result())
@@ -591,17 +709,14 @@ impl<'a> Simulation<'a> {
             Mode::Explore { path, .. } | Mode::GoBack { path } => follow(path, &self.est_pose, &self.config),
         };
         self.time += self.config.dt;
+        if matches!(self.mode, Mode::GoBack { .. }) || (self.alc_target.is_some() && matches!(self.mode, Mode::Rotate { .. })) {
+            self.going_back_time += self.config.dt;
+        }
         if forward == 0.0 && turn == 0.0 {
             self.arrived();
             return Ok(());
         }
-        if std::env::var_os("ALC_SIM_DEBUG").is_some() {
-            let k = match &self.mode { Mode::Explore { .. } => 0, Mode::GoBack { .. } => 1, Mode::Rotate { lighthouse: Some(_), .. } => 2, Mode::Rotate { .. } => 3 };
-            DEBUG_MODES.with(|d| d.borrow_mut()[k] += 1);
-            if forward == 0.0 { DEBUG_MODES.with(|d| d.borrow_mut()[4] += 1); }
-        }
         if !self.drive(forward, turn) {
-            DEBUG_MODES.with(|d| d.borrow_mut()[5] += 1);
             self.stuck += 1;
             if self.stuck > 20 {
                 // Blocked in the truth where the estimate sees free space:
@@ -814,7 +929,7 @@ impl<'a> Simulation<'a> {
         // Unknown space is planned around like an obstacle (the robot has
         // not seen what is there), with the same inflation.
         let solid = OccupancyGrid {
-            cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN && std::env::var_os("X_NOINF").is_none() { 100 } else { c }).collect(),
+            cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN { 100 } else { c }).collect(),
             ..super::sensor::geometry(&self.grid)
         };
         // The robot's own cell may read blocked (inflation, or a wall that
@@ -825,7 +940,7 @@ impl<'a> Simulation<'a> {
         [full, half].iter().find_map(|t| {
             let free = TraversableGrid::new(&solid, t);
             let path = bfs(&free, self.grid.width, self.grid.height, start, &goal)?;
-            Some(if std::env::var_os("X_NOPULL").is_some() { path } else { pull_string(&self.grid, &free, &path, MAX_SEGMENT) }.into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
+            Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
         })
     }
 
@@ -883,33 +998,6 @@ impl<'a> Simulation<'a> {
         steps.into_iter().map(|s| s != u32::MAX).collect()
     }
 
-    /// The direction (map-frame angle) from the robot to the nearest
-    /// frontier cell within `radius` metres, if any.
-    fn nearest_frontier_bearing(&self, radius: f64) -> Option<f64> {
-        let g = &self.grid;
-        let here = point(&self.est_pose);
-        let (gx, gy) = g.to_grid(here);
-        let r = (radius / g.resolution).ceil() as i64;
-        let mut best: Option<(f64, Point2)> = None;
-        for dj in -r..=r {
-            for di in -r..=r {
-                let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
-                if i < 0 || j < 0 || i as usize >= g.width || j as usize >= g.height {
-                    continue;
-                }
-                let c = j as usize * g.width + i as usize;
-                if self.is_frontier(c) {
-                    let p = g.cell_centre(c);
-                    let d = (p - here).norm();
-                    if d <= radius && best.is_none_or(|(bd, _)| d < bd) {
-                        best = Some((d, p));
-                    }
-                }
-            }
-        }
-        best.map(|(_, p)| (p.y - here.y).atan2(p.x - here.x))
-    }
-
     fn plan_exploration(&mut self) {
         let goals = self.frontier_goals();
         match self.plan(|c| goals[c]) {
@@ -920,7 +1008,6 @@ impl<'a> Simulation<'a> {
 
     /// Marks the frontier cells around the current goal as given up.
     fn give_up_goal(&mut self) {
-        DEBUG_MODES.with(|d| d.borrow_mut()[6] += 1);
         let goal = match &self.mode {
             Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
             Mode::Rotate { .. } => None,
@@ -952,21 +1039,8 @@ impl<'a> Simulation<'a> {
                 self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
             }
             Mode::Explore { .. } => {
-                // Near a frontier that is still a frontier. Turn to face it
-                // once (the narrow sensor may not have looked); if it is
-                // still there when the robot arrives here again, it cannot
-                // be seen from here (glass, a gap): give it up.
-                let here = point(&self.est_pose);
-                let reach = self.config.planning_radius() + 3.0 * self.grid.resolution;
-                let looked = self.looked_from.is_some_and(|p| (p - here).norm() < 0.3);
-                if !looked && std::env::var_os("X_NOLOOK").is_none() && let Some(bearing) = self.nearest_frontier_bearing(reach) {
-                    let turn = wrap(bearing - self.est_pose.rotation.angle());
-                    if turn.abs() > self.config.sensor.fov / 4.0 {
-                        self.looked_from = Some(here);
-                        self.mode = Mode::Rotate { remaining: turn, lighthouse: None };
-                        return;
-                    }
-                }
+                // Near a frontier that is still a frontier: it cannot be
+                // seen from here (narrow sensor, glass, a gap); give it up.
                 self.give_up_goal();
                 self.plan_exploration();
             }
@@ -985,6 +1059,9 @@ impl<'a> Simulation<'a> {
 
     /// The strategy's check: whether to interrupt exploration and go back.
     fn maybe_go_back(&mut self, planner: &mut dyn Planner) -> Result<(), SimError> {
+        if self.strategy != Strategy::NoAlc && self.going_back_time > self.config.going_back_share * self.time {
+            return Ok(());
+        }
         match self.strategy {
             Strategy::NoAlc => Ok(()),
             Strategy::AlcV1 => {
@@ -1004,6 +1081,8 @@ impl<'a> Simulation<'a> {
                     })
                     .collect();
                 if let Some(path) = self.plan(|c| targets.contains(&c)) {
+                    let at = path.last().copied().unwrap_or_else(|| point(&self.est_pose));
+                    self.alc_target = Some((at, self.loop_closures()));
                     self.start_going_back(path);
                 }
                 Ok(())
@@ -1095,16 +1174,25 @@ impl<'a> Simulation<'a> {
                 }
             })
             .collect();
-        let (metric, schedule) = match self.strategy {
+        let (metric, threshold) = match self.strategy {
             Strategy::AlcV2NeighborDOpt => (proto::UncertaintyMetric::NeighborDOpt, self.config.threshold_neighbor),
             _ => (proto::UncertaintyMetric::Distance, self.config.threshold_distance),
         };
-        let trigger_schedule = schedule.map(|(initial, floor, time_constant)| proto::ThresholdSchedule {
+        let schedule = |initial: f64, floor: f64, time_constant: f64| proto::ThresholdSchedule {
             shape: proto::ThresholdShape::Exponential as i32,
             initial: Some(initial),
             floor: Some(floor),
             time_constant: Some(time_constant),
-        });
+        };
+        let (trigger_schedule, closure_noise) = match threshold {
+            Threshold::Rule => {
+                let theta = self.config.rule_threshold(metric);
+                let noise = (metric == proto::UncertaintyMetric::NeighborDOpt).then(|| self.config.closure_noise());
+                (Some(schedule(theta, theta, 1.0)), noise)
+            }
+            Threshold::Service => (None, None),
+            Threshold::Schedule(initial, floor, time_constant) => (Some(schedule(initial, floor, time_constant)), None),
+        };
         proto::ShouldTriggerRequest {
             graph: Some(proto::PoseGraph { keyframes, edges, robot_keyframe_id: Some(self.keyframes.len().saturating_sub(1) as u64) }),
             map: Some(alc_formats::grid_to_proto(&self.grid)),
@@ -1115,7 +1203,7 @@ impl<'a> Simulation<'a> {
                 .enumerate()
                 .map(|(i, m)| proto::Lighthouse { id: i as u64, keyframe_ids: m.iter().map(|&k| k as u64).collect() })
                 .collect(),
-            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule, ..Default::default() }),
+            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule, closure_noise, ..Default::default() }),
             // The threshold falls with the time since the last active loop
             // closure (Sec. VI-A): since the robot last went back, or since
             // the SLAM last closed a loop on its own, whichever is later. A
@@ -1127,9 +1215,6 @@ impl<'a> Simulation<'a> {
     }
 
     fn result(self) -> RunResult {
-        if std::env::var_os("ALC_SIM_DEBUG").is_some() {
-            DEBUG_MODES.with(|d| eprintln!("modes explore/goback/lighthouse/rotate, turning-in-place, stuck-steps, giveups, arrived-empty: {:?}", d.borrow()));
-        }
         let estimated_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.estimate)).collect();
         let true_path: Vec<Point2> = self.keyframes.iter().map(|k| point(&k.truth)).collect();
         let to_truth = align_rigid(&estimated_path, &true_path).unwrap_or_else(Isometry2::identity);
@@ -1148,6 +1233,7 @@ impl<'a> Simulation<'a> {
             sealed_passages: sealed_passages(&grid, &estimated_path),
             sealed_points: super::mapping::sealed_points(&grid, &estimated_path),
             triggers: self.triggers,
+            going_back_seconds: self.going_back_time,
             loop_closures: self.loop_closures(),
             distance: self.distance,
             service_latencies: self.service_latencies,
@@ -1162,8 +1248,6 @@ impl<'a> Simulation<'a> {
         }
     }
 }
-
-thread_local! { pub static DEBUG_MODES: std::cell::RefCell<[usize; 8]> = const { std::cell::RefCell::new([0; 8]) }; }
 
 /// Points every at most `step` metres along `path`, so the follower's
 /// look-ahead never skips a corner.
@@ -1223,6 +1307,61 @@ mod tests {
         let mut reached = vec![Point2::new(0.1, 0.0)];
         assert_eq!(follow(&mut reached, &pose, &config), (0.0, 0.0));
         assert!(reached.is_empty());
+    }
+
+    #[test]
+    fn the_drift_horizon_and_the_rule_thresholds_by_hand() {
+        // Drift model with the defaults: σ_x = σ_y = 0.02 m/√m, σ_h =
+        // 0.04 rad/√m, so per metre 0.0004 m² and 0.0016 rad². After 9 m:
+        // along 0.0004·9 = 0.0036 m², across 0.0036 + 0.0016·9³/3 = 0.3924
+        // m², heading 0.0144 rad², heading–across 0.0016·9²/2 = 0.0648.
+        let config = SimConfig::default();
+        let cov = config.drift_covariance(9.0);
+        let expected = Matrix3::new(0.0036, 0.0, 0.0, 0.0, 0.3924, 0.0648, 0.0, 0.0648, 0.0144);
+        assert!((cov - expected).abs().max() < 1e-12, "{cov}");
+        // Mean acceptance exp(−|e|²/c_l²) over that Gaussian, c_l = 1 m:
+        // 1/√((1 + 2·0.0036)(1 + 2·0.3924)) = 1/√(1.0072 · 1.7848) =
+        // 1/√1.797651 = 0.74584: just below 3/4, so D* is just below 9 m.
+        let acceptance = 1.0 / ((1.0 + 2.0 * cov[(0, 0)]) * (1.0 + 2.0 * cov[(1, 1)])).sqrt();
+        assert!((acceptance - 0.74584).abs() < 1e-5, "{acceptance}");
+        let horizon = config.drift_horizon();
+        assert!((horizon - 8.9239).abs() < 1e-3, "D* = {horizon}");
+        assert_eq!(config.rule_threshold(proto::UncertaintyMetric::Distance), horizon);
+        // Neighbor: Σ_l = diag(0.03², 0.03², 0.01²) = diag(0.0009, 0.0009,
+        // 0.0001); det(I + Σ_l⁻¹ Σ(D*)) = (1 + Σxx/0.0009)·((1 +
+        // Σyy/0.0009)(1 + Σhh/0.0001) − Σyh²/(0.0009·0.0001)) ≈ 8.029e4 at
+        // D* = 8.9239, and ln(8.029e4)/3 = 3.7645 nats per degree of freedom.
+        let c = config.drift_covariance(horizon);
+        let det = (1.0 + c[(0, 0)] / 0.0009) * ((1.0 + c[(1, 1)] / 0.0009) * (1.0 + c[(2, 2)] / 0.0001) - c[(1, 2)] * c[(1, 2)] / (0.0009 * 0.0001));
+        assert!((det / 8.029e4 - 1.0).abs() < 1e-3, "det {det}");
+        let theta = config.rule_threshold(proto::UncertaintyMetric::NeighborDOpt);
+        assert!((theta - det.ln() / 3.0).abs() < 1e-9 && (theta - 3.7645).abs() < 1e-3, "θ = {theta}");
+        // At an acceptance level of 1/2 the horizon is 14.03 m.
+        let half = SimConfig { rule_acceptance: 0.5, ..SimConfig::default() };
+        assert!((half.drift_horizon() - 14.0278).abs() < 1e-3);
+        // The closure noise the robot sends is its own.
+        let noise = config.closure_noise();
+        assert_eq!(noise.translation_variance, Some(0.03f64.powi(2)));
+        assert_eq!(noise.rotation_variance, Some(0.01f64.powi(2)));
+        assert_eq!(noise.rotation_variance_per_metre, Some(0.04f64.powi(2)));
+        // More heading drift: the horizon shrinks (roughly as σ_h^(-2/3)).
+        let drifty = SimConfig { odometry_sigma: [0.02, 0.02, 0.08], ..SimConfig::default() };
+        assert!(drifty.drift_horizon() < 0.7 * horizon);
+    }
+
+    #[test]
+    fn the_budget_grows_with_the_reachable_area() {
+        // A 40 m × 40 m walled room at 0.1 m: the wall is one cell, so the
+        // reachable free area is 398² cells = 1,584.04 m², and 6 s/m² give
+        // 9,504.24 s.
+        let map = alc_formats::grid_from_proto(alc_scenarios::walled_grid(40.0, 40.0, 0.1, &[]));
+        let config = SimConfig::default();
+        let world = World::new(&map, config.planning_radius(), &Default::default()).unwrap();
+        let area = world.reachable_area();
+        assert!((area - 1584.04).abs() < 1e-6, "{area}");
+        assert!((config.budget(&world) - 6.0 * area).abs() < 1e-9);
+        let small = SimConfig { time_per_area: 0.0, ..SimConfig::default() };
+        assert_eq!(small.budget(&world), 900.0);
     }
 
     #[test]

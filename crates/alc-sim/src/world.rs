@@ -389,7 +389,9 @@ mod tests {
         );
         // The `?` at the bottom touches the outside wall (diagonally): it is
         // part of the border's patch, not speckle.
-        assert_eq!(cleaning.speckles, 3);
+        // The single `?` and the `#?` pair touch diagonally: one patch of 3
+        // cells; the 3 × 2 patch is the other.
+        assert_eq!(cleaning.speckles, 2);
         assert_eq!(cleaning.speckle_cells, 1 + 1 + 6);
         assert_eq!(cleaning.gap_cells, 0);
         // Without cleaning every unknown cell is an obstacle.

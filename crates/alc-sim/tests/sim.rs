@@ -74,3 +74,74 @@ fn the_same_seed_gives_the_same_run() {
     assert_eq!(a.estimated_path, b.estimated_path);
     assert_eq!((a.ate, a.explored_area, a.loop_closures), (b.ate, b.explored_area, b.loop_closures));
 }
+
+/// A service that always says go back, to the robot's first keyframe,
+/// along the way it came (the reversed keyframe trajectory, so the path is
+/// drivable): the worst a strategy can be told.
+struct AlwaysBack;
+
+impl Planner for AlwaysBack {
+    fn should_trigger(&mut self, request: alc_wire::ShouldTriggerRequest) -> Result<alc_wire::ShouldTriggerResponse, String> {
+        let graph = request.graph.unwrap_or_default();
+        let planar = |k: &alc_wire::Keyframe| match k.pose {
+            Some(alc_wire::keyframe::Pose::Planar(p)) => Some(p),
+            _ => None,
+        };
+        let path: Vec<alc_wire::Point2D> = graph.keyframes.iter().rev().filter_map(planar).map(|p| alc_wire::Point2D { x: p.x, y: p.y }).collect();
+        let first = graph.keyframes.first().and_then(planar);
+        let target = alc_wire::Candidate { representative_keyframe_id: 0, representative_pose: first, ..Default::default() };
+        Ok(alc_wire::ShouldTriggerResponse {
+            trigger: true,
+            threshold: 0.0,
+            uncertainty_reduction: Some(1e9),
+            plan: Some(alc_wire::ComputeTargetResponse {
+                outcome: Some(alc_wire::compute_target_response::Outcome::Target(target)),
+                path,
+                ..Default::default()
+            }),
+        })
+    }
+}
+
+/// No livelock: told to go back on every call, a robot without the
+/// going-back budget spends nearly all its time going back and covers
+/// little; with it (the default, a quarter of the time), it goes back at
+/// most that share (plus the one trip under way) and still covers the map.
+#[test]
+fn the_going_back_budget_ends_the_livelock_of_a_service_that_always_says_go_back() {
+    let world = depot();
+    let base = SimConfig { time_budget: 900.0, time_per_area: 0.0, ..SimConfig::default() };
+    let unbounded = SimConfig { going_back_share: 1.0, ..base.clone() };
+    let stuck = Simulation::new(&world, unbounded, Strategy::AlcV2Distance, 3).unwrap().run(&mut AlwaysBack).unwrap();
+    let bounded = Simulation::new(&world, base.clone(), Strategy::AlcV2Distance, 3).unwrap().run(&mut AlwaysBack).unwrap();
+    let share = |r: &RunResult| r.going_back_seconds / r.duration;
+    assert!(share(&stuck) > 0.6, "unbounded: {:.2} of the time going back, {} trips", share(&stuck), stuck.triggers);
+    assert!(share(&bounded) <= base.going_back_share + 0.1, "bounded: {:.2} of the time going back", share(&bounded));
+    assert!(
+        bounded.coverage > stuck.coverage + 0.2,
+        "coverage with the budget {:.2} vs without {:.2}",
+        bounded.coverage,
+        stuck.coverage
+    );
+}
+
+/// The world's grid of a map in the repository.
+fn world_of(path: &str) -> World {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/maps").join(path);
+    let map = alc_formats::ros_map::read_ros_map(&path).unwrap();
+    World::new(&map, SimConfig::default().planning_radius(), &Default::default()).unwrap()
+}
+
+/// Coverage on SLAM-style maps (walls as unknown borders, speckle, door
+/// leaks): the strategies that need no service cover at least 90 % of the
+/// reachable free area within the default budget.
+#[test]
+fn slam_style_maps_are_covered() {
+    for name in ["slam/bookstore_slam.yaml", "slam/small_house_slam.yaml"] {
+        let world = world_of(name);
+        for strategy in [Strategy::NoAlc, Strategy::AlcV1] {
+            let r = Simulation::new(&world, SimConfig::default(), strategy, 1).unwrap().run(&mut Never).unwrap();
+            assert!(r.coverage >= 0.9, "{name} {}: coverage {:.3} of {:.0} m²", strategy.name(), r.coverage, r.reachable_area);
+        }
+    }
+}

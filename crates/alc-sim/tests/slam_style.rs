@@ -48,3 +48,8 @@ fn small_house_slam_matches_the_generator() {
 fn bookstore_slam_matches_the_generator() {
     check("bookstore");
 }
+
+#[test]
+fn willow_slam_matches_the_generator() {
+    check("willow");
+}

@@ -4,7 +4,7 @@
 
 use alc_client::{Client, ClientConfig, Compression};
 use alc_sim::experiment::{self, LineStyle, Row};
-use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy};
+use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy, Threshold};
 use alc_sim::slam_style::{SlamStyleOptions, slam_style_with_stats};
 use alc_sim::world::{World, WorldOptions};
 use alc_sim::{SessionPlanner, Traffic};
@@ -41,10 +41,10 @@ enum Command {
     /// Fig. 3 style) and a summary table.
     Experiment {
         /// Ground-truth ROS maps (YAML), comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "data/maps/warehouse.yaml,data/maps/depot.yaml")]
+        #[arg(long, value_delimiter = ',', default_value = EXPERIMENT_MAPS)]
         maps: Vec<PathBuf>,
         /// Seeds 1..=N.
-        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=10_000))]
         seeds: u64,
         /// Strategies, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "no-alc,alcv1,alcv2-distance,alcv2-neighbor", value_parser = strategy)]
@@ -247,31 +247,44 @@ struct Common {
     /// Sensor range, metres.
     #[arg(long, default_value_t = SimConfig::default().sensor.range)]
     range: f64,
-    /// ALCv2-distance's trigger schedule θ(t) (Sec. VI-A) as
-    /// `initial,floor,time_constant` (metres, metres, seconds), or
-    /// `service` for the service's default.
-    #[arg(long, default_value = "20,5,180", value_parser = schedule)]
+    /// ALCv2-distance's trigger threshold θ (Sec. VI-A): `rule` (the
+    /// default: the drift horizon D* of the robot's own drift and
+    /// loop-closure models, the same rule on every map; see the README),
+    /// `service` for the service's default schedule, or an exponential
+    /// schedule `initial,floor,time_constant` (metres, metres, seconds).
+    #[arg(long, default_value = "rule", value_parser = schedule)]
     threshold_distance: Threshold,
-    /// ALCv2-neighbor's, in nats per degree of freedom, or `service`
-    /// (the default: 1.25 falling to 0.5 in 120 s).
-    #[arg(long, default_value = "service", value_parser = schedule)]
+    /// ALCv2-neighbor's, in nats per degree of freedom: `rule` (the
+    /// default: ΔU of a loop closing D* of odometry), `service` (1.25
+    /// falling to 0.5 in 120 s), or `initial,floor,time_constant`.
+    #[arg(long, default_value = "rule", value_parser = schedule)]
     threshold_neighbor: Threshold,
+    /// Seconds of time budget per m² of the map's reachable free area; the
+    /// budget is the larger of this times the area and --budget.
+    #[arg(long, default_value_t = SimConfig::default().time_per_area)]
+    time_per_area: f64,
+    /// The largest fraction of its time a strategy may spend going back.
+    #[arg(long, default_value_t = SimConfig::default().going_back_share)]
+    going_back_share: f64,
 }
 
-/// A trigger schedule flag: `None` is the service's default.
-#[derive(Debug, Clone, Copy)]
-struct Threshold(Option<(f64, f64, f64)>);
+/// Every map in `data/maps` and its SLAM-style variant in `data/maps/slam`.
+const EXPERIMENT_MAPS: &str = "data/maps/warehouse.yaml,data/maps/depot.yaml,data/maps/small_house.yaml,data/maps/bookstore.yaml,\
+data/maps/willow.yaml,data/maps/slam/warehouse_slam.yaml,data/maps/slam/depot_slam.yaml,data/maps/slam/small_house_slam.yaml,\
+data/maps/slam/bookstore_slam.yaml,data/maps/slam/willow_slam.yaml";
 
 fn schedule(s: &str) -> Result<Threshold, String> {
-    if s == "service" {
-        return Ok(Threshold(None));
+    match s {
+        "service" => return Ok(Threshold::Service),
+        "rule" => return Ok(Threshold::Rule),
+        _ => {}
     }
     let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}"))).collect::<Result<_, _>>()?;
     match v[..] {
         [initial, floor, tau] if initial.is_finite() && floor.is_finite() && tau > 0.0 && tau.is_finite() && floor <= initial => {
-            Ok(Threshold(Some((initial, floor, tau))))
+            Ok(Threshold::Schedule(initial, floor, tau))
         }
-        _ => Err(format!("expected `service` or initial,floor,time_constant with floor <= initial and time_constant > 0, got {s:?}")),
+        _ => Err(format!("expected `rule`, `service` or initial,floor,time_constant with floor <= initial and time_constant > 0, got {s:?}")),
     }
 }
 
@@ -304,8 +317,16 @@ impl Common {
         c.sensor.fov = self.fov.to_radians();
         c.sensor.range = self.range;
         c.odometry_sigma[2] = self.heading_noise;
-        c.threshold_distance = self.threshold_distance.0;
-        c.threshold_neighbor = self.threshold_neighbor.0;
+        if !(self.time_per_area >= 0.0 && self.time_per_area.is_finite()) {
+            return Err(format!("--time-per-area must be >= 0, got {}", self.time_per_area));
+        }
+        if !(0.0..=1.0).contains(&self.going_back_share) {
+            return Err(format!("--going-back-share must be in [0, 1], got {}", self.going_back_share));
+        }
+        c.threshold_distance = self.threshold_distance;
+        c.threshold_neighbor = self.threshold_neighbor;
+        c.time_per_area = self.time_per_area;
+        c.going_back_share = self.going_back_share;
         Ok(c)
     }
 }
