@@ -165,7 +165,7 @@ impl SimConfig {
 
     /// The drift horizon `D*`, m: the odometry distance after which the
     /// robot's own drift model makes a loop closure with an old place
-    /// accepted with probability [`SimConfig::rule_acceptance`] (3/4) or
+    /// accepted with probability [`SimConfig::rule_acceptance`] (0.99) or
     /// less under its own loop-closure model.
     ///
     /// After `D` metres of odometry the position error relative to where
@@ -175,8 +175,8 @@ impl SimConfig {
     /// with probability `exp(−|e|²/c_l²)` (`closure_length_scale`), whose
     /// mean over that Gaussian is `1/√((1 + 2σ_∥²/c_l²)(1 + 2σ_⊥²/c_l²))`.
     /// `D*` is where that mean is `rule_acceptance`, found by bisection.
-    /// With the defaults (0.02 m and 0.04 rad per √m, `c_l` = 1 m, 3/4):
-    /// 8.92 m.
+    /// With the defaults (0.02 m and 0.04 rad per √m, `c_l` = 1 m, 0.99):
+    /// 2.48 m.
     pub fn drift_horizon(&self) -> f64 {
         let c2 = self.closure_length_scale * self.closure_length_scale;
         let mean_acceptance = |d: f64| {
@@ -225,7 +225,7 @@ impl SimConfig {
     /// `D*` for the distance metric; for Neighbor D-optimality the `ΔU` of
     /// a loop closing `D*` of odometry, `ln det(I + Σ_l⁻¹ Σ(D*)) / 3` with
     /// `Σ(D*)` the drift covariance and `Σ_l` the closure noise at zero
-    /// travel. Defaults: 8.92 m and 3.76 nats per degree of freedom.
+    /// travel. Defaults: 2.48 m and 1.99 nats per degree of freedom.
     pub fn rule_threshold(&self, metric: proto::UncertaintyMetric) -> f64 {
         let horizon = self.drift_horizon();
         match metric {
@@ -280,7 +280,7 @@ impl Default for SimConfig {
             time_budget: 900.0,
             time_per_area: 6.0,
             going_back_share: 1.0 / 3.0,
-            rule_acceptance: 0.75,
+            rule_acceptance: 0.99,
             trigger_interval: 5.0,
             threshold_distance: Threshold::Rule,
             threshold_neighbor: Threshold::Rule,
@@ -1312,30 +1312,31 @@ mod tests {
     #[test]
     fn the_drift_horizon_and_the_rule_thresholds_by_hand() {
         // Drift model with the defaults: σ_x = σ_y = 0.02 m/√m, σ_h =
-        // 0.04 rad/√m, so per metre 0.0004 m² and 0.0016 rad². After 9 m:
-        // along 0.0004·9 = 0.0036 m², across 0.0036 + 0.0016·9³/3 = 0.3924
-        // m², heading 0.0144 rad², heading–across 0.0016·9²/2 = 0.0648.
+        // 0.04 rad/√m, so per metre 0.0004 m² and 0.0016 rad². After 2.5 m:
+        // along 0.0004·2.5 = 0.001 m², across 0.001 + 0.0016·2.5³/3 =
+        // 0.0093333 m², heading 0.004 rad², heading–across 0.0016·2.5²/2 =
+        // 0.005.
         let config = SimConfig::default();
-        let cov = config.drift_covariance(9.0);
-        let expected = Matrix3::new(0.0036, 0.0, 0.0, 0.0, 0.3924, 0.0648, 0.0, 0.0648, 0.0144);
+        let cov = config.drift_covariance(2.5);
+        let expected = Matrix3::new(0.001, 0.0, 0.0, 0.0, 0.001 + 0.025 / 3.0, 0.005, 0.0, 0.005, 0.004);
         assert!((cov - expected).abs().max() < 1e-12, "{cov}");
         // Mean acceptance exp(−|e|²/c_l²) over that Gaussian, c_l = 1 m:
-        // 1/√((1 + 2·0.0036)(1 + 2·0.3924)) = 1/√(1.0072 · 1.7848) =
-        // 1/√1.797651 = 0.74584: just below 3/4, so D* is just below 9 m.
+        // 1/√((1 + 2·0.001)(1 + 2·0.0093333)) = 1/√(1.002 · 1.0186667) =
+        // 1/√1.020704 = 0.98981: just below 0.99, so D* is just below 2.5 m.
         let acceptance = 1.0 / ((1.0 + 2.0 * cov[(0, 0)]) * (1.0 + 2.0 * cov[(1, 1)])).sqrt();
-        assert!((acceptance - 0.74584).abs() < 1e-5, "{acceptance}");
+        assert!((acceptance - 0.98981).abs() < 1e-5, "{acceptance}");
         let horizon = config.drift_horizon();
-        assert!((horizon - 8.9239).abs() < 1e-3, "D* = {horizon}");
+        assert!((horizon - 2.4814).abs() < 1e-3, "D* = {horizon}");
         assert_eq!(config.rule_threshold(proto::UncertaintyMetric::Distance), horizon);
         // Neighbor: Σ_l = diag(0.03², 0.03², 0.01²) = diag(0.0009, 0.0009,
         // 0.0001); det(I + Σ_l⁻¹ Σ(D*)) = (1 + Σxx/0.0009)·((1 +
-        // Σyy/0.0009)(1 + Σhh/0.0001) − Σyh²/(0.0009·0.0001)) ≈ 8.029e4 at
-        // D* = 8.9239, and ln(8.029e4)/3 = 3.7645 nats per degree of freedom.
+        // Σyy/0.0009)(1 + Σhh/0.0001) − Σyh²/(0.0009·0.0001)) ≈ 388.0 at
+        // D* = 2.4814, and ln(388.0)/3 = 1.9870 nats per degree of freedom.
         let c = config.drift_covariance(horizon);
         let det = (1.0 + c[(0, 0)] / 0.0009) * ((1.0 + c[(1, 1)] / 0.0009) * (1.0 + c[(2, 2)] / 0.0001) - c[(1, 2)] * c[(1, 2)] / (0.0009 * 0.0001));
-        assert!((det / 8.029e4 - 1.0).abs() < 1e-3, "det {det}");
+        assert!((det / 388.0 - 1.0).abs() < 1e-3, "det {det}");
         let theta = config.rule_threshold(proto::UncertaintyMetric::NeighborDOpt);
-        assert!((theta - det.ln() / 3.0).abs() < 1e-9 && (theta - 3.7645).abs() < 1e-3, "θ = {theta}");
+        assert!((theta - det.ln() / 3.0).abs() < 1e-9 && (theta - 1.9870).abs() < 1e-3, "θ = {theta}");
         // At an acceptance level of 1/2 the horizon is 14.03 m.
         let half = SimConfig { rule_acceptance: 0.5, ..SimConfig::default() };
         assert!((half.drift_horizon() - 14.0278).abs() < 1e-3);

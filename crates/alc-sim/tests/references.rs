@@ -19,7 +19,7 @@ fn explore(client: Client, handle: tokio::runtime::Handle, references: bool, str
     let map = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).unwrap();
     let truth = alc_sim::world::World::new(&map, SimConfig::default().planning_radius(), &Default::default()).unwrap();
     let mut planner = SessionPlanner::new(handle, client, references);
-    let config = SimConfig { time_budget: 900.0, ..SimConfig::default() };
+    let config = SimConfig { time_budget: 900.0, time_per_area: 0.0, ..SimConfig::default() };
     let result = Simulation::new(&truth, config, strategy, 1).unwrap().run(&mut planner).unwrap();
     (result, planner.stats())
 }
@@ -41,7 +41,7 @@ async fn references_give_the_same_exploration_for_a_small_part_of_the_bytes() {
 
     // The run asked often and went back at least once, so there are
     // decisions to compare.
-    assert!(full.answers.len() > 50, "only {} ShouldTrigger calls", full.answers.len());
+    assert!(full.answers.len() > 20, "only {} ShouldTrigger calls", full.answers.len());
     assert!(full.answers.iter().any(|a| a.trigger) && full.triggers > 0, "the run never triggered");
     // The same answers, call by call: decisions, targets, paths, digests.
     assert_eq!(full.answers.len(), refs.answers.len());

@@ -266,6 +266,11 @@ struct Common {
     /// The largest fraction of its time a strategy may spend going back.
     #[arg(long, default_value_t = SimConfig::default().going_back_share)]
     going_back_share: f64,
+    /// The trigger rule's acceptance level (default 0.99): ALCv2 goes back
+    /// once a loop closure over the odometry it would remove would be
+    /// accepted with this probability or less.
+    #[arg(long, default_value_t = SimConfig::default().rule_acceptance)]
+    rule_acceptance: f64,
 }
 
 /// Every map in `data/maps` and its SLAM-style variant in `data/maps/slam`.
@@ -327,6 +332,10 @@ impl Common {
         c.threshold_neighbor = self.threshold_neighbor;
         c.time_per_area = self.time_per_area;
         c.going_back_share = self.going_back_share;
+        if !(self.rule_acceptance > 0.0 && self.rule_acceptance < 1.0) {
+            return Err(format!("--rule-acceptance must be in (0, 1), got {}", self.rule_acceptance));
+        }
+        c.rule_acceptance = self.rule_acceptance;
         Ok(c)
     }
 }
