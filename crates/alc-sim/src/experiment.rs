@@ -99,10 +99,13 @@ impl Row {
         } = r;
         let (map, strategy, speed, service_calls, service_seconds) = (&self.map, r.strategy.name(), r.speed(), r.service_latencies.len(), r.service_seconds());
         match style {
-            LineStyle::Csv => format!(
-                "{map},{strategy},{seed},{explored_area:.3},{coverage:.4},{reachable_area:.2},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
+            LineStyle::Csv => {
+                let t90 = r.time_to_90.map_or_else(String::new, |t| format!("{t:.1}"));
+                format!(
+                "{map},{strategy},{seed},{explored_area:.3},{coverage:.4},{reachable_area:.2},{t90},{duration:.1},{finished},{speed:.4},{ate:.4},{map_agreement:.4},\
                  {sealed_passages},{triggers},{going_back_seconds:.1},{loop_closures},{distance:.2},{keyframes},{service_calls},{service_seconds:.4}"
-            ),
+                )
+            }
             LineStyle::Words => {
                 let coverage_pct = coverage * 100.0;
                 let end = if *finished { "no frontier left" } else { "time budget over" };
@@ -121,7 +124,7 @@ impl Row {
 /// The CSV header and one line per row ([`Row::line`]).
 pub fn csv(rows: &[Row]) -> String {
     let mut out = String::from(
-        "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+        "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,time_to_90_s,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
          triggers,going_back_s,loop_closures,distance_m,keyframes,service_calls,service_seconds\n",
     );
     for row in rows {
@@ -187,8 +190,8 @@ pub fn summary(rows: &[Row]) -> String {
     let header = |out: &mut String, first: &str| {
         let _ = writeln!(
             out,
-            "{:<18} {:<15} {:>4} {:>13} {:>7} {:>15} {:>6} {:>10} {:>9} {:>8} {:>30}",
-            first, "strategy", "runs", "coverage %", "speed", "ATE m (max)", "agr.", "sealed", "triggers", "serv ms", "worst run"
+            "{:<18} {:<15} {:>4} {:>13} {:>7} {:>7} {:>15} {:>6} {:>10} {:>9} {:>8} {:>30}",
+            first, "strategy", "runs", "coverage %", "speed", "cov spd", "ATE m (max)", "agr.", "sealed", "triggers", "serv ms", "worst run"
         );
     };
     header(&mut out, "map");
@@ -202,12 +205,13 @@ pub fn summary(rows: &[Row]) -> String {
         let service = if latencies.is_empty() { "-".to_string() } else { format!("{:.1}", median(&latencies) * 1e3) };
         let _ = writeln!(
             out,
-            "{:<18} {:<15} {:>4} {:>13} {:>7.2} {:>15} {:>6.3} {:>10} {:>9} {:>8} {:>30}",
+            "{:<18} {:<15} {:>4} {:>13} {:>7.2} {:>7.2} {:>15} {:>6.3} {:>10} {:>9} {:>8} {:>30}",
             first,
             strategy.name(),
             runs.len(),
             format!("{:.1} ({:.1})", m(&|r| r.coverage) * 100.0, min(&|r| r.coverage) * 100.0),
             m(&|r| r.speed()),
+            m(&|r| r.coverage_speed()),
             format!("{} ({})", fmt3(m(&|r| r.ate)), fmt3(max(&|r| r.ate))),
             m(&|r| r.map_agreement),
             format!("{sealed_total} ({sealed_runs})"),
@@ -239,8 +243,9 @@ pub fn summary(rows: &[Row]) -> String {
 /// The floors of the experiment, checked on `rows`: every run covers at
 /// least 90 % of the reachable free area; on each map where no ALC's median
 /// ATE exceeds 0.3 m, ALCv2 (either metric) has a lower median ATE; and
-/// ALCv2-distance explores at least as fast as ALCv1 (median speed) on a
-/// majority of maps. One line each, with the counts.
+/// ALCv2-distance explores at least as fast as ALCv1 on a majority of maps,
+/// by median exploration speed and by median coverage speed
+/// ([`RunResult::coverage_speed`]). One line each, with the counts.
 pub fn floors(rows: &[Row]) -> String {
     let mut out = String::new();
     let total = rows.len();
@@ -257,7 +262,7 @@ pub fn floors(rows: &[Row]) -> String {
     );
     let med = |map: &str, strategy: Strategy, f: &dyn Fn(&RunResult) -> f64| median(&of(rows, map, strategy).map(f).collect::<Vec<_>>());
     let (mut drifting, mut better) = (Vec::new(), 0);
-    let (mut compared, mut faster) = (0, 0);
+    let (mut compared, mut faster, mut faster_coverage) = (0, 0, 0);
     for map in maps(rows) {
         let none = med(&map, Strategy::NoAlc, &|r| r.ate);
         if none > 0.3 {
@@ -269,6 +274,8 @@ pub fn floors(rows: &[Row]) -> String {
         if v2.is_finite() && v1.is_finite() {
             compared += 1;
             faster += usize::from(v2 >= v1);
+            let (c2, c1) = (med(&map, Strategy::AlcV2Distance, &|r| r.coverage_speed()), med(&map, Strategy::AlcV1, &|r| r.coverage_speed()));
+            faster_coverage += usize::from(c2 >= c1);
         }
     }
     let _ = writeln!(
@@ -277,7 +284,7 @@ pub fn floors(rows: &[Row]) -> String {
         drifting.len(),
         if drifting.is_empty() { String::new() } else { format!(" (best ALCv2 vs no ALC: {})", drifting.join(", ")) }
     );
-    let _ = writeln!(out, "ALCv2-distance median speed >= ALCv1's: {faster} of {compared} maps");
+    let _ = writeln!(out, "ALCv2-distance median speed >= ALCv1's: {faster} of {compared} maps; median coverage speed: {faster_coverage} of {compared}");
     out
 }
 
@@ -381,6 +388,7 @@ mod tests {
                 explored_area: 1234.5678,
                 coverage: 0.91234,
                 reachable_area: 1300.25,
+                time_to_90: None,
                 duration: 321.25,
                 finished,
                 ate: 0.123456,
@@ -448,10 +456,10 @@ mod tests {
         let rows = [sample(true), sample(false)];
         assert_eq!(
             csv(&rows),
-            "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
+            "map,strategy,seed,explored_area_m2,coverage,reachable_area_m2,time_to_90_s,duration_s,finished,speed_m2_per_min,ate_m,map_agreement,sealed_passages,\
              triggers,going_back_s,loop_closures,distance_m,keyframes,service_calls,service_seconds\n\
-             depot,alcv2-distance,7,1234.568,0.9123,1300.25,321.2,true,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n\
-             depot,alcv2-distance,7,1234.568,0.9123,1300.25,321.2,false,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n"
+             depot,alcv2-distance,7,1234.568,0.9123,1300.25,,321.2,true,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n\
+             depot,alcv2-distance,7,1234.568,0.9123,1300.25,,321.2,false,230.5808,0.1235,0.9877,2,3,12.5,11,456.79,42,3,0.2662\n"
         );
         let words = |end: &str| {
             format!(
@@ -491,7 +499,7 @@ mod tests {
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines[0], "coverage >= 90 %: 7 of 8 runs; below: a alcv2-neighbor seed 1 (85.0%)");
         assert_eq!(lines[1], "ALCv2 median ATE below no ALC's where no ALC's exceeds 0.3 m: 1 of 1 maps (best ALCv2 vs no ALC: a (0.100 vs 0.500))");
-        assert_eq!(lines[2], "ALCv2-distance median speed >= ALCv1's: 1 of 2 maps");
+        assert_eq!(lines[2], "ALCv2-distance median speed >= ALCv1's: 1 of 2 maps; median coverage speed: 2 of 2");
         let all: Vec<&RunResult> = rows.iter().map(|r| &r.result).collect();
         assert_eq!(worst(&all).map(|r| (r.strategy, r.coverage)), Some((Strategy::AlcV2NeighborDOpt, 0.85)));
         // The summary has a line per map and strategy, one per strategy

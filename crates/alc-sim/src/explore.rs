@@ -334,6 +334,9 @@ pub struct RunResult {
     pub coverage: f64,
     /// The world's reachable free area, m².
     pub reachable_area: f64,
+    /// Simulated time until the coverage first reached 90 %, s (`None` if
+    /// it never did).
+    pub time_to_90: Option<f64>,
     /// Simulated time until no frontier was left or the budget ran out, s.
     pub duration: f64,
     /// Whether exploration finished (no frontier left) within the budget.
@@ -387,6 +390,18 @@ impl RunResult {
     /// Exploration speed as in Fig. 5: explored area over duration, m²/min.
     pub fn speed(&self) -> f64 {
         if self.duration > 0.0 { self.explored_area / self.duration * 60.0 } else { 0.0 }
+    }
+
+    /// Coverage speed: 90 % of the reachable free area over the time it
+    /// took to see it, m²/min; 0 when the run never got there. Unlike
+    /// [`RunResult::speed`] it does not count the time a finished
+    /// exploration spends on the last scraps of frontier, so it compares
+    /// strategies on maps that all of them explore completely.
+    pub fn coverage_speed(&self) -> f64 {
+        match self.time_to_90 {
+            Some(t) if t > 0.0 => 0.9 * self.reachable_area / t * 60.0,
+            _ => 0.0,
+        }
     }
 }
 
@@ -555,6 +570,10 @@ pub struct Simulation<'a> {
     /// Cells of the truth some ray of a keyframe's scan crossed, from the
     /// true pose (for coverage).
     seen: Vec<bool>,
+    /// Reachable free cells of the world marked in `seen`.
+    covered: usize,
+    /// When `covered` first reached 90 % of the reachable free cells, s.
+    time_to_90: Option<f64>,
     strategy: Strategy,
     seed: u64,
     rng: ChaCha8Rng,
@@ -646,6 +665,8 @@ impl<'a> Simulation<'a> {
         Ok(Self {
             world,
             seen: vec![false; truth.width * truth.height],
+            covered: 0,
+            time_to_90: None,
             truth_free,
             truth,
             strategy,
@@ -826,13 +847,17 @@ impl<'a> Simulation<'a> {
         for (b, r) in scan.bearings.iter().zip(&scan.ranges) {
             let (dy, dx) = (heading + b - truth.origin_yaw).sin_cos();
             let reach = r.unwrap_or(scan.max_range) / truth.resolution + 1e-6;
-            let seen = &mut self.seen;
+            let (seen, covered, world) = (&mut self.seen, &mut self.covered, self.world);
             super::sensor::traverse(truth, start, (dx, dy), reach, |idx, _, side| {
-                if !side {
+                if !side && !seen[idx] {
                     seen[idx] = true;
+                    *covered += usize::from(world.is_reachable(idx));
                 }
                 false
             });
+        }
+        if self.time_to_90.is_none() && self.covered * 10 >= self.world.reachable_cells() * 9 {
+            self.time_to_90 = Some(self.time);
         }
     }
 
@@ -1226,6 +1251,7 @@ impl<'a> Simulation<'a> {
             explored_area: self.mapper.known_area(),
             coverage: self.world.coverage(&self.seen),
             reachable_area: self.world.reachable_area(),
+            time_to_90: self.time_to_90,
             duration: self.time,
             finished: self.finished,
             ate,

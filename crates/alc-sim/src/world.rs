@@ -36,7 +36,8 @@
 //!
 //! The robot's **region** is the largest 4-connected set of cells where its
 //! centre may be (free, at least the robot radius from every obstacle cell's
-//! centre); runs start at a seeded cell of it. The **reachable free area** is
+//! centre); runs start at a seeded cell of it with room around (at least
+//! [`START_ROOM`] from every obstacle, when there is such a cell). The **reachable free area** is
 //! every free cell within [`WorldOptions::coverage_margin`] (default 0.5 m),
 //! along free cells, of the region: the floor the robot can drive over plus
 //! the strip along walls and furniture its body keeps it from. Thin fans of
@@ -53,6 +54,10 @@ use std::collections::{BinaryHeap, VecDeque};
 /// Cells with occupancy at or above this percent are obstacles (map_server's
 /// `occupied_thresh` of 0.65).
 pub const OCCUPIED_THRESHOLD: u8 = 65;
+
+/// A run starts at least this far from every obstacle when the region has
+/// such a cell, m.
+pub const START_ROOM: f64 = 0.6;
 
 /// How a ground-truth map becomes a world (see the module documentation).
 #[derive(Clone, Debug, PartialEq)]
@@ -112,6 +117,9 @@ pub struct World {
     pub raw_free_cells: usize,
     /// Cells of the robot's region, in increasing index order.
     region: Vec<u32>,
+    /// Cells of the region with room to start: at least [`START_ROOM`]
+    /// from every obstacle (all of the region when none has).
+    starts: Vec<u32>,
     /// Whether each cell is reachable free area.
     reachable: Vec<bool>,
     reachable_cells: usize,
@@ -141,7 +149,12 @@ impl World {
         }
         let reachable = within_margin(&grid, &region, options.coverage_margin);
         let reachable_cells = reachable.iter().filter(|&&r| r).count();
-        Ok(Self { grid, features, robot_radius, cleaning, raw_free_cells, region, reachable, reachable_cells })
+        let roomy = TraversableGrid::new(&grid, &Traversability { robot_radius: robot_radius.max(START_ROOM), ..Default::default() });
+        let mut starts: Vec<u32> = region.iter().copied().filter(|&c| !roomy.is_blocked(c as usize)).collect();
+        if starts.is_empty() {
+            starts = region.clone();
+        }
+        Ok(Self { grid, features, robot_radius, cleaning, raw_free_cells, region, starts, reachable, reachable_cells })
     }
 
     /// Cells of the robot's region (where its centre may be), in increasing
@@ -150,9 +163,12 @@ impl World {
         &self.region
     }
 
-    /// A seeded cell of the robot's region.
+    /// A seeded cell of the robot's region with room to start (at least
+    /// [`START_ROOM`] from every obstacle, so that the robot's first scans
+    /// of clutter beside it, in its coarser grid, do not box it in), or of
+    /// the whole region when no cell has that much room.
     pub fn start_cell(&self, rng: &mut impl Rng) -> usize {
-        self.region[rng.random_range(0..self.region.len())] as usize
+        self.starts[rng.random_range(0..self.starts.len())] as usize
     }
 
     /// Whether cell `idx` is reachable free area.
@@ -436,6 +452,15 @@ mod tests {
         // obstacle cell's centre: 2 cells off each wall are out, so the
         // region is 26 × 16 cells.
         assert_eq!(world.region().len(), 26 * 16);
+        // Starts keep 0.6 m from the walls: a cell centre 6 cells from a
+        // wall cell's centre is blocked, 7 is not, so columns 7..=24 and
+        // rows 7..=14.
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+        for _ in 0..200 {
+            let c = world.start_cell(&mut rng);
+            let (i, j) = (c % map.width, c / map.width);
+            assert!((7..=24).contains(&i) && (7..=14).contains(&j), "start at ({i}, {j})");
+        }
         // Every free cell is within 0.5 m of the region.
         assert_eq!(world.reachable_cells(), 30 * 20);
         assert!((world.reachable_area() - 6.0).abs() < 1e-9);
