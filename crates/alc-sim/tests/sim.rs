@@ -148,15 +148,23 @@ fn world_of(path: &str) -> World {
 }
 
 /// Coverage on SLAM-style maps (walls as unknown borders, speckle, door
-/// leaks): the strategies that need no service cover at least 90 % of the
-/// reachable free area within the default budget.
+/// leaks), for the strategies that need no service, seeds 1–3 each: the
+/// median run covers at least 90 % of the reachable free area within the
+/// default budget, and no run less than 75 %. (A run is chaotic: a change
+/// in the last bit of a parameter gives another run, so single seeds are
+/// not the measure; the experiment's 10 seeds per map are, and there a
+/// few runs in a hundred stop short of 90 %: see the README.)
 #[test]
 fn slam_style_maps_are_covered() {
     for name in ["slam/bookstore_slam.yaml", "slam/small_house_slam.yaml"] {
         let world = world_of(name);
         for strategy in [Strategy::NoAlc, Strategy::AlcV1] {
-            let r = Simulation::new(&world, SimConfig::default(), strategy, 1).unwrap().run(&mut Never).unwrap();
-            assert!(r.coverage >= 0.9, "{name} {}: coverage {:.3} of {:.0} m²", strategy.name(), r.coverage, r.reachable_area);
+            let mut coverage: Vec<f64> = (1..=3)
+                .map(|seed| Simulation::new(&world, SimConfig::default(), strategy, seed).unwrap().run(&mut Never).unwrap().coverage)
+                .collect();
+            coverage.sort_by(f64::total_cmp);
+            eprintln!("{name} {}: coverage {coverage:.3?} of {:.0} m²", strategy.name(), world.reachable_area());
+            assert!(coverage[1] >= 0.9 && coverage[0] >= 0.75, "{name} {}: coverage {coverage:.3?}", strategy.name());
         }
     }
 }
