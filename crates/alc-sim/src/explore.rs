@@ -996,9 +996,9 @@ impl<'a> Simulation<'a> {
         let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
         let mut steps = vec![u32::MAX; g.width * g.height];
         let mut queue = VecDeque::new();
-        for c in 0..g.width * g.height {
+        for (c, s) in steps.iter_mut().enumerate() {
             if self.is_frontier(c) {
-                steps[c] = 0;
+                *s = 0;
                 queue.push_back(c);
             }
         }
