@@ -13,7 +13,7 @@
 //! the service answers (that is measured separately, as `service_seconds`).
 
 use super::align::{align_rigid, ate_rmse};
-use super::mapping::{GridMapper, map_agreement, sealed_passages};
+use super::mapping::{GridMapper, map_agreement, sealed_points};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
 use super::sensor::{DepthSensor, Scan};
 use super::world::World;
@@ -1245,6 +1245,8 @@ impl<'a> Simulation<'a> {
         let to_truth = align_rigid(&estimated_path, &true_path).unwrap_or_else(Isometry2::identity);
         let ate = ate_rmse(&estimated_path, &true_path).unwrap_or(0.0);
         let grid = self.mapper.grid();
+        // One search for the sealed places gives both their count and where they are.
+        let sealed_points = sealed_points(&grid, &estimated_path);
         RunResult {
             strategy: self.strategy,
             seed: self.seed,
@@ -1256,8 +1258,8 @@ impl<'a> Simulation<'a> {
             finished: self.finished,
             ate,
             map_agreement: map_agreement(&grid, self.truth, &to_truth),
-            sealed_passages: sealed_passages(&grid, &estimated_path),
-            sealed_points: super::mapping::sealed_points(&grid, &estimated_path),
+            sealed_passages: sealed_points.len(),
+            sealed_points,
             triggers: self.triggers,
             going_back_seconds: self.going_back_time,
             loop_closures: self.loop_closures(),

@@ -52,8 +52,8 @@ use rand::Rng;
 use std::collections::{BinaryHeap, VecDeque};
 
 /// Cells with occupancy at or above this percent are obstacles (map_server's
-/// `occupied_thresh` of 0.65).
-pub const OCCUPIED_THRESHOLD: u8 = 65;
+/// `occupied_thresh` of 0.65), as in the robot's own map measures.
+pub use crate::mapping::OCCUPIED_THRESHOLD;
 
 /// A run starts at least this far from every obstacle when the region has
 /// such a cell, m.
