@@ -149,6 +149,10 @@ pub struct SimConfig {
     pub alcv1_period: f64,
     /// The explorer replans after driving this far toward a frontier.
     pub replan_distance: f64,
+    /// Frontiers shorter than this are not explored, m (as explore_lite's
+    /// `min_frontier_size`): 8-connected groups of frontier cells with
+    /// fewer than this over the grid resolution cells.
+    pub min_frontier_size: f64,
 }
 
 impl SimConfig {
@@ -286,6 +290,7 @@ impl Default for SimConfig {
             threshold_neighbor: Threshold::Rule,
             alcv1_period: 60.0,
             replan_distance: 2.0,
+            min_frontier_size: 0.5,
         }
     }
 }
@@ -441,21 +446,33 @@ fn point(p: &Isometry2<f64>) -> Point2 {
 }
 
 /// The robot's geometry at `resolution`: an empty grid over the truth's
-/// extent, used for the robot's own map.
+/// extent and a margin around it ([`FRAME_MARGIN`]), for the robot's own
+/// map.
 fn robot_frame(truth: &OccupancyGrid, resolution: f64) -> OccupancyGrid {
-    let scale = truth.resolution / resolution;
-    let width = ((truth.width as f64 * scale).ceil() as usize).max(1);
-    let height = ((truth.height as f64 * scale).ceil() as usize).max(1);
+    let (w, h) = (truth.width as f64 * truth.resolution, truth.height as f64 * truth.resolution);
+    let margin = (FRAME_MARGIN * w.max(h)).max(MIN_FRAME_MARGIN);
+    let width = (((w + 2.0 * margin) / resolution).ceil() as usize).max(1);
+    let height = (((h + 2.0 * margin) / resolution).ceil() as usize).max(1);
+    let (c, s) = (truth.origin_yaw.cos(), truth.origin_yaw.sin());
     OccupancyGrid {
         resolution,
-        origin_x: truth.origin_x,
-        origin_y: truth.origin_y,
+        origin_x: truth.origin_x - margin * (c - s),
+        origin_y: truth.origin_y - margin * (s + c),
         origin_yaw: truth.origin_yaw,
         width,
         height,
         cells: vec![alc_core::grid::UNKNOWN; width * height],
     }
 }
+
+/// The robot's grid reaches this fraction of the truth's longer side
+/// beyond the truth on every side (and at least [`MIN_FRAME_MARGIN`]): a
+/// drifted estimate puts walls outside the truth's extent (the depot's sit
+/// on its image edge), and what falls outside the grid is never mapped.
+const FRAME_MARGIN: f64 = 0.2;
+
+/// At least this margin, m.
+const MIN_FRAME_MARGIN: f64 = 2.0;
 
 /// The path of a breadth-first search on a traversable grid, 8-connected,
 /// from `start` to the first cell where `goal` holds, as cell indices.
@@ -499,6 +516,19 @@ fn bfs(grid: &TraversableGrid, width: usize, height: usize, start: usize, goal: 
 
 /// Longest straight segment of a smoothed path, m.
 const MAX_SEGMENT: f64 = 2.0;
+
+/// Bumps without [`BUMP_PROGRESS`] metres of driving before a goal is
+/// given up.
+const MAX_BUMPS_HERE: usize = 3;
+
+/// How far from the robot a frontier it arrived at is looked for, m.
+const LOOK_RADIUS: f64 = 1.5;
+
+/// Metres of driving after a look before the robot looks again.
+const LOOK_PROGRESS: f64 = 0.3;
+
+/// Metres of driving that count as progress after a bump.
+const BUMP_PROGRESS: f64 = 0.5;
 
 /// The cells of `path` (cell indices of `grid`, from a grid search) that a
 /// robot following straight lines between them needs: from each kept cell,
@@ -618,6 +648,19 @@ pub struct Simulation<'a> {
     /// Frontier cells (robot grid) given up on: reached but still frontier,
     /// or unreachable in the truth.
     abandoned: Vec<bool>,
+    /// Where the robot bumped into something its grid did not show, as a
+    /// point in the frame of the keyframe it was last at (so it moves with
+    /// that keyframe when the graph is optimized, as the scans do). The
+    /// planner treats each as an occupied cell, as a costmap's bumper layer
+    /// does.
+    bumps: Vec<(usize, Point2)>,
+    /// Bumps since the robot last drove [`BUMP_PROGRESS`] metres: after
+    /// [`MAX_BUMPS_HERE`] the goal is given up.
+    bumps_here: usize,
+    since_bump: f64,
+    /// Metres driven since the robot last turned to look at a frontier it
+    /// had arrived at ([`Simulation::look_at_frontier`]).
+    since_look: f64,
     stuck: usize,
     finished: bool,
 }
@@ -700,6 +743,10 @@ impl<'a> Simulation<'a> {
             traffic: Vec::new(),
             answers: Vec::new(),
             abandoned: vec![false; cells],
+            bumps: Vec::new(),
+            bumps_here: 0,
+            since_bump: 0.0,
+            since_look: f64::INFINITY,
             stuck: 0,
             finished: false,
             config,
@@ -741,14 +788,27 @@ impl<'a> Simulation<'a> {
             self.stuck += 1;
             if self.stuck > 20 {
                 // Blocked in the truth where the estimate sees free space:
-                // give up this goal.
-                self.give_up_goal();
-                self.mode = Mode::Rotate { remaining: PI / 2.0, lighthouse: None };
+                // remember the obstacle and plan around it; after a few
+                // bumps with no progress (or when going back), give up
+                // this goal.
                 self.stuck = 0;
+                self.bump(forward);
+                if matches!(self.mode, Mode::Explore { .. }) && self.bumps_here < MAX_BUMPS_HERE {
+                    self.plan_exploration();
+                } else {
+                    self.bumps_here = 0;
+                    self.give_up_goal();
+                    self.mode = Mode::Rotate { remaining: PI / 2.0, lighthouse: None };
+                }
             }
             return Ok(());
         }
         self.stuck = 0;
+        self.since_bump += forward.abs();
+        self.since_look += forward.abs();
+        if self.since_bump >= BUMP_PROGRESS {
+            self.bumps_here = 0;
+        }
         if let Mode::Explore { driven, .. } = &mut self.mode {
             *driven += forward;
             if *driven >= self.config.replan_distance {
@@ -795,6 +855,48 @@ impl<'a> Simulation<'a> {
         self.since_keyframe.1 += turn.abs();
         self.since_lighthouse += forward.abs();
         true
+    }
+
+    /// The robot's bumper: the solid truth cells within its radius and a
+    /// cell of where it tried to go, in front of it, are where it touched
+    /// something. It knows them in its own frame, and so places them
+    /// relative to its estimated pose.
+    fn bump(&mut self, forward: f64) {
+        let truth = self.truth;
+        let next = self.true_pose * Point2::new(forward, 0.0);
+        let reach = self.config.robot_radius + truth.resolution;
+        let (gx, gy) = truth.to_grid(next);
+        let r = (reach / truth.resolution).ceil() as i64;
+        let k = self.keyframes.len() - 1;
+        let before = self.bumps.len();
+        for dj in -r..=r {
+            for di in -r..=r {
+                let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
+                if i < 0 || j < 0 || i as usize >= truth.width || j as usize >= truth.height {
+                    continue;
+                }
+                let c = j as usize * truth.width + i as usize;
+                if truth.cells[c] < super::world::OCCUPIED_THRESHOLD {
+                    continue;
+                }
+                let p = truth.cell_centre(c);
+                let rel = self.true_pose.inverse_transform_point(&p);
+                // In front: the follower only drives forward.
+                if rel.x > 0.0 && (p - next).norm() <= reach {
+                    let at = self.keyframes[k].estimate.inverse_transform_point(&(self.est_pose * rel));
+                    self.bumps.push((k, at));
+                }
+            }
+        }
+        if self.bumps.len() == before {
+            // Not expected (the truth blocked the move, so a solid cell is
+            // that near): a contact straight ahead.
+            let rel = Point2::new(self.config.robot_radius + truth.resolution, 0.0);
+            let at = self.keyframes[k].estimate.inverse_transform_point(&(self.est_pose * rel));
+            self.bumps.push((k, at));
+        }
+        self.bumps_here += 1;
+        self.since_bump = 0.0;
     }
 
     /// Odometry information for a motion of `travel` metres and `turn`
@@ -957,12 +1059,22 @@ impl<'a> Simulation<'a> {
             cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN { 100 } else { c }).collect(),
             ..super::sensor::geometry(&self.grid)
         };
-        // The robot's own cell may read blocked (inflation, or a wall that
-        // drift moved onto it): plan from it anyway, and when even its
-        // neighbours are blocked, with half the clearance.
+        let mut solid = solid;
+        for &(k, at) in &self.bumps {
+            let (gx, gy) = self.grid.to_grid(self.keyframes[k].estimate * at);
+            let (i, j) = (gx.floor(), gy.floor());
+            if i >= 0.0 && j >= 0.0 && (i as usize) < solid.width && (j as usize) < solid.height {
+                solid.cells[j as usize * solid.width + i as usize] = 100;
+            }
+        }
+        // The robot's own cell may read blocked (inflation, a bump, or a
+        // wall that drift moved onto it): plan from it anyway, and when even
+        // its neighbours are blocked, with only the robot's radius (what
+        // the truth needs), then with half the planning radius.
         let full = self.traversability();
+        let bare = Traversability { robot_radius: self.config.robot_radius, ..full };
         let half = Traversability { robot_radius: full.robot_radius / 2.0, ..full };
-        [full, half].iter().find_map(|t| {
+        [full, bare, half].iter().find_map(|t| {
             let free = TraversableGrid::new(&solid, t);
             let path = bfs(&free, self.grid.width, self.grid.height, start, &goal)?;
             Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
@@ -987,6 +1099,46 @@ impl<'a> Simulation<'a> {
         unknown >= 2
     }
 
+    /// The frontier cells of the frontiers (8-connected groups of frontier
+    /// cells) at least [`SimConfig::min_frontier_size`] long, counted as
+    /// cells times the resolution: smaller ones are scraps a laser grid
+    /// leaves at corners and behind furniture legs, not unexplored space.
+    fn frontier_cells(&self) -> Vec<usize> {
+        let g = &self.grid;
+        let min_cells = (self.config.min_frontier_size / g.resolution).ceil().max(1.0) as usize;
+        let mut visited = vec![false; g.width * g.height];
+        let mut kept = Vec::new();
+        let mut group = Vec::new();
+        for c in 0..g.width * g.height {
+            if visited[c] || !self.is_frontier(c) {
+                continue;
+            }
+            visited[c] = true;
+            group.clear();
+            group.push(c);
+            let mut k = 0;
+            while k < group.len() {
+                let (i, j) = ((group[k] % g.width) as i64, (group[k] / g.width) as i64);
+                k += 1;
+                for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                    let (ni, nj) = (i + di, j + dj);
+                    if ni < 0 || nj < 0 || ni as usize >= g.width || nj as usize >= g.height {
+                        continue;
+                    }
+                    let n = nj as usize * g.width + ni as usize;
+                    if !visited[n] && self.is_frontier(n) {
+                        visited[n] = true;
+                        group.push(n);
+                    }
+                }
+            }
+            if group.len() >= min_cells {
+                kept.extend_from_slice(&group);
+            }
+        }
+        kept
+    }
+
     /// Cells within reach of a frontier: at most `planning_radius` + two
     /// cells (8-connected steps) from a frontier cell, so that a cell the
     /// robot can stand on (kept `planning_radius` from unknown space) is a
@@ -996,11 +1148,9 @@ impl<'a> Simulation<'a> {
         let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
         let mut steps = vec![u32::MAX; g.width * g.height];
         let mut queue = VecDeque::new();
-        for (c, s) in steps.iter_mut().enumerate() {
-            if self.is_frontier(c) {
-                *s = 0;
-                queue.push_back(c);
-            }
+        for c in self.frontier_cells() {
+            steps[c] = 0;
+            queue.push_back(c);
         }
         while let Some(c) = queue.pop_front() {
             if steps[c] >= reach {
@@ -1064,10 +1214,14 @@ impl<'a> Simulation<'a> {
                 self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
             }
             Mode::Explore { .. } => {
-                // Near a frontier that is still a frontier: it cannot be
-                // seen from here (narrow sensor, glass, a gap); give it up.
-                self.give_up_goal();
-                self.plan_exploration();
+                // Near a frontier that is still a frontier: turn to look at
+                // it; if it was in view already (glass, a gap the sensor
+                // cannot resolve), or the robot looked at it and it is
+                // still there, give it up.
+                if !self.look_at_frontier() {
+                    self.give_up_goal();
+                    self.plan_exploration();
+                }
             }
             Mode::Rotate { .. } => {
                 // The end of the turn at an active loop closure target:
@@ -1080,6 +1234,46 @@ impl<'a> Simulation<'a> {
                 self.plan_exploration()
             }
         }
+    }
+
+    /// Turns toward the nearest frontier cell within [`LOOK_RADIUS`] when it
+    /// is outside the sensor's field of view and the robot has not just
+    /// looked. Returns whether it turns.
+    fn look_at_frontier(&mut self) -> bool {
+        if self.since_look < LOOK_PROGRESS {
+            return false;
+        }
+        let g = &self.grid;
+        let here = point(&self.est_pose);
+        let (gx, gy) = g.to_grid(here);
+        let r = (LOOK_RADIUS / g.resolution).ceil() as i64;
+        let mut nearest: Option<(Point2, f64)> = None;
+        for dj in -r..=r {
+            for di in -r..=r {
+                let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
+                if i < 0 || j < 0 || i as usize >= g.width || j as usize >= g.height {
+                    continue;
+                }
+                let c = j as usize * g.width + i as usize;
+                if !self.is_frontier(c) {
+                    continue;
+                }
+                let p = g.cell_centre(c);
+                let d = (p - here).norm();
+                if d <= LOOK_RADIUS && nearest.is_none_or(|(_, bd)| d < bd) {
+                    nearest = Some((p, d));
+                }
+            }
+        }
+        let Some((p, _)) = nearest else { return false };
+        let to = p - here;
+        let turn = wrap(to.y.atan2(to.x) - self.est_pose.rotation.angle());
+        if turn.abs() <= self.config.sensor.fov / 2.0 {
+            return false;
+        }
+        self.since_look = 0.0;
+        self.mode = Mode::Rotate { remaining: turn, lighthouse: None };
+        true
     }
 
     /// The strategy's check: whether to interrupt exploration and go back.
@@ -1391,6 +1585,137 @@ mod tests {
         assert!((config.budget(&world) - 6.0 * area).abs() < 1e-9);
         let small = SimConfig { time_per_area: 0.0, ..SimConfig::default() };
         assert_eq!(small.budget(&world), 900.0);
+    }
+
+    /// A walled 10 m × 10 m room (0.1 m cells) with `obstacles`.
+    fn room(obstacles: &[alc_scenarios::Rect]) -> (World, SimConfig) {
+        let map = alc_formats::grid_from_proto(alc_scenarios::walled_grid(10.0, 10.0, 0.1, obstacles));
+        let config = SimConfig::default();
+        (World::new(&map, config.planning_radius(), &Default::default()).unwrap(), config)
+    }
+
+    /// A simulation in `world` at pose `at` (x, y, heading) with one
+    /// keyframe taken, whose own grid is then made all free (a sensor that
+    /// missed everything).
+    fn placed<'w>(world: &'w World, config: &SimConfig, at: (f64, f64, f64)) -> Simulation<'w> {
+        let mut sim = Simulation::new(world, config.clone(), Strategy::NoAlc, 1).unwrap();
+        sim.true_pose = Isometry2::new(Vector2::new(at.0, at.1), at.2);
+        sim.est_pose = sim.true_pose;
+        sim.add_keyframe();
+        sim.grid.cells.iter_mut().for_each(|c| *c = 0);
+        sim
+    }
+
+    /// The least distance from `p` to the polyline `from`, `path...`.
+    fn clearance(from: Point2, path: &[Point2], p: Point2) -> f64 {
+        let mut prev = from;
+        let mut best = f64::INFINITY;
+        for &q in path {
+            let d = q - prev;
+            let t = ((p - prev).dot(&d) / d.norm_squared().max(1e-12)).clamp(0.0, 1.0);
+            best = best.min((prev + d * t - p).norm());
+            prev = q;
+        }
+        best
+    }
+
+    #[test]
+    fn the_robot_grid_reaches_beyond_the_truth_on_every_side() {
+        // 40 m × 20 m at 0.05 m: the margin is 0.2 · 40 = 8 m, so the
+        // robot's 0.1 m grid is 56 m × 36 m = 560 × 360 cells, and the
+        // truth's origin corner is 80 cells in along both axes, whatever
+        // the origin's yaw.
+        for yaw in [0.0, 0.7, -PI / 2.0] {
+            let truth = OccupancyGrid { resolution: 0.05, origin_x: 3.0, origin_y: -2.0, origin_yaw: yaw, width: 800, height: 400, cells: vec![0; 320_000] };
+            let frame = robot_frame(&truth, 0.1);
+            assert_eq!((frame.width, frame.height), (560, 360));
+            let (gx, gy) = frame.to_grid(Point2::new(3.0, -2.0));
+            assert!((gx - 80.0).abs() < 1e-9 && (gy - 80.0).abs() < 1e-9, "yaw {yaw}: ({gx}, {gy})");
+            // The truth's far corner is 80 cells from the far edges.
+            let far = truth.cell_centre(truth.width * truth.height - 1);
+            let (fx, fy) = frame.to_grid(far);
+            assert!((fx - 479.75).abs() < 1e-9 && (fy - 279.75).abs() < 1e-9, "yaw {yaw}: ({fx}, {fy})");
+        }
+        // A small map gets the 2 m minimum: 5 m + 2 · 2 m = 90 cells.
+        let small = OccupancyGrid { resolution: 0.1, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 50, height: 50, cells: vec![0; 2500] };
+        assert_eq!(robot_frame(&small, 0.1).width, 90);
+    }
+
+    #[test]
+    fn a_bump_puts_the_unseen_post_in_the_plan() {
+        // A 0.1 m post at (3.35, 5.05) that the robot's grid does not show.
+        // The robot at (2.5, 5.05) facing it drives until the truth blocks
+        // it (its centre within 0.2 m of the post), bumps, and then plans
+        // to (5, 5.05) around the post.
+        let (world, config) = room(&[(3.3, 5.0, 3.4, 5.1)]);
+        let post = Point2::new(3.35, 5.05);
+        let mut sim = placed(&world, &config, (2.5, 5.05, 0.0));
+        let (gx, gy) = sim.grid.to_grid(Point2::new(5.0, 5.05));
+        let goal = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
+        let before = sim.plan(|c| c == goal).unwrap();
+        let start = point(&sim.est_pose);
+        assert!(clearance(start, &before, post) < 0.1, "without the bump the plan goes straight through");
+        let mut blocked = false;
+        for _ in 0..40 {
+            if !sim.drive(0.05, 0.0) {
+                blocked = true;
+                break;
+            }
+        }
+        assert!(blocked, "the truth stops the robot at the post");
+        sim.bump(0.05);
+        assert!(!sim.bumps.is_empty());
+        for &(k, at) in &sim.bumps {
+            let p = sim.keyframes[k].estimate * at;
+            assert!((p - post).norm() < 0.1, "bump at {p}, post at {post}");
+        }
+        let start = point(&sim.est_pose);
+        let after = sim.plan(|c| c == goal).unwrap();
+        assert!(clearance(start, &after, post) >= config.robot_radius, "the plan keeps the robot's radius from the bumped post");
+        // A bump moves with its keyframe when the graph is optimized.
+        let shift = Isometry2::new(Vector2::new(0.3, 0.0), 0.0);
+        sim.keyframes[0].estimate = shift * sim.keyframes[0].estimate;
+        let (k, at) = sim.bumps[0];
+        assert!((sim.keyframes[k].estimate * at - post).norm() > 0.2);
+    }
+
+    #[test]
+    fn scraps_of_frontier_are_not_explored_and_the_robot_looks_before_giving_up() {
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+        let g = sim.grid.clone();
+        let cell = |x: f64, y: f64| {
+            let (i, j) = g.to_grid(Point2::new(x, y));
+            j.floor() as usize * g.width + i.floor() as usize
+        };
+        // A 1 × 2 pocket of unknown at (7.05..7.15, 7.05): a frontier cell
+        // needs two unknown neighbours, which only the 2 + 2 cells along
+        // its long sides have. They make two groups of 2 cells, under the
+        // 5 cells (0.5 m) of a frontier worth exploring.
+        sim.grid.cells[cell(7.05, 7.05)] = alc_core::grid::UNKNOWN;
+        sim.grid.cells[cell(7.15, 7.05)] = alc_core::grid::UNKNOWN;
+        let scraps: Vec<usize> = (0..g.width * g.height).filter(|&c| sim.is_frontier(c)).collect();
+        assert_eq!(scraps.len(), 4, "{scraps:?}");
+        assert!(sim.frontier_cells().is_empty());
+        // A 1 m strip of unknown behind the robot, 0.65 m away: the columns
+        // beside it are two frontiers of 10 cells each (the cells beyond its
+        // ends touch one unknown cell).
+        for k in 0..10 {
+            sim.grid.cells[cell(4.35, 4.55 + 0.1 * k as f64)] = alc_core::grid::UNKNOWN;
+        }
+        let kept = sim.frontier_cells();
+        assert_eq!(kept.len(), 20);
+        assert!(kept.iter().all(|&c| (g.cell_centre(c) - Point2::new(4.35, 5.0)).norm() < 0.8));
+        // The frontier is behind (the sensor sees ±43.5°): the robot turns
+        // toward its nearest cell, about 180°.
+        assert!(sim.look_at_frontier());
+        let Mode::Rotate { remaining, lighthouse: None } = sim.mode else { panic!("not turning") };
+        assert!(remaining.abs() > 2.5 && remaining.abs() <= PI, "{remaining}");
+        // Having just looked, it does not look again before driving 0.3 m.
+        assert!(!sim.look_at_frontier());
+        sim.since_look = LOOK_PROGRESS;
+        sim.est_pose = Isometry2::new(Vector2::new(5.0, 5.0), PI);
+        assert!(!sim.look_at_frontier(), "a frontier in view is not looked at again");
     }
 
     #[test]
