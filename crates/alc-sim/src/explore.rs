@@ -465,6 +465,28 @@ fn robot_frame(truth: &OccupancyGrid, resolution: f64) -> OccupancyGrid {
     }
 }
 
+/// Marks occupied (100) the cell of each point of `points` and every cell
+/// whose centre is within `radius` of it.
+fn mark_disks(grid: &mut OccupancyGrid, points: &[Point2], radius: f64) {
+    let r = (radius / grid.resolution).ceil() as i64 + 1;
+    for p in points {
+        let (gx, gy) = grid.to_grid(*p);
+        let (ci, cj) = (gx.floor() as i64, gy.floor() as i64);
+        for dj in -r..=r {
+            for di in -r..=r {
+                let (i, j) = (ci + di, cj + dj);
+                if i < 0 || j < 0 || i as usize >= grid.width || j as usize >= grid.height {
+                    continue;
+                }
+                let c = j as usize * grid.width + i as usize;
+                if (di == 0 && dj == 0) || (grid.cell_centre(c) - p).norm() <= radius {
+                    grid.cells[c] = 100;
+                }
+            }
+        }
+    }
+}
+
 /// The robot's grid reaches this fraction of the truth's longer side
 /// beyond the truth on every side (and at least [`MIN_FRAME_MARGIN`]): a
 /// drifted estimate puts walls outside the truth's extent (the depot's sit
@@ -478,7 +500,19 @@ const MIN_FRAME_MARGIN: f64 = 2.0;
 /// from `start` to the first cell where `goal` holds, as cell indices.
 /// Unit cost per step, so diagonal moves are not penalised; the paths are
 /// for driving, where that barely matters.
-fn bfs(grid: &TraversableGrid, width: usize, height: usize, start: usize, goal: &impl Fn(usize) -> bool) -> Option<Vec<usize>> {
+///
+/// Cells where `escape` holds are passable too: the few cells around the
+/// start that only inflation blocks, so that a robot standing within its
+/// clearance of a wall (or of where it bumped) can leave.
+fn bfs(
+    grid: &TraversableGrid,
+    width: usize,
+    height: usize,
+    start: usize,
+    goal: &impl Fn(usize) -> bool,
+    escape: &impl Fn(i64, i64) -> bool,
+) -> Option<Vec<usize>> {
+    let passable = |i: i64, j: i64| grid.is_free(i, j) || escape(i, j);
     let mut parent = vec![usize::MAX; width * height];
     let mut queue = VecDeque::new();
     parent[start] = start;
@@ -497,11 +531,11 @@ fn bfs(grid: &TraversableGrid, width: usize, height: usize, start: usize, goal: 
         let (i, j) = ((c % width) as i64, (c / width) as i64);
         for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
             let (ni, nj) = (i + di, j + dj);
-            if !grid.is_free(ni, nj) {
+            if !passable(ni, nj) {
                 continue;
             }
             // No corner cutting past a blocked cell.
-            if di != 0 && dj != 0 && (!grid.is_free(i + di, j) || !grid.is_free(i, j + dj)) {
+            if di != 0 && dj != 0 && (!passable(i + di, j) || !passable(i, j + dj)) {
                 continue;
             }
             let n = nj as usize * width + ni as usize;
@@ -595,8 +629,6 @@ pub struct Simulation<'a> {
     world: &'a World,
     /// The world's grid (solid, cleaned truth).
     truth: &'a OccupancyGrid,
-    /// Where the robot's centre may be, in the truth.
-    truth_free: TraversableGrid<'a>,
     /// Cells of the truth some ray of a keyframe's scan crossed, from the
     /// true pose (for coverage).
     seen: Vec<bool>,
@@ -624,6 +656,8 @@ pub struct Simulation<'a> {
     since_lighthouse: f64,
     last_closure_keyframe: Option<usize>,
     last_closure_time: f64,
+    /// Odometry driven since the last loop closure the SLAM accepted, m.
+    since_closure: f64,
     last_trigger_check: f64,
     last_alc: f64,
     /// When the robot last finished driving to an active loop closure
@@ -693,8 +727,6 @@ impl<'a> Simulation<'a> {
                 return Err(SimError::Config(format!("{name} must be > 0, got {v}")));
             }
         }
-        let traversability = Traversability { robot_radius: config.robot_radius, ..Default::default() };
-        let truth_free = TraversableGrid::new(truth, &traversability);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // The start: a seeded free cell with room to turn, in the largest
         // free region (so the robot is not boxed into a closet).
@@ -710,7 +742,6 @@ impl<'a> Simulation<'a> {
             seen: vec![false; truth.width * truth.height],
             covered: 0,
             time_to_90: None,
-            truth_free,
             truth,
             strategy,
             seed,
@@ -730,6 +761,7 @@ impl<'a> Simulation<'a> {
             since_lighthouse: 0.0,
             last_closure_keyframe: None,
             last_closure_time: 0.0,
+            since_closure: 0.0,
             last_trigger_check: 0.0,
             last_alc: 0.0,
             last_alc_done: 0.0,
@@ -843,8 +875,7 @@ impl<'a> Simulation<'a> {
         let actual = Isometry2::new(Vector2::new(forward + nx, ny), turn + nh);
         let next = self.true_pose * actual;
         if forward != 0.0 {
-            let (gx, gy) = self.truth.to_grid(point(&next));
-            if !self.truth_free.is_free(gx.floor() as i64, gy.floor() as i64) {
+            if !self.contacts(point(&next), self.config.robot_radius).is_empty() {
                 return false;
             }
         }
@@ -854,43 +885,60 @@ impl<'a> Simulation<'a> {
         self.since_keyframe.0 += forward.abs();
         self.since_keyframe.1 += turn.abs();
         self.since_lighthouse += forward.abs();
+        self.since_closure += forward.abs();
         true
     }
 
-    /// The robot's bumper: the solid truth cells within its radius and a
-    /// cell of where it tried to go, in front of it, are where it touched
-    /// something. It knows them in its own frame, and so places them
-    /// relative to its estimated pose.
-    fn bump(&mut self, forward: f64) {
+    /// The solid truth cells whose centres are within `radius` of the
+    /// centre of `p`'s cell (all of them off the grid's edge count as one:
+    /// the cell index `usize::MAX`). The robot's centre at `p` collides when
+    /// this is not empty, as in a grid inflated by `radius` (the world's
+    /// own model): the bumper then reports exactly the cells that stopped
+    /// it.
+    fn contacts(&self, p: Point2, radius: f64) -> Vec<usize> {
         let truth = self.truth;
-        let next = self.true_pose * Point2::new(forward, 0.0);
-        let reach = self.config.robot_radius + truth.resolution;
-        let (gx, gy) = truth.to_grid(next);
-        let r = (reach / truth.resolution).ceil() as i64;
-        let k = self.keyframes.len() - 1;
-        let before = self.bumps.len();
+        let (gx, gy) = truth.to_grid(p);
+        let centre = truth.to_world(gx.floor() + 0.5, gy.floor() + 0.5);
+        let r = (radius / truth.resolution).ceil() as i64 + 1;
+        let mut out = Vec::new();
         for dj in -r..=r {
             for di in -r..=r {
                 let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
                 if i < 0 || j < 0 || i as usize >= truth.width || j as usize >= truth.height {
+                    if out.first() != Some(&usize::MAX) {
+                        out.insert(0, usize::MAX);
+                    }
                     continue;
                 }
                 let c = j as usize * truth.width + i as usize;
-                if truth.cells[c] < super::world::OCCUPIED_THRESHOLD {
-                    continue;
-                }
-                let p = truth.cell_centre(c);
-                let rel = self.true_pose.inverse_transform_point(&p);
-                // In front: the follower only drives forward.
-                if rel.x > 0.0 && (p - next).norm() <= reach {
-                    let at = self.keyframes[k].estimate.inverse_transform_point(&(self.est_pose * rel));
-                    self.bumps.push((k, at));
+                if truth.cells[c] >= super::world::OCCUPIED_THRESHOLD && (truth.cell_centre(c) - centre).norm() <= radius + 1e-9 {
+                    out.push(c);
                 }
             }
         }
+        out
+    }
+
+    /// The robot's bumper, after the truth stopped a move of `forward`
+    /// metres: the solid cells its disk would have touched are where it
+    /// hit something. It knows them in its own frame, and so places them
+    /// relative to its estimated pose (and to its last keyframe, so that
+    /// they move with it when the graph is optimized).
+    fn bump(&mut self, forward: f64) {
+        let truth = self.truth;
+        let next = self.true_pose * Point2::new(forward, 0.0);
+        let k = self.keyframes.len() - 1;
+        let before = self.bumps.len();
+        for c in self.contacts(next, self.config.robot_radius) {
+            if c == usize::MAX {
+                continue;
+            }
+            let rel = self.true_pose.inverse_transform_point(&truth.cell_centre(c));
+            let at = self.keyframes[k].estimate.inverse_transform_point(&(self.est_pose * rel));
+            self.bumps.push((k, at));
+        }
         if self.bumps.len() == before {
-            // Not expected (the truth blocked the move, so a solid cell is
-            // that near): a contact straight ahead.
+            // The grid's edge: a contact straight ahead.
             let rel = Point2::new(self.config.robot_radius + truth.resolution, 0.0);
             let at = self.keyframes[k].estimate.inverse_transform_point(&(self.est_pose * rel));
             self.bumps.push((k, at));
@@ -1006,6 +1054,7 @@ impl<'a> Simulation<'a> {
         self.closure_edges.push(true);
         self.last_closure_keyframe = Some(k);
         self.last_closure_time = self.time;
+        self.since_closure = 0.0;
         self.failed_targets.clear();
         true
     }
@@ -1059,24 +1108,37 @@ impl<'a> Simulation<'a> {
             cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN { 100 } else { c }).collect(),
             ..super::sensor::geometry(&self.grid)
         };
-        let mut solid = solid;
-        for &(k, at) in &self.bumps {
-            let (gx, gy) = self.grid.to_grid(self.keyframes[k].estimate * at);
-            let (i, j) = (gx.floor(), gy.floor());
-            if i >= 0.0 && j >= 0.0 && (i as usize) < solid.width && (j as usize) < solid.height {
-                solid.cells[j as usize * solid.width + i as usize] = 100;
-            }
-        }
+        let bumps: Vec<Point2> = self.bumps.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect();
         // The robot's own cell may read blocked (inflation, a bump, or a
         // wall that drift moved onto it): plan from it anyway, and when even
         // its neighbours are blocked, with only the robot's radius (what
-        // the truth needs), then with half the planning radius.
+        // the truth needs), then with half the planning radius. Bumps keep
+        // the full planning radius in every try: the truth blocked the
+        // robot there, and a smaller clearance would plan it into the same
+        // spot again.
         let full = self.traversability();
         let bare = Traversability { robot_radius: self.config.robot_radius, ..full };
         let half = Traversability { robot_radius: full.robot_radius / 2.0, ..full };
-        [full, bare, half].iter().find_map(|t| {
-            let free = TraversableGrid::new(&solid, t);
-            let path = bfs(&free, self.grid.width, self.grid.height, start, &goal)?;
+        // Last, when even that finds no way (the robot stands where bumps
+        // and inflation block every neighbour), the cells within the
+        // planning radius of the robot that are not themselves obstacles
+        // are passable, so that it can back out.
+        [(full, false), (bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
+            let mut grid = solid.clone();
+            mark_disks(&mut grid, &bumps, full.robot_radius - t.robot_radius);
+            let free = TraversableGrid::new(&grid, &t);
+            let (si, sj) = ((start % grid.width) as i64, (start / grid.width) as i64);
+            let reach = (t.robot_radius / grid.resolution).ceil() as i64;
+            let escape = |i: i64, j: i64| {
+                escape
+                    && (i - si).abs().max((j - sj).abs()) <= reach
+                    && i >= 0
+                    && j >= 0
+                    && (i as usize) < grid.width
+                    && (j as usize) < grid.height
+                    && grid.cells[j as usize * grid.width + i as usize] < super::world::OCCUPIED_THRESHOLD
+            };
+            let path = bfs(&free, self.grid.width, self.grid.height, start, &goal, &escape)?;
             Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect())
         })
     }
@@ -1308,6 +1370,13 @@ impl<'a> Simulation<'a> {
             }
             Strategy::AlcV2Distance | Strategy::AlcV2NeighborDOpt => {
                 if self.time - self.last_trigger_check < self.config.trigger_interval {
+                    return Ok(());
+                }
+                // The rule does not ask while the robot is within its drift
+                // horizon of the last loop closure: its pose is still tied
+                // to the map, and there is nothing a trip could save yet.
+                let threshold = if self.strategy == Strategy::AlcV2NeighborDOpt { self.config.threshold_neighbor } else { self.config.threshold_distance };
+                if threshold == Threshold::Rule && self.since_closure < self.config.drift_horizon() {
                     return Ok(());
                 }
                 self.last_trigger_check = self.time;
@@ -1716,6 +1785,64 @@ mod tests {
         sim.since_look = LOOK_PROGRESS;
         sim.est_pose = Isometry2::new(Vector2::new(5.0, 5.0), PI);
         assert!(!sim.look_at_frontier(), "a frontier in view is not looked at again");
+    }
+
+    #[test]
+    fn a_robot_boxed_in_by_its_bumps_backs_out() {
+        // Bumps 0.2 m north, south, east and west of the robot: with the
+        // planning radius (0.25 m) every neighbour of its cell is blocked,
+        // in every clearance tried. The last try lets it through the cells
+        // near it that are not obstacles themselves, diagonally out.
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (5.05, 5.05, 0.0));
+        let centre = Point2::new(5.05, 5.05);
+        for (dx, dy) in [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.2), (0.0, -0.2)] {
+            sim.bumps.push((0, sim.keyframes[0].estimate.inverse_transform_point(&(centre + Vector2::new(dx, dy)))));
+        }
+        let (gx, gy) = sim.grid.to_grid(Point2::new(8.05, 8.05));
+        let goal = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
+        let path = sim.plan(|c| c == goal).expect("the robot backs out");
+        assert!((path.last().unwrap() - Point2::new(8.05, 8.05)).norm() < 1e-9);
+        // Past the first cells it keeps the planning radius from every bump.
+        let far: Vec<Point2> = path.iter().copied().filter(|p| (p - centre).norm() > 0.4).collect();
+        assert!(!far.is_empty());
+        for b in [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.2), (0.0, -0.2)] {
+            let b = centre + Vector2::new(b.0, b.1);
+            assert!(far.iter().all(|p| (p - b).norm() >= config.planning_radius()), "{far:?}");
+        }
+    }
+
+    /// Counts the calls and never triggers.
+    struct Counting(usize);
+
+    impl Planner for Counting {
+        fn should_trigger(&mut self, _: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+            self.0 += 1;
+            Ok(proto::ShouldTriggerResponse::default())
+        }
+    }
+
+    #[test]
+    fn the_rule_does_not_ask_within_the_drift_horizon_of_the_last_loop_closure() {
+        // D* = 2.48 m with the defaults: at 2.4 m since the last loop
+        // closure ALCv2 does not ask; at 2.5 m it does. A schedule asks
+        // whatever the distance.
+        let (world, config) = room(&[]);
+        for (threshold, since, calls) in [
+            (Threshold::Rule, 2.4, 0),
+            (Threshold::Rule, 2.5, 1),
+            (Threshold::Schedule(1.0, 1.0, 1.0), 0.0, 1),
+        ] {
+            let config = SimConfig { threshold_distance: threshold, ..config.clone() };
+            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+            sim.strategy = Strategy::AlcV2Distance;
+            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
+            sim.time = 100.0;
+            sim.since_closure = since;
+            let mut planner = Counting(0);
+            sim.maybe_go_back(&mut planner).unwrap();
+            assert_eq!(planner.0, calls, "{threshold:?} at {since} m");
+        }
     }
 
     #[test]
