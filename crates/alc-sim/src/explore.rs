@@ -555,6 +555,9 @@ const MAX_SEGMENT: f64 = 2.0;
 /// given up.
 const MAX_BUMPS_HERE: usize = 3;
 
+/// How far the robot backs up after a bump before it replans, m.
+const BACK_UP: f64 = 0.15;
+
 /// How far from the robot a frontier it arrived at is looked for, m.
 const LOOK_RADIUS: f64 = 1.5;
 
@@ -621,6 +624,8 @@ enum Mode {
     /// Turning in place; `lighthouse` collects the keyframes of a
     /// lighthouse rotation.
     Rotate { remaining: f64, lighthouse: Option<Vec<usize>> },
+    /// Backing up straight after a bump, `remaining` metres, then replanning.
+    Back { remaining: f64 },
 }
 
 /// The simulation of one robot.
@@ -807,6 +812,11 @@ impl<'a> Simulation<'a> {
                 (0.0, turn)
             }
             Mode::Explore { path, .. } | Mode::GoBack { path } => follow(path, &self.est_pose, &self.config),
+            Mode::Back { remaining } => {
+                let back = (self.config.speed * self.config.dt).min(*remaining);
+                *remaining -= back;
+                (-back, 0.0)
+            }
         };
         self.time += self.config.dt;
         if matches!(self.mode, Mode::GoBack { .. }) || (self.alc_target.is_some() && matches!(self.mode, Mode::Rotate { .. })) {
@@ -817,6 +827,11 @@ impl<'a> Simulation<'a> {
             return Ok(());
         }
         if !self.drive(forward, turn) {
+            if let Mode::Back { remaining } = &mut self.mode {
+                // Something behind too: replan from here.
+                *remaining = 0.0;
+                return Ok(());
+            }
             self.stuck += 1;
             if self.stuck > 20 {
                 // Blocked in the truth where the estimate sees free space:
@@ -826,7 +841,7 @@ impl<'a> Simulation<'a> {
                 self.stuck = 0;
                 self.bump(forward);
                 if matches!(self.mode, Mode::Explore { .. }) && self.bumps_here < MAX_BUMPS_HERE {
-                    self.plan_exploration();
+                    self.mode = Mode::Back { remaining: BACK_UP };
                 } else {
                     self.bumps_here = 0;
                     self.give_up_goal();
@@ -1080,7 +1095,7 @@ impl<'a> Simulation<'a> {
         match &self.mode {
             Mode::Explore { .. } => self.plan_exploration(),
             Mode::GoBack { .. } => self.mode = Mode::Rotate { remaining: TAU, lighthouse: None },
-            Mode::Rotate { .. } => {}
+            Mode::Rotate { .. } | Mode::Back { .. } => {}
         }
     }
 
@@ -1247,7 +1262,7 @@ impl<'a> Simulation<'a> {
     fn give_up_goal(&mut self) {
         let goal = match &self.mode {
             Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
-            Mode::Rotate { .. } => None,
+            Mode::Rotate { .. } | Mode::Back { .. } => None,
         }
         .unwrap_or_else(|| point(&self.est_pose));
         let (gx, gy) = self.grid.to_grid(goal);
@@ -1275,6 +1290,7 @@ impl<'a> Simulation<'a> {
                 self.last_alc_done = self.time;
                 self.mode = Mode::Rotate { remaining: TAU, lighthouse: None };
             }
+            Mode::Back { .. } => self.plan_exploration(),
             Mode::Explore { .. } => {
                 // Near a frontier that is still a frontier: turn to look at
                 // it; if it was in view already (glass, a gap the sensor
@@ -1785,6 +1801,38 @@ mod tests {
         sim.since_look = LOOK_PROGRESS;
         sim.est_pose = Isometry2::new(Vector2::new(5.0, 5.0), PI);
         assert!(!sim.look_at_frontier(), "a frontier in view is not looked at again");
+    }
+
+    #[test]
+    fn a_stuck_robot_bumps_backs_up_and_replans() {
+        // Driving at the unseen post: after 2 s blocked the robot records
+        // the bump, backs up 0.15 m and plans again.
+        let (world, config) = room(&[(3.3, 5.0, 3.4, 5.1)]);
+        let mut sim = placed(&world, &config, (2.5, 5.05, 0.0));
+        sim.mode = Mode::Explore { path: vec![Point2::new(5.0, 5.05)], driven: 0.0 };
+        let mut planner = Counting(0);
+        let mut stopped_at = None;
+        for _ in 0..200 {
+            sim.step(&mut planner).unwrap();
+            if let Mode::Back { .. } = sim.mode {
+                stopped_at = Some(sim.true_pose.translation.x);
+                break;
+            }
+        }
+        let stopped_at = stopped_at.expect("the robot bumped");
+        assert!(!sim.bumps.is_empty());
+        for _ in 0..20 {
+            sim.step(&mut planner).unwrap();
+            if !matches!(sim.mode, Mode::Back { .. }) {
+                break;
+            }
+        }
+        // The keyframes' scans left unknown space around: it has somewhere
+        // to go.
+        assert!(!sim.finished);
+        assert!(matches!(&sim.mode, Mode::Explore { path, .. } if !path.is_empty()), "replanned after backing up");
+        let backed = stopped_at - sim.true_pose.translation.x;
+        assert!((backed - BACK_UP).abs() < 0.03, "backed up {backed} m");
     }
 
     #[test]
