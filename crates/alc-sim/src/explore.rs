@@ -121,8 +121,8 @@ pub struct SimConfig {
     /// The robot's grid resolution.
     pub map_resolution: f64,
     /// A run ends when no frontier is left or when its time budget is over:
-    /// this many seconds, or [`SimConfig::time_per_area`] times the world's
-    /// reachable free area if that is longer ([`SimConfig::budget`]).
+    /// this many seconds, or the time [`SimConfig::time_per_area`] gives the
+    /// world's reachable free area if that is longer ([`SimConfig::budget`]).
     pub time_budget: f64,
     /// Seconds of budget per m² of reachable free area (default 6: twice
     /// what the slowest strategy needed on the slowest map of
@@ -162,9 +162,13 @@ impl SimConfig {
     }
 
     /// The time budget of a run in `world`, s: `max(time_budget,
-    /// time_per_area × reachable free area)`.
+    /// time_per_area × reachable free area / (1 − going_back_share))`: the
+    /// time to explore the area at the slowest rate measured, plus the
+    /// share of the run a strategy may spend going back, the same for every
+    /// strategy.
     pub fn budget(&self, world: &World) -> f64 {
-        self.time_budget.max(self.time_per_area * world.reachable_area())
+        let exploring = 1.0 - self.going_back_share.clamp(0.0, 0.9);
+        self.time_budget.max(self.time_per_area * world.reachable_area() / exploring)
     }
 
     /// The drift horizon `D*`, m: the odometry distance after which the
@@ -250,7 +254,9 @@ pub enum Threshold {
     /// The same rule on every map, from what the robot knows about itself
     /// (the default): a constant `θ` = the gain of closing a loop over the
     /// drift horizon `D*` ([`SimConfig::rule_threshold`]), and the robot's
-    /// own loop-closure noise sent as `closure_noise`.
+    /// own loop-closure noise sent as `closure_noise`. ALCv2 does not ask
+    /// while it has driven less than `D*` since the last accepted loop
+    /// closure.
     Rule,
     /// The service's default schedule for the metric.
     Service,
@@ -1661,13 +1667,16 @@ mod tests {
     fn the_budget_grows_with_the_reachable_area() {
         // A 40 m × 40 m walled room at 0.1 m: the wall is one cell, so the
         // reachable free area is 398² cells = 1,584.04 m², and 6 s/m² give
-        // 9,504.24 s.
+        // 9,504.24 s of exploring; with a third of the run allowed for going
+        // back, 9,504.24 / (2/3) = 14,256.36 s.
         let map = alc_formats::grid_from_proto(alc_scenarios::walled_grid(40.0, 40.0, 0.1, &[]));
         let config = SimConfig::default();
         let world = World::new(&map, config.planning_radius(), &Default::default()).unwrap();
         let area = world.reachable_area();
         assert!((area - 1584.04).abs() < 1e-6, "{area}");
-        assert!((config.budget(&world) - 6.0 * area).abs() < 1e-9);
+        assert!((config.budget(&world) - 14_256.36).abs() < 1e-6, "{}", config.budget(&world));
+        let no_going_back = SimConfig { going_back_share: 0.0, ..SimConfig::default() };
+        assert!((no_going_back.budget(&world) - 9_504.24).abs() < 1e-6);
         let small = SimConfig { time_per_area: 0.0, ..SimConfig::default() };
         assert_eq!(small.budget(&world), 900.0);
     }

@@ -259,8 +259,9 @@ struct Common {
     /// falling to 0.5 in 120 s), or `initial,floor,time_constant`.
     #[arg(long, default_value = "rule", value_parser = schedule)]
     threshold_neighbor: Threshold,
-    /// Seconds of time budget per m² of the map's reachable free area; the
-    /// budget is the larger of this times the area and --budget.
+    /// Seconds of exploring per m² of the map's reachable free area; the
+    /// budget is the larger of --budget and this times the area over
+    /// (1 − --going-back-share).
     #[arg(long, default_value_t = SimConfig::default().time_per_area)]
     time_per_area: f64,
     /// The largest fraction of its time a strategy may spend going back.
