@@ -895,10 +895,8 @@ impl<'a> Simulation<'a> {
         let command = Isometry2::new(Vector2::new(forward, 0.0), turn);
         let actual = Isometry2::new(Vector2::new(forward + nx, ny), turn + nh);
         let next = self.true_pose * actual;
-        if forward != 0.0 {
-            if !self.contacts(point(&next), self.config.robot_radius).is_empty() {
-                return false;
-            }
+        if forward != 0.0 && !self.contacts(point(&next), self.config.robot_radius).is_empty() {
+            return false;
         }
         self.true_pose = next;
         self.est_pose *= command;
