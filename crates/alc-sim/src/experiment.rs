@@ -6,6 +6,7 @@
 use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
 use super::plots::{self, Marker, Series, Shape, Track, WallOverlay};
 use super::world::World;
+use alc_core::Point2;
 use alc_core::grid::OccupancyGrid;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
@@ -346,10 +347,14 @@ pub fn map_picture(map: &str, run: &RunResult, truth: &OccupancyGrid) -> String 
         Track { label: "estimated trajectory", points: &run.estimated_path, colour: "#1f77b4", dashed: false },
         Track { label: "true trajectory (aligned)", points: &truth_in_estimate, colour: "#d62728", dashed: true },
     ];
-    let markers = [
+    // Only the markers the run has, so the legend lists only what is drawn.
+    let markers: Vec<Marker> = [
         Marker { label: "active loop closure started", points: &run.trigger_points, colour: "#ff7f0e", shape: None },
         Marker { label: "sealed passage", points: &run.sealed_points, colour: SEALED_COLOUR, shape: Some(Shape::CrossedRing) },
-    ];
+    ]
+    .into_iter()
+    .filter(|m| !m.points.is_empty())
+    .collect();
     let overlay = WallOverlay { label: "true walls (aligned)", grid: truth, to_map: from_truth, colour: "" };
     let title = format!(
         "{map}, {}, seed {}: ATE {:.2} m, {} sealed passage{}, {:.0} m² in {:.0} s",
@@ -361,12 +366,79 @@ pub fn map_picture(map: &str, run: &RunResult, truth: &OccupancyGrid) -> String 
         run.explored_area,
         run.duration
     );
-    plots::map_svg(&title, &run.final_grid, Some(&overlay), &tracks, &markers, 1000)
+    let grid = crop_to_known(&run.final_grid, &run.estimated_path, PICTURE_MARGIN);
+    plots::map_svg(&title, &grid, Some(&overlay), &tracks, &markers, 1000)
+}
+
+/// Metres of unknown kept around what a map picture shows.
+const PICTURE_MARGIN: f64 = 1.0;
+
+/// The part of `grid` that holds its known cells and `path`, with `margin`
+/// metres around them (as far as the grid reaches): the robot's grid
+/// reaches well beyond the map to leave drift room, and that border of
+/// unknown would only shrink the picture.
+fn crop_to_known(grid: &OccupancyGrid, path: &[Point2], margin: f64) -> OccupancyGrid {
+    let (mut i0, mut j0, mut i1, mut j1) = (usize::MAX, usize::MAX, 0, 0);
+    let mut take = |i: usize, j: usize| {
+        i0 = i0.min(i);
+        j0 = j0.min(j);
+        i1 = i1.max(i);
+        j1 = j1.max(j);
+    };
+    for (c, &v) in grid.cells.iter().enumerate() {
+        if v != alc_core::grid::UNKNOWN {
+            take(c % grid.width, c / grid.width);
+        }
+    }
+    for p in path {
+        let (gx, gy) = grid.to_grid(*p);
+        if gx >= 0.0 && gy >= 0.0 && (gx as usize) < grid.width && (gy as usize) < grid.height {
+            take(gx as usize, gy as usize);
+        }
+    }
+    if i0 > i1 {
+        return grid.clone();
+    }
+    let m = (margin / grid.resolution).ceil() as usize;
+    let (i0, j0) = (i0.saturating_sub(m), j0.saturating_sub(m));
+    let (i1, j1) = ((i1 + m).min(grid.width - 1), (j1 + m).min(grid.height - 1));
+    let (width, height) = (i1 - i0 + 1, j1 - j0 + 1);
+    let origin = grid.to_world(i0 as f64, j0 as f64);
+    let mut cells = Vec::with_capacity(width * height);
+    for j in j0..=j1 {
+        cells.extend_from_slice(&grid.cells[j * grid.width + i0..=j * grid.width + i1]);
+    }
+    OccupancyGrid { resolution: grid.resolution, origin_x: origin.x, origin_y: origin.y, origin_yaw: grid.origin_yaw, width, height, cells }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn map_pictures_are_cropped_to_what_is_known_and_the_path() {
+        // 10 × 8 cells of 0.5 m, known cells at (3, 2) and (5, 4), a path
+        // point in cell (8, 1); a margin of 1 m is 2 cells: columns 1..=9,
+        // rows 0..=6 (the grid has 8 rows, the margin reaches row -1 and 6).
+        let mut grid = OccupancyGrid { resolution: 0.5, origin_x: 10.0, origin_y: 20.0, origin_yaw: 0.0, width: 10, height: 8, cells: vec![alc_core::grid::UNKNOWN; 80] };
+        grid.cells[2 * 10 + 3] = 0;
+        grid.cells[4 * 10 + 5] = 100;
+        let path = [Point2::new(14.25, 20.75)];
+        let crop = crop_to_known(&grid, &path, 1.0);
+        assert_eq!((crop.width, crop.height), (9, 7));
+        assert_eq!((crop.origin_x, crop.origin_y), (10.5, 20.0));
+        assert_eq!(crop.cells[2 * 9 + 2], 0);
+        assert_eq!(crop.cells[4 * 9 + 4], 100);
+        assert_eq!(crop.cells.iter().filter(|&&c| c != alc_core::grid::UNKNOWN).count(), 2);
+        // The same world point is the same cell in both.
+        let p = grid.cell_centre(4 * 10 + 5);
+        let (gx, gy) = crop.to_grid(p);
+        assert_eq!((gx.floor(), gy.floor()), (4.0, 4.0));
+        // Nothing known: the grid as it is.
+        let empty = OccupancyGrid { cells: vec![alc_core::grid::UNKNOWN; 80], ..grid.clone() };
+        let same = crop_to_known(&empty, &[], 1.0);
+        assert_eq!((same.width, same.height, same.origin_x, same.origin_y), (10, 8, 10.0, 20.0));
+    }
     use crate::explore::Strategy;
 
     #[test]
@@ -432,9 +504,12 @@ mod tests {
         let d = roxmltree::Document::parse(&svg).unwrap();
         let by_id = |id: &str| d.descendants().find(|n| n.attribute("id") == Some(id)).unwrap();
         let legend = by_id("legend");
-        for label in ["true walls (aligned)", "sealed passage", "estimated trajectory", "true trajectory (aligned)", "active loop closure started"] {
+        for label in ["true walls (aligned)", "sealed passage", "estimated trajectory", "true trajectory (aligned)"] {
             assert!(legend.descendants().any(|n| n.text() == Some(label)), "{label} not in the legend");
         }
+        // The run started no active loop closure: the legend does not list
+        // the marker.
+        assert!(!legend.descendants().any(|n| n.text() == Some("active loop closure started")));
         let sealed = by_id("markers").children().find(|n| n.attribute("data-label") == Some("sealed passage")).unwrap();
         let rings = sealed.descendants().filter(|n| n.attribute("class") == Some("crossed-ring")).count();
         assert_eq!(rings, 2);
