@@ -111,7 +111,7 @@ impl Planner for AlwaysBack {
 
 /// No livelock: told to go back on every call, a robot without the
 /// going-back budget spends nearly all its time going back and covers
-/// little; with it (the default, a quarter of the time), it goes back at
+/// little; with it (the default, a third of the time), it goes back at
 /// most that share (plus the one trip under way) and still covers the map.
 #[test]
 fn the_going_back_budget_ends_the_livelock_of_a_service_that_always_says_go_back() {
