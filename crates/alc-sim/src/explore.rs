@@ -1256,7 +1256,15 @@ impl<'a> Simulation<'a> {
 
     fn plan_exploration(&mut self) {
         let goals = self.frontier_goals();
-        match self.plan(|c| goals[c]) {
+        let mut path = self.plan(|c| goals[c]);
+        if path.is_none() && !self.bumps.is_empty() && goals.iter().any(|&g| g) {
+            // Frontiers are left but none can be reached: the bumps may wall
+            // the robot in (drift moved them, or they closed a doorway).
+            // Forget them and try again before calling exploration done.
+            self.bumps.clear();
+            path = self.plan(|c| goals[c]);
+        }
+        match path {
             Some(path) => self.mode = Mode::Explore { path, driven: 0.0 },
             None => self.finished = true,
         }
@@ -1865,6 +1873,33 @@ mod tests {
             let b = centre + Vector2::new(b.0, b.1);
             assert!(far.iter().all(|p| (p - b).norm() >= config.planning_radius()), "{far:?}");
         }
+    }
+
+    #[test]
+    fn bumps_that_wall_the_robot_in_are_forgotten_before_exploration_ends() {
+        // A ring of bumps 0.6 m around the robot (beyond the cells it may
+        // leave through) and unknown space outside: no frontier can be
+        // reached with the bumps, so they are forgotten and the robot goes.
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (5.05, 5.05, 0.0));
+        for k in 0..10 {
+            let (i, j) = sim.grid.to_grid(Point2::new(8.05, 4.55 + 0.1 * k as f64));
+            let c = j.floor() as usize * sim.grid.width + i.floor() as usize;
+            sim.grid.cells[c] = alc_core::grid::UNKNOWN;
+        }
+        let centre = Point2::new(5.05, 5.05);
+        for k in 0..80 {
+            let a = k as f64 * TAU / 80.0;
+            let p = centre + Vector2::new(0.6 * a.cos(), 0.6 * a.sin());
+            sim.bumps.push((0, sim.keyframes[0].estimate.inverse_transform_point(&p)));
+        }
+        let goals = sim.frontier_goals();
+        assert!(goals.iter().any(|&g| g));
+        assert!(sim.plan(|c| goals[c]).is_none(), "walled in by the bumps");
+        sim.plan_exploration();
+        assert!(!sim.finished);
+        assert!(sim.bumps.is_empty());
+        assert!(matches!(&sim.mode, Mode::Explore { path, .. } if !path.is_empty()));
     }
 
     /// Counts the calls and never triggers.
