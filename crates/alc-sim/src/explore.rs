@@ -124,9 +124,10 @@ pub struct SimConfig {
     /// this many seconds, or the time [`SimConfig::time_per_area`] gives the
     /// world's reachable free area if that is longer ([`SimConfig::budget`]).
     pub time_budget: f64,
-    /// Seconds of budget per m² of reachable free area (default 6: twice
-    /// what the slowest strategy needed on the slowest map of
-    /// `data/maps`, the bookstore, whose 154 m² took up to 1,300 s).
+    /// Seconds of exploring per m² of reachable free area (default 6; the
+    /// budget divides it by `1 − going_back_share`, 9 s/m² in all). The
+    /// slowest of the 240 runs of the README's experiment on the six
+    /// smaller maps finished in 7.4 s/m², going back included.
     pub time_per_area: f64,
     /// The strategies may spend at most this fraction of the time so far
     /// going back (driving to an active loop closure target and turning
