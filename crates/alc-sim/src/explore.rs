@@ -140,6 +140,12 @@ pub struct SimConfig {
     pub rule_acceptance: f64,
     /// ALCv2 asks `ShouldTrigger` this often.
     pub trigger_interval: f64,
+    /// Under [`Threshold::Rule`], ALCv2 goes back only when the target's
+    /// `ΔU` is at least the gain of closing this many times the travel to
+    /// it (`l_M`) of odometry ([`SimConfig::rule_gain`]): 2, the drive
+    /// there and back, so a trip must remove more odometry than it adds.
+    /// 0 turns the check off.
+    pub trip_cost_factor: f64,
     /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
     /// in metres of ΔU.
     pub threshold_distance: Threshold,
@@ -236,7 +242,16 @@ impl SimConfig {
     /// `Σ(D*)` the drift covariance and `Σ_l` the closure noise at zero
     /// travel. Defaults: 2.48 m and 1.99 nats per degree of freedom.
     pub fn rule_threshold(&self, metric: proto::UncertaintyMetric) -> f64 {
-        let horizon = self.drift_horizon();
+        self.rule_gain(metric, self.drift_horizon())
+    }
+
+    /// The `ΔU` for `metric` of a loop closure that removes `odometry`
+    /// metres of straight drift: `odometry` itself for the distance metric
+    /// (Eq. 8's unit); for Neighbor D-optimality `ln det(I + Σ_l⁻¹ Σ(d)) /
+    /// 3` (Eq. 6 in nats per degree of freedom) with `Σ(d)` the drift
+    /// covariance and `Σ_l` the closure noise at zero travel.
+    pub fn rule_gain(&self, metric: proto::UncertaintyMetric, odometry: f64) -> f64 {
+        let horizon = odometry.max(0.0);
         match metric {
             proto::UncertaintyMetric::NeighborDOpt => {
                 let noise = self.closure_noise();
@@ -257,7 +272,9 @@ pub enum Threshold {
     /// drift horizon `D*` ([`SimConfig::rule_threshold`]), and the robot's
     /// own loop-closure noise sent as `closure_noise`. ALCv2 does not ask
     /// while it has driven less than `D*` since the last accepted loop
-    /// closure.
+    /// closure, and goes back only when the target's `ΔU` is at least the
+    /// gain of closing the odometry of the trip there and back
+    /// ([`SimConfig::trip_cost_factor`]).
     Rule,
     /// The service's default schedule for the metric.
     Service,
@@ -293,6 +310,7 @@ impl Default for SimConfig {
             going_back_share: 1.0 / 3.0,
             rule_acceptance: 0.99,
             trigger_interval: 5.0,
+            trip_cost_factor: 2.0,
             threshold_distance: Threshold::Rule,
             threshold_neighbor: Threshold::Rule,
             alcv1_period: 60.0,
@@ -738,6 +756,9 @@ impl<'a> Simulation<'a> {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::Config(format!("{name} must be > 0, got {v}")));
             }
+        }
+        if !(config.trip_cost_factor.is_finite() && config.trip_cost_factor >= 0.0) {
+            return Err(SimError::Config(format!("trip_cost_factor must be >= 0, got {}", config.trip_cost_factor)));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // The start: a seeded free cell with room to turn, in the largest
@@ -1432,6 +1453,16 @@ impl<'a> Simulation<'a> {
                 let Some(plan) = response.plan else { return Ok(()) };
                 let Some(proto::compute_target_response::Outcome::Target(target)) = &plan.outcome else { return Ok(()) };
                 let at = target.representative_pose.map_or(Point2::origin(), |p| Point2::new(p.x, p.y));
+                // The rule goes back only when the trip removes more than
+                // it drives: ΔU at least the gain of closing the odometry of
+                // the drive there and back.
+                if threshold == Threshold::Rule {
+                    let metric = if self.strategy == Strategy::AlcV2NeighborDOpt { proto::UncertaintyMetric::NeighborDOpt } else { proto::UncertaintyMetric::Distance };
+                    let trip = self.config.trip_cost_factor * target.map_distance.unwrap_or(0.0);
+                    if target.uncertainty_reduction.unwrap_or(0.0) < self.config.rule_gain(metric, trip) {
+                        return Ok(());
+                    }
+                }
                 if self.failed_targets.iter().any(|f| (f - at).norm() <= self.config.closure_range) {
                     return Ok(());
                 }
@@ -1934,6 +1965,72 @@ mod tests {
             sim.maybe_go_back(&mut planner).unwrap();
             assert_eq!(planner.0, calls, "{threshold:?} at {since} m");
         }
+    }
+
+    /// Always triggers, at a target `distance` m away with reduction `du`.
+    struct Offering {
+        distance: f64,
+        du: f64,
+    }
+
+    impl Planner for Offering {
+        fn should_trigger(&mut self, _: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+            let target = proto::Candidate {
+                representative_pose: Some(proto::Pose2D { x: 5.0 + self.distance, y: 5.0, yaw: 0.0 }),
+                map_distance: Some(self.distance),
+                uncertainty_reduction: Some(self.du),
+                ..Default::default()
+            };
+            Ok(proto::ShouldTriggerResponse {
+                trigger: true,
+                threshold: 0.0,
+                uncertainty_reduction: Some(self.du),
+                plan: Some(proto::ComputeTargetResponse {
+                    outcome: Some(proto::compute_target_response::Outcome::Target(target)),
+                    path: vec![proto::Point2D { x: 5.0, y: 5.0 }, proto::Point2D { x: 5.0 + self.distance, y: 5.0 }],
+                    ..Default::default()
+                }),
+            })
+        }
+    }
+
+    #[test]
+    fn the_rule_goes_back_only_when_the_trip_removes_more_than_it_drives() {
+        // A target 2 m away: the drive there and back is 4 m of odometry.
+        // With the distance metric the gain of closing 4 m is 4 m, so a
+        // reduction of 3.9 m is refused and 4.1 m accepted; with the factor
+        // at 0 any reduction the service triggers on is taken.
+        let (world, config) = room(&[]);
+        for (factor, du, goes) in [(2.0, 3.9, false), (2.0, 4.1, true), (0.0, 0.1, true)] {
+            let config = SimConfig { trip_cost_factor: factor, ..config.clone() };
+            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+            sim.strategy = Strategy::AlcV2Distance;
+            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
+            sim.time = 100.0;
+            sim.since_closure = 10.0;
+            sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
+            assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}");
+        }
+        // Neighbor D-optimality: the gain of closing 4 m of drift. Σ(4) =
+        // [[0.0016, 0, 0], [0, 0.0016 + 0.0016·64/3, 0.0128], [0, 0.0128,
+        // 0.0064]] = Σyy 0.0357333; with Σ_l = diag(0.0009, 0.0009,
+        // 0.0001): (1 + 1.77778)·((1 + 39.7037)(1 + 64) − 0.0128²/9e-8)
+        // = 2.77778 · (2645.741 − 1820.444) = 2292.49, ln/3 = 2.5791.
+        let gain = config.rule_gain(proto::UncertaintyMetric::NeighborDOpt, 4.0);
+        assert!((gain - 2292.49f64.ln() / 3.0).abs() < 1e-4, "{gain}");
+        assert_eq!(config.rule_gain(proto::UncertaintyMetric::Distance, 4.0), 4.0);
+        assert_eq!(config.rule_gain(proto::UncertaintyMetric::NeighborDOpt, 0.0), 0.0);
+        for (du, goes) in [(gain - 0.01, false), (gain + 0.01, true)] {
+            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+            sim.strategy = Strategy::AlcV2NeighborDOpt;
+            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
+            sim.time = 100.0;
+            sim.since_closure = 10.0;
+            sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
+            assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "Neighbor ΔU {du}");
+        }
+        let bad = SimConfig { trip_cost_factor: -1.0, ..config.clone() };
+        assert!(matches!(Simulation::new(&world, bad, Strategy::AlcV2Distance, 1), Err(SimError::Config(_))));
     }
 
     #[test]
