@@ -140,11 +140,15 @@ pub struct SimConfig {
     pub rule_acceptance: f64,
     /// ALCv2 asks `ShouldTrigger` this often.
     pub trigger_interval: f64,
-    /// Under [`Threshold::Rule`], ALCv2 goes back only when the target's
-    /// `ΔU` is at least the gain of closing this many times the travel to
-    /// it (`l_M`) of odometry ([`SimConfig::rule_gain`]): 2, the drive
-    /// there and back, so a trip must remove more odometry than it adds.
-    /// 0 turns the check off.
+    /// Under [`Threshold::Rule`], ALCv2-distance goes back only when the
+    /// target's `ΔU` (Eq. 8, metres of odometry) is at least this many
+    /// times the travel to it, `l_M`: 2, the drive there and back, so a
+    /// trip must remove more odometry than it drives. 0 turns the check
+    /// off. Neighbor D-optimality's `ΔU` already falls with the trip (its
+    /// closure noise grows with travel) and is not checked: measured with
+    /// the same check (its gain of `2 l_M` of drift, [`SimConfig::rule_gain`])
+    /// it went back 2–14.5 times per run and its median ATE on the depot's
+    /// SLAM-style variant rose from 0.11 m to 0.98 m.
     pub trip_cost_factor: f64,
     /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
     /// in metres of ΔU.
@@ -272,8 +276,8 @@ pub enum Threshold {
     /// drift horizon `D*` ([`SimConfig::rule_threshold`]), and the robot's
     /// own loop-closure noise sent as `closure_noise`. ALCv2 does not ask
     /// while it has driven less than `D*` since the last accepted loop
-    /// closure, and goes back only when the target's `ΔU` is at least the
-    /// gain of closing the odometry of the trip there and back
+    /// closure. With the distance metric it goes back only when the target's
+    /// `ΔU` is at least the odometry of the trip there and back
     /// ([`SimConfig::trip_cost_factor`]).
     Rule,
     /// The service's default schedule for the metric.
@@ -1453,13 +1457,14 @@ impl<'a> Simulation<'a> {
                 let Some(plan) = response.plan else { return Ok(()) };
                 let Some(proto::compute_target_response::Outcome::Target(target)) = &plan.outcome else { return Ok(()) };
                 let at = target.representative_pose.map_or(Point2::origin(), |p| Point2::new(p.x, p.y));
-                // The rule goes back only when the trip removes more than
-                // it drives: ΔU at least the gain of closing the odometry of
-                // the drive there and back.
-                if threshold == Threshold::Rule {
-                    let metric = if self.strategy == Strategy::AlcV2NeighborDOpt { proto::UncertaintyMetric::NeighborDOpt } else { proto::UncertaintyMetric::Distance };
+                // With the distance metric the rule goes back only when the
+                // trip removes more odometry than it drives there and back
+                // (ΔU and l_M are both metres of odometry). Neighbor
+                // D-optimality's ΔU already shrinks with the trip, through
+                // the closure noise's growth with travel.
+                if threshold == Threshold::Rule && self.strategy == Strategy::AlcV2Distance {
                     let trip = self.config.trip_cost_factor * target.map_distance.unwrap_or(0.0);
-                    if target.uncertainty_reduction.unwrap_or(0.0) < self.config.rule_gain(metric, trip) {
+                    if target.uncertainty_reduction.unwrap_or(0.0) < trip {
                         return Ok(());
                     }
                 }
@@ -2011,7 +2016,9 @@ mod tests {
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}");
         }
-        // Neighbor D-optimality: the gain of closing 4 m of drift. Σ(4) =
+        // Neighbor D-optimality is not checked (its ΔU falls with travel
+        // already): what the service triggers on is taken. The gain of
+        // closing 4 m of drift (what the check would have asked). Σ(4) =
         // [[0.0016, 0, 0], [0, 0.0016 + 0.0016·64/3, 0.0128], [0, 0.0128,
         // 0.0064]] = Σyy 0.0357333; with Σ_l = diag(0.0009, 0.0009,
         // 0.0001): (1 + 1.77778)·((1 + 39.7037)(1 + 64) − 0.0128²/9e-8)
@@ -2020,14 +2027,14 @@ mod tests {
         assert!((gain - 2292.49f64.ln() / 3.0).abs() < 1e-4, "{gain}");
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::Distance, 4.0), 4.0);
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::NeighborDOpt, 0.0), 0.0);
-        for (du, goes) in [(gain - 0.01, false), (gain + 0.01, true)] {
+        for du in [0.01, gain - 0.01, gain + 0.01] {
             let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
             sim.strategy = Strategy::AlcV2NeighborDOpt;
             sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
             sim.time = 100.0;
             sim.since_closure = 10.0;
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
-            assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "Neighbor ΔU {du}");
+            assert!(matches!(sim.mode, Mode::GoBack { .. }), "Neighbor ΔU {du}");
         }
         let bad = SimConfig { trip_cost_factor: -1.0, ..config.clone() };
         assert!(matches!(Simulation::new(&world, bad, Strategy::AlcV2Distance, 1), Err(SimError::Config(_))));

@@ -272,6 +272,11 @@ struct Common {
     /// accepted with this probability or less.
     #[arg(long, default_value_t = SimConfig::default().rule_acceptance)]
     rule_acceptance: f64,
+    /// Under the rule, ALCv2-distance goes back only when ΔU (m) is at
+    /// least this times the travel to the target (default 2: there and
+    /// back); 0 turns the check off.
+    #[arg(long, default_value_t = SimConfig::default().trip_cost_factor)]
+    trip_cost_factor: f64,
 }
 
 /// Every map in `data/maps` and its SLAM-style variant in `data/maps/slam`.
@@ -337,6 +342,10 @@ impl Common {
             return Err(format!("--rule-acceptance must be in (0, 1), got {}", self.rule_acceptance));
         }
         c.rule_acceptance = self.rule_acceptance;
+        if !(self.trip_cost_factor >= 0.0 && self.trip_cost_factor.is_finite()) {
+            return Err(format!("--trip-cost-factor must be >= 0, got {}", self.trip_cost_factor));
+        }
+        c.trip_cost_factor = self.trip_cost_factor;
         Ok(c)
     }
 }
