@@ -934,16 +934,20 @@ impl<'a> Simulation<'a> {
         true
     }
 
-    /// The solid truth cells whose centres are within `radius` of the
-    /// centre of `p`'s cell (all of them off the grid's edge count as one:
-    /// the cell index `usize::MAX`). The robot's centre at `p` collides when
-    /// this is not empty, as in a grid inflated by `radius` (the world's
-    /// own model): the bumper then reports exactly the cells that stopped
-    /// it.
+    /// The solid truth cells whose centres are within `radius` of `p`
+    /// itself (all of them off the grid's edge count as one: the cell index
+    /// `usize::MAX`). The robot's centre at `p` collides when this is not
+    /// empty; at cell centres, where planned paths run, this is the world's
+    /// own model (a grid inflated by `radius`). The bumper then reports
+    /// exactly the cells that stopped it, where they are relative to the
+    /// robot. (Measured from the centre of `p`'s cell instead, a step that
+    /// moved the robot away from a cell could still collide with it, and
+    /// the bump told the planner nothing about where the robot could go: a
+    /// robot on the small house bumped 63 times from one spot and gave up
+    /// every frontier.)
     fn contacts(&self, p: Point2, radius: f64) -> Vec<usize> {
         let truth = self.truth;
         let (gx, gy) = truth.to_grid(p);
-        let centre = truth.to_world(gx.floor() + 0.5, gy.floor() + 0.5);
         let r = (radius / truth.resolution).ceil() as i64 + 1;
         let mut out = Vec::new();
         for dj in -r..=r {
@@ -956,7 +960,7 @@ impl<'a> Simulation<'a> {
                     continue;
                 }
                 let c = j as usize * truth.width + i as usize;
-                if truth.cells[c] >= super::world::OCCUPIED_THRESHOLD && (truth.cell_centre(c) - centre).norm() <= radius + 1e-9 {
+                if truth.cells[c] >= super::world::OCCUPIED_THRESHOLD && (truth.cell_centre(c) - p).norm() <= radius + 1e-9 {
                     out.push(c);
                 }
             }
@@ -1170,7 +1174,11 @@ impl<'a> Simulation<'a> {
         // are passable, so that it can back out.
         [(full, false), (bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
             let mut grid = solid.clone();
-            mark_disks(&mut grid, &bumps, full.robot_radius - t.robot_radius);
+            // Escaping, the cells within the robot's radius of a bump stay
+            // closed: the truth stopped the robot there, and a way out
+            // through them leads back into the same obstacle.
+            let disk = if escape { self.config.robot_radius.max(full.robot_radius - t.robot_radius) } else { full.robot_radius - t.robot_radius };
+            mark_disks(&mut grid, &bumps, disk);
             let free = TraversableGrid::new(&grid, &t);
             let (si, sj) = ((start % grid.width) as i64, (start / grid.width) as i64);
             let reach = (t.robot_radius / grid.resolution).ceil() as i64;
@@ -1888,28 +1896,56 @@ mod tests {
     }
 
     #[test]
-    fn a_robot_boxed_in_by_its_bumps_backs_out() {
-        // Bumps 0.2 m north, south, east and west of the robot: with the
-        // planning radius (0.25 m) every neighbour of its cell is blocked,
-        // in every clearance tried. The last try lets it through the cells
-        // near it that are not obstacles themselves, diagonally out.
+    fn contacts_are_measured_from_where_the_robot_is() {
+        // A one-cell post at (3.35, 5.05). At x = 3.14 the robot's centre is
+        // 0.21 m from the post's centre: no contact, though the centre of
+        // its cell (3.15) is 0.2 m away. At 3.16 it is 0.19 m away: contact,
+        // exactly the post's cell.
+        let (world, config) = room(&[(3.3, 5.0, 3.4, 5.1)]);
+        let sim = placed(&world, &config, (2.5, 5.05, 0.0));
+        let post = world.grid.to_grid(Point2::new(3.35, 5.05));
+        let post = post.1.floor() as usize * world.grid.width + post.0.floor() as usize;
+        assert!(sim.contacts(Point2::new(3.14, 5.05), config.robot_radius).is_empty());
+        assert_eq!(sim.contacts(Point2::new(3.16, 5.05), config.robot_radius), vec![post]);
+        // Stepping away from the post never collides with it.
+        assert!(sim.contacts(Point2::new(3.13, 5.05), config.robot_radius).is_empty());
+    }
+
+    #[test]
+    fn a_robot_boxed_in_by_its_map_backs_out_but_not_through_a_bump() {
+        // Drift put the robot in a pocket of its own map: occupied cells
+        // 0.1 m west, north and south of it, open to the east. Every
+        // neighbour of its cell is within every clearance tried of a wall,
+        // so only the last try finds a way: through the cells near it that
+        // are not obstacles themselves, east and out.
         let (world, config) = room(&[]);
         let mut sim = placed(&world, &config, (5.05, 5.05, 0.0));
-        let centre = Point2::new(5.05, 5.05);
-        for (dx, dy) in [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.2), (0.0, -0.2)] {
-            sim.bumps.push((0, sim.keyframes[0].estimate.inverse_transform_point(&(centre + Vector2::new(dx, dy)))));
+        for (x, y) in [(4.95, 4.95), (4.95, 5.05), (4.95, 5.15), (5.05, 5.15), (5.15, 5.15), (5.05, 4.95), (5.15, 4.95)] {
+            let (gx, gy) = sim.grid.to_grid(Point2::new(x, y));
+            let c = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
+            sim.grid.cells[c] = 100;
         }
-        let (gx, gy) = sim.grid.to_grid(Point2::new(8.05, 8.05));
+        let (gx, gy) = sim.grid.to_grid(Point2::new(8.05, 5.05));
         let goal = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
         let path = sim.plan(|c| c == goal).expect("the robot backs out");
-        assert!((path.last().unwrap() - Point2::new(8.05, 8.05)).norm() < 1e-9);
-        // Past the first cells it keeps the planning radius from every bump.
-        let far: Vec<Point2> = path.iter().copied().filter(|p| (p - centre).norm() > 0.4).collect();
-        assert!(!far.is_empty());
-        for b in [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.2), (0.0, -0.2)] {
-            let b = centre + Vector2::new(b.0, b.1);
-            assert!(far.iter().all(|p| (p - b).norm() >= config.planning_radius()), "{far:?}");
-        }
+        assert!((path.last().unwrap() - Point2::new(8.05, 5.05)).norm() < 1e-9);
+        assert!(path.iter().all(|p| p.x > 5.1), "{path:?}");
+        // A bump 0.28 m east of it: the truth stopped it there, so no way
+        // out may pass within its radius (0.2 m) of that spot. The pocket's
+        // only exit does, so there is no plan (and exploration forgets the
+        // bumps and tries again, as the next test shows). Escaping through
+        // any cell that is not itself an obstacle, as before, led straight
+        // back into the bump.
+        let bump = Point2::new(5.33, 5.05);
+        sim.bumps.push((0, sim.keyframes[0].estimate.inverse_transform_point(&bump)));
+        let blocked = sim.plan(|c| c == goal);
+        assert!(blocked.is_none(), "{blocked:?}");
+        // Further off (0.45 m) the bump leaves the exit open, and the way
+        // out keeps the robot's radius from it.
+        sim.bumps[0] = (0, sim.keyframes[0].estimate.inverse_transform_point(&Point2::new(5.50, 5.05)));
+        let path = sim.plan(|c| c == goal).expect("the exit is open");
+        let from = Point2::new(5.05, 5.05);
+        assert!(clearance(from, &path, Point2::new(5.50, 5.05)) >= config.robot_radius, "{path:?}");
     }
 
     #[test]
