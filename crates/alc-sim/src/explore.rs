@@ -144,12 +144,18 @@ pub struct SimConfig {
     /// target's `ΔU` (Eq. 8, metres of odometry) is at least this many
     /// times the travel to it, `l_M`: 2, the drive there and back, so a
     /// trip must remove more odometry than it drives. 0 turns the check
-    /// off. Neighbor D-optimality's `ΔU` already falls with the trip (its
+    /// off. The check is waived once the robot has driven
+    /// [`SimConfig::overdue_horizon`] since its last loop closure.
+    /// Neighbor D-optimality's `ΔU` already falls with the trip (its
     /// closure noise grows with travel) and is not checked: measured with
     /// the same check (its gain of `2 l_M` of drift, [`SimConfig::rule_gain`])
     /// it went back 2–14.5 times per run and its median ATE on the depot's
     /// SLAM-style variant rose from 0.11 m to 0.98 m.
     pub trip_cost_factor: f64,
+    /// The acceptance level past which a loop closure is overdue (0.5: a
+    /// loop over that much odometry is as likely to fail as to close); see
+    /// [`SimConfig::trip_cost_factor`].
+    pub overdue_acceptance: f64,
     /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
     /// in metres of ΔU.
     pub threshold_distance: Threshold,
@@ -197,12 +203,25 @@ impl SimConfig {
     /// With the defaults (0.02 m and 0.04 rad per √m, `c_l` = 1 m, 0.99):
     /// 2.48 m.
     pub fn drift_horizon(&self) -> f64 {
+        self.horizon_at(self.rule_acceptance)
+    }
+
+    /// The horizon at [`SimConfig::overdue_acceptance`] (default 0.5:
+    /// 14.03 m), past which ALCv2-distance takes any trip the service
+    /// proposes.
+    pub fn overdue_horizon(&self) -> f64 {
+        self.horizon_at(self.overdue_acceptance)
+    }
+
+    /// The odometry length, m, after which a loop closure with where the
+    /// robot was is accepted with mean probability `level` or less (see
+    /// [`SimConfig::drift_horizon`]).
+    pub fn horizon_at(&self, level: f64) -> f64 {
         let c2 = self.closure_length_scale * self.closure_length_scale;
         let mean_acceptance = |d: f64| {
             let cov = self.drift_covariance(d);
             1.0 / ((1.0 + 2.0 * cov[(0, 0)] / c2) * (1.0 + 2.0 * cov[(1, 1)] / c2)).sqrt()
         };
-        let level = self.rule_acceptance;
         let (mut lo, mut hi) = (0.0, 1.0);
         while mean_acceptance(hi) > level && hi < 1e6 {
             hi *= 2.0;
@@ -278,7 +297,8 @@ pub enum Threshold {
     /// while it has driven less than `D*` since the last accepted loop
     /// closure. With the distance metric it goes back only when the target's
     /// `ΔU` is at least the odometry of the trip there and back
-    /// ([`SimConfig::trip_cost_factor`]).
+    /// ([`SimConfig::trip_cost_factor`]), or when a loop closure is overdue
+    /// ([`SimConfig::overdue_horizon`]).
     Rule,
     /// The service's default schedule for the metric.
     Service,
@@ -315,6 +335,7 @@ impl Default for SimConfig {
             rule_acceptance: 0.99,
             trigger_interval: 5.0,
             trip_cost_factor: 2.0,
+            overdue_acceptance: 0.5,
             threshold_distance: Threshold::Rule,
             threshold_neighbor: Threshold::Rule,
             alcv1_period: 60.0,
@@ -763,6 +784,11 @@ impl<'a> Simulation<'a> {
         }
         if !(config.trip_cost_factor.is_finite() && config.trip_cost_factor >= 0.0) {
             return Err(SimError::Config(format!("trip_cost_factor must be >= 0, got {}", config.trip_cost_factor)));
+        }
+        for (name, level) in [("rule_acceptance", config.rule_acceptance), ("overdue_acceptance", config.overdue_acceptance)] {
+            if !(level > 0.0 && level < 1.0) {
+                return Err(SimError::Config(format!("{name} must be in (0, 1), got {level}")));
+            }
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // The start: a seeded free cell with room to turn, in the largest
@@ -1472,7 +1498,11 @@ impl<'a> Simulation<'a> {
                 // the closure noise's growth with travel.
                 if threshold == Threshold::Rule && self.strategy == Strategy::AlcV2Distance {
                     let trip = self.config.trip_cost_factor * target.map_distance.unwrap_or(0.0);
-                    if target.uncertainty_reduction.unwrap_or(0.0) < trip {
+                    // Past the horizon where a loop closure with the place
+                    // it left is a coin flip, waiting only makes it worse:
+                    // any trip the service proposes is taken.
+                    let overdue = self.since_closure >= self.config.overdue_horizon();
+                    if target.uncertainty_reduction.unwrap_or(0.0) < trip && !overdue {
                         return Ok(());
                     }
                 }
@@ -2042,15 +2072,18 @@ mod tests {
         // reduction of 3.9 m is refused and 4.1 m accepted; with the factor
         // at 0 any reduction the service triggers on is taken.
         let (world, config) = room(&[]);
-        for (factor, du, goes) in [(2.0, 3.9, false), (2.0, 4.1, true), (0.0, 0.1, true)] {
+        // Past the overdue horizon (14.03 m since the last loop closure at
+        // acceptance 1/2) any trip is taken.
+        assert!((config.overdue_horizon() - 14.0278).abs() < 1e-3);
+        for (factor, du, since, goes) in [(2.0, 3.9, 10.0, false), (2.0, 4.1, 10.0, true), (0.0, 0.1, 10.0, true), (2.0, 3.9, 14.1, true)] {
             let config = SimConfig { trip_cost_factor: factor, ..config.clone() };
             let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
             sim.strategy = Strategy::AlcV2Distance;
             sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
             sim.time = 100.0;
-            sim.since_closure = 10.0;
+            sim.since_closure = since;
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
-            assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}");
+            assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}, {since} m since the last loop closure");
         }
         // Neighbor D-optimality is not checked (its ΔU falls with travel
         // already): what the service triggers on is taken. The gain of

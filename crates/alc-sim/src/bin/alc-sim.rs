@@ -277,6 +277,11 @@ struct Common {
     /// back); 0 turns the check off.
     #[arg(long, default_value_t = SimConfig::default().trip_cost_factor)]
     trip_cost_factor: f64,
+    /// The acceptance level past which a loop closure is overdue (default
+    /// 0.5, 14 m of odometry): from there ALCv2-distance takes any trip the
+    /// service proposes.
+    #[arg(long, default_value_t = SimConfig::default().overdue_acceptance)]
+    overdue_acceptance: f64,
 }
 
 /// Every map in `data/maps` and its SLAM-style variant in `data/maps/slam`.
@@ -346,6 +351,10 @@ impl Common {
             return Err(format!("--trip-cost-factor must be >= 0, got {}", self.trip_cost_factor));
         }
         c.trip_cost_factor = self.trip_cost_factor;
+        if !(self.overdue_acceptance > 0.0 && self.overdue_acceptance < 1.0) {
+            return Err(format!("--overdue-acceptance must be in (0, 1), got {}", self.overdue_acceptance));
+        }
+        c.overdue_acceptance = self.overdue_acceptance;
         Ok(c)
     }
 }
