@@ -2005,6 +2005,17 @@ mod tests {
         assert!(matches!(&sim.mode, Mode::Explore { path, .. } if !path.is_empty()));
     }
 
+    /// A robot of `strategy` exploring at (5, 5) at 100 s, `since` metres
+    /// after its last loop closure, due to ask the service.
+    fn exploring<'w>(world: &'w World, config: &SimConfig, strategy: Strategy, since: f64) -> Simulation<'w> {
+        let mut sim = placed(world, config, (5.0, 5.0, 0.0));
+        sim.strategy = strategy;
+        sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
+        sim.time = 100.0;
+        sim.since_closure = since;
+        sim
+    }
+
     /// Counts the calls and never triggers.
     struct Counting(usize);
 
@@ -2027,11 +2038,7 @@ mod tests {
             (Threshold::Schedule(1.0, 1.0, 1.0), 0.0, 1),
         ] {
             let config = SimConfig { threshold_distance: threshold, ..config.clone() };
-            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
-            sim.strategy = Strategy::AlcV2Distance;
-            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
-            sim.time = 100.0;
-            sim.since_closure = since;
+            let mut sim = exploring(&world, &config, Strategy::AlcV2Distance, since);
             let mut planner = Counting(0);
             sim.maybe_go_back(&mut planner).unwrap();
             assert_eq!(planner.0, calls, "{threshold:?} at {since} m");
@@ -2077,11 +2084,7 @@ mod tests {
         assert!((config.overdue_horizon() - 14.0278).abs() < 1e-3);
         for (factor, du, since, goes) in [(2.0, 3.9, 10.0, false), (2.0, 4.1, 10.0, true), (0.0, 0.1, 10.0, true), (2.0, 3.9, 14.1, true)] {
             let config = SimConfig { trip_cost_factor: factor, ..config.clone() };
-            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
-            sim.strategy = Strategy::AlcV2Distance;
-            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
-            sim.time = 100.0;
-            sim.since_closure = since;
+            let mut sim = exploring(&world, &config, Strategy::AlcV2Distance, since);
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}, {since} m since the last loop closure");
         }
@@ -2097,11 +2100,7 @@ mod tests {
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::Distance, 4.0), 4.0);
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::NeighborDOpt, 0.0), 0.0);
         for du in [0.01, gain - 0.01, gain + 0.01] {
-            let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
-            sim.strategy = Strategy::AlcV2NeighborDOpt;
-            sim.mode = Mode::Explore { path: vec![Point2::new(6.0, 5.0)], driven: 0.0 };
-            sim.time = 100.0;
-            sim.since_closure = 10.0;
+            let mut sim = exploring(&world, &config, Strategy::AlcV2NeighborDOpt, 10.0);
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert!(matches!(sim.mode, Mode::GoBack { .. }), "Neighbor ΔU {du}");
         }
