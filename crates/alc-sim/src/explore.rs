@@ -1199,12 +1199,18 @@ impl<'a> Simulation<'a> {
         // planning radius of the robot that are not themselves obstacles
         // are passable, so that it can back out.
         [(full, false), (bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
-            let mut grid = solid.clone();
             // Escaping, the cells within the robot's radius of a bump stay
             // closed: the truth stopped the robot there, and a way out
-            // through them leads back into the same obstacle.
+            // through them leads back into the same obstacle. Without bumps
+            // there is nothing to mark, and no copy of the grid.
             let disk = if escape { self.config.robot_radius.max(full.robot_radius - t.robot_radius) } else { full.robot_radius - t.robot_radius };
-            mark_disks(&mut grid, &bumps, disk);
+            let grid = if bumps.is_empty() {
+                std::borrow::Cow::Borrowed(&solid)
+            } else {
+                let mut grid = solid.clone();
+                mark_disks(&mut grid, &bumps, disk);
+                std::borrow::Cow::Owned(grid)
+            };
             let free = TraversableGrid::new(&grid, &t);
             let (si, sj) = ((start % grid.width) as i64, (start / grid.width) as i64);
             let reach = (t.robot_radius / grid.resolution).ceil() as i64;
