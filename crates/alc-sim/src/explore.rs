@@ -127,7 +127,7 @@ pub struct SimConfig {
     /// Seconds of exploring per m² of reachable free area (default 6; the
     /// budget divides it by `1 − going_back_share`, 9 s/m² in all). The
     /// slowest of the 240 runs of the README's experiment on the six
-    /// smaller maps finished in 7.4 s/m², going back included.
+    /// smaller maps finished in 8.1 s/m², going back included.
     pub time_per_area: f64,
     /// The strategies may spend at most this fraction of the time so far
     /// going back (driving to an active loop closure target and turning
