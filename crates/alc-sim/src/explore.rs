@@ -428,7 +428,9 @@ pub struct RunResult {
     pub estimated_path: Vec<Point2>,
     /// True keyframe positions.
     pub true_path: Vec<Point2>,
-    /// Estimated positions where an active loop closure started.
+    /// Estimated positions where an active loop closure started, in the
+    /// final estimate (each moves with the keyframe before it, as the
+    /// trajectory does).
     pub trigger_points: Vec<Point2>,
     /// The robot's final grid.
     pub final_grid: OccupancyGrid,
@@ -730,7 +732,9 @@ pub struct Simulation<'a> {
     /// targets and turning there), s.
     going_back_time: f64,
     triggers: usize,
-    trigger_points: Vec<Point2>,
+    /// Where each active loop closure started, relative to the keyframe
+    /// before it (so it moves with the graph).
+    trigger_points: Vec<(usize, Point2)>,
     service_latencies: Vec<f64>,
     traffic: Vec<super::CallTraffic>,
     answers: Vec<proto::ShouldTriggerResponse>,
@@ -1531,7 +1535,9 @@ impl<'a> Simulation<'a> {
 
     fn start_going_back(&mut self, path: Vec<Point2>) {
         self.triggers += 1;
-        self.trigger_points.push(point(&self.est_pose));
+        let k = self.keyframes.len() - 1;
+        let at = self.keyframes[k].estimate.inverse_transform_point(&Point2::from(self.est_pose.translation.vector));
+        self.trigger_points.push((k, at));
         self.mode = Mode::GoBack { path: densify(&path, 0.5) };
     }
 
@@ -1642,7 +1648,7 @@ impl<'a> Simulation<'a> {
             keyframes: self.keyframes.len(),
             estimated_path,
             true_path,
-            trigger_points: self.trigger_points,
+            trigger_points: self.trigger_points.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect(),
             final_grid: grid,
             to_truth,
         }
@@ -2093,6 +2099,14 @@ mod tests {
             let mut sim = exploring(&world, &config, Strategy::AlcV2Distance, since);
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}, {since} m since the last loop closure");
+            if goes {
+                // The start is drawn where the optimized graph puts it: it
+                // moves with the keyframe before it.
+                assert_eq!(sim.trigger_points.len(), 1);
+                sim.keyframes[0].estimate = Isometry2::new(Vector2::new(6.0, 5.0), 0.0);
+                let drawn = sim.result().trigger_points;
+                assert!((drawn[0] - Point2::new(6.0, 5.0)).norm() < 1e-9, "{drawn:?}");
+            }
         }
         // Neighbor D-optimality is not checked (its ΔU falls with travel
         // already): what the service triggers on is taken. The gain of
