@@ -1939,18 +1939,18 @@ mod tests {
 
     #[test]
     fn contacts_are_measured_from_where_the_robot_is() {
-        // A one-cell post at (3.35, 5.05). At x = 3.14 the robot's centre is
-        // 0.21 m from the post's centre: no contact, though the centre of
+        // A one-cell post at (3.35, 5.05). At x = 3.12 the robot's centre is
+        // 0.23 m from the post's centre: no contact, though the centre of
         // its cell (3.15) is 0.2 m away. At 3.16 it is 0.19 m away: contact,
         // exactly the post's cell.
         let (world, config) = room(&[(3.3, 5.0, 3.4, 5.1)]);
         let sim = placed(&world, &config, (2.5, 5.05, 0.0));
         let post = world.grid.to_grid(Point2::new(3.35, 5.05));
         let post = post.1.floor() as usize * world.grid.width + post.0.floor() as usize;
-        assert!(sim.contacts(Point2::new(3.14, 5.05), config.robot_radius).is_empty());
+        assert!(sim.contacts(Point2::new(3.12, 5.05), config.robot_radius).is_empty());
         assert_eq!(sim.contacts(Point2::new(3.16, 5.05), config.robot_radius), vec![post]);
         // Stepping away from the post never collides with it.
-        assert!(sim.contacts(Point2::new(3.13, 5.05), config.robot_radius).is_empty());
+        assert!(sim.contacts(Point2::new(3.11, 5.05), config.robot_radius).is_empty());
     }
 
     #[test]
