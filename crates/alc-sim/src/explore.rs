@@ -1207,7 +1207,7 @@ impl<'a> Simulation<'a> {
             // closed: the truth stopped the robot there, and a way out
             // through them leads back into the same obstacle. Without bumps
             // there is nothing to mark, and no copy of the grid.
-            let disk = if escape { self.config.robot_radius.max(full.robot_radius - t.robot_radius) } else { full.robot_radius - t.robot_radius };
+            let disk = if escape { self.config.robot_radius } else { full.robot_radius - t.robot_radius };
             let grid = if bumps.is_empty() {
                 std::borrow::Cow::Borrowed(&solid)
             } else {
