@@ -370,6 +370,7 @@ fn build(spec: &Spec, strategy: SelectionStrategy) -> PlanningProblem {
         traversability: spec.traversability,
         lighthouses,
         params: PlannerParams { strategy, ..spec.params },
+        excluded: Vec::new(),
     }
 }
 
@@ -1020,6 +1021,7 @@ fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
             CandidateOutcome::Unreachable => {
                 prop_assert_eq!(&e.outcome, &CandidateOutcome::Unreachable, "candidate {}", i);
             }
+            CandidateOutcome::Excluded => prop_assert!(false, "candidate {} excluded without an exclusion", i),
             CandidateOutcome::Pruned => {
                 let r = best.expect("pruning needs a best reward");
                 prop_assert!(b.upper_bound.reward < r, "candidate {} pruned with R_ub {} >= R* {}", i, b.upper_bound.reward, r);
@@ -1090,6 +1092,7 @@ fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Re
             CandidateOutcome::Unreachable => {
                 prop_assert_eq!(&e.outcome, &CandidateOutcome::Unreachable, "candidate {}", i);
             }
+            CandidateOutcome::Excluded => prop_assert!(false, "candidate {} excluded without an exclusion", i),
             CandidateOutcome::Pruned => {
                 let (b, r) = best.expect("stopping early needs a best reward");
                 if let Some(ee) = evaluated(e) {
@@ -1175,6 +1178,7 @@ fn check_candidate_scores(s: &Scenario) -> Result<(), TestCaseError> {
 
         match (&report.outcome, reference.map_length[i]) {
             (CandidateOutcome::Pruned, _) => prop_assert!(false, "exhaustive search pruned candidate {}", i),
+            (CandidateOutcome::Excluded, _) => prop_assert!(false, "candidate {} excluded without an exclusion", i),
             (CandidateOutcome::Unreachable, None) => {}
             (CandidateOutcome::Unreachable, Some(l)) => {
                 prop_assert!(false, "candidate {} unreachable, reference path of {} m", i, l)
@@ -1286,6 +1290,51 @@ fn check_candidates(s: &Scenario) -> Result<(), TestCaseError> {
                 prop_assert!(dm <= problem.params.cluster_radius);
             }
         }
+    }
+    Ok(())
+}
+
+/// Property: excluding the discs around some candidates (the target's,
+/// and every third one's) gives, under every strategy, the target the
+/// exhaustive plan without exclusions ranks best among the others (its
+/// evaluation bit for bit, ties to the lower index), marks exactly the
+/// candidates inside the discs excluded, and keeps every other candidate's
+/// bound.
+fn check_exclusion(s: &Scenario, strategy: SelectionStrategy) -> Result<(), TestCaseError> {
+    let (mut problem, exh) = run(s, SelectionStrategy::Exhaustive)?;
+    let Ok(target) = exh.target else { return Ok(()) };
+    let radius = 0.25;
+    let mut areas = vec![ExcludedArea { center: exh.candidates[target].candidate.position, radius }];
+    areas.extend(exh.candidates.iter().step_by(3).map(|c| ExcludedArea { center: c.candidate.position, radius }));
+    let inside = |c: &CandidateReport| areas.iter().any(|a| a.contains(c.candidate.position));
+    let expected = exh
+        .candidates
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| !inside(c))
+        .filter_map(|(i, c)| evaluated(c).map(|e| (i, e)))
+        .fold(None::<(usize, &Evaluated)>, |best, (i, e)| match best {
+            Some((_, b)) if b.score.reward >= e.score.reward => best,
+            _ => Some((i, e)),
+        });
+    problem.params.strategy = strategy;
+    problem.excluded = areas.clone();
+    let d = compute_target(&problem).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+    prop_assert_eq!(d.candidates.len(), exh.candidates.len());
+    prop_assert_eq!(d.statistics.candidate_count, exh.candidates.len());
+    for (i, (a, e)) in d.candidates.iter().zip(&exh.candidates).enumerate() {
+        prop_assert_eq!(&a.candidate, &e.candidate);
+        prop_assert_eq!(score_bits(&a.upper_bound), score_bits(&e.upper_bound), "candidate {}", i);
+        prop_assert_eq!(a.outcome == CandidateOutcome::Excluded, inside(e), "candidate {}", i);
+    }
+    match expected {
+        Some((i, e)) => {
+            prop_assert_eq!(d.target, Ok(i));
+            let (_, got) = d.target().expect("an evaluated target");
+            prop_assert_eq!(evaluated_bits(got), evaluated_bits(e));
+        }
+        None if exh.candidates.iter().all(inside) => prop_assert_eq!(d.target, Err(NoTargetReason::AllExcluded)),
+        None => prop_assert_eq!(d.target, Err(NoTargetReason::NoneReachable)),
     }
     Ok(())
 }
@@ -1487,6 +1536,19 @@ proptest! {
     }
 
     #[test]
+    fn excluded_areas_give_the_best_candidate_outside_them(
+        spec in spec_strategy(),
+        strategy in prop_oneof![
+            Just(SelectionStrategy::BranchAndBound),
+            Just(SelectionStrategy::Exhaustive),
+            Just(SelectionStrategy::IncrementalBranchAndBound),
+            Just(SelectionStrategy::DijkstraSweep),
+        ],
+    ) {
+        check_exclusion(&Scenario { spec, cov: None }, strategy)?;
+    }
+
+    #[test]
     fn sweep_and_incremental_agree_with_exhaustive(spec in spec_strategy()) {
         check_sweep_agrees(&Scenario { spec, cov: None })?;
     }
@@ -1590,7 +1652,34 @@ fn square_loop(strategy: SelectionStrategy) -> PlanningProblem {
             strategy,
             ..Default::default()
         },
+        excluded: Vec::new(),
     }
+}
+
+#[test]
+fn a_target_in_an_excluded_area_gives_way_to_the_next_best() {
+    let mut problem = square_loop(SelectionStrategy::BranchAndBound);
+    let first = compute_target(&problem).unwrap();
+    assert_eq!(first.target, Ok(2), "the lighthouse at the start of the loop");
+    let reward = |d: &Decision, i: usize| evaluated(&d.candidates[i]).map(|e| e.score.reward);
+    let exh = compute_target(&square_loop(SelectionStrategy::Exhaustive)).unwrap();
+    let (r0, r1) = (reward(&exh, 0).unwrap(), reward(&exh, 1).unwrap());
+    let next = if r1 > r0 { 1 } else { 0 };
+    // A 1 m disc around τ*: the next best is chosen, τ* is reported
+    // excluded with its bound, and nothing else changes.
+    problem.excluded = vec![ExcludedArea { center: first.candidates[2].candidate.position, radius: 1.0 }];
+    let d = compute_target(&problem).unwrap();
+    assert_eq!(d.target, Ok(next));
+    assert_eq!(d.candidates[2].outcome, CandidateOutcome::Excluded);
+    assert_eq!(d.candidates[2].upper_bound, first.candidates[2].upper_bound);
+    assert_eq!(reward(&d, next), reward(&exh, next));
+    assert_eq!(d.path.last().copied(), Some(d.candidates[next].candidate.position));
+    // Every candidate excluded: no target, and the reason says so.
+    problem.excluded = d.candidates.iter().map(|c| ExcludedArea { center: c.candidate.position, radius: 0.0 }).collect();
+    let none = compute_target(&problem).unwrap();
+    assert_eq!(none.target, Err(NoTargetReason::AllExcluded));
+    assert!(none.path.is_empty());
+    assert!(none.candidates.iter().all(|c| c.outcome == CandidateOutcome::Excluded));
 }
 
 #[test]

@@ -221,3 +221,72 @@ async fn health_and_reflection_are_served() {
     assert!(matches!(reply.message_response, Some(AlphaResponse::FileDescriptorResponse(ref f)) if !f.file_descriptor_proto.is_empty()));
     server.stop().await;
 }
+
+#[tokio::test]
+async fn an_excluded_target_gives_way_to_the_next_best_in_full_and_by_reference() {
+    let server = TestServer::start().await;
+    let mut client = server.client().await;
+    let request = scenarios::fig1_loop();
+    let first = client.compute_target(request.clone()).await.expect("ComputeTarget").into_inner();
+    let t = target(&first).clone();
+    let p = t.representative_pose.unwrap();
+    // The next best outside a 1 m disc around τ*, from the first answer:
+    // every candidate it evaluated keeps its reward.
+    let inside = |c: &proto::Candidate| {
+        let q = c.representative_pose.unwrap();
+        (q.x - p.x).hypot(q.y - p.y) <= 1.0
+    };
+    let mut excluded = request.clone();
+    excluded.excluded = vec![proto::ExcludedArea { center: Some(proto::Point2D { x: p.x, y: p.y }), radius: 1.0 }];
+    let second = client.compute_target(excluded.clone()).await.expect("ComputeTarget with an exclusion").into_inner();
+    let u = target(&second);
+    assert!(!inside(u), "the new target lies outside the disc");
+    assert_eq!(second.candidates.len(), first.candidates.len());
+    for (a, b) in second.candidates.iter().zip(&first.candidates) {
+        if inside(b) {
+            assert_eq!(a.status, proto::CandidateStatus::Excluded as i32, "candidate {}", a.index);
+            assert_eq!((a.reward, a.map_distance), (None, None));
+        } else if let (Some(ra), Some(rb)) = (a.reward, b.reward) {
+            assert_eq!(ra, rb, "candidate {}", a.index);
+        }
+        assert_eq!(a.reward_upper_bound, b.reward_upper_bound);
+    }
+    for c in second.candidates.iter().filter(|c| !inside(c)) {
+        assert!(c.reward.is_none_or(|r| r <= u.reward.unwrap()));
+    }
+    // The same exclusion on a ShouldTrigger request, and on a request by
+    // reference to the state the server holds: the same target. The
+    // exclusion is not kept: the next call without it gets τ* again.
+    let trig = client.should_trigger(excluded.should_trigger_request(0.0)).await.expect("ShouldTrigger").into_inner();
+    assert_eq!(target(trig.plan.as_ref().unwrap()).index, u.index);
+    let mut by_reference = excluded.clone();
+    by_reference.graph = None;
+    by_reference.lighthouses.clear();
+    by_reference.graph_update = alc_client::graph_update(
+        request.graph.as_ref().unwrap(),
+        &request.lighthouses,
+        &second.graph_digest,
+        request.graph.as_ref().unwrap(),
+        &request.lighthouses,
+    );
+    assert!(by_reference.graph_update.is_some());
+    let third = client.compute_target(by_reference.clone()).await.expect("by reference").into_inner();
+    assert_eq!(target(&third).index, u.index);
+    by_reference.excluded.clear();
+    let fourth = client.compute_target(by_reference).await.expect("by reference, no exclusion").into_inner();
+    assert_eq!(target(&fourth).index, t.index);
+    // Every candidate excluded: no target, with the reason.
+    let mut all = request.clone();
+    all.excluded = first
+        .candidates
+        .iter()
+        .map(|c| {
+            let q = c.representative_pose.unwrap();
+            proto::ExcludedArea { center: Some(proto::Point2D { x: q.x, y: q.y }), radius: 0.0 }
+        })
+        .collect();
+    let none = client.compute_target(all).await.expect("all excluded").into_inner();
+    assert_eq!(none.outcome, Some(Outcome::NoTargetReason(proto::NoTargetReason::AllExcluded as i32)));
+    assert!(none.path.is_empty());
+    server.stop().await;
+}

@@ -36,6 +36,10 @@ fn spatial_pose(q: (f64, f64, f64, f64)) -> Pose {
     })
 }
 
+fn area(x: f64, y: f64, radius: f64) -> proto::ExcludedArea {
+    proto::ExcludedArea { center: Some(proto::Point2D { x, y }), radius }
+}
+
 /// `(expected message prefix, mutation)`: the prefix is the field path.
 fn cases() -> Vec<(&'static str, Mutation)> {
     vec![
@@ -187,6 +191,16 @@ fn cases() -> Vec<(&'static str, Mutation)> {
             params(r).level = Some(proto::HeightBand { min_z: 3.0, max_z: 6.0 })
         })),
         ("map: must be unset with graph_only", Box::new(|r| r.graph_only = true)),
+        ("excluded[1].center: required", Box::new(|r| {
+            r.excluded = vec![area(1.0, 1.0, 0.5), proto::ExcludedArea { center: None, radius: 1.0 }]
+        })),
+        ("excluded[0].center.y: must be a finite number", Box::new(|r| r.excluded = vec![area(1.0, f64::NAN, 0.5)])),
+        ("excluded[0].center.x: must be within ±1e9 m, got 1e12", Box::new(|r| r.excluded = vec![area(1e12, 0.0, 0.5)])),
+        ("excluded[2].radius: must be >= 0, got -0.5", Box::new(|r| {
+            r.excluded = vec![area(0.0, 0.0, 0.0), area(1.0, 0.0, 1.0), area(2.0, 0.0, -0.5)]
+        })),
+        ("excluded[0].radius: must be a finite number", Box::new(|r| r.excluded = vec![area(0.0, 0.0, f64::INFINITY)])),
+        ("excluded: at most 1024 areas, got 1025", Box::new(|r| r.excluded = vec![area(0.0, 0.0, 0.1); 1025])),
     ]
 }
 

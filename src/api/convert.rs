@@ -4,7 +4,7 @@
 use alc_core::cancel::Cancel;
 use crate::api::error::{Checked, FieldError, finite, num, param};
 use alc_core::{
-    EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
+    ExcludedArea, Point2, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
 use alc_core::covariance::{ClosureNoise, equilibrated_cholesky};
@@ -20,7 +20,7 @@ pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-5;
 /// Largest accepted magnitude of a position coordinate, metres, and
 /// largest accepted cell size, metres per cell: the protocol's bounds,
 /// shared with clients through the wire crate.
-pub use alc_wire::limits::{MAX_COORDINATE, MAX_RESOLUTION};
+pub use alc_wire::limits::{MAX_COORDINATE, MAX_EXCLUDED_AREAS, MAX_RESOLUTION};
 
 /// A finite coordinate within ±[`MAX_COORDINATE`].
 pub(crate) fn coordinate(field: &str, v: f64) -> Checked<f64> {
@@ -39,6 +39,7 @@ struct Parts {
     lighthouses: Vec<proto::Lighthouse>,
     parameters: Option<proto::PlannerParameters>,
     graph_only: bool,
+    excluded: Vec<proto::ExcludedArea>,
 }
 
 /// Validates a ComputeTarget request. The map cells are moved, not copied.
@@ -63,6 +64,7 @@ pub fn compute_target_problem_cancellable(r: proto::ComputeTargetRequest, cancel
         lighthouses: r.lighthouses,
         parameters: r.parameters,
         graph_only: r.graph_only,
+        excluded: r.excluded,
     }, cancel)
 }
 
@@ -85,6 +87,7 @@ pub fn should_trigger_problem_cancellable(r: proto::ShouldTriggerRequest, cancel
         lighthouses: r.lighthouses,
         parameters: r.parameters,
         graph_only: r.graph_only,
+        excluded: r.excluded,
     }, cancel)?;
     Ok((p, seconds))
 }
@@ -104,7 +107,30 @@ fn problem(parts: Parts, cancel: &Cancel) -> Checked<PlanningProblem> {
     let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
     information_required(&graph, &params, |k| format!("graph.edges[{k}].information"))?;
     level_holds_robot(&graph, graph.robot(), &params)?;
-    Ok(PlanningProblem { graph, grid, tiles: None, factors: None, traversability, lighthouses, params })
+    let excluded = excluded_areas(&parts.excluded)?;
+    Ok(PlanningProblem { graph, grid, tiles: None, factors: None, traversability, lighthouses, params, excluded })
+}
+
+/// The request's `excluded` areas: at most [`MAX_EXCLUDED_AREAS`], each
+/// with a centre within ±[`MAX_COORDINATE`] and a finite radius >= 0.
+pub(crate) fn excluded_areas(areas: &[proto::ExcludedArea]) -> Checked<Vec<ExcludedArea>> {
+    if areas.len() > MAX_EXCLUDED_AREAS {
+        return Err(FieldError::new("excluded", format!("at most {MAX_EXCLUDED_AREAS} areas, got {}", areas.len())));
+    }
+    areas
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let at = |e: FieldError| e.within(format_args!("excluded[{i}]"));
+            let c = a.center.ok_or_else(|| at(FieldError::new("center", "required")))?;
+            let center = Point2::new(coordinate("x", c.x).map_err(|e| at(e.within("center")))?, coordinate("y", c.y).map_err(|e| at(e.within("center")))?);
+            let radius = coordinate("radius", a.radius).map_err(at)?;
+            if radius < 0.0 {
+                return Err(at(FieldError::new("radius", format!("must be >= 0, got {}", num(radius)))));
+            }
+            Ok(ExcludedArea { center, radius })
+        })
+        .collect()
 }
 
 /// The robot's keyframe must lie in the level the request gives

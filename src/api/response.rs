@@ -125,6 +125,7 @@ fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::Compu
                 NoTargetReason::NoCandidates => proto::NoTargetReason::NoCandidates,
                 NoTargetReason::NoneReachable => proto::NoTargetReason::NoneReachable,
                 NoTargetReason::RobotBlocked => proto::NoTargetReason::RobotBlocked,
+                NoTargetReason::AllExcluded => proto::NoTargetReason::AllExcluded,
             }
             .into(),
         ),
@@ -184,6 +185,7 @@ fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport, max_member_id
         CandidateOutcome::Evaluated(e) => (proto::CandidateStatus::Evaluated, Some(e)),
         CandidateOutcome::Unreachable => (proto::CandidateStatus::Unreachable, None),
         CandidateOutcome::Pruned => (proto::CandidateStatus::Pruned, None),
+        CandidateOutcome::Excluded => (proto::CandidateStatus::Excluded, None),
     };
     proto::Candidate {
         index: index as u32,

@@ -167,6 +167,8 @@ pub struct Parts {
     pub parameters: Option<proto::PlannerParameters>,
     /// Plan without a map.
     pub graph_only: bool,
+    /// Areas no target may lie in.
+    pub excluded: Vec<proto::ExcludedArea>,
 }
 
 impl From<proto::ComputeTargetRequest> for Parts {
@@ -180,6 +182,7 @@ impl From<proto::ComputeTargetRequest> for Parts {
             lighthouses: r.lighthouses,
             parameters: r.parameters,
             graph_only: r.graph_only,
+            excluded: r.excluded,
         }
     }
 }
@@ -196,6 +199,7 @@ impl Parts {
             lighthouses: r.lighthouses,
             parameters: r.parameters,
             graph_only: r.graph_only,
+            excluded: r.excluded,
         };
         (parts, seconds)
     }
@@ -570,6 +574,7 @@ fn resolve(
     };
     let traversability = convert::traversability(p.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
     let params = convert::parameters(p.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
+    let excluded = convert::excluded_areas(&p.excluded)?;
     let base_edges = p.graph_update.is_some().then(|| bases.graph.as_ref().map_or(0, |g| g.graph.edges().len()));
     convert::information_required(&graph.get().graph, &params, |k| match base_edges {
         None => format!("graph.edges[{k}].information"),
@@ -601,6 +606,7 @@ fn resolve(
         traversability,
         lighthouses: graph.lighthouses.clone(),
         params,
+        excluded,
     };
     Ok((problem, seconds, digests))
 }

@@ -1348,6 +1348,7 @@ fn no_target_reason(reason: i32) -> &'static str {
         Ok(proto::NoTargetReason::NoCandidates) => "NO_CANDIDATES: Alg. 1 built no candidate",
         Ok(proto::NoTargetReason::NoneReachable) => "NONE_REACHABLE: A* reaches no candidate",
         Ok(proto::NoTargetReason::RobotBlocked) => "ROBOT_BLOCKED: the robot's cell is blocked",
+        Ok(proto::NoTargetReason::AllExcluded) => "ALL_EXCLUDED: every candidate lies in an excluded area",
         _ => "unspecified reason",
     }
 }

@@ -31,6 +31,7 @@ fn status(c: &proto::Candidate) -> &'static str {
         proto::CandidateStatus::Evaluated => "evaluated",
         proto::CandidateStatus::Unreachable => "unreachable",
         proto::CandidateStatus::Pruned => "pruned",
+        proto::CandidateStatus::Excluded => "excluded",
         proto::CandidateStatus::Unspecified => "-",
     }
 }
@@ -40,6 +41,7 @@ fn reason(r: i32) -> &'static str {
         Ok(proto::NoTargetReason::NoCandidates) => "no candidates (no lighthouse, and no keyframe passes the range, view score and graph distance tests)",
         Ok(proto::NoTargetReason::NoneReachable) => "no candidate is reachable on the map",
         Ok(proto::NoTargetReason::RobotBlocked) => "the robot's cell is blocked or outside the map",
+        Ok(proto::NoTargetReason::AllExcluded) => "every candidate lies in an excluded area",
         _ => "unspecified",
     }
 }
@@ -75,9 +77,13 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
         }
     }
     let count = |s: proto::CandidateStatus| r.candidates.iter().filter(|c| c.status() == s).count();
+    let excluded = match count(proto::CandidateStatus::Excluded) {
+        0 => String::new(),
+        n => format!(", {n} excluded"),
+    };
     let _ = writeln!(
         out,
-        "\ncandidates: {} ({} evaluated, {} pruned, {} unreachable)",
+        "\ncandidates: {} ({} evaluated, {} pruned, {} unreachable{excluded})",
         r.candidates.len(),
         count(proto::CandidateStatus::Evaluated),
         count(proto::CandidateStatus::Pruned),

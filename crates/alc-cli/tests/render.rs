@@ -154,7 +154,7 @@ fn status_class(c: &proto::Candidate) -> &'static str {
         proto::CandidateStatus::Evaluated => "evaluated",
         proto::CandidateStatus::Pruned => "pruned",
         proto::CandidateStatus::Unreachable => "unreachable",
-        proto::CandidateStatus::Unspecified => "unspecified",
+        proto::CandidateStatus::Excluded | proto::CandidateStatus::Unspecified => "unspecified",
     }
 }
 

@@ -43,7 +43,7 @@ pub use candidates::{Candidate, CandidateSource, Lighthouse};
 pub use graph::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
 pub use grid::{OccupancyGrid, Traversability};
 pub use params::PlannerParams;
-pub use planner::{Decision, NoTargetReason, PlanningProblem, compute_target, should_trigger};
+pub use planner::{Decision, ExcludedArea, NoTargetReason, PlanningProblem, compute_target, should_trigger};
 pub use selection::{CandidateOutcome, SelectionStrategy};
 pub use trigger::{ThresholdSchedule, ThresholdShape};
 

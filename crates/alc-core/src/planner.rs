@@ -45,6 +45,26 @@ pub struct PlanningProblem {
     pub lighthouses: Vec<Lighthouse>,
     /// Planner parameters.
     pub params: PlannerParams,
+    /// Areas no target may lie in (the request's `excluded`): candidates
+    /// there get [`CandidateOutcome::Excluded`]. Usually empty.
+    pub excluded: Vec<ExcludedArea>,
+}
+
+/// A disc of the grid plane where no candidate may be the target, for
+/// instance around a target the robot went to and closed no loop at.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExcludedArea {
+    /// Centre, map frame, metres.
+    pub center: Point2,
+    /// Radius, metres (>= 0).
+    pub radius: f64,
+}
+
+impl ExcludedArea {
+    /// Whether `p` lies in the disc (distance <= radius).
+    pub fn contains(&self, p: Point2) -> bool {
+        (p - self.center).norm() <= self.radius
+    }
 }
 
 /// Why no target was chosen.
@@ -56,7 +76,8 @@ pub enum NoTargetReason {
     NoneReachable,
     /// The robot stands on no free cell (and none is within the snap
     /// radius), so no search can start.
-    RobotBlocked,
+    RobotBlocked,    /// There are candidates, but every one lies in an excluded area.
+    AllExcluded,
 }
 
 /// A candidate's evaluation at its map distance.
@@ -271,8 +292,64 @@ pub fn compute_target_with(
     plan(problem, started, &graph_distance, set, metric, model, &Cancel::new())
 }
 
-/// Alg. 3 lines 2-3 on the candidates of line 1.
+/// Alg. 3 lines 2-3 on the candidates of line 1 outside the request's
+/// excluded areas; the excluded ones are reported in their places with
+/// [`CandidateOutcome::Excluded`] and their bound. The test costs
+/// `O(N_τ · |excluded|)`.
 fn plan(
+    problem: &PlanningProblem,
+    started: Instant,
+    graph_distance: &[f64],
+    mut set: CandidateSet,
+    metric: &dyn UncertaintyMetric,
+    model: &dyn LoopClosureModel,
+    cancel: &Cancel,
+) -> Decision {
+    if problem.excluded.is_empty() {
+        return plan_candidates(problem, started, graph_distance, set, metric, model, cancel);
+    }
+    let all = std::mem::take(&mut set.candidates);
+    let mut excluded = Vec::new();
+    let mut is_excluded = Vec::with_capacity(all.len());
+    for c in all {
+        let out = problem.excluded.iter().any(|a| a.contains(c.position));
+        is_excluded.push(out);
+        if out { excluded.push(c) } else { set.candidates.push(c) }
+    }
+    let kept = set.candidates.len();
+    let mut decision = plan_candidates(problem, started, graph_distance, set, metric, model, cancel);
+    if excluded.is_empty() || decision.candidates.len() != kept {
+        // Nothing excluded, or a cancelled call (its caller discards it).
+        return decision;
+    }
+    let scorer = Scorer { metric, model, travel_cost_weight: problem.params.travel_cost_weight };
+    let mut kept_reports = std::mem::take(&mut decision.candidates).into_iter();
+    let mut excluded = excluded.into_iter();
+    let mut index_of_kept = Vec::with_capacity(kept);
+    decision.candidates = is_excluded
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &out)| {
+            if out {
+                let candidate = excluded.next()?;
+                Some(CandidateReport { upper_bound: scorer.upper_bound(&candidate), candidate, outcome: CandidateOutcome::Excluded })
+            } else {
+                index_of_kept.push(i);
+                kept_reports.next()
+            }
+        })
+        .collect();
+    decision.statistics.candidate_count = decision.candidates.len();
+    decision.target = match decision.target {
+        Ok(k) => Ok(index_of_kept[k]),
+        Err(NoTargetReason::NoCandidates) => Err(NoTargetReason::AllExcluded),
+        Err(reason) => Err(reason),
+    };
+    decision
+}
+
+/// Alg. 3 lines 2-3 on `set`.
+fn plan_candidates(
     problem: &PlanningProblem,
     started: Instant,
     graph_distance: &[f64],

@@ -35,7 +35,10 @@ pub enum CandidateOutcome<T> {
     Unreachable,
     /// Branch and bound skipped it (`R_ub < R(τ*)`), or the sweep stopped
     /// before reaching it (its bound at the sweep radius `< R(τ*)`).
-    Pruned,
+    Pruned,    /// It lies in an area the request excludes
+    /// ([`crate::planner::ExcludedArea`]): not evaluated, never chosen.
+    /// Selection itself never gives this outcome.
+    Excluded,
 }
 
 /// One evaluation: the reward, a summary kept for every candidate, and a

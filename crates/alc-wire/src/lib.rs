@@ -45,6 +45,9 @@ pub mod limits {
 
     /// Largest map resolution, metres per cell.
     pub const MAX_RESOLUTION: f64 = 100.0;
+
+    /// Most `excluded` areas one request may carry.
+    pub const MAX_EXCLUDED_AREAS: usize = 1024;
 }
 
 /// How the server says why it refused a call, beyond the status code: a
@@ -92,6 +95,7 @@ impl ComputeTargetRequest {
             graph_update: self.graph_update.clone(),
             graph_only: self.graph_only,
             map_update: self.map_update.clone(),
+            excluded: self.excluded.clone(),
         }
     }
 }
