@@ -173,3 +173,25 @@ async fn grpcurl_reads_the_bad_request_detail_of_an_invalid_argument() {
     assert!(stderr.contains("parameters.travel_cost_weight") && !stderr.contains("not recognized"), "{stderr}");
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn grpcurl_excludes_a_target_and_gets_the_next_best() {
+    let (server, addr) = start().await;
+    let call = |request: String| {
+        let addr = addr.clone();
+        async move { ok(&grpcurl(args(&["-d", "@", &addr, "alc.v1.ActiveLoopClosure/ComputeTarget"]), Some(Input::Text(request))).await) }
+    };
+    let mut request = json(&std::fs::read_to_string(Path::new(ROOT).join("examples/requests/compute_target.json")).unwrap());
+    let first = json(&call(request.to_string()).await);
+    let at = &first["target"]["representativePose"];
+    let (x, y) = (at["x"].as_f64().unwrap_or(0.0), at["y"].as_f64().unwrap_or(0.0));
+    // The JSON a grpcurl user writes: a 1 m disc around the first target.
+    request["excluded"] = serde_json::json!([{"center": {"x": x, "y": y}, "radius": 1.0}]);
+    let second = json(&call(request.to_string()).await);
+    let index = first["target"]["index"].as_u64().unwrap_or(0) as usize;
+    assert_eq!(second["candidates"][index]["status"], "CANDIDATE_STATUS_EXCLUDED", "{second}");
+    let next = &second["target"]["representativePose"];
+    let d = (next["x"].as_f64().unwrap_or(0.0) - x).hypot(next["y"].as_f64().unwrap_or(0.0) - y);
+    assert!(d > 1.0, "the next target is {d} m from the excluded one: {second}");
+    server.stop().await;
+}

@@ -725,7 +725,8 @@ pub struct Simulation<'a> {
     alc_target: Option<(Point2, usize)>,
     /// Where targets were visited without closing a loop (drift put the
     /// robot out of sight of the place): targets within
-    /// `closure_range` of one are not tried again until some loop closes.
+    /// `closure_range` of one are not tried again until some loop closes,
+    /// and the service is asked to propose none there (`excluded`).
     failed_targets: Vec<Point2>,
     distance: f64,
     /// Simulated time spent going back (driving to active loop closure
@@ -1613,6 +1614,15 @@ impl<'a> Simulation<'a> {
             // visit that closed nothing must not leave the threshold at its
             // floor, or the robot would go back to the same place again.
             seconds_since_last_loop_closure: self.time - self.last_closure_time.max(self.last_alc_done),
+            // The targets visited since the last loop closure that closed
+            // nothing, each with the range a loop closure needs: the
+            // service proposes the best target elsewhere instead of the
+            // same place again (the most recent, within the protocol's
+            // limit).
+            excluded: self.failed_targets[self.failed_targets.len().saturating_sub(proto::limits::MAX_EXCLUDED_AREAS)..]
+                .iter()
+                .map(|f| proto::ExcludedArea { center: Some(proto::Point2D { x: f.x, y: f.y }), radius: self.config.closure_range })
+                .collect(),
             ..Default::default()
         }
     }
@@ -2055,6 +2065,27 @@ mod tests {
             sim.maybe_go_back(&mut planner).unwrap();
             assert_eq!(planner.0, calls, "{threshold:?} at {since} m");
         }
+    }
+
+    #[test]
+    fn targets_that_closed_nothing_are_excluded_in_the_next_request() {
+        let (world, config) = room(&[]);
+        let mut sim = exploring(&world, &config, Strategy::AlcV2NeighborDOpt, 20.0);
+        assert!(sim.trigger_request().excluded.is_empty());
+        // The end of a turn at a target that closed no loop.
+        sim.alc_target = Some((Point2::new(3.0, 4.0), sim.loop_closures()));
+        sim.mode = Mode::Rotate { remaining: 0.0, lighthouse: None };
+        sim.arrived();
+        let excluded = sim.trigger_request().excluded;
+        assert_eq!(excluded.len(), 1);
+        assert_eq!(excluded[0].center, Some(proto::Point2D { x: 3.0, y: 4.0 }));
+        assert_eq!(excluded[0].radius, config.closure_range);
+        // Within the protocol's limit: the most recent ones.
+        let limit = proto::limits::MAX_EXCLUDED_AREAS;
+        sim.failed_targets.extend((0..limit + 5).map(|k| Point2::new(k as f64, 0.0)));
+        let excluded = sim.trigger_request().excluded;
+        assert_eq!(excluded.len(), limit);
+        assert_eq!(excluded.last().and_then(|a| a.center), Some(proto::Point2D { x: (limit + 4) as f64, y: 0.0 }));
     }
 
     /// Always triggers, at a target `distance` m away with reduction `du`.
