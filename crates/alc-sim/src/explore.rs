@@ -213,6 +213,16 @@ impl SimConfig {
         self.horizon_at(self.overdue_acceptance)
     }
 
+    /// The service's `loop_closure_length_scale` `c_l` (Sec. V-B: `P_LC`
+    /// falls as `exp(−l_-²/c_l²)` with the odometry `l_-` between the robot
+    /// and a keyframe) that matches the robot's own drift and loop-closure
+    /// model: the odometry after which its loop closures are accepted with
+    /// mean probability `1/e`, where `exp(−l_-²/c_l²)` is `1/e` too. With
+    /// the defaults: 18.05 m (the service's default is 30 m).
+    pub fn service_length_scale(&self) -> f64 {
+        self.horizon_at((-1.0f64).exp())
+    }
+
     /// The odometry length, m, after which a loop closure with where the
     /// robot was is accepted with mean probability `level` or less (see
     /// [`SimConfig::drift_horizon`]).
@@ -1607,7 +1617,17 @@ impl<'a> Simulation<'a> {
                 .enumerate()
                 .map(|(i, m)| proto::Lighthouse { id: i as u64, keyframe_ids: m.iter().map(|&k| k as u64).collect() })
                 .collect(),
-            parameters: Some(proto::PlannerParameters { metric: metric as i32, trigger_schedule, closure_noise, ..Default::default() }),
+            parameters: Some(proto::PlannerParameters {
+                metric: metric as i32,
+                trigger_schedule,
+                closure_noise,
+                // Under the rule the robot also tells the service how its
+                // loop closures fall off with drift (`P_LC`'s `c_l`, and
+                // `c_v`, the same model).
+                loop_closure_length_scale: (threshold == Threshold::Rule).then(|| self.config.service_length_scale()),
+                view_score_gain: (threshold == Threshold::Rule).then_some(self.config.closure_view_gain),
+                ..Default::default()
+            }),
             // The threshold falls with the time since the last active loop
             // closure (Sec. VI-A): since the robot last went back, or since
             // the SLAM last closed a loop on its own, whichever is later. A
@@ -1756,6 +1776,15 @@ mod tests {
         // At an acceptance level of 1/2 the horizon is 14.03 m.
         let half = SimConfig { rule_acceptance: 0.5, ..SimConfig::default() };
         assert!((half.drift_horizon() - 14.0278).abs() < 1e-3);
+        // The length scale it sends for P_LC: at 18.0468 m the variances
+        // are 0.0004·18.0468 = 0.0072187 along and 0.0072187 +
+        // 0.0016·18.0468³/3 = 0.0072187 + 0.0016·5877.608/3 = 3.1419430
+        // across, and 1/√((1 + 0.0144374)(1 + 6.2838859)) = 1/√7.3890466 =
+        // 0.367880 = 1/e.
+        let scale = config.service_length_scale();
+        assert!((scale - 18.0468).abs() < 1e-3, "c_l = {scale}");
+        let c = config.drift_covariance(18.0468);
+        assert!((c[(0, 0)] - 0.0072187).abs() < 1e-7 && (c[(1, 1)] - 3.1419430).abs() < 1e-6, "{c}");
         // The closure noise the robot sends is its own.
         let noise = config.closure_noise();
         assert_eq!(noise.translation_variance, Some(0.03f64.powi(2)));
@@ -2086,6 +2115,19 @@ mod tests {
         let excluded = sim.trigger_request().excluded;
         assert_eq!(excluded.len(), limit);
         assert_eq!(excluded.last().and_then(|a| a.center), Some(proto::Point2D { x: (limit + 4) as f64, y: 0.0 }));
+    }
+
+    #[test]
+    fn under_the_rule_the_robot_sends_its_own_loop_closure_model() {
+        let (world, config) = room(&[]);
+        let sim = exploring(&world, &config, Strategy::AlcV2Distance, 20.0);
+        let p = sim.trigger_request().parameters.unwrap();
+        assert_eq!(p.loop_closure_length_scale, Some(config.service_length_scale()));
+        assert_eq!(p.view_score_gain, Some(config.closure_view_gain));
+        let service = SimConfig { threshold_distance: Threshold::Service, ..config.clone() };
+        let sim = exploring(&world, &service, Strategy::AlcV2Distance, 20.0);
+        let p = sim.trigger_request().parameters.unwrap();
+        assert_eq!((p.loop_closure_length_scale, p.view_score_gain), (None, None));
     }
 
     /// Always triggers, at a target `distance` m away with reduction `du`.
