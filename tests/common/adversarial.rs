@@ -163,6 +163,24 @@ pub fn lighthouse_heavy(s: f64) -> proto::ComputeTargetRequest {
     request(graph, free_map(12.0, 12.0), lh, None, None)
 }
 
+/// Excluded everywhere: [`lighthouse_heavy`] with the protocol's most
+/// excluded areas (1,024): 0.25 m discs on a 32 × 32 grid over the
+/// lawnmower's 10 m square, so every candidate is tested against every
+/// area and about a third of them are excluded.
+pub fn excluded_everywhere(s: f64) -> proto::ComputeTargetRequest {
+    let mut r = lighthouse_heavy(s);
+    let n = proto::limits::MAX_EXCLUDED_AREAS;
+    let side = (n as f64).sqrt() as usize;
+    r.excluded = (0..n)
+        .map(|k| {
+            let (i, j) = ((k % side) as f64, (k / side) as f64);
+            let at = |v: f64| 1.0 + 10.0 * (v + 0.5) / side as f64;
+            proto::ExcludedArea { center: Some(proto::Point2D { x: at(i), y: at(j) }), radius: 0.25 }
+        })
+        .collect();
+    r
+}
+
 /// Lighthouse over the limit: [`lighthouse_heavy`] whose last lighthouse
 /// names `max_lighthouse_keyframes + 1` ids (1,001 with the defaults).
 pub fn lighthouse_over_limit(s: f64) -> proto::ComputeTargetRequest {
@@ -389,6 +407,7 @@ pub fn shapes() -> Vec<Shape> {
         shape("patrol corridor", patrol_corridor, BUILD, no_args),
         shape("lighthouse-heavy", lighthouse_heavy, BUILD, no_args),
         shape("lighthouse over limit", lighthouse_over_limit, REFUSED, no_args),
+        shape("excluded everywhere", excluded_everywhere, BUILD, no_args),
         shape("all-wall snapping", all_wall_snapping, &[Code::Ok], no_args),
         shape("all-wall, free robot", all_wall_snapping_to_robot, SEARCH, no_args),
         shape("maze exhaustive", maze_exhaustive, SEARCH, no_args),
