@@ -164,9 +164,10 @@ pub fn lighthouse_heavy(s: f64) -> proto::ComputeTargetRequest {
 }
 
 /// Excluded everywhere: [`lighthouse_heavy`] with the protocol's most
-/// excluded areas (1,024): 0.25 m discs on a 32 × 32 grid over the
-/// lawnmower's 10 m square, so every candidate is tested against every
-/// area and about a third of them are excluded.
+/// excluded areas (1,024), 0.1 m discs on a 32 × 32 grid beside the
+/// lawnmower's 10 m square (x from 20 m): no candidate lies in one, so
+/// every candidate is tested against every area (the check's worst case)
+/// and the search runs as for lighthouse-heavy.
 pub fn excluded_everywhere(s: f64) -> proto::ComputeTargetRequest {
     let mut r = lighthouse_heavy(s);
     let n = proto::limits::MAX_EXCLUDED_AREAS;
@@ -174,8 +175,8 @@ pub fn excluded_everywhere(s: f64) -> proto::ComputeTargetRequest {
     r.excluded = (0..n)
         .map(|k| {
             let (i, j) = ((k % side) as f64, (k / side) as f64);
-            let at = |v: f64| 1.0 + 10.0 * (v + 0.5) / side as f64;
-            proto::ExcludedArea { center: Some(proto::Point2D { x: at(i), y: at(j) }), radius: 0.25 }
+            let at = |v: f64| 10.0 * (v + 0.5) / side as f64;
+            proto::ExcludedArea { center: Some(proto::Point2D { x: 20.0 + at(i), y: 1.0 + at(j) }), radius: 0.1 }
         })
         .collect();
     r
