@@ -76,7 +76,8 @@ pub enum NoTargetReason {
     NoneReachable,
     /// The robot stands on no free cell (and none is within the snap
     /// radius), so no search can start.
-    RobotBlocked,    /// There are candidates, but every one lies in an excluded area.
+    RobotBlocked,
+    /// There are candidates, but every one lies in an excluded area.
     AllExcluded,
 }
 

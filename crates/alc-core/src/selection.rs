@@ -35,7 +35,8 @@ pub enum CandidateOutcome<T> {
     Unreachable,
     /// Branch and bound skipped it (`R_ub < R(τ*)`), or the sweep stopped
     /// before reaching it (its bound at the sweep radius `< R(τ*)`).
-    Pruned,    /// It lies in an area the request excludes
+    Pruned,
+    /// It lies in an area the request excludes
     /// ([`crate::planner::ExcludedArea`]): not evaluated, never chosen.
     /// Selection itself never gives this outcome.
     Excluded,
