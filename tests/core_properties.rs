@@ -61,6 +61,7 @@ use alc_core::grid::TraversableGrid;
 use alc_core::map_distance::MapDistance;
 use alc_core::reward::Score;
 use alc_core::selection::{Evaluation, select};
+use alc_core::params::MarginalPolicy;
 use alc_core::uncertainty::{DOptScale, MetricKind, NeighborDOptimality};
 use alc_core::*;
 use nalgebra::{
@@ -819,6 +820,25 @@ fn score_bits(s: &Score) -> [u64; 4] {
     [s.travel.to_bits(), s.probability.to_bits(), s.reduction.to_bits(), s.reward.to_bits()]
 }
 
+/// `R_ub` of one candidate against the exhaustive search's (which recovers
+/// every exact marginal): bit-identical where the strategy knew the exact
+/// bound too — always for the distance metric, and for every candidate it
+/// evaluated — and otherwise (Neighbor D-optimality's lazy marginals: a
+/// path bound) at least as large, to rounding.
+fn check_reported_bound(p: &PlanningProblem, i: usize, a: &CandidateReport, e: &CandidateReport) -> Result<(), TestCaseError> {
+    let lazy = p.params.metric == MetricKind::NeighborDOptimality && p.params.marginals == MarginalPolicy::Lazy;
+    if !lazy || matches!(a.outcome, CandidateOutcome::Evaluated(_)) {
+        prop_assert_eq!(score_bits(&a.upper_bound), score_bits(&e.upper_bound), "candidate {}", i);
+    } else {
+        let (x, y) = (&a.upper_bound, &e.upper_bound);
+        prop_assert_eq!(x.travel.to_bits(), y.travel.to_bits(), "candidate {}: travel {:?} vs {:?}", i, x, y);
+        prop_assert_eq!(x.probability.to_bits(), y.probability.to_bits(), "candidate {}: P_LC {:?} vs {:?}", i, x, y);
+        prop_assert!(x.reduction >= y.reduction * (1.0 - 1e-9), "candidate {}: path-bound ΔU {} below the exact {}", i, x.reduction, y.reduction);
+        prop_assert!(x.reward >= y.reward - 1e-9 * y.reward.abs().max(1.0), "candidate {}: path-bound R_ub {} below the exact {}", i, x.reward, y.reward);
+    }
+    Ok(())
+}
+
 fn evaluated_bits(e: &Evaluated) -> ([u64; 4], u64) {
     (score_bits(&e.score), e.map_distance.to_bits())
 }
@@ -878,15 +898,15 @@ fn reference_neighbor_log_reduction(sigma: &DMatrix<f64>, noise: &[f64]) -> (f64
 /// graph for the full-graph determinant ratio
 /// `log det(Λ + ΔΛ) − log det Λ`, which equals `log ΔU` exactly (matrix
 /// determinant lemma, as `uncertainty.rs` documents).
-struct NeighborReference {
-    metric: NeighborDOptimality,
+struct NeighborReference<'g> {
+    metric: NeighborDOptimality<'g>,
     lin: Linearization,
     log_det: f64,
     noise: ClosureNoise,
 }
 
-impl NeighborReference {
-    fn new(p: &PlanningProblem, reference: &Reference, d: &Decision) -> Result<Self, TestCaseError> {
+impl<'g> NeighborReference<'g> {
+    fn new(p: &'g PlanningProblem, reference: &Reference, d: &Decision) -> Result<Self, TestCaseError> {
         let in_component: Vec<bool> = reference.graph_distance.iter().map(|l| l.is_finite()).collect();
         let reps: Vec<usize> = d.candidates.iter().map(|c| c.candidate.representative).collect();
         let noise = p.params.closure_noise;
@@ -991,9 +1011,9 @@ fn check_strategies_agree(s: &Scenario) -> Result<(), TestCaseError> {
 
     prop_assert_eq!(bnb.target, exh.target, "different targets");
     prop_assert_eq!(bnb.candidates.len(), exh.candidates.len());
-    for (b, e) in bnb.candidates.iter().zip(&exh.candidates) {
+    for (i, (b, e)) in bnb.candidates.iter().zip(&exh.candidates).enumerate() {
         prop_assert_eq!(&b.candidate, &e.candidate);
-        prop_assert_eq!(score_bits(&b.upper_bound), score_bits(&e.upper_bound));
+        check_reported_bound(&problem, i, b, e)?;
     }
     prop_assert_eq!(&bnb.path, &exh.path);
     prop_assert_eq!(&bnb.disconnected_keyframes, &exh.disconnected_keyframes);
@@ -1062,7 +1082,7 @@ fn check_sweep_agrees(s: &Scenario) -> Result<(), TestCaseError> {
 }
 
 fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Result<(), TestCaseError> {
-    let (_, sweep) = run(s, strategy)?;
+    let (problem, sweep) = run(s, strategy)?;
     let (_, exh) = run(s, SelectionStrategy::Exhaustive)?;
     prop_assert_eq!(sweep.target, exh.target, "different targets");
     match (sweep.target(), exh.target()) {
@@ -1082,7 +1102,7 @@ fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Re
     let best = exh.target.ok().and_then(|i| evaluated(&exh.candidates[i]).map(|e| (i, e.score.reward)));
     for (i, (a, e)) in sweep.candidates.iter().zip(&exh.candidates).enumerate() {
         prop_assert_eq!(&a.candidate, &e.candidate);
-        prop_assert_eq!(score_bits(&a.upper_bound), score_bits(&e.upper_bound));
+        check_reported_bound(&problem, i, a, e)?;
         match &a.outcome {
             CandidateOutcome::Evaluated(ae) => {
                 let ee = evaluated(e);
@@ -1116,7 +1136,13 @@ fn check_agrees_with_exhaustive(s: &Scenario, strategy: SelectionStrategy) -> Re
 /// Property 2: every evaluated candidate obeys the bound and the ranges, and
 /// its numbers are those of Eq. 9 / Eq. 10 at the reference map distance.
 fn check_candidate_scores(s: &Scenario) -> Result<(), TestCaseError> {
-    let (problem, exh) = run(s, SelectionStrategy::Exhaustive)?;
+    // Every marginal up front: every candidate's R_ub is then the exact one
+    // the paper's equations give (lazily, a candidate that no search needed
+    // keeps its path bound, checked in `check_reported_bound`).
+    let mut problem = build_scenario(s, SelectionStrategy::Exhaustive);
+    problem.params.marginals = MarginalPolicy::All;
+    let exh = compute_target(&problem)
+        .map_err(|e| TestCaseError::fail(format!("compute_target failed ({:?}): {e} ({e:?})", problem.params.metric)))?;
     let reference = reference(&problem);
     prop_assert_eq!(exh.candidates.len(), reference.candidates.len());
 
@@ -1572,6 +1598,107 @@ proptest! {
 // The same properties with Neighbor D-optimality (Eqs. 5-6) as `ΔU`: random
 // positive-definite information on every edge (3×3 planar, 6×6 over g2o's
 // `(x, y, z, qx, qy, qz)` for the SE(3) walks), measurements sometimes off
+/// Property: Neighbor D-optimality's lazy marginals choose what recovering
+/// every marginal up front chooses, bit for bit, with every strategy; and
+/// they never recover more marginals than there are candidates.
+fn check_lazy_marginals_agree(s: &Scenario) -> Result<(), TestCaseError> {
+    for strategy in [
+        SelectionStrategy::BranchAndBound,
+        SelectionStrategy::IncrementalBranchAndBound,
+        SelectionStrategy::DijkstraSweep,
+        SelectionStrategy::Exhaustive,
+    ] {
+        let mut p = build_scenario(s, strategy);
+        let fail = |e: &dyn std::fmt::Display| TestCaseError::fail(format!("{strategy:?}: {e}"));
+        p.params.marginals = MarginalPolicy::All;
+        let all = compute_target(&p).map_err(|e| fail(&e))?;
+        p.params.marginals = MarginalPolicy::Lazy;
+        let lazy = compute_target(&p).map_err(|e| fail(&e))?;
+        prop_assert_eq!(lazy.target, all.target, "{:?}: different targets", strategy);
+        prop_assert_eq!(lazy.candidates.len(), all.candidates.len());
+        match (lazy.target(), all.target()) {
+            (Some((_, a)), Some((_, b))) => prop_assert_eq!(evaluated_bits(a), evaluated_bits(b), "{:?}", strategy),
+            (None, None) => {}
+            _ => prop_assert!(false, "{:?}: one policy has an evaluated target, the other not", strategy),
+        }
+        // The shared search tree of incremental branch and bound and the
+        // sweep may settle equally short paths differently when other
+        // candidates were probed; their lengths and ends are the same.
+        let polyline = |p: &[Point2]| p.windows(2).map(|w| (w[1] - w[0]).norm()).sum::<f64>();
+        prop_assert!(
+            lazy.path == all.path || (polyline(&lazy.path) - polyline(&all.path)).abs() <= 1e-9 * polyline(&all.path).max(1.0),
+            "{:?}: paths {:?} vs {:?}", strategy, lazy.path, all.path
+        );
+        prop_assert_eq!(lazy.path.first(), all.path.first());
+        prop_assert_eq!(lazy.path.last(), all.path.last());
+        let n = lazy.candidates.len() as u64;
+        prop_assert_eq!(all.statistics.exact_marginals, n, "{:?}: every marginal up front", strategy);
+        prop_assert!(lazy.statistics.exact_marginals <= n);
+        if strategy == SelectionStrategy::Exhaustive && p.grid.is_some() && lazy.target != Err(NoTargetReason::RobotBlocked) {
+            prop_assert_eq!(lazy.statistics.exact_marginals, n, "exhaustive search needs every marginal");
+        }
+        for (i, (a, b)) in lazy.candidates.iter().zip(&all.candidates).enumerate() {
+            if let (CandidateOutcome::Evaluated(x), Some(y)) = (&a.outcome, evaluated(b)) {
+                prop_assert_eq!(evaluated_bits(x), evaluated_bits(y), "{:?}: candidate {}", strategy, i);
+            }
+            check_reported_bound(&p, i, a, b)?;
+        }
+    }
+    Ok(())
+}
+
+/// Property: the path covariance bounds the exact relative marginal in the
+/// Loewner order (`P_v − Σ_-` positive semidefinite) for every keyframe of
+/// the robot's component, in 2D and 3D, with random information,
+/// measurements off the estimate, priors with and without information, and
+/// loop closures; and so the metric's `log ΔU` bound is at least the exact
+/// `log ΔU`, at zero travel and beyond.
+fn check_path_bound(s: &Scenario) -> Result<(), TestCaseError> {
+    use alc_core::covariance::relative_covariances;
+    use alc_core::path_bound::path_covariances;
+    let p = build_scenario(s, SelectionStrategy::BranchAndBound);
+    let dist = reference_graph_distances(&p.graph);
+    let in_component: Vec<bool> = dist.iter().map(|d| d.is_finite()).collect();
+    let fail = |what: &str, e: &dyn std::fmt::Debug| TestCaseError::fail(format!("{what}: {e:?}"));
+    let lin = Linearization::new(&p.graph, &in_component).map_err(|e| fail("linearization", &e))?;
+    let factor = lin.factor().map_err(|e| fail("factor", &e))?;
+    let paths = path_covariances(&p.graph, &lin, &in_component, &Cancel::new()).expect("not cancelled");
+    let members: Vec<usize> = (0..in_component.len()).filter(|&v| in_component[v]).collect();
+    let exact = relative_covariances(&p.graph, &lin, &factor, &members);
+    // Rounding is relative to the graph's covariances, not to one that
+    // vanishes (the robot's own, Σ_- = 0 up to rounding).
+    let scale = exact.iter().map(|s| s.abs().max()).fold(1e-300, f64::max);
+    for (&v, sigma) in members.iter().zip(&exact) {
+        let path = paths[v].as_ref();
+        prop_assert!(path.is_some(), "keyframe {} in the component has no path bound", v);
+        let bound = path.unwrap();
+        let gap = (bound - sigma) / scale;
+        let gap = (&gap + gap.transpose()) * 0.5;
+        let lowest = gap.symmetric_eigen().eigenvalues.min();
+        prop_assert!(lowest >= -1e-7, "keyframe {}: P_v − Σ_- has eigenvalue {} (relative)\nP_v = {}\nΣ_- = {}", v, lowest, bound, sigma);
+    }
+    let reps: Vec<usize> = members.clone();
+    let metric = NeighborDOptimality::new_lazy(&p.graph, &in_component, &reps, p.params.closure_noise, &Cancel::new(), None)
+        .map_err(|e| fail("lazy metric", &e))?;
+    let reference = NeighborDOptimality::new(&p.graph, &in_component, &reps, p.params.closure_noise);
+    // An exact ΔU beyond the double range is an error of the eager metric;
+    // the bound must then be unbounded too.
+    for &v in &reps {
+        for travel in [0.0, 3.0, 40.0] {
+            let bound = metric.bound_log_reduction(v, travel);
+            match &reference {
+                Ok(r) => {
+                    let exact = r.log_reduction(v, travel);
+                    prop_assert!(bound >= exact - 1e-9 * (1.0 + exact.abs()), "keyframe {} at {} m: log ΔU bound {} < exact {}", v, travel, bound, exact);
+                }
+                Err(_) => {}
+            }
+        }
+        prop_assert!(!metric.is_refined(v));
+    }
+    Ok(())
+}
+
 // the estimate, priors with and without information, random `Σ_{r,v}(l)`.
 // The covariance path is heavier, so fewer cases.
 proptest! {
@@ -1590,6 +1717,16 @@ proptest! {
     #[test]
     fn candidate_scores_are_bounded_with_neighbor_d_opt(s in neighbor_scenario_strategy()) {
         check_candidate_scores(&s)?;
+    }
+
+    #[test]
+    fn lazy_marginals_choose_what_every_marginal_chooses(s in neighbor_scenario_strategy()) {
+        check_lazy_marginals_agree(&s)?;
+    }
+
+    #[test]
+    fn the_path_covariance_bounds_the_exact_marginal(s in neighbor_scenario_strategy()) {
+        check_path_bound(&s)?;
     }
 }
 

@@ -142,6 +142,7 @@ fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::Compu
             compute_seconds: s.compute_seconds,
             search_seconds: s.search_seconds,
             cells_line_checked: s.cells_line_checked,
+            exact_marginals: s.exact_marginals,
         }),
         disconnected_keyframe_ids: d.disconnected_keyframes.iter().map(|&i| kfs[i].id).collect(),
         disconnected_lighthouse_ids: d.disconnected_lighthouses.clone(),

@@ -133,6 +133,14 @@ pub fn target(r: &proto::ComputeTargetResponse, all: bool) -> String {
             num(s.compute_seconds * 1e3, 2),
             num(s.search_seconds * 1e3, 2)
         );
+        if s.exact_marginals > 0 {
+            let _ = writeln!(
+                out,
+                "exact marginals: {} of {} candidates (the rest ruled out by their path bound)",
+                fmt_number::count(s.exact_marginals),
+                fmt_number::count(u64::from(s.candidate_count))
+            );
+        }
     }
     if !r.disconnected_keyframe_ids.is_empty() || !r.disconnected_lighthouse_ids.is_empty() {
         let _ = writeln!(

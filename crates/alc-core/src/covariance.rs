@@ -560,7 +560,7 @@ pub fn equilibrated_cholesky(m: &DMatrix<f64>) -> Option<(DMatrix<f64>, Vec<i32>
 /// information is more than ~1e300 times weaker than the graph's strongest
 /// in that direction; it then constrains nothing numerically, and a
 /// keyframe constrained only by it is reported singular.
-fn whitener(omega: &DMatrix<f64>, half_exponent: i32) -> DMatrix<f64> {
+pub(crate) fn whitener(omega: &DMatrix<f64>, half_exponent: i32) -> DMatrix<f64> {
     match equilibrated_cholesky(omega) {
         Some((l, e)) => {
             let mut w = l.transpose();
@@ -952,50 +952,86 @@ pub fn relative_covariances_scaled_cancellable(
     targets: &[usize],
     cancel: &Cancel,
 ) -> Option<Vec<DMatrix<f64>>> {
-    let d = lin.dim;
-    let n = lin.blocks * d;
-    let kfs = graph.keyframes();
-    let r = graph.robot();
-    let tree = factor.elimination_tree();
-    let mut ws = ForwardWorkspace::new(n);
-    let columns = |b: usize| -> Vec<usize> { (0..d).map(|k| b * d + k).collect() };
-    let zero = DMatrix::<f64>::zeros(d, d);
-    // Y_r, scattered densely over the (permuted) rows for the Σ_vr dots.
-    let robot = lin.variable[r].map(|b| factor.forward_columns(&tree, &columns(b), &mut ws));
-    let sigma_rr = robot.as_ref().map_or_else(|| zero.clone(), |y| y.gram());
-    let mut robot_dense = vec![0.0; if robot.is_some() { n * d } else { 0 }];
-    if let Some(y) = &robot {
-        for (i, &row) in y.rows.iter().enumerate() {
-            for k in 0..d {
-                robot_dense[row * d + k] = y.values[k * y.rows.len() + i];
-            }
-        }
-    }
+    let mut solver = RelativeSolver::new(graph, lin, factor);
     targets
         .iter()
-        .map(|&v| {
-            if cancel.is_cancelled() {
-                return None;
-            }
-            let (sigma_vv, sigma_vr) = match lin.variable[v] {
-                Some(b) => {
-                    let y = factor.forward_columns(&tree, &columns(b), &mut ws);
-                    let vr = if robot.is_some() {
-                        let len = y.rows.len();
-                        DMatrix::from_fn(d, d, |a, c| {
-                            y.rows.iter().enumerate().map(|(i, &row)| y.values[a * len + i] * robot_dense[row * d + c]).sum()
-                        })
-                    } else {
-                        zero.clone()
-                    };
-                    (y.gram(), vr)
-                }
-                None => (zero.clone(), zero.clone()),
-            };
-            let j = relative_jacobian(&kfs[r].pose, &kfs[v].pose);
-            Some(relative_from_blocks(&j, &sigma_rr, &sigma_vr, &sigma_vv))
-        })
+        .map(|&v| (!cancel.is_cancelled()).then(|| solver.relative_scaled(graph, lin, factor, v)))
         .collect()
+}
+
+/// `2^-k Σ_-` between the robot and one keyframe at a time, from one
+/// factorization: what [`relative_covariances_scaled`] does for a list,
+/// for callers that learn which keyframes they need one by one (the
+/// planner's lazy marginals).
+///
+/// Made once per factor: the elimination tree (O(n)), the robot's
+/// `Y_r = L⁻¹ P E_r` (one forward solve along its elimination-tree path)
+/// scattered densely (`n·d` doubles), and `Σ_rr = Y_rᵀ Y_r`. Then each
+/// keyframe `v` costs one forward solve restricted to its own path,
+/// `O(Σ_{s ∈ path(v)} (|s| + |pattern(s)|) · |s| · d)` for supernodes `s`,
+/// and `O(|path(v)| · d²)` for its `Σ_vr`, `Σ_vv` and `Σ_-`: never a column
+/// of `Λ⁻¹`, never the factor again.
+pub struct RelativeSolver {
+    tree: EliminationTree,
+    ws: ForwardWorkspace,
+    robot: bool,
+    robot_dense: Vec<f64>,
+    sigma_rr: DMatrix<f64>,
+}
+
+impl RelativeSolver {
+    /// The solver for `factor`, the factorization of `lin` (of `graph`).
+    pub fn new(graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky) -> Self {
+        let d = lin.dim;
+        let n = lin.blocks * d;
+        let tree = factor.elimination_tree();
+        let mut ws = ForwardWorkspace::new(n);
+        let columns: Vec<usize> = lin.variable[graph.robot()].map_or_else(Vec::new, |b| (0..d).map(|k| b * d + k).collect());
+        // Y_r, scattered densely over the (permuted) rows for the Σ_vr dots.
+        let robot = (!columns.is_empty()).then(|| factor.forward_columns(&tree, &columns, &mut ws));
+        let sigma_rr = robot.as_ref().map_or_else(|| DMatrix::zeros(d, d), |y| y.gram());
+        let mut robot_dense = vec![0.0; if robot.is_some() { n * d } else { 0 }];
+        if let Some(y) = &robot {
+            for (i, &row) in y.rows.iter().enumerate() {
+                for k in 0..d {
+                    robot_dense[row * d + k] = y.values[k * y.rows.len() + i];
+                }
+            }
+        }
+        Self { tree, ws, robot: robot.is_some(), robot_dense, sigma_rr }
+    }
+
+    /// Bytes it holds: the dense `Y_r` and the workspace.
+    pub fn bytes(&self) -> usize {
+        8 * self.robot_dense.len() + 8 * self.ws.position.len() + 16 * self.tree.parent.len()
+    }
+
+    /// `2^-k Σ_-` between the robot and keyframe `v` (in the robot's
+    /// component): `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv`.
+    pub fn relative_scaled(&mut self, graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky, v: usize) -> DMatrix<f64> {
+        let d = lin.dim;
+        let kfs = graph.keyframes();
+        let zero = DMatrix::<f64>::zeros(d, d);
+        let (sigma_vv, sigma_vr) = match lin.variable[v] {
+            Some(b) => {
+                let columns: Vec<usize> = (0..d).map(|k| b * d + k).collect();
+                let y = factor.forward_columns(&self.tree, &columns, &mut self.ws);
+                let vr = if self.robot {
+                    let len = y.rows.len();
+                    let dense = &self.robot_dense;
+                    DMatrix::from_fn(d, d, |a, c| {
+                        y.rows.iter().enumerate().map(|(i, &row)| y.values[a * len + i] * dense[row * d + c]).sum()
+                    })
+                } else {
+                    zero.clone()
+                };
+                (y.gram(), vr)
+            }
+            None => (zero.clone(), zero),
+        };
+        let j = relative_jacobian(&kfs[graph.robot()].pose, &kfs[v].pose);
+        relative_from_blocks(&j, &self.sigma_rr, &sigma_vr, &sigma_vv)
+    }
 }
 
 /// The elimination tree of a factor over its (super)nodes: a simplicial

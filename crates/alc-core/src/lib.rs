@@ -31,6 +31,7 @@ pub mod grid;
 pub mod map_distance;
 pub mod optimize;
 pub mod params;
+pub mod path_bound;
 pub mod planner;
 pub mod probability;
 pub mod reward;

@@ -478,6 +478,15 @@ impl<'a> MapDistance<'a> {
         Some(GridPath { length: self.length(start, cost, goal), cost, cells })
     }
 
+    /// The octile grid cost between two anchors' cells: a lower bound on
+    /// the cost of every grid path between them.
+    pub fn octile(&self, start: &Anchor, goal: &Anchor) -> u64 {
+        let w = self.free.width;
+        let dx = ((start.cell % w) as i64 - (goal.cell % w) as i64).unsigned_abs();
+        let dy = ((start.cell / w) as i64 - (goal.cell / w) as i64).unsigned_abs();
+        STEP_STRAIGHT * (dx.max(dy) - dx.min(dy)) + STEP_DIAGONAL * dx.min(dy)
+    }
+
     /// `l_M` in metres for a grid path of `cost` (in [`STEP_STRAIGHT`]
     /// units) between two anchors: start offset + cell-centre path + goal
     /// offset. Every strategy computes lengths here, so the same cost gives

@@ -44,6 +44,25 @@ pub struct PlannerParams {
     pub height_band: Option<(f64, f64)>,
     /// Noise model of a hypothetical loop closure (Neighbor D-optimality).
     pub closure_noise: ClosureNoise,
+    /// Which candidates get an exact marginal `Σ_-` (Neighbor
+    /// D-optimality). Not part of the protocol: the answer is the same
+    /// either way.
+    pub marginals: MarginalPolicy,
+}
+
+/// Which candidates Neighbor D-optimality recovers the exact `Σ_-` of.
+/// Both give the same target, `l_M`, `ΔU` and `R`, bit for bit.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MarginalPolicy {
+    /// Only the candidates whose path bound ([`crate::path_bound`]) cannot
+    /// refute them, as the search reaches them in bound order. The
+    /// default. `R_ub` is reported exact for those, and from the path
+    /// bound (larger) for the rest.
+    #[default]
+    Lazy,
+    /// Every candidate, before the search (the planner before the path
+    /// bound; the reference of tests and benches). `R_ub` is exact for all.
+    All,
 }
 
 impl PlannerParams {
@@ -144,6 +163,7 @@ impl Default for PlannerParams {
             max_height_difference: 1.0,
             height_band: None,
             closure_noise: ClosureNoise::default(),
+            marginals: MarginalPolicy::Lazy,
         }
     }
 }

@@ -10,7 +10,7 @@ use crate::covariance::CovarianceError;
 use crate::graph::PoseGraph;
 use crate::grid::{OccupancyGrid, TileCache, TraversableGrid, Traversability};
 use crate::map_distance::{Anchor, GridPath, MapDistance, Reach, STEP_STRAIGHT};
-use crate::params::PlannerParams;
+use crate::params::{MarginalPolicy, PlannerParams};
 use crate::probability::{LoopClosureModel, TanhExpModel};
 use crate::reward::{Score, Scorer};
 use crate::selection::{
@@ -118,6 +118,10 @@ pub struct Statistics {
     /// Cells walked by straight-path tests (incremental branch and bound),
     /// not counted in `cells_expanded`.
     pub cells_line_checked: u64,
+    /// Candidates whose exact marginal `Σ_-` was recovered (Neighbor
+    /// D-optimality; 0 for the distance metric). With
+    /// [`MarginalPolicy::Lazy`] only those the path bound could not refute.
+    pub exact_marginals: u64,
 }
 
 /// The answer of Alg. 3.
@@ -246,30 +250,30 @@ pub fn compute_target_prepared(
         return Err(PlanError::Cancelled);
     }
     let decision = match params.metric {
-        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel),
+        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, None, &model, cancel)?,
         MetricKind::NeighborDOptimality => {
             let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
             let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
             if reps.is_empty() {
-                plan(problem, started, &graph_distance, set, &DistanceMetric, &model, cancel)
+                plan(problem, started, &graph_distance, set, &DistanceMetric, None, &model, cancel)?
             } else {
-                let metric = NeighborDOptimality::new_cached(
-                    &problem.graph,
-                    &in_component,
-                    &reps,
-                    params.closure_noise,
-                    cancel,
-                    problem.factors.as_deref(),
-                )
-                        .map_err(|e| match e {
-                            CovarianceError::Cancelled => PlanError::Cancelled,
-                            e => PlanError::Covariance(e),
-                        })?
-                        .with_scale(params.d_optimality_scale);
+                let factors = problem.factors.as_deref();
+                let (graph, noise) = (&problem.graph, params.closure_noise);
+                let metric = match params.marginals {
+                    MarginalPolicy::All => NeighborDOptimality::new_cached(graph, &in_component, &reps, noise, cancel, factors),
+                    MarginalPolicy::Lazy => NeighborDOptimality::new_lazy(graph, &in_component, &reps, noise, cancel, factors),
+                }
+                .map_err(covariance_error)?
+                .with_scale(params.d_optimality_scale);
                 if cancel.is_cancelled() {
                     return Err(PlanError::Cancelled);
                 }
-                plan(problem, started, &graph_distance, set, &metric, &model, cancel)
+                let lazy = (params.marginals == MarginalPolicy::Lazy).then_some(&metric);
+                let mut decision = plan(problem, started, &graph_distance, set, &metric, lazy, &model, cancel)?;
+                if lazy.is_none() {
+                    decision.statistics.exact_marginals = decision.statistics.candidate_count as u64;
+                }
+                decision
             }
         }
     };
@@ -281,6 +285,13 @@ pub fn compute_target_prepared(
     Ok(decision)
 }
 
+fn covariance_error(e: CovarianceError) -> PlanError {
+    match e {
+        CovarianceError::Cancelled => PlanError::Cancelled,
+        e => PlanError::Covariance(e),
+    }
+}
+
 /// Alg. 3 with any uncertainty metric and probability model.
 pub fn compute_target_with(
     problem: &PlanningProblem,
@@ -290,24 +301,30 @@ pub fn compute_target_with(
     let started = Instant::now();
     let graph_distance = problem.graph.distances_from_robot();
     let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering_for(&problem.graph));
-    plan(problem, started, &graph_distance, set, metric, model, &Cancel::new())
+    match plan(problem, started, &graph_distance, set, metric, None, model, &Cancel::new()) {
+        Ok(d) => d,
+        // Only a lazy metric's refinement can fail, and there is none.
+        Err(e) => unreachable!("planning without refinement failed: {e}"),
+    }
 }
 
 /// Alg. 3 lines 2-3 on the candidates of line 1 outside the request's
 /// excluded areas; the excluded ones are reported in their places with
 /// [`CandidateOutcome::Excluded`] and their bound. The test costs
 /// `O(N_τ · |excluded|)`.
+#[allow(clippy::too_many_arguments)]
 fn plan(
     problem: &PlanningProblem,
     started: Instant,
     graph_distance: &[f64],
     mut set: CandidateSet,
     metric: &dyn UncertaintyMetric,
+    lazy: Option<&NeighborDOptimality>,
     model: &dyn LoopClosureModel,
     cancel: &Cancel,
-) -> Decision {
+) -> Result<Decision, PlanError> {
     if problem.excluded.is_empty() {
-        return plan_candidates(problem, started, graph_distance, set, metric, model, cancel);
+        return plan_candidates(problem, started, graph_distance, set, metric, lazy, model, cancel);
     }
     let all = std::mem::take(&mut set.candidates);
     let mut excluded = Vec::new();
@@ -318,11 +335,18 @@ fn plan(
         if out { excluded.push(c) } else { set.candidates.push(c) }
     }
     let kept = set.candidates.len();
-    let mut decision = plan_candidates(problem, started, graph_distance, set, metric, model, cancel);
+    let mut decision = plan_candidates(problem, started, graph_distance, set, metric, lazy, model, cancel)?;
     if excluded.is_empty() || decision.candidates.len() != kept {
         // Nothing excluded, or a cancelled call (its caller discards it).
-        return decision;
+        return Ok(decision);
     }
+    // An excluded candidate is never refined: with lazy marginals its R_ub
+    // is the path bound's.
+    let bound_metric = lazy.map(|m| m.bounding());
+    let metric: &dyn UncertaintyMetric = match &bound_metric {
+        Some(b) => b,
+        None => metric,
+    };
     let scorer = Scorer { metric, model, travel_cost_weight: problem.params.travel_cost_weight };
     let mut kept_reports = std::mem::take(&mut decision.candidates).into_iter();
     let mut excluded = excluded.into_iter();
@@ -346,34 +370,106 @@ fn plan(
         Err(NoTargetReason::NoCandidates) => Err(NoTargetReason::AllExcluded),
         Err(reason) => Err(reason),
     };
-    decision
+    Ok(decision)
 }
 
-/// Alg. 3 lines 2-3 on `set`.
+/// `R_ub` of every candidate (Alg. 3 line 2) in two levels when Neighbor
+/// D-optimality's marginals are lazy: first from the path bound `P_v ≥ Σ_-`
+/// ([`crate::path_bound`]), which costs no marginal, then exact, recovered
+/// the first time selection cannot refute the candidate without it. Both
+/// are upper bounds on `R`: the exact one because `l_M ≥ d`, the path one
+/// because `ΔU` is monotone in `Σ_-` (Eq. 6) and `R` in `ΔU` (Eq. 10).
+///
+/// Selection orders and prunes by `keys`: the first bound's reward, widened
+/// for path bounds by `10⁻⁹ · max(1, c_t d + P_LC ΔU)` so that rounding in
+/// two different computations of nearly the same `ΔU` (on a tree the path
+/// bound is exact) never puts a path bound below the exact `R` it bounds.
+/// Scores are clamped to the exact bound, as without refinement.
+struct Bounds<'m, 'g> {
+    first: Vec<Score>,
+    keys: Vec<f64>,
+    exact: Vec<std::cell::OnceCell<Score>>,
+    lazy: Option<&'m NeighborDOptimality<'g>>,
+    error: std::cell::RefCell<Option<PlanError>>,
+}
+
+impl<'m, 'g> Bounds<'m, 'g> {
+    /// The exact `R_ub` of candidate `i`, recovering its `Σ_-` if needed;
+    /// `None` once a refinement failed (the error is kept for the caller).
+    fn exact(&self, i: usize, candidate: &Candidate, scorer: &Scorer, cancel: &Cancel) -> Option<Score> {
+        if let Some(s) = self.exact[i].get() {
+            return Some(*s);
+        }
+        if self.error.borrow().is_some() {
+            return None;
+        }
+        let metric = self.lazy?;
+        match metric.refine(candidate.representative, cancel) {
+            // At most the path bound, which it is mathematically: where
+            // rounding in the two computations says otherwise, the order
+            // selection relies on (key >= R_ub >= R) still holds.
+            Ok(()) => Some(*self.exact[i].get_or_init(|| scorer.upper_bound(candidate).at_most(&self.first[i]))),
+            Err(e) => {
+                *self.error.borrow_mut() = Some(covariance_error(e));
+                None
+            }
+        }
+    }
+
+    /// Whether candidate `i` still has only its path bound.
+    fn unrefined(&self, i: usize) -> bool {
+        self.lazy.is_some() && self.exact[i].get().is_none()
+    }
+
+    /// The `R_ub` reported for candidate `i`: exact when known.
+    fn reported(&self, i: usize) -> Score {
+        self.exact[i].get().copied().unwrap_or(self.first[i])
+    }
+
+    fn refined(&self) -> u64 {
+        if self.lazy.is_some() { self.exact.iter().filter(|e| e.get().is_some()).count() as u64 } else { 0 }
+    }
+}
+
+/// A path bound's reward widened against rounding ([`Bounds`]).
+fn widened(score: &Score, travel_cost_weight: f64) -> f64 {
+    let magnitude = travel_cost_weight * score.travel + score.probability * score.reduction;
+    score.reward + 1e-9 * magnitude.max(1.0)
+}
+
+/// Alg. 3 lines 2-3 on `set`. `lazy` is `metric` itself when it is a
+/// Neighbor D-optimality whose marginals are recovered on demand.
+#[allow(clippy::too_many_arguments)]
 fn plan_candidates(
     problem: &PlanningProblem,
     started: Instant,
     graph_distance: &[f64],
     set: CandidateSet,
     metric: &dyn UncertaintyMetric,
+    lazy: Option<&NeighborDOptimality>,
     model: &dyn LoopClosureModel,
     cancel: &Cancel,
-) -> Decision {
+) -> Result<Decision, PlanError> {
     let params = &problem.params;
     let disconnected_keyframes =
         graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
-    let scorer = Scorer { metric, model, travel_cost_weight: params.travel_cost_weight };
+    let c_t = params.travel_cost_weight;
+    let scorer = Scorer { metric, model, travel_cost_weight: c_t };
+    let bound_metric = lazy.map(|m| m.bounding());
+    let bound_scorer = bound_metric.as_ref().map(|b| Scorer { metric: b, model, travel_cost_weight: c_t });
+    let first_scorer = bound_scorer.as_ref().unwrap_or(&scorer);
     let level = params.level(&problem.graph);
-    // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|). A cancelled
-    // call stops here; its caller discards the decision.
-    let upper: Vec<Score> = set
+    // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|) (and one d × d
+    // Cholesky each for a path bound). A cancelled call stops here; its
+    // caller discards the decision.
+    let first: Vec<Score> = set
         .candidates
         .iter()
-        .map_while(|c| (!cancel.is_cancelled()).then(|| scorer.upper_bound(c)))
+        .map_while(|c| (!cancel.is_cancelled()).then(|| first_scorer.upper_bound(c)))
         .collect();
-    if upper.len() < set.candidates.len() {
+    if first.len() < set.candidates.len() {
         let statistics = Statistics::default();
-        return Decision {
+        return Ok(Decision {
             candidates: Vec::new(),
             target: Err(NoTargetReason::NoCandidates),
             path: Vec::new(),
@@ -383,21 +479,31 @@ fn plan_candidates(
             level,
             other_level_keyframes: set.other_level_keyframes,
             other_level_lighthouses: set.other_level_lighthouses,
-        };
+        });
     }
+    let keys = first.iter().map(|s| if lazy.is_some() { widened(s, c_t) } else { s.reward }).collect();
+    let exact = first
+        .iter()
+        .map(|s| if lazy.is_some() { std::cell::OnceCell::new() } else { std::cell::OnceCell::from(*s) })
+        .collect();
+    let bounds = Bounds { first, keys, exact, lazy, error: std::cell::RefCell::new(None) };
     let mut statistics = Statistics { candidate_count: set.candidates.len(), ..Default::default() };
     let finish = |candidates: Vec<Candidate>,
                   outcomes: Vec<CandidateOutcome<Evaluated>>,
                   target,
                   path,
                   mut statistics: Statistics| {
+        if let Some(e) = bounds.error.borrow_mut().take() {
+            return Err(e);
+        }
+        statistics.exact_marginals = bounds.refined();
         statistics.compute_seconds = started.elapsed().as_secs_f64();
-        Decision {
+        Ok(Decision {
             candidates: candidates
                 .into_iter()
-                .zip(upper.iter())
+                .enumerate()
                 .zip(outcomes)
-                .map(|((candidate, &upper_bound), outcome)| CandidateReport { candidate, upper_bound, outcome })
+                .map(|((i, candidate), outcome)| CandidateReport { candidate, upper_bound: bounds.reported(i), outcome })
                 .collect(),
             target,
             path,
@@ -407,7 +513,7 @@ fn plan_candidates(
             level,
             other_level_keyframes: set.other_level_keyframes,
             other_level_lighthouses: set.other_level_lighthouses,
-        }
+        })
     };
     if set.candidates.is_empty() {
         return finish(set.candidates, Vec::new(), Err(NoTargetReason::NoCandidates), Vec::new(), statistics);
@@ -415,15 +521,16 @@ fn plan_candidates(
 
     let robot_point = problem.graph.keyframes()[problem.graph.robot()].pose.planar_position();
     let search_started = Instant::now();
+    let exact = |i: usize| bounds.exact(i, &set.candidates[i], &scorer, cancel);
     let Some(grid) = &problem.grid else {
         // Graph-only planning: l_M = d for every candidate, so R = R_ub
         // and τ* is the candidate with the largest bound, chosen by the same
         // selection (and tie rule) as with a map; no search runs.
-        let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
-        let selection = select(SelectionStrategy::BranchAndBound, &bounds, |i| {
+        let selection = select(SelectionStrategy::BranchAndBound, &bounds.keys, |i| {
             let candidate = &set.candidates[i];
+            let upper = exact(i)?;
             let map_distance = candidate.euclidean_distance;
-            let score = clamped_score(&scorer, candidate, map_distance, &upper[i]);
+            let score = clamped_score(&scorer, candidate, map_distance, &upper);
             Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: () })
         });
         statistics.search_seconds = search_started.elapsed().as_secs_f64();
@@ -445,20 +552,38 @@ fn plan_candidates(
     };
 
     // Alg. 3 line 3 (Alg. 2, the exhaustive reference, or the sweep).
-    let selection = if params.strategy == SelectionStrategy::IncrementalBranchAndBound {
-        incremental_selection(&search, &start, &set.candidates, &scorer, &upper)
-    } else if params.strategy == SelectionStrategy::DijkstraSweep {
-        sweep_selection(&search, &start, &set.candidates, &scorer, &upper)
-    } else {
-        let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
-        select(params.strategy, &bounds, |i| {
-            let candidate = &set.candidates[i];
-            let goal = search.anchor(candidate.position)?;
-            let path = search.shortest_path(&start, &goal)?;
-            let map_distance = path.length.max(candidate.euclidean_distance);
-            let score = clamped_score(&scorer, candidate, map_distance, &upper[i]);
-            Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
-        })
+    let context = Context { search: &search, start: &start, candidates: &set.candidates, scorer: &scorer, bound_scorer: bound_scorer.as_ref(), bounds: &bounds, cancel };
+    let selection = match params.strategy {
+        SelectionStrategy::IncrementalBranchAndBound => incremental_selection(&context),
+        SelectionStrategy::DijkstraSweep => sweep_selection(&context),
+        strategy => {
+            let mut evaluate = |i: usize, upper: &Score| {
+                let candidate = &set.candidates[i];
+                let goal = search.anchor(candidate.position)?;
+                let path = search.shortest_path(&start, &goal)?;
+                let map_distance = path.length.max(candidate.euclidean_distance);
+                let score = clamped_score(&scorer, candidate, map_distance, upper);
+                Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
+            };
+            if strategy == SelectionStrategy::BranchAndBound {
+                // Alg. 2 in order of the first bound; a candidate it cannot
+                // prune gets its exact R_ub, which may still prune it
+                // before its A* (never with exact bounds: the order already
+                // stops at the first bound below R(τ*)).
+                select_refining(&bounds.keys, |i, best| {
+                    let Some(upper) = exact(i) else { return Probe::Refuted };
+                    if refutes(upper.reward, best) {
+                        return Probe::Refuted;
+                    }
+                    match evaluate(i, &upper) {
+                        Some(e) => Probe::Evaluated(e),
+                        None => Probe::Unreachable,
+                    }
+                })
+            } else {
+                select(strategy, &bounds.keys, |i| evaluate(i, &exact(i)?))
+            }
+        }
     };
     statistics.search_seconds = search_started.elapsed().as_secs_f64();
     statistics.astar_calls = search.astar_calls();
@@ -469,6 +594,37 @@ fn plan_candidates(
         None => (Err(NoTargetReason::NoneReachable), Vec::new()),
     };
     finish(set.candidates, selection.outcomes, target, path, statistics)
+}
+
+/// What the map-search strategies share.
+struct Context<'a, 'm, 'g> {
+    search: &'a MapDistance<'a>,
+    start: &'a Anchor,
+    candidates: &'a [Candidate],
+    /// Scores with the exact metric (refined first when lazy).
+    scorer: &'a Scorer<'a>,
+    /// Scores with the path bound, when lazy.
+    bound_scorer: Option<&'a Scorer<'a>>,
+    bounds: &'a Bounds<'m, 'g>,
+    cancel: &'a Cancel,
+}
+
+impl Context<'_, '_, '_> {
+    fn exact(&self, i: usize) -> Option<Score> {
+        self.bounds.exact(i, &self.candidates[i], self.scorer, self.cancel)
+    }
+
+    /// Whether candidate `i`'s path bound at `travel` already refutes it
+    /// against `best` (false once it is refined, or without path bounds).
+    fn path_bound_refutes(&self, i: usize, travel: f64, best: Option<f64>) -> bool {
+        match self.bound_scorer {
+            Some(b) if self.bounds.unrefined(i) => {
+                let travel = travel.max(self.candidates[i].euclidean_distance);
+                refutes(widened(&b.score(&self.candidates[i], travel), b.travel_cost_weight), best)
+            }
+            _ => false,
+        }
+    }
 }
 
 /// The score at a map distance, clamped to the score at `d`.
@@ -487,24 +643,30 @@ fn clamped_score(scorer: &Scorer, candidate: &Candidate, map_distance: f64, uppe
 /// with every A* on one search tree from the robot. A probe refutes a
 /// candidate when its score at the length of the cheapest path its A* could
 /// still find (the open list's smallest `g + h`; before any expansion, the
-/// octile distance) falls below the best reward.
-fn incremental_selection(
-    search: &MapDistance,
-    start: &Anchor,
-    candidates: &[Candidate],
-    scorer: &Scorer,
-    upper: &[Score],
-) -> Selection<Evaluated, GridPath> {
+/// octile distance) falls below the best reward. With lazy marginals, the
+/// path bound at the octile distance is tried first, then the exact
+/// `R_ub`, before any expansion.
+fn incremental_selection(cx: &Context) -> Selection<Evaluated, GridPath> {
+    let (search, start, candidates, scorer) = (cx.search, cx.start, cx.candidates, cx.scorer);
     let mut tree = search.tree(start);
-    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
-    let selection = select_refining(&bounds, |i, best| {
+    let selection = select_refining(&cx.bounds.keys, |i, best| {
         let candidate = &candidates[i];
         let Some(goal) = search.anchor(candidate.position) else { return Probe::Unreachable };
         let d = candidate.euclidean_distance;
+        if best.is_some() && cx.path_bound_refutes(i, search.length(start, search.octile(start, &goal), &goal), best) {
+            return Probe::Refuted;
+        }
+        let Some(upper) = cx.exact(i) else { return Probe::Refuted };
         let score_at = |cost: u64| {
             let map_distance = search.length(start, cost, &goal).max(d);
-            (map_distance, clamped_score(scorer, candidate, map_distance, &upper[i]))
+            (map_distance, clamped_score(scorer, candidate, map_distance, &upper))
         };
+        // With lazy marginals the exact bound at the octile distance is
+        // tried before the probe counts as a search: a refinement is not a
+        // reason to run more A* than branch and bound does.
+        if cx.bound_scorer.is_some() && refutes(score_at(search.octile(start, &goal)).1.reward, best) {
+            return Probe::Refuted;
+        }
         // The bound only falls as f grows, so it is re-scored once per cell
         // of growth: the search may run a fraction of a cell longer than it
         // must, never shorter, and scoring (a sum over the cluster) stays
@@ -538,14 +700,11 @@ fn incremental_selection(
 /// [`SelectionStrategy::DijkstraSweep`]: one Dijkstra sweep from the robot
 /// feeding [`select_by_sweep`]. A candidate's bound at sweep radius `r` is
 /// its score at `max(d, l)` with `l` the length of a path of grid cost `r`
-/// to its goal cell, the shortest any path it has left can be.
-fn sweep_selection(
-    search: &MapDistance,
-    start: &Anchor,
-    candidates: &[Candidate],
-    scorer: &Scorer,
-    upper: &[Score],
-) -> Selection<Evaluated, GridPath> {
+/// to its goal cell, the shortest any path it has left can be. With lazy
+/// marginals that score is the path bound's until the path bound stops
+/// refuting it; only then is its `Σ_-` recovered.
+fn sweep_selection(cx: &Context) -> Selection<Evaluated, GridPath> {
+    let (search, start, candidates, scorer) = (cx.search, cx.start, cx.candidates, cx.scorer);
     let goals: Vec<Option<Anchor>> = candidates.iter().map(|c| search.anchor(c.position)).collect();
     let unreachable: Vec<bool> = goals.iter().map(Option::is_none).collect();
     // Goal cells, sorted, for the lookup per settled cell; a bit mask in
@@ -580,17 +739,26 @@ fn sweep_selection(
         let d = candidates[i].euclidean_distance;
         goals[i].as_ref().map_or(d, |goal| search.length(start, cost, goal).max(d))
     };
-    let bounds: Vec<f64> = upper.iter().map(|s| s.reward).collect();
     let selection = select_by_sweep(
-        &bounds,
+        &cx.bounds.keys,
         &unreachable,
         events,
-        |i, r| clamped_score(scorer, &candidates[i], length(i, r), &upper[i]).reward,
-        |i, cost| {
+        |i, r, best| {
+            if cx.path_bound_refutes(i, length(i, r), Some(best)) {
+                return f64::NEG_INFINITY;
+            }
+            // A failed refinement stops the sweep; the error is reported.
+            cx.exact(i).map_or(f64::NEG_INFINITY, |upper| clamped_score(scorer, &candidates[i], length(i, r), &upper).reward)
+        },
+        |i, cost, best| {
             let map_distance = length(i, cost);
-            let score = clamped_score(scorer, &candidates[i], map_distance, &upper[i]);
+            if cx.path_bound_refutes(i, map_distance, best) {
+                return None;
+            }
+            let upper = cx.exact(i)?;
+            let score = clamped_score(scorer, &candidates[i], map_distance, &upper);
             let path = goals[i].as_ref().map(|g| GridPath { length: search.length(start, cost, g), cost, cells: vec![g.cell] });
-            Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path }
+            Some(Evaluation { reward: score.reward, summary: Evaluated { map_distance, score }, payload: path })
         },
     );
     // The sweep settled τ*'s cell: its parents give the path for free.

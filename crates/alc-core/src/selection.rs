@@ -206,10 +206,13 @@ pub enum SweepEvent {
 /// Chooses τ* from one sweep of map distances in increasing order.
 ///
 /// `R` falls monotonically as `l_M` grows, so while the sweep is at radius
-/// `r`, every candidate it has not reached has `R <= bound(i, r)`, the
-/// reward evaluated at the shortest length a path beyond `r` can have.
-/// `events` reports radii and reached candidates in non-decreasing cost;
-/// `evaluate(i, cost)` scores a reached candidate. The sweep is dropped —
+/// `r`, every candidate it has not reached has `R <= bound(i, r, R(τ*))`,
+/// the reward evaluated at the shortest length a path beyond `r` can have
+/// (told the best reward, a bound may answer anything below it once it
+/// knows the candidate cannot beat it). `events` reports radii and reached
+/// candidates in non-decreasing cost; `evaluate(i, cost, best)` scores a
+/// reached candidate, or answers `None` when a bound at `cost` shows it
+/// cannot beat or tie `best` (see [`refutes`]); it is then reported pruned. The sweep is dropped —
 /// the search stops — as soon as no unreached candidate can beat or tie τ*.
 ///
 /// Candidates are checked in the order of `upper_bounds` (`R_ub`, largest
@@ -226,8 +229,8 @@ pub fn select_by_sweep<T, P>(
     upper_bounds: &[f64],
     unreachable: &[bool],
     events: impl IntoIterator<Item = SweepEvent>,
-    bound: impl Fn(usize, u64) -> f64,
-    mut evaluate: impl FnMut(usize, u64) -> Evaluation<T, P>,
+    bound: impl Fn(usize, u64, f64) -> f64,
+    mut evaluate: impl FnMut(usize, u64, Option<f64>) -> Option<Evaluation<T, P>>,
 ) -> Selection<T, P> {
     let n = upper_bounds.len();
     let mut outcomes: Vec<CandidateOutcome<T>> = (0..n).map(|_| CandidateOutcome::Pruned).collect();
@@ -253,11 +256,14 @@ pub fn select_by_sweep<T, P>(
                 }
                 done[i] = true;
                 remaining -= 1;
-                let e = evaluate(i, cost);
-                if improves(&best, i, e.reward) {
-                    best = Some((i, e.reward, e.payload));
+                // `None`: a bound at `cost` already refutes it (it stays
+                // pruned).
+                if let Some(e) = evaluate(i, cost, best.as_ref().map(|(_, r, _)| *r)) {
+                    if improves(&best, i, e.reward) {
+                        best = Some((i, e.reward, e.payload));
+                    }
+                    outcomes[i] = CandidateOutcome::Evaluated(e.summary);
                 }
-                outcomes[i] = CandidateOutcome::Evaluated(e.summary);
             }
             SweepEvent::Radius(r) => {
                 let Some((_, r_best, _)) = &best else { continue };
@@ -270,7 +276,7 @@ pub fn select_by_sweep<T, P>(
                     } else if beaten(upper_bounds[c]) {
                         // Every later candidate's R_ub is no larger.
                         break;
-                    } else if beaten(bound(c, r)) {
+                    } else if beaten(bound(c, r, *r_best)) {
                         cursor += 1;
                     } else {
                         stop = false;
@@ -371,10 +377,10 @@ mod tests {
                     seen.set(*r)
                 }
             }),
-            |i, r| ub[i] - r as f64,
-            |i, cost| {
+            |i, r, _| ub[i] - r as f64,
+            |i, cost, _| {
                 let reward = ub[i] - cost as f64;
-                Evaluation { reward, summary: reward, payload: i }
+                Some(Evaluation { reward, summary: reward, payload: i })
             },
         );
         (s.best.map(|(i, _)| i), s.outcomes, seen.get())

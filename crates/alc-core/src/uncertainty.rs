@@ -3,9 +3,8 @@
 
 use crate::cancel::Cancel;
 use crate::candidates::Candidate;
-use crate::covariance::{
-    ClosureNoise, CovarianceError, FactorCache, ldexp, log_reduction_scaled, relative_covariances_scaled_cancellable,
-};
+use crate::covariance::{ClosureNoise, CovarianceError, FactorCache, Factored, RelativeSolver, ldexp, log_reduction_scaled};
+use crate::path_bound::path_covariances_of;
 use crate::graph::PoseGraph;
 
 /// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
@@ -117,15 +116,32 @@ impl UncertaintyMetric for DistanceMetric {
 /// candidate, instead of answering a saturated or collapsed number.
 ///
 /// [`covariance`]: crate::covariance
-pub struct NeighborDOptimality {
-    relative: std::collections::HashMap<usize, Relative>,
+///
+/// **Lazy marginals.** [`NeighborDOptimality::new_lazy`] factors `Λ` once
+/// but recovers no `Σ_-`: it bounds every candidate's by the covariance
+/// composed along one path of the graph ([`crate::path_bound`],
+/// `Σ_- ≤ P_v` in the Loewner order), and the planner asks for the exact
+/// `Σ_-` ([`NeighborDOptimality::refine`]) only of the candidates that bound
+/// cannot refute, in bound order. Until a keyframe is refined, its
+/// `reduction` is the bound's.
+pub struct NeighborDOptimality<'g> {
+    graph: &'g PoseGraph,
+    factored: std::sync::Arc<Factored>,
+    /// Slot of each representative keyframe in `exact` and `bounds`.
+    slot: std::collections::HashMap<usize, usize>,
+    exact: Vec<std::sync::OnceLock<Relative>>,
+    /// `P_v` and its `log ΔU` at zero travel, per slot; empty when every
+    /// slot was refined up front.
+    bounds: Vec<Bound>,
+    solver: std::sync::Mutex<Option<RelativeSolver>>,
+    refined: std::sync::atomic::AtomicUsize,
     noise: ClosureNoise,
     dim: usize,
     scale_exponent: i32,
     scale: DOptScale,
 }
 
-/// What is kept per representative keyframe.
+/// What is kept per representative keyframe once refined.
 struct Relative {
     /// `2^-k Σ_-`, as solved.
     scaled: nalgebra::DMatrix<f64>,
@@ -136,10 +152,18 @@ struct Relative {
     log_at_zero: f64,
 }
 
+/// The path bound of one representative keyframe.
+struct Bound {
+    /// `2^-k P_v`; `None` when no path gave a finite one.
+    scaled: Option<nalgebra::DMatrix<f64>>,
+    /// `log ΔU` of `P_v` at zero travel; infinite when unbounded.
+    log_at_zero: f64,
+}
+
 /// `ln f64::MAX`: the largest `log ΔU` whose `ΔU` is a double.
 pub const MAX_LOG_REDUCTION: f64 = 709.782712893384;
 
-impl NeighborDOptimality {
+impl<'g> NeighborDOptimality<'g> {
     /// Recovers `Σ_-` for each representative keyframe. `in_component[i]`
     /// says whether keyframe `i` is connected to the robot; only those are
     /// linearized.
@@ -150,7 +174,7 @@ impl NeighborDOptimality {
     /// is negligible next to the loop closure's, by more than the double
     /// range).
     pub fn new(
-        graph: &PoseGraph,
+        graph: &'g PoseGraph,
         in_component: &[bool],
         representatives: &[usize],
         noise: ClosureNoise,
@@ -163,7 +187,7 @@ impl NeighborDOptimality {
     /// after the linearization, after the factorization (faer's sparse
     /// Cholesky, which cannot be interrupted), and before each solve.
     pub fn new_cancellable(
-        graph: &PoseGraph,
+        graph: &'g PoseGraph,
         in_component: &[bool],
         representatives: &[usize],
         noise: ClosureNoise,
@@ -175,41 +199,141 @@ impl NeighborDOptimality {
     /// [`NeighborDOptimality::new_cancellable`] that takes the
     /// linearization and factorization from `cache` when it holds them for
     /// this graph and component (and keeps them there otherwise). `cache`
-    /// must have been made for `graph`.
+    /// must have been made for `graph`. Every representative is refined.
     pub fn new_cached(
-        graph: &PoseGraph,
+        graph: &'g PoseGraph,
         in_component: &[bool],
         representatives: &[usize],
         noise: ClosureNoise,
         cancel: &Cancel,
         cache: Option<&FactorCache>,
     ) -> Result<Self, CovarianceError> {
-        let stopped = || if cancel.is_cancelled() { Err(CovarianceError::Cancelled) } else { Ok(()) };
+        let metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
+        for &v in &metric.reps() {
+            metric.refine(v, cancel)?;
+        }
+        Ok(metric)
+    }
+
+    /// [`NeighborDOptimality::new_cached`] without any `Σ_-`: the
+    /// factorization (or the cache's) and the path bound `P_v ≥ Σ_-` of
+    /// every representative ([`crate::path_bound`]), `O(E log K + E d³)`
+    /// beyond the factorization. [`NeighborDOptimality::refine`] then
+    /// recovers the exact `Σ_-` of one keyframe at a time.
+    pub fn new_lazy(
+        graph: &'g PoseGraph,
+        in_component: &[bool],
+        representatives: &[usize],
+        noise: ClosureNoise,
+        cancel: &Cancel,
+        cache: Option<&FactorCache>,
+    ) -> Result<Self, CovarianceError> {
+        let mut metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
+        let reps = metric.reps();
+        let paths = path_covariances_of(graph, &metric.factored.lin, in_component, &reps, cancel)
+            .ok_or(CovarianceError::Cancelled)?;
+        let zero = noise.diagonal(metric.dim, 0.0);
+        let k = metric.scale_exponent;
+        metric.bounds = paths
+            .into_iter()
+            // Widened by 2^-20 (≈ 1e-6, relative): the exact Σ_- and the
+            // composed P_v are two computations, and on ill-conditioned
+            // graphs their rounding differs by ~1e-9 (relative) where P_v
+            // is tight (a tree).
+            .map(|p| p.map(|p| p * (1.0 + f64::powi(2.0, -20))))
+            .map(|p| {
+                let log_at_zero = p.as_ref().map_or(f64::INFINITY, |p| log_reduction_scaled(p, k, &zero));
+                let log_at_zero = if log_at_zero.is_nan() { f64::INFINITY } else { log_at_zero };
+                Bound { scaled: p, log_at_zero }
+            })
+            .collect();
+        Ok(metric)
+    }
+
+    fn unrefined(
+        graph: &'g PoseGraph,
+        in_component: &[bool],
+        representatives: &[usize],
+        noise: ClosureNoise,
+        cancel: &Cancel,
+        cache: Option<&FactorCache>,
+    ) -> Result<Self, CovarianceError> {
         let factored = match cache {
             Some(c) => c.get_or_compute(graph, in_component, cancel)?,
             None => std::sync::Arc::new(crate::covariance::factored(graph, in_component, cancel)?),
         };
-        stopped()?;
-        let (lin, factor) = (&factored.lin, &factored.factor);
+        if cancel.is_cancelled() {
+            return Err(CovarianceError::Cancelled);
+        }
         let mut reps: Vec<usize> = representatives.to_vec();
         reps.sort_unstable();
         reps.dedup();
-        let sigmas = relative_covariances_scaled_cancellable(graph, lin, factor, &reps, cancel)
-            .ok_or(CovarianceError::Cancelled)?;
-        let k = lin.scale_exponent;
-        let zero = noise.diagonal(lin.dim, 0.0);
-        let robot = graph.robot();
-        let mut relative = std::collections::HashMap::with_capacity(reps.len());
-        for (v, scaled) in reps.into_iter().zip(sigmas) {
-            let log_at_zero = log_reduction_scaled(&scaled, k, &zero);
-            if log_at_zero.is_nan() || log_at_zero > MAX_LOG_REDUCTION {
-                let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
-                return Err(CovarianceError::Unrepresentable { keyframes });
-            }
-            let sigma_minus = scaled.map(|x| ldexp(x, k));
-            relative.insert(v, Relative { scaled, sigma_minus, log_at_zero });
+        let slot = reps.iter().enumerate().map(|(i, &v)| (v, i)).collect();
+        let (dim, scale_exponent) = (factored.lin.dim, factored.lin.scale_exponent);
+        Ok(Self {
+            graph,
+            factored,
+            slot,
+            exact: (0..reps.len()).map(|_| std::sync::OnceLock::new()).collect(),
+            bounds: Vec::new(),
+            solver: std::sync::Mutex::new(None),
+            refined: std::sync::atomic::AtomicUsize::new(0),
+            noise,
+            dim,
+            scale_exponent,
+            scale: DOptScale::default(),
+        })
+    }
+
+    /// The representative keyframes, ascending.
+    fn reps(&self) -> Vec<usize> {
+        let mut reps: Vec<usize> = self.slot.keys().copied().collect();
+        reps.sort_unstable();
+        reps
+    }
+
+    /// Recovers the exact `Σ_-` of representative `v` if it is not known
+    /// yet: one forward solve on the kept factor along `v`'s
+    /// elimination-tree path ([`RelativeSolver`]). Fails like
+    /// [`NeighborDOptimality::new`] when `ΔU` for `v` is not representable,
+    /// and with [`CovarianceError::Cancelled`] when `cancel` is set first.
+    /// A keyframe that is not a representative is left alone.
+    pub fn refine(&self, v: usize, cancel: &Cancel) -> Result<(), CovarianceError> {
+        let Some(&slot) = self.slot.get(&v) else { return Ok(()) };
+        if self.exact[slot].get().is_some() {
+            return Ok(());
         }
-        Ok(Self { relative, noise, dim: lin.dim, scale_exponent: k, scale: DOptScale::default() })
+        if cancel.is_cancelled() {
+            return Err(CovarianceError::Cancelled);
+        }
+        let (lin, factor) = (&self.factored.lin, &self.factored.factor);
+        let scaled = {
+            let mut solver = self.solver.lock().unwrap_or_else(|e| e.into_inner());
+            let solver = solver.get_or_insert_with(|| RelativeSolver::new(self.graph, lin, factor));
+            solver.relative_scaled(self.graph, lin, factor, v)
+        };
+        let k = self.scale_exponent;
+        let log_at_zero = log_reduction_scaled(&scaled, k, &self.noise.diagonal(self.dim, 0.0));
+        if log_at_zero.is_nan() || log_at_zero > MAX_LOG_REDUCTION {
+            let robot = self.graph.robot();
+            let keyframes = if v == robot { vec![v] } else { vec![robot, v] };
+            return Err(CovarianceError::Unrepresentable { keyframes });
+        }
+        let sigma_minus = scaled.map(|x| ldexp(x, k));
+        if self.exact[slot].set(Relative { scaled, sigma_minus, log_at_zero }).is_ok() {
+            self.refined.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        Ok(())
+    }
+
+    /// Whether `v`'s exact `Σ_-` is known.
+    pub fn is_refined(&self, v: usize) -> bool {
+        self.slot.get(&v).is_some_and(|&s| self.exact[s].get().is_some())
+    }
+
+    /// How many representatives have their exact `Σ_-`.
+    pub fn refined_count(&self) -> usize {
+        self.refined.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The same metric reporting `ΔU` on `scale`.
@@ -225,24 +349,70 @@ impl NeighborDOptimality {
 
     /// `Σ_-` between the robot and keyframe `v`, if it was recovered.
     pub fn relative_covariance(&self, v: usize) -> Option<&nalgebra::DMatrix<f64>> {
-        self.relative.get(&v).map(|r| &r.sigma_minus)
+        self.slot.get(&v).and_then(|&s| self.exact[s].get()).map(|r| &r.sigma_minus)
+    }
+
+    /// The path bound `P_v ≥ Σ_-` of keyframe `v`, when one was computed
+    /// ([`NeighborDOptimality::new_lazy`]) and is finite.
+    pub fn path_bound(&self, v: usize) -> Option<nalgebra::DMatrix<f64>> {
+        let b = self.bounds.get(*self.slot.get(&v)?)?;
+        b.scaled.as_ref().map(|s| s.map(|x| ldexp(x, self.scale_exponent)))
     }
 
     /// `log ΔU` for keyframe `v` after travelling `travel` metres (Eq. 6 in
-    /// log space), at most [`MAX_LOG_REDUCTION`].
+    /// log space), at most [`MAX_LOG_REDUCTION`]: exact once `v` is refined,
+    /// else the path bound's ([`NeighborDOptimality::bound_log_reduction`]).
     pub fn log_reduction(&self, v: usize, travel: f64) -> f64 {
-        match self.relative.get(&v) {
+        let Some(&slot) = self.slot.get(&v) else { return 0.0 };
+        match self.exact[slot].get() {
             // ΔU falls with travel, so its value at zero travel (checked
-            // representable in `new`) bounds it: the `min` only removes
+            // representable in `refine`) bounds it: the `min` only removes
             // rounding above that bound.
             Some(r) => log_reduction_scaled(&r.scaled, self.scale_exponent, &self.noise.diagonal(self.dim, travel))
                 .min(r.log_at_zero),
-            None => 0.0,
+            None => self.bound_log_reduction(v, travel),
         }
+    }
+
+    /// An upper bound on `log ΔU` for keyframe `v` after `travel` metres
+    /// from its path bound `P_v ≥ Σ_-` (`det(I + Σ Σ_l⁻¹)` is monotone in
+    /// `Σ`): `+∞` when there is none or it is beyond the double range.
+    /// Without path bounds (every keyframe refined up front), the exact
+    /// value.
+    pub fn bound_log_reduction(&self, v: usize, travel: f64) -> f64 {
+        let Some(&slot) = self.slot.get(&v) else { return 0.0 };
+        let Some(b) = self.bounds.get(slot) else { return self.log_reduction(v, travel) };
+        match &b.scaled {
+            Some(p) if b.log_at_zero.is_finite() => {
+                let l = log_reduction_scaled(p, self.scale_exponent, &self.noise.diagonal(self.dim, travel));
+                if l.is_nan() { f64::INFINITY } else { l.min(b.log_at_zero) }
+            }
+            _ => f64::INFINITY,
+        }
+    }
+
+    /// The metric that answers the path bound of `ΔU` for every candidate,
+    /// refined or not (`R_ub` before any marginal).
+    pub fn bounding(&self) -> PathBoundMetric<'_, 'g> {
+        PathBoundMetric(self)
     }
 }
 
-impl UncertaintyMetric for NeighborDOptimality {
+/// [`NeighborDOptimality`]'s path bound as a metric: `ΔU` on the metric's
+/// scale from [`NeighborDOptimality::bound_log_reduction`], at most
+/// `f64::MAX` (so that `P_LC ΔU` stays finite, and `0 · ΔU` is 0, when
+/// there is no finite bound).
+pub struct PathBoundMetric<'a, 'g>(&'a NeighborDOptimality<'g>);
+
+impl UncertaintyMetric for PathBoundMetric<'_, '_> {
+    fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
+        let m = self.0;
+        let log = m.bound_log_reduction(candidate.representative, travel);
+        m.scale.from_log(log, m.dim).min(f64::MAX)
+    }
+}
+
+impl UncertaintyMetric for NeighborDOptimality<'_> {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
         // Eq. 6 on the requested scale.
         self.scale.from_log(self.log_reduction(candidate.representative, travel), self.dim)

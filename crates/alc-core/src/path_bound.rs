@@ -1,0 +1,263 @@
+//! Upper bounds on the relative covariance `Σ_-` (Sec. IV-A) without a
+//! factorization: the covariance along one path of the graph.
+//!
+//! **The bound.** Let `Λ` be the (gauge-fixed) information of the whole
+//! linearized graph and `Λ_T ≤ Λ` the information of a subset `T` of its
+//! between factors that still connects the robot `r` to `v`. For any
+//! direction `u`, with `J` the relative-pose Jacobian (`T ≈ J δ_r + δ_v`),
+//!
+//! ```text
+//! uᵀ Σ_- u = uᵀ J Λ⁻¹ Jᵀ u = max_x 2 uᵀ J x − xᵀ Λ x
+//!          ≤ max_x 2 uᵀ J x − xᵀ Λ_T x          (Λ ≥ Λ_T)
+//! ```
+//!
+//! Both the between factors and `J δ_r + δ_v` are invariant under the
+//! gauge (`δ_i = Ad(x_i⁻¹) ξ`, a common motion of every pose), so the
+//! second maximum may be taken with `δ_r = 0`. When `T` is a spanning tree,
+//! each `δ_c` is then fixed by its parent's and its own edge's noise: with
+//! the edge's whitened residual `A δ_p + B δ_c = n` (`n ~ N(0, I)`, the
+//! factor of the same scaled system the planner factors), `δ_c = B⁻¹(n − A
+//! δ_p)`, and the maximum is exactly
+//!
+//! ```text
+//! P_r = 0,   P_c = M P_p Mᵀ + B⁻¹ B⁻ᵀ,   M = B⁻¹ A,
+//! ```
+//!
+//! the covariance composed along the tree path, so `Σ_- ≤ P_v` in the
+//! Loewner order (an edge stored `c → p` swaps `A` and `B`). Fewer factors,
+//! less information, more covariance. It costs `O(d³)` per edge, with no
+//! factorization and no fill: `O(E log K + E d³)` time for every keyframe
+//! at once, and `O(K d²)` memory.
+//!
+//! **The tree.** Any spanning tree gives a valid bound; the tightest one per
+//! keyframe is the path of least composed covariance. The tree here is
+//! grown from the robot in the order of `tr P` (a Dijkstra whose cost is
+//! the composed covariance itself, not a sum of edge weights, hence written
+//! here rather than with `pathfinding`): each keyframe hangs from the
+//! settled neighbour that gives it the smallest `tr P`, so loop closures
+//! shorten the paths where they help.
+//!
+//! **Why it is enough.** `ΔU = det(I + Σ_- Σ_l⁻¹)` (Eq. 6) is monotone in
+//! `Σ_-` in the Loewner order, and `R = −c_t l + P_LC ΔU` (Eq. 10) in `ΔU`,
+//! so `P_v` bounds `ΔU` and `R_ub` of every candidate before any marginal
+//! is computed ([`crate::uncertainty::NeighborDOptimality::new_lazy`]).
+
+use crate::cancel::Cancel;
+use crate::covariance::{Linearization, between_jacobians, tangent_information, whitener};
+use crate::graph::{EdgeKind, PoseGraph};
+use nalgebra::{DMatrix, SMatrix};
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+/// `P_v` of every keyframe (the scaled `2^-k` units of the planner's
+/// system, [`Linearization::scale_exponent`]), `None` for keyframes the tree
+/// does not reach with a finite covariance (outside the component, or only
+/// through edges whose Jacobian cannot be inverted). `None` as a whole soon
+/// after `cancel` is set (checked every 1,024 keyframes settled).
+pub fn path_covariances(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<DMatrix<f64>>>> {
+    match lin.dim {
+        3 => tree::<3>(graph, lin, in_component, cancel).map(|v| v.into_iter().map(|p| p.map(|m| DMatrix::from_column_slice(3, 3, m.as_slice()))).collect()),
+        6 => tree::<6>(graph, lin, in_component, cancel).map(|v| v.into_iter().map(|p| p.map(|m| DMatrix::from_column_slice(6, 6, m.as_slice()))).collect()),
+        _ => Some(vec![None; graph.keyframes().len()]),
+    }
+}
+
+/// [`path_covariances`] kept only for `targets` (in that order).
+pub fn path_covariances_of(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    in_component: &[bool],
+    targets: &[usize],
+    cancel: &Cancel,
+) -> Option<Vec<Option<DMatrix<f64>>>> {
+    fn pick<const D: usize>(all: Vec<Option<SMatrix<f64, D, D>>>, targets: &[usize]) -> Vec<Option<DMatrix<f64>>> {
+        targets.iter().map(|&v| all.get(v).copied().flatten().map(|m| DMatrix::from_column_slice(D, D, m.as_slice()))).collect()
+    }
+    match lin.dim {
+        3 => tree::<3>(graph, lin, in_component, cancel).map(|all| pick(all, targets)),
+        6 => tree::<6>(graph, lin, in_component, cancel).map(|all| pick(all, targets)),
+        _ => Some(vec![None; targets.len()]),
+    }
+}
+
+fn tree<const D: usize>(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<SMatrix<f64, D, D>>>> {
+    let kfs = graph.keyframes();
+    let n = kfs.len();
+    let edges = graph.edges();
+    // Adjacency over the between edges inside the component (CSR).
+    let usable = |e: &crate::graph::GraphEdge| {
+        e.kind != EdgeKind::Prior && e.from != e.to && in_component[e.from] && in_component[e.to] && e.information.is_some()
+    };
+    let mut degree = vec![0usize; n + 1];
+    for e in edges.iter().filter(|e| usable(e)) {
+        degree[e.from + 1] += 1;
+        degree[e.to + 1] += 1;
+    }
+    for i in 0..n {
+        degree[i + 1] += degree[i];
+    }
+    let offsets = degree;
+    let mut fill = offsets.clone();
+    let mut adjacency = vec![(0usize, 0usize); offsets[n]];
+    for (k, e) in edges.iter().enumerate().filter(|(_, e)| usable(e)) {
+        adjacency[fill[e.from]] = (e.to, k);
+        fill[e.from] += 1;
+        adjacency[fill[e.to]] = (e.from, k);
+        fill[e.to] += 1;
+    }
+    drop(fill);
+
+    let half = lin.scale_exponent / 2;
+    let mut cov: Vec<Option<SMatrix<f64, D, D>>> = vec![None; n];
+    let mut key = vec![f64::INFINITY; n];
+    let mut done = vec![false; n];
+    let mut heap = BinaryHeap::new();
+    let r = graph.robot();
+    if !in_component.get(r).copied().unwrap_or(false) {
+        return Some(cov);
+    }
+    cov[r] = Some(SMatrix::zeros());
+    key[r] = 0.0;
+    // Traces are >= 0, and the bits of non-negative doubles sort as the
+    // doubles do.
+    heap.push(Reverse((0u64, r)));
+    let mut settled = 0usize;
+    while let Some(Reverse((bits, p))) = heap.pop() {
+        if done[p] || bits != key[p].to_bits() {
+            continue;
+        }
+        done[p] = true;
+        settled += 1;
+        if settled.is_multiple_of(1024) && cancel.is_cancelled() {
+            return None;
+        }
+        let Some(pp) = cov[p] else { continue };
+        for &(c, k) in &adjacency[offsets[p]..offsets[p + 1]] {
+            if done[c] {
+                continue;
+            }
+            let e = &edges[k];
+            let Some(info) = &e.information else { continue };
+            let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
+            let w = whitener(&tangent_information(info), half);
+            let (a, b) = if e.from == p { (&w * &jac.from, &w * &jac.to) } else { (&w * &jac.to, &w * &jac.from) };
+            let (Some(a), Some(b)) = (fixed::<D>(&a), fixed::<D>(&b)) else { continue };
+            let Some(b_inv) = b.try_inverse() else { continue };
+            let m = b_inv * a;
+            let pc = m * pp * m.transpose() + b_inv * b_inv.transpose();
+            // Symmetrize against rounding, as the exact Σ_- is.
+            let pc = (pc + pc.transpose()) * 0.5;
+            if !pc.iter().all(|x| x.is_finite()) {
+                continue;
+            }
+            let t = pc.trace();
+            if t < key[c] {
+                key[c] = t;
+                cov[c] = Some(pc);
+                heap.push(Reverse((t.to_bits(), c)));
+            }
+        }
+    }
+    Some(cov)
+}
+
+fn fixed<const D: usize>(m: &DMatrix<f64>) -> Option<SMatrix<f64, D, D>> {
+    (m.nrows() == D && m.ncols() == D).then(|| SMatrix::<f64, D, D>::from_column_slice(m.as_slice()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{GraphEdge, Information, Keyframe, Pose};
+    use nalgebra::{Isometry2, Matrix3};
+
+    fn kf(id: u64, x: f64, y: f64, theta: f64) -> Keyframe {
+        Keyframe { id, pose: Pose::Planar(Isometry2::new(nalgebra::Vector2::new(x, y), theta)), view_score: 1.0 }
+    }
+
+    fn odo(from: usize, to: usize, info: [f64; 3]) -> GraphEdge {
+        GraphEdge {
+            from,
+            to,
+            kind: EdgeKind::Odometry,
+            measurement: None,
+            information: Some(Information::Planar(Matrix3::from_diagonal(&nalgebra::Vector3::from(info)))),
+        }
+    }
+
+    #[test]
+    fn composition_along_a_chain_by_hand() {
+        // Three planar keyframes on the x axis, 0 → 1 → 2, 1 m apart, all
+        // headings 0, zero residuals. Edge information diag(100, 100, 400):
+        // covariance diag(0.01, 0.01, 0.0025) per edge. Robot at 0.
+        //
+        // One edge: B = W · I (the `to` Jacobian is the identity here), so
+        // B⁻¹B⁻ᵀ = Ω⁻¹ and P_1 = diag(0.01, 0.01, 0.0025).
+        //
+        // Second edge: the `from` Jacobian at dt = (1, 0) is
+        // [[-1, 0, 0], [0, -1, -1], [0, 0, -1]] (−Rᵀ and −Rᵀ J dt, J dt =
+        // (0, 1)), so M = B⁻¹A = −[[1, 0, 0], [0, 1, 1], [0, 0, 1]] and
+        // P_2 = M P_1 Mᵀ + Ω⁻¹:
+        //   xx = 0.01 + 0.01                          = 0.02
+        //   yy = 0.01 + 0.0025 + 0.01                 = 0.0225
+        //   yθ = 0.0025,  θθ = 0.0025 + 0.0025        = 0.005
+        // the heading uncertainty of the first edge becomes lateral
+        // uncertainty over the second's lever arm of 1 m.
+        let graph = PoseGraph::new(
+            vec![kf(0, 0.0, 0.0, 0.0), kf(1, 1.0, 0.0, 0.0), kf(2, 2.0, 0.0, 0.0)],
+            vec![odo(0, 1, [100.0, 100.0, 400.0]), odo(1, 2, [100.0, 100.0, 400.0])],
+            0,
+        )
+        .unwrap();
+        let in_component = vec![true; 3];
+        let lin = Linearization::new(&graph, &in_component).unwrap();
+        let p = path_covariances(&graph, &lin, &in_component, &Cancel::new()).unwrap();
+        assert_eq!(p[0].as_ref().unwrap(), &DMatrix::zeros(3, 3));
+        let p1 = p[1].as_ref().unwrap();
+        let p2 = p[2].as_ref().unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-15;
+        assert!(close(p1[(0, 0)], 0.01) && close(p1[(1, 1)], 0.01) && close(p1[(2, 2)], 0.0025) && close(p1[(1, 2)], 0.0));
+        assert!(close(p2[(0, 0)], 0.02), "{p2}");
+        assert!(close(p2[(1, 1)], 0.0225), "{p2}");
+        assert!(close(p2[(1, 2)], 0.0025) && close(p2[(2, 1)], 0.0025), "{p2}");
+        assert!(close(p2[(2, 2)], 0.005), "{p2}");
+        assert!(close(p2[(0, 1)], 0.0) && close(p2[(0, 2)], 0.0));
+        // On a tree the bound is exact: Σ_- from the factorization agrees.
+        let f = lin.factor().unwrap();
+        let exact = crate::covariance::relative_covariances(&graph, &lin, &f, &[1, 2]);
+        assert!((&exact[1] - p2).abs().max() < 1e-15, "{} vs {p2}", exact[1]);
+    }
+
+    #[test]
+    fn a_loop_closure_gives_the_cheaper_path_and_still_bounds() {
+        // A square 0-1-2-3 with a loop closure 3 → 0: keyframe 3 is one
+        // edge from the robot through the closure, three along the
+        // odometry. The tree takes the closure. Stored 3 → 0, it is solved
+        // for its `from` end: at dt = R_3ᵀ(t_0 − t_3) = (0, −1), its `from`
+        // Jacobian is F = −[[1, 0, 1], [0, 1, 0], [0, 0, 1]], and
+        // P_3 = F⁻¹ Ω⁻¹ F⁻ᵀ with F⁻¹ = −[[1, 0, −1], [0, 1, 0], [0, 0, 1]]:
+        // xx = 0.01 + 0.0025 = 0.0125, yy = 0.01, θθ = 0.0025,
+        // xθ = −0.0025 (keyframe 3's heading swings the robot, 1 m away).
+        let kfs = vec![kf(0, 0.0, 0.0, 0.0), kf(1, 1.0, 0.0, 0.0), kf(2, 1.0, 1.0, 0.0), kf(3, 0.0, 1.0, 0.0)];
+        let mut closure = odo(3, 0, [100.0, 100.0, 400.0]);
+        closure.kind = EdgeKind::LoopClosure;
+        let edges = vec![odo(0, 1, [100.0, 100.0, 400.0]), odo(1, 2, [100.0, 100.0, 400.0]), odo(2, 3, [100.0, 100.0, 400.0]), closure];
+        let graph = PoseGraph::new(kfs, edges, 0).unwrap();
+        let in_component = vec![true; 4];
+        let lin = Linearization::new(&graph, &in_component).unwrap();
+        let p = path_covariances(&graph, &lin, &in_component, &Cancel::new()).unwrap();
+        let p3 = p[3].as_ref().unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-15;
+        assert!(close(p3[(0, 0)], 0.0125) && close(p3[(1, 1)], 0.01) && close(p3[(2, 2)], 0.0025), "{p3}");
+        assert!(close(p3[(0, 2)], -0.0025) && close(p3[(0, 1)], 0.0) && close(p3[(1, 2)], 0.0), "{p3}");
+        // The loop makes the exact marginal smaller: P_v - Σ_- is PSD.
+        let f = lin.factor().unwrap();
+        let exact = crate::covariance::relative_covariances(&graph, &lin, &f, &[1, 2, 3]);
+        for (k, v) in [1usize, 2, 3].into_iter().enumerate() {
+            let gap = p[v].as_ref().unwrap() - &exact[k];
+            let min_eig = gap.symmetric_eigen().eigenvalues.min();
+            assert!(min_eig >= -1e-15, "keyframe {v}: P - Σ_- has eigenvalue {min_eig}");
+        }
+        assert!(exact[2].trace() < p[2].as_ref().unwrap().trace() - 1e-6, "the loop helps the far corner");
+    }
+}
