@@ -15,13 +15,22 @@
 //! (`/proc/self/clear_refs`) before each call and reads `VmHWM` after it.
 //!
 //! Per row, on the same request: the DISTANCE core, the NEIGHBOR_D_OPT core
-//! with the lazy marginals the planner uses (`MarginalPolicy::Lazy`), and
+//! with the marginals the planner uses by default (`MarginalPolicy::Auto`:
+//! lazy from 5,000 keyframes), and
 //! the same with every candidate's marginal computed before the search
-//! (`MarginalPolicy::All`, what the planner did before the path bound), side
-//! by side; the count of exact marginals; and, timed on its own, the
-//! linearization and factorization every exact method pays once. "core" is
-//! the decision's `compute_seconds`, as the service reports it. The two
-//! policies' targets, `l_M`, `ΔU` and `R` are asserted bit-identical.
+//! (`MarginalPolicy::All`, what the planner did before the bounds), side by
+//! side; the count of exact marginals. "core" is the decision's
+//! `compute_seconds`, as the service reports it; RSS is the call's peak, MiB.
+//! The two policies' targets, `l_M`, `ΔU`, `P_LC` and `R` are asserted
+//! bit-identical (up to `--reference-up-to` keyframes: the reference is the
+//! slow side).
+//!
+//! Then the split of a lazy call, each part timed on its own: `lin`
+//! (linearization) and `factor` (AMD analysis and numeric Cholesky), what
+//! any exact method pays once; `path` (the path bound of every candidate),
+//! `local` (the local subgraph's factor and solves, `path_bound::local_size`
+//! keyframes), `setup` (elimination tree and the robot's column) and
+//! `ms/marg` (one exact marginal, the mean of up to 64).
 //!
 //! Floors (issue 17): NEIGHBOR_D_OPT at 100,000 keyframes within 5× the
 //! DISTANCE core time on the same request, and its growth from 50,000 to
@@ -29,9 +38,11 @@
 //! asserts nothing about time.
 
 use alc_core::cancel::Cancel;
-use alc_core::covariance::factored;
+use alc_core::candidates::WorkLimits;
+use alc_core::covariance::{Linearization, RelativeSolver, factored};
+use alc_core::path_bound::{local_covariances_of, local_size, path_covariances_of};
 use alc_core::params::MarginalPolicy;
-use alc_core::planner::{Decision, PlanningProblem, compute_target};
+use alc_core::planner::{Decision, PlanningProblem, compute_target, prepare_candidates};
 use alc_core::uncertainty::MetricKind;
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
@@ -60,6 +71,9 @@ struct Args {
     /// Skip the MarginalPolicy::All reference (it is the slow one).
     #[arg(long)]
     no_reference: bool,
+    /// Run the reference only on rows of at most this many keyframes.
+    #[arg(long, default_value_t = 100_000)]
+    reference_up_to: usize,
     /// Run one row in this process (used by the parent).
     #[arg(long, hide = true)]
     row: Option<usize>,
@@ -81,7 +95,12 @@ struct Row {
     exact: u64,
     all_ms: f64,
     all_rss_mb: f64,
+    linearize_ms: f64,
     factor_ms: f64,
+    path_ms: f64,
+    local_ms: f64,
+    solver_ms: f64,
+    marginal_ms: f64,
 }
 
 fn reset_peak() {
@@ -141,7 +160,7 @@ fn run_row(args: &Args, size: usize) -> Row {
     (row.distance_ms, row.distance_rss_mb, row.candidates) = (ms, rss, d.statistics.candidate_count);
 
     problem.params.metric = MetricKind::NeighborDOptimality;
-    problem.params.marginals = MarginalPolicy::Lazy;
+    problem.params.marginals = MarginalPolicy::Auto;
     let (ms, rss, lazy) = measure(&problem, args.runs);
     (row.lazy_ms, row.lazy_rss_mb, row.exact) = (ms, rss, lazy.statistics.exact_marginals);
 
@@ -153,25 +172,60 @@ fn run_row(args: &Args, size: usize) -> Row {
         assert_eq!(all.statistics.exact_marginals as usize, all.statistics.candidate_count);
     }
 
-    // What any exact method pays once: linearize and factor Λ.
+    // What any exact method pays once: linearize and factor Λ (the
+    // symbolic analysis, AMD, and the numeric factorization).
     let in_component: Vec<bool> = problem.graph.distances_from_robot().iter().map(|d| d.is_finite()).collect();
-    let mut times = Vec::new();
+    let (mut lins, mut factors) = (Vec::new(), Vec::new());
     for _ in 0..args.runs.max(1) {
         let t = Instant::now();
-        let f = factored(&problem.graph, &in_component, &Cancel::new()).expect("factor");
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let lin = Linearization::new(&problem.graph, &in_component).expect("linearize");
+        lins.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let f = lin.factor().expect("factor");
+        factors.push(t.elapsed().as_secs_f64() * 1e3);
         drop(f);
     }
-    row.factor_ms = median(times);
+    (row.linearize_ms, row.factor_ms) = (median(lins), median(factors));
+
+    // The rest of the split, on that factor: the cheap bounds of every
+    // representative (the path tree, and the local subgraph's factor and
+    // solves), the solver's set-up (elimination tree, the robot's column),
+    // and one exact marginal (mean over up to 64 representatives spread
+    // over the candidates).
+    let f = factored(&problem.graph, &in_component, &Cancel::new()).expect("factor");
+    let (graph_distance, set) = prepare_candidates(&problem, &WorkLimits::default(), &Cancel::new()).expect("candidates");
+    let mut reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
+    reps.sort_unstable();
+    reps.dedup();
+    let t = Instant::now();
+    let paths = path_covariances_of(&problem.graph, &f.lin, &in_component, &reps, &Cancel::new());
+    row.path_ms = t.elapsed().as_secs_f64() * 1e3;
+    drop(paths);
+    let component = in_component.iter().filter(|&&c| c).count();
+    let t = Instant::now();
+    let local = local_covariances_of(&problem.graph, &graph_distance, &reps, local_size(component), f.lin.scale_exponent, &Cancel::new());
+    row.local_ms = t.elapsed().as_secs_f64() * 1e3;
+    drop(local);
+    let t = Instant::now();
+    let mut solver = RelativeSolver::new(&problem.graph, &f.lin, &f.factor);
+    row.solver_ms = t.elapsed().as_secs_f64() * 1e3;
+    let take = reps.len().min(64);
+    let sample: Vec<usize> = (0..take).map(|k| reps[k * reps.len() / take]).collect();
+    let t = Instant::now();
+    for &v in &sample {
+        std::hint::black_box(solver.relative_scaled(&problem.graph, &f.lin, &f.factor, v));
+    }
+    row.marginal_ms = t.elapsed().as_secs_f64() * 1e3 / take.max(1) as f64;
     row
 }
 
 fn print_row(r: &Row) {
     println!(
         "row keyframes={} request_mb={:.2} candidates={} distance_ms={:.1} distance_rss_mb={:.0} lazy_ms={:.1} lazy_rss_mb={:.0} \
-         exact={} all_ms={:.1} all_rss_mb={:.0} factor_ms={:.1}",
+         exact={} all_ms={:.1} all_rss_mb={:.0} linearize_ms={:.1} factor_ms={:.1} path_ms={:.2} local_ms={:.2} solver_ms={:.2} \
+         marginal_ms={:.3}",
         r.keyframes, r.request_mb, r.candidates, r.distance_ms, r.distance_rss_mb, r.lazy_ms, r.lazy_rss_mb, r.exact, r.all_ms,
-        r.all_rss_mb, r.factor_ms
+        r.all_rss_mb, r.linearize_ms, r.factor_ms, r.path_ms, r.local_ms, r.solver_ms, r.marginal_ms
     );
 }
 
@@ -192,7 +246,12 @@ fn parse_row(line: &str) -> Option<Row> {
             "exact" => r.exact = f as u64,
             "all_ms" => r.all_ms = f,
             "all_rss_mb" => r.all_rss_mb = f,
+            "linearize_ms" => r.linearize_ms = f,
             "factor_ms" => r.factor_ms = f,
+            "local_ms" => r.local_ms = f,
+            "path_ms" => r.path_ms = f,
+            "solver_ms" => r.solver_ms = f,
+            "marginal_ms" => r.marginal_ms = f,
             _ => {}
         }
     }
@@ -207,8 +266,9 @@ fn main() {
     }
     let exe = std::env::current_exe().expect("own path");
     println!(
-        "{:>8} {:>8} {:>6}  {:>9} {:>8}  {:>9} {:>8} {:>6} {:>7}  {:>9} {:>8} {:>7}  {:>9}",
-        "kf", "req MB", "N_τ", "DIST ms", "RSS MB", "D-opt ms", "RSS MB", "exact", "/DIST", "all ms", "RSS MB", "/DIST", "lin+fac ms"
+        "{:>7} {:>6} {:>5} | {:>8} {:>6} | {:>8} {:>6} {:>5} {:>6} | {:>8} {:>6} {:>6} | {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}",
+        "kf", "req MB", "N_τ", "DIST ms", "RSS", "D-opt ms", "RSS", "exact", "/DIST", "all ms", "RSS", "/DIST", "lin", "factor",
+        "path", "local", "setup", "ms/marg"
     );
     let mut rows: Vec<Row> = Vec::new();
     for &size in &args.sizes {
@@ -216,7 +276,7 @@ fn main() {
         cmd.arg(format!("--as={}", args.address_space_mib << 20)).arg("--").arg(&exe);
         cmd.arg("--row").arg(size.to_string()).arg("--map").arg(&args.map).arg("--seed").arg(args.seed.to_string());
         cmd.arg("--runs").arg(args.runs.to_string());
-        if args.no_reference {
+        if args.no_reference || size > args.reference_up_to {
             cmd.arg("--no-reference");
         }
         let out = cmd.output().expect("run prlimit (util-linux)");
@@ -232,7 +292,7 @@ fn main() {
         };
         let ratio = |a: f64, b: f64| if b > 0.0 { a / b } else { f64::NAN };
         println!(
-            "{:>8} {:>8.2} {:>6}  {:>9.1} {:>8.0}  {:>9.1} {:>8.0} {:>6} {:>7.2}  {:>9.1} {:>8.0} {:>7.2}  {:>9.1}",
+            "{:>7} {:>6.2} {:>5} | {:>8.1} {:>6.0} | {:>8.1} {:>6.0} {:>5} {:>6.2} | {:>8.1} {:>6.0} {:>6.2} | {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>7.3}",
             r.keyframes,
             r.request_mb,
             r.candidates,
@@ -245,7 +305,12 @@ fn main() {
             r.all_ms,
             r.all_rss_mb,
             ratio(r.all_ms, r.distance_ms),
+            r.linearize_ms,
             r.factor_ms,
+            r.path_ms,
+            r.local_ms,
+            r.solver_ms,
+            r.marginal_ms,
         );
         rows.push(r);
     }
@@ -257,8 +322,10 @@ fn main() {
     if let (Some(a), Some(b)) = (find(50_000), find(100_000)) {
         let x = b.lazy_ms / a.lazy_ms;
         println!("floor: NEIGHBOR_D_OPT growth 50,000 -> 100,000 keyframes = {x:.2}x (<= 2.5: {})", if x <= 2.5 { "holds" } else { "FAILS" });
-        if !args.no_reference {
+        if a.all_ms > 0.0 && b.all_ms > 0.0 {
             println!("       (every marginal up front: {:.2}x)", b.all_ms / a.all_ms);
         }
+        let x = (b.linearize_ms + b.factor_ms) / (a.linearize_ms + a.factor_ms);
+        println!("       (linearization and factorization alone: {x:.2}x)");
     }
 }

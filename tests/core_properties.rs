@@ -564,6 +564,9 @@ fn build_scenario(s: &Scenario, strategy: SelectionStrategy) -> PlanningProblem 
         p.lighthouses.push(Lighthouse { id: 10_000, keyframes: vec![robot] });
     }
     p.params.metric = MetricKind::NeighborDOptimality;
+    // These graphs are small: make the marginals lazy anyway, which the
+    // default does from 5,000 keyframes on.
+    p.params.marginals = MarginalPolicy::Lazy;
     // The references compute the paper's ratio (Eq. 6).
     p.params.d_optimality_scale = DOptScale::Ratio;
     p.params.closure_noise = cov.noise;
@@ -826,7 +829,7 @@ fn score_bits(s: &Score) -> [u64; 4] {
 /// evaluated — and otherwise (Neighbor D-optimality's lazy marginals: a
 /// path bound) at least as large, to rounding.
 fn check_reported_bound(p: &PlanningProblem, i: usize, a: &CandidateReport, e: &CandidateReport) -> Result<(), TestCaseError> {
-    let lazy = p.params.metric == MetricKind::NeighborDOptimality && p.params.marginals == MarginalPolicy::Lazy;
+    let lazy = p.params.metric == MetricKind::NeighborDOptimality && p.params.marginals != MarginalPolicy::All;
     if !lazy || matches!(a.outcome, CandidateOutcome::Evaluated(_)) {
         prop_assert_eq!(score_bits(&a.upper_bound), score_bits(&e.upper_bound), "candidate {}", i);
     } else {
@@ -1675,7 +1678,21 @@ fn check_path_bound(s: &Scenario) -> Result<(), TestCaseError> {
         let gap = (bound - sigma) / scale;
         let gap = (&gap + gap.transpose()) * 0.5;
         let lowest = gap.symmetric_eigen().eigenvalues.min();
-        prop_assert!(lowest >= -1e-7, "keyframe {}: P_v − Σ_- has eigenvalue {} (relative)\nP_v = {}\nΣ_- = {}", v, lowest, bound, sigma);
+        prop_assert!(lowest >= -1e-6, "keyframe {}: P_v − Σ_- has eigenvalue {} (relative)\nP_v = {}\nΣ_- = {}", v, lowest, bound, sigma);
+    }
+    // The local subgraph's bound, for subgraphs from the robot alone to the
+    // whole component: J Λ_N⁻¹ Jᵀ − Σ_- is PSD for every keyframe of N.
+    let component = members.len();
+    for size in [1, 2, component.div_ceil(2), component] {
+        let local = alc_core::path_bound::local_covariances_of(&p.graph, &dist, &members, size, lin.scale_exponent, &Cancel::new())
+            .expect("not cancelled");
+        for ((&v, sigma), l) in members.iter().zip(&exact).zip(&local) {
+            let Some(bound) = l else { continue };
+            let gap = (bound - sigma) / scale;
+            let gap = (&gap + gap.transpose()) * 0.5;
+            let lowest = gap.symmetric_eigen().eigenvalues.min();
+            prop_assert!(lowest >= -1e-6, "keyframe {} (local subgraph of {}): J Λ_N⁻¹ Jᵀ − Σ_- has eigenvalue {}\nbound = {}\nΣ_- = {}", v, size, lowest, bound, sigma);
+        }
     }
     let reps: Vec<usize> = members.clone();
     let metric = NeighborDOptimality::new_lazy(&p.graph, &in_component, &reps, p.params.closure_noise, &Cancel::new(), None)

@@ -531,7 +531,7 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
         },
         height_band,
         closure_noise: closure_noise(p.closure_noise.unwrap_or_default()).map_err(|e| e.within("closure_noise"))?,
-        marginals: alc_core::params::MarginalPolicy::Lazy,
+        marginals: alc_core::params::MarginalPolicy::Auto,
     })
 }
 

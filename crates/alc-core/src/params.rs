@@ -51,18 +51,38 @@ pub struct PlannerParams {
 }
 
 /// Which candidates Neighbor D-optimality recovers the exact `Σ_-` of.
-/// Both give the same target, `l_M`, `ΔU` and `R`, bit for bit.
+/// All give the same target, `l_M`, `ΔU` and `R`, bit for bit.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MarginalPolicy {
-    /// Only the candidates whose path bound ([`crate::path_bound`]) cannot
-    /// refute them, as the search reaches them in bound order. The
-    /// default. `R_ub` is reported exact for those, and from the path
-    /// bound (larger) for the rest.
+    /// [`MarginalPolicy::Lazy`] on graphs whose robot component has at
+    /// least [`MarginalPolicy::LAZY_FROM_KEYFRAMES`] keyframes, else
+    /// [`MarginalPolicy::All`]: on small graphs a marginal costs less than
+    /// the bounds that would spare it (at 2,000 planar keyframes, 16 µs
+    /// against 1.3 ms for the path tree). The default.
     #[default]
+    Auto,
+    /// Only the candidates whose cheap bounds ([`crate::path_bound`])
+    /// cannot refute them, as the search reaches them in bound order.
+    /// `R_ub` is reported exact for those, and from the bounds (larger) for
+    /// the rest.
     Lazy,
-    /// Every candidate, before the search (the planner before the path
-    /// bound; the reference of tests and benches). `R_ub` is exact for all.
+    /// Every candidate, before the search (the planner before the bounds;
+    /// the reference of tests and benches). `R_ub` is exact for all.
     All,
+}
+
+impl MarginalPolicy {
+    /// Component size from which [`MarginalPolicy::Auto`] is lazy.
+    pub const LAZY_FROM_KEYFRAMES: usize = 5000;
+
+    /// Whether a component of `keyframes` gets lazy marginals.
+    pub fn lazy(self, keyframes: usize) -> bool {
+        match self {
+            MarginalPolicy::Auto => keyframes >= Self::LAZY_FROM_KEYFRAMES,
+            MarginalPolicy::Lazy => true,
+            MarginalPolicy::All => false,
+        }
+    }
 }
 
 impl PlannerParams {
@@ -163,7 +183,7 @@ impl Default for PlannerParams {
             max_height_difference: 1.0,
             height_band: None,
             closure_noise: ClosureNoise::default(),
-            marginals: MarginalPolicy::Lazy,
+            marginals: MarginalPolicy::Auto,
         }
     }
 }

@@ -55,14 +55,14 @@ use std::collections::BinaryHeap;
 /// through edges whose Jacobian cannot be inverted). `None` as a whole soon
 /// after `cancel` is set (checked every 1,024 keyframes settled).
 pub fn path_covariances(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<DMatrix<f64>>>> {
-    match lin.dim {
-        3 => tree::<3>(graph, lin, in_component, cancel).map(|v| v.into_iter().map(|p| p.map(|m| DMatrix::from_column_slice(3, 3, m.as_slice()))).collect()),
-        6 => tree::<6>(graph, lin, in_component, cancel).map(|v| v.into_iter().map(|p| p.map(|m| DMatrix::from_column_slice(6, 6, m.as_slice()))).collect()),
-        _ => Some(vec![None; graph.keyframes().len()]),
-    }
+    let all: Vec<usize> = (0..graph.keyframes().len()).collect();
+    path_covariances_of(graph, lin, in_component, &all, cancel)
 }
 
-/// [`path_covariances`] kept only for `targets` (in that order).
+/// [`path_covariances`] of `targets` only (in that order). Memory: the
+/// adjacency (`32` bytes per between edge), `21` bytes per keyframe, and one
+/// `d × d` matrix per target and per keyframe on the search's frontier (a
+/// settled keyframe that is no target gives its matrix back).
 pub fn path_covariances_of(
     graph: &PoseGraph,
     lin: &Linearization,
@@ -70,59 +70,97 @@ pub fn path_covariances_of(
     targets: &[usize],
     cancel: &Cancel,
 ) -> Option<Vec<Option<DMatrix<f64>>>> {
-    fn pick<const D: usize>(all: Vec<Option<SMatrix<f64, D, D>>>, targets: &[usize]) -> Vec<Option<DMatrix<f64>>> {
-        targets.iter().map(|&v| all.get(v).copied().flatten().map(|m| DMatrix::from_column_slice(D, D, m.as_slice()))).collect()
+    fn pick<const D: usize>(tree: Tree<D>, targets: &[usize]) -> Vec<Option<DMatrix<f64>>> {
+        targets
+            .iter()
+            .map(|&v| tree.get(v).map(|m| DMatrix::from_column_slice(D, D, m.as_slice())))
+            .collect()
+    }
+    let mut keep = vec![false; graph.keyframes().len()];
+    for &v in targets {
+        if let Some(k) = keep.get_mut(v) {
+            *k = true;
+        }
     }
     match lin.dim {
-        3 => tree::<3>(graph, lin, in_component, cancel).map(|all| pick(all, targets)),
-        6 => tree::<6>(graph, lin, in_component, cancel).map(|all| pick(all, targets)),
+        3 => tree::<3>(graph, lin, in_component, &keep, cancel).map(|t| pick(t, targets)),
+        6 => tree::<6>(graph, lin, in_component, &keep, cancel).map(|t| pick(t, targets)),
         _ => Some(vec![None; targets.len()]),
     }
 }
 
-fn tree<const D: usize>(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<SMatrix<f64, D, D>>>> {
+const NONE: u32 = u32::MAX;
+
+/// The composed covariances kept: `slot[v]` indexes `arena`, or is
+/// [`NONE`].
+struct Tree<const D: usize> {
+    slot: Vec<u32>,
+    arena: Vec<SMatrix<f64, D, D>>,
+}
+
+impl<const D: usize> Tree<D> {
+    fn get(&self, v: usize) -> Option<&SMatrix<f64, D, D>> {
+        let s = *self.slot.get(v)?;
+        (s != NONE).then(|| &self.arena[s as usize])
+    }
+}
+
+fn tree<const D: usize>(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    in_component: &[bool],
+    keep: &[bool],
+    cancel: &Cancel,
+) -> Option<Tree<D>> {
     let kfs = graph.keyframes();
     let n = kfs.len();
     let edges = graph.edges();
+    if n >= NONE as usize || edges.len() >= NONE as usize {
+        // Beyond any request's size; no bound (every candidate refined).
+        return Some(Tree { slot: vec![NONE; n], arena: Vec::new() });
+    }
     // Adjacency over the between edges inside the component (CSR).
     let usable = |e: &crate::graph::GraphEdge| {
         e.kind != EdgeKind::Prior && e.from != e.to && in_component[e.from] && in_component[e.to] && e.information.is_some()
     };
-    let mut degree = vec![0usize; n + 1];
+    let mut offsets = vec![0usize; n + 1];
     for e in edges.iter().filter(|e| usable(e)) {
-        degree[e.from + 1] += 1;
-        degree[e.to + 1] += 1;
+        offsets[e.from + 1] += 1;
+        offsets[e.to + 1] += 1;
     }
     for i in 0..n {
-        degree[i + 1] += degree[i];
+        offsets[i + 1] += offsets[i];
     }
-    let offsets = degree;
-    let mut fill = offsets.clone();
-    let mut adjacency = vec![(0usize, 0usize); offsets[n]];
-    for (k, e) in edges.iter().enumerate().filter(|(_, e)| usable(e)) {
-        adjacency[fill[e.from]] = (e.to, k);
-        fill[e.from] += 1;
-        adjacency[fill[e.to]] = (e.from, k);
-        fill[e.to] += 1;
+    let mut adjacency = vec![(0u32, 0u32); offsets[n]];
+    {
+        let mut fill = offsets.clone();
+        for (k, e) in edges.iter().enumerate().filter(|(_, e)| usable(e)) {
+            adjacency[fill[e.from]] = (e.to as u32, k as u32);
+            fill[e.from] += 1;
+            adjacency[fill[e.to]] = (e.from as u32, k as u32);
+            fill[e.to] += 1;
+        }
     }
-    drop(fill);
 
     let half = lin.scale_exponent / 2;
-    let mut cov: Vec<Option<SMatrix<f64, D, D>>> = vec![None; n];
+    let mut tree = Tree::<D> { slot: vec![NONE; n], arena: Vec::new() };
+    let mut free: Vec<u32> = Vec::new();
     let mut key = vec![f64::INFINITY; n];
     let mut done = vec![false; n];
     let mut heap = BinaryHeap::new();
     let r = graph.robot();
     if !in_component.get(r).copied().unwrap_or(false) {
-        return Some(cov);
+        return Some(tree);
     }
-    cov[r] = Some(SMatrix::zeros());
+    tree.slot[r] = 0;
+    tree.arena.push(SMatrix::zeros());
     key[r] = 0.0;
     // Traces are >= 0, and the bits of non-negative doubles sort as the
     // doubles do.
-    heap.push(Reverse((0u64, r)));
+    heap.push(Reverse((0u64, r as u32)));
     let mut settled = 0usize;
     while let Some(Reverse((bits, p))) = heap.pop() {
+        let p = p as usize;
         if done[p] || bits != key[p].to_bits() {
             continue;
         }
@@ -131,12 +169,12 @@ fn tree<const D: usize>(graph: &PoseGraph, lin: &Linearization, in_component: &[
         if settled.is_multiple_of(1024) && cancel.is_cancelled() {
             return None;
         }
-        let Some(pp) = cov[p] else { continue };
+        let pp = tree.arena[tree.slot[p] as usize];
         for &(c, k) in &adjacency[offsets[p]..offsets[p + 1]] {
+            let (c, e) = (c as usize, &edges[k as usize]);
             if done[c] {
                 continue;
             }
-            let e = &edges[k];
             let Some(info) = &e.information else { continue };
             let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
             let w = whitener(&tangent_information(info), half);
@@ -153,12 +191,152 @@ fn tree<const D: usize>(graph: &PoseGraph, lin: &Linearization, in_component: &[
             let t = pc.trace();
             if t < key[c] {
                 key[c] = t;
-                cov[c] = Some(pc);
-                heap.push(Reverse((t.to_bits(), c)));
+                if tree.slot[c] == NONE {
+                    tree.slot[c] = match free.pop() {
+                        Some(s) => s,
+                        None => {
+                            tree.arena.push(SMatrix::zeros());
+                            (tree.arena.len() - 1) as u32
+                        }
+                    };
+                }
+                tree.arena[tree.slot[c] as usize] = pc;
+                heap.push(Reverse((t.to_bits(), c as u32)));
             }
         }
+        // Its neighbours have what they need from it.
+        if !keep[p] {
+            free.push(tree.slot[p]);
+            tree.slot[p] = NONE;
+        }
     }
-    Some(cov)
+    Some(tree)
+}
+
+/// Most keyframes of the local subgraph of [`local_covariances_of`].
+pub const LOCAL_KEYFRAMES: usize = 16384;
+
+/// How many keyframes the local subgraph takes in a component of
+/// `component` keyframes: a quarter of it, at most [`LOCAL_KEYFRAMES`], and
+/// none below 16,384 keyframes, where the exact marginals are cheap enough
+/// (≈ 0.1 ms each at 10,000 planar keyframes) that a second factorization
+/// would cost more than the marginals it saves.
+pub fn local_size(component: usize) -> usize {
+    if component < 16384 { 0 } else { (component / 4).min(LOCAL_KEYFRAMES) }
+}
+
+/// The same bound with a richer subset of factors: every factor among the
+/// `max_keyframes` keyframes nearest the robot in graph distance (`N`), loop
+/// closures included (priors left out). `Λ_N ≤ Λ` (fewer factors), and
+/// `Λ_N` is gauge-free, so with its gauge fixed at the robot
+/// `J Λ_N⁺ Jᵀ ≥ Σ_-` for every keyframe of `N` connected to the robot
+/// within `N`, by the argument of this module's documentation. Unlike one path,
+/// it keeps the loops near the robot, which is where the loop-closure
+/// probability (Eq. 9) is not negligible.
+///
+/// Costs one sparse factorization of at most `max_keyframes · d` unknowns
+/// and one forward solve on it per target in `N`: bounded by
+/// `max_keyframes`, whatever the graph's size. Returned in the scaled
+/// units `2^-k` of the whole graph's system (`k = scale_exponent`);
+/// `None` for targets outside `N`, and for all when `N`'s system cannot be
+/// factored (then only the path bound applies). `None` as a whole when
+/// `cancel` is set.
+pub fn local_covariances_of(
+    graph: &PoseGraph,
+    graph_distance: &[f64],
+    targets: &[usize],
+    max_keyframes: usize,
+    scale_exponent: i32,
+    cancel: &Cancel,
+) -> Option<Vec<Option<DMatrix<f64>>>> {
+    let Some(local) = LocalSubgraph::new(graph, graph_distance, max_keyframes, cancel)? else {
+        return Some(vec![None; targets.len()]);
+    };
+    let mut out = Vec::with_capacity(targets.len());
+    for (k, &v) in targets.iter().enumerate() {
+        if k.is_multiple_of(256) && cancel.is_cancelled() {
+            return None;
+        }
+        out.push(local.covariance(v, scale_exponent));
+    }
+    Some(out)
+}
+
+/// The factored local subgraph of [`local_covariances_of`], to bound one
+/// keyframe at a time: made once (`O(max_keyframes + e)` to copy, one
+/// factorization of at most `max_keyframes · d` unknowns), then one
+/// forward solve on its small factor per keyframe.
+pub struct LocalSubgraph {
+    sub: PoseGraph,
+    /// Index in `sub` of each keyframe of the graph, or `usize::MAX`.
+    index: Vec<usize>,
+    connected: Vec<bool>,
+    lin: Linearization,
+    factor: crate::covariance::SparseCholesky,
+    solver: std::sync::Mutex<crate::covariance::RelativeSolver>,
+}
+
+impl LocalSubgraph {
+    /// The subgraph of the `max_keyframes` keyframes nearest the robot;
+    /// `Some(None)` when there is none to factor (`max_keyframes` = 0, or
+    /// its system cannot be factored), `None` when `cancel` is set.
+    pub fn new(graph: &PoseGraph, graph_distance: &[f64], max_keyframes: usize, cancel: &Cancel) -> Option<Option<Self>> {
+        if max_keyframes == 0 {
+            return Some(None);
+        }
+        let mut near: Vec<usize> = (0..graph_distance.len()).filter(|&v| graph_distance[v].is_finite()).collect();
+        if near.len() > max_keyframes {
+            near.select_nth_unstable_by(max_keyframes - 1, |&a, &b| graph_distance[a].total_cmp(&graph_distance[b]).then(a.cmp(&b)));
+            near.truncate(max_keyframes);
+        }
+        // The subgraph as a graph of its own: N's keyframes, the between
+        // factors among them, and no prior but an exact anchor at the
+        // robot. Dropping N's priors and anchors keeps fewer factors still
+        // (a valid bound), and fixing the gauge at the robot makes
+        // Σ_rr = Σ_vr = 0, so Σ_- = Σ_vv comes without the cancellation of
+        // large absolute covariances that a weak prior would leave.
+        let mut index = vec![usize::MAX; graph_distance.len()];
+        for (k, &v) in near.iter().enumerate() {
+            index[v] = k;
+        }
+        let Some(&robot) = index.get(graph.robot()).filter(|&&i| i != usize::MAX) else { return Some(None) };
+        let kfs = graph.keyframes();
+        let keyframes: Vec<crate::graph::Keyframe> = near.iter().map(|&v| kfs[v].clone()).collect();
+        let mut edges: Vec<crate::graph::GraphEdge> = graph
+            .edges()
+            .iter()
+            .filter(|e| e.kind != EdgeKind::Prior && e.information.is_some())
+            .filter(|e| index[e.from] != usize::MAX && index[e.to] != usize::MAX)
+            .map(|e| crate::graph::GraphEdge { from: index[e.from], to: index[e.to], ..e.clone() })
+            .collect();
+        edges.push(crate::graph::GraphEdge::new(robot, robot, EdgeKind::Prior));
+        let Ok(sub) = PoseGraph::new(keyframes, edges, robot) else { return Some(None) };
+        if cancel.is_cancelled() {
+            return None;
+        }
+        let connected: Vec<bool> = sub.distances_from_robot().iter().map(|d| d.is_finite()).collect();
+        let Ok(lin) = Linearization::new(&sub, &connected) else { return Some(None) };
+        if cancel.is_cancelled() {
+            return None;
+        }
+        let Ok(factor) = lin.factor() else { return Some(None) };
+        let solver = std::sync::Mutex::new(crate::covariance::RelativeSolver::new(&sub, &lin, &factor));
+        Some(Some(Self { sub, index, connected, lin, factor, solver }))
+    }
+
+    /// `J Λ_N⁺ Jᵀ` for keyframe `v` of the graph, in the scaled units
+    /// `2^-k` of the whole graph's system (`k = scale_exponent`); `None`
+    /// outside `N` or when not finite.
+    pub fn covariance(&self, v: usize, scale_exponent: i32) -> Option<DMatrix<f64>> {
+        let &i = self.index.get(v).filter(|&&i| i != usize::MAX && self.connected[i])?;
+        let s = {
+            let mut solver = self.solver.lock().unwrap_or_else(|e| e.into_inner());
+            solver.relative_scaled(&self.sub, &self.lin, &self.factor, i)
+        };
+        let shift = self.lin.scale_exponent - scale_exponent;
+        let s = if shift == 0 { s } else { s.map(|x| crate::covariance::ldexp(x, shift)) };
+        s.iter().all(|x| x.is_finite()).then_some(s)
+    }
 }
 
 fn fixed<const D: usize>(m: &DMatrix<f64>) -> Option<SMatrix<f64, D, D>> {

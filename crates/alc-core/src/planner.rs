@@ -10,7 +10,7 @@ use crate::covariance::CovarianceError;
 use crate::graph::PoseGraph;
 use crate::grid::{OccupancyGrid, TileCache, TraversableGrid, Traversability};
 use crate::map_distance::{Anchor, GridPath, MapDistance, Reach, STEP_STRAIGHT};
-use crate::params::{MarginalPolicy, PlannerParams};
+use crate::params::PlannerParams;
 use crate::probability::{LoopClosureModel, TanhExpModel};
 use crate::reward::{Score, Scorer};
 use crate::selection::{
@@ -120,7 +120,8 @@ pub struct Statistics {
     pub cells_line_checked: u64,
     /// Candidates whose exact marginal `Σ_-` was recovered (Neighbor
     /// D-optimality; 0 for the distance metric). With
-    /// [`MarginalPolicy::Lazy`] only those the path bound could not refute.
+    /// lazy marginals ([`crate::params::MarginalPolicy`]) only those the
+    /// cheap bounds could not refute.
     pub exact_marginals: u64,
 }
 
@@ -259,16 +260,18 @@ pub fn compute_target_prepared(
             } else {
                 let factors = problem.factors.as_deref();
                 let (graph, noise) = (&problem.graph, params.closure_noise);
-                let metric = match params.marginals {
-                    MarginalPolicy::All => NeighborDOptimality::new_cached(graph, &in_component, &reps, noise, cancel, factors),
-                    MarginalPolicy::Lazy => NeighborDOptimality::new_lazy(graph, &in_component, &reps, noise, cancel, factors),
+                let is_lazy = params.marginals.lazy(in_component.iter().filter(|&&c| c).count());
+                let metric = if is_lazy {
+                    NeighborDOptimality::new_lazy(graph, &in_component, &reps, noise, cancel, factors)
+                } else {
+                    NeighborDOptimality::new_cached(graph, &in_component, &reps, noise, cancel, factors)
                 }
                 .map_err(covariance_error)?
                 .with_scale(params.d_optimality_scale);
                 if cancel.is_cancelled() {
                     return Err(PlanError::Cancelled);
                 }
-                let lazy = (params.marginals == MarginalPolicy::Lazy).then_some(&metric);
+                let lazy = is_lazy.then_some(&metric);
                 let mut decision = plan(problem, started, &graph_distance, set, &metric, lazy, &model, cancel)?;
                 if lazy.is_none() {
                     decision.statistics.exact_marginals = decision.statistics.candidate_count as u64;
@@ -455,9 +458,13 @@ fn plan_candidates(
         graph_distance.iter().enumerate().filter(|(_, d)| d.is_infinite()).map(|(i, _)| i).collect();
     let c_t = params.travel_cost_weight;
     let scorer = Scorer { metric, model, travel_cost_weight: c_t };
+    // With lazy marginals: the path bound orders the candidates; the
+    // tighter bound (the local subgraph's too) is asked before a marginal.
     let bound_metric = lazy.map(|m| m.bounding());
     let bound_scorer = bound_metric.as_ref().map(|b| Scorer { metric: b, model, travel_cost_weight: c_t });
     let first_scorer = bound_scorer.as_ref().unwrap_or(&scorer);
+    let tight_metric = lazy.map(|m| m.tight_bounding());
+    let tight_scorer = tight_metric.as_ref().map(|b| Scorer { metric: b, model, travel_cost_weight: c_t });
     let level = params.level(&problem.graph);
     // Alg. 3 line 2: R_ub for every candidate, O(Σ |V(τ)|) (and one d × d
     // Cholesky each for a path bound). A cancelled call stops here; its
@@ -552,7 +559,7 @@ fn plan_candidates(
     };
 
     // Alg. 3 line 3 (Alg. 2, the exhaustive reference, or the sweep).
-    let context = Context { search: &search, start: &start, candidates: &set.candidates, scorer: &scorer, bound_scorer: bound_scorer.as_ref(), bounds: &bounds, cancel };
+    let context = Context { search: &search, start: &start, candidates: &set.candidates, scorer: &scorer, bound_scorer: tight_scorer.as_ref(), bounds: &bounds, cancel };
     let selection = match params.strategy {
         SelectionStrategy::IncrementalBranchAndBound => incremental_selection(&context),
         SelectionStrategy::DijkstraSweep => sweep_selection(&context),
@@ -571,6 +578,10 @@ fn plan_candidates(
                 // before its A* (never with exact bounds: the order already
                 // stops at the first bound below R(τ*)).
                 select_refining(&bounds.keys, |i, best| {
+                    let d = set.candidates[i].euclidean_distance;
+                    if best.is_some() && cheap_refutes(&bounds, tight_scorer.as_ref(), &set.candidates, i, d, best) {
+                        return Probe::Refuted;
+                    }
                     let Some(upper) = exact(i) else { return Probe::Refuted };
                     if refutes(upper.reward, best) {
                         return Probe::Refuted;
@@ -603,7 +614,8 @@ struct Context<'a, 'm, 'g> {
     candidates: &'a [Candidate],
     /// Scores with the exact metric (refined first when lazy).
     scorer: &'a Scorer<'a>,
-    /// Scores with the path bound, when lazy.
+    /// Scores with the cheap bounds (the tighter of the path's and the
+    /// local subgraph's), when lazy.
     bound_scorer: Option<&'a Scorer<'a>>,
     bounds: &'a Bounds<'m, 'g>,
     cancel: &'a Cancel,
@@ -614,16 +626,22 @@ impl Context<'_, '_, '_> {
         self.bounds.exact(i, &self.candidates[i], self.scorer, self.cancel)
     }
 
-    /// Whether candidate `i`'s path bound at `travel` already refutes it
-    /// against `best` (false once it is refined, or without path bounds).
+    /// Whether candidate `i`'s cheap bound at `travel` already refutes it
+    /// against `best` (false once it is refined, or without cheap bounds).
     fn path_bound_refutes(&self, i: usize, travel: f64, best: Option<f64>) -> bool {
-        match self.bound_scorer {
-            Some(b) if self.bounds.unrefined(i) => {
-                let travel = travel.max(self.candidates[i].euclidean_distance);
-                refutes(widened(&b.score(&self.candidates[i], travel), b.travel_cost_weight), best)
-            }
-            _ => false,
+        cheap_refutes(self.bounds, self.bound_scorer, self.candidates, i, travel, best)
+    }
+}
+
+/// Whether candidate `i`'s cheap bound (`scorer`'s) at `travel` refutes it
+/// against `best`; false once it is refined, or without cheap bounds.
+fn cheap_refutes(bounds: &Bounds, scorer: Option<&Scorer>, candidates: &[Candidate], i: usize, travel: f64, best: Option<f64>) -> bool {
+    match scorer {
+        Some(b) if bounds.unrefined(i) => {
+            let travel = travel.max(candidates[i].euclidean_distance);
+            refutes(widened(&b.score(&candidates[i], travel), b.travel_cost_weight), best)
         }
+        _ => false,
     }
 }
 

@@ -4,7 +4,7 @@
 use crate::cancel::Cancel;
 use crate::candidates::Candidate;
 use crate::covariance::{ClosureNoise, CovarianceError, FactorCache, Factored, RelativeSolver, ldexp, log_reduction_scaled};
-use crate::path_bound::path_covariances_of;
+use crate::path_bound::{LocalSubgraph, local_size, path_covariances_of};
 use crate::graph::PoseGraph;
 
 /// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
@@ -135,6 +135,9 @@ pub struct NeighborDOptimality<'g> {
     bounds: Vec<Bound>,
     solver: std::sync::Mutex<Option<RelativeSolver>>,
     refined: std::sync::atomic::AtomicUsize,
+    /// The factored local subgraph (lazy marginals on large graphs).
+    local: Option<LocalSubgraph>,
+    tightened: std::sync::atomic::AtomicUsize,
     noise: ClosureNoise,
     dim: usize,
     scale_exponent: i32,
@@ -152,12 +155,16 @@ struct Relative {
     log_at_zero: f64,
 }
 
-/// The path bound of one representative keyframe.
+/// The cheap bounds of one representative keyframe: the path covariance
+/// and, near the robot, the local subgraph's (recovered on demand).
 struct Bound {
     /// `2^-k P_v`; `None` when no path gave a finite one.
     scaled: Option<nalgebra::DMatrix<f64>>,
     /// `log ΔU` of `P_v` at zero travel; infinite when unbounded.
     log_at_zero: f64,
+    /// `2^-k J Λ_N⁺ Jᵀ` and its `log ΔU` at zero travel, once asked for;
+    /// `None` when `v` is not in the local subgraph `N`.
+    local: std::sync::OnceLock<Option<(nalgebra::DMatrix<f64>, f64)>>,
 }
 
 /// `ln f64::MAX`: the largest `log ΔU` whose `ΔU` is a double.
@@ -216,10 +223,14 @@ impl<'g> NeighborDOptimality<'g> {
     }
 
     /// [`NeighborDOptimality::new_cached`] without any `Σ_-`: the
-    /// factorization (or the cache's) and the path bound `P_v ≥ Σ_-` of
-    /// every representative ([`crate::path_bound`]), `O(E log K + E d³)`
-    /// beyond the factorization. [`NeighborDOptimality::refine`] then
-    /// recovers the exact `Σ_-` of one keyframe at a time.
+    /// factorization (or the cache's), the path bound `P_v ≥ Σ_-` of every
+    /// representative ([`crate::path_bound`]), `O(E log K + E d³)`, and on
+    /// large graphs the factored local subgraph
+    /// ([`crate::path_bound::LocalSubgraph`], at most
+    /// [`crate::path_bound::LOCAL_KEYFRAMES`] keyframes), whose bound a
+    /// keyframe gets on demand ([`NeighborDOptimality::tight_log_reduction`]).
+    /// [`NeighborDOptimality::refine`] then recovers the exact `Σ_-` of one
+    /// keyframe at a time.
     pub fn new_lazy(
         graph: &'g PoseGraph,
         in_component: &[bool],
@@ -230,21 +241,18 @@ impl<'g> NeighborDOptimality<'g> {
     ) -> Result<Self, CovarianceError> {
         let mut metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
         let reps = metric.reps();
+        let k = metric.scale_exponent;
         let paths = path_covariances_of(graph, &metric.factored.lin, in_component, &reps, cancel)
             .ok_or(CovarianceError::Cancelled)?;
+        let graph_distance = graph.distances_from_robot_cancellable(cancel).ok_or(CovarianceError::Cancelled)?;
+        let component = in_component.iter().filter(|&&c| c).count();
+        metric.local = LocalSubgraph::new(graph, &graph_distance, local_size(component), cancel).ok_or(CovarianceError::Cancelled)?;
         let zero = noise.diagonal(metric.dim, 0.0);
-        let k = metric.scale_exponent;
         metric.bounds = paths
             .into_iter()
-            // Widened by 2^-20 (≈ 1e-6, relative): the exact Σ_- and the
-            // composed P_v are two computations, and on ill-conditioned
-            // graphs their rounding differs by ~1e-9 (relative) where P_v
-            // is tight (a tree).
-            .map(|p| p.map(|p| p * (1.0 + f64::powi(2.0, -20))))
             .map(|p| {
-                let log_at_zero = p.as_ref().map_or(f64::INFINITY, |p| log_reduction_scaled(p, k, &zero));
-                let log_at_zero = if log_at_zero.is_nan() { f64::INFINITY } else { log_at_zero };
-                Bound { scaled: p, log_at_zero }
+                let scaled = p.map(widen);
+                Bound { log_at_zero: bound_log_at_zero(&scaled, k, &zero), scaled, local: std::sync::OnceLock::new() }
             })
             .collect();
         Ok(metric)
@@ -278,6 +286,8 @@ impl<'g> NeighborDOptimality<'g> {
             bounds: Vec::new(),
             solver: std::sync::Mutex::new(None),
             refined: std::sync::atomic::AtomicUsize::new(0),
+            local: None,
+            tightened: std::sync::atomic::AtomicUsize::new(0),
             noise,
             dim,
             scale_exponent,
@@ -394,20 +404,69 @@ impl<'g> NeighborDOptimality<'g> {
     /// The metric that answers the path bound of `ΔU` for every candidate,
     /// refined or not (`R_ub` before any marginal).
     pub fn bounding(&self) -> PathBoundMetric<'_, 'g> {
-        PathBoundMetric(self)
+        PathBoundMetric(self, false)
     }
+
+    /// The metric that answers the tighter of the path bound and the local
+    /// subgraph's ([`crate::path_bound::LocalSubgraph`], recovered the first
+    /// time a keyframe is asked for: one solve on the small factor).
+    pub fn tight_bounding(&self) -> PathBoundMetric<'_, 'g> {
+        PathBoundMetric(self, true)
+    }
+
+    /// How many representatives had their local-subgraph bound recovered.
+    pub fn tightened_count(&self) -> usize {
+        self.tightened.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// [`NeighborDOptimality::bound_log_reduction`], or smaller with the
+    /// local subgraph's bound when `v` lies in it.
+    pub fn tight_log_reduction(&self, v: usize, travel: f64) -> f64 {
+        let path = self.bound_log_reduction(v, travel);
+        let (Some(&slot), Some(local)) = (self.slot.get(&v), &self.local) else { return path };
+        let Some(b) = self.bounds.get(slot) else { return path };
+        let entry = b.local.get_or_init(|| {
+            let m = local.covariance(v, self.scale_exponent).map(widen)?;
+            self.tightened.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let at_zero = bound_log_at_zero(&Some(m.clone()), self.scale_exponent, &self.noise.diagonal(self.dim, 0.0));
+            Some((m, at_zero))
+        });
+        match entry {
+            Some((m, at_zero)) if at_zero.is_finite() => {
+                let l = log_reduction_scaled(m, self.scale_exponent, &self.noise.diagonal(self.dim, travel));
+                if l.is_nan() { path } else { path.min(l.min(*at_zero)) }
+            }
+            _ => path,
+        }
+    }
+}
+
+/// Widened by 2^-20 (≈ 1e-6, relative): the exact Σ_- and a bound are
+/// different computations, and on ill-conditioned graphs their rounding
+/// differs by ~1e-7 (relative) where the bound is tight (a tree).
+fn widen(p: nalgebra::DMatrix<f64>) -> nalgebra::DMatrix<f64> {
+    p * (1.0 + f64::powi(2.0, -20))
+}
+
+/// `log ΔU` at zero travel of a bound, `+∞` when there is none.
+fn bound_log_at_zero(p: &Option<nalgebra::DMatrix<f64>>, k: i32, zero: &[f64]) -> f64 {
+    let l = p.as_ref().map_or(f64::INFINITY, |p| log_reduction_scaled(p, k, zero));
+    if l.is_nan() { f64::INFINITY } else { l }
 }
 
 /// [`NeighborDOptimality`]'s path bound as a metric: `ΔU` on the metric's
 /// scale from [`NeighborDOptimality::bound_log_reduction`], at most
 /// `f64::MAX` (so that `P_LC ΔU` stays finite, and `0 · ΔU` is 0, when
 /// there is no finite bound).
-pub struct PathBoundMetric<'a, 'g>(&'a NeighborDOptimality<'g>);
+/// With `true`, the tighter bound of
+/// [`NeighborDOptimality::tight_log_reduction`].
+pub struct PathBoundMetric<'a, 'g>(&'a NeighborDOptimality<'g>, bool);
 
 impl UncertaintyMetric for PathBoundMetric<'_, '_> {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {
         let m = self.0;
-        let log = m.bound_log_reduction(candidate.representative, travel);
+        let v = candidate.representative;
+        let log = if self.1 { m.tight_log_reduction(v, travel) } else { m.bound_log_reduction(v, travel) };
         m.scale.from_log(log, m.dim).min(f64::MAX)
     }
 }
