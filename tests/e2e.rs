@@ -49,6 +49,8 @@ async fn fig1_loop_returns_to_where_map_is_short_and_graph_is_long() {
     // The default strategy probes at least the target: by A* (cells
     // expanded) or, on a free straight line, by walking it.
     assert!(stats.astar_calls >= 1 && stats.cells_expanded + stats.cells_line_checked > 0);
+    // The distance metric needs no marginal.
+    assert_eq!(stats.exact_marginals, 0);
     // The chosen candidate is listed among the candidates at its index.
     assert_eq!(&response.candidates[t.index as usize], t);
     server.stop().await;

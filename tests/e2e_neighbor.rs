@@ -42,6 +42,10 @@ fn with_information(mut r: proto::ComputeTargetRequest, spatial: bool) -> proto:
 }
 
 fn check_candidates(r: &proto::ComputeTargetResponse) {
+    // A small graph: every candidate's marginal is recovered, as the
+    // statistics say (the lazy search starts at 5,000 keyframes).
+    let stats = r.statistics.as_ref().unwrap();
+    assert_eq!(stats.exact_marginals, u64::from(stats.candidate_count), "{stats:?}");
     for c in &r.candidates {
         if let Some(du) = c.uncertainty_reduction {
             assert!(du.is_finite() && du >= 1.0, "ΔU is a ratio >= 1 (Eq. 6): {du}");

@@ -277,6 +277,21 @@ impl CholeskyAnalysis {
         Ok(Self { col_ptr: upper.symbolic().col_ptr().to_vec(), row_idx: upper.symbolic().row_idx().to_vec(), symbolic })
     }
 
+    /// [`CholeskyAnalysis::new`] with a fill-reducing permutation given by
+    /// the caller: `forward[new] = old` (and `inverse` its inverse).
+    pub fn with_ordering(upper: &SparseColMat<usize, f64>, forward: &[usize], inverse: &[usize]) -> Result<Self, FactorError> {
+        let n = upper.nrows();
+        let perm = faer::perm::PermRef::new_checked(forward, inverse, n);
+        let symbolic = sp_cholesky::factorize_symbolic_cholesky(
+            upper.symbolic(),
+            Side::Upper,
+            sp_cholesky::SymmetricOrdering::Custom(perm),
+            Default::default(),
+        )
+        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        Ok(Self { col_ptr: upper.symbolic().col_ptr().to_vec(), row_idx: upper.symbolic().row_idx().to_vec(), symbolic })
+    }
+
     /// Whether `upper` has exactly the pattern this analysis was made for.
     pub fn fits(&self, upper: &SparseColMat<usize, f64>) -> bool {
         let s = upper.symbolic();
@@ -705,6 +720,88 @@ impl Linearization {
         Ok(Self { dim, variable, blocks, factors, edge_factor, upper, scale_exponent })
     }
 
+    /// The analysis with METIS's nested dissection when the system has at
+    /// least [`NESTED_DISSECTION_FROM_BLOCKS`] variable blocks, else `None`
+    /// (faer's AMD). Measured on generated warehouse explorations
+    /// (`cargo bench --bench dopt_scale`, ordering + analysis + numeric
+    /// factorization): at 200,000 planar keyframes 3.4 s and 543 MB of
+    /// factor against AMD's 10.7 s and 1,325 MB; at 100,000, 0.9 s and
+    /// 183 MB against 1.2 s and 350 MB; at 50,000 METIS's own time (0.16 s)
+    /// makes it slower, 0.35 s against 0.25 s.
+    fn fill_reducing_ordering(&self) -> Option<CholeskyAnalysis> {
+        if self.blocks < NESTED_DISSECTION_FROM_BLOCKS {
+            return None;
+        }
+        let (forward, inverse) = self.nested_dissection()?;
+        CholeskyAnalysis::with_ordering(&self.upper, &forward, &inverse).ok()
+    }
+
+    /// A nested-dissection ordering of `Λ` by METIS (`METIS_NodeND`) on
+    /// the graph of its variable blocks, expanded to their `dim` columns:
+    /// `(forward, inverse)` with `forward[new] = old`. `None` when METIS
+    /// fails or the graph is too large for its 32-bit indices.
+    pub fn nested_dissection(&self) -> Option<(Vec<usize>, Vec<usize>)> {
+        let n = self.blocks;
+        if n == 0 || n >= i32::MAX as usize / 2 {
+            return None;
+        }
+        let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
+        for f in &self.factors {
+            for (x, (a, _)) in f.blocks.iter().enumerate() {
+                for (b, _) in &f.blocks[x + 1..] {
+                    if a != b {
+                        neighbours[*a].push(*b as i32);
+                        neighbours[*b].push(*a as i32);
+                    }
+                }
+            }
+        }
+        let mut xadj = Vec::with_capacity(n + 1);
+        let mut adjncy = Vec::new();
+        xadj.push(0i32);
+        for list in &mut neighbours {
+            list.sort_unstable();
+            list.dedup();
+            adjncy.extend_from_slice(list);
+            xadj.push(i32::try_from(adjncy.len()).ok()?);
+        }
+        drop(neighbours);
+        let mut nvtxs = n as i32;
+        let mut perm = vec![0i32; n];
+        let mut iperm = vec![0i32; n];
+        // SAFETY: METIS_NodeND reads `nvtxs`, the CSR arrays `xadj`
+        // (nvtxs + 1 entries) and `adjncy` (xadj[nvtxs] entries, symmetric,
+        // no self loops), with no vertex weights and default options (null
+        // pointers are its documented defaults), and writes `nvtxs` entries
+        // to each of `perm` and `iperm`. All are live, correctly sized and
+        // not aliased for the call; METIS keeps no pointer after it returns.
+        let status = unsafe {
+            metis_sys::METIS_NodeND(
+                &mut nvtxs,
+                xadj.as_mut_ptr(),
+                adjncy.as_mut_ptr(),
+                std::ptr::null_mut(),
+                std::ptr::null_mut(),
+                perm.as_mut_ptr(),
+                iperm.as_mut_ptr(),
+            )
+        };
+        if status != metis_sys::rstatus_et_METIS_OK {
+            return None;
+        }
+        let d = self.dim;
+        let mut forward = Vec::with_capacity(n * d);
+        for &old in &perm {
+            let old = usize::try_from(old).ok().filter(|&o| o < n)?;
+            forward.extend((0..d).map(|k| old * d + k));
+        }
+        let mut inverse = vec![0; n * d];
+        for (new, &old) in forward.iter().enumerate() {
+            inverse[old] = new;
+        }
+        Some((forward, inverse))
+    }
+
     /// Bytes it holds, an estimate: the factors' blocks and `Λ`'s entries.
     pub fn bytes(&self) -> usize {
         let blocks: usize = self.factors.iter().flat_map(|f| &f.blocks).map(|(_, a)| 8 * a.len() + 48).sum();
@@ -722,7 +819,10 @@ impl Linearization {
     pub fn factor_with(&self, analysis: Option<std::sync::Arc<CholeskyAnalysis>>) -> Result<SparseCholesky, CovarianceError> {
         let factored = match analysis {
             Some(a) => SparseCholesky::factor_with(&self.upper, a),
-            None => SparseCholesky::factor(&self.upper),
+            None => match self.fill_reducing_ordering() {
+                Some(a) => SparseCholesky::factor_with(&self.upper, std::sync::Arc::new(a)),
+                None => SparseCholesky::factor(&self.upper),
+            },
         };
         factored.map_err(|e| match e {
             FactorError::NotPositiveDefinite { column } => {
@@ -740,6 +840,10 @@ impl Linearization {
         })
     }
 }
+
+/// Variable blocks from which `Λ` is ordered by nested dissection
+/// ([`Linearization::nested_dissection`]) instead of AMD.
+pub const NESTED_DISSECTION_FROM_BLOCKS: usize = 65_536;
 
 /// The linearization of a graph and its factorization, for the component
 /// they were made for.
