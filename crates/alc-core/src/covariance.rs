@@ -720,22 +720,6 @@ impl Linearization {
         Ok(Self { dim, variable, blocks, factors, edge_factor, upper, scale_exponent })
     }
 
-    /// The analysis with METIS's nested dissection when the system has at
-    /// least [`NESTED_DISSECTION_FROM_BLOCKS`] variable blocks, else `None`
-    /// (faer's AMD). Measured on generated warehouse explorations
-    /// (`cargo bench --bench dopt_scale`, ordering + analysis + numeric
-    /// factorization): at 200,000 planar keyframes 3.4 s and 543 MB of
-    /// factor against AMD's 10.7 s and 1,325 MB; at 100,000, 0.9 s and
-    /// 183 MB against 1.2 s and 350 MB; at 50,000 METIS's own time (0.16 s)
-    /// makes it slower, 0.35 s against 0.25 s.
-    fn fill_reducing_ordering(&self) -> Option<CholeskyAnalysis> {
-        if self.blocks < NESTED_DISSECTION_FROM_BLOCKS {
-            return None;
-        }
-        let (forward, inverse) = self.nested_dissection()?;
-        CholeskyAnalysis::with_ordering(&self.upper, &forward, &inverse).ok()
-    }
-
     /// A nested-dissection ordering of `Λ` by METIS (`METIS_NodeND`) on
     /// the graph of its variable blocks, expanded to their `dim` columns:
     /// `(forward, inverse)` with `forward[new] = old`. `None` when METIS
@@ -817,14 +801,42 @@ impl Linearization {
     /// used when `Λ` has the pattern it was made for (the same edges
     /// between the same variable blocks: only poses moved).
     pub fn factor_with(&self, analysis: Option<std::sync::Arc<CholeskyAnalysis>>) -> Result<SparseCholesky, CovarianceError> {
-        let factored = match analysis {
-            Some(a) => SparseCholesky::factor_with(&self.upper, a),
-            None => match self.fill_reducing_ordering() {
-                Some(a) => SparseCholesky::factor_with(&self.upper, std::sync::Arc::new(a)),
-                None => SparseCholesky::factor(&self.upper),
-            },
+        self.factor_cancellable(analysis, &Cancel::new())
+    }
+
+    /// [`Linearization::factor_with`] that stops with
+    /// [`CovarianceError::Cancelled`] when `cancel` is set between its
+    /// steps, none of which can be interrupted: the nested-dissection
+    /// ordering (METIS), the symbolic analysis, the numeric factorization.
+    pub fn factor_cancellable(
+        &self,
+        analysis: Option<std::sync::Arc<CholeskyAnalysis>>,
+        cancel: &Cancel,
+    ) -> Result<SparseCholesky, CovarianceError> {
+        let stopped = || if cancel.is_cancelled() { Err(CovarianceError::Cancelled) } else { Ok(()) };
+        let analysis = match analysis.filter(|a| a.fits(&self.upper)) {
+            Some(a) => a,
+            None => {
+                let ordered = if self.blocks >= NESTED_DISSECTION_FROM_BLOCKS {
+                    let ordering = self.nested_dissection();
+                    stopped()?;
+                    ordering.and_then(|(forward, inverse)| CholeskyAnalysis::with_ordering(&self.upper, &forward, &inverse).ok())
+                } else {
+                    None
+                };
+                let a = match ordered {
+                    Some(a) => a,
+                    None => CholeskyAnalysis::new(&self.upper).map_err(|e| self.factor_error(e))?,
+                };
+                stopped()?;
+                std::sync::Arc::new(a)
+            }
         };
-        factored.map_err(|e| match e {
+        SparseCholesky::factor_with(&self.upper, analysis).map_err(|e| self.factor_error(e))
+    }
+
+    fn factor_error(&self, e: FactorError) -> CovarianceError {
+        match e {
             FactorError::NotPositiveDefinite { column } => {
                 let block = column / self.dim;
                 let keyframes = self
@@ -837,12 +849,18 @@ impl Linearization {
                 CovarianceError::Singular { keyframes }
             }
             FactorError::Other(s) => CovarianceError::Factorization(s),
-        })
+        }
     }
+
 }
 
 /// Variable blocks from which `Λ` is ordered by nested dissection
-/// ([`Linearization::nested_dissection`]) instead of AMD.
+/// ([`Linearization::nested_dissection`]) instead of AMD. Measured on
+/// generated warehouse explorations (`cargo bench --bench dopt_scale`,
+/// ordering + analysis + numeric factorization): at 200,000 planar
+/// keyframes 3.4 s and 543 MB of factor against AMD's 10.7 s and 1,325 MB;
+/// at 100,000, 0.9 s and 183 MB against 1.2 s and 350 MB; at 50,000
+/// METIS's own time (0.16 s) makes it slower, 0.35 s against 0.25 s.
 pub const NESTED_DISSECTION_FROM_BLOCKS: usize = 65_536;
 
 /// The linearization of a graph and its factorization, for the component
@@ -966,7 +984,7 @@ fn factored_reusing(
     if cancel.is_cancelled() {
         return Err(CovarianceError::Cancelled);
     }
-    let factor = lin.factor_with(previous.map(|(_, _, f)| f.analysis().clone()))?;
+    let factor = lin.factor_cancellable(previous.map(|(_, _, f)| f.analysis().clone()), cancel)?;
     Ok(Factored { in_component: in_component.to_vec(), lin, factor })
 }
 
