@@ -1,0 +1,81 @@
+//! The nested-dissection ordering of `Λ` by METIS (FFI to `metis-sys`),
+//! used for large systems instead of faer's AMD.
+
+use super::linearize::Linearization;
+
+impl Linearization {
+    /// A nested-dissection ordering of `Λ` by METIS (`METIS_NodeND`) on
+    /// the graph of its variable blocks, expanded to their `dim` columns:
+    /// `(forward, inverse)` with `forward[new] = old`. `None` when METIS
+    /// fails or the graph is too large for its 32-bit indices.
+    pub fn nested_dissection(&self) -> Option<(Vec<usize>, Vec<usize>)> {
+        let n = self.blocks;
+        if n == 0 || n >= i32::MAX as usize / 2 {
+            return None;
+        }
+        let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
+        for f in &self.factors {
+            for (x, (a, _)) in f.blocks.iter().enumerate() {
+                for (b, _) in &f.blocks[x + 1..] {
+                    if a != b {
+                        neighbours[*a].push(*b as i32);
+                        neighbours[*b].push(*a as i32);
+                    }
+                }
+            }
+        }
+        let mut xadj = Vec::with_capacity(n + 1);
+        let mut adjncy = Vec::new();
+        xadj.push(0i32);
+        for list in &mut neighbours {
+            list.sort_unstable();
+            list.dedup();
+            adjncy.extend_from_slice(list);
+            xadj.push(i32::try_from(adjncy.len()).ok()?);
+        }
+        drop(neighbours);
+        let mut nvtxs = n as i32;
+        let mut perm = vec![0i32; n];
+        let mut iperm = vec![0i32; n];
+        // SAFETY: METIS_NodeND reads `nvtxs`, the CSR arrays `xadj`
+        // (nvtxs + 1 entries) and `adjncy` (xadj[nvtxs] entries, symmetric,
+        // no self loops), with no vertex weights and default options (null
+        // pointers are its documented defaults), and writes `nvtxs` entries
+        // to each of `perm` and `iperm`. All are live, correctly sized and
+        // not aliased for the call; METIS keeps no pointer after it returns.
+        let status = unsafe {
+            metis_sys::METIS_NodeND(
+                &mut nvtxs,
+                xadj.as_mut_ptr(),
+                adjncy.as_mut_ptr(),
+                std::ptr::null_mut(),
+                std::ptr::null_mut(),
+                perm.as_mut_ptr(),
+                iperm.as_mut_ptr(),
+            )
+        };
+        if status != metis_sys::rstatus_et_METIS_OK {
+            return None;
+        }
+        let d = self.dim;
+        let mut forward = Vec::with_capacity(n * d);
+        for &old in &perm {
+            let old = usize::try_from(old).ok().filter(|&o| o < n)?;
+            forward.extend((0..d).map(|k| old * d + k));
+        }
+        let mut inverse = vec![0; n * d];
+        for (new, &old) in forward.iter().enumerate() {
+            inverse[old] = new;
+        }
+        Some((forward, inverse))
+    }
+}
+
+/// Variable blocks from which `Λ` is ordered by nested dissection
+/// ([`Linearization::nested_dissection`]) instead of AMD. Measured on
+/// generated warehouse explorations (`cargo bench --bench dopt_scale`,
+/// ordering + analysis + numeric factorization): at 200,000 planar
+/// keyframes 3.4 s and 543 MB of factor against AMD's 10.7 s and 1,325 MB;
+/// at 100,000, 0.9 s and 183 MB against 1.2 s and 350 MB; at 50,000
+/// METIS's own time (0.16 s) makes it slower, 0.35 s against 0.25 s.
+pub const NESTED_DISSECTION_FROM_BLOCKS: usize = 65_536;
