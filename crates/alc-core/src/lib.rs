@@ -6,20 +6,28 @@
 //! validates requests into these types. Work is bounded by [`candidates::WorkLimits`]
 //! and stopped through [`Cancel`].
 //!
-//! Each paper concept lives in the file named after it:
+//! Each concept lives in the module named after it; the paper column
+//! gives its place in the paper where it has one:
 //!
 //! | concept | paper | file |
 //! | --- | --- | --- |
 //! | pose graph, graph distance `l(v_r, ·, G)` | Sec. III | [`graph`] |
 //! | occupancy grid, obstacle inflation | Sec. III | [`grid`] |
 //! | map distance `l(p_r, p_τ, M)` by A* | Sec. III | [`map_distance`] |
-//! | candidate construction | Alg. 1 | [`candidates`] |
+//! | candidate construction, its work limits | Alg. 1, Sec. V-A | [`candidates`] |
+//! | covariance recovery: linearization, sparse Cholesky, marginals `Σ_-`, closure noise `Σ_{r,v}(l)` | Sec. IV-A.2, Eq. 4 | [`covariance`] |
+//! | upper bounds on `Σ_-` along a path and on a local subgraph | — (bounds on Sec. IV-A's `Σ_-`) | [`path_bound`] |
+//! | uncertainty reduction `ΔU`: Neighbor D-optimality, distance metric | Eqs. 5-6, Eq. 8 | [`uncertainty`] |
+//! | full-graph D-optimality, the reference for Neighbor D-optimality | Eq. 11, Sec. VII-A | [`d_optimality`] |
 //! | loop closure probability `P_LC` | Sec. V-B, Eq. 9 | [`probability`] |
-//! | uncertainty reduction `ΔU` | Eq. 8 | [`uncertainty`] |
 //! | reward `R` and its bound `R_ub` | Eq. 10, Sec. V-D.1 | [`reward`] |
 //! | branch and bound, exhaustive search | Alg. 2 | [`selection`] |
 //! | overall target computation | Alg. 3 | [`planner`] |
 //! | trigger threshold | Sec. VI-A | [`trigger`] |
+//! | planner parameters and their defaults | — | [`params`] |
+//! | cooperative cancellation of a computation | — | [`cancel`] |
+//! | disagreement of a graph's poses with its measurements | — | [`consistency`] |
+//! | pose-graph optimization (Levenberg–Marquardt on SE(2), SE(3)) | — | [`optimize`] |
 
 pub mod cancel;
 pub mod consistency;
