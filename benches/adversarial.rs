@@ -1,4 +1,4 @@
-//! The adversarial bench: every request shape of `tests/common/adversarial.rs`
+//! The adversarial bench: every request shape of `alc_test_support::adversarial`
 //! at full scale, each against a fresh `alc-server` binary (`--max-jobs 2`,
 //! default limits, 64 MiB messages) under an address-space limit, with a
 //! 1 s client deadline. Prints a markdown table and exits non-zero, listing
@@ -17,8 +17,7 @@
 //! ALC_SERVER_BIN=path/to/alc-server cargo bench --bench adversarial   # another build, same shapes
 //! ```
 
-#[path = "../tests/common/adversarial.rs"]
-mod adversarial;
+use alc_test_support::adversarial;
 
 use clap::Parser;
 

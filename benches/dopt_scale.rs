@@ -38,11 +38,10 @@
 //! asserts nothing about time.
 
 use alc_core::cancel::Cancel;
-use alc_core::candidates::WorkLimits;
 use alc_core::covariance::{Linearization, RelativeSolver, factored};
 use alc_core::path_bound::{local_covariances_of, local_size, path_covariances_of};
 use alc_core::params::MarginalPolicy;
-use alc_core::planner::{Decision, PlanningProblem, compute_target, prepare_candidates};
+use alc_core::planner::{Decision, Planner, PlanningProblem, compute_target};
 use alc_core::uncertainty::MetricKind;
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;
@@ -193,7 +192,8 @@ fn run_row(args: &Args, size: usize) -> Row {
     // and one exact marginal (mean over up to 64 representatives spread
     // over the candidates).
     let f = factored(&problem.graph, &in_component, &Cancel::new()).expect("factor");
-    let (graph_distance, set) = prepare_candidates(&problem, &WorkLimits::default(), &Cancel::new()).expect("candidates");
+    let prepared = Planner::new(&problem).prepare().expect("candidates");
+    let (graph_distance, set) = (prepared.graph_distance, prepared.candidates);
     let mut reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
     reps.sort_unstable();
     reps.dedup();

@@ -7,7 +7,7 @@
 //! ([`Exploration::generate`], default `data/maps/warehouse.yaml`, 2,000
 //! keyframes, seed 1) with the whole map as the grid. The real server
 //! ([`alc::server::bind`] + [`alc::server::serve`], exactly as
-//! `tests/common/mod.rs` starts it) runs in this process on
+//! `alc_test_support::TestServer` starts it) runs in this process on
 //! `127.0.0.1:0`, and a generated client talks to it over TCP.
 //!
 //! For every selection strategy (the server default, i.e. the request with
@@ -374,8 +374,10 @@ fn main() {
     let grpc: Vec<Grpc> = runtime.block_on(async {
         let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().expect("addr")).await.expect("bind");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let config = alc::server::ServerConfig::default();
+        let metrics = config.metrics.clone();
         let server = tokio::spawn(async move {
-            alc::server::serve(listener, async {
+            alc::server::serve_with(listener, &config, async {
                 let _ = stopped.await;
             })
             .await
@@ -395,10 +397,10 @@ fn main() {
             if let Some(e) = encoding {
                 c = c.send_compressed(e).accept_compressed(e);
             }
-            let sent_before = alc::metrics::compressed_request_bytes(name);
+            let sent_before = metrics.compressed_request_bytes(name);
             let calls = u64::from(args.warmup + args.iterations);
             let g = run_grpc(&mut c, &requests[0], &args, &mut expected, name).await;
-            let sent = (alc::metrics::compressed_request_bytes(name) - sent_before) / calls.max(1);
+            let sent = (metrics.compressed_request_bytes(name) - sent_before) / calls.max(1);
             compressed.push((name, sent, g));
         }
         // By reference (zstd): the state the server holds, unchanged, and
@@ -447,16 +449,16 @@ fn main() {
             ..full.clone()
         });
         eprintln!("grpc_e2e: gRPC by reference ...");
-        let sent_before = alc::metrics::compressed_request_bytes("zstd");
+        let sent_before = metrics.compressed_request_bytes("zstd");
         let calls = u64::from(args.warmup + args.iterations);
         let g = run_grpc(&mut c, &unchanged, &args, &mut expected, "reference").await;
-        let sent = (alc::metrics::compressed_request_bytes("zstd") - sent_before) / calls.max(1);
+        let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
         referenced.push(("reference, unchanged", unchanged.encoded_len(), sent, g));
         match update {
             Some(update) => {
-                let sent_before = alc::metrics::compressed_request_bytes("zstd");
+                let sent_before = metrics.compressed_request_bytes("zstd");
                 let g = run_grpc(&mut c, &update, &args, &mut expected, "update").await;
-                let sent = (alc::metrics::compressed_request_bytes("zstd") - sent_before) / calls.max(1);
+                let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
                 referenced.push(("update, +1 keyframe", update.encoded_len(), sent, g));
             }
             None => eprintln!("grpc_e2e: the last keyframe's edges are not the graph's last ({n} keyframes): no update row"),

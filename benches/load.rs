@@ -12,8 +12,7 @@
 //! Half the clients send the paper's Fig. 1 scenario (a 24,000-cell map),
 //! half the warehouse exploration at 2,000 keyframes (a 1.95 MB request).
 
-#[path = "../tests/common/load.rs"]
-mod load;
+use alc_test_support::load;
 
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use clap::Parser;

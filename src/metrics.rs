@@ -26,6 +26,7 @@ use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
+
 use std::time::Instant;
 
 /// The canonical name of a gRPC status code, as the gRPC specification
@@ -82,7 +83,9 @@ struct MethodLabels {
     method: &'static str,
 }
 
-struct Metrics {
+/// The families of one registry, and the two counts its gauges are read
+/// from at each scrape.
+struct Families {
     registry: Registry,
     requests: Family<CallLabels, Counter>,
     durations: Family<MethodLabels, Histogram>,
@@ -98,10 +101,38 @@ struct Metrics {
     cache_bytes: Family<KindLabels, Gauge>,
     cache_entries: Family<KindLabels, Gauge>,
     evictions: Family<KindLabels, Counter>,
+    /// Calls admitted past load shedding and not yet answered.
+    admitted: Arc<AtomicUsize>,
+    /// Planning jobs running now, on the blocking pool.
+    running_jobs: Arc<AtomicUsize>,
 }
 
-/// Calls admitted past load shedding and not yet answered.
-static ADMITTED: AtomicUsize = AtomicUsize::new(0);
+/// One server's metrics: a `prometheus-client` registry with the families
+/// above. Clones share it. Each server gets its own
+/// ([`crate::server::ServerConfig::metrics`]), so that servers in one
+/// process (tests, the simulator's in-process server) count apart; `GET
+/// /metrics` ([`serve`]) renders one of them.
+#[derive(Clone)]
+pub struct Metrics(Arc<Families>);
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Metrics").field("running_jobs", &self.running_jobs()).finish_non_exhaustive()
+    }
+}
+
+/// Two handles are equal when they share one registry.
+impl PartialEq for Metrics {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
 
 /// Histograms of seconds per method: 0.1 ms to ~3.3 s in 16 doublings for
 /// the queue and decoding, 0.5 ms to ~16 s for whole calls.
@@ -114,9 +145,9 @@ fn seconds_family(first: f64) -> Family<MethodLabels, Histogram> {
     Family::new_with_constructor(constructor)
 }
 
-fn metrics() -> &'static Metrics {
-    static METRICS: OnceLock<Metrics> = OnceLock::new();
-    METRICS.get_or_init(|| {
+impl Metrics {
+    /// A new registry with every family at zero.
+    pub fn new() -> Self {
         let mut registry = Registry::default();
         let requests = Family::<CallLabels, Counter>::default();
         let (durations, queue_waits, decodes) = (seconds_family(0.0005), seconds_family(0.0001), seconds_family(0.0001));
@@ -146,7 +177,7 @@ fn metrics() -> &'static Metrics {
         registry.register("alc_state_cache_entries", "Entries held by the state cache, by kind", cache_entries.clone());
         registry.register("alc_state_cache_evictions", "State cache entries evicted, least recently used first", evictions.clone());
         registry.register_collector(Box::new(ProcessMetrics));
-        Metrics {
+        Self(Arc::new(Families {
             registry,
             requests,
             durations,
@@ -162,8 +193,10 @@ fn metrics() -> &'static Metrics {
             cache_bytes,
             cache_entries,
             evictions,
-        }
-    })
+            admitted: Arc::default(),
+            running_jobs: Arc::default(),
+        }))
+    }
 }
 
 /// The standard process metrics, read at each scrape by `metrics-process`
@@ -204,6 +237,7 @@ impl Collector for ProcessMetrics {
 /// it is counted, exactly once.
 #[derive(Debug)]
 pub(crate) struct CallRecord {
+    metrics: Metrics,
     method: &'static str,
     /// Counted in `alc_requests_total` (planning calls; not health or
     /// reflection).
@@ -217,8 +251,9 @@ pub(crate) struct CallRecord {
 }
 
 impl CallRecord {
-    pub(crate) fn new(method: &'static str, counted: bool) -> Arc<Self> {
+    pub(crate) fn new(metrics: Metrics, method: &'static str, counted: bool) -> Arc<Self> {
         Arc::new(Self {
+            metrics,
             method,
             counted,
             arrived: Instant::now(),
@@ -226,6 +261,11 @@ impl CallRecord {
             handled: Mutex::new(None),
             finished: std::sync::atomic::AtomicBool::new(false),
         })
+    }
+
+    /// The registry the call counts in.
+    pub(crate) fn metrics(&self) -> &Metrics {
+        &self.metrics
     }
 
     /// The call got a planning worker slot: its wait in the queue is over.
@@ -258,7 +298,7 @@ impl CallRecord {
         if !self.counted {
             return true;
         }
-        let m = metrics();
+        let m = &self.metrics.0;
         let method = MethodLabels { method: self.method };
         m.requests.get_or_create(&CallLabels { method: self.method, code: code_name(code) }).inc();
         m.durations.get_or_create(&method).observe(self.seconds());
@@ -304,110 +344,89 @@ pub fn call_finished(_method: &'static str, code: tonic::Code, seconds: f64) {
     });
 }
 
-/// Records a planning request received compressed with `encoding`:
-/// `sent` bytes on the wire, `plain` once decompressed.
-pub fn request_decompressed(encoding: &'static str, sent: usize, plain: usize) {
-    let m = metrics();
-    let labels = EncodingLabels { encoding };
-    m.compressed.get_or_create(&labels).inc();
-    m.compressed_bytes.get_or_create(&labels).inc_by(sent as u64);
-    m.decompressed_bytes.get_or_create(&labels).inc_by(plain as u64);
-}
+impl Metrics {
+    /// Records a planning request received compressed with `encoding`:
+    /// `sent` bytes on the wire, `plain` once decompressed.
+    pub(crate) fn request_decompressed(&self, encoding: &'static str, sent: usize, plain: usize) {
+        let labels = EncodingLabels { encoding };
+        self.0.compressed.get_or_create(&labels).inc();
+        self.0.compressed_bytes.get_or_create(&labels).inc_by(sent as u64);
+        self.0.decompressed_bytes.get_or_create(&labels).inc_by(plain as u64);
+    }
 
-/// Planning requests received compressed with `encoding` so far.
-pub fn compressed_requests(encoding: &'static str) -> u64 {
-    metrics().compressed.get_or_create(&EncodingLabels { encoding }).get()
-}
+    /// Planning requests received compressed with `encoding` so far.
+    pub fn compressed_requests(&self, encoding: &'static str) -> u64 {
+        self.0.compressed.get_or_create(&EncodingLabels { encoding }).get()
+    }
 
-/// Bytes of planning requests received compressed with `encoding` so
-/// far, as sent.
-pub fn compressed_request_bytes(encoding: &'static str) -> u64 {
-    metrics().compressed_bytes.get_or_create(&EncodingLabels { encoding }).get()
-}
+    /// Bytes of planning requests received compressed with `encoding` so
+    /// far, as sent.
+    pub fn compressed_request_bytes(&self, encoding: &'static str) -> u64 {
+        self.0.compressed_bytes.get_or_create(&EncodingLabels { encoding }).get()
+    }
 
-/// A reference to a cached `kind` of state, held or not.
-pub fn cache_lookup(kind: &'static str, hit: bool) {
-    metrics().lookups.get_or_create(&LookupLabels { kind, result: if hit { "hit" } else { "miss" } }).inc();
-}
+    /// A reference to a cached `kind` of state, held or not.
+    pub(crate) fn cache_lookup(&self, kind: &'static str, hit: bool) {
+        self.0.lookups.get_or_create(&LookupLabels { kind, result: if hit { "hit" } else { "miss" } }).inc();
+    }
 
-/// References to `kind` that the cache held (`hit`) or not, so far.
-pub fn cache_lookups(kind: &'static str, hit: bool) -> u64 {
-    metrics().lookups.get_or_create(&LookupLabels { kind, result: if hit { "hit" } else { "miss" } }).get()
-}
+    /// References to `kind` that the cache held (`hit`) or not, so far.
+    pub fn cache_lookups(&self, kind: &'static str, hit: bool) -> u64 {
+        self.0.lookups.get_or_create(&LookupLabels { kind, result: if hit { "hit" } else { "miss" } }).get()
+    }
 
-/// What the `kind` shelf of the state cache holds now.
-pub fn cache_size(kind: &'static str, bytes: u64, entries: usize) {
-    let m = metrics();
-    m.cache_bytes.get_or_create(&KindLabels { kind }).set(bytes as i64);
-    m.cache_entries.get_or_create(&KindLabels { kind }).set(entries as i64);
-}
+    /// What the `kind` part of the state cache holds now.
+    pub(crate) fn cache_size(&self, kind: &'static str, bytes: u64, entries: usize) {
+        self.0.cache_bytes.get_or_create(&KindLabels { kind }).set(bytes as i64);
+        self.0.cache_entries.get_or_create(&KindLabels { kind }).set(entries as i64);
+    }
 
-/// `count` entries of `kind` evicted.
-pub fn cache_evicted(kind: &'static str, count: usize) {
-    if count > 0 {
-        metrics().evictions.get_or_create(&KindLabels { kind }).inc_by(count as u64);
+    /// `count` entries of `kind` evicted.
+    pub(crate) fn cache_evicted(&self, kind: &'static str, count: usize) {
+        if count > 0 {
+            self.0.evictions.get_or_create(&KindLabels { kind }).inc_by(count as u64);
+        }
+    }
+
+    /// Records a shed call.
+    pub(crate) fn shed(&self) {
+        self.0.shed.inc();
+    }
+
+    /// A call passed load shedding: counted until the guard is dropped.
+    pub(crate) fn admitted(&self) -> Held {
+        Held::new(&self.0.admitted)
+    }
+
+    /// A planning job started: counted in [`Metrics::running_jobs`] until
+    /// the guard is dropped, however the job ends. The service holds it
+    /// inside the job's slot, so the count never exceeds the slots.
+    pub(crate) fn job_started(&self) -> Held {
+        Held::new(&self.0.running_jobs)
+    }
+
+    /// Planning jobs running right now, on the blocking pool: a job that
+    /// keeps running after its request was dropped shows here.
+    pub fn running_jobs(&self) -> usize {
+        self.0.running_jobs.load(Ordering::Relaxed)
     }
 }
 
-/// Records a shed call.
-pub fn shed() {
-    metrics().shed.inc();
-}
-
-/// Counts itself in `count` from creation until dropped, however the
-/// holder ends (answered, cancelled, panicked).
-struct Held(&'static AtomicUsize);
+/// Counts itself in a gauge's count from creation until dropped, however
+/// the holder ends (answered, cancelled, panicked).
+#[derive(Debug)]
+pub(crate) struct Held(Arc<AtomicUsize>);
 
 impl Held {
-    fn new(count: &'static AtomicUsize) -> Self {
+    fn new(count: &Arc<AtomicUsize>) -> Self {
         count.fetch_add(1, Ordering::Relaxed);
-        Self(count)
+        Self(count.clone())
     }
 }
 
 impl Drop for Held {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::Relaxed);
-    }
-}
-
-/// A call passed load shedding; dropped when it is answered (or abandoned).
-pub struct Admitted {
-    _held: Held,
-}
-
-impl Admitted {
-    /// Counts one more admitted call.
-    pub fn new() -> Self {
-        Self { _held: Held::new(&ADMITTED) }
-    }
-}
-
-impl Default for Admitted {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-/// Planning jobs running right now in this process, on the blocking pool:
-/// a job that keeps running after its request was dropped shows here.
-pub fn running_jobs() -> usize {
-    RUNNING.load(Ordering::Relaxed)
-}
-
-static RUNNING: AtomicUsize = AtomicUsize::new(0);
-
-/// Counts a job in [`running_jobs`] from its start until it is dropped,
-/// however the job ends. The service holds it inside the job's slot, so
-/// the count never exceeds the slots.
-pub struct Running {
-    _held: Held,
-}
-
-impl Running {
-    /// Counts one more running job.
-    pub fn start() -> Self {
-        Self { _held: Held::new(&RUNNING) }
     }
 }
 
@@ -465,23 +484,25 @@ impl Format {
     }
 }
 
-/// The metrics in OpenMetrics text format.
-pub fn render() -> String {
-    let m = metrics();
-    let running = running_jobs();
-    m.running.set(running as i64);
-    m.queued.set(ADMITTED.load(Ordering::Relaxed).saturating_sub(running) as i64);
-    let mut out = String::new();
-    // Writing to a String cannot fail.
-    let _ = prometheus_client::encoding::text::encode(&mut out, &m.registry);
-    out
-}
+impl Metrics {
+    /// The metrics in OpenMetrics text format.
+    pub fn render(&self) -> String {
+        let m = &self.0;
+        let running = self.running_jobs();
+        m.running.set(running as i64);
+        m.queued.set(m.admitted.load(Ordering::Relaxed).saturating_sub(running) as i64);
+        let mut out = String::new();
+        // Writing to a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut out, &m.registry);
+        out
+    }
 
-/// The metrics in `format`.
-pub fn render_as(format: Format) -> String {
-    match format {
-        Format::OpenMetrics => render(),
-        Format::Text => prometheus_text(&render()),
+    /// The metrics in `format`.
+    pub fn render_as(&self, format: Format) -> String {
+        match format {
+            Format::OpenMetrics => self.render(),
+            Format::Text => prometheus_text(&self.render()),
+        }
     }
 }
 
@@ -535,18 +556,23 @@ fn without_exemplar(line: &str) -> &str {
     line
 }
 
-/// Serves `GET /metrics` on `listener` until `shutdown` completes, in the
-/// format the request's `Accept` header asks for ([`Format::negotiate`]).
+/// Serves `metrics` as `GET /metrics` on `listener` until `shutdown`
+/// completes, in the format the request's `Accept` header asks for
+/// ([`Format::negotiate`]).
 pub async fn serve(
+    metrics: Metrics,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     use axum::http::header::{ACCEPT, CONTENT_TYPE, VARY};
     let app = axum::Router::new().route(
         "/metrics",
-        axum::routing::get(|headers: axum::http::HeaderMap| async move {
-            let format = Format::negotiate(headers.get(ACCEPT).and_then(|v| v.to_str().ok()));
-            ([(CONTENT_TYPE, format.content_type()), (VARY, "Accept")], render_as(format))
+        axum::routing::get(move |headers: axum::http::HeaderMap| {
+            let metrics = metrics.clone();
+            async move {
+                let format = Format::negotiate(headers.get(ACCEPT).and_then(|v| v.to_str().ok()));
+                ([(CONTENT_TYPE, format.content_type()), (VARY, "Accept")], metrics.render_as(format))
+            }
         }),
     );
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
@@ -618,11 +644,12 @@ mod tests {
         assert_eq!(prometheus_text(om), want);
         // And on the registry itself: no OpenMetrics-only line is left,
         // every counter family's TYPE names its `_total` samples.
-        metrics().requests.get_or_create(&CallLabels { method: "ComputeTarget", code: "OK" }).inc();
-        let text = render_as(Format::Text);
+        let metrics = Metrics::new();
+        metrics.0.requests.get_or_create(&CallLabels { method: "ComputeTarget", code: "OK" }).inc();
+        let text = metrics.render_as(Format::Text);
         assert!(!text.contains("# EOF") && !text.contains("# UNIT"), "{text}");
         assert!(text.contains("# TYPE alc_requests_total counter\n"), "{text}");
         assert!(text.contains("# TYPE process_cpu_seconds_total counter\n"), "{text}");
-        assert!(render_as(Format::OpenMetrics).ends_with("# EOF\n"));
+        assert!(metrics.render_as(Format::OpenMetrics).ends_with("# EOF\n"));
     }
 }

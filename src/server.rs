@@ -128,6 +128,10 @@ pub struct ServerConfig {
     /// token is a tenant of its own, whose cached maps and graphs no other
     /// token can use.
     pub auth_token: Option<String>,
+    /// The registry the server counts in (serve it with
+    /// [`crate::metrics::serve`]). Default: a new one; clones of a config
+    /// share it.
+    pub metrics: crate::metrics::Metrics,
 }
 
 /// TLS material, PEM-encoded.
@@ -163,6 +167,7 @@ impl Default for ServerConfig {
             graph_cache_bytes: crate::api::state::StateCache::default_bytes(),
             tls: None,
             auth_token: None,
+            metrics: crate::metrics::Metrics::new(),
         }
     }
 }
@@ -181,6 +186,7 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
 #[derive(Clone)]
 struct Shed<S> {
     inner: S,
+    metrics: crate::metrics::Metrics,
     /// Why the inner service could not become ready, answered on the next
     /// call (the router wants an infallible service).
     broken: Option<std::sync::Arc<BoxError>>,
@@ -215,24 +221,26 @@ where
 
     fn call(&mut self, request: HttpRequest) -> Self::Future {
         if let Some(e) = self.broken.take() {
-            return Box::pin(async move { Ok(overload_status(&**e).into_http()) });
+            let metrics = self.metrics.clone();
+            return Box::pin(async move { Ok(overload_status(&metrics, &**e).into_http()) });
         }
         let response = self.inner.call(request);
+        let metrics = self.metrics.clone();
         Box::pin(async move {
-            let admitted = crate::metrics::Admitted::new();
+            let admitted = metrics.admitted();
             let answer = response.await;
             drop(admitted);
-            Ok(answer.unwrap_or_else(|e| overload_status(&*e).into_http()))
+            Ok(answer.unwrap_or_else(|e| overload_status(&metrics, &*e).into_http()))
         })
     }
 }
 
 /// RESOURCE_EXHAUSTED for a shed request (the client should back off and
 /// retry, or try another replica); UNAVAILABLE if the queue itself failed.
-fn overload_status(e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic::Status {
+fn overload_status(metrics: &crate::metrics::Metrics, e: &(dyn std::error::Error + Send + Sync + 'static)) -> tonic::Status {
     if e.is::<tower::load_shed::error::Overloaded>() {
         tracing::warn!("shed a request: every planning worker is busy and the queue is full");
-        crate::metrics::shed();
+        metrics.shed();
         status_with_reason(tonic::Code::ResourceExhausted, OVERLOADED, alc_wire::status::REASON_OVERLOADED, Some(SHED_RETRY_DELAY))
     } else {
         tracing::error!(error = %e, "planning queue failed");
@@ -300,7 +308,8 @@ pub async fn serve_with_health(
     // its dropped request still counts against --max-jobs.
     let limits = Limits { max_response_bytes: config.max_message_bytes.min(config.limits.max_response_bytes), ..config.limits };
     let service = AlcService::with_resources(limits, config.max_concurrent_jobs.max(1), config.max_memory)
-        .with_cache(crate::api::state::StateCache::new(config.map_cache_bytes, config.graph_cache_bytes));
+        .with_cache(crate::api::state::StateCache::counted_in(config.map_cache_bytes, config.graph_cache_bytes, &config.metrics))
+        .with_metrics(config.metrics.clone());
     // gzip and zstd both ways: requests so compressed are decompressed
     // (bounded) by the wire scan in front; responses are compressed when
     // the client's grpc-accept-encoding asks for one of them.
@@ -324,7 +333,11 @@ pub async fn serve_with_health(
     // A queue of 0 means no waiting at all: shed whenever every worker is
     // busy (tower's buffer needs room for at least one request).
     let planner = if config.queue == 0 {
-        Shed { inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().map_err(BoxError::from).service(limited)), broken: None }
+        Shed {
+            inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().map_err(BoxError::from).service(limited)),
+            metrics: config.metrics.clone(),
+            broken: None,
+        }
     } else {
         // Admission is exact at the outer limit (jobs + queue requests in
         // the system, each holding a permit until its response is done or
@@ -334,7 +347,7 @@ pub async fn serve_with_health(
         let admitted = jobs + config.queue;
         let queued = tower::buffer::Buffer::new(limited, admitted);
         let svc = ServiceBuilder::new().load_shed().concurrency_limit(admitted).service(queued);
-        Shed { inner: tower::util::BoxCloneSyncService::new(svc), broken: None }
+        Shed { inner: tower::util::BoxCloneSyncService::new(svc), metrics: config.metrics.clone(), broken: None }
     };
     // The token is checked before admission: a call without it never
     // takes a job or queue slot.
@@ -371,7 +384,7 @@ pub async fn serve_with_health(
     // No `builder.timeout(..)`: tonic's timeout answers CANCELLED; the
     // Deadline layer answers DEADLINE_EXCEEDED.
     let served = builder
-        .layer(observe::ObserveLayer)
+        .layer(observe::ObserveLayer(config.metrics.clone()))
         .layer(drain::DrainLayer(drain))
         .layer(layers::DeadlineLayer(config.default_deadline))
         // Requests carry whole maps (megabytes); HTTP/2's default 64 KiB

@@ -2,9 +2,9 @@
 //! `x-request-id` and carried by every log line of the call. Its own test
 //! binary: the log subscriber is per process.
 
-mod common;
+use alc_test_support as support;
 
-use common::TestServer;
+use support::TestServer;
 
 /// Log lines written by this process, captured by the test's subscriber.
 #[derive(Clone, Default)]

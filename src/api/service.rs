@@ -268,6 +268,7 @@ pub struct AlcService {
     jobs: Arc<Semaphore>,
     memory: Arc<MemoryBudget>,
     cache: Arc<StateCache>,
+    metrics: crate::metrics::Metrics,
 }
 
 impl Default for AlcService {
@@ -292,7 +293,20 @@ impl AlcService {
             jobs: Arc::new(Semaphore::new(jobs.max(1))),
             memory: Arc::new(MemoryBudget::new(memory_bytes)),
             cache: Arc::new(StateCache::default()),
+            metrics: crate::metrics::Metrics::new(),
         }
+    }
+
+    /// The service counting its running jobs in `metrics` (its cache
+    /// counts where it was made to, see [`StateCache::counted_in`]).
+    pub fn with_metrics(mut self, metrics: crate::metrics::Metrics) -> Self {
+        self.metrics = metrics;
+        self
+    }
+
+    /// The registry the service counts its running jobs in.
+    pub fn metrics(&self) -> &crate::metrics::Metrics {
+        &self.metrics
     }
 
     /// The service keeping recent maps and graph states in `cache`.
@@ -426,6 +440,7 @@ impl AlcService {
         let _guard = CancelOnDrop(cancel.clone());
         let limits = self.limits;
         let cache = self.cache.clone();
+        let metrics = self.metrics.clone();
         let large = admission.memory.bytes >= TRIM_AFTER_BYTES;
         let dropped_trim = cancel.clone();
         let reply = blocking(move || {
@@ -436,7 +451,7 @@ impl AlcService {
             let mut admission = admission;
             // Declared after the admission, so dropped before it: the job
             // stops counting as running before its slot can go to the next.
-            let _running = Running::start();
+            let _running = metrics.job_started();
             let _in_span = span.enter();
             let started = std::time::Instant::now();
             let (problem, seconds, digests) = match resolve(parts, seconds, bases, &cache, tenant, &cancel) {
@@ -450,12 +465,17 @@ impl AlcService {
                     return Err(e.into());
                 }
             };
-            let (graph_distance, set) = alc_core::planner::prepare_candidates(&problem, &limits.work(), &cancel)
+            let prepared = alc_core::Planner::new(&problem)
+                .limits(limits.work())
+                .cancel(&cancel)
+                .started(started)
+                .prepare()
                 .map_err(|e| plan_failed(method, &problem, e))?;
+            let set = &prepared.candidates;
             // The members are known now: their memory joins the reservation,
             // and the response's size is bounded before any search.
-            admission.memory.grow(members_memory(&set))?;
-            let bound = response::size_bound(&problem.graph, &graph_distance, &set, limits.max_member_ids);
+            admission.memory.grow(members_memory(set))?;
+            let bound = response::size_bound(&problem.graph, &prepared.graph_distance, set, limits.max_member_ids);
             if bound > limits.max_response_bytes {
                 return Err(exhausted(format!(
                     "parameters: the response would hold {} candidates with {} member ids, up to {} bytes, more than \
@@ -467,8 +487,7 @@ impl AlcService {
                     limits.max_response_bytes
                 )));
             }
-            let decision = alc_core::planner::compute_target_prepared(&problem, started, graph_distance, set, &cancel)
-                .map_err(|e| plan_failed(method, &problem, e));
+            let decision = prepared.compute_target().map_err(|e| plan_failed(method, &problem, e));
             // A Neighbor D-optimality call may have kept its factorization
             // with the graph state: the cache counts it from now on.
             if problem.params.metric == alc_core::uncertainty::MetricKind::NeighborDOptimality {
@@ -771,10 +790,6 @@ impl Reservation {
     }
 }
 
-/// Planning jobs running right now in this process (counted by
-/// [`crate::metrics::Running`]).
-pub use crate::metrics::running_jobs;
-use crate::metrics::Running;
 
 /// Runs CPU-bound work on tokio's blocking pool. A panic in it (a bug, never
 /// bad input) becomes INTERNAL for this request; the server keeps serving.

@@ -25,6 +25,7 @@
 //! 1.0–1.5 ms for the 1.7 MB warehouse map with SHA-NI), which every full
 //! map pays once.
 
+use crate::metrics::Metrics;
 use crate::api::convert::{self, IdIndex};
 use crate::api::error::{Checked, FieldError, finite};
 use crate::proto;
@@ -718,6 +719,7 @@ impl Weighed for GraphState {
 pub struct Shelf<T> {
     budget: u64,
     kind: &'static str,
+    metrics: Metrics,
     inner: Mutex<ShelfInner<T>>,
 }
 
@@ -729,8 +731,8 @@ struct ShelfInner<T> {
 }
 
 impl<T: Weighed> Shelf<T> {
-    fn new(kind: &'static str, budget: u64) -> Self {
-        Self { budget, kind, inner: Mutex::new(ShelfInner { lru: lru::LruCache::unbounded(), bytes: 0 }) }
+    fn new(kind: &'static str, budget: u64, metrics: Metrics) -> Self {
+        Self { budget, kind, metrics, inner: Mutex::new(ShelfInner { lru: lru::LruCache::unbounded(), bytes: 0 }) }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, ShelfInner<T>> {
@@ -740,7 +742,7 @@ impl<T: Weighed> Shelf<T> {
     /// The entry, made the most recently used.
     pub fn get(&self, tenant: Tenant, digest: Digest) -> Option<Arc<T>> {
         let hit = self.lock().lru.get(&(tenant, digest)).map(|(v, _)| v.clone());
-        crate::metrics::cache_lookup(self.kind, hit.is_some());
+        self.metrics.cache_lookup(self.kind, hit.is_some());
         hit
     }
 
@@ -765,10 +767,10 @@ impl<T: Weighed> Shelf<T> {
                 s.bytes += weight;
                 s.lru.put((tenant, digest), (value.clone(), weight));
             }
-            crate::metrics::cache_size(self.kind, s.bytes, s.lru.len());
+            self.metrics.cache_size(self.kind, s.bytes, s.lru.len());
             value
         };
-        crate::metrics::cache_evicted(self.kind, evicted.len());
+        self.metrics.cache_evicted(self.kind, evicted.len());
         drop(evicted);
         held
     }
@@ -795,9 +797,9 @@ impl<T: Weighed> Shelf<T> {
                     break;
                 }
             }
-            crate::metrics::cache_size(self.kind, s.bytes, s.lru.len());
+            self.metrics.cache_size(self.kind, s.bytes, s.lru.len());
         }
-        crate::metrics::cache_evicted(self.kind, evicted.len());
+        self.metrics.cache_evicted(self.kind, evicted.len());
         drop(evicted);
     }
 
@@ -844,9 +846,16 @@ impl StateCache {
     }
 
     /// A cache of `map_bytes` for maps and `graph_bytes` for graph states
-    /// (0: nothing is kept, every reference misses).
+    /// (0: nothing is kept, every reference misses), counting its lookups,
+    /// size and evictions in a registry of its own (see
+    /// [`StateCache::counted_in`]).
     pub fn new(map_bytes: u64, graph_bytes: u64) -> Self {
-        Self { maps: Shelf::new("map", map_bytes), graphs: Shelf::new("graph", graph_bytes) }
+        Self::counted_in(map_bytes, graph_bytes, &Metrics::new())
+    }
+
+    /// [`StateCache::new`] counting in `metrics`.
+    pub fn counted_in(map_bytes: u64, graph_bytes: u64, metrics: &Metrics) -> Self {
+        Self { maps: Shelf::new("map", map_bytes, metrics.clone()), graphs: Shelf::new("graph", graph_bytes, metrics.clone()) }
     }
 }
 
@@ -1077,7 +1086,7 @@ mod tests {
 
     #[test]
     fn an_entry_that_grows_is_counted_at_its_new_weight_and_evicts_older_ones() {
-        let shelf: Shelf<W> = Shelf::new("test", 100);
+        let shelf: Shelf<W> = Shelf::new("test", 100, Metrics::new());
         let d = |i: u8| Digest([i; 32]);
         let t = Tenant::ANONYMOUS;
         for i in 0..3 {
@@ -1099,7 +1108,7 @@ mod tests {
 
     #[test]
     fn the_shelf_evicts_least_recently_used_first_and_never_exceeds_its_budget() {
-        let shelf: Shelf<W> = Shelf::new("test", 100);
+        let shelf: Shelf<W> = Shelf::new("test", 100, Metrics::new());
         let d = |i: u8| Digest([i; 32]);
         let t = Tenant::ANONYMOUS;
         for i in 0..3 {
@@ -1120,7 +1129,7 @@ mod tests {
         // Another tenant does not see the entry.
         assert!(shelf.get(Tenant::of(Some(b"x"), None), d(1)).is_none());
         assert_ne!(Tenant::of(Some(b"x"), None), Tenant::of(None, Some(b"x")));
-        let zero: Shelf<W> = Shelf::new("test", 0);
+        let zero: Shelf<W> = Shelf::new("test", 0, Metrics::new());
         zero.insert(t, d(1), w(1));
         assert!(zero.is_empty());
     }

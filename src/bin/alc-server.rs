@@ -285,6 +285,7 @@ fn main() -> ExitCode {
         max_memory: args.max_memory.unwrap_or_else(alc::api::service::MemoryBudget::default_bytes),
         map_cache_bytes: args.map_cache_bytes.unwrap_or_else(alc::api::state::StateCache::default_bytes),
         graph_cache_bytes: args.graph_cache_bytes.unwrap_or_else(alc::api::state::StateCache::default_bytes),
+        metrics: alc::metrics::Metrics::new(),
     };
     if args.health_check {
         return runtime.block_on(health_check(args.health_listen.unwrap_or(args.listen), args.health_listen.is_none() && args.tls_cert.is_some()));
@@ -354,8 +355,9 @@ async fn run(args: Args, config: alc::server::ServerConfig) -> ExitCode {
             Ok(l) => {
                 let local = l.local_addr().map_or_else(|_| metrics_addr.to_string(), |a| a.to_string());
                 tracing::info!("metrics on http://{local}/metrics");
+                let metrics = config.metrics.clone();
                 tokio::spawn(async move {
-                    if let Err(e) = alc::metrics::serve(l, std::future::pending()).await {
+                    if let Err(e) = alc::metrics::serve(metrics, l, std::future::pending()).await {
                         tracing::error!("metrics endpoint failed: {e}");
                     }
                 });

@@ -72,13 +72,13 @@ pub fn request_id(headers: &HeaderMap) -> String {
 
 /// [`Observe`] around every service of the main port.
 #[derive(Clone)]
-pub(crate) struct ObserveLayer;
+pub(crate) struct ObserveLayer(pub(crate) crate::metrics::Metrics);
 
 impl<S> tower::Layer<S> for ObserveLayer {
     type Service = Observe<S>;
 
     fn layer(&self, inner: S) -> Observe<S> {
-        Observe { inner }
+        Observe { inner, metrics: self.0.clone() }
     }
 }
 
@@ -86,6 +86,7 @@ impl<S> tower::Layer<S> for ObserveLayer {
 #[derive(Clone)]
 pub(crate) struct Observe<S> {
     inner: S,
+    metrics: crate::metrics::Metrics,
 }
 
 impl<S> tower::Service<HttpRequest> for Observe<S>
@@ -107,7 +108,7 @@ where
         let method = super::layers::method_of(path);
         let id = request_id(request.headers());
         let span = tracing::info_span!("call", request_id = %id, path = %path);
-        let record = CallRecord::new(method, planning);
+        let record = CallRecord::new(self.metrics.clone(), method, planning);
         request.extensions_mut().insert(record.clone());
         let response = {
             let _entered = span.enter();

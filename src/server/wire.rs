@@ -333,7 +333,8 @@ where
         // Called once a planning worker slot is free (inside the
         // concurrency limit): the call's wait in the queue ends here, and
         // its decoding (reading, decompressing, scanning) begins.
-        if let Some(record) = request.extensions().get::<std::sync::Arc<crate::metrics::CallRecord>>() {
+        let record = request.extensions().get::<std::sync::Arc<crate::metrics::CallRecord>>().cloned();
+        if let Some(record) = &record {
             record.left_queue();
         }
         // The service that was made ready goes with the call (the body is
@@ -354,7 +355,9 @@ where
                         let inflated = tokio::task::spawn_blocking(move || encoding.decompress(&data, max)).await;
                         match inflated {
                             Ok(Ok(framed)) => {
-                                crate::metrics::request_decompressed(encoding.name(), length, framed.len() - PREFIX);
+                                if let Some(record) = &record {
+                                    record.metrics().request_decompressed(encoding.name(), length, framed.len() - PREFIX);
+                                }
                                 Some(framed)
                             }
                             Ok(Err(status)) => {

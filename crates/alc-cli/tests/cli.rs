@@ -2,12 +2,11 @@
 //! answers as the library client, the JSON request it writes, the SVG it
 //! draws, and errors that name the file and line.
 
-#[path = "../../../tests/common/mod.rs"]
-mod common;
+use alc_test_support as support;
 
 use alc_formats::{RequestFiles, requests as files};
 use alc_wire::{self as proto, compute_target_response::Outcome};
-use common::TestServer;
+use support::TestServer;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
@@ -80,9 +79,9 @@ async fn the_compression_flag_picks_the_encoding() {
     let url = format!("http://{}", server.addr);
     let mut answers = Vec::new();
     for (flag, gzip_calls) in [("gzip", 1), ("none", 0), ("zstd", 0)] {
-        let before = alc::metrics::compressed_requests("gzip");
+        let before = server.metrics.compressed_requests("gzip");
         let json = stdout(&alc(with(command("target"), &["--server", &url, "--json", "--compression", flag])).await);
-        assert_eq!(alc::metrics::compressed_requests("gzip") - before, gzip_calls, "--compression {flag}");
+        assert_eq!(server.metrics.compressed_requests("gzip") - before, gzip_calls, "--compression {flag}");
         let got: proto::ComputeTargetResponse = files::from_json(&json, "alc.v1.ComputeTargetResponse", "stdout").unwrap();
         answers.push(target_of(&got).clone());
     }

@@ -8,14 +8,13 @@
 //! a gyro bias, so the loop closures disagree with the poses by metres
 //! while the true poses satisfy every edge.
 
-#[path = "../../../tests/common/mod.rs"]
-mod common;
+use alc_test_support as support;
 
 use alc_cli::optimize::file_consistency;
 use alc_core::Pose;
 use alc_formats::RequestFiles;
 use alc_wire::{self as proto, compute_target_response::Outcome};
-use common::TestServer;
+use support::TestServer;
 use nalgebra::{Isometry2, Isometry3, Translation3, UnitQuaternion, Vector2};
 use std::f64::consts::TAU;
 use std::fmt::Write;

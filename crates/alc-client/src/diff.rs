@@ -356,8 +356,7 @@ fn same_edge(a: &proto::Edge, b: &proto::Edge) -> bool {
 
 /// The reference semantics of the updates, as the server applies them.
 #[cfg(test)]
-#[path = "../tests/common/apply.rs"]
-mod reference;
+use alc_test_support::apply as reference;
 
 #[cfg(test)]
 mod tests {

@@ -12,8 +12,7 @@ use std::sync::{Arc, Mutex};
 use tonic::{Code, Request, Response, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
-#[path = "common/apply.rs"]
-mod apply;
+use alc_test_support::apply;
 
 /// A state a request arrived with, as the fake server rebuilt it.
 #[derive(Clone, Debug, PartialEq)]

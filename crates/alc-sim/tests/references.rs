@@ -6,8 +6,7 @@
 //! `ShouldTrigger` answer, digests included), so it explores the same way,
 //! and the references must cost a small fraction of the full bytes.
 
-#[path = "../../../tests/common/mod.rs"]
-mod common;
+use alc_test_support as support;
 
 use alc_client::{Client, ClientConfig};
 use alc_sim::explore::{RunResult, SimConfig, Simulation, Strategy};
@@ -26,7 +25,7 @@ fn explore(client: Client, handle: tokio::runtime::Handle, references: bool, str
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn references_give_the_same_exploration_for_a_small_part_of_the_bytes() {
-    let server = common::TestServer::start().await;
+    let server = support::TestServer::start().await;
     let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
     let handle = tokio::runtime::Handle::current();
     let (full, by_reference) = tokio::task::spawn_blocking(move || {

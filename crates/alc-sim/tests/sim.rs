@@ -4,8 +4,7 @@
 //! says so, and ends with a lower absolute trajectory error than the same
 //! seed without active loop closure.
 
-#[path = "../../../tests/common/mod.rs"]
-mod common;
+use alc_test_support as support;
 
 use alc_client::{Client, ClientConfig};
 use alc_sim::GrpcPlanner;
@@ -35,7 +34,7 @@ fn run(truth: &World, strategy: Strategy, seed: u64, planner: &mut dyn Planner) 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
-    let server = common::TestServer::start().await;
+    let server = support::TestServer::start().await;
     let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
     let handle = tokio::runtime::Handle::current();
     let results = tokio::task::spawn_blocking(move || {

@@ -203,10 +203,10 @@ impl Codec {
 
     /// The in-process server's count of compressed request bytes received
     /// with this encoding so far (None without compression).
-    fn wire_counter(self) -> Option<u64> {
+    fn wire_counter(self, metrics: &alc::metrics::Metrics) -> Option<u64> {
         match self {
             Codec::None => None,
-            c => Some(alc::metrics::compressed_request_bytes(c.name())),
+            c => Some(metrics.compressed_request_bytes(c.name())),
         }
     }
 }
@@ -362,23 +362,24 @@ impl Common {
 /// A server to talk to: the one given, or one started here on loopback.
 struct Service {
     url: String,
-    /// Whether the server runs in this process (its byte counters are
-    /// ours to read).
-    local: bool,
+    /// The metrics of the server when it runs in this process (its byte
+    /// counters are ours to read).
+    local: Option<alc::metrics::Metrics>,
     _local: Option<(tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
 }
 
 async fn service(server: &Option<String>, queue: Option<usize>) -> Result<Service, String> {
     if let Some(url) = server {
-        return Ok(Service { url: url.clone(), local: false, _local: None });
+        return Ok(Service { url: url.clone(), local: None, _local: None });
     }
     let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().expect("an address")).await.map_err(|e| e.to_string())?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let mut config = alc::server::ServerConfig::default();
+    if let Some(queue) = queue {
+        config.queue = queue;
+    }
+    let metrics = config.metrics.clone();
     let task = tokio::spawn(async move {
-        let mut config = alc::server::ServerConfig::default();
-        if let Some(queue) = queue {
-            config.queue = queue;
-        }
         if let Err(e) = alc::server::serve_with(listener, &config, async {
             let _ = stopped.await;
         })
@@ -387,7 +388,7 @@ async fn service(server: &Option<String>, queue: Option<usize>) -> Result<Servic
             eprintln!("alc-sim: the in-process server failed: {e}");
         }
     });
-    Ok(Service { url: format!("http://{addr}"), local: true, _local: Some((stop, task)) })
+    Ok(Service { url: format!("http://{addr}"), local: Some(metrics), _local: Some((stop, task)) })
 }
 
 fn read_map(path: &Path) -> Result<alc_core::grid::OccupancyGrid, String> {
@@ -485,9 +486,10 @@ fn planner_factory(
 /// Wire bytes of compressed requests received by the in-process server
 /// while `f` ran; None when not known (a remote server, no compression).
 fn counting<T>(service: &Service, codec: Codec, f: impl FnOnce() -> T) -> (T, Option<u64>) {
-    let before = codec.wire_counter().filter(|_| service.local);
+    let Some(metrics) = &service.local else { return (f(), None) };
+    let before = codec.wire_counter(metrics);
     let out = f();
-    let wire = before.and_then(|b| codec.wire_counter().map(|a| a - b));
+    let wire = before.and_then(|b| codec.wire_counter(metrics).map(|a| a - b));
     (out, wire)
 }
 

@@ -4,20 +4,19 @@
 //! (`cargo test --release --test load -- --nocapture`). The longer run with
 //! peak memory is `cargo bench --bench load`.
 
-mod common;
+use alc_test_support as support;
 
-#[path = "common/load.rs"]
-mod load;
+use alc_test_support::load;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn many_clients_for_a_fixed_time_are_served_or_shed_and_nothing_else() {
-    let server = common::TestServer::start_with(alc::server::ServerConfig {
+    let server = support::TestServer::start_with(alc::server::ServerConfig {
         max_concurrent_jobs: 1,
         queue: 2,
         ..Default::default()
     })
     .await;
-    let mut slow = common::slow_request();
+    let mut slow = support::slow_request();
     // The default strategy: milliseconds per call, so the 3 s see many.
     slow.parameters.as_mut().unwrap().strategy = alc::proto::SelectionStrategy::Unspecified.into();
     let requests = [alc_scenarios::fig1_loop(), slow];

@@ -4,15 +4,14 @@
 //! past `--max-message-bytes` as soon as it does. (The grpcio client with
 //! gzip is `tests/python_client.rs`.)
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient};
 use alc::server::ServerConfig;
 use alc_client::{Client, ClientConfig, Compression};
-use common::{RawCodec, TestServer};
+use support::{RawCodec, TestServer};
 
-#[path = "common/framed.rs"]
-mod framed;
+use alc_test_support::framed;
 use tonic::Code;
 
 /// The response without its timings, which differ between calls.
@@ -36,20 +35,20 @@ async fn zstd_gzip_and_plain_clients_get_the_same_answers() {
     let plain = comparable(client(&server, None).await.compute_target(request.clone()).await.expect("plain"));
     assert!(plain.outcome.is_some());
     for (compression, name) in [(Compression::Zstd, "zstd"), (Compression::Gzip, "gzip")] {
-        let before = alc::metrics::compressed_requests(name);
+        let before = server.metrics.compressed_requests(name);
         let got = client(&server, Some(compression)).await.compute_target(request.clone()).await.expect(name);
         assert_eq!(comparable(got), plain, "{name}");
-        assert_eq!(alc::metrics::compressed_requests(name), before + 1, "the {name} request did not arrive compressed");
+        assert_eq!(server.metrics.compressed_requests(name), before + 1, "the {name} request did not arrive compressed");
     }
     // The default client compresses with zstd.
-    let before = alc::metrics::compressed_requests("zstd");
+    let before = server.metrics.compressed_requests("zstd");
     let trigger = request.should_trigger_request(30.0);
     Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap().should_trigger(trigger).await.expect("trigger");
-    assert_eq!(alc::metrics::compressed_requests("zstd"), before + 1, "the default client does not send zstd");
-    let (zstd, plain_before) = (alc::metrics::compressed_requests("zstd"), alc::metrics::compressed_requests("gzip"));
+    assert_eq!(server.metrics.compressed_requests("zstd"), before + 1, "the default client does not send zstd");
+    let (zstd, plain_before) = (server.metrics.compressed_requests("zstd"), server.metrics.compressed_requests("gzip"));
     client(&server, None).await.compute_target(request).await.expect("plain again");
-    assert_eq!((alc::metrics::compressed_requests("zstd"), alc::metrics::compressed_requests("gzip")), (zstd, plain_before));
-    let text = alc::metrics::render();
+    assert_eq!((server.metrics.compressed_requests("zstd"), server.metrics.compressed_requests("gzip")), (zstd, plain_before));
+    let text = server.metrics.render();
     assert!(text.contains("alc_compressed_requests_total{encoding=\"zstd\"}"), "{text}");
     server.stop().await;
     compressed_requests_meet_the_same_limits().await;

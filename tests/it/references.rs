@@ -1,9 +1,8 @@
 //! Maps and graphs by reference (issue: send the world once): the same
 //! answers as full requests, misses, bad updates, and tenants.
 
-mod common;
-#[path = "common/exploration.rs"]
-mod exploration;
+use alc_test_support as support;
+use alc_test_support::exploration;
 
 use exploration::untimed;
 
@@ -99,13 +98,13 @@ proptest! {
 #[test]
 fn a_zero_byte_cache_answers_every_call_right_by_resending() {
     runtime().block_on(async {
-        let server = common::TestServer::start_with(alc::server::ServerConfig {
+        let server = support::TestServer::start_with(alc::server::ServerConfig {
             map_cache_bytes: 0,
             graph_cache_bytes: 0,
             ..Default::default()
         })
         .await;
-        let reference = common::TestServer::start().await;
+        let reference = support::TestServer::start().await;
         let client = |addr| async move { Client::connect(ClientConfig::new(format!("http://{addr}"))).await.unwrap() };
         let mut zero = Session::new(client(server.addr).await);
         let mut cached = Session::new(client(reference.addr).await);
@@ -127,8 +126,8 @@ fn a_zero_byte_cache_answers_every_call_right_by_resending() {
 #[test]
 fn a_session_refers_to_what_the_server_holds() {
     runtime().block_on(async {
-        let server = common::TestServer::start().await;
-        let hits_before = alc::metrics::cache_lookups("map", true);
+        let server = support::TestServer::start().await;
+        let hits_before = server.metrics.cache_lookups("map", true);
         let mut s = Session::new(Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap());
         let requests = run(11, 6, true).requests;
         for full in &requests {
@@ -139,7 +138,7 @@ fn a_session_refers_to_what_the_server_holds() {
         let st = s.stats();
         assert_eq!((st.calls, st.misses), (requests.len() as u64, 0), "{st:?}");
         assert_eq!(st.map_references, requests.len() as u64 - 1);
-        assert!(alc::metrics::cache_lookups("map", true) >= hits_before + st.map_references);
+        assert!(server.metrics.cache_lookups("map", true) >= hits_before + st.map_references);
     });
 }
 
@@ -259,7 +258,7 @@ fn bad_updates_name_their_field_and_leave_the_cache_as_it_was() {
 #[test]
 fn a_tenant_cannot_use_another_tenants_digest() {
     runtime().block_on(async {
-        let server = common::TestServer::start_with(alc::server::ServerConfig {
+        let server = support::TestServer::start_with(alc::server::ServerConfig {
             auth_token: Some("robot-a-token\nrobot-b-token\n".into()),
             ..Default::default()
         })

@@ -1,13 +1,14 @@
 //! Prometheus metrics on their own HTTP port: request counts by method and
 //! canonical gRPC code (refused calls included), latency, queue and decode
 //! histograms, shed count, jobs running, queue depth and process metrics,
-//! in the format the scrape asks for. Its own test binary: the metrics are
-//! per process.
+//! in the format the scrape asks for. Each server counts in its own
+//! registry; the second server here shares the first's, as two services
+//! of one process would.
 
-mod common;
+use alc_test_support as support;
 
 use alc::server::ServerConfig;
-use common::{TestServer, eventually, slow_request};
+use support::{TestServer, eventually, slow_request};
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
@@ -47,7 +48,8 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
         TestServer::start_with(ServerConfig { max_concurrent_jobs: 1, queue: 0, default_deadline: None, ..Default::default() }).await;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let metrics_addr = listener.local_addr().unwrap();
-    tokio::spawn(alc::metrics::serve(listener, std::future::pending()));
+    let metrics = server.metrics.clone();
+    tokio::spawn(alc::metrics::serve(metrics.clone(), listener, std::future::pending()));
 
     let mut client = server.client().await;
     let good = alc_scenarios::fig1_loop();
@@ -64,7 +66,7 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
         r.set_timeout(Duration::from_secs(1));
         tokio::spawn(async move { c.compute_target(r).await })
     };
-    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await);
+    assert!(eventually(10.0, || server.metrics.running_jobs() == 1).await);
     let during = scrape(metrics_addr).await;
     assert!(during.contains("alc_jobs_running 1"), "{during}");
     let shed = client.compute_target(good.clone()).await.expect_err("shed");
@@ -109,7 +111,7 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
     // Bytes that are no protobuf message never reach the handler: tonic
     // answers INTERNAL (as grpc-go and grpc-java do); the server counts
     // the call under that code and keeps serving.
-    let garbage = common::call_raw(server.channel().await, common::GARBAGE).await.expect_err("undecodable");
+    let garbage = support::call_raw(server.channel().await, support::GARBAGE).await.expect_err("undecodable");
     assert_eq!(garbage.code(), tonic::Code::Internal, "{garbage:?}");
     assert!(garbage.message().contains("decode"), "{}", garbage.message());
     client.compute_target(good.clone()).await.expect("served after the undecodable call");
@@ -142,7 +144,7 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
 
     // Calls refused by the bearer-token check never reach admission, and
     // count as UNAUTHENTICATED.
-    let locked = TestServer::start_with(ServerConfig { auth_token: Some("s3cret".into()), ..Default::default() }).await;
+    let locked = TestServer::start_with(ServerConfig { auth_token: Some("s3cret".into()), metrics, ..Default::default() }).await;
     let refused = locked.client().await.should_trigger(good.should_trigger_request(30.0)).await.expect_err("no token");
     assert_eq!(refused.code(), tonic::Code::Unauthenticated);
     let text = scrape(metrics_addr).await;
@@ -157,7 +159,7 @@ async fn metrics_count_calls_codes_latency_and_shedding() {
 async fn the_content_type_names_the_format_served() {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    tokio::spawn(alc::metrics::serve(listener, std::future::pending()));
+    tokio::spawn(alc::metrics::serve(alc::metrics::Metrics::new(), listener, std::future::pending()));
     for accept in [None, Some("*/*"), Some("text/plain;version=0.0.4")] {
         let (content_type, body) = get_metrics(addr, accept).await;
         assert_eq!(content_type, "text/plain; version=0.0.4; charset=utf-8", "{accept:?}");

@@ -1,11 +1,11 @@
 //! TLS, mutual TLS and the bearer token, with certificates generated at test
 //! time by rcgen: accepted with the right credentials, refused without.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::active_loop_closure_client::ActiveLoopClosureClient;
 use alc::server::{ServerConfig, TlsFiles};
-use common::TestServer;
+use support::TestServer;
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
 use tonic::Code;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
@@ -176,7 +176,7 @@ async fn calls_without_the_token_take_no_job_or_queue_slot() {
     let light = alc_scenarios::fig1_loop();
 
     // A slow authenticated call takes the only slot, for at most 1.5 s.
-    let slow_request = common::slow_request();
+    let slow_request = support::slow_request();
     let start_slow = || {
         let r = authenticated(slow_request.clone());
         let mut c = client();

@@ -5,15 +5,14 @@
 //! may have (8,390,000 edges: a 2 GiB `Vec<Edge>`) is refused without the
 //! server aborting.
 
-mod common;
-#[path = "common/adversarial.rs"]
-mod adversarial;
+use alc_test_support as support;
+use alc_test_support::adversarial;
 
 use alc::api::AlcService;
 use alc::api::service::Limits;
 use alc::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use alc::server::ServerConfig;
-use common::TestServer;
+use support::TestServer;
 use prost::Message;
 use std::time::{Duration, Instant};
 use tonic::Code;
@@ -117,14 +116,14 @@ async fn the_refusal_comes_before_decoding() {
     let server = TestServer::start_with(ServerConfig { limits: tight(&b), ..Default::default() }).await;
     for (request, field, flag) in over_each_limit() {
         let mut bytes = request.encode_to_vec();
-        bytes.extend(common::GARBAGE);
-        let status = common::call_raw(server.channel().await, &bytes).await.expect_err("over a limit");
+        bytes.extend(support::GARBAGE);
+        let status = support::call_raw(server.channel().await, &bytes).await.expect_err("over a limit");
         refused(&status, field, flag);
     }
     let mut within = b.encode_to_vec();
-    within.extend(common::GARBAGE);
-    for bytes in [common::GARBAGE, &within[..]] {
-        let status = common::call_raw(server.channel().await, bytes).await.expect_err("undecodable");
+    within.extend(support::GARBAGE);
+    for bytes in [support::GARBAGE, &within[..]] {
+        let status = support::call_raw(server.channel().await, bytes).await.expect_err("undecodable");
         assert_eq!(status.code(), Code::Internal, "{status:?}");
         assert!(status.message().contains("decode"), "{}", status.message());
     }
@@ -178,7 +177,7 @@ async fn a_request_whose_decoding_would_exhaust_memory_is_refused_and_the_server
     let addr = format!("http://{}", server.addr);
     let channel = || tonic::transport::Channel::from_shared(addr.clone()).unwrap().connect_lazy();
     for (bytes, name, flag) in [(keyframes, "graph.keyframes: 25000000 keyframes", "--max-keyframes"), (lighthouses, "lighthouses: 25000000", "--max-lighthouses")] {
-        let status = common::call_raw(channel(), &bytes).await.expect_err("over a limit");
+        let status = support::call_raw(channel(), &bytes).await.expect_err("over a limit");
         refused(&status, name, flag);
         assert!(server.healthy().await, "the server died on {name}: {:?}", server.log.lock().unwrap());
     }

@@ -3,10 +3,10 @@
 //! test binary, because it reads the process-wide count of running
 //! planning jobs.
 
-mod common;
+use alc_test_support as support;
 
 use alc::server::ServerConfig;
-use common::{TestServer, eventually, slow_request};
+use support::{TestServer, eventually, slow_request};
 use std::time::Duration;
 use tonic::Code;
 
@@ -42,7 +42,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
     let status = client.compute_target(with_timeout(slow.clone(), 0.3)).await.expect_err("deadline");
     assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
     // The job saw the cancellation and ended: no planning job is left.
-    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "the cancelled job kept running");
+    assert!(eventually(1.0, || server.metrics.running_jobs() == 0).await, "the cancelled job kept running");
     // And the single slot serves the next request.
     let r = client.compute_target(light.clone()).await.expect("served after the cancellation");
     assert!(r.into_inner().outcome.is_some());
@@ -55,7 +55,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
         let r = slow.clone();
         tokio::spawn(async move { c.compute_target(with_timeout(r, 1.5)).await })
     };
-    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await, "the first job never started");
+    assert!(eventually(10.0, || server.metrics.running_jobs() == 1).await, "the first job never started");
     let second = {
         let mut c = server.client().await;
         let r = slow.clone();
@@ -79,7 +79,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
         let status = task.await.unwrap().expect_err("deadline");
         assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
     }
-    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "cancelled jobs kept running");
+    assert!(eventually(1.0, || server.metrics.running_jobs() == 0).await, "cancelled jobs kept running");
     let r = c.compute_target(light).await.expect("served once the load is gone");
     assert!(r.into_inner().outcome.is_some());
     server.stop().await;
@@ -118,7 +118,7 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
 /// decided, and without the flag the same problem plans normally.
 #[test]
 fn a_cancelled_computation_returns_cancelled() {
-    use alc_core::planner::{PlanError, compute_target_cancellable, should_trigger_cancellable};
+    use alc_core::planner::{PlanError, Planner};
     let request = alc_scenarios::fig1_loop();
     let problem = alc::api::convert::compute_target_problem(request).expect("valid");
     for strategy in [
@@ -130,10 +130,10 @@ fn a_cancelled_computation_returns_cancelled() {
         let mut p = problem.clone();
         p.params.strategy = strategy;
         let cancel = alc_core::Cancel::new();
-        assert!(compute_target_cancellable(&p, &cancel).is_ok(), "{strategy:?}");
+        assert!(Planner::new(&p).cancel(&cancel).compute_target().is_ok(), "{strategy:?}");
         cancel.cancel();
-        assert_eq!(compute_target_cancellable(&p, &cancel).unwrap_err(), PlanError::Cancelled, "{strategy:?}");
-        assert_eq!(should_trigger_cancellable(&p, 5.0, &cancel).unwrap_err(), PlanError::Cancelled);
+        assert_eq!(Planner::new(&p).cancel(&cancel).compute_target().unwrap_err(), PlanError::Cancelled, "{strategy:?}");
+        assert_eq!(Planner::new(&p).cancel(&cancel).should_trigger(5.0).unwrap_err(), PlanError::Cancelled);
     }
 }
 
@@ -160,7 +160,8 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
         let mut c = server.client().await;
         tokio::spawn(async move { c.compute_target(slow).await })
     };
-    assert!(eventually(10.0, || alc::api::service::running_jobs() == 1).await, "never started");
+    assert!(eventually(10.0, || server.metrics.running_jobs() == 1).await, "never started");
+    let metrics = server.metrics.clone();
     let stopping = tokio::spawn(server.stop());
 
     let update = tokio::time::timeout(sanity, watch.message()).await.expect("no watch update");
@@ -182,7 +183,7 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
         let check = tokio::time::timeout(sanity, HealthClient::new(channel).check(health_request())).await.expect("health hung");
         assert_eq!(check.expect("health answers during the drain").into_inner().status, ServingStatus::NotServing as i32, "{which}");
     }
-    assert_eq!(alc::api::service::running_jobs(), 1, "the in-flight job must still be running here");
+    assert_eq!(metrics.running_jobs(), 1, "the in-flight job must still be running here");
 
     let response = in_flight.await.unwrap().expect("the in-flight request completes");
     assert!(response.into_inner().outcome.is_some());
@@ -207,7 +208,7 @@ async fn the_default_deadline_ends_calls_with_deadline_exceeded() {
     let status = client.compute_target(slow.clone()).await.expect_err("the default deadline");
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(status.message().contains("--default-deadline"), "{}", status.message());
-    assert!(eventually(1.0, || alc::api::service::running_jobs() == 0).await, "the planning kept running");
+    assert!(eventually(1.0, || server.metrics.running_jobs() == 0).await, "the planning kept running");
     // A shorter client deadline: the server ends the call at it, just
     // before tonic's client does (that one says CANCELLED, its own code for
     // its own timer), so either may report.

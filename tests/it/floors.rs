@@ -4,10 +4,10 @@
 //! a "candidate" straight below or above the robot, zero metres away on the
 //! map and tens of metres away in the graph.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::{self, compute_target_response::Outcome, keyframe::Pose};
-use common::TestServer;
+use support::TestServer;
 use tonic::Code;
 
 /// Keyframes 0.5 m apart from `a` to `b` (both (x, y, z); `b` included,
@@ -113,7 +113,7 @@ fn at(points: &[[f64; 3]], q: [f64; 3]) -> usize {
 }
 
 fn target_z(points: &[[f64; 3]], r: &proto::ComputeTargetResponse) -> f64 {
-    z_of(points, common::target(r).representative_keyframe_id)
+    z_of(points, support::target(r).representative_keyframe_id)
 }
 
 #[test]
@@ -152,7 +152,7 @@ async fn a_three_storey_graph_is_planned_on_the_robots_floor() {
     }
     // The loop on the robot's own floor: the corridor y = 0, 6 m away on
     // the map and about 36 m away in the graph.
-    let t = common::target(&r);
+    let t = support::target(&r);
     assert_eq!(p[t.representative_keyframe_id as usize][1], 0.0);
     assert_eq!(target_z(&p, &r), 3.0);
     assert!(t.uncertainty_reduction.unwrap() > 20.0, "{t:?}");

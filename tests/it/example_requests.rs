@@ -1,10 +1,10 @@
 //! The committed JSON requests (what the README's grpcurl example sends)
 //! decode under the proto3 JSON mapping and get a sensible answer.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::{self, compute_target_response::Outcome};
-use common::TestServer;
+use support::TestServer;
 
 fn from_json<M: prost::Message + Default>(name: &str, path: &str) -> M {
     alc_formats::requests::read_json(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path), name).unwrap_or_else(|e| panic!("{e}"))

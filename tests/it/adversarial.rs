@@ -1,4 +1,4 @@
-//! The adversarial shapes of `tests/common/adversarial.rs`, scaled down so
+//! The adversarial shapes of `alc_test_support::adversarial`, scaled down so
 //! the file runs in seconds, each against a fresh `alc-server` binary under
 //! an address-space limit: every shape ends with a code it may end with,
 //! the server survives it (a process that aborted on an allocation past
@@ -10,10 +10,8 @@
 //! job slots never run more than two jobs at once, because the slots are
 //! held by the planning work itself, not by the calls that gave up.
 
-#[path = "common/adversarial.rs"]
-mod adversarial;
-#[path = "common/framed.rs"]
-mod framed;
+use alc_test_support::adversarial;
+use alc_test_support::framed;
 
 use std::time::Duration;
 use tonic::Code;

@@ -1,26 +1,59 @@
-//! Shared test harness: the real server on 127.0.0.1:0 and a connected
-//! generated client.
-#![allow(dead_code)]
+//! Fixtures the alc crates' tests and benches share (a dev-dependency
+//! only; never published):
+//!
+//! * [`TestServer`] — the real server on `127.0.0.1:0`, with its own
+//!   metrics registry, and a connected generated client;
+//! * [`call_raw`], [`framed`] — request bytes no tonic client would send;
+//! * [`adversarial`] — request shapes built to blow one phase up, and a
+//!   runner of the `alc-server` binary under `prlimit --as`;
+//! * [`exploration`] — exploration-like request sequences for maps and
+//!   graphs by reference;
+//! * [`apply`] — the reference semantics of `MapUpdate` and `GraphUpdate`;
+//! * [`load`] — a bounded load generator;
+//! * [`venv`] — the Python venvs with grpcio and real grpcurl.
+
+pub mod adversarial;
+pub mod apply;
+pub mod exploration;
+pub mod framed;
+pub mod load;
+pub mod venv;
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};
 use std::net::SocketAddr;
 use tokio::sync::oneshot;
 use tonic::transport::Channel;
 
+/// The repository's top level (for its data files).
+pub const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+/// A file of the repository by its path from the top level.
+pub fn repo_path(relative: &str) -> std::path::PathBuf {
+    std::path::Path::new(ROOT).join(relative)
+}
+
 /// A server running in this process, stopped when dropped.
+#[derive(Debug)]
 pub struct TestServer {
+    /// Where it listens.
     pub addr: SocketAddr,
+    /// The registry it counts in (its own: servers in one process count
+    /// apart).
+    pub metrics: alc::metrics::Metrics,
     stop: Option<oneshot::Sender<()>>,
     task: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl TestServer {
+    /// A server with the default configuration.
     pub async fn start() -> Self {
         Self::start_with(alc::server::ServerConfig::default()).await
     }
 
+    /// A server with `config`.
     pub async fn start_with(config: alc::server::ServerConfig) -> Self {
         let (listener, addr) = alc::server::bind("127.0.0.1:0".parse().unwrap()).await.expect("bind");
+        let metrics = config.metrics.clone();
         let (tx, rx) = oneshot::channel();
         let task = tokio::spawn(async move {
             alc::server::serve_with(listener, &config, async {
@@ -29,13 +62,16 @@ impl TestServer {
             .await
             .expect("server");
         });
-        Self { addr, stop: Some(tx), task: Some(task) }
+        Self { addr, metrics, stop: Some(tx), task: Some(task) }
     }
 
+    /// A plaintext channel to it.
     pub async fn channel(&self) -> Channel {
         Channel::from_shared(format!("http://{}", self.addr)).unwrap().connect().await.expect("connect")
     }
 
+    /// The generated client on a new channel, with the server's message
+    /// limits.
     pub async fn client(&self) -> ActiveLoopClosureClient<Channel> {
         ActiveLoopClosureClient::new(self.channel().await)
             .max_decoding_message_size(alc::server::MAX_MESSAGE_BYTES)
@@ -83,8 +119,7 @@ pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeT
 /// of 91 candidates) on the warehouse map at 2,000 keyframes.
 pub fn slow_request() -> proto::ComputeTargetRequest {
     use alc_scenarios::exploration::{Exploration, ExplorationConfig};
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps/warehouse.yaml");
-    let grid = alc_formats::ros_map::read_ros_map(std::path::Path::new(path)).expect("warehouse map");
+    let grid = alc_formats::ros_map::read_ros_map(&repo_path("data/maps/warehouse.yaml")).expect("warehouse map");
     let config = ExplorationConfig { target_keyframes: 2000, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
     let mut request = exploration.request(alc_formats::grid_to_proto(&grid));

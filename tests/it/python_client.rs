@@ -6,15 +6,14 @@
 //! The Python interpreter is `$ALC_PYTHON` when set (used as is). Otherwise
 //! the test makes a venv once at `$CARGO_TARGET_TMPDIR/python-venv` with
 //! `python3 -m venv` and installs examples/python/requirements.txt into it
-//! (needs Python 3 with venv and pip, and PyPI; see tests/common/venv.rs).
+//! (needs Python 3 with venv and pip, and PyPI; see alc_test_support::venv).
 //! When this fails, the test fails and says what to install.
 
-mod common;
-#[path = "common/venv.rs"]
-mod venv;
+use alc_test_support as support;
+use alc_test_support::venv;
 
 use alc::proto::{self, compute_target_response::Outcome};
-use common::TestServer;
+use support::TestServer;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
@@ -101,12 +100,12 @@ async fn python_client_agrees_with_the_rust_client() {
     // Provision first, so that the pip install does not eat into any deadline.
     blocking(python).await;
     let server = TestServer::start().await;
-    let gzip_before = alc::metrics::compressed_requests("gzip");
+    let gzip_before = server.metrics.compressed_requests("gzip");
     let out = run_client_async(vec!["--server".into(), server.addr.to_string(), "--json".into()]).await;
     assert!(out.success, "alc_client.py failed:\n{}{}", out.stdout, out.stderr);
     // Both of its calls came gzip-compressed (the other test here only
     // adds to the count).
-    assert!(alc::metrics::compressed_requests("gzip") >= gzip_before + 2, "alc_client.py did not send gzip");
+    assert!(server.metrics.compressed_requests("gzip") >= gzip_before + 2, "alc_client.py did not send gzip");
     let json: serde_json::Value =
         serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", out.stdout));
 
@@ -189,7 +188,7 @@ async fn python_client_sends_the_bearer_token() {
 async fn python_client_sends_later_calls_by_reference() {
     blocking(python).await;
     let server = TestServer::start().await;
-    let hits_before = alc::metrics::cache_lookups("map", true);
+    let hits_before = server.metrics.cache_lookups("map", true);
     let args = ["--server", &server.addr.to_string(), "--json", "--repeat", "3", "--robot-id", "rover-7"];
     let out = run_client_async(args.iter().map(|a| a.to_string()).collect()).await;
     assert!(out.success, "alc_client.py --repeat 3 failed:\n{}{}", out.stdout, out.stderr);
@@ -212,7 +211,7 @@ async fn python_client_sends_later_calls_by_reference() {
     assert_eq!(calls[4]["rpc"], "ComputeTarget");
     assert_eq!(calls[4]["call"], 3);
     // The server found the map each time (other tests only add to the count).
-    assert!(alc::metrics::cache_lookups("map", true) >= hits_before + 5, "the server did not hit its cache");
+    assert!(server.metrics.cache_lookups("map", true) >= hits_before + 5, "the server did not hit its cache");
     server.stop().await;
 }
 

@@ -1,11 +1,11 @@
 //! Bad input: every malformed request gets INVALID_ARGUMENT naming the
 //! field, and the server keeps serving.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::{self, keyframe::Pose};
 use alc_scenarios as scenarios;
-use common::TestServer;
+use support::TestServer;
 use tonic::Code;
 
 type Mutation = Box<dyn Fn(&mut proto::ComputeTargetRequest)>;

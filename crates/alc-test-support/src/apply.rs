@@ -3,11 +3,7 @@
 //! check that an update reconstructs the new state, and the session tests'
 //! fake server rebuilds the state it was sent.
 
-#![allow(dead_code)]
-
-// The including module names the wire types `proto` (the crate's unit
-// tests and the integration tests both include this file).
-use super::proto;
+use alc_wire as proto;
 
 /// The map `update` makes of `base`: grown as its `resize` says (new cells
 /// unknown), then patched in order.

@@ -6,7 +6,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient};
 
-mod common;
+use alc_test_support as support;
 
 /// Starts the binary and returns it with the address it logged.
 fn start(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
@@ -304,17 +304,17 @@ async fn sigterm_refuses_new_calls_at_once_and_lets_the_call_in_flight_finish() 
     let health_request = || HealthCheckRequest { service: alc::server::SERVICE_NAME.into() };
     let sanity = Duration::from_secs(5);
 
-    let garbage = common::call_raw(lazy(), common::GARBAGE).await.expect_err("undecodable");
+    let garbage = support::call_raw(lazy(), support::GARBAGE).await.expect_err("undecodable");
     assert_eq!(garbage.code(), Code::Internal, "{garbage:?}");
     let warned = || logs.lock().unwrap().iter().any(|l| l.contains("WARN") && l.contains("refused before planning") && l.contains("code=Internal"));
-    assert!(common::eventually(5.0, warned).await, "no warn line for the undecodable call");
+    assert!(support::eventually(5.0, warned).await, "no warn line for the undecodable call");
 
     let before = lazy();
     let mut watch = HealthClient::new(before.clone()).watch(health_request()).await.expect("watch").into_inner();
     assert_eq!(watch.message().await.unwrap().map(|r| r.status), Some(ServingStatus::Serving as i32));
     let in_flight = {
         let mut c = ActiveLoopClosureClient::new(lazy()).max_encoding_message_size(alc::server::MAX_MESSAGE_BYTES);
-        let slow = common::slow_request();
+        let slow = support::slow_request();
         tokio::spawn(async move {
             let r = c.compute_target(slow).await;
             (r, std::time::Instant::now())

@@ -1,8 +1,7 @@
 //! Exploration-like request sequences for the tests of maps and graphs by
 //! reference (`tests/references.rs`, `tests/replicas.rs`).
-#![allow(dead_code)]
 
-use alc::proto;
+use alc_wire as proto;
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 
 /// The response with its timings zeroed: everything else must be equal bit

@@ -3,12 +3,12 @@
 //! bounds; member ids are capped with the full count reported; the memory
 //! budget refuses what it cannot hold and makes the others wait.
 
-mod common;
+use alc_test_support as support;
 
 use alc::api::service::Limits;
 use alc::proto;
 use alc::server::ServerConfig;
-use common::TestServer;
+use support::TestServer;
 use tonic::Code;
 
 fn config(limits: Limits) -> ServerConfig {
@@ -124,7 +124,7 @@ async fn member_ids_are_capped_and_the_count_is_always_given() {
     let server = TestServer::start_with(config(Limits { max_member_ids: 5, ..Default::default() })).await;
     let capped = server.client().await.compute_target(request).await.unwrap().into_inner();
     server.stop().await;
-    assert_eq!(common::target(&capped).index, common::target(&full).index, "the cap changes what is listed, not the answer");
+    assert_eq!(support::target(&capped).index, support::target(&full).index, "the cap changes what is listed, not the answer");
     for (c, f) in capped.candidates.iter().zip(&full.candidates) {
         assert_eq!(c.member_count, f.member_count);
         let k = (f.member_count as usize).min(5);
@@ -173,7 +173,7 @@ async fn the_memory_budget_refuses_what_it_cannot_hold() {
 /// encoded response, for both RPCs and any cap, once the path is added.
 #[test]
 fn the_response_size_bound_is_an_upper_bound() {
-    use alc_core::planner::{compute_target_prepared, prepare_candidates, trigger_decision};
+    use alc_core::planner::{Planner, trigger_decision};
     for (extra, stride) in [(0, 5), (0, 1), (30, 1), (300, 2)] {
         let mut request = crowded(extra);
         request.parameters.get_or_insert_with(Default::default).downsample_stride = Some(stride);
@@ -186,9 +186,9 @@ fn the_response_size_bound_is_an_upper_bound() {
         let problem = alc::api::convert::compute_target_problem(request).unwrap();
         for cap in [0, 1, 7, 1000] {
             let cancel = alc_core::Cancel::new();
-            let (distances, set) = prepare_candidates(&problem, &Default::default(), &cancel).unwrap();
-            let bound = alc::api::response::size_bound(&problem.graph, &distances, &set, cap);
-            let decision = compute_target_prepared(&problem, std::time::Instant::now(), distances, set, &cancel).unwrap();
+            let prepared = Planner::new(&problem).cancel(&cancel).prepare().unwrap();
+            let bound = alc::api::response::size_bound(&problem.graph, &prepared.graph_distance, &prepared.candidates, cap);
+            let decision = prepared.compute_target().unwrap();
             let path = 22 * decision.path.len();
             let r = alc::api::response::compute_target_response(&problem.graph, &decision, cap, usize::MAX).unwrap();
             let t = trigger_decision(&problem, 100.0, decision).unwrap();

@@ -5,15 +5,14 @@
 //! affinity (every call to the replica holding its state, as Envoy's
 //! `RING_HASH` on `x-robot-id` does in docker/envoy.yaml) it never misses.
 
-mod common;
-#[path = "common/exploration.rs"]
-mod explorations;
+use alc_test_support as support;
+use alc_test_support::exploration as explorations;
 
 use alc::api::AlcService;
 use alc::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use alc_client::{Client, ClientConfig, Session, SessionStats};
 use explorations::untimed;
-use common::TestServer;
+use support::TestServer;
 use tonic::transport::{Channel, Endpoint};
 
 const REPLICAS: usize = 3;

@@ -1,11 +1,11 @@
 //! End-to-end with the Neighbor D-optimality metric (Eqs. 5-6) on 2D and
 //! 3D graphs, over the wire.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto;
 use alc_scenarios as scenarios;
-use common::{TestServer, target, to_spatial};
+use support::{TestServer, target, to_spatial};
 use std::path::Path;
 
 /// Neighbor D-optimality as the paper's ratio (Eq. 6), which these tests

@@ -10,7 +10,6 @@
 //! deadline, and measures what the server did with it: the status, how
 //! long after the deadline (or the answer) its job slots were free again
 //! (`alc_jobs_running` on its metrics endpoint), and its peak memory.
-#![allow(dead_code)]
 
 use rand::Rng as _;
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient};
@@ -378,10 +377,15 @@ pub fn neighbor_d_opt(s: f64) -> proto::ComputeTargetRequest {
 /// the deadline first), the codes it may end with, and extra server flags
 /// at scale `s`.
 pub struct Shape {
+    /// Its name in the bench's table.
     pub name: &'static str,
+    /// The request at scale `s`.
     pub build: fn(f64) -> proto::ComputeTargetRequest,
+    /// The client's deadline.
     pub deadline: Duration,
+    /// The codes the server may answer with.
     pub expected: &'static [Code],
+    /// The server's flags at scale `s`.
     pub server_args: fn(f64) -> Vec<String>,
 }
 
@@ -422,10 +426,26 @@ pub fn shapes() -> Vec<Shape> {
 // ---------------------------------------------------------------------------
 // The runner.
 
+/// The `alc-server` binary Cargo built beside the running test or bench
+/// binary (`target/<profile>/deps/<binary>` → `target/<profile>/alc-server`;
+/// Cargo builds a package's binaries before its integration tests and
+/// benches).
+pub fn server_binary() -> std::path::PathBuf {
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let profile_dir = exe.ancestors().nth(2).expect("target/<profile>/deps/<binary>");
+    let bin = profile_dir.join(format!("alc-server{}", std::env::consts::EXE_SUFFIX));
+    assert!(bin.exists(), "{} is missing: run the tests of the `alc` package, which build it", bin.display());
+    bin
+}
+
 /// A running `alc-server` binary, killed when dropped.
+#[derive(Debug)]
 pub struct Server {
+    /// The process.
     pub child: Child,
+    /// Its gRPC address, `host:port`.
     pub addr: String,
+    /// Its metrics address, `host:port`.
     pub metrics: String,
     /// The last lines it logged.
     pub log: Arc<Mutex<Vec<String>>>,
@@ -437,7 +457,7 @@ impl Server {
     pub fn start(args: &[String], as_limit: Option<u64>) -> Self {
         // `ALC_SERVER_BIN` runs another build of the server against the
         // same shapes (an earlier version, another allocator).
-        let bin = std::env::var("ALC_SERVER_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_alc-server").to_string());
+        let bin = std::env::var("ALC_SERVER_BIN").map_or_else(|_| server_binary(), std::path::PathBuf::from);
         let mut command = match as_limit {
             Some(limit) => {
                 let mut c = Command::new("prlimit");
@@ -491,6 +511,7 @@ impl Server {
         Self { child, addr: addr.unwrap(), metrics: metrics.unwrap(), log }
     }
 
+    /// The server's process id.
     pub fn pid(&self) -> u32 {
         self.child.id()
     }
@@ -569,6 +590,7 @@ pub struct JobsPoller {
 }
 
 impl JobsPoller {
+    /// Starts polling `metrics_addr` every `every`.
     pub fn start(metrics_addr: &str, every: Duration) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let samples = Arc::new(Mutex::new(Vec::new()));
@@ -615,10 +637,13 @@ impl JobsPoller {
 /// What one shape did to a fresh server.
 #[derive(Debug)]
 pub struct Measurement {
+    /// The shape's name.
     pub shape: &'static str,
+    /// Bytes of the request as sent.
     pub request_bytes: usize,
     /// The address-space limit the server ran under.
     pub as_limit: u64,
+    /// The status code answered.
     pub code: Code,
     /// The status message (empty for OK).
     pub message: String,
@@ -672,6 +697,7 @@ impl Measurement {
     }
 }
 
+/// `bytes` in MiB, for tables.
 pub fn mib(bytes: u64) -> String {
     format!("{:.1}", bytes as f64 / (1 << 20) as f64)
 }

@@ -1,11 +1,11 @@
 //! End-to-end: the real server on loopback, called with the generated
 //! client.
 
-mod common;
+use alc_test_support as support;
 
 use alc::proto::{self, compute_target_response::Outcome};
 use alc_scenarios as scenarios;
-use common::{TestServer, target, to_spatial};
+use support::{TestServer, target, to_spatial};
 
 fn position(r: &proto::ComputeTargetRequest, id: u64) -> (f64, f64) {
     let kf = r.graph.as_ref().unwrap().keyframes.iter().find(|k| k.id == id).unwrap();
