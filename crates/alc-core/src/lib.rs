@@ -3,8 +3,10 @@
 //!
 //! It must not depend on protobuf, tokio, tonic or anything of the wire or
 //! the server (its `Cargo.toml` has none of them); the server converts and
-//! validates requests into these types. Work is bounded by [`candidates::WorkLimits`]
-//! and stopped through [`Cancel`].
+//! validates requests into these types. [`compute_target`] and
+//! [`should_trigger`] plan with the defaults; a [`Planner`] bounds the work
+//! by [`candidates::WorkLimits`], stops it through [`Cancel`], or plans with
+//! another metric or probability model.
 //!
 //! Each concept lives in the module named after it; the paper column
 //! gives its place in the paper where it has one:
@@ -52,7 +54,7 @@ pub use candidates::{Candidate, CandidateSource, Lighthouse};
 pub use graph::{EdgeKind, GraphEdge, Information, Keyframe, Pose, PoseGraph};
 pub use grid::{OccupancyGrid, Traversability};
 pub use params::PlannerParams;
-pub use planner::{Decision, ExcludedArea, NoTargetReason, PlanningProblem, compute_target, should_trigger};
+pub use planner::{Decision, ExcludedArea, NoTargetReason, Planner, PlanningProblem, compute_target, should_trigger};
 pub use selection::{CandidateOutcome, SelectionStrategy};
 pub use trigger::{ThresholdSchedule, ThresholdShape};
 

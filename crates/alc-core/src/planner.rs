@@ -4,7 +4,7 @@
 use crate::Point2;
 use crate::cancel::Cancel;
 use crate::candidates::{
-    Candidate, CandidateError, CandidateSet, Lighthouse, WorkLimits, construct_candidates, construct_candidates_limited,
+    Candidate, CandidateError, CandidateSet, Lighthouse, WorkLimits, construct_candidates_limited,
 };
 use crate::covariance::CovarianceError;
 use crate::graph::PoseGraph;
@@ -199,42 +199,209 @@ impl From<CandidateError> for PlanError {
 }
 
 /// Alg. 3 with the metric the parameters choose (Eq. 8 or Eqs. 5-6) and the
-/// paper's probability model (Sec. V-B).
+/// paper's probability model (Sec. V-B), within [`WorkLimits::default`]:
+/// `Planner::new(problem).compute_target()` ([`Planner`] sets limits, a
+/// cancel token, another metric or model).
 pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> {
-    compute_target_cancellable(problem, &Cancel::new())
+    Planner::new(problem).compute_target()
 }
 
-/// [`compute_target`] that stops soon after `cancel` is set, with
-/// [`PlanError::Cancelled`]: the searches check it at every expansion.
-/// Candidate construction is limited by [`WorkLimits::default`].
+/// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
+/// threshold at `seconds_since_last_loop_closure`:
+/// `Planner::new(problem).should_trigger(seconds_since_last_loop_closure)`.
+pub fn should_trigger(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+) -> Result<TriggerDecision, PlanError> {
+    Planner::new(problem).should_trigger(seconds_since_last_loop_closure)
+}
+
+/// One planning call on a [`PlanningProblem`] and its options: built by
+/// [`Planner::new`] and the option methods, run by
+/// [`Planner::compute_target`] (Alg. 3), [`Planner::should_trigger`]
+/// (Sec. VI-A), or in two phases by [`Planner::prepare`] (Alg. 3 line 1)
+/// and [`Prepared::compute_target`] (lines 2-3).
+///
+/// By default the metric is the one the parameters choose (Eq. 8 or
+/// Eqs. 5-6), the probability model the paper's (Sec. V-B, from the
+/// parameters), candidate construction is limited by
+/// [`WorkLimits::default`], and nothing cancels the call.
+#[derive(Clone)]
+pub struct Planner<'a> {
+    problem: &'a PlanningProblem,
+    limits: WorkLimits,
+    cancel: Cancel,
+    started: Option<Instant>,
+    metric: Option<&'a dyn UncertaintyMetric>,
+    model: Option<&'a dyn LoopClosureModel>,
+}
+
+impl<'a> Planner<'a> {
+    /// A call on `problem` with the default options.
+    pub fn new(problem: &'a PlanningProblem) -> Self {
+        Self { problem, limits: WorkLimits::default(), cancel: Cancel::new(), started: None, metric: None, model: None }
+    }
+
+    /// Limits candidate construction: past them the call fails with
+    /// [`PlanError::TooLarge`] before any search.
+    pub fn limits(self, limits: WorkLimits) -> Self {
+        Self { limits, ..self }
+    }
+
+    /// Stops the call soon after `cancel` (a clone sharing its flag) is
+    /// set, with [`PlanError::Cancelled`]: the searches check it at every
+    /// expansion.
+    pub fn cancel(self, cancel: &Cancel) -> Self {
+        Self { cancel: cancel.clone(), ..self }
+    }
+
+    /// When the call began, for [`Statistics::compute_seconds`] (by default
+    /// when [`Planner::prepare`] or a terminal method is called), so that
+    /// work done before it (validating the request) is counted.
+    pub fn started(self, at: Instant) -> Self {
+        Self { started: Some(at), ..self }
+    }
+
+    /// Scores with `metric` instead of the one the parameters choose.
+    pub fn with_metric(self, metric: &'a dyn UncertaintyMetric) -> Self {
+        Self { metric: Some(metric), ..self }
+    }
+
+    /// Uses `model` for `P_LC` instead of the paper's (Sec. V-B).
+    pub fn with_model(self, model: &'a dyn LoopClosureModel) -> Self {
+        Self { model: Some(model), ..self }
+    }
+
+    /// The problem it plans on.
+    pub fn problem(&self) -> &'a PlanningProblem {
+        self.problem
+    }
+
+    /// Alg. 3: the target τ*, its path and every candidate's evaluation.
+    pub fn compute_target(&self) -> Result<Decision, PlanError> {
+        self.prepare()?.compute_target()
+    }
+
+    /// Sec. VI-A: computes τ* ([`Planner::compute_target`]) and triggers
+    /// when `ΔU(τ*)` exceeds the schedule's threshold at
+    /// `seconds_since_last_loop_closure`.
+    pub fn should_trigger(&self, seconds_since_last_loop_closure: f64) -> Result<TriggerDecision, PlanError> {
+        self.prepare()?.should_trigger(seconds_since_last_loop_closure)
+    }
+
+    /// The graph distances and the candidates of Alg. 3 line 1 (Alg. 1),
+    /// within the limits: the first phase of every planning call, after
+    /// which the service bounds the response's size before the search.
+    pub fn prepare(&self) -> Result<Prepared<'a>, PlanError> {
+        let started = self.started.unwrap_or_else(Instant::now);
+        let problem = self.problem;
+        let cancel = &self.cancel;
+        let graph_distance = problem.graph.distances_from_robot_cancellable(cancel).ok_or(PlanError::Cancelled)?;
+        // Alg. 3 line 1 (Alg. 1).
+        let clustering = problem.params.clustering_for(&problem.graph);
+        let candidates = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &clustering, &self.limits, cancel)?;
+        Ok(Prepared { planner: self.clone(), started, graph_distance, candidates })
+    }
+}
+
+/// The first phase of a planning call ([`Planner::prepare`]): what Alg. 3
+/// line 1 computed, to inspect before the search runs on it
+/// ([`Prepared::compute_target`]).
+pub struct Prepared<'a> {
+    planner: Planner<'a>,
+    started: Instant,
+    /// `l(v_r, v, G)` for every keyframe `v`; infinite for those not
+    /// connected to `v_r`.
+    pub graph_distance: Vec<f64>,
+    /// The candidates of Alg. 1.
+    pub candidates: CandidateSet,
+}
+
+impl Prepared<'_> {
+    /// Alg. 3 lines 2-3 on these candidates, with the planner's options.
+    pub fn compute_target(self) -> Result<Decision, PlanError> {
+        let Prepared { planner, started, graph_distance, candidates: set } = self;
+        let (problem, cancel) = (planner.problem, &planner.cancel);
+        let params = &problem.params;
+        let paper_model = TanhExpModel {
+            view_score_gain: params.view_score_gain,
+            length_scale: params.loop_closure_length_scale,
+        };
+        let model = planner.model.unwrap_or(&paper_model);
+        if cancel.is_cancelled() {
+            return Err(PlanError::Cancelled);
+        }
+        let decision = match (planner.metric, params.metric) {
+            (Some(metric), _) => plan(problem, started, &graph_distance, set, metric, None, model, cancel)?,
+            (None, MetricKind::Distance) => plan(problem, started, &graph_distance, set, &DistanceMetric, None, model, cancel)?,
+            (None, MetricKind::NeighborDOptimality) => {
+                let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
+                let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
+                if reps.is_empty() {
+                    plan(problem, started, &graph_distance, set, &DistanceMetric, None, model, cancel)?
+                } else {
+                    let factors = problem.factors.as_deref();
+                    let (graph, noise) = (&problem.graph, params.closure_noise);
+                    let is_lazy = params.marginals.lazy(in_component.iter().filter(|&&c| c).count());
+                    let metric = if is_lazy {
+                        NeighborDOptimality::new_lazy(graph, &in_component, &reps, noise, cancel, factors)
+                    } else {
+                        NeighborDOptimality::new_cached(graph, &in_component, &reps, noise, cancel, factors)
+                    }
+                    .map_err(covariance_error)?
+                    .with_scale(params.d_optimality_scale);
+                    if cancel.is_cancelled() {
+                        return Err(PlanError::Cancelled);
+                    }
+                    let lazy = is_lazy.then_some(&metric);
+                    let mut decision = plan(problem, started, &graph_distance, set, &metric, lazy, model, cancel)?;
+                    if lazy.is_none() {
+                        decision.statistics.exact_marginals = decision.statistics.candidate_count as u64;
+                    }
+                    decision
+                }
+            }
+        };
+        // A cancelled search reports its goals unreachable: whatever it
+        // decided is not an answer.
+        if cancel.is_cancelled() {
+            return Err(PlanError::Cancelled);
+        }
+        Ok(decision)
+    }
+
+    /// Sec. VI-A on these candidates: [`Prepared::compute_target`], then
+    /// [`trigger_decision`].
+    pub fn should_trigger(self, seconds_since_last_loop_closure: f64) -> Result<TriggerDecision, PlanError> {
+        let problem = self.planner.problem;
+        let decision = self.compute_target()?;
+        trigger_decision(problem, seconds_since_last_loop_closure, decision)
+    }
+}
+
+/// [`Planner::compute_target`] with a cancel token.
+#[doc(hidden)]
+#[deprecated(note = "use Planner")]
 pub fn compute_target_cancellable(problem: &PlanningProblem, cancel: &Cancel) -> Result<Decision, PlanError> {
-    compute_target_limited(problem, &WorkLimits::default(), cancel)
+    Planner::new(problem).cancel(cancel).compute_target()
 }
 
-/// The graph distances and the candidates of Alg. 3 line 1, within
-/// `limits`, stopping soon after `cancel` is set: the first phases of every
-/// planning call, which the service also uses to bound the response's size
-/// before the search.
+/// [`Planner::prepare`] with limits and a cancel token, as a tuple.
+#[doc(hidden)]
+#[deprecated(note = "use Planner")]
 pub fn prepare_candidates(
     problem: &PlanningProblem,
     limits: &WorkLimits,
     cancel: &Cancel,
 ) -> Result<(Vec<f64>, CandidateSet), PlanError> {
-    let graph_distance = problem.graph.distances_from_robot_cancellable(cancel).ok_or(PlanError::Cancelled)?;
-    // Alg. 3 line 1 (Alg. 1).
-    let set = construct_candidates_limited(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering_for(&problem.graph), limits, cancel)?;
-    Ok((graph_distance, set))
+    let prepared = Planner::new(problem).limits(*limits).cancel(cancel).prepare()?;
+    Ok((prepared.graph_distance, prepared.candidates))
 }
 
-/// [`compute_target_cancellable`] with explicit work limits.
-pub fn compute_target_limited(problem: &PlanningProblem, limits: &WorkLimits, cancel: &Cancel) -> Result<Decision, PlanError> {
-    let started = Instant::now();
-    let (graph_distance, set) = prepare_candidates(problem, limits, cancel)?;
-    compute_target_prepared(problem, started, graph_distance, set, cancel)
-}
-
-/// Alg. 3 lines 2-3 on candidates from [`prepare_candidates`]; `started` is
-/// when the call began (for [`Statistics::compute_seconds`]).
+/// [`Prepared::compute_target`] on the parts [`prepare_candidates`]
+/// returned.
+#[doc(hidden)]
+#[deprecated(note = "use Planner")]
 pub fn compute_target_prepared(
     problem: &PlanningProblem,
     started: Instant,
@@ -242,72 +409,25 @@ pub fn compute_target_prepared(
     set: CandidateSet,
     cancel: &Cancel,
 ) -> Result<Decision, PlanError> {
-    let params = &problem.params;
-    let model = TanhExpModel {
-        view_score_gain: params.view_score_gain,
-        length_scale: params.loop_closure_length_scale,
-    };
-    if cancel.is_cancelled() {
-        return Err(PlanError::Cancelled);
-    }
-    let decision = match params.metric {
-        MetricKind::Distance => plan(problem, started, &graph_distance, set, &DistanceMetric, None, &model, cancel)?,
-        MetricKind::NeighborDOptimality => {
-            let in_component: Vec<bool> = graph_distance.iter().map(|d| d.is_finite()).collect();
-            let reps: Vec<usize> = set.candidates.iter().map(|c| c.representative).collect();
-            if reps.is_empty() {
-                plan(problem, started, &graph_distance, set, &DistanceMetric, None, &model, cancel)?
-            } else {
-                let factors = problem.factors.as_deref();
-                let (graph, noise) = (&problem.graph, params.closure_noise);
-                let is_lazy = params.marginals.lazy(in_component.iter().filter(|&&c| c).count());
-                let metric = if is_lazy {
-                    NeighborDOptimality::new_lazy(graph, &in_component, &reps, noise, cancel, factors)
-                } else {
-                    NeighborDOptimality::new_cached(graph, &in_component, &reps, noise, cancel, factors)
-                }
-                .map_err(covariance_error)?
-                .with_scale(params.d_optimality_scale);
-                if cancel.is_cancelled() {
-                    return Err(PlanError::Cancelled);
-                }
-                let lazy = is_lazy.then_some(&metric);
-                let mut decision = plan(problem, started, &graph_distance, set, &metric, lazy, &model, cancel)?;
-                if lazy.is_none() {
-                    decision.statistics.exact_marginals = decision.statistics.candidate_count as u64;
-                }
-                decision
-            }
-        }
-    };
-    // A cancelled search reports its goals unreachable: whatever it
-    // decided is not an answer.
-    if cancel.is_cancelled() {
-        return Err(PlanError::Cancelled);
-    }
-    Ok(decision)
+    let planner = Planner::new(problem).cancel(cancel).started(started);
+    Prepared { planner, started, graph_distance, candidates: set }.compute_target()
+}
+
+/// [`Planner::should_trigger`] with a cancel token.
+#[doc(hidden)]
+#[deprecated(note = "use Planner")]
+pub fn should_trigger_cancellable(
+    problem: &PlanningProblem,
+    seconds_since_last_loop_closure: f64,
+    cancel: &Cancel,
+) -> Result<TriggerDecision, PlanError> {
+    Planner::new(problem).cancel(cancel).should_trigger(seconds_since_last_loop_closure)
 }
 
 fn covariance_error(e: CovarianceError) -> PlanError {
     match e {
         CovarianceError::Cancelled => PlanError::Cancelled,
         e => PlanError::Covariance(e),
-    }
-}
-
-/// Alg. 3 with any uncertainty metric and probability model.
-pub fn compute_target_with(
-    problem: &PlanningProblem,
-    metric: &dyn UncertaintyMetric,
-    model: &dyn LoopClosureModel,
-) -> Decision {
-    let started = Instant::now();
-    let graph_distance = problem.graph.distances_from_robot();
-    let set = construct_candidates(&problem.graph, &graph_distance, &problem.lighthouses, &problem.params.clustering_for(&problem.graph));
-    match plan(problem, started, &graph_distance, set, metric, None, model, &Cancel::new()) {
-        Ok(d) => d,
-        // Only a lazy metric's refinement can fail, and there is none.
-        Err(e) => unreachable!("planning without refinement failed: {e}"),
     }
 }
 
@@ -786,35 +906,6 @@ fn sweep_selection(cx: &Context) -> Selection<Evaluated, GridPath> {
         Some((i, path))
     });
     Selection { outcomes: selection.outcomes, best }
-}
-
-/// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
-/// threshold at `seconds_since_last_loop_closure`.
-pub fn should_trigger(
-    problem: &PlanningProblem,
-    seconds_since_last_loop_closure: f64,
-) -> Result<TriggerDecision, PlanError> {
-    should_trigger_cancellable(problem, seconds_since_last_loop_closure, &Cancel::new())
-}
-
-/// [`should_trigger`] that stops soon after `cancel` is set.
-pub fn should_trigger_cancellable(
-    problem: &PlanningProblem,
-    seconds_since_last_loop_closure: f64,
-    cancel: &Cancel,
-) -> Result<TriggerDecision, PlanError> {
-    should_trigger_limited(problem, seconds_since_last_loop_closure, &WorkLimits::default(), cancel)
-}
-
-/// [`should_trigger_cancellable`] with explicit work limits.
-pub fn should_trigger_limited(
-    problem: &PlanningProblem,
-    seconds_since_last_loop_closure: f64,
-    limits: &WorkLimits,
-    cancel: &Cancel,
-) -> Result<TriggerDecision, PlanError> {
-    let decision = compute_target_limited(problem, limits, cancel)?;
-    trigger_decision(problem, seconds_since_last_loop_closure, decision)
 }
 
 /// Sec. VI-A on a decision already made.

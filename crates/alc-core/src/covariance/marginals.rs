@@ -2,6 +2,7 @@
 //! a keyframe, from one factorization, without ever forming a column of
 //! `Λ⁻¹` (Sec. IV-A.2).
 
+use super::CovarianceError;
 use super::cholesky::SparseCholesky;
 use super::forward::{EliminationTree, ForwardWorkspace};
 use super::lie::relative_jacobian;
@@ -26,54 +27,62 @@ use nalgebra::{DMatrix, SMatrix};
 /// `L`. The three blocks per target are then small dot products over that
 /// path.
 ///
-/// Returns `Σ_-` itself: `2^k` times [`relative_covariances_scaled`], exact
-/// (and identical to it when `k = 0`); entries beyond the double range
-/// become infinite, which is why the metric works on the scaled form.
+/// Returns `Σ_-` itself: `2^k` times the scaled form
+/// ([`MarginalOptions::scaled`]), exact (and identical to it when
+/// `k = 0`); entries beyond the double range become infinite, which is why
+/// the metric works on the scaled form. [`relative_covariances_with`]
+/// takes options (the scaled form, a cancel token).
 pub fn relative_covariances(
     graph: &PoseGraph,
     lin: &Linearization,
     factor: &SparseCholesky,
     targets: &[usize],
 ) -> Vec<DMatrix<f64>> {
-    let mut sigmas = relative_covariances_scaled(graph, lin, factor, targets);
-    if lin.scale_exponent != 0 {
+    // Without a cancel token it cannot fail.
+    relative_covariances_with(graph, lin, factor, targets, MarginalOptions::default()).unwrap_or_default()
+}
+
+/// How [`relative_covariances_with`] recovers the marginals. The default is
+/// [`relative_covariances`]: `Σ_-` itself, not cancellable.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MarginalOptions<'a> {
+    /// Return `2^-k Σ_-` as solved from the scaled system, with `k` =
+    /// [`Linearization::scale_exponent`] (in range whenever the system is
+    /// well scaled), instead of `Σ_-`.
+    pub scaled: bool,
+    /// Stop with [`CovarianceError::Cancelled`] soon after it is set: the
+    /// token is checked before each target's solve.
+    pub cancel: Option<&'a Cancel>,
+}
+
+/// [`relative_covariances`] with options: the scaled form `2^-k Σ_-`, and
+/// [`CovarianceError::Cancelled`] soon after a cancel token is set.
+pub fn relative_covariances_with(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    factor: &SparseCholesky,
+    targets: &[usize],
+    options: MarginalOptions<'_>,
+) -> Result<Vec<DMatrix<f64>>, CovarianceError> {
+    let cancelled = || options.cancel.is_some_and(Cancel::is_cancelled);
+    let mut solver = RelativeSolver::new(graph, lin, factor);
+    let mut sigmas = Vec::with_capacity(targets.len());
+    for &v in targets {
+        if cancelled() {
+            return Err(CovarianceError::Cancelled);
+        }
+        sigmas.push(solver.relative_scaled(graph, lin, factor, v));
+    }
+    if !options.scaled && lin.scale_exponent != 0 {
         for s in &mut sigmas {
             s.apply(|x| *x = ldexp(*x, lin.scale_exponent));
         }
     }
-    sigmas
-}
-
-/// [`relative_covariances`] as solved from the scaled system: `2^-k Σ_-`
-/// with `k` = [`Linearization::scale_exponent`], in range whenever the
-/// system is well scaled.
-pub fn relative_covariances_scaled(
-    graph: &PoseGraph,
-    lin: &Linearization,
-    factor: &SparseCholesky,
-    targets: &[usize],
-) -> Vec<DMatrix<f64>> {
-    relative_covariances_scaled_cancellable(graph, lin, factor, targets, &Cancel::new()).unwrap_or_default()
-}
-
-/// [`relative_covariances_scaled`], or `None` soon after `cancel` is set:
-/// the token is checked before each target's solve.
-pub fn relative_covariances_scaled_cancellable(
-    graph: &PoseGraph,
-    lin: &Linearization,
-    factor: &SparseCholesky,
-    targets: &[usize],
-    cancel: &Cancel,
-) -> Option<Vec<DMatrix<f64>>> {
-    let mut solver = RelativeSolver::new(graph, lin, factor);
-    targets
-        .iter()
-        .map(|&v| (!cancel.is_cancelled()).then(|| solver.relative_scaled(graph, lin, factor, v)))
-        .collect()
+    Ok(sigmas)
 }
 
 /// `2^-k Σ_-` between the robot and one keyframe at a time, from one
-/// factorization: what [`relative_covariances_scaled`] does for a list,
+/// factorization: what [`relative_covariances_with`] does for a list,
 /// for callers that learn which keyframes they need one by one (the
 /// planner's lazy marginals).
 ///
@@ -278,7 +287,8 @@ mod tests {
         let lin_s = Linearization::new(&scaled_graph, &[true; 4]).unwrap();
         let k = lin_s.scale_exponent;
         assert_ne!(k, 0);
-        let scaled = relative_covariances_scaled(&scaled_graph, &lin_s, &lin_s.factor().unwrap(), &targets);
+        let factor_s = lin_s.factor().unwrap();
+        let scaled = relative_covariances_with(&scaled_graph, &lin_s, &factor_s, &targets, MarginalOptions { scaled: true, ..Default::default() }).unwrap();
         for (a, b) in reference.iter().zip(&scaled) {
             assert_eq!(&a.map(|x| ldexp(x, 1000 - k)), b);
         }

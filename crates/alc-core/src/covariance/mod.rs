@@ -63,8 +63,8 @@ pub use lie::{
 };
 pub use linearize::{LinearFactor, Linearization, assemble};
 pub use marginals::{
-    RelativeSolver, relative_covariances, relative_covariances_scaled, relative_covariances_scaled_cancellable,
-    relative_from_blocks, relative_from_blocks_fixed,
+    MarginalOptions, RelativeSolver, relative_covariances, relative_covariances_with, relative_from_blocks,
+    relative_from_blocks_fixed,
 };
 pub use metis::NESTED_DISSECTION_FROM_BLOCKS;
 pub use reduction::{ClosureNoise, log_reduction, log_reduction_fixed, log_reduction_scaled};
