@@ -151,7 +151,7 @@ fn run_row(args: &Args, size: usize) -> Row {
     let exploration = Exploration::generate(&grid, &config, args.seed).unwrap_or_else(|e| panic!("{e}"));
     let request = exploration.request(alc_formats::grid_to_proto(&grid));
     let request_mb = prost::Message::encoded_len(&request) as f64 / 1e6;
-    let mut problem = alc::api::convert::compute_target_problem(request).expect("valid scenario");
+    let mut problem = alc::api::compute_target_problem(request).expect("valid scenario");
     let mut row = Row { keyframes: problem.graph.keyframes().len(), request_mb, ..Default::default() };
 
     problem.params.metric = MetricKind::Distance;

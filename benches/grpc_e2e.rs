@@ -26,7 +26,7 @@
 //!
 //! * `req enc`: `prost` encode of the request (`encode_to_vec`);
 //! * `req dec`: `ComputeTargetRequest::decode` of those bytes;
-//! * `validate`: [`alc::api::convert::compute_target_problem`] (validation
+//! * `validate`: [`alc::api::compute_target_problem`] (validation
 //!   and conversion to the core types);
 //! * `core`: [`alc_core::planner::compute_target`] called directly;
 //! * `resp build`, `resp enc`, `resp dec`: building the response from the
@@ -312,13 +312,13 @@ fn request_pieces(request: &proto::ComputeTargetRequest, n: u32) -> RequestPiece
         validate: time_median(
             n,
             || request.clone(),
-            |r| alc::api::convert::compute_target_problem(r).expect("valid request"),
+            |r| alc::api::compute_target_problem(r).expect("valid request"),
         ),
     }
 }
 
 fn strategy_pieces(request: &proto::ComputeTargetRequest, n: u32, expected: &Decided, name: &str) -> Pieces {
-    let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
+    let problem = alc::api::compute_target_problem(request.clone()).expect("valid request");
     let decision = alc_core::planner::compute_target(&problem).expect("compute_target");
     let response = alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap();
     assert_eq!(&decided(&response), expected, "{name}: the core alone chose another target than over gRPC");

@@ -140,7 +140,7 @@ fn table(args: &Args) {
             for &seed in &args.seeds {
                 let (grid, exploration) = generate(map, size, seed);
                 let request = exploration.request(alc_formats::grid_to_proto(&grid));
-                let problem = alc::api::convert::compute_target_problem(request).expect("valid scenario");
+                let problem = alc::api::compute_target_problem(request).expect("valid scenario");
                 let mut rows: Vec<(&str, SelectionStrategy, Measured)> = Vec::new();
                 for &(strategy, label) in &STRATEGIES {
                     let runs = if strategy == SelectionStrategy::Exhaustive { args.exhaustive_runs } else { args.runs };
@@ -217,7 +217,7 @@ fn replay(args: &Args) {
     }
     for k in (step..=exploration.keyframe_count()).step_by(step) {
         let request = exploration.request_at(exploration.seen_map_at(&grid, k), k);
-        let problem = alc::api::convert::compute_target_problem(request).expect("valid replay step");
+        let problem = alc::api::compute_target_problem(request).expect("valid replay step");
         let decisions: Vec<Decision> = strategies
             .iter()
             .map(|&(s, _)| {

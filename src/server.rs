@@ -20,7 +20,7 @@ pub mod wire;
 pub use drain::SHUTTING_DOWN;
 
 use crate::api::AlcService;
-use crate::api::service::Limits;
+use crate::api::limits::Limits;
 use std::convert::Infallible;
 use std::task::{Context, Poll};
 use std::time::Duration;
@@ -111,7 +111,7 @@ pub struct ServerConfig {
     /// Per-request size limits.
     pub limits: Limits,
     /// Working memory the requests in flight may reserve together, bytes
-    /// (see [`crate::api::service::MemoryBudget`]). Default: three quarters
+    /// (see [`crate::api::admission::MemoryBudget`]). Default: three quarters
     /// of the container's memory limit, or of the machine's memory.
     pub max_memory: u64,
     /// Bytes of recent maps (with their inflated tiles) kept for requests
@@ -162,7 +162,7 @@ impl Default for ServerConfig {
             max_message_bytes: MAX_MESSAGE_BYTES,
             default_deadline: Some(Duration::from_secs(60)),
             limits: Limits::default(),
-            max_memory: crate::api::service::MemoryBudget::default_bytes(),
+            max_memory: crate::api::admission::MemoryBudget::default_bytes(),
             map_cache_bytes: crate::api::state::StateCache::default_bytes(),
             graph_cache_bytes: crate::api::state::StateCache::default_bytes(),
             tls: None,

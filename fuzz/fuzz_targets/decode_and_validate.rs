@@ -15,14 +15,14 @@ use prost::Message;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(r) = proto::ComputeTargetRequest::decode(data)
-        && let Ok(problem) = alc::api::convert::compute_target_problem(r)
+        && let Ok(problem) = alc::api::compute_target_problem(r)
         && problem.grid.cells.len() <= 1 << 16
         && problem.graph.keyframes().len() <= 256
     {
         let _ = alc_core::compute_target(&problem);
     }
     if let Ok(r) = proto::ShouldTriggerRequest::decode(data)
-        && let Ok((problem, seconds)) = alc::api::convert::should_trigger_problem(r)
+        && let Ok((problem, seconds)) = alc::api::should_trigger_problem(r)
         && problem.grid.cells.len() <= 1 << 16
         && problem.graph.keyframes().len() <= 256
     {

@@ -2,9 +2,9 @@
 //! naming its field path. Nothing below this module sees a proto type.
 
 use alc_core::cancel::Cancel;
-use crate::api::error::{Checked, FieldError, finite, num, param};
+use crate::api::error::{Checked, FieldError, finite, num, param, stopped};
 use alc_core::{
-    ExcludedArea, Point2, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, PlanningProblem, Pose,
+    ExcludedArea, Point2, EdgeKind, GraphEdge, Information, Keyframe, Lighthouse, OccupancyGrid, PlannerParams, Pose,
     PoseGraph, SelectionStrategy, ThresholdSchedule, ThresholdShape, Traversability,
 };
 use alc_core::covariance::{ClosureNoise, equilibrated_cholesky};
@@ -29,86 +29,6 @@ pub(crate) fn coordinate(field: &str, v: f64) -> Checked<f64> {
         return Err(FieldError::new(field, format!("must be within ±{MAX_COORDINATE:e} m, got {}", num(v))));
     }
     Ok(v)
-}
-
-/// The parts shared by both requests.
-struct Parts {
-    graph: Option<proto::PoseGraph>,
-    map: Option<proto::OccupancyGrid>,
-    traversability: Option<proto::Traversability>,
-    lighthouses: Vec<proto::Lighthouse>,
-    parameters: Option<proto::PlannerParameters>,
-    graph_only: bool,
-    excluded: Vec<proto::ExcludedArea>,
-}
-
-/// Validates a ComputeTarget request. The map cells are moved, not copied.
-pub fn compute_target_problem(r: proto::ComputeTargetRequest) -> Checked<PlanningProblem> {
-    compute_target_problem_cancellable(r, &Cancel::new())
-}
-
-/// The error of a validation stopped by its cancel token. Its caller knows
-/// it cancelled and answers for that instead; no client sees this error.
-fn stopped() -> FieldError {
-    FieldError::new("", "validation stopped: the call was cancelled")
-}
-
-/// [`compute_target_problem`] that stops soon after `cancel` is set (checked
-/// every 4,096 keyframes or edges and per lighthouse), with an error the
-/// caller must not report as the client's.
-pub fn compute_target_problem_cancellable(r: proto::ComputeTargetRequest, cancel: &Cancel) -> Checked<PlanningProblem> {
-    problem(Parts {
-        graph: r.graph,
-        map: r.map,
-        traversability: r.traversability,
-        lighthouses: r.lighthouses,
-        parameters: r.parameters,
-        graph_only: r.graph_only,
-        excluded: r.excluded,
-    }, cancel)
-}
-
-/// Validates a ShouldTrigger request; also returns the seconds since the last
-/// active loop closure.
-pub fn should_trigger_problem(r: proto::ShouldTriggerRequest) -> Checked<(PlanningProblem, f64)> {
-    should_trigger_problem_cancellable(r, &Cancel::new())
-}
-
-/// [`should_trigger_problem`] that stops soon after `cancel` is set.
-pub fn should_trigger_problem_cancellable(r: proto::ShouldTriggerRequest, cancel: &Cancel) -> Checked<(PlanningProblem, f64)> {
-    let seconds = finite("seconds_since_last_loop_closure", r.seconds_since_last_loop_closure)?;
-    if seconds < 0.0 {
-        return Err(FieldError::new("seconds_since_last_loop_closure", format!("must be >= 0, got {}", num(seconds))));
-    }
-    let p = problem(Parts {
-        graph: r.graph,
-        map: r.map,
-        traversability: r.traversability,
-        lighthouses: r.lighthouses,
-        parameters: r.parameters,
-        graph_only: r.graph_only,
-        excluded: r.excluded,
-    }, cancel)?;
-    Ok((p, seconds))
-}
-
-fn problem(parts: Parts, cancel: &Cancel) -> Checked<PlanningProblem> {
-    let graph = parts.graph.ok_or_else(|| FieldError::new("graph", "required"))?;
-    let (graph, ids) = pose_graph(graph, cancel).map_err(|e| e.within("graph"))?;
-    let grid = match (parts.map, parts.graph_only) {
-        (Some(_), true) => return Err(FieldError::new("map", "must be unset with graph_only (planning without a map)")),
-        (None, true) => None,
-        (Some(map), false) => Some(std::sync::Arc::new(occupancy_grid(map).map_err(|e| e.within("map"))?)),
-        (None, false) => return Err(FieldError::new("map", "required (or graph_only to plan without a map)")),
-    };
-    let traversability =
-        traversability(parts.traversability.unwrap_or_default()).map_err(|e| e.within("traversability"))?;
-    let lighthouses = lighthouses(&parts.lighthouses, &ids, cancel)?;
-    let params = parameters(parts.parameters.unwrap_or_default()).map_err(|e| e.within("parameters"))?;
-    information_required(&graph, &params, |k| format!("graph.edges[{k}].information"))?;
-    level_holds_robot(&graph, graph.robot(), &params)?;
-    let excluded = excluded_areas(&parts.excluded)?;
-    Ok(PlanningProblem { graph, grid, tiles: None, factors: None, traversability, lighthouses, params, excluded })
 }
 
 /// The request's `excluded` areas: at most [`MAX_EXCLUDED_AREAS`], each

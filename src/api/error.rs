@@ -67,6 +67,12 @@ pub fn param(field: &str, v: Option<f64>, default: f64, expect: &str, ok: impl F
     }
 }
 
+/// The error of a validation stopped by its cancel token. Its caller knows
+/// it cancelled and answers for that instead; no client sees this error.
+pub(crate) fn stopped() -> FieldError {
+    FieldError::new("", "validation stopped: the call was cancelled")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -27,7 +27,7 @@
 
 use crate::metrics::Metrics;
 use crate::api::convert::{self, IdIndex};
-use crate::api::error::{Checked, FieldError, finite};
+use crate::api::error::{Checked, FieldError, finite, stopped};
 use crate::proto;
 use alc_core::cancel::Cancel;
 use alc_core::covariance::FactorCache;
@@ -319,10 +319,6 @@ fn patch(grid: &mut OccupancyGrid, p: &proto::MapPatch, dirty: &mut [bool]) -> C
         *d = true;
     }
     Ok(())
-}
-
-fn stopped() -> FieldError {
-    FieldError::new("", "validation stopped: the call was cancelled")
 }
 
 // ---------------------------------------------------------------- graphs
@@ -842,7 +838,7 @@ impl StateCache {
     /// the two shelves and the default working memory budget (3/4) fit in
     /// the container together.
     pub fn default_bytes() -> u64 {
-        Self::DEFAULT_BYTES.min(crate::api::service::MemoryBudget::memory_limit() / 16)
+        Self::DEFAULT_BYTES.min(crate::api::admission::MemoryBudget::memory_limit() / 16)
     }
 
     /// A cache of `map_bytes` for maps and `graph_bytes` for graph states

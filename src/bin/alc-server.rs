@@ -52,43 +52,43 @@ struct Args {
 
     /// Most grid cells (width × height) per request; larger maps get
     /// RESOURCE_EXHAUSTED before any work.
-    #[arg(long, env = "ALC_MAX_GRID_CELLS", default_value_t = alc::api::service::Limits::default().max_grid_cells)]
+    #[arg(long, env = "ALC_MAX_GRID_CELLS", default_value_t = alc::api::Limits::default().max_grid_cells)]
     max_grid_cells: u64,
 
     /// Most keyframes per request; larger graphs get RESOURCE_EXHAUSTED
     /// before any work.
-    #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_keyframes)]
+    #[arg(long, env = "ALC_MAX_KEYFRAMES", default_value_t = alc::api::Limits::default().max_keyframes)]
     max_keyframes: usize,
 
     /// Most edges per request; more get RESOURCE_EXHAUSTED before any work.
-    #[arg(long, env = "ALC_MAX_EDGES", default_value_t = alc::api::service::Limits::default().max_edges)]
+    #[arg(long, env = "ALC_MAX_EDGES", default_value_t = alc::api::Limits::default().max_edges)]
     max_edges: usize,
 
     /// Most lighthouses per request; more get RESOURCE_EXHAUSTED before any
     /// work.
-    #[arg(long, env = "ALC_MAX_LIGHTHOUSES", default_value_t = alc::api::service::Limits::default().max_lighthouses)]
+    #[arg(long, env = "ALC_MAX_LIGHTHOUSES", default_value_t = alc::api::Limits::default().max_lighthouses)]
     max_lighthouses: usize,
 
     /// Most keyframe ids one lighthouse may name; more get
     /// RESOURCE_EXHAUSTED before any work.
-    #[arg(long, env = "ALC_MAX_LIGHTHOUSE_KEYFRAMES", default_value_t = alc::api::service::Limits::default().max_lighthouse_keyframes)]
+    #[arg(long, env = "ALC_MAX_LIGHTHOUSE_KEYFRAMES", default_value_t = alc::api::Limits::default().max_lighthouse_keyframes)]
     max_lighthouse_keyframes: usize,
 
     /// Most candidates (lighthouses plus qualifying seeds) per request;
     /// more get RESOURCE_EXHAUSTED after the graph distances, before any
     /// cluster is built.
-    #[arg(long, env = "ALC_MAX_CANDIDATES", default_value_t = alc::api::service::Limits::default().max_candidates)]
+    #[arg(long, env = "ALC_MAX_CANDIDATES", default_value_t = alc::api::Limits::default().max_candidates)]
     max_candidates: usize,
 
     /// Most cluster members over all candidates of a request (4 bytes
     /// each); construction stops with RESOURCE_EXHAUSTED as soon as the
     /// count passes it, before any search.
-    #[arg(long, env = "ALC_MAX_CLUSTER_MEMBERS", default_value_t = alc::api::service::Limits::default().max_cluster_members)]
+    #[arg(long, env = "ALC_MAX_CLUSTER_MEMBERS", default_value_t = alc::api::Limits::default().max_cluster_members)]
     max_cluster_members: usize,
 
     /// Member keyframe ids listed per candidate in a response
     /// (`member_count` always gives the full count).
-    #[arg(long, env = "ALC_MAX_MEMBER_IDS", default_value_t = alc::api::service::Limits::default().max_member_ids)]
+    #[arg(long, env = "ALC_MAX_MEMBER_IDS", default_value_t = alc::api::Limits::default().max_member_ids)]
     max_member_ids: usize,
 
     /// Working memory that the requests in flight may reserve together
@@ -115,7 +115,7 @@ struct Args {
 
     /// Most rectangles one map_update may carry; more get
     /// RESOURCE_EXHAUSTED before any work.
-    #[arg(long, env = "ALC_MAX_MAP_PATCHES", default_value_t = alc::api::service::Limits::default().max_map_patches)]
+    #[arg(long, env = "ALC_MAX_MAP_PATCHES", default_value_t = alc::api::Limits::default().max_map_patches)]
     max_map_patches: usize,
 
     /// Instead of serving: ask the server at --health-listen, or else at
@@ -270,7 +270,7 @@ fn main() -> ExitCode {
         queue: args.queue.map_or(2 * jobs, |n| n as usize),
         max_message_bytes: args.max_message_bytes as usize,
         default_deadline: (args.default_deadline > 0.0).then(|| Duration::from_secs_f64(args.default_deadline)),
-        limits: alc::api::service::Limits {
+        limits: alc::api::Limits {
             max_grid_cells: args.max_grid_cells,
             max_keyframes: args.max_keyframes,
             max_edges: args.max_edges,
@@ -282,7 +282,7 @@ fn main() -> ExitCode {
             max_member_ids: args.max_member_ids,
             max_response_bytes: args.max_message_bytes as usize,
         },
-        max_memory: args.max_memory.unwrap_or_else(alc::api::service::MemoryBudget::default_bytes),
+        max_memory: args.max_memory.unwrap_or_else(alc::api::MemoryBudget::default_bytes),
         map_cache_bytes: args.map_cache_bytes.unwrap_or_else(alc::api::state::StateCache::default_bytes),
         graph_cache_bytes: args.graph_cache_bytes.unwrap_or_else(alc::api::state::StateCache::default_bytes),
         metrics: alc::metrics::Metrics::new(),

@@ -143,7 +143,7 @@ where
         };
         let method = method_of(request.uri().path());
         let mut request = request;
-        request.extensions_mut().insert(crate::api::service::CallDeadline(std::time::Instant::now() + wait));
+        request.extensions_mut().insert(crate::api::call::CallDeadline(std::time::Instant::now() + wait));
         let response = self.inner.call(request);
         Box::pin(async move {
             match tokio::time::timeout(wait, response).await {

@@ -11,7 +11,7 @@
 //! on, its bytes untouched.
 
 use super::{HttpRequest, HttpResponse};
-use crate::api::service::{Limits, RequestCounts};
+use crate::api::limits::{Limits, RequestCounts};
 use http_body::{Body as _, Frame};
 use std::pin::Pin;
 use std::task::{Context, Poll};
@@ -561,7 +561,7 @@ mod tests {
 
     /// The counts of the service's own check on the decoded request.
     fn decoded(r: &proto::ComputeTargetRequest, max_ids: usize) -> RequestCounts {
-        crate::api::service::Parts::from(r.clone()).carried(max_ids)
+        RequestCounts::carried_by(&crate::api::resolve::Parts::from(r.clone()), max_ids)
     }
 
     #[test]

@@ -56,7 +56,7 @@ async fn zstd_gzip_and_plain_clients_get_the_same_answers() {
 
 /// Compressed requests meet the same limits, scanned before decoding.
 async fn compressed_requests_meet_the_same_limits() {
-    let limits = alc::api::service::Limits { max_keyframes: 50, ..Default::default() };
+    let limits = alc::api::Limits { max_keyframes: 50, ..Default::default() };
     let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
     let request = alc_scenarios::fig1_loop();
     assert!(request.graph.as_ref().unwrap().keyframes.len() > 50);

@@ -5,7 +5,7 @@
 
 use alc_test_support as support;
 
-use alc::api::service::Limits;
+use alc::api::Limits;
 use alc::proto;
 use alc::server::ServerConfig;
 use support::TestServer;
@@ -183,7 +183,7 @@ fn the_response_size_bound_is_an_upper_bound() {
             pose: Some(proto::keyframe::Pose::Planar(proto::Pose2D { x: 1.0, y: 1.0, yaw: 0.0 })),
             view_score: 1.0,
         });
-        let problem = alc::api::convert::compute_target_problem(request).unwrap();
+        let problem = alc::api::compute_target_problem(request).unwrap();
         for cap in [0, 1, 7, 1000] {
             let cancel = alc_core::Cancel::new();
             let prepared = Planner::new(&problem).cancel(&cancel).prepare().unwrap();
@@ -207,10 +207,11 @@ fn the_response_size_bound_is_an_upper_bound() {
 fn validation_stops_when_cancelled() {
     let request = crowded(5000);
     let cancel = alc_core::Cancel::new();
-    assert!(alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).is_ok());
+    let problem = |r: alc::proto::ComputeTargetRequest| alc::api::Parts::from(r).into_problem(alc::api::Rpc::ComputeTarget, &cancel);
+    assert!(problem(request.clone()).is_ok());
     cancel.cancel();
-    let e = alc::api::convert::compute_target_problem_cancellable(request.clone(), &cancel).unwrap_err();
+    let e = problem(request.clone()).unwrap_err();
     assert!(e.problem.contains("cancelled"), "{e}");
-    let trigger = request.should_trigger_request(1.0);
-    assert!(alc::api::convert::should_trigger_problem_cancellable(trigger, &cancel).is_err());
+    let (parts, rpc) = alc::api::Parts::from_should_trigger(request.should_trigger_request(1.0));
+    assert!(parts.into_problem(rpc, &cancel).is_err());
 }

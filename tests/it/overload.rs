@@ -89,7 +89,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
 /// naming the field and the flag that sets the limit.
 #[tokio::test]
 async fn oversized_requests_are_refused_with_resource_exhausted() {
-    let limits = alc::api::service::Limits { max_grid_cells: 10_000, max_keyframes: 50, ..Default::default() };
+    let limits = alc::api::Limits { max_grid_cells: 10_000, max_keyframes: 50, ..Default::default() };
     let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
     let mut client = server.client().await;
     let request = alc_scenarios::fig1_loop();
@@ -120,7 +120,7 @@ async fn oversized_requests_are_refused_with_resource_exhausted() {
 fn a_cancelled_computation_returns_cancelled() {
     use alc_core::planner::{PlanError, Planner};
     let request = alc_scenarios::fig1_loop();
-    let problem = alc::api::convert::compute_target_problem(request).expect("valid");
+    let problem = alc::api::compute_target_problem(request).expect("valid");
     for strategy in [
         alc_core::SelectionStrategy::BranchAndBound,
         alc_core::SelectionStrategy::IncrementalBranchAndBound,

@@ -9,7 +9,7 @@ use alc_test_support as support;
 use alc_test_support::adversarial;
 
 use alc::api::AlcService;
-use alc::api::service::Limits;
+use alc::api::Limits;
 use alc::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use alc::server::ServerConfig;
 use support::TestServer;

@@ -1200,7 +1200,7 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use alc::api::convert::compute_target_problem;
+    use alc::api::compute_target_problem;
     use alc_core::Point2;
     use alc_core::planner::compute_target;
     use crate::walled_grid;

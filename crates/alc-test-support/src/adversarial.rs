@@ -186,7 +186,7 @@ pub fn excluded_everywhere(s: f64) -> proto::ComputeTargetRequest {
 pub fn lighthouse_over_limit(s: f64) -> proto::ComputeTargetRequest {
     let mut r = lighthouse_heavy(s);
     let n = r.graph.as_ref().unwrap().keyframes.len();
-    let over = alc::api::service::Limits::default().max_lighthouse_keyframes + 1;
+    let over = alc::api::Limits::default().max_lighthouse_keyframes + 1;
     r.lighthouses.last_mut().unwrap().keyframe_ids = (0..over).map(|j| (j % n) as u64 + 1).collect();
     r
 }
@@ -319,7 +319,7 @@ fn many_edges_on_ten(edges: usize) -> proto::ComputeTargetRequest {
 
 /// The server's edge limit at scale `s` (the default, 1,000,000, at s = 1).
 pub fn edge_limit(s: f64) -> usize {
-    scaled(alc::api::service::Limits::default().max_edges as f64, s, 100.0)
+    scaled(alc::api::Limits::default().max_edges as f64, s, 100.0)
 }
 
 /// Many edges: exactly the edge limit (1,000,000 at s = 1) on ten

@@ -27,7 +27,7 @@ const IDS: [&str; 12] = [
 
 /// The response the service gives `request`, computed in-process.
 fn plan(request: &proto::ComputeTargetRequest) -> proto::ComputeTargetResponse {
-    let problem = alc::api::convert::compute_target_problem(request.clone()).expect("valid request");
+    let problem = alc::api::compute_target_problem(request.clone()).expect("valid request");
     let decision = alc_core::planner::compute_target(&problem).expect("planned");
     alc::api::response::compute_target_response(&problem.graph, &decision, usize::MAX, usize::MAX).unwrap()
 }
