@@ -423,7 +423,7 @@ impl Inputs {
 fn optimized_request(files: &RequestFiles) -> Result<proto::ComputeTargetRequest, String> {
     let name = files.graph.display().to_string();
     let mut graph = alc_formats::read_graph(&files.graph).map_err(|e| e.to_string())?;
-    let options = alc_core::optimize::OptimizeOptions { max_iterations: OPTIMIZE_ITERATIONS as usize, ..Default::default() };
+    let options = alc_optimize::OptimizeOptions { max_iterations: OPTIMIZE_ITERATIONS as usize, ..Default::default() };
     let summary = alc_cli::optimize::optimize_graph(&mut graph, &name, &options)?;
     eprintln!("alc: {}", alc_cli::optimize::describe(&name, &summary));
     let grid = files.map.as_deref().map(alc_formats::ros_map::read_ros_map).transpose().map_err(|e| e.to_string())?;
@@ -582,7 +582,7 @@ async fn run(command: Command) -> Result<(), String> {
             let done = tokio::task::spawn_blocking(move || -> Result<(String, String), String> {
                 let text = String::from_utf8(read("pose graph", &graph)?).map_err(|_| format!("{name}: the pose graph is not UTF-8"))?;
                 let mut file = alc_formats::parse_graph(&text, &name).map_err(|e| e.to_string())?;
-                let options = alc_core::optimize::OptimizeOptions { max_iterations: max_iterations as usize, ..Default::default() };
+                let options = alc_optimize::OptimizeOptions { max_iterations: max_iterations as usize, ..Default::default() };
                 let summary = alc_cli::optimize::optimize_graph(&mut file, &name, &options)?;
                 Ok((alc_cli::optimize::rewrite(&text, &file), alc_cli::optimize::describe(&name, &summary)))
             })

@@ -1,11 +1,11 @@
-//! `alc optimize` and `--optimize`: the core's pose-graph optimizer
-//! ([`alc_core::optimize`], Levenberg–Marquardt on SE(2) or SE(3)) run on a
+//! `alc optimize` and `--optimize`: the shared pose-graph optimizer
+//! ([`alc_optimize`], Levenberg–Marquardt on SE(2) or SE(3)) run on a
 //! graph file, and the file written back in its own format.
 //!
 //! The gauge is the first `FIX`ed vertex, or the vertex with the lowest id.
 //! g2o information is over `(x, y, θ)` in 2D, as the optimizer's; in 3D it
 //! is over `(x, y, z, qx, qy, qz)` and is mapped onto the rotation vector by
-//! [`information_from_g2o`](alc_core::optimize::se3::information_from_g2o).
+//! [`information_from_g2o`](alc_optimize::se3::information_from_g2o).
 //!
 //! Writing ([`rewrite`]) changes only the numbers of the vertex records:
 //! every other line (edges, `FIX`, `EQUIV`, comments, blank lines) is copied
@@ -15,7 +15,7 @@
 
 use alc_core::consistency::Consistency;
 use alc_core::{Cancel, EdgeKind, Pose};
-use alc_core::optimize::{Constraint, OptimizeOptions, OptimizeReport, PoseGroup, levenberg_marquardt, se3};
+use alc_optimize::{Constraint, OptimizeOptions, OptimizeReport, PoseGroup, levenberg_marquardt, se3};
 use alc_formats::{GraphFile, PoseKind};
 use nalgebra::{Isometry2, Isometry3, SMatrix};
 use std::collections::HashMap;
@@ -77,8 +77,8 @@ pub fn optimize_graph(graph: &mut GraphFile, name: &str, options: &OptimizeOptio
     };
     let fixed_id = graph.fixed.first().copied().unwrap_or(first.id);
     let fixed = index.get(&fixed_id).copied().ok_or_else(|| format!("{name}: the fixed vertex {fixed_id} has no pose"))?;
-    let explain = |e: alc_core::optimize::OptimizeError| -> String {
-        use alc_core::optimize::OptimizeError as E;
+    let explain = |e: alc_optimize::OptimizeError| -> String {
+        use alc_optimize::OptimizeError as E;
         match e {
             E::Disconnected { pose, .. } => format!(
                 "{name}: vertex {} is not connected to the fixed vertex {fixed_id} by any chain of edges; \

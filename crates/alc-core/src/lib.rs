@@ -29,7 +29,6 @@
 //! | planner parameters and their defaults | — | [`params`] |
 //! | cooperative cancellation of a computation | — | [`cancel`] |
 //! | disagreement of a graph's poses with its measurements | — | [`consistency`] |
-//! | pose-graph optimization (Levenberg–Marquardt on SE(2), SE(3)) | — | [`optimize`] |
 
 pub mod cancel;
 pub mod consistency;
@@ -39,7 +38,6 @@ pub mod d_optimality;
 pub mod graph;
 pub mod grid;
 pub mod map_distance;
-pub mod optimize;
 pub mod params;
 pub mod path_bound;
 pub mod planner;

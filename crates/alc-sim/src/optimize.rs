@@ -1,5 +1,5 @@
-//! SE(2) pose-graph optimization for the simulator: the core's
-//! Levenberg–Marquardt ([`alc_core::optimize::se2`]), which the command line
+//! SE(2) pose-graph optimization for the simulator: the shared
+//! Levenberg–Marquardt ([`alc_optimize::se2`]), which the command line
 //! (`alc optimize`, `--optimize`) runs too.
 
-pub use alc_core::optimize::se2::*;
+pub use alc_optimize::se2::*;

@@ -29,9 +29,9 @@
 
 pub use super::{OptimizeError, OptimizeOptions, OptimizeReport};
 use super::PoseGroup;
-use crate::cancel::Cancel;
-use crate::covariance::between_jacobians;
-use crate::graph::Pose;
+use alc_core::Cancel;
+use alc_core::covariance::between_jacobians;
+use alc_core::Pose;
 use nalgebra::{Isometry2, Matrix3, Vector2, Vector3};
 use std::f64::consts::PI;
 

@@ -4,11 +4,11 @@
 //! with the symbolic analysis made once per solve and reused by every later
 //! factorization ([`CholeskyAnalysis`]).
 //!
-//! It lives in the core, next to the Jacobians and the factorization it
-//! uses, so that both the simulator (`alc-sim`) and the command line
-//! (`alc optimize`, `--optimize`) run the same code without the command line
-//! depending on the simulator; the core already has every dependency it
-//! needs (`faer`, `nalgebra`).
+//! It is a crate of its own on top of the core's Jacobians and
+//! factorization ([`alc_core::covariance`]), so that both the simulator
+//! (`alc-sim`) and the command line (`alc optimize`, `--optimize`) run the
+//! same code without the command line depending on the simulator, and the
+//! planning core holds only what planning uses.
 //!
 //! # Conventions (both groups)
 //!
@@ -21,11 +21,11 @@
 //!   rotation vector). g2o's `EDGE_SE3:QUAT` writes the rotation error as the
 //!   quaternion's vector part, half the rotation vector to first order; its
 //!   information is mapped onto `Log R` by
-//!   [`tangent_information`](crate::covariance::tangent_information).
+//!   [`tangent_information`](alc_core::covariance::tangent_information).
 //! * **Objective.** `χ² = Σ e_ijᵀ Ω_ij e_ij` ([`chi2`]), with no factor ½.
 //! * **Update** (a right, body-frame perturbation, the convention of
-//!   [`crate::covariance`]): `X ⊕ (ρ, φ) = (R Exp(φ), t + R ρ)`.
-//!   The Jacobians are [`between_jacobians`](crate::covariance::between_jacobians),
+//!   [`alc_core::covariance`]): `X ⊕ (ρ, φ) = (R Exp(φ), t + R ρ)`.
+//!   The Jacobians are [`between_jacobians`](alc_core::covariance::between_jacobians),
 //!   the service's, tested against finite differences in [`se2`] and [`se3`].
 //! * **Gauge.** `poses[fixed]` is not a variable; every other pose must be
 //!   connected to it through constraints, or the optimizer refuses
@@ -53,7 +53,7 @@
 //! precision) — all reported as converged — or after `max_iterations`
 //! linearizations.
 //!
-//! [`crate::covariance::assemble`] is not used: it rebuilds `H` from
+//! [`alc_core::covariance::assemble`] is not used: it rebuilds `H` from
 //! triplets (a sort) and whitens each factor by a Cholesky of `Ω` on every
 //! call, while LM re-factors `H + λ D` for each trial `λ`; here the pattern is
 //! fixed and values are written in place.
@@ -61,8 +61,8 @@
 pub mod se2;
 pub mod se3;
 
-use crate::cancel::Cancel;
-use crate::covariance::{CholeskyAnalysis, FactorError, SparseCholesky};
+use alc_core::Cancel;
+use alc_core::covariance::{CholeskyAnalysis, FactorError, SparseCholesky};
 use faer::Mat;
 use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 use nalgebra::{SMatrix, SVector};

@@ -7,13 +7,13 @@
 //! `q_v = sin(|φ|/2) φ/|φ| ≈ φ/2`, so its information `Ω_g2o` (over
 //! `(x, y, z, qx, qy, qz)`) becomes `Ω = S Ω_g2o S`, `S = diag(1, 1, 1, ½,
 //! ½, ½)` over `(x, y, z, φ)` ([`information_from_g2o`], the service's
-//! [`tangent_information`](crate::covariance::tangent_information)); the two
+//! [`tangent_information`](alc_core::covariance::tangent_information)); the two
 //! `χ²` agree to second order in the rotation error, and [`g2o_chi2`]
 //! computes g2o's exactly, for comparison with published values.
 //!
 //! With `Δt = R_iᵀ (t_j − t_i)`, `R_E = R_Zᵀ R_iᵀ R_j` and `J_r⁻¹` the inverse
 //! right Jacobian of SO(3) at `Log R_E`
-//! ([`so3_right_jacobian_inverse`](crate::covariance::so3_right_jacobian_inverse)):
+//! ([`so3_right_jacobian_inverse`](alc_core::covariance::so3_right_jacobian_inverse)):
 //! ```text
 //! ∂e/∂δ_i = [ −R_Zᵀ   R_Zᵀ [Δt]×        ]   ∂e/∂δ_j = [ R_Zᵀ R_iᵀ R_j   0     ]
 //!           [  0      −J_r⁻¹ R_jᵀ R_i   ]             [  0             J_r⁻¹ ]
@@ -21,9 +21,9 @@
 
 pub use super::{OptimizeError, OptimizeOptions, OptimizeReport};
 use super::PoseGroup;
-use crate::cancel::Cancel;
-use crate::covariance::between_jacobians;
-use crate::graph::Pose;
+use alc_core::Cancel;
+use alc_core::covariance::between_jacobians;
+use alc_core::Pose;
 use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// A spatial relative-pose constraint, `Ω` over `(x, y, z, φ)` (the rotation
@@ -190,7 +190,7 @@ mod tests {
                 let (dtb, drb) = diff(xi.inverse() * retract(&xj, &d), xi.inverse() * retract(&xj, &-d));
                 // d Log R_E = J_r⁻¹ (R_E⁻¹ dR_E) on the rotation rows.
                 let e = z.inverse() * xi.inverse() * xj;
-                let jinv = crate::covariance::so3_right_jacobian_inverse(&e.rotation.scaled_axis());
+                let jinv = alc_core::covariance::so3_right_jacobian_inverse(&e.rotation.scaled_axis());
                 na.fixed_view_mut::<3, 1>(0, k).copy_from(&dt);
                 na.fixed_view_mut::<3, 1>(3, k).copy_from(&(jinv * dr));
                 nb.fixed_view_mut::<3, 1>(0, k).copy_from(&dtb);
