@@ -110,6 +110,12 @@ pub struct SearchTree {
     straight: Vec<(usize, Vec<usize>)>,
 }
 
+impl std::fmt::Debug for SearchTree {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SearchTree").field("root", &self.root).field("goal", &self.goal).field("open", &self.heap.len()).finish_non_exhaustive()
+    }
+}
+
 /// Edge of a page of [`SearchTree`], cells.
 const PAGE: usize = 32;
 const PAGE_CELLS: usize = PAGE * PAGE;
@@ -261,6 +267,16 @@ pub struct MapDistance<'a> {
     cancel: Option<Cancel>,
     /// Free cells per tile, summed, for snapping far (built on first need).
     free_index: std::cell::OnceCell<Option<FreeIndex>>,
+}
+
+impl std::fmt::Debug for MapDistance<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MapDistance")
+            .field("snap_radius", &self.snap_radius)
+            .field("astar_calls", &self.astar_calls())
+            .field("cells_expanded", &self.cells_expanded())
+            .finish_non_exhaustive()
+    }
 }
 
 /// Snap discs with at most this many cells in their bounding box are

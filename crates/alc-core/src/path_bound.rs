@@ -276,6 +276,12 @@ pub struct LocalSubgraph {
     solver: std::sync::Mutex<crate::covariance::RelativeSolver>,
 }
 
+impl std::fmt::Debug for LocalSubgraph {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LocalSubgraph").field("keyframes", &self.sub.keyframes().len()).field("lin", &self.lin).finish_non_exhaustive()
+    }
+}
+
 impl LocalSubgraph {
     /// The subgraph of the `max_keyframes` keyframes nearest the robot;
     /// `Some(None)` when there is none to factor (`max_keyframes` = 0, or

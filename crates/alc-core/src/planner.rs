@@ -236,6 +236,18 @@ pub struct Planner<'a> {
     model: Option<&'a dyn LoopClosureModel>,
 }
 
+impl std::fmt::Debug for Planner<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Planner")
+            .field("limits", &self.limits)
+            .field("cancelled", &self.cancel.is_cancelled())
+            .field("started", &self.started)
+            .field("metric", &self.metric.map(|_| "custom"))
+            .field("model", &self.model.map(|_| "custom"))
+            .finish_non_exhaustive()
+    }
+}
+
 impl<'a> Planner<'a> {
     /// A call on `problem` with the default options.
     pub fn new(problem: &'a PlanningProblem) -> Self {
@@ -315,6 +327,16 @@ pub struct Prepared<'a> {
     pub graph_distance: Vec<f64>,
     /// The candidates of Alg. 1.
     pub candidates: CandidateSet,
+}
+
+impl std::fmt::Debug for Prepared<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Prepared")
+            .field("planner", &self.planner)
+            .field("keyframes", &self.graph_distance.len())
+            .field("candidates", &self.candidates.candidates.len())
+            .finish_non_exhaustive()
+    }
 }
 
 impl Prepared<'_> {

@@ -44,6 +44,12 @@ pub struct Scorer<'a> {
     pub travel_cost_weight: f64,
 }
 
+impl std::fmt::Debug for Scorer<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scorer").field("travel_cost_weight", &self.travel_cost_weight).finish_non_exhaustive()
+    }
+}
+
 impl Scorer<'_> {
     /// The candidate's score had the robot travelled `travel` metres to it.
     /// Every term uses the same travel length, so the reward, as a function

@@ -44,6 +44,7 @@ pub enum CandidateOutcome<T> {
 
 /// One evaluation: the reward, a summary kept for every candidate, and a
 /// payload (the path) kept only for the best so far.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Evaluation<T, P> {
     /// `R(τ)`.
     pub reward: f64,
@@ -54,6 +55,7 @@ pub struct Evaluation<T, P> {
 }
 
 /// The result of selection.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Selection<T, P> {
     /// One outcome per candidate, in candidate order.
     pub outcomes: Vec<CandidateOutcome<T>>,
@@ -135,6 +137,7 @@ fn beaten(bound: f64, best: f64) -> bool {
 }
 
 /// What probing one candidate found ([`select_refining`]).
+#[derive(Clone, Debug, PartialEq)]
 pub enum Probe<T, P> {
     /// The map distance is exact.
     Evaluated(Evaluation<T, P>),

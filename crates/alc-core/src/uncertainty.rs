@@ -144,6 +144,18 @@ pub struct NeighborDOptimality<'g> {
     scale: DOptScale,
 }
 
+impl std::fmt::Debug for NeighborDOptimality<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NeighborDOptimality")
+            .field("representatives", &self.slot.len())
+            .field("noise", &self.noise)
+            .field("dim", &self.dim)
+            .field("scale_exponent", &self.scale_exponent)
+            .field("scale", &self.scale)
+            .finish_non_exhaustive()
+    }
+}
+
 /// What is kept per representative keyframe once refined.
 struct Relative {
     /// `2^-k Σ_-`, as solved.
@@ -461,6 +473,12 @@ fn bound_log_at_zero(p: &Option<nalgebra::DMatrix<f64>>, k: i32, zero: &[f64]) -
 /// With `true`, the tighter bound of
 /// [`NeighborDOptimality::tight_log_reduction`].
 pub struct PathBoundMetric<'a, 'g>(&'a NeighborDOptimality<'g>, bool);
+
+impl std::fmt::Debug for PathBoundMetric<'_, '_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("PathBoundMetric").field(&self.0).field(&self.1).finish()
+    }
+}
 
 impl UncertaintyMetric for PathBoundMetric<'_, '_> {
     fn reduction(&self, candidate: &Candidate, travel: f64) -> f64 {

@@ -17,6 +17,12 @@ pub struct Factored {
     pub factor: SparseCholesky,
 }
 
+impl std::fmt::Debug for Factored {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Factored").field("lin", &self.lin).field("factor", &self.factor).finish_non_exhaustive()
+    }
+}
+
 /// The linearization and factorization of one graph, kept across requests
 /// on it (a server keeps one per cached graph state): a second Neighbor
 /// D-optimality call on the same graph, whatever its robot keyframe within

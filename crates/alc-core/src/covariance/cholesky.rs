@@ -22,6 +22,12 @@ pub struct CholeskyAnalysis {
     pub(super) symbolic: SymbolicCholesky<usize>,
 }
 
+impl std::fmt::Debug for CholeskyAnalysis {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CholeskyAnalysis").field("nrows", &self.symbolic.nrows()).field("factor_values", &self.symbolic.len_val()).finish_non_exhaustive()
+    }
+}
+
 impl CholeskyAnalysis {
     /// Analyzes the pattern of `upper`, the upper triangle of a symmetric
     /// matrix.
@@ -72,6 +78,12 @@ impl CholeskyAnalysis {
 pub struct SparseCholesky {
     pub(super) analysis: std::sync::Arc<CholeskyAnalysis>,
     pub(super) values: Vec<f64>,
+}
+
+impl std::fmt::Debug for SparseCholesky {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SparseCholesky").field("analysis", &self.analysis).field("bytes", &self.bytes()).finish_non_exhaustive()
+    }
 }
 
 impl SparseCholesky {

@@ -16,6 +16,12 @@ pub struct EliminationTree {
     pub(super) parent: Vec<usize>,
 }
 
+impl std::fmt::Debug for EliminationTree {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EliminationTree").field("nodes", &self.parent.len()).finish_non_exhaustive()
+    }
+}
+
 /// Reusable scratch of [`SparseCholesky::forward_columns`].
 pub struct ForwardWorkspace {
     /// Position of each permuted row in the current solution, or
@@ -23,6 +29,12 @@ pub struct ForwardWorkspace {
     pub(super) position: Vec<usize>,
     mark: Vec<bool>,
     tmp: Vec<f64>,
+}
+
+impl std::fmt::Debug for ForwardWorkspace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ForwardWorkspace").field("n", &self.position.len()).finish_non_exhaustive()
+    }
 }
 
 impl ForwardWorkspace {
@@ -34,6 +46,7 @@ impl ForwardWorkspace {
 
 /// `Y = L⁻¹ P E` for a few unit columns `E`, kept only on the rows where it
 /// can be non-zero.
+#[derive(Clone, Debug, PartialEq)]
 pub struct SparseColumns {
     /// The permuted rows held, ascending.
     pub rows: Vec<usize>,

@@ -47,6 +47,17 @@ pub struct Linearization {
     pub scale_exponent: i32,
 }
 
+impl std::fmt::Debug for Linearization {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Linearization")
+            .field("dim", &self.dim)
+            .field("blocks", &self.blocks)
+            .field("factors", &self.factors.len())
+            .field("scale_exponent", &self.scale_exponent)
+            .finish_non_exhaustive()
+    }
+}
+
 impl Linearization {
     /// Linearizes every edge with both ends in the component of the robot
     /// (`in_component[i]`) at the current poses. The gauge is fixed by the

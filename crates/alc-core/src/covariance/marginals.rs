@@ -101,6 +101,12 @@ pub struct RelativeSolver {
     sigma_rr: DMatrix<f64>,
 }
 
+impl std::fmt::Debug for RelativeSolver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RelativeSolver").field("robot", &self.robot).field("bytes", &self.bytes()).finish_non_exhaustive()
+    }
+}
+
 impl RelativeSolver {
     /// The solver for `factor`, the factorization of `lin` (of `graph`).
     pub fn new(graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky) -> Self {
