@@ -8,6 +8,20 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// A shared cancellation flag. Clones share the flag.
+///
+/// ```
+/// use alc_core::Cancel;
+///
+/// let cancel = Cancel::new();
+/// let worker = cancel.clone();
+/// assert!(!worker.is_cancelled());
+/// cancel.cancel();
+/// assert!(worker.is_cancelled(), "the clone sees it");
+/// ```
+///
+/// A [`Planner`](crate::Planner) given a token stops with
+/// [`PlanError::Cancelled`](crate::planner::PlanError::Cancelled) soon after
+/// it is set.
 #[derive(Clone, Debug, Default)]
 pub struct Cancel(Arc<AtomicBool>);
 

@@ -100,6 +100,16 @@ pub struct GraphEdge {
 
 impl GraphEdge {
     /// An edge without measurement or information.
+    ///
+    /// ```
+    /// use alc_core::{EdgeKind, GraphEdge, Information};
+    /// use nalgebra::Matrix3;
+    ///
+    /// let mut edge = GraphEdge::new(0, 1, EdgeKind::Odometry);
+    /// assert_eq!((edge.measurement, edge.information.as_ref()), (None, None));
+    /// // Neighbor D-optimality needs the information of every edge.
+    /// edge.information = Some(Information::Planar(Matrix3::from_diagonal_element(100.0)));
+    /// ```
     pub fn new(from: usize, to: usize, kind: EdgeKind) -> Self {
         Self { from, to, kind, measurement: None, information: None }
     }
@@ -147,6 +157,25 @@ impl PoseGraph {
     /// Builds the graph. Edge lengths are the Euclidean distances between the
     /// keyframes' positions; priors carry no length and are left out of the
     /// adjacency.
+    ///
+    /// ```
+    /// use alc_core::graph::GraphError;
+    /// use alc_core::{EdgeKind, GraphEdge, Keyframe, Pose, PoseGraph};
+    /// use nalgebra::{Isometry2, Vector2};
+    ///
+    /// let at = |id: u64, x: f64, y: f64| Keyframe { id, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: 1.0 };
+    /// // Three keyframes, 3 m then 4 m apart; the robot at the last.
+    /// let keyframes = vec![at(10, 0.0, 0.0), at(11, 3.0, 0.0), at(12, 3.0, 4.0)];
+    /// let edges = vec![GraphEdge::new(0, 1, EdgeKind::Odometry), GraphEdge::new(1, 2, EdgeKind::Odometry)];
+    /// let graph = PoseGraph::new(keyframes.clone(), edges, 2)?;
+    /// assert_eq!(graph.robot(), 2);
+    /// assert_eq!(graph.distances_from_robot(), [7.0, 4.0, 0.0]);
+    ///
+    /// // Indices must exist.
+    /// let bad = PoseGraph::new(keyframes, vec![GraphEdge::new(0, 3, EdgeKind::LoopClosure)], 2);
+    /// assert_eq!(bad.unwrap_err(), GraphError::IndexOutOfRange { index: 3, len: 3 });
+    /// # Ok::<(), GraphError>(())
+    /// ```
     pub fn new(
         keyframes: Vec<Keyframe>,
         edges: Vec<GraphEdge>,
@@ -189,6 +218,17 @@ impl PoseGraph {
     }
 
     /// The same graph with `robot` as `v_r`, sharing its data: O(1).
+    ///
+    /// ```
+    /// # use alc_core::{EdgeKind, GraphEdge, Keyframe, Pose, PoseGraph};
+    /// # use nalgebra::{Isometry2, Vector2};
+    /// # let at = |id: u64, x: f64| Keyframe { id, pose: Pose::Planar(Isometry2::new(Vector2::new(x, 0.0), 0.0)), view_score: 1.0 };
+    /// let graph = PoseGraph::new(vec![at(1, 0.0), at(2, 2.0)], vec![GraphEdge::new(0, 1, EdgeKind::Odometry)], 1)?;
+    /// let back = graph.with_robot(0)?;
+    /// assert_eq!(back.distances_from_robot(), [0.0, 2.0]);
+    /// assert!(graph.with_robot(2).is_err());
+    /// # Ok::<(), alc_core::graph::GraphError>(())
+    /// ```
     pub fn with_robot(&self, robot: usize) -> Result<Self, GraphError> {
         let len = self.data.keyframes.len();
         if robot >= len {

@@ -12,6 +12,23 @@ pub const UNKNOWN: u8 = 0xFF;
 /// An occupancy grid. Cells are kept as the bytes the client sent (int8 in
 /// two's complement: 0xFF unknown, 0..=100 percent), so the map is never
 /// copied on the way in.
+///
+/// It is built from its fields, as a `nav_msgs/OccupancyGrid` is:
+///
+/// ```
+/// use alc_core::grid::UNKNOWN;
+/// use alc_core::{OccupancyGrid, Point2};
+///
+/// // 4 m × 2 m of 0.5 m cells with its corner at (-1, 0): free, but
+/// // for an obstacle at cell (1, 0) and an unknown cell (3, 1).
+/// let mut cells = vec![0u8; 8 * 4];
+/// cells[1] = 100;
+/// cells[8 + 3] = UNKNOWN;
+/// let grid = OccupancyGrid { resolution: 0.5, origin_x: -1.0, origin_y: 0.0, origin_yaw: 0.0, width: 8, height: 4, cells };
+/// // Cell 1 is the second of the first row: centre (-0.25, 0.25).
+/// assert_eq!(grid.cell_centre(1), Point2::new(-0.25, 0.25));
+/// assert_eq!(grid.to_grid(Point2::new(0.0, 1.0)), (2.0, 2.0));
+/// ```
 #[derive(Clone, Debug)]
 pub struct OccupancyGrid {
     /// Cell edge length, metres.

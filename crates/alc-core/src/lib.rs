@@ -8,6 +8,74 @@
 //! by [`candidates::WorkLimits`], stops it through [`Cancel`], or plans with
 //! another metric or probability model.
 //!
+//! # Example
+//!
+//! A robot drove three sides of a 4 m square, one keyframe a metre, and
+//! stands at the last one, 4 m from where it started but 12 m from it
+//! along the graph: going back there closes a loop.
+//!
+//! ```
+//! use alc_core::{
+//!     EdgeKind, GraphEdge, Keyframe, OccupancyGrid, PlannerParams, PlanningProblem, Pose, PoseGraph,
+//!     Traversability, compute_target, should_trigger,
+//! };
+//! use nalgebra::{Isometry2, Vector2};
+//!
+//! // (0, 0) → (4, 0) → (4, 4) → (0, 4).
+//! let mut points = Vec::new();
+//! points.extend((0..4).map(|k| (k as f64, 0.0)));
+//! points.extend((0..4).map(|k| (4.0, k as f64)));
+//! points.extend((0..5).map(|k| (4.0 - k as f64, 4.0)));
+//! let keyframes: Vec<Keyframe> = points
+//!     .iter()
+//!     .enumerate()
+//!     .map(|(k, &(x, y))| Keyframe { id: k as u64, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: 1.0 })
+//!     .collect();
+//! let edges = (1..keyframes.len()).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
+//! let robot = keyframes.len() - 1;
+//! let graph = PoseGraph::new(keyframes, edges, robot)?;
+//!
+//! // A free 7 m × 7 m map around it, 10 cm cells.
+//! let grid = OccupancyGrid {
+//!     resolution: 0.1,
+//!     origin_x: -1.5,
+//!     origin_y: -1.5,
+//!     origin_yaw: 0.0,
+//!     width: 70,
+//!     height: 70,
+//!     cells: vec![0; 70 * 70],
+//! };
+//! let problem = PlanningProblem {
+//!     graph,
+//!     grid: Some(grid.into()),
+//!     tiles: None,
+//!     factors: None,
+//!     traversability: Traversability::default(),
+//!     lighthouses: Vec::new(),
+//!     params: PlannerParams::default(),
+//!     excluded: Vec::new(),
+//! };
+//!
+//! // Alg. 3: the target is the cluster at the start, keyframe 0.
+//! let decision = compute_target(&problem)?;
+//! let (report, evaluated) = decision.target().expect("a target");
+//! assert_eq!(report.candidate.representative, 0);
+//! assert_eq!(report.candidate.graph_distance, 12.0);
+//! // The map path is at least the straight 4 m, and Eq. 8 gives
+//! // ΔU = l_G − l_M.
+//! assert!(evaluated.map_distance >= 4.0);
+//! assert!((evaluated.score.reduction - (12.0 - evaluated.map_distance)).abs() < 1e-9);
+//! // The path leads from the robot to the target.
+//! assert_eq!(decision.path.first(), Some(&alc_core::Point2::new(0.0, 4.0)));
+//! assert_eq!(decision.path.last(), Some(&alc_core::Point2::new(0.0, 0.0)));
+//!
+//! // Sec. VI-A: ΔU ≈ 7.9 is below the threshold right after a loop
+//! // closure (10 by default) but above it ten minutes later (≈ 2.05).
+//! assert!(!should_trigger(&problem, 0.0)?.trigger);
+//! assert!(should_trigger(&problem, 600.0)?.trigger);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! Each concept lives in the module named after it; the paper column
 //! gives its place in the paper where it has one:
 //!

@@ -9,6 +9,22 @@ use crate::trigger::ThresholdSchedule;
 
 /// Parameters of candidate construction (Alg. 1), `P_LC` (Sec. V-B), the
 /// reward (Eq. 10), selection (Alg. 2) and the trigger (Sec. VI-A).
+///
+/// [`Default`] gives the service's defaults (the distance metric); change
+/// what differs:
+///
+/// ```
+/// use alc_core::PlannerParams;
+/// use alc_core::uncertainty::MetricKind;
+///
+/// let defaults = PlannerParams::default();
+/// assert_eq!(defaults.metric, MetricKind::Distance);
+/// assert_eq!((defaults.max_euclidean_range, defaults.min_graph_distance), (15.0, 5.0));
+/// assert_eq!(defaults.travel_cost_weight, 0.1);
+///
+/// let nearer = PlannerParams { max_euclidean_range: 8.0, ..PlannerParams::default() };
+/// assert_eq!(nearer.clustering().max_euclidean_range, 8.0);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlannerParams {
     /// `c_E`, metres.

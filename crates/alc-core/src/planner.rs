@@ -202,6 +202,43 @@ impl From<CandidateError> for PlanError {
 /// paper's probability model (Sec. V-B), within [`WorkLimits::default`]:
 /// `Planner::new(problem).compute_target()` ([`Planner`] sets limits, a
 /// cancel token, another metric or model).
+///
+/// ```
+/// use alc_core::{EdgeKind, GraphEdge, Keyframe, PlannerParams, PlanningProblem, Pose, PoseGraph, Traversability};
+/// use nalgebra::{Isometry2, Vector2};
+///
+/// // Out 6 m along y = 0 and back along y = 1: the robot, at (0, 1), is
+/// // 1 m from the start and 13 m from it along the graph. No map: the
+/// // travel to a candidate is the straight line.
+/// let points: Vec<(f64, f64)> = (0..7).map(|x| (x as f64, 0.0)).chain((0..7).rev().map(|x| (x as f64, 1.0))).collect();
+/// let keyframes: Vec<Keyframe> = points
+///     .iter()
+///     .enumerate()
+///     .map(|(k, &(x, y))| Keyframe { id: k as u64, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: 1.0 })
+///     .collect();
+/// let edges = (1..keyframes.len()).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
+/// let graph = PoseGraph::new(keyframes, edges, 13)?;
+/// let problem = PlanningProblem {
+///     graph,
+///     grid: None,
+///     tiles: None,
+///     factors: None,
+///     traversability: Traversability::default(),
+///     lighthouses: Vec::new(),
+///     params: PlannerParams::default(),
+///     excluded: Vec::new(),
+/// };
+///
+/// let decision = alc_core::compute_target(&problem)?;
+/// let (report, evaluated) = decision.target().expect("a target");
+/// // τ* is the cluster at the start (keyframe 0), reached in 1 m; Eq. 8
+/// // gives ΔU = l_G − l_M = 13 − 1.
+/// assert_eq!(report.candidate.representative, 0);
+/// assert_eq!(evaluated.map_distance, 1.0);
+/// assert_eq!(evaluated.score.reduction, 12.0);
+/// assert_eq!(decision.path.len(), 2, "the robot's and the target's positions");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> {
     Planner::new(problem).compute_target()
 }
@@ -209,6 +246,40 @@ pub fn compute_target(problem: &PlanningProblem) -> Result<Decision, PlanError> 
 /// Sec. VI-A: computes τ* and triggers when `ΔU(τ*)` exceeds the schedule's
 /// threshold at `seconds_since_last_loop_closure`:
 /// `Planner::new(problem).should_trigger(seconds_since_last_loop_closure)`.
+///
+/// ```
+/// # use alc_core::{EdgeKind, GraphEdge, Keyframe, PlannerParams, PlanningProblem, Pose, PoseGraph, Traversability};
+/// # use nalgebra::{Isometry2, Vector2};
+/// #
+/// # // Out 6 m along y = 0 and back along y = 1: the robot, at (0, 1), is
+/// # // 1 m from the start and 13 m from it along the graph. No map: the
+/// # // travel to a candidate is the straight line.
+/// # let points: Vec<(f64, f64)> = (0..7).map(|x| (x as f64, 0.0)).chain((0..7).rev().map(|x| (x as f64, 1.0))).collect();
+/// # let keyframes: Vec<Keyframe> = points
+/// #     .iter()
+/// #     .enumerate()
+/// #     .map(|(k, &(x, y))| Keyframe { id: k as u64, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: 1.0 })
+/// #     .collect();
+/// # let edges = (1..keyframes.len()).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
+/// # let graph = PoseGraph::new(keyframes, edges, 13)?;
+/// # let problem = PlanningProblem {
+/// #     graph,
+/// #     grid: None,
+/// #     tiles: None,
+/// #     factors: None,
+/// #     traversability: Traversability::default(),
+/// #     lighthouses: Vec::new(),
+/// #     params: PlannerParams::default(),
+/// #     excluded: Vec::new(),
+/// # };
+/// // The problem of [`compute_target`]'s example: ΔU(τ*) = 12.
+/// let answer = alc_core::should_trigger(&problem, 0.0)?;
+/// assert_eq!(answer.reduction, Some(12.0));
+/// // The default schedule starts at θ(0) = 10.
+/// assert_eq!(answer.threshold, 10.0);
+/// assert!(answer.trigger);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub fn should_trigger(
     problem: &PlanningProblem,
     seconds_since_last_loop_closure: f64,
@@ -226,6 +297,61 @@ pub fn should_trigger(
 /// Eqs. 5-6), the probability model the paper's (Sec. V-B, from the
 /// parameters), candidate construction is limited by
 /// [`WorkLimits::default`], and nothing cancels the call.
+///
+/// ```
+/// # use alc_core::{EdgeKind, GraphEdge, Keyframe, PlannerParams, PlanningProblem, Pose, PoseGraph, Traversability};
+/// # use nalgebra::{Isometry2, Vector2};
+/// #
+/// # // Out 6 m along y = 0 and back along y = 1: the robot, at (0, 1), is
+/// # // 1 m from the start and 13 m from it along the graph. No map: the
+/// # // travel to a candidate is the straight line.
+/// # let points: Vec<(f64, f64)> = (0..7).map(|x| (x as f64, 0.0)).chain((0..7).rev().map(|x| (x as f64, 1.0))).collect();
+/// # let keyframes: Vec<Keyframe> = points
+/// #     .iter()
+/// #     .enumerate()
+/// #     .map(|(k, &(x, y))| Keyframe { id: k as u64, pose: Pose::Planar(Isometry2::new(Vector2::new(x, y), 0.0)), view_score: 1.0 })
+/// #     .collect();
+/// # let edges = (1..keyframes.len()).map(|k| GraphEdge::new(k - 1, k, EdgeKind::Odometry)).collect();
+/// # let graph = PoseGraph::new(keyframes, edges, 13)?;
+/// # let problem = PlanningProblem {
+/// #     graph,
+/// #     grid: None,
+/// #     tiles: None,
+/// #     factors: None,
+/// #     traversability: Traversability::default(),
+/// #     lighthouses: Vec::new(),
+/// #     params: PlannerParams::default(),
+/// #     excluded: Vec::new(),
+/// # };
+/// use alc_core::candidates::WorkLimits;
+/// use alc_core::planner::PlanError;
+/// use alc_core::probability::TanhExpModel;
+/// use alc_core::uncertainty::DistanceMetric;
+/// use alc_core::{Cancel, Planner};
+///
+/// // The problem of [`compute_target`]'s example, in two phases: the
+/// // candidates first (two clusters), then the search on them.
+/// let cancel = Cancel::new();
+/// let planner = Planner::new(&problem).limits(WorkLimits::default()).cancel(&cancel);
+/// let prepared = planner.prepare()?;
+/// assert_eq!(prepared.candidates.candidates.len(), 2);
+/// let decision = prepared.compute_target()?;
+/// assert_eq!(decision.target().map(|(r, _)| r.candidate.representative), Some(0));
+///
+/// // Past the limits nothing is searched; once cancelled nothing is decided.
+/// let one = WorkLimits { max_candidates: 1, ..WorkLimits::default() };
+/// assert!(matches!(Planner::new(&problem).limits(one).compute_target(), Err(PlanError::TooLarge(_))));
+/// cancel.cancel();
+/// assert_eq!(planner.compute_target(), Err(PlanError::Cancelled));
+///
+/// // Another metric and probability model: P_LC = tanh(100 s_v) ≈ 1 at
+/// // any distance, so R(τ*) = −c_t l_M + ΔU = −0.1 + 12.
+/// let certain = TanhExpModel { view_score_gain: 100.0, length_scale: f64::MAX };
+/// let decision = Planner::new(&problem).with_metric(&DistanceMetric).with_model(&certain).compute_target()?;
+/// let (_, evaluated) = decision.target().expect("a target");
+/// assert!((evaluated.score.reward - 11.9).abs() < 1e-9);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 #[derive(Clone)]
 pub struct Planner<'a> {
     problem: &'a PlanningProblem,

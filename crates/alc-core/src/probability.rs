@@ -13,6 +13,19 @@ pub trait LoopClosureModel: Send + Sync {
 
 /// The paper's model (Sec. V-B, the formula before Eq. 9):
 /// `P_LC(p_v) = tanh(c_v s_v) · exp(-l_-² / c_l²)`.
+///
+/// ```
+/// use alc_core::probability::{LoopClosureModel, TanhExpModel, l_minus};
+///
+/// // The defaults: c_v = 2, c_l = 30 m.
+/// let model = TanhExpModel { view_score_gain: 2.0, length_scale: 30.0 };
+/// // A keyframe 12 m away along the graph, the robot 4 m from it.
+/// let p = model.keyframe_probability(1.0, l_minus(12.0, 4.0));
+/// assert!((0.0..=1.0).contains(&p));
+/// assert!((p - 2f64.tanh() * (-(16.0f64 / 30.0).powi(2)).exp()).abs() < 1e-15);
+/// // More uncertainty never makes a loop closure likelier.
+/// assert!(model.keyframe_probability(1.0, l_minus(12.0, 40.0)) < p);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TanhExpModel {
     /// `c_v`, dimensionless, > 0.
@@ -40,6 +53,19 @@ pub fn l_minus(graph_distance: f64, travel: f64) -> f64 {
 
 /// Eq. 9: `P_LC(p_τ) = 1 - Π_i (1 - P_LC(p_{v_i}))` over the cluster's
 /// keyframes, given as `(view score s_v, graph distance l(p_r, p_v, G))`.
+///
+/// ```
+/// use alc_core::probability::{LoopClosureModel, TanhExpModel, cluster_probability, l_minus};
+///
+/// let model = TanhExpModel { view_score_gain: 2.0, length_scale: 30.0 };
+/// let members = [(1.0, 12.0), (0.5, 13.0)];
+/// let p = cluster_probability(&model, members, 4.0);
+/// assert!((0.0..=1.0).contains(&p));
+/// // One of the two closing a loop is likelier than either alone.
+/// let each = members.map(|(s, l_g)| model.keyframe_probability(s, l_minus(l_g, 4.0)));
+/// assert!(p > each[0] && p > each[1]);
+/// assert!((p - (1.0 - (1.0 - each[0]) * (1.0 - each[1]))).abs() < 1e-15);
+/// ```
 pub fn cluster_probability(
     model: &dyn LoopClosureModel,
     members: impl IntoIterator<Item = (f64, f64)>,

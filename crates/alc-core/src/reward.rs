@@ -5,6 +5,16 @@ use crate::probability::{LoopClosureModel, cluster_probability};
 use crate::uncertainty::UncertaintyMetric;
 
 /// Eq. 10: `R = -c_t l_M + P_LC ΔU`.
+///
+/// ```
+/// use alc_core::reward::reward;
+///
+/// // c_t = 0.1 per metre, 4 m of travel, P_LC = 0.5, ΔU = 8:
+/// // R = −0.4 + 4.
+/// assert!((reward(0.1, 4.0, 0.5, 8.0) - 3.6).abs() < 1e-12);
+/// // A longer way to the same gain is worth less.
+/// assert!(reward(0.1, 10.0, 0.5, 8.0) < reward(0.1, 4.0, 0.5, 8.0));
+/// ```
 pub fn reward(travel_cost_weight: f64, travel: f64, probability: f64, reduction: f64) -> f64 {
     -travel_cost_weight * travel + probability * reduction
 }

@@ -34,6 +34,21 @@ impl Default for ThresholdSchedule {
 impl ThresholdSchedule {
     /// `θ(t)` for `t` seconds since the last active loop closure
     /// (negative `t` counts as 0). Non-increasing in `t`.
+    ///
+    /// ```
+    /// use alc_core::{ThresholdSchedule, ThresholdShape};
+    ///
+    /// // The default: from 10 down to 2, exponentially with T = 120 s.
+    /// let schedule = ThresholdSchedule::default();
+    /// assert_eq!(schedule.threshold(0.0), 10.0);
+    /// assert!((schedule.threshold(120.0) - (2.0 + 8.0 / std::f64::consts::E)).abs() < 1e-12);
+    /// assert!(schedule.threshold(600.0) < schedule.threshold(120.0));
+    ///
+    /// // Linear: 10 − 8 t / T until the floor.
+    /// let linear = ThresholdSchedule { shape: ThresholdShape::Linear, ..schedule };
+    /// assert_eq!(linear.threshold(60.0), 6.0);
+    /// assert_eq!(linear.threshold(1e6), 2.0);
+    /// ```
     pub fn threshold(&self, seconds: f64) -> f64 {
         let t = seconds.max(0.0);
         let span = self.initial - self.floor;
