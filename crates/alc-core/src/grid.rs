@@ -240,8 +240,8 @@ const MIN_TILE_SHIFT: u32 = 5;
 /// transform in two linear passes: along the columns, then the lower
 /// envelope of parabolas along the rows). A search that stays near the
 /// robot, which is what branch and bound is for, then pays for the part of
-/// the map it touches, not for the whole map (a 1006 × 1674 map takes about
-/// 60 ms to inflate in full). The answer for every cell is the same as
+/// the map it touches, not for the whole map (inflating a building's map in
+/// full costs more than most searches). The answer for every cell is the same as
 /// inflating the whole map at once: a cell's nearest obstacle within the
 /// radius always lies inside its tile's margin.
 ///

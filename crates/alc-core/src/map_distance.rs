@@ -93,9 +93,9 @@ pub enum Reach {
 ///
 /// Per-cell state lives in pages of 32 × 32 cells, allocated when the
 /// search first writes to one, so a request pays for the part of the map
-/// it searches (a dense array over a 1.7-million-cell map costs
-/// milliseconds to zero), and no expansion allocates except the first
-/// touch of a page.
+/// it searches (zeroing a dense array over a large map would cost more
+/// than a search near the robot), and no expansion allocates except the
+/// first touch of a page.
 pub struct SearchTree {
     width: usize,
     pages_x: usize,

@@ -72,9 +72,9 @@ pub struct PlannerParams {
 pub enum MarginalPolicy {
     /// [`MarginalPolicy::Lazy`] on graphs whose robot component has at
     /// least [`MarginalPolicy::LAZY_FROM_KEYFRAMES`] keyframes, else
-    /// [`MarginalPolicy::All`]: on small graphs a marginal costs less than
-    /// the bounds that would spare it (at 2,000 planar keyframes, 16 µs
-    /// against 1.3 ms for the path tree). The default.
+    /// [`MarginalPolicy::All`]: on small graphs a marginal costs much less
+    /// than the bounds that would spare it (the path tree over the whole
+    /// component). The default.
     #[default]
     Auto,
     /// Only the candidates whose cheap bounds ([`crate::path_bound`])
@@ -168,9 +168,8 @@ impl PlannerParams {
     ///   `e^1.25 ≈ 3.5`: a relative standard deviation about 1.6 times the
     ///   loop closure's) down to 0.5 (variance shrunk by 1.65: relative
     ///   uncertainty about that of the loop closure), time constant 120 s.
-    ///   Chosen with the simulator on the two maps in the repository (10
-    ///   seeds each, 900 s): median ATE 0.08 m and 0.14 m, 30 triggers,
-    ///   where 2.0 at `t = 0` left ATE at 0.10 m and 0.71 m.
+    ///   Chosen with the simulator on the two maps in the repository, where
+    ///   a higher start (2.0) left a larger trajectory error.
     pub fn defaults_for(metric: MetricKind, scale: DOptScale) -> Self {
         let mut p = Self { metric, d_optimality_scale: scale, ..Self::default() };
         if metric == MetricKind::NeighborDOptimality && scale == DOptScale::LogPerDof {

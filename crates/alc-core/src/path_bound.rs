@@ -219,8 +219,8 @@ pub const LOCAL_KEYFRAMES: usize = 16384;
 /// How many keyframes the local subgraph takes in a component of
 /// `component` keyframes: a quarter of it, at most [`LOCAL_KEYFRAMES`], and
 /// none below 16,384 keyframes, where the exact marginals are cheap enough
-/// (≈ 0.1 ms each at 10,000 planar keyframes) that a second factorization
-/// would cost more than the marginals it saves.
+/// that a second factorization would cost more than the marginals it
+/// saves.
 pub fn local_size(component: usize) -> usize {
     if component < 16384 { 0 } else { (component / 4).min(LOCAL_KEYFRAMES) }
 }

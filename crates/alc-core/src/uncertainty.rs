@@ -455,7 +455,8 @@ impl<'g> NeighborDOptimality<'g> {
 
 /// Widened by 2^-20 (≈ 1e-6, relative): the exact Σ_- and a bound are
 /// different computations, and on ill-conditioned graphs their rounding
-/// differs by ~1e-7 (relative) where the bound is tight (a tree).
+/// differs where the bound is tight (a tree); the widening keeps the bound
+/// above the exact value there, with room to spare.
 fn widen(p: nalgebra::DMatrix<f64>) -> nalgebra::DMatrix<f64> {
     p * (1.0 + f64::powi(2.0, -20))
 }

@@ -15,7 +15,8 @@ use faer::{Conj, MatMut, Par, Side};
 /// function of the pattern only, so a matrix with the same pattern and other
 /// values (poses moved, `λ` changed) is factored with it exactly as it
 /// would be with a fresh analysis, bit for bit, without the analysis's cost
-/// (≈ 2 ms of 3.4 ms at 2,000 planar poses; see `alc-sim`'s optimizer).
+/// (a large part of a factorization's: the pose-graph optimizer of
+/// `alc-optimize` re-factors with one analysis at every iteration).
 pub struct CholeskyAnalysis {
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,

@@ -23,8 +23,8 @@ use nalgebra::{DMatrix, SMatrix};
 /// `Y_a = L⁻¹ P E_a` is one forward solve only (no backward solve), and its
 /// non-zeros lie on the path from `a`'s columns to the root of the
 /// elimination tree ([`SparseCholesky::forward_columns`]), so only the
-/// (super)nodes on that path are touched: on sphere2500, about a fifth of
-/// `L`. The three blocks per target are then small dot products over that
+/// (super)nodes on that path are touched, usually a small part of `L`.
+/// The three blocks per target are then small dot products over that
 /// path.
 ///
 /// Returns `Σ_-` itself: `2^k` times the scaled form

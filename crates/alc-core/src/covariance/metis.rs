@@ -72,10 +72,12 @@ impl Linearization {
 }
 
 /// Variable blocks from which `Λ` is ordered by nested dissection
-/// ([`Linearization::nested_dissection`]) instead of AMD. Measured on
-/// generated warehouse explorations (`cargo bench --bench dopt_scale`,
-/// ordering + analysis + numeric factorization): at 200,000 planar
-/// keyframes 3.4 s and 543 MB of factor against AMD's 10.7 s and 1,325 MB;
-/// at 100,000, 0.9 s and 183 MB against 1.2 s and 350 MB; at 50,000
-/// METIS's own time (0.16 s) makes it slower, 0.35 s against 0.25 s.
+/// ([`Linearization::nested_dissection`]) instead of AMD. On large
+/// exploration graphs nested dissection leaves much less fill, so the
+/// factor is smaller and faster to compute; on smaller ones METIS's own
+/// running time outweighs what it saves, and AMD is faster. The threshold, a
+/// power of two, lies between the sizes at which AMD was still the faster
+/// and nested dissection already was on the generated explorations of the
+/// `dopt_scale` bench (ordering, analysis and numeric factorization
+/// together).
 pub const NESTED_DISSECTION_FROM_BLOCKS: usize = 65_536;
