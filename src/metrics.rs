@@ -394,15 +394,15 @@ impl Metrics {
     }
 
     /// A call passed load shedding: counted until the guard is dropped.
-    pub(crate) fn admitted(&self) -> Held {
-        Held::new(&self.0.admitted)
+    pub(crate) fn admitted(&self) -> GaugeGuard {
+        GaugeGuard::new(&self.0.admitted)
     }
 
     /// A planning job started: counted in [`Metrics::running_jobs`] until
     /// the guard is dropped, however the job ends. The service holds it
     /// inside the job's slot, so the count never exceeds the slots.
-    pub(crate) fn job_started(&self) -> Held {
-        Held::new(&self.0.running_jobs)
+    pub(crate) fn job_started(&self) -> GaugeGuard {
+        GaugeGuard::new(&self.0.running_jobs)
     }
 
     /// Planning jobs running right now, on the blocking pool: a job that
@@ -415,16 +415,16 @@ impl Metrics {
 /// Counts itself in a gauge's count from creation until dropped, however
 /// the holder ends (answered, cancelled, panicked).
 #[derive(Debug)]
-pub(crate) struct Held(Arc<AtomicUsize>);
+pub(crate) struct GaugeGuard(Arc<AtomicUsize>);
 
-impl Held {
+impl GaugeGuard {
     fn new(count: &Arc<AtomicUsize>) -> Self {
         count.fetch_add(1, Ordering::Relaxed);
         Self(count.clone())
     }
 }
 
-impl Drop for Held {
+impl Drop for GaugeGuard {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::Relaxed);
     }

@@ -8,7 +8,7 @@
 //! (UNAUTHENTICATED, before any slot is taken), `Shed` (RESOURCE_EXHAUSTED
 //! when every job slot is busy and the queue full), `WireLimits`
 //! (RESOURCE_EXHAUSTED for a request over the per-request limits, from its
-//! wire bytes, before prost decodes and allocates it), `Refusals`
+//! wire bytes, before prost decodes and allocates it), `LogRefusals`
 //! (logs what tonic refuses before the handler), and the
 //! generated server with the handler.
 
@@ -320,7 +320,7 @@ pub async fn serve_with_health(
         .accept_compressed(CompressionEncoding::Gzip)
         .send_compressed(CompressionEncoding::Zstd)
         .send_compressed(CompressionEncoding::Gzip);
-    let planner = layers::Refusals(planner);
+    let planner = layers::LogRefusals(planner);
     // The wire scan sits inside admission, where tonic would read the
     // body anyway: the request bytes buffered at once stay bounded by the
     // job and queue slots (jobs + queue messages of at most
@@ -436,5 +436,59 @@ pub async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => tracing::info!("SIGINT received"),
         _ = term => tracing::info!("SIGTERM received"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tower::ServiceExt;
+
+    fn request() -> HttpRequest {
+        let mut r = HttpRequest::new(tonic::body::Body::default());
+        *r.uri_mut() = "/alc.v1.ActiveLoopClosure/ComputeTarget".parse().unwrap();
+        r
+    }
+
+    fn status_of(r: &HttpResponse) -> tonic::Status {
+        tonic::Status::from_header_map(r.headers()).expect("a trailers-only response")
+    }
+
+    /// Load shedding as a client sees it: tower's `Overloaded` becomes
+    /// RESOURCE_EXHAUSTED with the OVERLOADED reason and a retry delay, and
+    /// is counted; any other failure of the queue is UNAVAILABLE, answered
+    /// on the next call even when it came from `poll_ready`; a call is
+    /// counted as admitted while it is in flight.
+    #[tokio::test]
+    async fn shedding_answers_resource_exhausted_and_counts() {
+        let metrics = crate::metrics::Metrics::new();
+        let (mock, mut handle) = tower_test::mock::pair::<HttpRequest, HttpResponse>();
+        let mut shed = Shed { inner: mock, metrics: metrics.clone(), broken: None };
+
+        let call = tokio::spawn(shed.ready().await.unwrap().call(request()));
+        let (_, reply) = handle.next_request().await.unwrap();
+        // The mock takes the request when called; the call's future counts
+        // itself admitted when first polled.
+        let admitted = async {
+            while !metrics.render().contains("alc_queue_depth 1") {
+                tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+            }
+        };
+        tokio::time::timeout(std::time::Duration::from_secs(5), admitted).await.expect("the call counts as admitted");
+        reply.send_error(tower::load_shed::error::Overloaded::new());
+        let status = status_of(&call.await.unwrap().unwrap());
+        assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+        assert_eq!(status.message(), OVERLOADED);
+        use tonic_types::StatusExt;
+        let details = status.get_error_details();
+        assert_eq!(details.error_info().map(|i| i.reason.as_str()), Some(alc_wire::status::REASON_OVERLOADED));
+        assert_eq!(details.retry_info().and_then(|r| r.retry_delay), Some(SHED_RETRY_DELAY));
+        let text = metrics.render();
+        assert!(text.contains("alc_shed_total 1") && text.contains("alc_queue_depth 0"), "{text}");
+
+        handle.send_error("the queue's worker is gone");
+        let answer = shed.ready().await.unwrap().call(request()).await.unwrap();
+        assert_eq!(status_of(&answer).code(), tonic::Code::Unavailable);
+        assert!(metrics.render().contains("alc_shed_total 1"), "a broken queue is not shedding");
     }
 }

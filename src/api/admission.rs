@@ -4,7 +4,7 @@
 //! holding both, cancelled when the call's future is dropped (deadline,
 //! disconnect), and handing large freed memory back to the system.
 
-use crate::metrics::{Held, Metrics};
+use crate::metrics::{GaugeGuard, Metrics};
 use alc_core::cancel::{Cancel, CancelOnDrop};
 use std::sync::Arc;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
@@ -82,7 +82,7 @@ pub(crate) async fn run<T: Send + 'static>(
         let mut job = job;
         // Made after the job, so dropped before it: the job stops counting
         // as running before its slot can go to the next.
-        let _running: Held = metrics.job_started();
+        let _running: GaugeGuard = metrics.job_started();
         work(&mut job)
     })
     .await

@@ -21,9 +21,9 @@
 //! returned, and the server looks it up.
 //!
 //! BLAKE3 rather than SHA-256: both are collision resistant, and BLAKE3
-//! hashes a contiguous band about four times faster here (0.25 ms against
-//! 1.0–1.5 ms for the 1.7 MB warehouse map with SHA-NI), which every full
-//! map pays once.
+//! hashes a contiguous band several times faster than SHA-256, even with
+//! SHA-NI, which every full map pays once (`benches/references.rs`
+//! measures it).
 
 use crate::metrics::Metrics;
 use crate::api::convert::{self, IdIndex};
@@ -58,7 +58,7 @@ impl Digest {
     /// is not that.
     pub fn parse(field: &str, s: &str) -> Checked<Self> {
         let bad = || {
-            FieldError::new(field, format!("must be a digest from an earlier response (\"blake3:\" and 64 lowercase hex digits), got {:?}", Short(s)))
+            FieldError::new(field, format!("must be a digest from an earlier response (\"blake3:\" and 64 lowercase hex digits), got {:?}", Truncated(s)))
         };
         let hex = s.strip_prefix("blake3:").ok_or_else(bad)?;
         if hex.len() != 64 {
@@ -78,9 +78,9 @@ impl Digest {
 }
 
 /// A client's string in an error message, cut to 80 characters.
-struct Short<'a>(&'a str);
+struct Truncated<'a>(&'a str);
 
-impl std::fmt::Debug for Short<'_> {
+impl std::fmt::Debug for Truncated<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.0.char_indices().nth(80) {
             Some((end, _)) => write!(f, "{:?}…", &self.0[..end]),
@@ -140,8 +140,9 @@ impl Tenant {
 
 // ---------------------------------------------------------------- maps
 
-/// Rows of a map hashed as one leaf.
-const MAP_BAND_ROWS: usize = 32;
+/// Rows of a map hashed as one leaf of its digest (part of the digest's
+/// definition; independent of how a client diffs maps).
+const DIGEST_BAND_ROWS: usize = 32;
 
 /// A validated map with its digest and the inflated tiles derived from it.
 #[derive(Debug)]
@@ -156,12 +157,12 @@ pub struct MapState {
 }
 
 fn map_bands(height: usize) -> usize {
-    height.div_ceil(MAP_BAND_ROWS)
+    height.div_ceil(DIGEST_BAND_ROWS)
 }
 
 fn map_leaf(g: &OccupancyGrid, band: usize) -> [u8; 32] {
-    let j0 = band * MAP_BAND_ROWS;
-    let j1 = (j0 + MAP_BAND_ROWS).min(g.height);
+    let j0 = band * DIGEST_BAND_ROWS;
+    let j1 = (j0 + DIGEST_BAND_ROWS).min(g.height);
     *blake3::hash(&g.cells[j0 * g.width..j1 * g.width]).as_bytes()
 }
 
@@ -315,7 +316,7 @@ fn patch(grid: &mut OccupancyGrid, p: &proto::MapPatch, dirty: &mut [bool]) -> C
         let at = (y + r) * grid.width + x;
         grid.cells[at..at + pw].copy_from_slice(row);
     }
-    for d in &mut dirty[y / MAP_BAND_ROWS..=(y + p.height as usize - 1) / MAP_BAND_ROWS] {
+    for d in &mut dirty[y / DIGEST_BAND_ROWS..=(y + p.height as usize - 1) / DIGEST_BAND_ROWS] {
         *d = true;
     }
     Ok(())
@@ -346,8 +347,8 @@ pub struct GraphState {
     pub digest: Digest,
     /// The linearization and factorization kept for Neighbor
     /// D-optimality calls on this state, once a call made them: counted in
-    /// [`GraphState::bytes`] from then on (the shelf weighs the state again,
-    /// [`Shelf::reweigh`]).
+    /// [`GraphState::bytes`] from then on (the cache weighs the state again,
+    /// [`ByteBoundedLru::reweigh`]).
     pub factors: Arc<FactorCache>,
 }
 
@@ -466,7 +467,7 @@ fn graph_root(leaves: &[Vec<[u8; 32]>; 3], counts: [usize; 3]) -> Digest {
 }
 
 /// The most a state keeps of its factorization: a quarter of the default
-/// graph shelf (sphere2500's factor is about 30 MB as counted).
+/// graph cache (sphere2500's factor is about 30 MB as counted).
 const FACTOR_MAX_BYTES: usize = (StateCache::DEFAULT_BYTES / 4) as usize;
 
 impl GraphState {
@@ -692,19 +693,19 @@ impl GraphState {
 
 // ---------------------------------------------------------------- cache
 
-/// Bytes a cache entry holds, as its shelf counts them.
-pub trait Weighed {
+/// Bytes a cache entry holds, as its part of the cache counts them.
+pub trait CacheWeight {
     /// Bytes, an upper estimate.
     fn weight(&self) -> u64;
 }
 
-impl Weighed for MapState {
+impl CacheWeight for MapState {
     fn weight(&self) -> u64 {
         self.bytes()
     }
 }
 
-impl Weighed for GraphState {
+impl CacheWeight for GraphState {
     fn weight(&self) -> u64 {
         self.bytes()
     }
@@ -712,26 +713,26 @@ impl Weighed for GraphState {
 
 /// One kind of entry, least recently used first out, bounded in bytes.
 #[derive(Debug)]
-pub struct Shelf<T> {
+pub struct ByteBoundedLru<T> {
     budget: u64,
     kind: &'static str,
     metrics: Metrics,
-    inner: Mutex<ShelfInner<T>>,
+    inner: Mutex<LruInner<T>>,
 }
 
 #[derive(Debug)]
-struct ShelfInner<T> {
+struct LruInner<T> {
     /// Each entry with the weight it is counted at.
     lru: lru::LruCache<(Tenant, Digest), (Arc<T>, u64)>,
     bytes: u64,
 }
 
-impl<T: Weighed> Shelf<T> {
+impl<T: CacheWeight> ByteBoundedLru<T> {
     fn new(kind: &'static str, budget: u64, metrics: Metrics) -> Self {
-        Self { budget, kind, metrics, inner: Mutex::new(ShelfInner { lru: lru::LruCache::unbounded(), bytes: 0 }) }
+        Self { budget, kind, metrics, inner: Mutex::new(LruInner { lru: lru::LruCache::unbounded(), bytes: 0 }) }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, ShelfInner<T>> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, LruInner<T>> {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
@@ -743,7 +744,7 @@ impl<T: Weighed> Shelf<T> {
     }
 
     /// Keeps `value` (unless it alone is over the budget), evicting the
-    /// least recently used entries until the shelf fits; returns the entry
+    /// least recently used entries until it fits; returns the entry
     /// now held for its digest (an equal one already held wins, with what
     /// it derived). Evicted entries are freed after the lock is released.
     pub fn insert(&self, tenant: Tenant, digest: Digest, value: Arc<T>) -> Arc<T> {
@@ -824,16 +825,16 @@ impl<T: Weighed> Shelf<T> {
 #[derive(Debug)]
 pub struct StateCache {
     /// Maps (`--map-cache-bytes`).
-    pub maps: Shelf<MapState>,
+    pub maps: ByteBoundedLru<MapState>,
     /// Graph states (`--graph-cache-bytes`).
-    pub graphs: Shelf<GraphState>,
+    pub graphs: ByteBoundedLru<GraphState>,
 }
 
 impl StateCache {
-    /// Largest default budget of each shelf: 256 MiB.
+    /// Largest default budget of each part: 256 MiB.
     pub const DEFAULT_BYTES: u64 = 256 << 20;
 
-    /// The default budget of each shelf: 256 MiB, or 1/16 of the
+    /// The default budget of each part: 256 MiB, or 1/16 of the
     /// container's (else the machine's) memory when that is less, so that
     /// the two shelves and the default working memory budget (3/4) fit in
     /// the container together.
@@ -851,12 +852,12 @@ impl StateCache {
 
     /// [`StateCache::new`] counting in `metrics`.
     pub fn counted_in(map_bytes: u64, graph_bytes: u64, metrics: &Metrics) -> Self {
-        Self { maps: Shelf::new("map", map_bytes, metrics.clone()), graphs: Shelf::new("graph", graph_bytes, metrics.clone()) }
+        Self { maps: ByteBoundedLru::new("map", map_bytes, metrics.clone()), graphs: ByteBoundedLru::new("graph", graph_bytes, metrics.clone()) }
     }
 }
 
 impl Default for StateCache {
-    /// [`StateCache::default_bytes`] for each shelf.
+    /// [`StateCache::default_bytes`] for each part.
     fn default() -> Self {
         Self::new(Self::default_bytes(), Self::default_bytes())
     }
@@ -1071,7 +1072,7 @@ mod tests {
     }
 
     struct W(std::sync::atomic::AtomicU64);
-    impl Weighed for W {
+    impl CacheWeight for W {
         fn weight(&self) -> u64 {
             self.0.load(std::sync::atomic::Ordering::Relaxed)
         }
@@ -1082,7 +1083,7 @@ mod tests {
 
     #[test]
     fn an_entry_that_grows_is_counted_at_its_new_weight_and_evicts_older_ones() {
-        let shelf: Shelf<W> = Shelf::new("test", 100, Metrics::new());
+        let shelf: ByteBoundedLru<W> = ByteBoundedLru::new("test", 100, Metrics::new());
         let d = |i: u8| Digest([i; 32]);
         let t = Tenant::ANONYMOUS;
         for i in 0..3 {
@@ -1104,7 +1105,7 @@ mod tests {
 
     #[test]
     fn the_shelf_evicts_least_recently_used_first_and_never_exceeds_its_budget() {
-        let shelf: Shelf<W> = Shelf::new("test", 100, Metrics::new());
+        let shelf: ByteBoundedLru<W> = ByteBoundedLru::new("test", 100, Metrics::new());
         let d = |i: u8| Digest([i; 32]);
         let t = Tenant::ANONYMOUS;
         for i in 0..3 {
@@ -1125,7 +1126,7 @@ mod tests {
         // Another tenant does not see the entry.
         assert!(shelf.get(Tenant::of(Some(b"x"), None), d(1)).is_none());
         assert_ne!(Tenant::of(Some(b"x"), None), Tenant::of(None, Some(b"x")));
-        let zero: Shelf<W> = Shelf::new("test", 0, Metrics::new());
+        let zero: ByteBoundedLru<W> = ByteBoundedLru::new("test", 0, Metrics::new());
         zero.insert(t, d(1), w(1));
         assert!(zero.is_empty());
     }

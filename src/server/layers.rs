@@ -196,9 +196,9 @@ fn grpc_timeout(headers: &tonic::codegen::http::HeaderMap) -> Option<Duration> {
 /// handler is where calls are logged. Such a call gets a warn line saying
 /// why; it is counted, like every call, by the outermost layer.
 #[derive(Clone)]
-pub(crate) struct Refusals<S>(pub(crate) S);
+pub(crate) struct LogRefusals<S>(pub(crate) S);
 
-impl<S> Service<HttpRequest> for Refusals<S>
+impl<S> Service<HttpRequest> for LogRefusals<S>
 where
     S: Service<HttpRequest, Response = HttpResponse>,
     S::Future: Send + 'static,
@@ -296,6 +296,49 @@ mod tests {
         let mut quick = tower::Layer::layer(&DeadlineLayer(Some(Duration::from_secs(5))), quick);
         let r = quick.ready().await.unwrap().call(request(Some("5S"))).await.unwrap();
         assert_eq!(status_of(&r).code(), tonic::Code::Ok);
+    }
+
+    /// A planning call to `path` with `authorization` metadata (if any).
+    fn call_with(authorization: Option<&str>) -> HttpRequest {
+        let mut r = HttpRequest::new(tonic::body::Body::default());
+        *r.uri_mut() = "/alc.v1.ActiveLoopClosure/ShouldTrigger".parse().unwrap();
+        if let Some(a) = authorization {
+            r.headers_mut().insert("authorization", a.parse().unwrap());
+        }
+        r
+    }
+
+    /// Without one of the tokens a call is answered UNAUTHENTICATED and the
+    /// service behind (admission) never sees it, not even asked to be
+    /// ready; with one it passes, whichever line of the token file it is.
+    #[tokio::test]
+    async fn only_calls_with_a_token_reach_admission() {
+        let (mock, mut handle) = tower_test::mock::pair::<HttpRequest, HttpResponse>();
+        let inner = mock.map_err(|e| -> Infallible { panic!("the mock failed: {e}") });
+        let mut service = Authenticated::new(inner, Some("first\n\n  second  \n"));
+        handle.allow(0);
+        for bad in [None, Some("Bearer"), Some("Bearer "), Some("first"), Some("Bearer firs"), Some("Bearer firstsecond"), Some("bearer first")] {
+            let r = service.ready().await.unwrap().call(call_with(bad)).await.unwrap();
+            assert_eq!(status_of(&r).code(), tonic::Code::Unauthenticated, "{bad:?}");
+        }
+        assert!(
+            tokio::time::timeout(Duration::from_millis(20), handle.next_request()).await.is_err(),
+            "a call without the token reached admission"
+        );
+        handle.allow(2);
+        for good in ["Bearer first", "Bearer second"] {
+            let answer = tokio::spawn(service.ready().await.unwrap().call(call_with(Some(good))));
+            let (request, reply) = handle.next_request().await.expect("the call passed");
+            assert_eq!(request.headers()["authorization"], good);
+            reply.send_response(tonic::Status::ok("").into_http());
+            assert_eq!(status_of(&answer.await.unwrap().unwrap()).code(), tonic::Code::Ok);
+        }
+        // Without configured tokens every call passes.
+        let (mock, mut handle) = tower_test::mock::pair::<HttpRequest, HttpResponse>();
+        let mut open = Authenticated::new(mock.map_err(|e| -> Infallible { panic!("{e}") }), None);
+        let answer = tokio::spawn(open.ready().await.unwrap().call(call_with(None)));
+        handle.next_request().await.expect("passed").1.send_response(tonic::Status::ok("").into_http());
+        assert_eq!(status_of(&answer.await.unwrap().unwrap()).code(), tonic::Code::Ok);
     }
 
     #[test]

@@ -329,3 +329,78 @@ fn kubernetes_files_validate_against_the_api_schemas() {
     let _ = std::fs::remove_file(&path);
     assert!(!out.status.success(), "a misspelt field passed: {}", String::from_utf8_lossy(&out.stdout));
 }
+
+/// The markdown files of the manual: the README, CHANGELOG.md and every
+/// page under docs/.
+fn manual_pages() -> Vec<std::path::PathBuf> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut pages = vec![root.join("README.md"), root.join("CHANGELOG.md")];
+    let mut dirs = vec![root.join("docs")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else if path.extension().is_some_and(|e| e == "md") {
+                pages.push(path);
+            }
+        }
+    }
+    pages
+}
+
+/// The targets of a markdown text's inline links and images
+/// (`[text](target)`, `![alt](target "title")`), outside code.
+fn link_targets(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut fenced = false;
+    for line in text.lines() {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            continue;
+        }
+        if fenced {
+            continue;
+        }
+        // Inline code spans hold no links.
+        let prose: String = line.split('`').step_by(2).collect::<Vec<_>>().join(" ");
+        let mut rest = prose.as_str();
+        while let Some(i) = rest.find("](") {
+            let after = &rest[i + 2..];
+            let Some(end) = after.find(')') else { break };
+            let target = after[..end].split_whitespace().next().unwrap_or("");
+            out.push(target.trim_matches(['<', '>']).to_string());
+            rest = &after[end..];
+        }
+    }
+    out
+}
+
+#[test]
+fn every_relative_link_of_the_readme_and_docs_resolves() {
+    let pages = manual_pages();
+    assert!(pages.len() > 3, "docs/ has pages: {pages:?}");
+    let mut broken = Vec::new();
+    let mut checked = 0;
+    for page in &pages {
+        let text = std::fs::read_to_string(page).unwrap();
+        for target in link_targets(&text) {
+            if target.is_empty() || target.starts_with('#') || target.contains("://") || target.starts_with("mailto:") {
+                continue;
+            }
+            let file = target.split('#').next().unwrap();
+            checked += 1;
+            if !page.parent().unwrap().join(file).exists() {
+                broken.push(format!("{}: {target}", page.display()));
+            }
+        }
+    }
+    assert!(checked > 10, "only {checked} relative links found: the scan is broken");
+    assert!(broken.is_empty(), "links to files that do not exist:\n{}", broken.join("\n"));
+}
+
+#[test]
+fn the_link_scan_finds_links_and_skips_code() {
+    let text = "see [a](docs/a.md#x) and ![p](b.svg \"t\")\n`[no](c.md)`\n```\n[no](d.md)\n```\n[e](<e.md>)";
+    assert_eq!(link_targets(text), ["docs/a.md#x", "b.svg", "e.md"]);
+}

@@ -81,6 +81,12 @@ pub struct Placer {
     buckets: HashMap<(i64, i64), Vec<usize>>,
 }
 
+impl std::fmt::Debug for Placer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Placer").finish_non_exhaustive()
+    }
+}
+
 impl Placer {
     /// An empty placer whose labels must stay inside `area`.
     #[must_use]

@@ -254,14 +254,14 @@ struct LocalLimits {
 }
 
 /// alc-server's default limits.
-fn server_limits() -> alc::api::service::Limits {
-    alc::api::service::Limits::default()
+fn server_limits() -> alc::api::Limits {
+    alc::api::Limits::default()
 }
 
 impl LocalLimits {
     /// The in-process service these limits bound.
     fn service(&self) -> alc::api::AlcService {
-        let limits = alc::api::service::Limits {
+        let limits = alc::api::Limits {
             max_grid_cells: self.max_grid_cells,
             max_keyframes: self.max_keyframes,
             max_edges: self.max_edges,
@@ -274,7 +274,7 @@ impl LocalLimits {
             ..server_limits()
         };
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let memory = self.max_memory.unwrap_or_else(alc::api::service::MemoryBudget::default_bytes);
+        let memory = self.max_memory.unwrap_or_else(alc::api::MemoryBudget::default_bytes);
         alc::api::AlcService::with_resources(limits, cpus, memory)
     }
 }
@@ -282,7 +282,7 @@ impl LocalLimits {
 /// `--compression`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum WireCompression {
-    /// zstd (default): the benchmarks' warehouse request goes out 15× smaller.
+    /// zstd (default): the best ratio for maps and pose graphs.
     Zstd,
     /// gzip, for servers or proxies without zstd.
     Gzip,

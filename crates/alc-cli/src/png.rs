@@ -40,6 +40,12 @@ pub struct Rasterizer {
     options: usvg::Options<'static>,
 }
 
+impl std::fmt::Debug for Rasterizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Rasterizer").finish_non_exhaustive()
+    }
+}
+
 impl Rasterizer {
     /// A rasterizer with the machine's fonts (none found is not an error:
     /// see the [module documentation](self)).

@@ -88,6 +88,7 @@ impl Frame {
 }
 
 /// Text written XML-escaped, without the characters XML 1.0 forbids.
+#[derive(Debug)]
 pub struct Esc<'a>(pub &'a str);
 
 impl Display for Esc<'_> {
@@ -154,6 +155,12 @@ pub struct MergedRuns<'a, F> {
     done: VecDeque<CellRect>,
     /// Whether the open runs have been closed after the last row.
     finished: bool,
+}
+
+impl<F> std::fmt::Debug for MergedRuns<'_, F> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MergedRuns").finish_non_exhaustive()
+    }
 }
 
 /// An open run of cells: columns `start..end` from row `row` on.

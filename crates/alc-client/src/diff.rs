@@ -10,9 +10,10 @@
 
 use crate::proto;
 
-/// Rows of a band: changed cells are gathered band by band, and a patch
-/// never spans two bands.
-pub const BAND_ROWS: usize = 16;
+/// Rows of a band of the map diff: changed cells are gathered band by
+/// band, and a patch never spans two bands. A choice of the client's
+/// diff, independent of how the server hashes maps.
+pub const DIFF_BAND_ROWS: usize = 16;
 
 /// Two neighbouring rectangles of changed cells in a band become one patch
 /// when that adds fewer than this many unchanged cells: about the encoded
@@ -49,7 +50,7 @@ const NO_ROW: u8 = u8::MAX;
 /// The update has a `resize` when the width, the height or the origin
 /// differ (the origin bit for bit: the reconstructed map takes the new
 /// origin as given). Its patches cover every cell that differs from the
-/// (resized) base and no other band: rows are taken [`BAND_ROWS`] at a
+/// (resized) base and no other band: rows are taken [`DIFF_BAND_ROWS`] at a
 /// time, the changed columns of a band are grouped in runs, neighbouring
 /// runs are merged while that adds fewer than [`MERGE_CELLS`] unchanged
 /// cells, and each run becomes one rectangle spanning the rows of the band
@@ -211,8 +212,8 @@ impl Layout<'_> {
         let mut band = Band::new(self.nw);
         let mut rectangles = Vec::new();
         let mut patches = Vec::new();
-        for band_start in (0..self.nh).step_by(BAND_ROWS) {
-            let band_end = (band_start + BAND_ROWS).min(self.nh);
+        for band_start in (0..self.nh).step_by(DIFF_BAND_ROWS) {
+            let band_end = (band_start + DIFF_BAND_ROWS).min(self.nh);
             for y in band_start..band_end {
                 let row = (y - band_start) as u8;
                 let new_row = &self.new[y * self.nw..(y + 1) * self.nw];
@@ -567,7 +568,7 @@ mod tests {
                         covered[i] = true;
                     }
                 }
-                prop_assert!(p.y as usize / BAND_ROWS == (p.y + p.height - 1) as usize / BAND_ROWS, "a patch within a band");
+                prop_assert!(p.y as usize / DIFF_BAND_ROWS == (p.y + p.height - 1) as usize / DIFF_BAND_ROWS, "a patch within a band");
             }
         }
     }

@@ -67,7 +67,7 @@ pub use alc_wire as proto;
 
 mod diff;
 mod session;
-pub use diff::{BAND_ROWS, MERGE_CELLS, graph_update, map_update};
+pub use diff::{DIFF_BAND_ROWS, MERGE_CELLS, graph_update, map_update};
 pub use session::{Session, SessionStats};
 
 use proto::active_loop_closure_client::ActiveLoopClosureClient;
@@ -171,9 +171,9 @@ pub struct ClientConfig {
     /// default, [`proto::MAX_MESSAGE_BYTES`].
     pub max_message_bytes: usize,
     /// How requests are compressed (`grpc-encoding`); `None` sends them
-    /// as they are. Default zstd: the benchmarks' warehouse request
-    /// (2,000 keyframes) goes out 15× smaller. Responses come compressed
-    /// the same way (the client accepts zstd and gzip).
+    /// as they are. Default zstd: large maps and pose graphs compress well
+    /// (docs/results/benchmarks.md has the ratios). Responses come
+    /// compressed the same way (the client accepts zstd and gzip).
     pub compression: Option<Compression>,
     /// Sent as [`ROBOT_ID_HEADER`]` : <id>` metadata with every planning
     /// call, for a load balancer that routes by consistent hashing on it

@@ -527,51 +527,6 @@ impl Prepared<'_> {
     }
 }
 
-/// [`Planner::compute_target`] with a cancel token.
-#[doc(hidden)]
-#[deprecated(note = "use Planner")]
-pub fn compute_target_cancellable(problem: &PlanningProblem, cancel: &Cancel) -> Result<Decision, PlanError> {
-    Planner::new(problem).cancel(cancel).compute_target()
-}
-
-/// [`Planner::prepare`] with limits and a cancel token, as a tuple.
-#[doc(hidden)]
-#[deprecated(note = "use Planner")]
-pub fn prepare_candidates(
-    problem: &PlanningProblem,
-    limits: &WorkLimits,
-    cancel: &Cancel,
-) -> Result<(Vec<f64>, CandidateSet), PlanError> {
-    let prepared = Planner::new(problem).limits(*limits).cancel(cancel).prepare()?;
-    Ok((prepared.graph_distance, prepared.candidates))
-}
-
-/// [`Prepared::compute_target`] on the parts [`prepare_candidates`]
-/// returned.
-#[doc(hidden)]
-#[deprecated(note = "use Planner")]
-pub fn compute_target_prepared(
-    problem: &PlanningProblem,
-    started: Instant,
-    graph_distance: Vec<f64>,
-    set: CandidateSet,
-    cancel: &Cancel,
-) -> Result<Decision, PlanError> {
-    let planner = Planner::new(problem).cancel(cancel).started(started);
-    Prepared { planner, started, graph_distance, candidates: set }.compute_target()
-}
-
-/// [`Planner::should_trigger`] with a cancel token.
-#[doc(hidden)]
-#[deprecated(note = "use Planner")]
-pub fn should_trigger_cancellable(
-    problem: &PlanningProblem,
-    seconds_since_last_loop_closure: f64,
-    cancel: &Cancel,
-) -> Result<TriggerDecision, PlanError> {
-    Planner::new(problem).cancel(cancel).should_trigger(seconds_since_last_loop_closure)
-}
-
 fn covariance_error(e: CovarianceError) -> PlanError {
     match e {
         CovarianceError::Cancelled => PlanError::Cancelled,

@@ -769,6 +769,12 @@ pub struct Simulation<'a> {
     finished: bool,
 }
 
+impl std::fmt::Debug for Simulation<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Simulation").finish_non_exhaustive()
+    }
+}
+
 impl<'a> Simulation<'a> {
     /// Places the robot at a seeded cell of `world`'s region (its largest
     /// free area). The world must be made for the configured robot radius.

@@ -54,6 +54,12 @@ pub struct GrpcPlanner {
     client: alc_client::Client,
 }
 
+impl std::fmt::Debug for GrpcPlanner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GrpcPlanner").finish_non_exhaustive()
+    }
+}
+
 impl GrpcPlanner {
     /// Calls go through `client` on the runtime of `handle`. The simulation
     /// must not run on that runtime's own threads (it blocks on each call).

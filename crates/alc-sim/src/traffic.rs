@@ -71,6 +71,12 @@ pub struct SessionPlanner {
     last: Option<CallTraffic>,
 }
 
+impl std::fmt::Debug for SessionPlanner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionPlanner").finish_non_exhaustive()
+    }
+}
+
 impl SessionPlanner {
     /// Calls go through a session over `client` on the runtime of
     /// `handle`, by reference when `references` is true. The simulation must

@@ -376,6 +376,7 @@ pub fn neighbor_d_opt(s: f64) -> proto::ComputeTargetRequest {
 /// whose point is the refusal, so that sending tens of MB cannot run into
 /// the deadline first), the codes it may end with, and extra server flags
 /// at scale `s`.
+#[derive(Clone, Copy, Debug)]
 pub struct Shape {
     /// Its name in the bench's table.
     pub name: &'static str,
@@ -583,6 +584,7 @@ pub fn metric(metrics_addr: &str, prefix: &str) -> Option<f64> {
 
 /// Polls `alc_jobs_running` every `every` on a thread until stopped,
 /// keeping every reading with the time it was read.
+#[derive(Debug)]
 pub struct JobsPoller {
     stop: Arc<AtomicBool>,
     samples: Arc<Mutex<Vec<(Instant, i64)>>>,

@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 /// What a load run saw.
+#[derive(Debug)]
 pub struct LoadReport {
     /// Calls answered with a plan (or a no-target outcome).
     pub served: u64,

@@ -1703,12 +1703,9 @@ fn check_path_bound(s: &Scenario) -> Result<(), TestCaseError> {
     for &v in &reps {
         for travel in [0.0, 3.0, 40.0] {
             let bound = metric.bound_log_reduction(v, travel);
-            match &reference {
-                Ok(r) => {
-                    let exact = r.log_reduction(v, travel);
-                    prop_assert!(bound >= exact - 1e-9 * (1.0 + exact.abs()), "keyframe {} at {} m: log ΔU bound {} < exact {}", v, travel, bound, exact);
-                }
-                Err(_) => {}
+            if let Ok(r) = &reference {
+                let exact = r.log_reduction(v, travel);
+                prop_assert!(bound >= exact - 1e-9 * (1.0 + exact.abs()), "keyframe {} at {} m: log ΔU bound {} < exact {}", v, travel, bound, exact);
             }
         }
         prop_assert!(!metric.is_refined(v));
