@@ -64,3 +64,14 @@ fn the_file_formats_and_scenarios_link_no_transport_or_server() {
 fn the_server_links_no_client_tooling_or_simulator() {
     assert_none("alc", &["alc-client", "alc-formats", "alc-scenarios", "alc-sim", "alc-cli", "image", "indicatif"]);
 }
+
+#[test]
+fn the_optimiser_and_the_svg_primitives_are_small_crates_of_their_own() {
+    assert_none("alc-optimize", &["alc", "alc-wire", "prost", "tokio", "tonic", "alc-formats", "alc-cli", "alc-sim"]);
+    assert_none("alc-svg", &["alc", "alc-core", "faer", "nalgebra", "tokio", "tonic", "resvg", "alc-cli"]);
+}
+
+#[test]
+fn the_simulator_draws_without_the_command_line() {
+    assert_none("alc-sim", &["alc-cli", "resvg", "indicatif"]);
+}

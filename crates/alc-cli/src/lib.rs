@@ -15,7 +15,8 @@ pub mod fmt_number;
 pub mod labels;
 pub mod png;
 pub mod render;
-pub mod svg;
+/// The SVG primitives, shared with the simulator's figures.
+pub use alc_svg as svg;
 pub mod table;
 pub mod optimize;
 

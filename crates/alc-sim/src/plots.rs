@@ -13,9 +13,9 @@
 //! ever written: a non-finite sample or point is left out.
 //!
 //! The map-to-pixel frame, the escaping and the merging of grid cells into
-//! rectangles are those of the decision renderer, from [`alc_cli::svg`].
+//! rectangles are those of the decision renderer, from [`alc_svg`].
 
-use alc_cli::svg::{Esc, Frame, clamp_px, merged_runs};
+use alc_svg::{Esc, Frame, clamp_px, merged_runs};
 use alc_core::Point2;
 use alc_core::grid::OccupancyGrid;
 use alc_wire::limits::MAX_COORDINATE;
@@ -29,7 +29,7 @@ use std::fmt::{self, Display, Write};
 pub const PALETTE: [&str; 8] = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"];
 
 /// Occupancy (percent) from which a cell is drawn as an obstacle, as the
-/// planner's default traversability and [`alc_cli::render`] do.
+/// planner's default traversability and the CLI's decision renderer do.
 const OCCUPIED_THRESHOLD: u8 = 65;
 /// Fill of occupied cells (as `.occupied` in [`STYLE`]).
 const OCCUPIED_FILL: &str = "#2b2b2b";
@@ -214,7 +214,7 @@ fn nice_step(raw: f64) -> f64 {
 }
 
 /// A pixel coordinate with one decimal, clamped to
-/// ±[`MAX_PX`](alc_cli::svg::MAX_PX); `0` in place of NaN (never reached:
+/// ±[`MAX_PX`](alc_svg::MAX_PX); `0` in place of NaN (never reached:
 /// callers skip non-finite points).
 #[derive(Clone, Copy)]
 struct P(f64);

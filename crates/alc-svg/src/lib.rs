@@ -1,5 +1,6 @@
-//! SVG helpers shared by the decision renderer ([`crate::render`]) and the
-//! simulator's figures (the `alc-sim` crate's `plots` module):
+//! SVG helpers shared by the decision renderer (the `alc-cli` crate's
+//! `render` module) and the simulator's figures (the `alc-sim` crate's
+//! `plots` module):
 //!
 //! * [`Frame`], the map-frame-to-pixel transform of a map area, north up,
 //!   with pixel positions clamped to ±[`MAX_PX`] ([`clamp_px`]);
