@@ -4,13 +4,22 @@
 //! [`alc_wire`], re-exported here as [`proto`]; `alc-formats` builds them
 //! from g2o/TORO and ROS map files.
 //!
-//! ```no_run
-//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! ```
+//! # #[tokio::main(flavor = "current_thread")]
+//! # async fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! # let server = alc_test_support::TestServer::start().await;
+//! # let url = format!("http://{}", server.addr);
 //! use alc_client::{Client, ClientConfig, proto};
-//! let request = proto::ComputeTargetRequest::default(); // graph, map, ...
-//! let mut client = Client::connect(ClientConfig::new("http://localhost:50051")).await?;
-//! let response = client.compute_target(request).await?;
-//! println!("{:?}", response.outcome);
+//! use proto::compute_target_response::Outcome;
+//! // A robot's graph, map and lighthouses: here the paper's Fig. 1 loop.
+//! let request: proto::ComputeTargetRequest = alc_scenarios::fig1_loop();
+//! let mut client = Client::connect(ClientConfig::new(url)).await?; // e.g. "http://localhost:50051"
+//! let response = client.compute_target(request.clone()).await?;
+//! let Some(Outcome::Target(target)) = &response.outcome else { panic!("no target: {:?}", response.outcome) };
+//! assert!(!target.member_keyframe_ids.is_empty());
+//! // Whether to go there now, 5 minutes after the last loop closure.
+//! let trigger = client.should_trigger(request.should_trigger_request(300.0)).await?;
+//! assert!(trigger.plan.is_some());
 //! # Ok(()) }
 //! ```
 //!
@@ -23,16 +32,19 @@
 //! the map's changed cells and growth ([`map_update`]), the graph's new and
 //! moved keyframes, new edges and new lighthouses ([`graph_update`]).
 //!
-//! ```no_run
-//! # async fn demo(mut slam: impl FnMut() -> alc_client::proto::ComputeTargetRequest) -> Result<(), Box<dyn std::error::Error>> {
+//! ```
+//! # #[tokio::main(flavor = "current_thread")]
+//! # async fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! # let server = alc_test_support::TestServer::start().await;
+//! # let url = format!("http://{}", server.addr);
 //! use alc_client::{Client, ClientConfig, Session};
-//! let mut session = Session::new(Client::connect(ClientConfig::new("http://localhost:50051")).await?);
-//! loop {
-//!     let request = slam(); // the full map, graph and lighthouses, every time
-//!     let response = session.compute_target(request).await?;
-//!     println!("{:?} ({:?})", response.outcome, session.stats());
-//! }
-//! # }
+//! let mut session = Session::new(Client::connect(ClientConfig::new(url)).await?);
+//! let mut slam = || alc_scenarios::fig1_loop(); // the robot's full state at each call
+//! let first = session.compute_target(slam()).await?;
+//! let second = session.compute_target(slam()).await?; // sent by reference
+//! assert_eq!(first.outcome, second.outcome);
+//! assert_eq!((session.stats().calls, session.stats().map_references, session.stats().misses), (2, 1, 0));
+//! # Ok(()) }
 //! ```
 //!
 //! * The answers are those of the full requests: an update rebuilds the

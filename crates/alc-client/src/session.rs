@@ -89,8 +89,9 @@ impl std::fmt::Debug for Session {
     }
 }
 
-/// The parts of a planning request that may go by reference.
-struct Parts<'a> {
+/// The fields of a planning request that may go by reference (a borrowed
+/// view of the wire request; the server has its own `Parts`).
+struct StateFields<'a> {
     map: &'a mut Option<proto::OccupancyGrid>,
     map_update: &'a mut Option<proto::MapUpdate>,
     graph: &'a mut Option<proto::PoseGraph>,
@@ -102,7 +103,7 @@ struct Parts<'a> {
 /// send it, and where its response says which state it planned on.
 trait Rpc: Message + Sized {
     type Response: Message;
-    fn parts(&mut self) -> Parts<'_>;
+    fn parts(&mut self) -> StateFields<'_>;
     fn send<'a>(client: &'a mut Client, request: &'a Self) -> impl Future<Output = Result<Self::Response, Status>> + 'a;
     /// `map_digest` and `graph_digest` of the response.
     fn digests(response: &Self::Response) -> (&str, &str);
@@ -110,7 +111,7 @@ trait Rpc: Message + Sized {
 
 macro_rules! parts {
     ($r:expr) => {
-        Parts {
+        StateFields {
             map: &mut $r.map,
             map_update: &mut $r.map_update,
             graph: &mut $r.graph,
@@ -122,7 +123,7 @@ macro_rules! parts {
 
 impl Rpc for proto::ComputeTargetRequest {
     type Response = proto::ComputeTargetResponse;
-    fn parts(&mut self) -> Parts<'_> {
+    fn parts(&mut self) -> StateFields<'_> {
         parts!(self)
     }
     fn send<'a>(client: &'a mut Client, request: &'a Self) -> impl Future<Output = Result<Self::Response, Status>> + 'a {
@@ -135,7 +136,7 @@ impl Rpc for proto::ComputeTargetRequest {
 
 impl Rpc for proto::ShouldTriggerRequest {
     type Response = proto::ShouldTriggerResponse;
-    fn parts(&mut self) -> Parts<'_> {
+    fn parts(&mut self) -> StateFields<'_> {
         parts!(self)
     }
     fn send<'a>(client: &'a mut Client, request: &'a Self) -> impl Future<Output = Result<Self::Response, Status>> + 'a {

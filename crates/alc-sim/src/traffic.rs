@@ -40,9 +40,9 @@ pub struct CallTraffic {
     pub seconds: f64,
 }
 
-/// The parts of a request as the session sends it.
+/// The sizes of a request's parts as the session sends them.
 #[derive(Default)]
-struct Parts {
+struct SentSizes {
     map_bytes: u64,
     graph_bytes: u64,
     patched_cells: u64,
@@ -92,11 +92,11 @@ impl SessionPlanner {
 
     /// The encoded sizes of the map part and of the graph part of what the
     /// session sends for `request`, given what went by reference.
-    fn part_bytes(&self, request: &proto::ShouldTriggerRequest, map_reference: bool, graph_reference: bool) -> Parts {
+    fn part_bytes(&self, request: &proto::ShouldTriggerRequest, map_reference: bool, graph_reference: bool) -> SentSizes {
         let full_map = request.map.as_ref().map_or(0, |m| m.encoded_len());
         let full_graph = request.graph.as_ref().map_or(0, |g| g.encoded_len()) + request.lighthouses.iter().map(|l| l.encoded_len()).sum::<usize>();
         let sent = self.sent.as_ref();
-        let mut parts = Parts { map_bytes: full_map as u64, graph_bytes: full_graph as u64, ..Parts::default() };
+        let mut parts = SentSizes { map_bytes: full_map as u64, graph_bytes: full_graph as u64, ..SentSizes::default() };
         if let (true, Some((base, digest)), Some(new)) = (map_reference, sent.and_then(|s| s.map.as_ref().map(|m| (m, &s.map_digest))), request.map.as_ref())
             && let Some(u) = alc_client::map_update(base, digest, new)
         {
@@ -123,7 +123,7 @@ impl explore::Planner for SessionPlanner {
         let seconds = started.elapsed().as_secs_f64();
         let after = self.session.stats();
         let (map_reference, graph_reference) = (after.map_references > before.map_references, after.graph_references > before.graph_references);
-        let Parts { map_bytes, graph_bytes, patched_cells, moved_keyframes } = self.part_bytes(&kept, map_reference, graph_reference);
+        let SentSizes { map_bytes, graph_bytes, patched_cells, moved_keyframes } = self.part_bytes(&kept, map_reference, graph_reference);
         self.last = Some(CallTraffic {
             request_bytes: after.request_bytes - before.request_bytes,
             response_bytes: after.response_bytes - before.response_bytes,

@@ -5,7 +5,7 @@
 use super::CovarianceError;
 use super::cholesky::{CholeskyAnalysis, FactorError, SparseCholesky};
 use super::lie::{between_jacobians, prior_jacobian, tangent_dim, tangent_information};
-use super::metis::NESTED_DISSECTION_FROM_BLOCKS;
+use super::metis::{self, NESTED_DISSECTION_FROM_BLOCKS};
 use super::scale::{scale_exponent, whitener};
 use crate::cancel::Cancel;
 use crate::graph::{EdgeKind, PoseGraph};
@@ -55,6 +55,31 @@ impl std::fmt::Debug for Linearization {
             .field("factors", &self.factors.len())
             .field("scale_exponent", &self.scale_exponent)
             .finish_non_exhaustive()
+    }
+}
+
+impl Linearization {
+    /// A nested-dissection ordering of `Λ` by METIS on the graph of its
+    /// variable blocks, expanded to their `dim` columns: `(forward,
+    /// inverse)` with `forward[new] = old`. `None` when METIS fails or the
+    /// graph is too large for its 32-bit indices.
+    pub fn nested_dissection(&self) -> Option<(Vec<usize>, Vec<usize>)> {
+        let n = self.blocks;
+        if n == 0 || n >= i32::MAX as usize / 2 {
+            return None;
+        }
+        let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
+        for f in &self.factors {
+            for (x, (a, _)) in f.blocks.iter().enumerate() {
+                for (b, _) in &f.blocks[x + 1..] {
+                    if a != b {
+                        neighbours[*a].push(*b as i32);
+                        neighbours[*b].push(*a as i32);
+                    }
+                }
+            }
+        }
+        metis::nested_dissection(n, self.dim, neighbours)
     }
 }
 
