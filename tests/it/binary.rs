@@ -15,10 +15,10 @@ fn start(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
 }
 
 /// Lines the binary wrote on stderr so far.
-type Logs = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
+pub(crate) type Logs = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
 
 /// [`start`], and every line of its stderr, collected as it comes.
-fn start_logged(args: &[&str], env: &[(&str, &str)]) -> (Child, String, Logs) {
+pub(crate) fn start_logged(args: &[&str], env: &[(&str, &str)]) -> (Child, String, Logs) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_alc-server"))
         .args(args)
         .envs(env.iter().copied())
@@ -56,7 +56,7 @@ async fn health(addr: &str) -> i32 {
     client.check(HealthCheckRequest { service: "alc.v1.ActiveLoopClosure".into() }).await.unwrap().into_inner().status
 }
 
-async fn terminate(child: &mut Child) {
+pub(crate) async fn terminate(child: &mut Child) {
     let status = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().expect("kill");
     assert!(status.success());
     for _ in 0..300 {

@@ -1,9 +1,9 @@
 //! The server's integration tests, in one binary: each module starts the
 //! real server (in this process on `127.0.0.1:0`, or the `alc-server`
 //! binary) and calls it as clients do. Every in-process server counts in
-//! its own metrics registry, so the modules run in parallel in one process.
-//! The request-id test is a binary of its own (`tests/request_id.rs`): it
-//! installs the process's log subscriber.
+//! its own metrics registry, so the modules run in parallel in one process;
+//! what is logged is read from the binary's own log, so no test installs a
+//! process-wide log subscriber.
 
 mod adversarial;
 mod binary;
@@ -23,5 +23,6 @@ mod overload;
 mod python_client;
 mod references;
 mod replicas;
+mod request_id;
 mod security;
 mod wire_limits;

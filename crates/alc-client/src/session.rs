@@ -49,16 +49,21 @@ struct HeldGraph {
 /// new lighthouses ([`graph_update`]). A robot keeps one session and
 /// gives it every full request:
 ///
-/// ```no_run
-/// # async fn demo(requests: Vec<alc_client::proto::ComputeTargetRequest>) -> Result<(), Box<dyn std::error::Error>> {
+/// ```
+/// # #[tokio::main(flavor = "current_thread")]
+/// # async fn main() -> Result<(), Box<dyn std::error::Error>> {
+/// # let server = alc_test_support::TestServer::start().await;
+/// # let url = format!("http://{}", server.addr);
+/// # let requests = vec![alc_scenarios::fig1_loop(); 3];
 /// use alc_client::{Client, ClientConfig, Session};
-/// let mut session = Session::new(Client::connect(ClientConfig::new("http://localhost:50051")).await?);
+/// let mut session = Session::new(Client::connect(ClientConfig::new(url)).await?);
 /// for request in requests {
 ///     // The full map, graph and lighthouses, as for Client::compute_target.
 ///     let response = session.compute_target(request).await?;
-///     println!("{:?}", response.outcome);
+///     assert!(response.outcome.is_some());
 /// }
-/// println!("{:?}", session.stats());
+/// // The first call went in full, the next two by reference.
+/// assert_eq!(session.stats().graph_references, 2);
 /// # Ok(()) }
 /// ```
 ///
