@@ -301,8 +301,10 @@ pub fn endpoint_uri(address: &str) -> Result<String, ClientError> {
 /// there, or it is shutting down), `RESOURCE_EXHAUSTED` from load shedding
 /// (the server is full; a later try or another replica may have room), or a
 /// connection that broke under the call (tonic reports `UNKNOWN` with the
-/// transport or I/O error as its source). Never `INVALID_ARGUMENT` and the
-/// like: the same request fails the same way.
+/// transport, HTTP/2 I/O or GOAWAY error as its source: a replica killed
+/// while it sent its answer). Planning calls change nothing on the server
+/// but its cache, so trying one again is safe. Never `INVALID_ARGUMENT`
+/// and the like: the same request fails the same way.
 ///
 /// Shedding is told from a request over a size limit (also
 /// `RESOURCE_EXHAUSTED`, but not worth repeating) by the status details:
@@ -318,6 +320,13 @@ pub fn retryable(s: &tonic::Status) -> bool {
     let mut source = std::error::Error::source(s);
     while let Some(e) = source {
         if e.is::<tonic::transport::Error>() || e.is::<std::io::Error>() {
+            return true;
+        }
+        // h2 keeps the I/O error of a broken connection inside its own
+        // error, without exposing it as the source.
+        if let Some(h2) = e.downcast_ref::<h2::Error>()
+            && (h2.is_io() || h2.is_go_away())
+        {
             return true;
         }
         source = e.source();
@@ -539,6 +548,11 @@ mod tests {
         }
         let broken = Status::from_error(Box::new(std::io::Error::new(std::io::ErrorKind::ConnectionReset, "reset")));
         assert!(retryable(&broken), "a connection reset under the call");
+        // h2's I/O errors (a replica killed while it sent its answer) have
+        // no public constructor: tests/it/binary.rs's three replicas meet
+        // them. A stream reset for a protocol error is not one.
+        let refused = Status::from_error(Box::new(h2::Error::from(h2::Reason::PROTOCOL_ERROR)));
+        assert!(!retryable(&refused), "a stream the server reset for a protocol error");
     }
 
     #[test]
