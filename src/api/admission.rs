@@ -77,12 +77,15 @@ pub(crate) async fn run<T: Send + 'static>(
     work: impl FnOnce(&mut Job) -> Result<T, Status> + Send + 'static,
 ) -> Result<T, Status> {
     let large = job.trim.large;
-    let metrics = metrics.clone();
+    // Counted from the moment it holds its slot and is handed to the pool
+    // (a busy pool may start it later), so the gauge never reads a slot
+    // as free while a job holds it.
+    let running: GaugeGuard = metrics.job_started();
     let result = tokio::task::spawn_blocking(move || {
         let mut job = job;
-        // Made after the job, so dropped before it: the job stops counting
-        // as running before its slot can go to the next.
-        let _running: GaugeGuard = metrics.job_started();
+        // Moved in after the job, so dropped before it: the job stops
+        // counting as running before its slot can go to the next.
+        let _running = running;
         work(&mut job)
     })
     .await

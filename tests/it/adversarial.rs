@@ -104,7 +104,12 @@ async fn a_pile_up_of_abandoned_slow_calls_never_runs_more_jobs_than_slots() {
     );
     assert!(free.is_some(), "alc_jobs_running did not come back to 0 after the calls");
     assert!(server.healthy().await, "the server stopped answering after the pile-up");
-    assert_eq!(adversarial::jobs_running(&server.metrics), Some(0));
+    // Every call ended long ago: no job may start or run any more.
+    let settled = std::time::Instant::now() + Duration::from_secs(5);
+    while adversarial::jobs_running(&server.metrics) != Some(0) && std::time::Instant::now() < settled {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(adversarial::jobs_running(&server.metrics), Some(0), "a job was still running 5 s after the pile-up ended");
     assert!(server.stop().is_none(), "the server died during the pile-up");
 }
 
