@@ -1,5 +1,5 @@
 //! From a request to a planning problem: the request's parts, the cached
-//! states its updates name, and [`resolve`], which validates everything
+//! states its updates name, and `resolve`, which validates everything
 //! and builds the problem the core plans on. The server and in-process
 //! callers (benches, the CLI's tests, the scenarios) take this one path.
 
@@ -91,7 +91,7 @@ impl From<proto::ComputeTargetRequest> for Parts {
 
 impl Parts {
     /// The parts of a ShouldTrigger request, and the RPC with its seconds
-    /// since the last loop closure (validated by [`resolve`]).
+    /// since the last loop closure (validated when the request is resolved).
     pub fn from_should_trigger(r: proto::ShouldTriggerRequest) -> (Self, Rpc) {
         let seconds = r.seconds_since_last_loop_closure;
         let parts = Self {
@@ -111,7 +111,7 @@ impl Parts {
 
     /// The planning problem of a request that carries its state in full,
     /// for in-process callers: resolved as the server resolves it
-    /// ([`resolve`]), with a cache that holds nothing. Stops soon after
+    /// (`resolve`), with a cache that holds nothing. Stops soon after
     /// `cancel` is set, with an error the caller must not report as the
     /// client's. A request naming a cached state (`graph_update`,
     /// `map_update`) is refused: only a server holds states.

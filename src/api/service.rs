@@ -1,5 +1,5 @@
 //! The tonic service: each handler only turns its request into a planning
-//! call ([`AlcService::plan`]) and the answer back into its response. A
+//! call (`AlcService::plan`) and the answer back into its response. A
 //! call passes the limits, looks up the cached states it names, is
 //! admitted ([`crate::api::admission`]), and then validates, resolves and
 //! plans on the blocking pool, off the async runtime's threads, until it

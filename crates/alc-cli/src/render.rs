@@ -19,7 +19,7 @@
 //!   same end pixels (3 px cells) are drawn once. Loop closures may cover
 //!   at most [`LOOP_INK_FRACTION`] of the map area: past that they are
 //!   drawn thin and translucent, and past that again an even sample of
-//!   them ([`thin_loop_closures`]); the legend then says how many of how
+//!   them (`thin_loop_closures`); the legend then says how many of how
 //!   many;
 //! * the lighthouses as yellow stars, at the mean position of their
 //!   keyframes, labelled `L<id>`;
@@ -240,7 +240,7 @@ pub const SHORT_LOOP_CLOSURE_PX: f64 = 12.0;
 /// Radius of that ring, pixels.
 const LOOP_RING_RADIUS: f64 = 4.5;
 /// The loop closures drawn cover at most this part of the map area (the
-/// sum of their lengths times their width; see [`thin_loop_closures`]).
+/// sum of their lengths times their width; see `thin_loop_closures`).
 pub const LOOP_INK_FRACTION: f64 = 0.2;
 /// Width of a loop closure, pixels (the stylesheet's `.loop-closure`).
 const LOOP_WIDTH: f64 = 2.2;

@@ -233,12 +233,12 @@ fn all_wall(s: f64, free_patch: bool) -> proto::ComputeTargetRequest {
     request(chain(kfs), map, lh, Some(traversability), Some(parameters))
 }
 
-/// [`all_wall`] with no free cell at all.
+/// `all_wall` with no free cell at all.
 pub fn all_wall_snapping(s: f64) -> proto::ComputeTargetRequest {
     all_wall(s, false)
 }
 
-/// [`all_wall`] with a 3 × 3 free patch at the robot: every candidate
+/// `all_wall` with a 3 × 3 free patch at the robot: every candidate
 /// snaps across the whole map to it.
 pub fn all_wall_snapping_to_robot(s: f64) -> proto::ComputeTargetRequest {
     all_wall(s, true)

@@ -57,7 +57,7 @@ pub(crate) fn nested_dissection(n: usize, dim: usize, mut neighbours: Vec<Vec<i3
 }
 
 /// Variable blocks from which `Λ` is ordered by nested dissection
-/// ([`nested_dissection`]) instead of AMD. On large
+/// ([`Linearization::nested_dissection`](super::Linearization::nested_dissection)) instead of AMD. On large
 /// exploration graphs nested dissection leaves much less fill, so the
 /// factor is smaller and faster to compute; on smaller ones METIS's own
 /// running time outweighs what it saves, and AMD is faster. The threshold, a
