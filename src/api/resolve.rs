@@ -73,19 +73,27 @@ pub struct Parts {
     pub excluded: Vec<proto::ExcludedArea>,
 }
 
+/// The [`Parts`] of a planning request: both RPCs' requests carry the same
+/// state fields.
+macro_rules! parts_of {
+    ($r:expr) => {
+        Parts {
+            graph: $r.graph,
+            graph_update: $r.graph_update,
+            map: $r.map,
+            map_update: $r.map_update,
+            traversability: $r.traversability,
+            lighthouses: $r.lighthouses,
+            parameters: $r.parameters,
+            graph_only: $r.graph_only,
+            excluded: $r.excluded,
+        }
+    };
+}
+
 impl From<proto::ComputeTargetRequest> for Parts {
     fn from(r: proto::ComputeTargetRequest) -> Self {
-        Self {
-            graph: r.graph,
-            graph_update: r.graph_update,
-            map: r.map,
-            map_update: r.map_update,
-            traversability: r.traversability,
-            lighthouses: r.lighthouses,
-            parameters: r.parameters,
-            graph_only: r.graph_only,
-            excluded: r.excluded,
-        }
+        parts_of!(r)
     }
 }
 
@@ -94,17 +102,7 @@ impl Parts {
     /// since the last loop closure (validated when the request is resolved).
     pub fn from_should_trigger(r: proto::ShouldTriggerRequest) -> (Self, Rpc) {
         let seconds = r.seconds_since_last_loop_closure;
-        let parts = Self {
-            graph: r.graph,
-            graph_update: r.graph_update,
-            map: r.map,
-            map_update: r.map_update,
-            traversability: r.traversability,
-            lighthouses: r.lighthouses,
-            parameters: r.parameters,
-            graph_only: r.graph_only,
-            excluded: r.excluded,
-        };
+        let parts = parts_of!(r);
         (parts, Rpc::ShouldTrigger { seconds_since_last_loop_closure: seconds })
     }
 
