@@ -5,6 +5,7 @@
 
 use super::explore::{Planner, RunResult, SimConfig, SimError, Simulation, Strategy};
 use super::plots::{self, Marker, Series, Shape, Track, WallOverlay};
+use super::robot::RobotKind;
 use super::world::World;
 use alc_core::Point2;
 use alc_core::grid::OccupancyGrid;
@@ -16,6 +17,11 @@ use std::path::{Path, PathBuf};
 pub struct Row {
     /// The map's name (its file stem).
     pub map: String,
+    /// The robot and SLAM the world copied.
+    pub robot: RobotKind,
+    /// The odometry's heading drift, rad/√m (its translation drift is in
+    /// the Intel lab's ratio, [`crate::robot::Drift`]).
+    pub drift: f64,
     /// What the run measured.
     pub result: RunResult,
 }
@@ -55,7 +61,7 @@ pub fn run_all(
                     let Some(&(seed, strategy)) = work.get(k) else { break };
                     let outcome = Simulation::new(truth, config.clone(), strategy, seed)
                         .and_then(|sim| sim.run(p.as_mut()))
-                        .map(|result| Row { map: map.to_string(), result });
+                        .map(|result| Row::of(map, config, result));
                     if let Ok(row) = &outcome {
                         progress(row);
                     }
@@ -77,6 +83,11 @@ pub enum LineStyle {
 }
 
 impl Row {
+    /// The row of `result`, a run on `map` with `config`.
+    pub fn of(map: &str, config: &SimConfig, result: RunResult) -> Self {
+        Row { map: map.to_string(), robot: config.robot, drift: config.odometry_sigma[2], result }
+    }
+
     /// This run on one line (without the newline): the same measures in
     /// either style, the CSV with more digits.
     pub fn line(&self, style: LineStyle) -> String {
@@ -271,11 +282,11 @@ pub fn floors(rows: &[Row]) -> String {
             drifting.push(format!("{map} ({} vs {})", fmt3(alc), fmt3(none)));
             better += usize::from(alc < none);
         }
-        let (v2, v1) = (med(&map, Strategy::AlcV2Distance, &|r| r.speed()), med(&map, Strategy::AlcV1, &|r| r.speed()));
+        let (v2, v1) = (med(&map, Strategy::AlcV2Distance, &|r| r.speed()), med(&map, Strategy::ALCV1, &|r| r.speed()));
         if v2.is_finite() && v1.is_finite() {
             compared += 1;
             faster += usize::from(v2 >= v1);
-            let (c2, c1) = (med(&map, Strategy::AlcV2Distance, &|r| r.coverage_speed()), med(&map, Strategy::AlcV1, &|r| r.coverage_speed()));
+            let (c2, c1) = (med(&map, Strategy::AlcV2Distance, &|r| r.coverage_speed()), med(&map, Strategy::ALCV1, &|r| r.coverage_speed()));
             faster_coverage += usize::from(c2 >= c1);
         }
     }
@@ -440,6 +451,7 @@ mod tests {
         assert_eq!((same.width, same.height, same.origin_x, same.origin_y), (10, 8, 10.0, 20.0));
     }
     use crate::explore::Strategy;
+    use crate::robot::RobotKind;
 
     #[test]
     fn median_of_odd_and_even_samples() {
@@ -454,6 +466,8 @@ mod tests {
         let grid = OccupancyGrid { resolution: 0.05, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 0, height: 0, cells: Vec::new() };
         Row {
             map: "depot".to_string(),
+            robot: RobotKind::Visual,
+            drift: 0.006,
             result: RunResult {
                 strategy: Strategy::AlcV2Distance,
                 seed: 7,
@@ -468,6 +482,8 @@ mod tests {
                 sealed_passages: 2,
                 sealed_points: Vec::new(),
                 triggers: 3,
+                time_at_cap: 12.5,
+                refused_at_cap: 2,
                 going_back_seconds: 12.5,
                 loop_closures: 11,
                 distance: 456.789,
@@ -561,12 +577,12 @@ mod tests {
         let rows = [
             // a: no ALC drifts (0.5 m), ALCv2-neighbor is better; v2-distance faster than v1.
             run("a", Strategy::NoAlc, 1, 0.95, 0.5, 30.0),
-            run("a", Strategy::AlcV1, 1, 0.95, 0.2, 20.0),
+            run("a", Strategy::ALCV1, 1, 0.95, 0.2, 20.0),
             run("a", Strategy::AlcV2Distance, 1, 0.95, 0.6, 25.0),
             run("a", Strategy::AlcV2NeighborDOpt, 1, 0.85, 0.1, 10.0),
             // b: no ALC does not drift; v2-distance slower than v1.
             run("b", Strategy::NoAlc, 1, 0.99, 0.1, 30.0),
-            run("b", Strategy::AlcV1, 1, 0.99, 0.1, 20.0),
+            run("b", Strategy::ALCV1, 1, 0.99, 0.1, 20.0),
             run("b", Strategy::AlcV2Distance, 1, 0.99, 0.1, 19.0),
             run("b", Strategy::AlcV2NeighborDOpt, 1, 0.99, 0.1, 10.0),
         ];

@@ -16,6 +16,8 @@ use super::align::{align_rigid, ate_rmse};
 use super::mapping::{GridMapper, map_agreement, sealed_points};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
 use super::sensor::{DepthSensor, Scan};
+use super::closure::{Detector, View};
+use super::robot::{ClosureModel, Drift, RobotKind};
 use super::world::World;
 use alc_core::grid::{OccupancyGrid, Traversability, TraversableGrid};
 use alc_core::Point2;
@@ -31,39 +33,90 @@ use std::f64::consts::{PI, TAU};
 pub enum Strategy {
     /// Frontier exploration only.
     NoAlc,
-    /// ALCv1 (the paper's \[5\]): every `alcv1_period`, drive to the nearest
-    /// lighthouse and turn 360° there.
-    AlcV1,
-    /// ALCv2 (this paper) with the distance metric: every
-    /// `trigger_interval`, ask the service `ShouldTrigger`; when told to,
-    /// drive its A* path to the target and turn 360°.
+    /// ALCv1 (the paper's \[5\]): every `period_s` seconds, drive to the
+    /// nearest lighthouse and turn 360° there. \[5\]'s period is not in
+    /// the paper, so it is swept ([`Strategy::ALCV1_PERIODS`]).
+    AlcV1 {
+        /// Seconds between visits.
+        period_s: u16,
+    },
+    /// ALCv2 (this paper, Sec. VI-A) with the distance metric: every
+    /// `trigger_interval`, ask the service `ShouldTrigger` with the
+    /// service's own threshold schedule, falling with the time since the
+    /// last active loop closure; when told to, drive its A* path to the
+    /// target and turn 360°.
     AlcV2Distance,
-    /// ALCv2 with Neighbor D-optimality.
+    /// ALCv2 with Neighbor D-optimality, as [`Strategy::AlcV2Distance`].
     AlcV2NeighborDOpt,
+    /// Our extension of ALCv2 with the distance metric: a constant
+    /// threshold from the robot's own drift model, the trip check and the
+    /// overdue waiver ([`Threshold::Rule`]).
+    AlcV2RuleDistance,
+    /// Our extension with Neighbor D-optimality ([`Threshold::Rule`]).
+    AlcV2RuleNeighborDOpt,
 }
 
 impl Strategy {
-    /// Every strategy, in the order of the paper's Fig. 5.
-    pub const ALL: [Strategy; 4] = [Strategy::NoAlc, Strategy::AlcV1, Strategy::AlcV2Distance, Strategy::AlcV2NeighborDOpt];
+    /// ALCv1 at its default period, 60 s.
+    pub const ALCV1: Strategy = Strategy::AlcV1 { period_s: 60 };
 
-    /// Short name, as the CLI and the CSV spell it.
-    pub fn name(self) -> &'static str {
+    /// The ALCv1 periods the sweep runs, s.
+    pub const ALCV1_PERIODS: [u16; 3] = [30, 60, 120];
+
+    /// The strategies of the main experiment, in the order of the paper's
+    /// Fig. 5 and then our extension.
+    pub const MAIN: [Strategy; 5] =
+        [Strategy::NoAlc, Strategy::ALCV1, Strategy::AlcV2Distance, Strategy::AlcV2NeighborDOpt, Strategy::AlcV2RuleDistance];
+
+    /// Every strategy with a fixed name (ALCv1 at its default period).
+    pub const ALL: [Strategy; 6] = [
+        Strategy::NoAlc,
+        Strategy::ALCV1,
+        Strategy::AlcV2Distance,
+        Strategy::AlcV2NeighborDOpt,
+        Strategy::AlcV2RuleDistance,
+        Strategy::AlcV2RuleNeighborDOpt,
+    ];
+
+    /// Short name, as the CLI and the CSV spell it: `alcv1` is ALCv1 at
+    /// 60 s, `alcv1-30s` at 30 s.
+    pub fn name(self) -> String {
         match self {
-            Strategy::NoAlc => "no-alc",
-            Strategy::AlcV1 => "alcv1",
-            Strategy::AlcV2Distance => "alcv2-distance",
-            Strategy::AlcV2NeighborDOpt => "alcv2-neighbor",
+            Strategy::NoAlc => "no-alc".into(),
+            Strategy::AlcV1 { period_s: 60 } => "alcv1".into(),
+            Strategy::AlcV1 { period_s } => format!("alcv1-{period_s}s"),
+            Strategy::AlcV2Distance => "alcv2-distance".into(),
+            Strategy::AlcV2NeighborDOpt => "alcv2-neighbor".into(),
+            Strategy::AlcV2RuleDistance => "alcv2-rule-distance".into(),
+            Strategy::AlcV2RuleNeighborDOpt => "alcv2-rule-neighbor".into(),
         }
     }
 
-    /// The strategy named `name` ([`Strategy::name`]).
+    /// The strategy named `name` ([`Strategy::name`]; `alcv1-Ns` for any
+    /// period of 1..=3600 s).
     pub fn from_name(name: &str) -> Option<Self> {
+        if let Some(period) = name.strip_prefix("alcv1-").and_then(|p| p.strip_suffix('s')) {
+            return period.parse::<u16>().ok().filter(|p| (1..=3600).contains(p)).map(|period_s| Strategy::AlcV1 { period_s });
+        }
         Self::ALL.into_iter().find(|s| s.name() == name)
     }
 
     /// Whether the strategy asks the service.
     pub fn uses_service(self) -> bool {
-        matches!(self, Strategy::AlcV2Distance | Strategy::AlcV2NeighborDOpt)
+        !matches!(self, Strategy::NoAlc | Strategy::AlcV1 { .. })
+    }
+
+    /// The metric an ALCv2 strategy asks the service for.
+    pub fn metric(self) -> proto::UncertaintyMetric {
+        match self {
+            Strategy::AlcV2NeighborDOpt | Strategy::AlcV2RuleNeighborDOpt => proto::UncertaintyMetric::NeighborDOpt,
+            _ => proto::UncertaintyMetric::Distance,
+        }
+    }
+
+    /// Whether this is our rule-based extension ([`Threshold::Rule`]).
+    pub fn is_rule(self) -> bool {
+        matches!(self, Strategy::AlcV2RuleDistance | Strategy::AlcV2RuleNeighborDOpt)
     }
 }
 
@@ -83,6 +136,8 @@ pub struct SimConfig {
     pub turn_rate: f64,
     /// Simulation step, s.
     pub dt: f64,
+    /// Which robot and SLAM the world copies ([`crate::robot`]).
+    pub robot: RobotKind,
     /// The depth sensor.
     pub sensor: DepthSensor,
     /// A keyframe after this much travel...
@@ -92,27 +147,23 @@ pub struct SimConfig {
     /// Odometry noise: standard deviation of x, y (m) and heading (rad)
     /// after one metre of travel; variances grow linearly with distance
     /// (a random walk). Turning in place adds heading noise as if each
-    /// radian were `turn_noise_metres` of travel.
+    /// radian were `turn_noise_metres` of travel. The robot's SLAM weighs
+    /// its odometry edges with the same model (a calibrated odometry).
     pub odometry_sigma: [f64; 3],
-    /// See `odometry_sigma`.
+    /// See `odometry_sigma`: 0.1 m per radian, ours (a differential drive
+    /// turning in place slips less per radian than per metre driven).
     pub turn_noise_metres: f64,
-    /// Standard deviation of a loop closure's relative pose: x, y, heading.
-    pub closure_sigma: [f64; 3],
-    /// A keyframe can close a loop with an earlier one at most this far
-    /// (true distance) that it sees...
-    pub closure_range: f64,
-    /// ...facing within this angle of it...
-    pub closure_max_heading: f64,
-    /// ...at least this many keyframes older.
-    pub closure_min_age: usize,
-    /// Loop closure model (Sec. V-B, as in the service): `P = tanh(c_v s_v)
-    /// · exp(−e²/c_l²)` with `e` the position error of the estimated
-    /// relative pose.
-    pub closure_view_gain: f64,
-    /// `c_l` of `closure_view_gain`'s model, m.
-    pub closure_length_scale: f64,
-    /// At most one loop closure per this many keyframes.
-    pub closure_every: usize,
+    /// When the SLAM accepts a loop closure, and how precise it is: the
+    /// world's law, from a real system ([`crate::robot::ClosureModel`]).
+    pub closure: ClosureModel,
+    /// A target the robot visited without closing a loop is not proposed
+    /// again (ALCv2 sends it as an `excluded` area) within this radius
+    /// until some loop closes, m.
+    pub failed_target_radius: f64,
+    /// Our trigger rule's loop-closure assumption (not the world's law,
+    /// which the robot does not know): a closure over a position error `e`
+    /// succeeds with probability `exp(−e²/c²)`, `c` this many metres.
+    pub rule_length_scale: f64,
     /// A 360° rotation makes a lighthouse where the view score is at least
     /// this...
     pub lighthouse_min_score: f64,
@@ -156,14 +207,14 @@ pub struct SimConfig {
     /// loop over that much odometry is as likely to fail as to close); see
     /// [`SimConfig::trip_cost_factor`].
     pub overdue_acceptance: f64,
-    /// ALCv2's trigger threshold θ(t) (Sec. VI-A) with the distance metric,
-    /// in metres of ΔU.
+    /// The paper's ALCv2's trigger threshold θ(t) (Sec. VI-A) with the
+    /// distance metric, in metres of ΔU: by default the service's own
+    /// schedule ([`Threshold::Service`]). The rule strategies always use
+    /// [`Threshold::Rule`].
     pub threshold_distance: Threshold,
     /// The same with Neighbor D-optimality, in the service's default scale
     /// (nats per degree of freedom).
     pub threshold_neighbor: Threshold,
-    /// ALCv1 goes to a lighthouse this often.
-    pub alcv1_period: f64,
     /// The explorer replans after driving this far toward a frontier.
     pub replan_distance: f64,
     /// Frontiers shorter than this are not explored, m (as explore_lite's
@@ -173,6 +224,22 @@ pub struct SimConfig {
 }
 
 impl SimConfig {
+    /// The configuration of `robot` ([`RobotKind`]: its sensor, keyframe
+    /// spacing and loop-closure gating) at drift level `drift`; everything
+    /// else as [`SimConfig::default`].
+    pub fn for_robot(robot: RobotKind, drift: Drift) -> Self {
+        let (keyframe_spacing, keyframe_turn) = robot.keyframe_spacing();
+        Self {
+            robot,
+            sensor: robot.sensor(),
+            keyframe_spacing,
+            keyframe_turn,
+            odometry_sigma: drift.sigma(),
+            closure: robot.closure(),
+            ..Self::default()
+        }
+    }
+
     /// The radius the robot plans with: `robot_radius + clearance`, m.
     pub fn planning_radius(&self) -> f64 {
         self.robot_radius + self.clearance
@@ -213,21 +280,11 @@ impl SimConfig {
         self.horizon_at(self.overdue_acceptance)
     }
 
-    /// The service's `loop_closure_length_scale` `c_l` (Sec. V-B: `P_LC`
-    /// falls as `exp(−l_-²/c_l²)` with the odometry `l_-` between the robot
-    /// and a keyframe) that matches the robot's own drift and loop-closure
-    /// model: the odometry after which its loop closures are accepted with
-    /// mean probability `1/e`, where `exp(−l_-²/c_l²)` is `1/e` too. With
-    /// the defaults: 18.05 m (the service's default is 30 m).
-    pub fn service_length_scale(&self) -> f64 {
-        self.horizon_at((-1.0f64).exp())
-    }
-
     /// The odometry length, m, after which a loop closure with where the
     /// robot was is accepted with mean probability `level` or less (see
     /// [`SimConfig::drift_horizon`]).
     pub fn horizon_at(&self, level: f64) -> f64 {
-        let c2 = self.closure_length_scale * self.closure_length_scale;
+        let c2 = self.rule_length_scale * self.rule_length_scale;
         let mean_acceptance = |d: f64| {
             let cov = self.drift_covariance(d);
             1.0 / ((1.0 + 2.0 * cov[(0, 0)] / c2) * (1.0 + 2.0 * cov[(1, 1)] / c2)).sqrt()
@@ -256,10 +313,10 @@ impl SimConfig {
 
     /// The robot's own loop-closure noise and its growth with travel, as the
     /// service's `closure_noise` (Neighbor D-optimality's `Σ_l`): the
-    /// translation and rotation variances of `closure_sigma`, and the
+    /// translation and rotation variances of `closure`'s sigma, and the
     /// odometry's variance per metre (`odometry_sigma`).
     pub fn closure_noise(&self) -> proto::ClosureNoise {
-        let [cx, cy, ch] = self.closure_sigma;
+        let [cx, cy, ch] = self.closure.sigma();
         let [sx, sy, sh] = self.odometry_sigma;
         proto::ClosureNoise {
             translation_variance: Some(cx.max(cy).powi(2)),
@@ -324,18 +381,15 @@ impl Default for SimConfig {
             speed: 0.5,
             turn_rate: 0.8,
             dt: 0.1,
-            sensor: DepthSensor::default(),
-            keyframe_spacing: 0.3,
-            keyframe_turn: 0.5,
-            odometry_sigma: [0.02, 0.02, 0.04],
+            robot: RobotKind::Visual,
+            sensor: RobotKind::Visual.sensor(),
+            keyframe_spacing: RobotKind::Visual.keyframe_spacing().0,
+            keyframe_turn: RobotKind::Visual.keyframe_spacing().1,
+            odometry_sigma: Drift::INTEL_LAB.sigma(),
             turn_noise_metres: 0.1,
-            closure_sigma: [0.03, 0.03, 0.01],
-            closure_range: 2.0,
-            closure_max_heading: 0.6,
-            closure_min_age: 30,
-            closure_view_gain: 2.0,
-            closure_length_scale: 1.0,
-            closure_every: 5,
+            closure: RobotKind::Visual.closure(),
+            failed_target_radius: 2.0,
+            rule_length_scale: 1.0,
             lighthouse_min_score: 0.5,
             lighthouse_spacing: 8.0,
             map_resolution: 0.1,
@@ -346,9 +400,8 @@ impl Default for SimConfig {
             trigger_interval: 5.0,
             trip_cost_factor: 2.0,
             overdue_acceptance: 0.5,
-            threshold_distance: Threshold::Rule,
-            threshold_neighbor: Threshold::Rule,
-            alcv1_period: 60.0,
+            threshold_distance: Threshold::Service,
+            threshold_neighbor: Threshold::Service,
             replan_distance: 2.0,
             min_frontier_size: 0.5,
         }
@@ -383,6 +436,17 @@ pub struct Keyframe {
     pub scan: Scan,
     /// View score of the scan, [0, 1].
     pub view_score: f64,
+    /// Ids of the visual features in view (sorted, distinct).
+    pub features: Vec<u32>,
+    /// The scan's hit points, sensor frame.
+    pub hits: Vec<Point2>,
+}
+
+impl Keyframe {
+    /// What the loop-closure detector sees of this keyframe.
+    fn view(&self) -> View<'_> {
+        View { estimate: &self.estimate, truth: &self.truth, features: &self.features, hits: &self.hits }
+    }
 }
 
 /// What a run measured.
@@ -423,6 +487,13 @@ pub struct RunResult {
     pub going_back_seconds: f64,
     /// Loop closures the SLAM accepted.
     pub loop_closures: usize,
+    /// Simulated time the strategy spent held by the going-back cap
+    /// ([`SimConfig::going_back_share`]): exploring while its share of time
+    /// going back was over the cap, so that it could not go back, s.
+    pub time_at_cap: f64,
+    /// Checks the cap refused: times the strategy was due to decide (ALCv1's
+    /// period, ALCv2's trigger interval) while held by the cap.
+    pub refused_at_cap: usize,
     /// True distance driven, m.
     pub distance: f64,
     /// Wall time of each call to the service, s.
@@ -721,7 +792,8 @@ pub struct Simulation<'a> {
     time: f64,
     since_keyframe: (f64, f64),
     since_lighthouse: f64,
-    last_closure_keyframe: Option<usize>,
+    /// The SLAM's loop-closure detector.
+    detector: Detector,
     last_closure_time: f64,
     /// Odometry driven since the last loop closure the SLAM accepted, m.
     since_closure: f64,
@@ -743,6 +815,10 @@ pub struct Simulation<'a> {
     /// targets and turning there), s.
     going_back_time: f64,
     triggers: usize,
+    /// See [`RunResult::time_at_cap`].
+    time_at_cap: f64,
+    /// See [`RunResult::refused_at_cap`].
+    refused_at_cap: usize,
     /// Where each active loop closure started, relative to the keyframe
     /// before it (so it moves with the graph).
     trigger_points: Vec<(usize, Point2)>,
@@ -797,7 +873,6 @@ impl<'a> Simulation<'a> {
             ("map_resolution", config.map_resolution),
             ("time_budget", config.time_budget),
             ("trigger_interval", config.trigger_interval),
-            ("alcv1_period", config.alcv1_period),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::Config(format!("{name} must be > 0, got {v}")));
@@ -843,7 +918,7 @@ impl<'a> Simulation<'a> {
             time: 0.0,
             since_keyframe: (0.0, 0.0),
             since_lighthouse: 0.0,
-            last_closure_keyframe: None,
+            detector: Detector::new(config.closure),
             last_closure_time: 0.0,
             since_closure: 0.0,
             last_trigger_check: 0.0,
@@ -854,6 +929,8 @@ impl<'a> Simulation<'a> {
             distance: 0.0,
             going_back_time: 0.0,
             triggers: 0,
+            time_at_cap: 0.0,
+            refused_at_cap: 0,
             trigger_points: Vec::new(),
             service_latencies: Vec::new(),
             traffic: Vec::new(),
@@ -1054,7 +1131,9 @@ impl<'a> Simulation<'a> {
 
     fn add_keyframe(&mut self) {
         let scan = self.config.sensor.scan(self.truth, &self.true_pose);
-        let view_score = self.config.sensor.view_score_of_scan(&self.world.features, &self.true_pose, &scan);
+        let features = self.config.sensor.features_of_scan(&self.world.features, &self.true_pose, &scan);
+        let view_score = self.config.sensor.score_of_features(&features);
+        let hits = scan.hit_points();
         self.mark_seen(&scan);
         let k = self.keyframes.len();
         if let Some(prev) = self.keyframes.last() {
@@ -1064,7 +1143,7 @@ impl<'a> Simulation<'a> {
             self.closure_edges.push(false);
         }
         self.mapper.integrate(&self.est_pose, &scan);
-        self.keyframes.push(Keyframe { estimate: self.est_pose, truth: self.true_pose, scan, view_score });
+        self.keyframes.push(Keyframe { estimate: self.est_pose, truth: self.true_pose, scan, view_score, features, hits });
         self.since_keyframe = (0.0, 0.0);
         if let Mode::Rotate { lighthouse: Some(members), .. } = &mut self.mode {
             members.push(k);
@@ -1107,48 +1186,21 @@ impl<'a> Simulation<'a> {
         }
     }
 
-    /// Whether keyframe `k` closed a loop (and the constraint was added).
+    /// Whether keyframe `k` closed a loop (and the constraint was added):
+    /// the SLAM's detector ([`SimConfig::closure`], [`crate::closure`])
+    /// decides, and the closure measures the true relative pose with the
+    /// model's noise.
     fn try_loop_closure(&mut self, k: usize) -> bool {
-        if let Some(last) = self.last_closure_keyframe
-            && k < last + self.config.closure_every
-        {
-            return false;
-        }
-        let kf = &self.keyframes[k];
-        let here = point(&kf.truth);
-        let mut best: Option<(usize, f64)> = None;
-        for (j, old) in self.keyframes.iter().enumerate().take(k.saturating_sub(self.config.closure_min_age)) {
-            let d = (point(&old.truth) - here).norm();
-            if d > self.config.closure_range {
-                continue;
-            }
-            let heading = wrap(old.truth.rotation.angle() - kf.truth.rotation.angle()).abs();
-            if heading > self.config.closure_max_heading {
-                continue;
-            }
-            if !super::sensor::line_of_sight(self.truth, here, point(&old.truth), |v| v >= 65) {
-                continue;
-            }
-            if best.is_none_or(|(_, bd)| d < bd) {
-                best = Some((j, d));
-            }
-        }
-        let Some((j, _)) = best else { return false };
-        let old = &self.keyframes[j];
+        let keyframes = &self.keyframes;
+        let Some(j) = self.detector.observe(k, &|i| keyframes[i].view()) else { return false };
+        let (old, kf) = (&self.keyframes[j], &self.keyframes[k]);
         let true_rel = old.truth.inv_mul(&kf.truth);
-        let est_rel = old.estimate.inv_mul(&kf.estimate);
-        let error = (true_rel.translation.vector - est_rel.translation.vector).norm();
-        let p = (self.config.closure_view_gain * old.view_score.min(kf.view_score)).tanh()
-            * (-(error / self.config.closure_length_scale).powi(2)).exp();
-        if self.rng.random::<f64>() >= p {
-            return false;
-        }
-        let [sx, sy, sh] = self.config.closure_sigma;
+        let [sx, sy, sh] = self.config.closure.sigma();
         let noise = Isometry2::new(Vector2::new(gaussian(&mut self.rng) * sx, gaussian(&mut self.rng) * sy), gaussian(&mut self.rng) * sh);
         let information = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0 / (sx * sx), 1.0 / (sy * sy), 1.0 / (sh * sh)));
         self.constraints.push(Constraint { from: j, to: k, measurement: true_rel * noise, information });
         self.closure_edges.push(true);
-        self.last_closure_keyframe = Some(k);
+        self.detector.linked(j, k);
         self.last_closure_time = self.time;
         self.since_closure = 0.0;
         self.failed_targets.clear();
@@ -1168,6 +1220,8 @@ impl<'a> Simulation<'a> {
         for (kf, p) in self.keyframes.iter_mut().zip(poses) {
             kf.estimate = p;
         }
+        let keyframes = &self.keyframes;
+        self.detector.moved(keyframes.len(), &|i| keyframes[i].view());
         // The robot stands at the newest keyframe.
         self.est_pose = self.keyframes.last().expect("a keyframe was just added").estimate;
         self.mapper.rebuild(self.keyframes.iter().map(|k| (&k.estimate, &k.scan)));
@@ -1453,17 +1507,49 @@ impl<'a> Simulation<'a> {
         true
     }
 
+    /// The threshold rule of an ALCv2 strategy: [`Threshold::Rule`] for our
+    /// extension, the configured one (by default the service's schedule)
+    /// for the paper's.
+    fn threshold(&self) -> Threshold {
+        match self.strategy {
+            s if s.is_rule() => Threshold::Rule,
+            Strategy::AlcV2NeighborDOpt => self.config.threshold_neighbor,
+            _ => self.config.threshold_distance,
+        }
+    }
+
+    /// Whether the strategy is due to decide now: ALCv1's period since its
+    /// last visit, ALCv2's trigger interval since its last question.
+    fn due(&self) -> bool {
+        match self.strategy {
+            Strategy::NoAlc => false,
+            Strategy::AlcV1 { period_s } => self.time - self.last_alc >= f64::from(period_s) && !self.lighthouses.is_empty(),
+            _ => self.time - self.last_trigger_check >= self.config.trigger_interval,
+        }
+    }
+
     /// The strategy's check: whether to interrupt exploration and go back.
     fn maybe_go_back(&mut self, planner: &mut dyn Planner) -> Result<(), SimError> {
-        if self.strategy != Strategy::NoAlc && self.going_back_time > self.config.going_back_share * self.time {
+        if self.strategy == Strategy::NoAlc {
+            return Ok(());
+        }
+        if self.going_back_time > self.config.going_back_share * self.time {
+            // Held by the cap: counted, so that a run that lives at the cap
+            // shows it.
+            self.time_at_cap += self.config.dt;
+            if self.due() {
+                self.refused_at_cap += 1;
+                self.last_alc = self.time;
+                self.last_trigger_check = self.time;
+            }
+            return Ok(());
+        }
+        if !self.due() {
             return Ok(());
         }
         match self.strategy {
             Strategy::NoAlc => Ok(()),
-            Strategy::AlcV1 => {
-                if self.time - self.last_alc < self.config.alcv1_period || self.lighthouses.is_empty() {
-                    return Ok(());
-                }
+            Strategy::AlcV1 { .. } => {
                 self.last_alc = self.time;
                 // The nearest lighthouse by path on the robot's grid.
                 let targets: Vec<usize> = self
@@ -1483,14 +1569,11 @@ impl<'a> Simulation<'a> {
                 }
                 Ok(())
             }
-            Strategy::AlcV2Distance | Strategy::AlcV2NeighborDOpt => {
-                if self.time - self.last_trigger_check < self.config.trigger_interval {
-                    return Ok(());
-                }
+            _ => {
                 // The rule does not ask while the robot is within its drift
                 // horizon of the last loop closure: its pose is still tied
                 // to the map, and there is nothing a trip could save yet.
-                let threshold = if self.strategy == Strategy::AlcV2NeighborDOpt { self.config.threshold_neighbor } else { self.config.threshold_distance };
+                let threshold = self.threshold();
                 if threshold == Threshold::Rule && self.since_closure < self.config.drift_horizon() {
                     return Ok(());
                 }
@@ -1523,7 +1606,7 @@ impl<'a> Simulation<'a> {
                 // (ΔU and l_M are both metres of odometry). Neighbor
                 // D-optimality's ΔU already shrinks with the trip, through
                 // the closure noise's growth with travel.
-                if threshold == Threshold::Rule && self.strategy == Strategy::AlcV2Distance {
+                if self.strategy == Strategy::AlcV2RuleDistance {
                     let trip = self.config.trip_cost_factor * target.map_distance.unwrap_or(0.0);
                     // Past the horizon where a loop closure with the place
                     // it left is a coin flip, waiting only makes it worse:
@@ -1533,7 +1616,7 @@ impl<'a> Simulation<'a> {
                         return Ok(());
                     }
                 }
-                if self.failed_targets.iter().any(|f| (f - at).norm() <= self.config.closure_range) {
+                if self.failed_targets.iter().any(|f| (f - at).norm() <= self.config.failed_target_radius) {
                     return Ok(());
                 }
                 let path: Vec<Point2> = plan.path.iter().map(|q| Point2::new(q.x, q.y)).collect();
@@ -1594,10 +1677,7 @@ impl<'a> Simulation<'a> {
                 }
             })
             .collect();
-        let (metric, threshold) = match self.strategy {
-            Strategy::AlcV2NeighborDOpt => (proto::UncertaintyMetric::NeighborDOpt, self.config.threshold_neighbor),
-            _ => (proto::UncertaintyMetric::Distance, self.config.threshold_distance),
-        };
+        let (metric, threshold) = (self.strategy.metric(), self.threshold());
         let schedule = |initial: f64, floor: f64, time_constant: f64| proto::ThresholdSchedule {
             shape: proto::ThresholdShape::Exponential as i32,
             initial: Some(initial),
@@ -1627,19 +1707,20 @@ impl<'a> Simulation<'a> {
                 metric: metric as i32,
                 trigger_schedule,
                 closure_noise,
-                // Under the rule the robot also tells the service how its
-                // loop closures fall off with drift (`P_LC`'s `c_l`, and
-                // `c_v`, the same model).
-                loop_closure_length_scale: (threshold == Threshold::Rule).then(|| self.config.service_length_scale()),
-                view_score_gain: (threshold == Threshold::Rule).then_some(self.config.closure_view_gain),
+                // P_LC's `c_l` and `c_v` are the service's defaults: the
+                // robot does not know the world's loop-closure law.
                 ..Default::default()
             }),
             // The threshold falls with the time since the last active loop
-            // closure (Sec. VI-A): since the robot last went back, or since
-            // the SLAM last closed a loop on its own, whichever is later. A
-            // visit that closed nothing must not leave the threshold at its
-            // floor, or the robot would go back to the same place again.
-            seconds_since_last_loop_closure: self.time - self.last_closure_time.max(self.last_alc_done),
+            // closure (Sec. VI-A): since the robot last finished going back
+            // (or since the start). Under the rule (our extension) a loop
+            // closure the SLAM made on its own counts too, whichever is
+            // later.
+            seconds_since_last_loop_closure: if threshold == Threshold::Rule {
+                self.time - self.last_closure_time.max(self.last_alc_done)
+            } else {
+                self.time - self.last_alc_done
+            },
             // The targets visited since the last loop closure that closed
             // nothing, each with the range a loop closure needs: the
             // service proposes the best target elsewhere instead of the
@@ -1647,7 +1728,7 @@ impl<'a> Simulation<'a> {
             // limit).
             excluded: self.failed_targets[self.failed_targets.len().saturating_sub(proto::limits::MAX_EXCLUDED_AREAS)..]
                 .iter()
-                .map(|f| proto::ExcludedArea { center: Some(proto::Point2D { x: f.x, y: f.y }), radius: self.config.closure_range })
+                .map(|f| proto::ExcludedArea { center: Some(proto::Point2D { x: f.x, y: f.y }), radius: self.config.failed_target_radius })
                 .collect(),
             ..Default::default()
         }
@@ -1676,6 +1757,8 @@ impl<'a> Simulation<'a> {
             sealed_points,
             triggers: self.triggers,
             going_back_seconds: self.going_back_time,
+            time_at_cap: self.time_at_cap,
+            refused_at_cap: self.refused_at_cap,
             loop_closures: self.loop_closures(),
             distance: self.distance,
             service_latencies: self.service_latencies,
@@ -1751,14 +1834,24 @@ mod tests {
         assert!(reached.is_empty());
     }
 
+    /// The configuration the rule's numbers are worked by hand for: drift
+    /// 0.02 m and 0.04 rad per √m, closures of 0.03 m and 0.01 rad.
+    fn hand_config() -> SimConfig {
+        SimConfig {
+            odometry_sigma: [0.02, 0.02, 0.04],
+            closure: ClosureModel::Visual(crate::robot::VisualClosure { sigma: [0.03, 0.03, 0.01], ..crate::robot::VisualClosure::ORB_SLAM2 }),
+            ..SimConfig::default()
+        }
+    }
+
     #[test]
     fn the_drift_horizon_and_the_rule_thresholds_by_hand() {
-        // Drift model with the defaults: σ_x = σ_y = 0.02 m/√m, σ_h =
+        // Drift model of `hand_config`: σ_x = σ_y = 0.02 m/√m, σ_h =
         // 0.04 rad/√m, so per metre 0.0004 m² and 0.0016 rad². After 2.5 m:
         // along 0.0004·2.5 = 0.001 m², across 0.001 + 0.0016·2.5³/3 =
         // 0.0093333 m², heading 0.004 rad², heading–across 0.0016·2.5²/2 =
         // 0.005.
-        let config = SimConfig::default();
+        let config = hand_config();
         let cov = config.drift_covariance(2.5);
         let expected = Matrix3::new(0.001, 0.0, 0.0, 0.0, 0.001 + 0.025 / 3.0, 0.005, 0.0, 0.005, 0.004);
         assert!((cov - expected).abs().max() < 1e-12, "{cov}");
@@ -1780,24 +1873,15 @@ mod tests {
         let theta = config.rule_threshold(proto::UncertaintyMetric::NeighborDOpt);
         assert!((theta - det.ln() / 3.0).abs() < 1e-9 && (theta - 1.9870).abs() < 1e-3, "θ = {theta}");
         // At an acceptance level of 1/2 the horizon is 14.03 m.
-        let half = SimConfig { rule_acceptance: 0.5, ..SimConfig::default() };
+        let half = SimConfig { rule_acceptance: 0.5, ..hand_config() };
         assert!((half.drift_horizon() - 14.0278).abs() < 1e-3);
-        // The length scale it sends for P_LC: at 18.0468 m the variances
-        // are 0.0004·18.0468 = 0.0072187 along and 0.0072187 +
-        // 0.0016·18.0468³/3 = 0.0072187 + 0.0016·5877.608/3 = 3.1419430
-        // across, and 1/√((1 + 0.0144374)(1 + 6.2838859)) = 1/√7.3890466 =
-        // 0.367880 = 1/e.
-        let scale = config.service_length_scale();
-        assert!((scale - 18.0468).abs() < 1e-3, "c_l = {scale}");
-        let c = config.drift_covariance(18.0468);
-        assert!((c[(0, 0)] - 0.0072187).abs() < 1e-7 && (c[(1, 1)] - 3.1419430).abs() < 1e-6, "{c}");
         // The closure noise the robot sends is its own.
         let noise = config.closure_noise();
         assert_eq!(noise.translation_variance, Some(0.03f64.powi(2)));
         assert_eq!(noise.rotation_variance, Some(0.01f64.powi(2)));
         assert_eq!(noise.rotation_variance_per_metre, Some(0.04f64.powi(2)));
         // More heading drift: the horizon shrinks (roughly as σ_h^(-2/3)).
-        let drifty = SimConfig { odometry_sigma: [0.02, 0.02, 0.08], ..SimConfig::default() };
+        let drifty = SimConfig { odometry_sigma: [0.02, 0.02, 0.08], ..hand_config() };
         assert!(drifty.drift_horizon() < 0.7 * horizon);
     }
 
@@ -1822,7 +1906,7 @@ mod tests {
     /// A walled 10 m × 10 m room (0.1 m cells) with `obstacles`.
     fn room(obstacles: &[alc_scenarios::Rect]) -> (World, SimConfig) {
         let map = alc_formats::grid_from_proto(alc_scenarios::walled_grid(10.0, 10.0, 0.1, obstacles));
-        let config = SimConfig::default();
+        let config = hand_config();
         (World::new(&map, config.planning_radius(), &Default::default()).unwrap(), config)
     }
 
@@ -2095,7 +2179,8 @@ mod tests {
             (Threshold::Schedule(1.0, 1.0, 1.0), 0.0, 1),
         ] {
             let config = SimConfig { threshold_distance: threshold, ..config.clone() };
-            let mut sim = exploring(&world, &config, Strategy::AlcV2Distance, since);
+            let strategy = if threshold == Threshold::Rule { Strategy::AlcV2RuleDistance } else { Strategy::AlcV2Distance };
+            let mut sim = exploring(&world, &config, strategy, since);
             let mut planner = Counting(0);
             sim.maybe_go_back(&mut planner).unwrap();
             assert_eq!(planner.0, calls, "{threshold:?} at {since} m");
@@ -2114,7 +2199,7 @@ mod tests {
         let excluded = sim.trigger_request().excluded;
         assert_eq!(excluded.len(), 1);
         assert_eq!(excluded[0].center, Some(proto::Point2D { x: 3.0, y: 4.0 }));
-        assert_eq!(excluded[0].radius, config.closure_range);
+        assert_eq!(excluded[0].radius, config.failed_target_radius);
         // Within the protocol's limit: the most recent ones.
         let limit = proto::limits::MAX_EXCLUDED_AREAS;
         sim.failed_targets.extend((0..limit + 5).map(|k| Point2::new(k as f64, 0.0)));
@@ -2124,16 +2209,33 @@ mod tests {
     }
 
     #[test]
-    fn under_the_rule_the_robot_sends_its_own_loop_closure_model() {
+    fn the_robot_never_sends_the_world_s_loop_closure_law() {
+        // P_LC's c_l and c_v are the service's defaults for every strategy:
+        // the robot does not know how its world accepts loop closures.
         let (world, config) = room(&[]);
-        let sim = exploring(&world, &config, Strategy::AlcV2Distance, 20.0);
-        let p = sim.trigger_request().parameters.unwrap();
-        assert_eq!(p.loop_closure_length_scale, Some(config.service_length_scale()));
-        assert_eq!(p.view_score_gain, Some(config.closure_view_gain));
-        let service = SimConfig { threshold_distance: Threshold::Service, ..config.clone() };
-        let sim = exploring(&world, &service, Strategy::AlcV2Distance, 20.0);
-        let p = sim.trigger_request().parameters.unwrap();
-        assert_eq!((p.loop_closure_length_scale, p.view_score_gain), (None, None));
+        for strategy in [Strategy::AlcV2Distance, Strategy::AlcV2NeighborDOpt, Strategy::AlcV2RuleDistance, Strategy::AlcV2RuleNeighborDOpt] {
+            let mut sim = exploring(&world, &config, strategy, 20.0);
+            sim.last_closure_time = 90.0;
+            sim.last_alc_done = 40.0;
+            let request = sim.trigger_request();
+            let p = request.parameters.unwrap();
+            assert_eq!((p.loop_closure_length_scale, p.view_score_gain), (None, None), "{}", strategy.name());
+            assert_eq!(p.metric, strategy.metric() as i32);
+            if strategy.is_rule() {
+                // Our extension: a constant θ and, with Neighbor
+                // D-optimality, the SLAM's own closure covariance; time since
+                // the later of a loop closure and the last trip.
+                let s = p.trigger_schedule.unwrap();
+                assert_eq!(s.initial, s.floor);
+                assert_eq!(p.closure_noise.is_some(), strategy == Strategy::AlcV2RuleNeighborDOpt);
+                assert_eq!(request.seconds_since_last_loop_closure, 10.0);
+            } else {
+                // The paper's: the service's schedule, falling with the time
+                // since the last active loop closure (Sec. VI-A).
+                assert!(p.trigger_schedule.is_none() && p.closure_noise.is_none());
+                assert_eq!(request.seconds_since_last_loop_closure, 60.0);
+            }
+        }
     }
 
     /// Always triggers, at a target `distance` m away with reduction `du`.
@@ -2175,7 +2277,7 @@ mod tests {
         assert!((config.overdue_horizon() - 14.0278).abs() < 1e-3);
         for (factor, du, since, goes) in [(2.0, 3.9, 10.0, false), (2.0, 4.1, 10.0, true), (0.0, 0.1, 10.0, true), (2.0, 3.9, 14.1, true)] {
             let config = SimConfig { trip_cost_factor: factor, ..config.clone() };
-            let mut sim = exploring(&world, &config, Strategy::AlcV2Distance, since);
+            let mut sim = exploring(&world, &config, Strategy::AlcV2RuleDistance, since);
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert_eq!(matches!(sim.mode, Mode::GoBack { .. }), goes, "factor {factor}, ΔU {du}, {since} m since the last loop closure");
             if goes {
@@ -2199,7 +2301,7 @@ mod tests {
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::Distance, 4.0), 4.0);
         assert_eq!(config.rule_gain(proto::UncertaintyMetric::NeighborDOpt, 0.0), 0.0);
         for du in [0.01, gain - 0.01, gain + 0.01] {
-            let mut sim = exploring(&world, &config, Strategy::AlcV2NeighborDOpt, 10.0);
+            let mut sim = exploring(&world, &config, Strategy::AlcV2RuleNeighborDOpt, 10.0);
             sim.maybe_go_back(&mut Offering { distance: 2.0, du }).unwrap();
             assert!(matches!(sim.mode, Mode::GoBack { .. }), "Neighbor ΔU {du}");
         }

@@ -10,6 +10,10 @@
 //! * [`align`] — trajectory alignment and absolute trajectory error.
 //! * [`world`] — the ground truth as the robot's world: unknown is solid,
 //!   SLAM speckle and one-cell gaps cleaned, the reachable free area.
+//! * [`robot`] — the two simulated robots and every constant of the
+//!   world, with the real system each comes from.
+//! * [`closure`] — loop-closure detection as ORB-SLAM2 and slam_toolbox
+//!   gate it.
 //! * [`explore`] — one robot: drift, SLAM, frontier exploration, the
 //!   strategies.
 //! * [`experiment`] — many runs: CSV, plots, summary.
@@ -33,11 +37,13 @@
 //! workspace: nothing else may depend on it.
 
 pub mod align;
+pub mod closure;
 pub mod experiment;
 pub mod experiments;
 pub mod explore;
 pub mod mapping;
 pub mod optimize;
+pub mod robot;
 pub mod plots;
 pub mod slam_style;
 pub mod sensor;

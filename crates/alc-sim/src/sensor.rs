@@ -102,6 +102,17 @@ pub struct Scan {
     pub max_range: f64,
 }
 
+impl Scan {
+    /// The hit points, sensor frame (x forward, y left), m.
+    pub fn hit_points(&self) -> Vec<Point2> {
+        self.bearings
+            .iter()
+            .zip(&self.ranges)
+            .filter_map(|(b, r)| r.map(|r| Point2::new(r * b.cos(), r * b.sin())))
+            .collect()
+    }
+}
+
 impl DepthSensor {
     /// Bearing of ray `k` of `rays`: the centres of `rays` equal sectors of
     /// the field of view (ray 0 on the right), so a single ray looks straight
@@ -160,6 +171,13 @@ impl DepthSensor {
     /// instead of casting again; `pose` must be the pose the scan was taken
     /// at, in the frame of the map `features` was built on).
     pub fn view_score_of_scan(&self, features: &Features, pose: &Isometry2<f64>, scan: &Scan) -> f64 {
+        self.score_of_features(&self.features_of_scan(features, pose, scan))
+    }
+
+    /// The distinct ids (sorted) of the features a scan taken at `pose`
+    /// sees: those with a corner cell within one cell of a cell some ray
+    /// hit.
+    pub fn features_of_scan(&self, features: &Features, pose: &Isometry2<f64>, scan: &Scan) -> Vec<u32> {
         let from = Point2::from(pose.translation.vector);
         let heading = pose.rotation.angle();
         let mut seen = Vec::new();
@@ -173,7 +191,15 @@ impl DepthSensor {
                 features.collect_near(idx, &mut seen);
             }
         }
-        self.score_of(&mut seen)
+        seen.sort_unstable();
+        seen.dedup();
+        seen
+    }
+
+    /// The view score of the distinct features `ids` in view: their count
+    /// over [`DepthSensor::saturation`], clipped to 1.
+    pub fn score_of_features(&self, ids: &[u32]) -> f64 {
+        (ids.len() as f64 / self.saturation.max(1) as f64).min(1.0)
     }
 
     /// Distinct feature ids in `seen` over the saturation count, clipped.

@@ -306,7 +306,7 @@ fn schedule(s: &str) -> Result<Threshold, String> {
 
 fn strategy(s: &str) -> Result<Strategy, String> {
     Strategy::from_name(s).ok_or_else(|| {
-        let names: Vec<&str> = Strategy::ALL.iter().map(|s| s.name()).collect();
+        let names: Vec<String> = Strategy::ALL.iter().map(|s| s.name()).collect();
         format!("unknown strategy {s:?}; one of {}", names.join(", "))
     })
 }
@@ -531,9 +531,9 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             let service = runtime.block_on(service(&common.server, common.queue))?;
             let factory = planner_factory(runtime, &service.url, common.protocol, common.compression)?;
             let mut planner = factory();
-            let sim = Simulation::new(&truth, config, strategy, seed).map_err(|e| e.to_string())?;
+            let sim = Simulation::new(&truth, config.clone(), strategy, seed).map_err(|e| e.to_string())?;
             let (result, wire) = counting(&service, common.compression, || sim.run(planner.as_mut()));
-            let row = Row { map: map_name(&map), result: result.map_err(|e| e.to_string())? };
+            let row = Row::of(&map_name(&map), &config, result.map_err(|e| e.to_string())?);
             print_run(&row);
             if strategy.uses_service() {
                 println!("{}", traffic_line(&Traffic::of(&row.result.traffic), common.protocol, common.compression, wire));

@@ -73,8 +73,8 @@ async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
 fn the_same_seed_gives_the_same_run() {
     let truth = depot();
     let config = SimConfig { time_budget: 120.0, time_per_area: 0.0, ..SimConfig::default() };
-    let a = Simulation::new(&truth, config.clone(), Strategy::AlcV1, 7).unwrap().run(&mut Never).unwrap();
-    let b = Simulation::new(&truth, config, Strategy::AlcV1, 7).unwrap().run(&mut Never).unwrap();
+    let a = Simulation::new(&truth, config.clone(), Strategy::ALCV1, 7).unwrap().run(&mut Never).unwrap();
+    let b = Simulation::new(&truth, config, Strategy::ALCV1, 7).unwrap().run(&mut Never).unwrap();
     assert_eq!(a.true_path, b.true_path);
     assert_eq!(a.estimated_path, b.estimated_path);
     assert_eq!((a.ate, a.explored_area, a.loop_closures), (b.ate, b.explored_area, b.loop_closures));
@@ -157,7 +157,7 @@ fn world_of(path: &str) -> World {
 fn slam_style_maps_are_covered() {
     for name in ["slam/bookstore_slam.yaml", "slam/small_house_slam.yaml"] {
         let world = world_of(name);
-        for strategy in [Strategy::NoAlc, Strategy::AlcV1] {
+        for strategy in [Strategy::NoAlc, Strategy::ALCV1] {
             let mut coverage: Vec<f64> = (1..=3)
                 .map(|seed| Simulation::new(&world, SimConfig::default(), strategy, seed).unwrap().run(&mut Never).unwrap().coverage)
                 .collect();
