@@ -412,10 +412,13 @@ mod tests {
     /// driving along y = 0 out and back: keyframes every 0.5 m.
     fn corridor(est_offset: Isometry2<f64>) -> Frames {
         let mut truths: Vec<Isometry2<f64>> = (0..13).map(|k| pose(0.5 * k as f64, 0.0, 0.0)).collect();
+        // A detour of 5 keyframes far away, so that the way back's first
+        // keyframes do not continue the way out's chain.
+        truths.extend((0..5).map(|k| pose(100.0 + 0.5 * k as f64, 0.0, 0.0)));
         truths.extend((0..13).map(|k| pose(6.0 - 0.5 * k as f64, 0.0, std::f64::consts::PI)));
         let n = truths.len();
         // Out exactly, back with the estimate shifted by `est_offset`.
-        let estimates = truths.iter().enumerate().map(|(k, t)| if k < 13 { *t } else { est_offset * t }).collect();
+        let estimates = truths.iter().enumerate().map(|(k, t)| if k < 18 { *t } else { est_offset * t }).collect();
         let wall: Vec<Point2> = (0..=120).map(|i| Point2::new(0.05 * i as f64, 2.0)).collect();
         let hits = truths.iter().map(|t| wall.iter().map(|w| t.inverse_transform_point(w)).filter(|p| p.coords.norm() < 3.5).collect()).collect();
         Frames { estimates, truths, features: vec![Vec::new(); n], hits }
@@ -429,7 +432,7 @@ mod tests {
         let found = run(&mut d, &corridor(pose(1.0, 0.5, 0.1)));
         assert!(!found.is_empty(), "no closure within the window");
         let (k, j) = found[0];
-        assert!(k >= 13 && j < 13, "{found:?}");
+        assert!(k >= 18 && j < 13, "{found:?}");
         // Heading drift of 0.4 rad about the start: outside ±0.349 rad.
         let mut d = Detector::new(ClosureModel::Laser(m));
         assert_eq!(run(&mut d, &corridor(pose(0.0, 0.0, 0.4))), vec![]);
@@ -444,7 +447,7 @@ mod tests {
         let mut f = corridor(Isometry2::identity());
         // On the way back the wall is gone: another wall at y = -2 m.
         let other: Vec<Point2> = (0..=120).map(|i| Point2::new(0.05 * i as f64, -2.0)).collect();
-        for k in 13..f.truths.len() {
+        for k in 18..f.truths.len() {
             let t = f.truths[k];
             f.hits[k] = other.iter().map(|w| t.inverse_transform_point(w)).filter(|p| p.coords.norm() < 3.5).collect();
         }

@@ -5,6 +5,7 @@
 use alc_client::{Client, ClientConfig, Compression};
 use alc_sim::experiment::{self, LineStyle, Row};
 use alc_sim::explore::{Planner, RunResult, SimConfig, Simulation, Strategy, Threshold};
+use alc_sim::robot::{Drift, RobotKind};
 use alc_sim::slam_style::{SlamStyleOptions, slam_style_with_stats};
 use alc_sim::world::{World, WorldOptions};
 use alc_sim::{SessionPlanner, Traffic};
@@ -26,7 +27,9 @@ enum Command {
         /// Ground-truth ROS map (YAML).
         #[arg(long, default_value = "data/maps/depot.yaml")]
         map: PathBuf,
-        /// no-alc, alcv1, alcv2-distance or alcv2-neighbor.
+        /// no-alc, alcv1 (60 s), alcv1-Ns (every N s), alcv2-distance,
+        /// alcv2-neighbor (the paper's ALCv2), alcv2-rule-distance or
+        /// alcv2-rule-neighbor (our rule-based extension).
         #[arg(long, default_value = "alcv2-distance", value_parser = strategy)]
         strategy: Strategy,
         #[arg(long, default_value_t = 1)]
@@ -37,8 +40,11 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
-    /// Every strategy for N seeds on each map: CSV, SVG plots (Fig. 5 and
-    /// Fig. 3 style) and a summary table.
+    /// Every strategy for N seeds on each map, for each robot and drift
+    /// level: CSV, SVG plots (Fig. 5 and Fig. 3 style), a summary table
+    /// and the paired comparisons. The defaults are the main experiment;
+    /// the sweeps are the same command with `--robots`, `--drifts` or
+    /// `--strategies` changed.
     Experiment {
         /// Ground-truth ROS maps (YAML), comma-separated.
         #[arg(long, value_delimiter = ',', default_value = EXPERIMENT_MAPS)]
@@ -47,8 +53,15 @@ enum Command {
         #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=10_000))]
         seeds: u64,
         /// Strategies, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "no-alc,alcv1,alcv2-distance,alcv2-neighbor", value_parser = strategy)]
+        #[arg(long, value_delimiter = ',', default_value = MAIN_STRATEGIES, value_parser = strategy)]
         strategies: Vec<Strategy>,
+        /// Robots (`visual`, `laser`), comma-separated; each is its own world.
+        #[arg(long, value_delimiter = ',', default_value = "visual", value_parser = robot)]
+        robots: Vec<RobotKind>,
+        /// Heading drift levels, rad/√m, comma-separated (translation drift in
+        /// the Intel lab's ratio, see --drift); each is its own world.
+        #[arg(long, value_delimiter = ',', default_value = "0.006")]
+        drifts: Vec<f64>,
         /// Directory for results.csv and the SVG plots.
         #[arg(long, default_value = "sim-results")]
         out: PathBuf,
@@ -232,32 +245,42 @@ struct Common {
     /// Compression of the requests on the wire.
     #[arg(long, value_enum, default_value_t = Codec::Zstd)]
     compression: Codec,
-    /// Heading drift: odometry heading standard deviation per metre, rad.
-    #[arg(long, default_value_t = SimConfig::default().odometry_sigma[2])]
-    heading_noise: f64,
+    /// Which robot the world copies: `visual` (a narrow depth camera,
+    /// ORB-SLAM2's loop closures) or `laser` (a 360° scanner,
+    /// slam_toolbox's). `experiment` takes --robots instead.
+    #[arg(long, default_value = "visual", value_parser = robot)]
+    robot: RobotKind,
+    /// Odometry drift: heading standard deviation per √metre, rad (0.006:
+    /// the Intel Research Lab's laser odometry); x and y drift
+    /// 0.04/0.006 m per rad of it (the same data). `experiment` takes
+    /// --drifts instead.
+    #[arg(long, visible_alias = "heading-noise", default_value_t = Drift::INTEL_LAB.heading)]
+    drift: f64,
     /// Robot radius, metres.
     #[arg(long, default_value_t = SimConfig::default().planning_radius())]
     radius: f64,
     /// Robot speed, metres per second.
     #[arg(long, default_value_t = SimConfig::default().speed)]
     speed: f64,
-    /// Sensor field of view, degrees.
-    #[arg(long, default_value_t = SimConfig::default().sensor.fov.to_degrees())]
-    fov: f64,
-    /// Sensor range, metres.
-    #[arg(long, default_value_t = SimConfig::default().sensor.range)]
-    range: f64,
-    /// ALCv2-distance's trigger threshold θ (Sec. VI-A): `rule` (the
-    /// default: the drift horizon D* of the robot's own drift and
-    /// loop-closure models, the same rule on every map; see the README),
-    /// `service` for the service's default schedule, or an exponential
-    /// schedule `initial,floor,time_constant` (metres, metres, seconds).
-    #[arg(long, default_value = "rule", value_parser = schedule)]
+    /// Sensor field of view, degrees. Default: the robot's (87° visual,
+    /// 360° laser).
+    #[arg(long)]
+    fov: Option<f64>,
+    /// Sensor range, metres. Default: the robot's (4 m visual, 3.5 m laser).
+    #[arg(long)]
+    range: Option<f64>,
+    /// The paper's ALCv2-distance's trigger threshold θ(t) (Sec. VI-A):
+    /// `service` (the default: the service's schedule, 10 m falling to 2 m
+    /// with a time constant of 120 s since the last active loop closure),
+    /// `rule` (our extension's constant threshold, as alcv2-rule-distance),
+    /// or an exponential schedule `initial,floor,time_constant` (metres,
+    /// metres, seconds).
+    #[arg(long, default_value = "service", value_parser = schedule)]
     threshold_distance: Threshold,
-    /// ALCv2-neighbor's, in nats per degree of freedom: `rule` (the
-    /// default: ΔU of a loop closing D* of odometry), `service` (1.25
-    /// falling to 0.5 in 120 s), or `initial,floor,time_constant`.
-    #[arg(long, default_value = "rule", value_parser = schedule)]
+    /// ALCv2-neighbor's, in nats per degree of freedom: `service` (the
+    /// default: 1.25 falling to 0.5 in 120 s), `rule`, or
+    /// `initial,floor,time_constant`.
+    #[arg(long, default_value = "service", value_parser = schedule)]
     threshold_neighbor: Threshold,
     /// Seconds of exploring per m² of the map's reachable free area; the
     /// budget is the larger of --budget and this times the area over
@@ -282,6 +305,13 @@ struct Common {
     /// service proposes.
     #[arg(long, default_value_t = SimConfig::default().overdue_acceptance)]
     overdue_acceptance: f64,
+}
+
+/// The main experiment's strategies ([`Strategy::MAIN`]).
+const MAIN_STRATEGIES: &str = "no-alc,alcv1,alcv2-distance,alcv2-neighbor,alcv2-rule-distance";
+
+fn robot(s: &str) -> Result<RobotKind, String> {
+    RobotKind::from_name(s).ok_or_else(|| format!("unknown robot {s:?}; one of visual, laser"))
 }
 
 /// Every map in `data/maps` and its SLAM-style variant in `data/maps/slam`.
@@ -312,16 +342,30 @@ fn strategy(s: &str) -> Result<Strategy, String> {
 }
 
 impl Common {
+    /// The configuration of the robot and drift level the flags give.
     fn config(&self) -> Result<SimConfig, String> {
-        let mut c = SimConfig { time_budget: self.budget, ..SimConfig::default() };
-        if !(self.fov > 0.0 && self.fov <= 360.0) {
-            return Err(format!("--fov must be in (0, 360] degrees, got {}", self.fov));
+        self.config_of(self.robot, self.drift)
+    }
+
+    /// The configuration of `robot` at heading drift `drift` (rad/√m), with
+    /// the other flags.
+    fn config_of(&self, robot: RobotKind, drift: f64) -> Result<SimConfig, String> {
+        if !(drift >= 0.0 && drift.is_finite()) {
+            return Err(format!("--drift must be >= 0 rad/√m, got {drift}"));
         }
-        if !(self.range > 0.0 && self.range.is_finite()) {
-            return Err(format!("--range must be > 0 m, got {}", self.range));
+        let drift = Drift { heading: drift, translation: drift * Drift::INTEL_LAB.translation / Drift::INTEL_LAB.heading };
+        let mut c = SimConfig { time_budget: self.budget, ..SimConfig::for_robot(robot, drift) };
+        if let Some(fov) = self.fov {
+            if !(fov > 0.0 && fov <= 360.0) {
+                return Err(format!("--fov must be in (0, 360] degrees, got {fov}"));
+            }
+            c.sensor.fov = fov.to_radians();
         }
-        if !(self.heading_noise >= 0.0 && self.heading_noise.is_finite()) {
-            return Err(format!("--heading-noise must be >= 0, got {}", self.heading_noise));
+        if let Some(range) = self.range {
+            if !(range > 0.0 && range.is_finite()) {
+                return Err(format!("--range must be > 0 m, got {range}"));
+            }
+            c.sensor.range = range;
         }
         for (flag, v) in [("--radius", self.radius), ("--speed", self.speed)] {
             if !(v > 0.0 && v.is_finite()) {
@@ -330,9 +374,6 @@ impl Common {
         }
         c.robot_radius = self.radius;
         c.speed = self.speed;
-        c.sensor.fov = self.fov.to_radians();
-        c.sensor.range = self.range;
-        c.odometry_sigma[2] = self.heading_noise;
         if !(self.time_per_area >= 0.0 && self.time_per_area.is_finite()) {
             return Err(format!("--time-per-area must be >= 0, got {}", self.time_per_area));
         }
@@ -518,6 +559,25 @@ fn traffic_line(t: &Traffic, protocol: Protocol, codec: Codec, wire: Option<u64>
     )
 }
 
+/// `[#####     ] 12/500 runs, 3m 05s, about 2h 05m left`.
+fn progress_bar(done: usize, total: usize, seconds: f64) -> String {
+    let width = 30;
+    let filled = (done * width).checked_div(total).unwrap_or(width);
+    let left = if done > 0 { seconds / done as f64 * (total - done.min(total)) as f64 } else { f64::NAN };
+    let eta = if left.is_finite() { format!(", about {} left", minutes(left)) } else { String::new() };
+    format!("[{}{}] {done}/{total} runs, {}{eta}", "#".repeat(filled), " ".repeat(width - filled), minutes(seconds))
+}
+
+/// `1h 02m`, `3m 05s`, `12s`.
+fn minutes(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match (s / 3600, s / 60 % 60, s % 60) {
+        (0, 0, s) => format!("{s}s"),
+        (0, m, s) => format!("{m}m {s:02}s"),
+        (h, m, _) => format!("{h}h {m:02}m"),
+    }
+}
+
 fn print_run(row: &Row) {
     println!("{}", row.line(LineStyle::Words));
 }
@@ -544,27 +604,39 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             }
             Ok(())
         }
-        Command::Experiment { maps, seeds, strategies, out, jobs, common } => {
-            let config = common.config()?;
+        Command::Experiment { maps, seeds, strategies, robots, drifts, out, jobs, common } => {
+            let started = std::time::Instant::now();
+            let worlds: Vec<SimConfig> = robots.iter().flat_map(|&r| drifts.iter().map(move |&d| (r, d))).map(|(r, d)| common.config_of(r, d)).collect::<Result<_, _>>()?;
             std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
             let service = runtime.block_on(service(&common.server, common.queue))?;
             let factory = planner_factory(runtime, &service.url, common.protocol, common.compression)?;
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let seeds: Vec<u64> = (1..=seeds).collect();
+            let total = worlds.len() * maps.len() * seeds.len() * strategies.len();
+            let done = std::sync::atomic::AtomicUsize::new(0);
             let mut rows: Vec<Row> = Vec::new();
             let mut truths = Vec::new();
-            for path in &maps {
-                let truth = read_world(path, &config)?;
-                let name = map_name(path);
-                let progress = |row: &Row| print_run(row);
-                rows.extend(experiment::run_all(&name, &truth, &config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
-                truths.push((name, truth));
+            for config in &worlds {
+                for path in &maps {
+                    let truth = read_world(path, config)?;
+                    let name = map_name(path);
+                    let progress = |row: &Row| {
+                        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                        print_run(row);
+                        eprintln!("{}", progress_bar(n, total, started.elapsed().as_secs_f64()));
+                    };
+                    rows.extend(experiment::run_all(&name, &truth, config, experiment::Runs { strategies: &strategies, seeds: &seeds, jobs }, &factory, &progress).map_err(|e| e.to_string())?);
+                    if !truths.iter().any(|(n, _): &(String, World)| *n == name) {
+                        truths.push((name, truth));
+                    }
+                }
             }
             let csv = out.join("results.csv");
             std::fs::write(&csv, experiment::csv(&rows)).map_err(|e| format!("{}: {e}", csv.display()))?;
             let plots = experiment::write_plots(&rows, &truths.iter().map(|(n, t): &(String, World)| (n.as_str(), &t.grid)).collect::<Vec<_>>(), &out).map_err(|e| format!("{}: {e}", out.display()))?;
             println!("\n{}", experiment::summary(&rows));
             println!("wrote {} and {} plots in {}", csv.display(), plots.len(), out.display());
+            println!("wall time {}", minutes(started.elapsed().as_secs_f64()));
             Ok(())
         }
         Command::Fleet { map, robots, strategy, common } => {
