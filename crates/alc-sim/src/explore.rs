@@ -1411,22 +1411,49 @@ impl<'a> Simulation<'a> {
         }
     }
 
-    /// Marks the frontier cells around the current goal as given up.
+    /// Gives up the current goal: the cells around it, and every frontier
+    /// (8-connected group of frontier cells) with a cell among them, as
+    /// explore_lite blacklists a frontier whose goal made no progress
+    /// (`explore.cpp`, `frontier_blacklist_`).
     fn give_up_goal(&mut self) {
         let goal = match &self.mode {
             Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
             Mode::Rotate { .. } | Mode::Back { .. } => None,
         }
         .unwrap_or_else(|| point(&self.est_pose));
+        let (w, h) = (self.grid.width, self.grid.height);
         let (gx, gy) = self.grid.to_grid(goal);
         let r = ((self.config.planning_radius() + 0.4) / self.grid.resolution).ceil() as i64;
+        let mut disk = Vec::new();
         for dj in -r..=r {
             for di in -r..=r {
                 let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
-                if i >= 0 && j >= 0 && (i as usize) < self.grid.width && (j as usize) < self.grid.height {
-                    self.abandoned[j as usize * self.grid.width + i as usize] = true;
+                if i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h {
+                    disk.push(j as usize * w + i as usize);
                 }
             }
+        }
+        let mut stack: Vec<usize> = disk.iter().copied().filter(|&c| self.is_frontier(c)).collect();
+        let mut group = Vec::new();
+        while let Some(c) = stack.pop() {
+            if self.abandoned[c] {
+                continue;
+            }
+            self.abandoned[c] = true;
+            group.push(c);
+            let (i, j) = ((c % w) as i64, (c / w) as i64);
+            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                let (ni, nj) = (i + di, j + dj);
+                if ni >= 0 && nj >= 0 && (ni as usize) < w && (nj as usize) < h {
+                    let n = nj as usize * w + ni as usize;
+                    if !self.abandoned[n] && self.is_frontier(n) {
+                        stack.push(n);
+                    }
+                }
+            }
+        }
+        for c in disk {
+            self.abandoned[c] = true;
         }
     }
 
