@@ -18,6 +18,7 @@
 //!   strategies.
 //! * [`experiment`] — many runs: CSV, plots, summary.
 //! * [`plots`] — SVG box plots and maps.
+//! * [`stats`] — median, bootstrap interval and Wilcoxon test of paired differences.
 //! * [`slam_style`] — SLAM-style variants of a ground-truth map: walls as
 //!   unknown borders with scattered hits, speckle, and free space leaking
 //!   through doors and windows.
@@ -46,6 +47,7 @@ pub mod optimize;
 pub mod robot;
 pub mod plots;
 pub mod slam_style;
+pub mod stats;
 pub mod sensor;
 pub mod traffic;
 pub mod world;
