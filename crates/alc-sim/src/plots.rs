@@ -2,6 +2,8 @@
 //!
 //! * [`box_plot_svg`]: one box per strategy (Fig. 5, exploration speed per
 //!   strategy), every sample drawn over its box as a jittered dot;
+//!   [`difference_box_plot_svg`] the same for paired differences, with a
+//!   zero line;
 //! * [`map_svg`]: a final occupancy grid with trajectories and marker
 //!   points such as the ALC trigger locations (Fig. 3), optionally with
 //!   another grid's walls drawn over it ([`WallOverlay`], e.g. the ground
@@ -54,6 +56,7 @@ text{font-family:'DejaVu Sans',Arial,Helvetica,sans-serif;font-size:13px;fill:#2
 .no-data{font-size:13px;fill:#888;font-style:italic;text-anchor:middle}
 .axis{stroke:#444;stroke-width:1;fill:none}
 .grid-line{stroke:#e3e3e3;stroke-width:1}
+.zero-line{stroke:#555;stroke-width:1.4;stroke-dasharray:6 3}
 .body{stroke-width:1.6}
 .whisker{stroke:#333;stroke-width:1.3;fill:none}
 .median{stroke:#111;stroke-width:2.6}
@@ -295,16 +298,32 @@ const BOTTOM_BAND: f64 = 66.0;
 /// * `text#title`.
 #[must_use]
 pub fn box_plot_svg(title: &str, y_label: &str, series: &[Series]) -> String {
+    box_plot(title, y_label, series, false)
+}
+
+/// A box plot of differences ([`box_plot_svg`]'s), whose y axis always
+/// includes zero, with a zero line (`path#zero-line`) drawn over the grid
+/// and under the boxes: a box wholly on one side of it is a difference of
+/// one sign.
+#[must_use]
+pub fn difference_box_plot_svg(title: &str, y_label: &str, series: &[Series]) -> String {
+    box_plot(title, y_label, series, true)
+}
+
+fn box_plot(title: &str, y_label: &str, series: &[Series], zero_line: bool) -> String {
     let stats: Vec<Option<BoxStats>> = series.iter().map(|s| box_stats(s.values)).collect();
-    let (min, max) = stats
+    let (mut min, mut max) = stats
         .iter()
         .flatten()
         .flat_map(|s| [s.min_whisker, s.max_whisker].into_iter().chain(s.outliers.iter().copied()))
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if zero_line && min <= max {
+        (min, max) = (min.min(0.0), max.max(0.0));
+    }
     let axis = if min <= max { Axis::nice(min, max) } else { Axis::nice(0.0, 1.0) };
     let mut out = String::with_capacity(8 * 1024);
     // Writing into a String cannot fail.
-    let _ = write_box_plot(&mut out, title, y_label, series, &stats, &axis);
+    let _ = write_box_plot(&mut out, title, y_label, series, &stats, &axis, zero_line);
     out
 }
 
@@ -315,6 +334,7 @@ fn write_box_plot(
     series: &[Series],
     stats: &[Option<BoxStats>],
     axis: &Axis,
+    zero_line: bool,
 ) -> fmt::Result {
     let slots = series.len().max(1);
     let slot = SLOT_MIN_WIDTH.max(PLOT_MIN_WIDTH / slots as f64);
@@ -334,6 +354,9 @@ fn write_box_plot(
         writeln!(out, r#"<path class="grid-line" d="M{},{}H{}"/>"#, P(PLOT_LEFT), P(y(t)), P(right))?;
     }
     writeln!(out, "</g>")?;
+    if zero_line {
+        writeln!(out, r#"<path id="zero-line" class="zero-line" d="M{},{}H{}"/>"#, P(PLOT_LEFT), P(y(0.0)), P(right))?;
+    }
 
     writeln!(out, r#"<g id="y-axis">"#)?;
     writeln!(out, r#"<path class="axis" d="M{},{}V{}H{}"/>"#, P(PLOT_LEFT), P(top - 6.0), P(bottom), P(right))?;
