@@ -253,13 +253,17 @@ fn fmt1(v: f64) -> String {
 /// A table, written as aligned plain text or as markdown.
 struct Table {
     header: Vec<String>,
-    /// Columns written left-aligned in plain text (the others right).
-    left: usize,
+    /// Per column, whether it is left-aligned (`l` in [`Table::new`]'s
+    /// spec) rather than right-aligned.
+    left: Vec<bool>,
     rows: Vec<Vec<String>>,
 }
 
 impl Table {
-    fn new(header: &[&str], left: usize) -> Self {
+    /// A table with `header`, aligned per column as `align` says (`l` left,
+    /// anything else right; missing columns right).
+    fn new(header: &[&str], align: &str) -> Self {
+        let left = (0..header.len()).map(|k| align.as_bytes().get(k) == Some(&b'l')).collect();
         Table { header: header.iter().map(|h| h.to_string()).collect(), left, rows: Vec::new() }
     }
 
@@ -278,7 +282,7 @@ impl Table {
                 .enumerate()
                 .map(|(k, (c, &w))| {
                     let pad = " ".repeat(w - c.chars().count());
-                    if k < self.left { format!("{c}{pad}") } else { format!("{pad}{c}") }
+                    if self.left[k] { format!("{c}{pad}") } else { format!("{pad}{c}") }
                 })
                 .collect();
             let _ = writeln!(out, "{}", cells.join("  ").trim_end());
@@ -290,7 +294,7 @@ impl Table {
         let esc = |c: &str| c.replace('|', "\\|");
         let mut out = String::new();
         let _ = writeln!(out, "| {} |", self.header.iter().map(|h| esc(h)).collect::<Vec<_>>().join(" | "));
-        let rule: Vec<&str> = (0..self.header.len()).map(|k| if k < self.left { "---" } else { "---:" }).collect();
+        let rule: Vec<&str> = self.left.iter().map(|&l| if l { "---" } else { "---:" }).collect();
         let _ = writeln!(out, "|{}|", rule.join("|"));
         for row in &self.rows {
             let _ = writeln!(out, "| {} |", row.iter().map(|c| esc(c)).collect::<Vec<_>>().join(" | "));
@@ -368,7 +372,7 @@ fn summary_line(world: &str, map: &str, strategy: Strategy, runs: &[&RunResult])
 /// and time at the going-back cap (medians), with how many runs reached
 /// the cap (`time_at_cap > 0`); the median service time per call.
 fn summary_table(rows: &[Row]) -> Table {
-    let mut table = Table::new(&SUMMARY_HEADER, 3);
+    let mut table = Table::new(&SUMMARY_HEADER, "lll");
     for world in worlds(rows) {
         let rows = in_world(rows, world);
         let name = world.name();
@@ -758,7 +762,7 @@ fn paired_tables(rows: &[Row]) -> Vec<(String, Table)> {
     let mut out = Vec::new();
     for world in worlds(rows) {
         for measure in Measure::ALL {
-            let mut table = Table::new(&["comparison", "map", "pairs", "median a − b", "95 % CI", "Wilcoxon p", "verdict", "claim"], 2);
+            let mut table = Table::new(&["comparison", "map", "pairs", "median a − b", "95 % CI", "Wilcoxon p", "verdict", "claim"], "llrrrrll");
             for p in results.iter().filter(|p| p.world == world && p.measure == measure) {
                 let d = &p.differences;
                 let mut pairs = d.values.len().to_string();
@@ -1322,5 +1326,33 @@ mod tests {
         assert!(written.iter().any(|p| p.ends_with("m_laser-0.006_paired_ate.svg")));
         assert!(written.iter().any(|p| p.ends_with("n_visual-0.006_time90.svg")));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Writes the experiment's figures for made-up runs of every strategy
+    /// to the temp directory (run with `--ignored` and look at them;
+    /// `rsvg-convert` makes PNGs).
+    #[test]
+    #[ignore]
+    fn write_example_figures() {
+        let mut rows = Vec::new();
+        for (k, strategy) in Strategy::ALL.into_iter().chain([Strategy::AlcV1 { period_s: 30 }, Strategy::AlcV1 { period_s: 120 }]).enumerate() {
+            for seed in 1..=20u64 {
+                let wobble = ((seed as f64 * 0.618 + k as f64 * 0.37) % 1.0 - 0.5) * 2.0;
+                let t90 = if seed % (7 + k as u64) == 0 { 0.0 } else { 600.0 + 40.0 * k as f64 + 60.0 * wobble };
+                let ate = if strategy == Strategy::NoAlc { 0.9 + 0.4 * wobble } else { 0.3 + 0.16 * wobble.abs() };
+                rows.push(timed("depot", strategy, seed, t90, ate));
+            }
+        }
+        for r in &mut rows {
+            r.result.duration = 1500.0;
+        }
+        let grid = OccupancyGrid { resolution: 0.5, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 4, height: 4, cells: vec![0; 16] };
+        let dir = std::env::temp_dir().join("alc-sim-example-figures");
+        std::fs::create_dir_all(&dir).unwrap();
+        write_plots(&rows, &[("depot", &grid)], &dir).unwrap();
+        std::fs::write(dir.join("paired.md"), paired_markdown(&rows)).unwrap();
+        std::fs::write(dir.join("summary.md"), summary_markdown(&rows)).unwrap();
+        std::fs::write(dir.join("paired.txt"), paired_text(&rows)).unwrap();
+        std::fs::write(dir.join("summary.txt"), summary(&rows)).unwrap();
     }
 }

@@ -337,7 +337,14 @@ fn write_box_plot(
     zero_line: bool,
 ) -> fmt::Result {
     let slots = series.len().max(1);
-    let slot = SLOT_MIN_WIDTH.max(PLOT_MIN_WIDTH / slots as f64);
+    // Wide enough for the widest label once wrapped, so that neighbouring
+    // labels never run into each other.
+    let label_width = series
+        .iter()
+        .flat_map(|s| wrap(s.label, SLOT_MIN_WIDTH - 12.0))
+        .map(text_width)
+        .fold(0.0, f64::max);
+    let slot = SLOT_MIN_WIDTH.max(PLOT_MIN_WIDTH / slots as f64).max(label_width + 16.0);
     let plot_width = slot * slots as f64;
     let top = MARGIN + TITLE_HEIGHT;
     let bottom = top + PLOT_HEIGHT;
