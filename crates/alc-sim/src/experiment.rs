@@ -704,7 +704,8 @@ pub struct Paired {
 /// sooner than ALCv1; ALC has a lower ATE than no ALC), "reversed" when it
 /// excludes zero on the other side, "no difference shown" when it contains
 /// zero. Where no claim is made, "lower" or "higher" says which side of
-/// zero the interval excludes.
+/// zero the interval excludes. Fewer than [`stats::MIN_PAIRS`] (6) pairs:
+/// "too few pairs", whatever the interval.
 pub fn paired(rows: &[Row]) -> Vec<Paired> {
     let mut out = Vec::new();
     for world in worlds(rows) {
@@ -718,7 +719,7 @@ pub fn paired(rows: &[Row]) -> Vec<Paired> {
                     let ci = stats::median_ci95(&differences.values);
                     let wilcoxon = stats::wilcoxon(&differences.ranked);
                     let claim = comparison.claim(measure);
-                    let verdict = Verdict::of(ci, claim);
+                    let verdict = Verdict::of(differences.values.len(), ci, claim);
                     out.push(Paired { world, map, comparison, measure, differences, median, ci, wilcoxon, claim, verdict });
                 };
                 for map in &all_maps {
@@ -804,7 +805,7 @@ fn paired_tables(rows: &[Row]) -> Vec<(String, Table)> {
 const PAIRED_NOTE: &str = "Pairs: same world, map and seed; differences a − b. CI: percentile bootstrap of the median \
     (10,000 resamples, fixed seed). Wilcoxon: two-sided signed-rank, exact up to 25 non-zero differences. \
     Time to 90 %: a pair with one censored run counts the censored one as slower (±∞ for the test, the budget for the median); \
-    pairs with both censored are dropped. Verdict: \"holds\" when the CI excludes zero on the claimed side.";
+    pairs with both censored are dropped. Verdict: \"holds\" when the CI excludes zero on the claimed side; none below 6 pairs.";
 
 /// The paired comparisons ([`paired`]) as markdown, to paste into the
 /// docs: per world and measure a heading and a table (comparison, map or

@@ -16,6 +16,11 @@ pub const BOOTSTRAP_SEED: u64 = 0x0a1c_5eed;
 /// Up to this many non-zero differences the Wilcoxon p-value is exact;
 /// above, the normal approximation.
 pub const WILCOXON_EXACT_MAX: usize = 25;
+/// Fewer pairs than this get no verdict ([`Verdict::TooFewPairs`]): with
+/// `n` pairs the smallest two-sided exact Wilcoxon p is `2/2ⁿ`, above 5 %
+/// for `n ≤ 5`, and the percentile bootstrap of so few values excludes zero
+/// whenever they all have one sign (one pair is its own interval).
+pub const MIN_PAIRS: usize = 6;
 
 /// The median of the finite values of `v` (NaN when there is none).
 pub fn median(v: &[f64]) -> f64 {
@@ -31,6 +36,18 @@ pub fn median(v: &[f64]) -> f64 {
 fn sorted_median(s: &[f64]) -> f64 {
     let n = s.len();
     if n % 2 == 1 { s[n / 2] } else { (s[n / 2 - 1] + s[n / 2]) / 2.0 }
+}
+
+/// The median of non-empty `s`, reordering it (selection, not a sort).
+fn select_median(s: &mut [f64]) -> f64 {
+    let n = s.len();
+    let (below, &mut upper, _) = s.select_nth_unstable_by(n / 2, f64::total_cmp);
+    if n % 2 == 1 {
+        upper
+    } else {
+        let lower = below.iter().copied().max_by(f64::total_cmp).expect("n ≥ 2");
+        (lower + upper) / 2.0
+    }
 }
 
 /// The `p`-quantile of sorted, non-empty `s`, linear between the order
@@ -59,8 +76,7 @@ pub fn bootstrap_median_ci(diffs: &[f64], resamples: usize, seed: u64, level: f6
         for x in &mut sample {
             *x = d[rng.random_range(0..d.len())];
         }
-        sample.sort_by(f64::total_cmp);
-        medians.push(sorted_median(&sample));
+        medians.push(select_median(&mut sample));
     }
     medians.sort_by(f64::total_cmp);
     let tail = (1.0 - level.clamp(0.0, 1.0)) / 2.0;
@@ -203,16 +219,17 @@ pub enum Verdict {
     Positive,
     /// The interval includes zero.
     NoDifference,
-    /// No pair.
-    NoPairs,
+    /// Fewer than [`MIN_PAIRS`] pairs (none, possibly).
+    TooFewPairs,
 }
 
 impl Verdict {
-    /// The verdict of interval `ci` against `claim`: "holds" when the
-    /// whole interval lies on the claimed side of zero (excluding zero),
-    /// "reversed" when it lies on the other side.
-    pub fn of(ci: Option<(f64, f64)>, claim: Claim) -> Self {
-        let Some((lo, hi)) = ci else { return Verdict::NoPairs };
+    /// The verdict of interval `ci` of `pairs` pairs against `claim`:
+    /// "holds" when the whole interval lies on the claimed side of zero
+    /// (excluding zero), "reversed" when it lies on the other side; "too
+    /// few pairs" below [`MIN_PAIRS`] or without an interval.
+    pub fn of(pairs: usize, ci: Option<(f64, f64)>, claim: Claim) -> Self {
+        let Some((lo, hi)) = ci.filter(|_| pairs >= MIN_PAIRS) else { return Verdict::TooFewPairs };
         let shown = if hi < 0.0 {
             Claim::Negative
         } else if lo > 0.0 {
@@ -236,7 +253,7 @@ impl Verdict {
             Verdict::Negative => "lower (no claim)",
             Verdict::Positive => "higher (no claim)",
             Verdict::NoDifference => "no difference shown",
-            Verdict::NoPairs => "no pairs",
+            Verdict::TooFewPairs => "too few pairs",
         }
     }
 }
@@ -363,10 +380,13 @@ mod tests {
         let pos: Vec<f64> = (1..=12).map(f64::from).collect();
         let ci = median_ci95(&pos).unwrap();
         assert!(ci.0 > 0.0);
-        assert_eq!(Verdict::of(Some(ci), Claim::Positive), Verdict::Holds);
-        assert_eq!(Verdict::of(Some(ci), Claim::Negative), Verdict::Reversed);
-        assert_eq!(Verdict::of(Some(ci), Claim::None), Verdict::Positive);
-        assert_eq!(Verdict::of(Some((-1.0, 0.0)), Claim::Negative), Verdict::NoDifference);
-        assert_eq!(Verdict::of(None, Claim::Negative), Verdict::NoPairs);
+        assert_eq!(Verdict::of(12, Some(ci), Claim::Positive), Verdict::Holds);
+        assert_eq!(Verdict::of(12, Some(ci), Claim::Negative), Verdict::Reversed);
+        assert_eq!(Verdict::of(12, Some(ci), Claim::None), Verdict::Positive);
+        assert_eq!(Verdict::of(12, Some((-1.0, 0.0)), Claim::Negative), Verdict::NoDifference);
+        assert_eq!(Verdict::of(0, None, Claim::Negative), Verdict::TooFewPairs);
+        // One pair is its own interval: no verdict.
+        assert_eq!(Verdict::of(1, median_ci95(&[-3.0]), Claim::Negative), Verdict::TooFewPairs);
+        assert_eq!(Verdict::of(MIN_PAIRS, Some(ci), Claim::Positive), Verdict::Holds);
     }
 }
