@@ -13,6 +13,17 @@
 //! (obstacle), so the sensor, the view score's corner features, motion and
 //! line of sight all read one and the same thing.
 //!
+//! # The edge of the map is a wall
+//!
+//! A cropped map (or one whose image ends where the laser stopped seeing)
+//! can have free cells on its outermost rows and columns. Nothing is known
+//! beyond them, so the world is closed there: every cell of the grid's
+//! outer ring is an obstacle ([`Cleaning::edge_cells`] counts the free ones
+//! closed). Otherwise a ray leaving the grid would report no hit, the
+//! robot's map would fill with free space up to the sensor's range beyond
+//! the edge, and the robot would chase frontiers off the map that it can
+//! never reach (the truth stops it at the edge).
+//!
 //! # Cleaning
 //!
 //! Two artefacts of laser SLAM would otherwise become walls that are not
@@ -88,6 +99,9 @@ pub struct Cleaning {
     pub speckle_cells: usize,
     /// Free cells closed as one-cell gaps.
     pub gap_cells: usize,
+    /// Free cells of the grid's outer ring closed (see the module
+    /// documentation).
+    pub edge_cells: usize,
 }
 
 /// Why a world could not be made.
@@ -207,6 +221,17 @@ fn solidify(map: &OccupancyGrid, options: &WorldOptions) -> (OccupancyGrid, Clea
     let (w, h) = (map.width, map.height);
     let mut free: Vec<bool> = map.cells.iter().map(|&c| is_free_value(c)).collect();
     let mut cleaning = Cleaning::default();
+    // The outer ring first, so that the passes below see it as the wall it
+    // becomes.
+    for j in 0..h {
+        for i in 0..w {
+            let c = j * w + i;
+            if (i == 0 || j == 0 || i + 1 == w || j + 1 == h) && free[c] {
+                free[c] = false;
+                cleaning.edge_cells += 1;
+            }
+        }
+    }
     let cell_area = map.resolution * map.resolution;
     let max_cells = if cell_area > 0.0 { (options.speckle_area / cell_area + 1e-9).floor() as usize } else { 0 };
     if max_cells > 0 {
@@ -491,6 +516,76 @@ mod tests {
         let far = (0..map.width * map.height).filter(|&c| world.is_reachable(c) && column(c) > 26).count();
         let far_room = (0..map.width * map.height).filter(|&c| column(c) > 26 && map.cells[c] == 0).count();
         assert!(far > 0 && far < far_room / 4, "{far} of {far_room} cells beyond the doorway");
+    }
+
+    /// A 4 m × 2 m room at 0.1 m whose left, top and bottom walls are
+    /// unknown (a SLAM map's) and whose free floor runs out of the right
+    /// edge of the image (a cropped map).
+    fn open_to_the_right() -> OccupancyGrid {
+        let mut rows = vec![format!("{}", "?".repeat(41))];
+        for _ in 0..20 {
+            rows.push(format!("?{}", ".".repeat(40)));
+        }
+        rows.push("?".repeat(41));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        grid(&rows)
+    }
+
+    #[test]
+    fn the_edge_of_the_map_is_a_wall_for_the_sensor_and_the_robot() {
+        let map = open_to_the_right();
+        let world = World::new(&map, 0.2, &WorldOptions::default()).unwrap();
+        let (w, h) = (map.width, map.height);
+        // The 20 free cells of the last column are closed.
+        assert_eq!(world.cleaning.edge_cells, 20);
+        for j in 0..h {
+            assert_eq!(world.grid.cells[j * w + w - 1], 100, "row {j}");
+        }
+        // A ray towards the edge hits it (the sensor reports a wall), where
+        // it would otherwise leave the grid with no hit and the robot would
+        // map free space beyond the map, out to the sensor's range.
+        let blocked = |c: u8| c == UNKNOWN || c >= OCCUPIED_THRESHOLD;
+        let from = alc_core::Point2::new(3.55, 1.05);
+        let hit = crate::sensor::cast_ray(&world.grid, from, 0.0, 4.0, blocked);
+        assert!(hit.is_some_and(|r| (r - 0.45).abs() < 1e-9), "{hit:?}");
+        // The robot's centre keeps its radius from the edge as from a wall.
+        assert!(world.region().iter().all(|&c| (c as usize) % w + 1 < w - 2), "region touches the edge");
+        // 40 - 1 columns of 20 free cells are the reachable area.
+        assert_eq!(world.reachable_cells(), 39 * 20);
+    }
+
+    #[test]
+    fn a_rotated_origin_changes_no_cell_of_the_world() {
+        // The world is made in grid cells: the same image with origin yaw
+        // 0, π/2 or 3.14 (as map_server YAMLs have) is the same world, and a
+        // map-frame pose and ray that are the same in grid terms see the
+        // same wall.
+        let base = open_to_the_right();
+        let reference = World::new(&base, 0.2, &WorldOptions::default()).unwrap();
+        for yaw in [std::f64::consts::FRAC_PI_2, 3.14, -2.0] {
+            let map = OccupancyGrid { origin_x: 5.0, origin_y: -3.0, origin_yaw: yaw, ..base.clone() };
+            let world = World::new(&map, 0.2, &WorldOptions::default()).unwrap();
+            assert_eq!(world.grid.cells, reference.grid.cells, "yaw {yaw}");
+            assert_eq!(world.grid.origin_yaw, yaw);
+            assert_eq!((world.grid.origin_x, world.grid.origin_y), (5.0, -3.0));
+            assert_eq!(world.region(), reference.region(), "yaw {yaw}");
+            assert_eq!(world.reachable_cells(), reference.reachable_cells(), "yaw {yaw}");
+            // Grid point (35.5, 10.5) looking along the grid's +x axis: the
+            // map-frame heading is the origin's yaw.
+            let from = map.to_world(35.5, 10.5);
+            let blocked = |c: u8| c == UNKNOWN || c >= OCCUPIED_THRESHOLD;
+            let hit = crate::sensor::cast_ray(&world.grid, from, yaw, 4.0, blocked);
+            assert!(hit.is_some_and(|r| (r - 0.45).abs() < 1e-9), "yaw {yaw}: {hit:?}");
+            // Along the grid's +y axis the wall is 1.05 m away.
+            let up = crate::sensor::cast_ray(&world.grid, from, yaw + std::f64::consts::FRAC_PI_2, 4.0, blocked);
+            assert!(up.is_some_and(|r| (r - 1.05).abs() < 1e-9), "yaw {yaw}: {up:?}");
+            // Cell centres of the region lie where the rotated origin puts
+            // them.
+            let c = world.region()[0] as usize;
+            let p = world.grid.cell_centre(c);
+            let (gx, gy) = map.to_grid(p);
+            assert!((gx - ((c % map.width) as f64 + 0.5)).abs() < 1e-9 && (gy - ((c / map.width) as f64 + 0.5)).abs() < 1e-9);
+        }
     }
 
     #[test]
