@@ -6,15 +6,24 @@
 //! # Log-odds
 //!
 //! Each cell holds the log-odds `L = ln(p / (1 - p))` of being occupied, in
-//! fixed point (hundredths) so that integration is exact and order does not
-//! matter up to clamping: a ray's hit cell gains [`LOG_ODDS_HIT`] (+0.85,
+//! fixed point (hundredths): a ray's hit cell gains [`LOG_ODDS_HIT`] (+0.85,
 //! p = 0.70 for one hit), every cell the ray crosses before it loses
-//! [`LOG_ODDS_MISS`] (0.40, p = 0.40 for one miss), and `L` stays within
-//! `LOG_ODDS_MIN ..= LOG_ODDS_MAX` = -2.0 ..= +3.5 (p in 0.12 ..= 0.97) so
-//! that a cell can change its mind after a few observations. As a grid
+//! [`LOG_ODDS_MISS`] (0.40, p = 0.40 for one miss). The mapper keeps the
+//! *unclamped* integer sum per cell (and how many rays ended or passed in
+//! it), so that integration is exact and order-independent and a scan can
+//! be taken out again exactly ([`GridMapper::remove`]); `L` is clamped to
+//! `LOG_ODDS_MIN ..= LOG_ODDS_MAX` = -2.0 ..= +3.5 (p in 0.12 ..= 0.97)
+//! only when read ([`GridMapper::log_odds`]). As a grid
 //! ([`GridMapper::grid`]) a cell is **occupied** (100) when `L > 0`, **free**
-//! (0) when `L <= 0`, and **unknown** ([`UNKNOWN`]) only when no ray ever
-//! reached it.
+//! (0) when `L <= 0`, and **unknown** ([`UNKNOWN`]) when no ray reached it.
+//!
+//! # Render poses
+//!
+//! A scan is drawn at its pose quantised to [`RenderPose`] (a tenth of a
+//! cell, 1e-4 rad), so that whether a keyframe moved under an
+//! optimization is well defined: [`GridMapper::rerender`] draws again only
+//! the scans whose quantised pose changed, and gives exactly the grid a
+//! [`GridMapper::rebuild`] at the new poses gives.
 
 use alc_core::Point2;
 use alc_core::grid::{OccupancyGrid, UNKNOWN};
@@ -26,12 +35,10 @@ use pathfinding::prelude::astar;
 pub const LOG_ODDS_HIT: i16 = 85;
 /// Log-odds lost by a cell a ray crosses, hundredths (0.40).
 pub const LOG_ODDS_MISS: i16 = 40;
-/// Lower clamp of the log-odds, hundredths (-2.0).
+/// Lower clamp of the log-odds when read, hundredths (-2.0).
 pub const LOG_ODDS_MIN: i16 = -200;
-/// Upper clamp of the log-odds, hundredths (+3.5).
+/// Upper clamp of the log-odds when read, hundredths (+3.5).
 pub const LOG_ODDS_MAX: i16 = 350;
-/// Log-odds of a cell no ray ever reached (a value clamping never makes).
-const NEVER: i16 = i16::MIN;
 
 /// Cells with occupancy >= this percent are obstacles in
 /// [`map_agreement`] and [`sealed_passages`] (map_server's 0.65).
@@ -43,15 +50,56 @@ pub const OCCUPIED_THRESHOLD: u8 = 65;
 /// resolution.
 const HIT_TOLERANCE: f64 = 1e-6;
 
+/// Render poses are quantised to this fraction of a cell.
+const POSE_STEPS_PER_CELL: f64 = 10.0;
+/// Render headings are quantised to this step, rad.
+const HEADING_STEP: f64 = 1e-4;
+
+/// A keyframe pose as the mapper draws its scan: quantised to a tenth of a
+/// cell and 1e-4 rad (see the module documentation). Two poses render the
+/// same scan identically exactly when their `RenderPose`s are equal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct RenderPose {
+    x: i64,
+    y: i64,
+    heading: i64,
+}
+
+impl RenderPose {
+    /// `pose` quantised for a grid of `resolution` metres.
+    pub fn new(pose: &Isometry2<f64>, resolution: f64) -> Self {
+        let step = resolution / POSE_STEPS_PER_CELL;
+        let q = |v: f64, step: f64| (v / step).round() as i64;
+        Self { x: q(pose.translation.x, step), y: q(pose.translation.y, step), heading: q(pose.rotation.angle(), HEADING_STEP) }
+    }
+
+    /// The quantised pose.
+    pub fn pose(&self, resolution: f64) -> Isometry2<f64> {
+        let step = resolution / POSE_STEPS_PER_CELL;
+        Isometry2::new(nalgebra::Vector2::new(self.x as f64 * step, self.y as f64 * step), self.heading as f64 * HEADING_STEP)
+    }
+}
+
 /// The robot's occupancy grid, built from scans at estimated keyframe
 /// poses: log-odds per cell (see the module documentation) on a fixed grid
-/// given at construction.
+/// given at construction, and the grid they give ([`GridMapper::cells`]),
+/// kept up to date cell by cell with a list of the cells whose value
+/// changed ([`GridMapper::take_changed`]).
 #[derive(Clone, Debug)]
 pub struct GridMapper {
     /// Geometry of the grid (no cells).
     frame: OccupancyGrid,
-    /// Log-odds per cell, hundredths, row-major; [`NEVER`] if unobserved.
-    log_odds: Vec<i16>,
+    /// Unclamped log-odds sum per cell, hundredths, row-major.
+    sum: Vec<i32>,
+    /// Rays that ended in or crossed each cell (0: never observed).
+    count: Vec<u32>,
+    /// The grid value of each cell (100, 0 or [`UNKNOWN`]).
+    cells: Vec<u8>,
+    /// Cells whose grid value changed since the last
+    /// [`GridMapper::take_changed`] (each once, flagged in `in_changed`;
+    /// a cell may have changed back).
+    changed: Vec<usize>,
+    in_changed: Vec<bool>,
     /// Cells observed at least once.
     observed: usize,
 }
@@ -60,28 +108,66 @@ impl GridMapper {
     /// An empty map with the geometry of `frame` (resolution, origin,
     /// size; its cells are not read).
     pub fn new(frame: &OccupancyGrid) -> Self {
-        Self { frame: geometry(frame), log_odds: vec![NEVER; frame.width * frame.height], observed: 0 }
+        let n = frame.width * frame.height;
+        Self {
+            frame: geometry(frame),
+            sum: vec![0; n],
+            count: vec![0; n],
+            cells: vec![UNKNOWN; n],
+            changed: Vec::new(),
+            in_changed: vec![false; n],
+            observed: 0,
+        }
     }
 
-    /// Adds one scan taken at `pose` (map frame): for each ray, the cells it
-    /// crosses up to its hit (or, without a hit, up to `scan.max_range`)
-    /// become more likely free, the cell containing the hit point more
-    /// likely occupied. The hit cell is the cell the ray enters at its
-    /// measured range; parts of rays outside the grid are dropped. Cost:
-    /// one grid traversal per ray.
+    /// Adds one scan taken at `pose` (map frame), drawn at its
+    /// [`RenderPose`]: for each ray, the cells it crosses up to its hit
+    /// (or, without a hit, up to `scan.max_range`) become more likely free,
+    /// the cell containing the hit point more likely occupied. The hit cell
+    /// is the cell the ray enters at its measured range; parts of rays
+    /// outside the grid are dropped. Cost: one grid traversal per ray.
     pub fn integrate(&mut self, pose: &Isometry2<f64>, scan: &Scan) {
+        let at = RenderPose::new(pose, self.frame.resolution);
+        self.draw(at, scan, 1);
+    }
+
+    /// Takes out a scan [`GridMapper::integrate`]d at `pose` before,
+    /// exactly: the map is as if it had never been added.
+    pub fn remove(&mut self, pose: &Isometry2<f64>, scan: &Scan) {
+        let at = RenderPose::new(pose, self.frame.resolution);
+        self.draw(at, scan, -1);
+    }
+
+    /// Adds (`sign` 1) or takes out (-1) `scan` drawn at `at`.
+    fn draw(&mut self, at: RenderPose, scan: &Scan, sign: i32) {
+        let pose = at.pose(self.frame.resolution);
         let frame = &self.frame;
         let start = frame.to_grid(Point2::from(pose.translation.vector));
         let heading = pose.rotation.angle();
-        let log_odds = &mut self.log_odds;
-        let observed = &mut self.observed;
+        let (sum, count, cells) = (&mut self.sum, &mut self.count, &mut self.cells);
+        let (changed, in_changed, observed) = (&mut self.changed, &mut self.in_changed, &mut self.observed);
         let mut update = |idx: usize, delta: i16| {
-            let l = &mut log_odds[idx];
-            if *l == NEVER {
-                *l = 0;
-                *observed += 1;
+            let (s, n) = (&mut sum[idx], &mut count[idx]);
+            *s += sign * i32::from(delta);
+            if sign > 0 {
+                *observed += usize::from(*n == 0);
+                *n += 1;
+            } else {
+                *n -= 1;
+                *observed -= usize::from(*n == 0);
             }
-            *l = (*l + delta).clamp(LOG_ODDS_MIN, LOG_ODDS_MAX);
+            let v = match (*n, *s) {
+                (0, _) => UNKNOWN,
+                (_, s) if s > 0 => 100,
+                _ => 0,
+            };
+            if cells[idx] != v {
+                cells[idx] = v;
+                if !in_changed[idx] {
+                    in_changed[idx] = true;
+                    changed.push(idx);
+                }
+            }
         };
         for (bearing, range) in scan.bearings.iter().zip(&scan.ranges) {
             let (dy, dx) = (heading + bearing - frame.origin_yaw).sin_cos();
@@ -110,7 +196,7 @@ impl GridMapper {
 
     /// Forgets everything and integrates all `(pose, scan)` pairs, as after
     /// a pose-graph optimization moved the poses. Equal to a fresh mapper
-    /// integrating them in the same order.
+    /// integrating them (in any order).
     pub fn rebuild<'a>(&mut self, keyframes: impl IntoIterator<Item = (&'a Isometry2<f64>, &'a Scan)>) {
         self.clear();
         for (pose, scan) in keyframes {
@@ -118,32 +204,79 @@ impl GridMapper {
         }
     }
 
-    /// Forgets everything.
+    /// Moves scans integrated before: for each `(old, new, scan)`, where
+    /// `scan` was integrated at `old`, it is taken out and added at `new`
+    /// if their [`RenderPose`]s differ (and left as it is if not). The map
+    /// is then exactly a [`GridMapper::rebuild`] at the new poses. Returns
+    /// how many scans were drawn again.
+    pub fn rerender<'a>(&mut self, moves: impl IntoIterator<Item = (&'a Isometry2<f64>, &'a Isometry2<f64>, &'a Scan)>) -> usize {
+        let res = self.frame.resolution;
+        let mut moved = 0;
+        for (old, new, scan) in moves {
+            let (from, to) = (RenderPose::new(old, res), RenderPose::new(new, res));
+            if from != to {
+                self.draw(from, scan, -1);
+                self.draw(to, scan, 1);
+                moved += 1;
+            }
+        }
+        moved
+    }
+
+    /// Forgets everything (every known cell is reported changed).
     pub fn clear(&mut self) {
-        self.log_odds.fill(NEVER);
+        for idx in 0..self.cells.len() {
+            if self.cells[idx] != UNKNOWN && !self.in_changed[idx] {
+                self.in_changed[idx] = true;
+                self.changed.push(idx);
+            }
+        }
+        self.sum.fill(0);
+        self.count.fill(0);
+        self.cells.fill(UNKNOWN);
         self.observed = 0;
     }
 
     /// As an occupancy grid with the mapper's geometry: 100 where the
     /// log-odds are positive (p > 0.5), 0 where they are not, [`UNKNOWN`]
-    /// where no ray ever reached.
+    /// where no ray ever reached. A copy of [`GridMapper::cells`].
     pub fn grid(&self) -> OccupancyGrid {
-        let cells = self
-            .log_odds
-            .iter()
-            .map(|&l| match l {
-                NEVER => UNKNOWN,
-                l if l > 0 => 100,
-                _ => 0,
-            })
-            .collect();
-        OccupancyGrid { cells, ..geometry(&self.frame) }
+        OccupancyGrid { cells: self.cells.clone(), ..geometry(&self.frame) }
     }
 
-    /// Log-odds of the cell with linear index `idx` (natural units), `None`
-    /// if it was never observed.
+    /// The cells of [`GridMapper::grid`], without a copy.
+    pub fn cells(&self) -> &[u8] {
+        &self.cells
+    }
+
+    /// The cells whose value in [`GridMapper::cells`] changed since the
+    /// last call (or since the mapper was made), each once, in no
+    /// particular order; some may have changed back.
+    pub fn take_changed(&mut self) -> Vec<usize> {
+        for &c in &self.changed {
+            self.in_changed[c] = false;
+        }
+        std::mem::take(&mut self.changed)
+    }
+
+    /// Reports `cells` as changed at the next [`GridMapper::take_changed`]
+    /// (for a copy of the grid that was edited by hand, so that it is made
+    /// equal to the mapper's again there).
+    pub fn mark_changed(&mut self, cells: impl IntoIterator<Item = usize>) {
+        for c in cells {
+            if !self.in_changed[c] {
+                self.in_changed[c] = true;
+                self.changed.push(c);
+            }
+        }
+    }
+
+    /// Log-odds of the cell with linear index `idx` (natural units),
+    /// clamped to `LOG_ODDS_MIN ..= LOG_ODDS_MAX`, `None` if it was never
+    /// observed.
     pub fn log_odds(&self, idx: usize) -> Option<f64> {
-        self.log_odds.get(idx).filter(|&&l| l != NEVER).map(|&l| f64::from(l) / 100.0)
+        let n = *self.count.get(idx)?;
+        (n > 0).then(|| f64::from(self.sum[idx].clamp(i32::from(LOG_ODDS_MIN), i32::from(LOG_ODDS_MAX))) / 100.0)
     }
 
     /// Explored (observed, free or occupied) area, m².
@@ -516,12 +649,93 @@ mod tests {
         }
         rebuilt.rebuild(kfs.iter().map(|(p, s)| (p, s)));
         assert_eq!(rebuilt.grid().cells, incremental.grid().cells);
-        assert_eq!(rebuilt.log_odds, incremental.log_odds);
+        assert_eq!(rebuilt.sum, incremental.sum);
+        assert_eq!(rebuilt.count, incremental.count);
         assert_eq!(rebuilt.known_area(), incremental.known_area());
+        // In another order: the same map (the sums are not clamped).
+        let mut reversed = GridMapper::new(&truth);
+        for (p, s) in kfs.iter().rev() {
+            reversed.integrate(p, s);
+        }
+        assert_eq!(reversed.sum, incremental.sum);
+        assert_eq!(reversed.cells, incremental.cells);
         // Scans at the true poses map the truth: the known cells agree.
         let agreement = map_agreement(&incremental.grid(), &truth, &Isometry2::identity());
         println!("depot, 300 random true-pose scans: agreement {agreement:.4}, known {:.1} m²", incremental.known_area());
         assert!(agreement > 0.97, "{agreement}");
+    }
+
+    /// `mapper`'s cells, as kept cell by cell, equal those of its sums.
+    fn assert_cells_consistent(m: &GridMapper) {
+        for idx in 0..m.cells.len() {
+            let v = match (m.count[idx], m.sum[idx]) {
+                (0, _) => UNKNOWN,
+                (_, s) if s > 0 => 100,
+                _ => 0,
+            };
+            assert_eq!(m.cells[idx], v, "cell {idx}");
+        }
+        assert_eq!(m.observed, m.count.iter().filter(|&&n| n > 0).count());
+    }
+
+    #[test]
+    fn rerender_equals_rebuild_at_the_new_poses() {
+        let truth = read_ros_map(std::path::Path::new(DEPOT)).unwrap();
+        for seed in 0..3u64 {
+            let kfs = scans(&truth, 120, 10 + seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut incremental = GridMapper::new(&truth);
+            for (p, s) in &kfs {
+                incremental.integrate(p, s);
+            }
+            let before = incremental.grid().cells;
+            // Tracking the changed cells keeps a copy of the grid exact.
+            let mut copy = before.clone();
+            incremental.take_changed();
+            // Move a random half of the poses, some by less than the
+            // quantisation step (not drawn again), some by a lot.
+            let moved: Vec<Isometry2<f64>> = kfs
+                .iter()
+                .map(|(p, _)| match rng.random_range(0..4) {
+                    0 => *p,
+                    1 => pose(p.translation.x + 1e-5, p.translation.y, p.rotation.angle() + 1e-6),
+                    2 => pose(p.translation.x + rng.random_range(-0.3..0.3), p.translation.y + rng.random_range(-0.3..0.3), p.rotation.angle()),
+                    _ => pose(p.translation.x, p.translation.y, p.rotation.angle() + rng.random_range(-0.1..0.1)),
+                })
+                .collect();
+            let drawn = incremental.rerender(kfs.iter().zip(&moved).map(|((p, s), q)| (p, q, s)));
+            assert!(drawn > 0 && drawn < kfs.len(), "{drawn}");
+            for c in incremental.take_changed() {
+                copy[c] = incremental.cells[c];
+            }
+            let mut rebuilt = GridMapper::new(&truth);
+            rebuilt.rebuild(moved.iter().zip(&kfs).map(|(q, (_, s))| (q, s)));
+            assert_eq!(incremental.sum, rebuilt.sum);
+            assert_eq!(incremental.count, rebuilt.count);
+            assert_eq!(incremental.cells, rebuilt.cells);
+            assert_eq!(copy, rebuilt.cells);
+            assert_ne!(before, rebuilt.cells);
+            assert_eq!(incremental.known_area(), rebuilt.known_area());
+            assert_cells_consistent(&incremental);
+            // Taking every scan out again leaves nothing.
+            incremental.rerender(std::iter::empty());
+            for (q, (_, s)) in moved.iter().zip(&kfs) {
+                incremental.remove(q, s);
+            }
+            assert!(incremental.cells.iter().all(|&c| c == UNKNOWN));
+            assert!(incremental.sum.iter().all(|&s| s == 0));
+            assert_eq!(incremental.known_area(), 0.0);
+        }
+    }
+
+    #[test]
+    fn render_poses_quantise_to_a_tenth_of_a_cell() {
+        let a = RenderPose::new(&pose(1.234_567, -2.0, 0.123_456), 0.05);
+        assert_eq!((a.x, a.y, a.heading), (247, -400, 1235));
+        let p = a.pose(0.05);
+        assert!((p.translation.x - 1.235).abs() < 1e-12 && (p.rotation.angle() - 0.1235).abs() < 1e-12);
+        assert_eq!(RenderPose::new(&p, 0.05), a);
+        assert_ne!(RenderPose::new(&pose(1.234_567 + 0.004, -2.0, 0.123_456), 0.05), a);
     }
 
     #[test]
