@@ -1072,7 +1072,7 @@ impl<'a> Simulation<'a> {
         if self.try_loop_closure(k) {
             self.optimize_and_remap();
         } else {
-            self.grid = self.mapper.grid();
+            self.refresh_grid();
         }
         // A lighthouse where the view is rich and the last is far.
         if matches!(self.mode, Mode::Explore { .. })
@@ -1158,7 +1158,8 @@ impl<'a> Simulation<'a> {
     /// Pose-graph optimization after a loop closure, then the grid rebuilt
     /// from the scans at the corrected poses.
     fn optimize_and_remap(&mut self) {
-        let mut poses: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
+        let before: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
+        let mut poses = before.clone();
         let options = OptimizeOptions::default();
         if optimize(&mut poses, &self.constraints, 0, &options).is_err() {
             // Keep the unoptimized estimate; the graph is always connected
@@ -1170,14 +1171,33 @@ impl<'a> Simulation<'a> {
         }
         // The robot stands at the newest keyframe.
         self.est_pose = self.keyframes.last().expect("a keyframe was just added").estimate;
-        self.mapper.rebuild(self.keyframes.iter().map(|k| (&k.estimate, &k.scan)));
-        self.grid = self.mapper.grid();
+        // Only the scans whose render pose moved are drawn again: exactly
+        // the map a rebuild from all scans at the new poses gives.
+        self.mapper.rerender(before.iter().zip(&self.keyframes).map(|(old, k)| (old, &k.estimate, &k.scan)));
+        self.refresh_grid();
         // The paths planned in the old estimate are stale.
         match &self.mode {
             Mode::Explore { .. } => self.plan_exploration(),
             Mode::GoBack { .. } => self.mode = Mode::Rotate { remaining: TAU, lighthouse: None },
             Mode::Rotate { .. } | Mode::Back { .. } => {}
         }
+    }
+
+    /// Brings `grid` up to date with the mapper from the cells that
+    /// changed.
+    fn refresh_grid(&mut self) {
+        let changed = self.mapper.take_changed();
+        let cells = self.mapper.cells();
+        for &c in &changed {
+            self.grid.cells[c] = cells[c];
+        }
+    }
+
+    /// After the robot's grid was edited by hand as a whole: the next
+    /// refresh from the mapper overwrites the edits.
+    #[cfg(test)]
+    fn grid_edited(&mut self) {
+        self.mapper.mark_changed(0..self.grid.cells.len());
     }
 
     /// How the robot plans on its grid: obstacles and unknown space kept
@@ -1835,6 +1855,7 @@ mod tests {
         sim.est_pose = sim.true_pose;
         sim.add_keyframe();
         sim.grid.cells.iter_mut().for_each(|c| *c = 0);
+        sim.grid_edited();
         sim
     }
 
