@@ -13,6 +13,7 @@
 //! the service answers (that is measured separately, as `service_seconds`).
 
 use super::align::{align_rigid, ate_rmse};
+use super::frontier::Frontiers;
 use super::mapping::{GridMapper, map_agreement, sealed_points};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
 use super::sensor::{DepthSensor, Scan};
@@ -752,6 +753,9 @@ pub struct Simulation<'a> {
     /// Frontier cells (robot grid) given up on: reached but still frontier,
     /// or unreachable in the truth.
     abandoned: Vec<bool>,
+    /// The frontier cells of `grid` (with `abandoned`), kept up to date
+    /// from the cells that change.
+    frontiers: Frontiers,
     /// Where the robot bumped into something its grid did not show, as a
     /// point in the frame of the keyframe it was last at (so it moves with
     /// that keyframe when the graph is optimized, as the scans do). The
@@ -819,7 +823,8 @@ impl<'a> Simulation<'a> {
         let heading = rng.random::<f64>() * TAU - PI;
         let pose = Isometry2::new(Vector2::new(c.x, c.y), heading);
         let frame = robot_frame(truth, config.map_resolution);
-        let cells = frame.width * frame.height;
+        let (width, height) = (frame.width, frame.height);
+        let cells = width * height;
         let mapper = GridMapper::new(&frame);
         Ok(Self {
             world,
@@ -859,6 +864,7 @@ impl<'a> Simulation<'a> {
             traffic: Vec::new(),
             answers: Vec::new(),
             abandoned: vec![false; cells],
+            frontiers: Frontiers::new(width, height),
             bumps: Vec::new(),
             bumps_here: 0,
             since_bump: 0.0,
@@ -1183,20 +1189,34 @@ impl<'a> Simulation<'a> {
         }
     }
 
-    /// Brings `grid` up to date with the mapper from the cells that
-    /// changed.
+    /// Brings `grid`, and what is kept from it (the frontier cells), up to
+    /// date with the mapper from the cells that changed.
     fn refresh_grid(&mut self) {
         let changed = self.mapper.take_changed();
         let cells = self.mapper.cells();
         for &c in &changed {
             self.grid.cells[c] = cells[c];
         }
+        self.frontiers.update(&self.grid.cells, &self.abandoned, changed);
     }
 
-    /// After the robot's grid was edited by hand as a whole: the next
-    /// refresh from the mapper overwrites the edits.
+    /// Sets one cell of the robot's grid by hand (tests draw maps so),
+    /// keeping what is kept from the grid up to date.
+    #[cfg(test)]
+    fn set_grid_cell(&mut self, c: usize, value: u8) {
+        self.grid.cells[c] = value;
+        self.frontiers.update(&self.grid.cells, &self.abandoned, [c]);
+        // The next refresh from the mapper overwrites the edit.
+        self.mapper.mark_changed([c]);
+    }
+
+    /// After the robot's grid was edited by hand as a whole: what is kept
+    /// from it is made again.
     #[cfg(test)]
     fn grid_edited(&mut self) {
+        self.frontiers = Frontiers::new(self.grid.width, self.grid.height);
+        self.frontiers.update(&self.grid.cells, &self.abandoned, 0..self.grid.cells.len());
+        // The next refresh from the mapper overwrites the edits.
         self.mapper.mark_changed(0..self.grid.cells.len());
     }
 
@@ -1272,71 +1292,30 @@ impl<'a> Simulation<'a> {
     /// Whether robot-grid cell `c` is a frontier: free and next to at least
     /// two unknown cells.
     fn is_frontier(&self, c: usize) -> bool {
-        let g = &self.grid;
-        if g.cells[c] == alc_core::grid::UNKNOWN || g.cells[c] >= 65 || self.abandoned[c] {
-            return false;
-        }
-        let (i, j) = ((c % g.width) as i64, (c / g.width) as i64);
-        let mut unknown = 0;
-        for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-            let (ni, nj) = (i + di, j + dj);
-            if ni >= 0 && nj >= 0 && (ni as usize) < g.width && (nj as usize) < g.height && g.cells[nj as usize * g.width + ni as usize] == alc_core::grid::UNKNOWN {
-                unknown += 1;
-            }
-        }
-        unknown >= 2
+        self.frontiers.contains(c)
     }
 
     /// The frontier cells of the frontiers (8-connected groups of frontier
     /// cells) at least [`SimConfig::min_frontier_size`] long, counted as
     /// cells times the resolution: smaller ones are scraps a laser grid
     /// leaves at corners and behind furniture legs, not unexplored space.
-    fn frontier_cells(&self) -> Vec<usize> {
-        let g = &self.grid;
-        let min_cells = (self.config.min_frontier_size / g.resolution).ceil().max(1.0) as usize;
-        let mut visited = vec![false; g.width * g.height];
-        let mut kept = Vec::new();
-        let mut group = Vec::new();
-        for c in 0..g.width * g.height {
-            if visited[c] || !self.is_frontier(c) {
-                continue;
-            }
-            visited[c] = true;
-            group.clear();
-            group.push(c);
-            let mut k = 0;
-            while k < group.len() {
-                let (i, j) = ((group[k] % g.width) as i64, (group[k] / g.width) as i64);
-                k += 1;
-                for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-                    let (ni, nj) = (i + di, j + dj);
-                    if ni < 0 || nj < 0 || ni as usize >= g.width || nj as usize >= g.height {
-                        continue;
-                    }
-                    let n = nj as usize * g.width + ni as usize;
-                    if !visited[n] && self.is_frontier(n) {
-                        visited[n] = true;
-                        group.push(n);
-                    }
-                }
-            }
-            if group.len() >= min_cells {
-                kept.extend_from_slice(&group);
-            }
-        }
-        kept
+    /// Computed over the frontier cells kept up to date, not over the grid.
+    fn frontier_cells(&mut self) -> Vec<usize> {
+        let min_cells = (self.config.min_frontier_size / self.grid.resolution).ceil().max(1.0) as usize;
+        self.frontiers.groups(min_cells)
     }
 
     /// Cells within reach of a frontier: at most `planning_radius` + two
     /// cells (8-connected steps) from a frontier cell, so that a cell the
     /// robot can stand on (kept `planning_radius` from unknown space) is a
     /// goal when the frontier it looks at is within its sensor's range.
-    fn frontier_goals(&self) -> Vec<bool> {
+    fn frontier_goals(&mut self) -> Vec<bool> {
+        let sources = self.frontier_cells();
         let g = &self.grid;
         let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
         let mut steps = vec![u32::MAX; g.width * g.height];
         let mut queue = VecDeque::new();
-        for c in self.frontier_cells() {
+        for c in sources {
             steps[c] = 0;
             queue.push_back(c);
         }
@@ -1390,7 +1369,12 @@ impl<'a> Simulation<'a> {
             for di in -r..=r {
                 let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
                 if i >= 0 && j >= 0 && (i as usize) < self.grid.width && (j as usize) < self.grid.height {
-                    self.abandoned[j as usize * self.grid.width + i as usize] = true;
+                    let c = j as usize * self.grid.width + i as usize;
+                    // Abandoning a cell can only end its own frontier.
+                    if !self.abandoned[c] {
+                        self.abandoned[c] = true;
+                        self.frontiers.update(&self.grid.cells, &self.abandoned, [c]);
+                    }
                 }
             }
         }
@@ -1945,8 +1929,8 @@ mod tests {
         // needs two unknown neighbours, which only the 2 + 2 cells along
         // its long sides have. They make two groups of 2 cells, under the
         // 5 cells (0.5 m) of a frontier worth exploring.
-        sim.grid.cells[cell(7.05, 7.05)] = alc_core::grid::UNKNOWN;
-        sim.grid.cells[cell(7.15, 7.05)] = alc_core::grid::UNKNOWN;
+        sim.set_grid_cell(cell(7.05, 7.05), alc_core::grid::UNKNOWN);
+        sim.set_grid_cell(cell(7.15, 7.05), alc_core::grid::UNKNOWN);
         let scraps: Vec<usize> = (0..g.width * g.height).filter(|&c| sim.is_frontier(c)).collect();
         assert_eq!(scraps.len(), 4, "{scraps:?}");
         assert!(sim.frontier_cells().is_empty());
@@ -1954,7 +1938,7 @@ mod tests {
         // beside it are two frontiers of 10 cells each (the cells beyond its
         // ends touch one unknown cell).
         for k in 0..10 {
-            sim.grid.cells[cell(4.35, 4.55 + 0.1 * k as f64)] = alc_core::grid::UNKNOWN;
+            sim.set_grid_cell(cell(4.35, 4.55 + 0.1 * k as f64), alc_core::grid::UNKNOWN);
         }
         let kept = sim.frontier_cells();
         assert_eq!(kept.len(), 20);
@@ -2031,7 +2015,7 @@ mod tests {
         for (x, y) in [(4.95, 4.95), (4.95, 5.05), (4.95, 5.15), (5.05, 5.15), (5.15, 5.15), (5.05, 4.95), (5.15, 4.95)] {
             let (gx, gy) = sim.grid.to_grid(Point2::new(x, y));
             let c = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
-            sim.grid.cells[c] = 100;
+            sim.set_grid_cell(c, 100);
         }
         let (gx, gy) = sim.grid.to_grid(Point2::new(8.05, 5.05));
         let goal = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
@@ -2066,7 +2050,7 @@ mod tests {
         for k in 0..10 {
             let (i, j) = sim.grid.to_grid(Point2::new(8.05, 4.55 + 0.1 * k as f64));
             let c = j.floor() as usize * sim.grid.width + i.floor() as usize;
-            sim.grid.cells[c] = alc_core::grid::UNKNOWN;
+            sim.set_grid_cell(c, alc_core::grid::UNKNOWN);
         }
         let centre = Point2::new(5.05, 5.05);
         for k in 0..80 {

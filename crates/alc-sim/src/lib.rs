@@ -36,6 +36,7 @@ pub mod align;
 pub mod experiment;
 pub mod experiments;
 pub mod explore;
+mod frontier;
 pub mod mapping;
 pub mod optimize;
 pub mod plots;
