@@ -13,7 +13,9 @@
 //! the service answers (that is measured separately, as `service_seconds`).
 
 use super::align::{align_rigid, ate_rmse};
+use super::costmap::Costmap;
 use super::frontier::Frontiers;
+use std::cell::RefCell;
 use super::mapping::{GridMapper, map_agreement, sealed_points};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
 use super::sensor::{DepthSensor, Scan};
@@ -531,6 +533,14 @@ fn robot_frame(truth: &OccupancyGrid, resolution: f64) -> OccupancyGrid {
 /// Marks occupied (100) the cell of each point of `points` and every cell
 /// whose centre is within `radius` of it.
 fn mark_disks(grid: &mut OccupancyGrid, points: &[Point2], radius: f64) {
+    for c in disk_cells(grid, points, radius) {
+        grid.cells[c] = 100;
+    }
+}
+
+/// The cells [`mark_disks`] marks (some more than once).
+fn disk_cells(grid: &OccupancyGrid, points: &[Point2], radius: f64) -> Vec<usize> {
+    let mut cells = Vec::new();
     let r = (radius / grid.resolution).ceil() as i64 + 1;
     for p in points {
         let (gx, gy) = grid.to_grid(*p);
@@ -543,11 +553,12 @@ fn mark_disks(grid: &mut OccupancyGrid, points: &[Point2], radius: f64) {
                 }
                 let c = j as usize * grid.width + i as usize;
                 if (di == 0 && dj == 0) || (grid.cell_centre(c) - p).norm() <= radius {
-                    grid.cells[c] = 100;
+                    cells.push(c);
                 }
             }
         }
     }
+    cells
 }
 
 /// The robot's grid reaches this fraction of the truth's longer side
@@ -756,6 +767,9 @@ pub struct Simulation<'a> {
     /// The frontier cells of `grid` (with `abandoned`), kept up to date
     /// from the cells that change.
     frontiers: Frontiers,
+    /// The planning grid (unknown space and bumps solid) and its inflation
+    /// by the planning radius, kept across plans.
+    costmap: RefCell<Costmap>,
     /// Where the robot bumped into something its grid did not show, as a
     /// point in the frame of the keyframe it was last at (so it moves with
     /// that keyframe when the graph is optimized, as the scans do). The
@@ -826,6 +840,7 @@ impl<'a> Simulation<'a> {
         let (width, height) = (frame.width, frame.height);
         let cells = width * height;
         let mapper = GridMapper::new(&frame);
+        let costmap = Costmap::new(&frame, Traversability { robot_radius: config.planning_radius(), ..Default::default() });
         Ok(Self {
             world,
             seen: vec![false; truth.width * truth.height],
@@ -865,6 +880,7 @@ impl<'a> Simulation<'a> {
             answers: Vec::new(),
             abandoned: vec![false; cells],
             frontiers: Frontiers::new(width, height),
+            costmap: RefCell::new(costmap),
             bumps: Vec::new(),
             bumps_here: 0,
             since_bump: 0.0,
@@ -1197,7 +1213,8 @@ impl<'a> Simulation<'a> {
         for &c in &changed {
             self.grid.cells[c] = cells[c];
         }
-        self.frontiers.update(&self.grid.cells, &self.abandoned, changed);
+        self.frontiers.update(&self.grid.cells, &self.abandoned, changed.iter().copied());
+        self.costmap.get_mut().cells_changed(&self.grid, &changed);
     }
 
     /// Sets one cell of the robot's grid by hand (tests draw maps so),
@@ -1206,6 +1223,7 @@ impl<'a> Simulation<'a> {
     fn set_grid_cell(&mut self, c: usize, value: u8) {
         self.grid.cells[c] = value;
         self.frontiers.update(&self.grid.cells, &self.abandoned, [c]);
+        self.costmap.get_mut().cells_changed(&self.grid, &[c]);
         // The next refresh from the mapper overwrites the edit.
         self.mapper.mark_changed([c]);
     }
@@ -1216,6 +1234,7 @@ impl<'a> Simulation<'a> {
     fn grid_edited(&mut self) {
         self.frontiers = Frontiers::new(self.grid.width, self.grid.height);
         self.frontiers.update(&self.grid.cells, &self.abandoned, 0..self.grid.cells.len());
+        *self.costmap.get_mut() = Costmap::new(&self.grid, self.traversability());
         // The next refresh from the mapper overwrites the edits.
         self.mapper.mark_changed(0..self.grid.cells.len());
     }
@@ -1238,13 +1257,23 @@ impl<'a> Simulation<'a> {
     /// `goal` holds, as map-frame points (estimate).
     fn plan(&self, goal: impl Fn(usize) -> bool) -> Option<Vec<Point2>> {
         let start = self.robot_cell()?;
-        // Unknown space is planned around like an obstacle (the robot has
-        // not seen what is there), with the same inflation.
+        let bumps: Vec<Point2> = self.bumps.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect();
+        // The first try, with the full radius, on the kept planning grid
+        // (unknown space is planned around like an obstacle: the robot has
+        // not seen what is there) with each bump's cell marked, as
+        // `mark_disks` with a radius of 0 marks it.
+        {
+            let mut costmap = self.costmap.borrow_mut();
+            costmap.set_bumps(&self.grid, disk_cells(&self.grid, &bumps, 0.0));
+            let free = costmap.traversable();
+            if let Some(path) = bfs(&free, self.grid.width, self.grid.height, start, &goal, &|_: i64, _: i64| false) {
+                return Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect());
+            }
+        }
         let solid = OccupancyGrid {
-            cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN { 100 } else { c }).collect(),
+            cells: self.grid.cells.iter().map(|&c| super::costmap::solid(c)).collect(),
             ..super::sensor::geometry(&self.grid)
         };
-        let bumps: Vec<Point2> = self.bumps.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect();
         // The robot's own cell may read blocked (inflation, a bump, or a
         // wall that drift moved onto it): plan from it anyway, and when even
         // its neighbours are blocked, with only the robot's radius (what
@@ -1259,7 +1288,7 @@ impl<'a> Simulation<'a> {
         // and inflation block every neighbour), the cells within the
         // planning radius of the robot that are not themselves obstacles
         // are passable, so that it can back out.
-        [(full, false), (bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
+        [(bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
             // Escaping, the cells within the robot's radius of a bump stay
             // closed: the truth stopped the robot there, and a way out
             // through them leads back into the same obstacle. Without bumps

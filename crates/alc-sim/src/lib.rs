@@ -36,6 +36,7 @@ pub mod align;
 pub mod experiment;
 pub mod experiments;
 pub mod explore;
+mod costmap;
 mod frontier;
 pub mod mapping;
 pub mod optimize;
