@@ -13,6 +13,9 @@
 //! the service answers (that is measured separately, as `service_seconds`).
 
 use super::align::{align_rigid, ate_rmse};
+use super::costmap::Costmap;
+use super::frontier::Frontiers;
+use std::cell::RefCell;
 use super::mapping::{GridMapper, map_agreement, sealed_points};
 use super::optimize::{Constraint, OptimizeOptions, optimize};
 use super::sensor::{DepthSensor, Scan};
@@ -601,6 +604,14 @@ fn robot_frame(truth: &OccupancyGrid, resolution: f64) -> OccupancyGrid {
 /// Marks occupied (100) the cell of each point of `points` and every cell
 /// whose centre is within `radius` of it.
 fn mark_disks(grid: &mut OccupancyGrid, points: &[Point2], radius: f64) {
+    for c in disk_cells(grid, points, radius) {
+        grid.cells[c] = 100;
+    }
+}
+
+/// The cells [`mark_disks`] marks (some more than once).
+fn disk_cells(grid: &OccupancyGrid, points: &[Point2], radius: f64) -> Vec<usize> {
+    let mut cells = Vec::new();
     let r = (radius / grid.resolution).ceil() as i64 + 1;
     for p in points {
         let (gx, gy) = grid.to_grid(*p);
@@ -613,11 +624,12 @@ fn mark_disks(grid: &mut OccupancyGrid, points: &[Point2], radius: f64) {
                 }
                 let c = j as usize * grid.width + i as usize;
                 if (di == 0 && dj == 0) || (grid.cell_centre(c) - p).norm() <= radius {
-                    grid.cells[c] = 100;
+                    cells.push(c);
                 }
             }
         }
     }
+    cells
 }
 
 /// The robot's grid reaches this fraction of the truth's longer side
@@ -828,6 +840,12 @@ pub struct Simulation<'a> {
     /// Frontier cells (robot grid) given up on: reached but still frontier,
     /// or unreachable in the truth.
     abandoned: Vec<bool>,
+    /// The frontier cells of `grid` (with `abandoned`), kept up to date
+    /// from the cells that change.
+    frontiers: Frontiers,
+    /// The planning grid (unknown space and bumps solid) and its inflation
+    /// by the planning radius, kept across plans.
+    costmap: RefCell<Costmap>,
     /// Where the robot bumped into something its grid did not show, as a
     /// point in the frame of the keyframe it was last at (so it moves with
     /// that keyframe when the graph is optimized, as the scans do). The
@@ -894,8 +912,10 @@ impl<'a> Simulation<'a> {
         let heading = rng.random::<f64>() * TAU - PI;
         let pose = Isometry2::new(Vector2::new(c.x, c.y), heading);
         let frame = robot_frame(truth, config.map_resolution);
-        let cells = frame.width * frame.height;
+        let (width, height) = (frame.width, frame.height);
+        let cells = width * height;
         let mapper = GridMapper::new(&frame);
+        let costmap = Costmap::new(&frame, Traversability { robot_radius: config.planning_radius(), ..Default::default() });
         Ok(Self {
             world,
             seen: vec![false; truth.width * truth.height],
@@ -936,6 +956,8 @@ impl<'a> Simulation<'a> {
             traffic: Vec::new(),
             answers: Vec::new(),
             abandoned: vec![false; cells],
+            frontiers: Frontiers::new(width, height),
+            costmap: RefCell::new(costmap),
             bumps: Vec::new(),
             bumps_here: 0,
             since_bump: 0.0,
@@ -1151,7 +1173,7 @@ impl<'a> Simulation<'a> {
         if self.try_loop_closure(k) {
             self.optimize_and_remap();
         } else {
-            self.grid = self.mapper.grid();
+            self.refresh_grid();
         }
         // A lighthouse where the view is rich and the last is far.
         if matches!(self.mode, Mode::Explore { .. })
@@ -1210,7 +1232,8 @@ impl<'a> Simulation<'a> {
     /// Pose-graph optimization after a loop closure, then the grid rebuilt
     /// from the scans at the corrected poses.
     fn optimize_and_remap(&mut self) {
-        let mut poses: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
+        let before: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
+        let mut poses = before.clone();
         let options = OptimizeOptions::default();
         if optimize(&mut poses, &self.constraints, 0, &options).is_err() {
             // Keep the unoptimized estimate; the graph is always connected
@@ -1224,14 +1247,50 @@ impl<'a> Simulation<'a> {
         self.detector.moved(keyframes.len(), &|i| keyframes[i].view());
         // The robot stands at the newest keyframe.
         self.est_pose = self.keyframes.last().expect("a keyframe was just added").estimate;
-        self.mapper.rebuild(self.keyframes.iter().map(|k| (&k.estimate, &k.scan)));
-        self.grid = self.mapper.grid();
+        // Only the scans whose render pose moved are drawn again: exactly
+        // the map a rebuild from all scans at the new poses gives.
+        self.mapper.rerender(before.iter().zip(&self.keyframes).map(|(old, k)| (old, &k.estimate, &k.scan)));
+        self.refresh_grid();
         // The paths planned in the old estimate are stale.
         match &self.mode {
             Mode::Explore { .. } => self.plan_exploration(),
             Mode::GoBack { .. } => self.mode = Mode::Rotate { remaining: TAU, lighthouse: None },
             Mode::Rotate { .. } | Mode::Back { .. } => {}
         }
+    }
+
+    /// Brings `grid`, and what is kept from it (the frontier cells), up to
+    /// date with the mapper from the cells that changed.
+    fn refresh_grid(&mut self) {
+        let changed = self.mapper.take_changed();
+        let cells = self.mapper.cells();
+        for &c in &changed {
+            self.grid.cells[c] = cells[c];
+        }
+        self.frontiers.update(&self.grid.cells, &self.abandoned, changed.iter().copied());
+        self.costmap.get_mut().cells_changed(&self.grid, &changed);
+    }
+
+    /// Sets one cell of the robot's grid by hand (tests draw maps so),
+    /// keeping what is kept from the grid up to date.
+    #[cfg(test)]
+    fn set_grid_cell(&mut self, c: usize, value: u8) {
+        self.grid.cells[c] = value;
+        self.frontiers.update(&self.grid.cells, &self.abandoned, [c]);
+        self.costmap.get_mut().cells_changed(&self.grid, &[c]);
+        // The next refresh from the mapper overwrites the edit.
+        self.mapper.mark_changed([c]);
+    }
+
+    /// After the robot's grid was edited by hand as a whole: what is kept
+    /// from it is made again.
+    #[cfg(test)]
+    fn grid_edited(&mut self) {
+        self.frontiers = Frontiers::new(self.grid.width, self.grid.height);
+        self.frontiers.update(&self.grid.cells, &self.abandoned, 0..self.grid.cells.len());
+        *self.costmap.get_mut() = Costmap::new(&self.grid, self.traversability());
+        // The next refresh from the mapper overwrites the edits.
+        self.mapper.mark_changed(0..self.grid.cells.len());
     }
 
     /// How the robot plans on its grid: obstacles and unknown space kept
@@ -1252,13 +1311,23 @@ impl<'a> Simulation<'a> {
     /// `goal` holds, as map-frame points (estimate).
     fn plan(&self, goal: impl Fn(usize) -> bool) -> Option<Vec<Point2>> {
         let start = self.robot_cell()?;
-        // Unknown space is planned around like an obstacle (the robot has
-        // not seen what is there), with the same inflation.
+        let bumps: Vec<Point2> = self.bumps.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect();
+        // The first try, with the full radius, on the kept planning grid
+        // (unknown space is planned around like an obstacle: the robot has
+        // not seen what is there) with each bump's cell marked, as
+        // `mark_disks` with a radius of 0 marks it.
+        {
+            let mut costmap = self.costmap.borrow_mut();
+            costmap.set_bumps(&self.grid, disk_cells(&self.grid, &bumps, 0.0));
+            let free = costmap.traversable();
+            if let Some(path) = bfs(&free, self.grid.width, self.grid.height, start, &goal, &|_: i64, _: i64| false) {
+                return Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect());
+            }
+        }
         let solid = OccupancyGrid {
-            cells: self.grid.cells.iter().map(|&c| if c == alc_core::grid::UNKNOWN { 100 } else { c }).collect(),
+            cells: self.grid.cells.iter().map(|&c| super::costmap::solid(c)).collect(),
             ..super::sensor::geometry(&self.grid)
         };
-        let bumps: Vec<Point2> = self.bumps.iter().map(|&(k, at)| self.keyframes[k].estimate * at).collect();
         // The robot's own cell may read blocked (inflation, a bump, or a
         // wall that drift moved onto it): plan from it anyway, and when even
         // its neighbours are blocked, with only the robot's radius (what
@@ -1273,7 +1342,7 @@ impl<'a> Simulation<'a> {
         // and inflation block every neighbour), the cells within the
         // planning radius of the robot that are not themselves obstacles
         // are passable, so that it can back out.
-        [(full, false), (bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
+        [(bare, false), (half, false), (full, true)].iter().find_map(|&(t, escape)| {
             // Escaping, the cells within the robot's radius of a bump stay
             // closed: the truth stopped the robot there, and a way out
             // through them leads back into the same obstacle. Without bumps
@@ -1306,71 +1375,30 @@ impl<'a> Simulation<'a> {
     /// Whether robot-grid cell `c` is a frontier: free and next to at least
     /// two unknown cells.
     fn is_frontier(&self, c: usize) -> bool {
-        let g = &self.grid;
-        if g.cells[c] == alc_core::grid::UNKNOWN || g.cells[c] >= 65 || self.abandoned[c] {
-            return false;
-        }
-        let (i, j) = ((c % g.width) as i64, (c / g.width) as i64);
-        let mut unknown = 0;
-        for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-            let (ni, nj) = (i + di, j + dj);
-            if ni >= 0 && nj >= 0 && (ni as usize) < g.width && (nj as usize) < g.height && g.cells[nj as usize * g.width + ni as usize] == alc_core::grid::UNKNOWN {
-                unknown += 1;
-            }
-        }
-        unknown >= 2
+        self.frontiers.contains(c)
     }
 
     /// The frontier cells of the frontiers (8-connected groups of frontier
     /// cells) at least [`SimConfig::min_frontier_size`] long, counted as
     /// cells times the resolution: smaller ones are scraps a laser grid
     /// leaves at corners and behind furniture legs, not unexplored space.
-    fn frontier_cells(&self) -> Vec<usize> {
-        let g = &self.grid;
-        let min_cells = (self.config.min_frontier_size / g.resolution).ceil().max(1.0) as usize;
-        let mut visited = vec![false; g.width * g.height];
-        let mut kept = Vec::new();
-        let mut group = Vec::new();
-        for c in 0..g.width * g.height {
-            if visited[c] || !self.is_frontier(c) {
-                continue;
-            }
-            visited[c] = true;
-            group.clear();
-            group.push(c);
-            let mut k = 0;
-            while k < group.len() {
-                let (i, j) = ((group[k] % g.width) as i64, (group[k] / g.width) as i64);
-                k += 1;
-                for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-                    let (ni, nj) = (i + di, j + dj);
-                    if ni < 0 || nj < 0 || ni as usize >= g.width || nj as usize >= g.height {
-                        continue;
-                    }
-                    let n = nj as usize * g.width + ni as usize;
-                    if !visited[n] && self.is_frontier(n) {
-                        visited[n] = true;
-                        group.push(n);
-                    }
-                }
-            }
-            if group.len() >= min_cells {
-                kept.extend_from_slice(&group);
-            }
-        }
-        kept
+    /// Computed over the frontier cells kept up to date, not over the grid.
+    fn frontier_cells(&mut self) -> Vec<usize> {
+        let min_cells = (self.config.min_frontier_size / self.grid.resolution).ceil().max(1.0) as usize;
+        self.frontiers.groups(min_cells)
     }
 
     /// Cells within reach of a frontier: at most `planning_radius` + two
     /// cells (8-connected steps) from a frontier cell, so that a cell the
     /// robot can stand on (kept `planning_radius` from unknown space) is a
     /// goal when the frontier it looks at is within its sensor's range.
-    fn frontier_goals(&self) -> Vec<bool> {
+    fn frontier_goals(&mut self) -> Vec<bool> {
+        let sources = self.frontier_cells();
         let g = &self.grid;
         let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
         let mut steps = vec![u32::MAX; g.width * g.height];
         let mut queue = VecDeque::new();
-        for c in self.frontier_cells() {
+        for c in sources {
             steps[c] = 0;
             queue.push_back(c);
         }
@@ -1452,9 +1480,11 @@ impl<'a> Simulation<'a> {
                 }
             }
         }
-        for c in disk {
+        for &c in &disk {
             self.abandoned[c] = true;
         }
+        // Abandoning a cell can only end its own frontier.
+        self.frontiers.update(&self.grid.cells, &self.abandoned, group.into_iter().chain(disk));
     }
 
     /// The current path or rotation is done.
@@ -1946,6 +1976,7 @@ mod tests {
         sim.est_pose = sim.true_pose;
         sim.add_keyframe();
         sim.grid.cells.iter_mut().for_each(|c| *c = 0);
+        sim.grid_edited();
         sim
     }
 
@@ -2035,8 +2066,8 @@ mod tests {
         // needs two unknown neighbours, which only the 2 + 2 cells along
         // its long sides have. They make two groups of 2 cells, under the
         // 5 cells (0.5 m) of a frontier worth exploring.
-        sim.grid.cells[cell(7.05, 7.05)] = alc_core::grid::UNKNOWN;
-        sim.grid.cells[cell(7.15, 7.05)] = alc_core::grid::UNKNOWN;
+        sim.set_grid_cell(cell(7.05, 7.05), alc_core::grid::UNKNOWN);
+        sim.set_grid_cell(cell(7.15, 7.05), alc_core::grid::UNKNOWN);
         let scraps: Vec<usize> = (0..g.width * g.height).filter(|&c| sim.is_frontier(c)).collect();
         assert_eq!(scraps.len(), 4, "{scraps:?}");
         assert!(sim.frontier_cells().is_empty());
@@ -2044,7 +2075,7 @@ mod tests {
         // beside it are two frontiers of 10 cells each (the cells beyond its
         // ends touch one unknown cell).
         for k in 0..10 {
-            sim.grid.cells[cell(4.35, 4.55 + 0.1 * k as f64)] = alc_core::grid::UNKNOWN;
+            sim.set_grid_cell(cell(4.35, 4.55 + 0.1 * k as f64), alc_core::grid::UNKNOWN);
         }
         let kept = sim.frontier_cells();
         assert_eq!(kept.len(), 20);
@@ -2121,7 +2152,7 @@ mod tests {
         for (x, y) in [(4.95, 4.95), (4.95, 5.05), (4.95, 5.15), (5.05, 5.15), (5.15, 5.15), (5.05, 4.95), (5.15, 4.95)] {
             let (gx, gy) = sim.grid.to_grid(Point2::new(x, y));
             let c = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
-            sim.grid.cells[c] = 100;
+            sim.set_grid_cell(c, 100);
         }
         let (gx, gy) = sim.grid.to_grid(Point2::new(8.05, 5.05));
         let goal = gy.floor() as usize * sim.grid.width + gx.floor() as usize;
@@ -2156,7 +2187,7 @@ mod tests {
         for k in 0..10 {
             let (i, j) = sim.grid.to_grid(Point2::new(8.05, 4.55 + 0.1 * k as f64));
             let c = j.floor() as usize * sim.grid.width + i.floor() as usize;
-            sim.grid.cells[c] = alc_core::grid::UNKNOWN;
+            sim.set_grid_cell(c, alc_core::grid::UNKNOWN);
         }
         let centre = Point2::new(5.05, 5.05);
         for k in 0..80 {

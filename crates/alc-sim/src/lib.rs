@@ -42,6 +42,8 @@ pub mod closure;
 pub mod experiment;
 pub mod experiments;
 pub mod explore;
+mod costmap;
+mod frontier;
 pub mod mapping;
 pub mod optimize;
 pub mod robot;

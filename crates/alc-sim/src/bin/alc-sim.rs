@@ -635,7 +635,12 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             std::fs::write(&csv, experiment::csv(&rows)).map_err(|e| format!("{}: {e}", csv.display()))?;
             let plots = experiment::write_plots(&rows, &truths.iter().map(|(n, t): &(String, World)| (n.as_str(), &t.grid)).collect::<Vec<_>>(), &out).map_err(|e| format!("{}: {e}", out.display()))?;
             println!("\n{}", experiment::summary(&rows));
-            println!("wrote {} and {} plots in {}", csv.display(), plots.len(), out.display());
+            println!("\n{}", experiment::paired_text(&rows));
+            for (file, text) in [("summary.md", experiment::summary_markdown(&rows)), ("paired.md", experiment::paired_markdown(&rows))] {
+                let path = out.join(file);
+                std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+            }
+            println!("wrote {}, summary.md, paired.md and {} plots in {}", csv.display(), plots.len(), out.display());
             println!("wall time {}", minutes(started.elapsed().as_secs_f64()));
             Ok(())
         }
