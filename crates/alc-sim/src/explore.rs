@@ -703,6 +703,11 @@ const MAX_BUMPS_HERE: usize = 3;
 /// How far the robot backs up after a bump before it replans, m.
 const BACK_UP: f64 = 0.15;
 
+/// A goal within this many grid cells (in x and in y) of a goal given up
+/// is not chosen: explore_lite's tolerance (`goalOnBlacklist`, 5 costmap
+/// cells).
+const BLACKLIST_CELLS: usize = 5;
+
 /// How far from the robot a frontier it arrived at is looked for, m.
 const LOOK_RADIUS: f64 = 1.5;
 
@@ -846,6 +851,10 @@ pub struct Simulation<'a> {
     /// The planning grid (unknown space and bumps solid) and its inflation
     /// by the planning radius, kept across plans.
     costmap: RefCell<Costmap>,
+    /// Goals given up, each in the frame of the keyframe the robot was last
+    /// at when it gave up: no goal is chosen within [`BLACKLIST_CELLS`] of
+    /// one (explore_lite's `frontier_blacklist_`).
+    blacklist: Vec<(usize, Point2)>,
     /// Where the robot bumped into something its grid did not show, as a
     /// point in the frame of the keyframe it was last at (so it moves with
     /// that keyframe when the graph is optimized, as the scans do). The
@@ -958,6 +967,7 @@ impl<'a> Simulation<'a> {
             abandoned: vec![false; cells],
             frontiers: Frontiers::new(width, height),
             costmap: RefCell::new(costmap),
+            blacklist: Vec::new(),
             bumps: Vec::new(),
             bumps_here: 0,
             since_bump: 0.0,
@@ -1316,14 +1326,17 @@ impl<'a> Simulation<'a> {
         // (unknown space is planned around like an obstacle: the robot has
         // not seen what is there) with each bump's cell marked, as
         // `mark_disks` with a radius of 0 marks it.
-        {
-            let mut costmap = self.costmap.borrow_mut();
-            costmap.set_bumps(&self.grid, disk_cells(&self.grid, &bumps, 0.0));
-            let free = costmap.traversable();
-            if let Some(path) = bfs(&free, self.grid.width, self.grid.height, start, &goal, &|_: i64, _: i64| false) {
-                return Some(pull_string(&self.grid, &free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect());
-            }
+        let mut costmap = self.costmap.borrow_mut();
+        costmap.set_bumps(&self.grid, disk_cells(&self.grid, &bumps, 0.0));
+        let full_free = costmap.traversable();
+        if let Some(path) = bfs(&full_free, self.grid.width, self.grid.height, start, &goal, &|_: i64, _: i64| false) {
+            return Some(pull_string(&self.grid, &full_free, &path, MAX_SEGMENT).into_iter().skip(1).map(|c| self.grid.cell_centre(c)).collect());
         }
+        // The smaller radii below are for getting away from where the robot
+        // stands, not for reaching the goal: a goal must have room for the
+        // full planning radius, or the robot drives into contact with what
+        // is next to it, bumps, and gives it up.
+        let goal = |c: usize| goal(c) && !full_free.is_blocked(c);
         let solid = OccupancyGrid {
             cells: self.grid.cells.iter().map(|&c| super::costmap::solid(c)).collect(),
             ..super::sensor::geometry(&self.grid)
@@ -1420,7 +1433,30 @@ impl<'a> Simulation<'a> {
                 }
             }
         }
-        steps.into_iter().map(|s| s != u32::MAX).collect()
+        let mut goals: Vec<bool> = steps.into_iter().map(|s| s != u32::MAX).collect();
+        // Goals on the blacklist are not goals: within BLACKLIST_CELLS cells
+        // in x and y of a goal given up, as explore_lite's
+        // `goalOnBlacklist`.
+        let tolerance = BLACKLIST_CELLS as f64 * g.resolution;
+        for &(k, at) in &self.blacklist {
+            let p = self.keyframes[k].estimate * at;
+            let (gx, gy) = g.to_grid(p);
+            let r = BLACKLIST_CELLS as i64 + 1;
+            for dj in -r..=r {
+                for di in -r..=r {
+                    let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
+                    if i < 0 || j < 0 || i as usize >= g.width || j as usize >= g.height {
+                        continue;
+                    }
+                    let c = j as usize * g.width + i as usize;
+                    let d = g.cell_centre(c) - p;
+                    if d.x.abs() <= tolerance && d.y.abs() <= tolerance {
+                        goals[c] = false;
+                    }
+                }
+            }
+        }
+        goals
     }
 
     fn plan_exploration(&mut self) {
@@ -1485,6 +1521,10 @@ impl<'a> Simulation<'a> {
         }
         // Abandoning a cell can only end its own frontier.
         self.frontiers.update(&self.grid.cells, &self.abandoned, group.into_iter().chain(disk));
+        // The goal itself goes on the blacklist, in the frame of the last
+        // keyframe so that it moves with the map.
+        let k = self.keyframes.len() - 1;
+        self.blacklist.push((k, self.keyframes[k].estimate.inverse_transform_point(&goal)));
     }
 
     /// The current path or rotation is done.
@@ -2051,6 +2091,46 @@ mod tests {
         sim.keyframes[0].estimate = shift * sim.keyframes[0].estimate;
         let (k, at) = sim.bumps[0];
         assert!((sim.keyframes[k].estimate * at - post).norm() > 0.2);
+    }
+
+    #[test]
+    fn a_goal_given_up_is_blacklisted_with_explore_lite_s_tolerance_and_moves_with_its_keyframe() {
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+        let g = sim.grid.clone();
+        let cell = |x: f64, y: f64| {
+            let (i, j) = g.to_grid(Point2::new(x, y));
+            j.floor() as usize * g.width + i.floor() as usize
+        };
+        // Unknown from x = 7.0 m on: a long frontier at x = 6.95 m, and goals
+        // up to planning radius + 2 cells (0.45 m) before it.
+        for c in 0..g.width * g.height {
+            if g.cell_centre(c).x > 7.0 {
+                sim.grid.cells[c] = alc_core::grid::UNKNOWN;
+            }
+        }
+        sim.grid_edited();
+        let goals = sim.frontier_goals();
+        for y in [5.05, 5.45, 5.65, 6.05] {
+            assert!(goals[cell(6.75, y)], "({}, {y}) is a goal", 6.75);
+        }
+        // Given up at (6.75, 5.05): goals within 5 cells (0.5 m) in x and y
+        // of it are not goals; the frontier itself is given up as a whole,
+        // so restore it to see the blacklist alone.
+        sim.blacklist.push((0, sim.keyframes[0].estimate.inverse_transform_point(&Point2::new(6.75, 5.05))));
+        let goals = sim.frontier_goals();
+        assert!(!goals[cell(6.75, 5.05)] && !goals[cell(6.75, 5.45)] && !goals[cell(6.35, 4.65)]);
+        assert!(goals[cell(6.75, 5.65)] && goals[cell(6.75, 6.05)]);
+        // An optimization moves the keyframe up by a metre: the blacklisted
+        // place moves with it.
+        sim.keyframes[0].estimate = Isometry2::new(Vector2::new(5.0, 6.0), 0.0);
+        let goals = sim.frontier_goals();
+        assert!(goals[cell(6.75, 5.05)] && !goals[cell(6.75, 6.05)]);
+        // give_up_goal puts the goal on the list.
+        sim.mode = Mode::Explore { path: vec![Point2::new(6.75, 8.05)], driven: 0.0 };
+        sim.give_up_goal();
+        assert_eq!(sim.blacklist.len(), 2);
+        assert!((sim.keyframes[0].estimate * sim.blacklist[1].1 - Point2::new(6.75, 8.05)).norm() < 1e-9);
     }
 
     #[test]

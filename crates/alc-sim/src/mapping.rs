@@ -13,9 +13,16 @@
 //! it), so that integration is exact and order-independent and a scan can
 //! be taken out again exactly ([`GridMapper::remove`]); `L` is clamped to
 //! `LOG_ODDS_MIN ..= LOG_ODDS_MAX` = -2.0 ..= +3.5 (p in 0.12 ..= 0.97)
-//! only when read ([`GridMapper::log_odds`]). As a grid
-//! ([`GridMapper::grid`]) a cell is **occupied** (100) when `L > 0`, **free**
-//! (0) when `L <= 0`, and **unknown** ([`UNKNOWN`]) when no ray reached it.
+//! only when read ([`GridMapper::log_odds`]).
+//!
+//! As a grid ([`GridMapper::grid`]) a cell follows Karto's occupancy grid
+//! (slam_toolbox's mapper, `OccupancyGrid::UpdateCell`): it is **unknown**
+//! ([`UNKNOWN`]) until more than [`MIN_PASS_THROUGH`] rays reached it, then
+//! **occupied** (100) when more than [`OCCUPANCY_THRESHOLD`] of them ended
+//! in it and **free** (0) otherwise. The hit count follows from the sum and
+//! the ray count exactly. A corridor cell a drifted wall is drawn across a
+//! few times becomes occupied however often it was seen free before, as in
+//! the paper's Fig. 3b.
 //!
 //! # Render poses
 //!
@@ -39,6 +46,29 @@ pub const LOG_ODDS_MISS: i16 = 40;
 pub const LOG_ODDS_MIN: i16 = -200;
 /// Upper clamp of the log-odds when read, hundredths (+3.5).
 pub const LOG_ODDS_MAX: i16 = 350;
+
+/// A cell is known once more than this many rays have ended in or crossed
+/// it: Karto's `MinPassThrough` (default 2; `OccupancyGrid::UpdateCell`
+/// in slam_toolbox's `lib/karto_sdk/include/karto_sdk/Karto.h`).
+pub const MIN_PASS_THROUGH: u32 = 2;
+
+/// A known cell is occupied when more than this share of the rays that
+/// reached it ended in it: Karto's `OccupancyThreshold` (default 0.1).
+pub const OCCUPANCY_THRESHOLD: f64 = 0.1;
+
+/// The grid value of a cell reached by `n` rays with log-odds sum `sum`:
+/// Karto's rule on its hit and pass counts. The sum of `h` hits and `m`
+/// misses is `85 h − 40 m` with `n = h + m`, so `h = (sum + 40 n) / 125`
+/// exactly: unknown while `n <= MIN_PASS_THROUGH`, occupied (100) when
+/// `h / n > OCCUPANCY_THRESHOLD`, free (0) otherwise. Order-independent:
+/// the counts are sums.
+fn cell_value(n: u32, sum: i32) -> u8 {
+    if n <= MIN_PASS_THROUGH {
+        return UNKNOWN;
+    }
+    let hits = (sum + i32::from(LOG_ODDS_MISS) * n as i32) / i32::from(LOG_ODDS_HIT + LOG_ODDS_MISS);
+    if f64::from(hits) > OCCUPANCY_THRESHOLD * f64::from(n) { 100 } else { 0 }
+}
 
 /// Cells with occupancy >= this percent are obstacles in
 /// [`map_agreement`] and [`sealed_passages`] (map_server's 0.65).
@@ -148,19 +178,19 @@ impl GridMapper {
         let (changed, in_changed, observed) = (&mut self.changed, &mut self.in_changed, &mut self.observed);
         let mut update = |idx: usize, delta: i16| {
             let (s, n) = (&mut sum[idx], &mut count[idx]);
+            let known = *n > MIN_PASS_THROUGH;
             *s += sign * i32::from(delta);
             if sign > 0 {
-                *observed += usize::from(*n == 0);
                 *n += 1;
             } else {
                 *n -= 1;
-                *observed -= usize::from(*n == 0);
             }
-            let v = match (*n, *s) {
-                (0, _) => UNKNOWN,
-                (_, s) if s > 0 => 100,
-                _ => 0,
-            };
+            match (known, *n > MIN_PASS_THROUGH) {
+                (false, true) => *observed += 1,
+                (true, false) => *observed -= 1,
+                _ => {}
+            }
+            let v = cell_value(*n, *s);
             if cells[idx] != v {
                 cells[idx] = v;
                 if !in_changed[idx] {
@@ -556,6 +586,13 @@ mod tests {
         let mut m = GridMapper::new(&truth);
         assert_eq!(m.known_area(), 0.0);
         assert!(m.grid().cells.iter().all(|&c| c == UNKNOWN));
+        // One or two rays leave a cell unknown (Karto's MinPassThrough 2);
+        // the third makes it known.
+        for _ in 0..2 {
+            m.integrate(&p, &scan);
+            assert!(m.grid().cells.iter().all(|&c| c == UNKNOWN));
+            assert_eq!(m.known_area(), 0.0);
+        }
         m.integrate(&p, &scan);
         let g = m.grid();
         for i in 0..20 {
@@ -568,15 +605,17 @@ mod tests {
         }
         assert_eq!(g.cells.iter().filter(|&&c| c != UNKNOWN).count(), 15);
         assert!((m.known_area() - 15.0 * 0.01).abs() < 1e-12);
-        assert_eq!(m.log_odds(5 * 20 + 19), Some(0.85));
-        assert_eq!(m.log_odds(5 * 20 + 7), Some(-0.4));
+        assert_eq!(m.log_odds(5 * 20 + 19), Some(2.55));
+        assert_eq!(m.log_odds(5 * 20 + 7), Some(-1.2));
         assert_eq!(m.log_odds(0), None);
         // A ray without a hit: free up to the range, nothing occupied.
         let short = DepthSensor { rays: 1, range: 0.5, ..Default::default() };
         let scan = short.scan(&truth, &p);
         assert_eq!(scan.ranges[0], None);
         let mut m = GridMapper::new(&truth);
-        m.integrate(&p, &scan);
+        for _ in 0..3 {
+            m.integrate(&p, &scan);
+        }
         let g = m.grid();
         // (0.55 .. 1.05): columns 5..=10, the last entered at 1.0.
         let known: Vec<usize> = (0..200).filter(|&c| g.cells[c] != UNKNOWN).collect();
@@ -604,7 +643,9 @@ mod tests {
         let scan = sensor.scan(&truth, &pose(0.55, 0.55, 0.0));
         assert!((scan.ranges[0].unwrap() - 1.45).abs() < 1e-9);
         let mut m = GridMapper::new(&truth);
-        m.integrate(&pose(0.85, 0.55, 0.0), &scan);
+        for _ in 0..3 {
+            m.integrate(&pose(0.85, 0.55, 0.0), &scan);
+        }
         let g = m.grid();
         assert_eq!(g.cells[5 * 30 + 23], 100);
         assert_eq!(g.cells[5 * 30 + 22], 0);
@@ -612,8 +653,30 @@ mod tests {
         assert_eq!(g.cells[5 * 30 + 24], UNKNOWN);
         // And a hit beyond the grid marks nothing occupied.
         let mut m = GridMapper::new(&truth);
-        m.integrate(&pose(1.85, 0.55, 0.0), &scan);
+        for _ in 0..3 {
+            m.integrate(&pose(1.85, 0.55, 0.0), &scan);
+        }
         assert!(m.grid().cells.iter().all(|&c| c != 100));
+    }
+
+    #[test]
+    fn karto_s_rule_a_tenth_of_the_rays_ending_makes_a_cell_occupied() {
+        // Karto: known when more than 2 rays reached a cell; occupied when
+        // more than 0.1 of them ended in it. 20 misses and 2 hits: 2/22 =
+        // 0.091, free; a third hit: 3/23 = 0.130, occupied, however often
+        // the cell was seen free before (a drifted wall across a corridor).
+        let (hit, miss) = (i32::from(LOG_ODDS_HIT), i32::from(LOG_ODDS_MISS));
+        assert_eq!(cell_value(2, 2 * hit), UNKNOWN);
+        assert_eq!(cell_value(3, 3 * hit), 100);
+        assert_eq!(cell_value(3, -3 * miss), 0);
+        assert_eq!(cell_value(22, 2 * hit - 20 * miss), 0);
+        assert_eq!(cell_value(23, 3 * hit - 20 * miss), 100);
+        // Exactly a tenth is not more than a tenth: 1 hit of 10.
+        assert_eq!(cell_value(10, hit - 9 * miss), 0);
+        assert_eq!(cell_value(9, hit - 8 * miss), 100);
+        // 100 misses then 11 hits: 11/111 = 0.099, free; 12/112, occupied.
+        assert_eq!(cell_value(111, 11 * hit - 100 * miss), 0);
+        assert_eq!(cell_value(112, 12 * hit - 100 * miss), 100);
     }
 
     /// `n` scans on `truth` along a random walk over free cells, with the
@@ -668,14 +731,9 @@ mod tests {
     /// `mapper`'s cells, as kept cell by cell, equal those of its sums.
     fn assert_cells_consistent(m: &GridMapper) {
         for idx in 0..m.cells.len() {
-            let v = match (m.count[idx], m.sum[idx]) {
-                (0, _) => UNKNOWN,
-                (_, s) if s > 0 => 100,
-                _ => 0,
-            };
-            assert_eq!(m.cells[idx], v, "cell {idx}");
+            assert_eq!(m.cells[idx], cell_value(m.count[idx], m.sum[idx]), "cell {idx}");
         }
-        assert_eq!(m.observed, m.count.iter().filter(|&&n| n > 0).count());
+        assert_eq!(m.observed, m.count.iter().filter(|&&n| n > MIN_PASS_THROUGH).count());
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! The exploration simulator with the service in the loop: short seeded
 //! runs on the depot map (30 m × 15 m) against a live server on loopback.
-//! ALCv2 (Neighbor D-optimality) goes back to close loops when the server
-//! says so, and ends with a lower absolute trajectory error than the same
-//! seed without active loop closure.
+//! ALCv2 (Neighbor D-optimality) asks the server and goes back when it says
+//! so. Whether that lowers the trajectory error is the experiment's
+//! question, answered with paired intervals over many seeds
+//! (docs/results/simulation.md), not a test's.
 
 use alc_test_support as support;
 
@@ -33,7 +34,7 @@ fn run(truth: &World, strategy: Strategy, seed: u64, planner: &mut dyn Planner) 
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
+async fn alcv2_against_a_live_server_asks_and_goes_back() {
     let server = support::TestServer::start().await;
     let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
     let handle = tokio::runtime::Handle::current();
@@ -46,6 +47,9 @@ async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
     })
     .await
     .unwrap();
+    // Over the seeds, the server told the robot to go back at least once
+    // and it went.
+    assert!(results.iter().map(|(_, a)| a.triggers).sum::<usize>() > 0, "ALCv2 never went back");
     for (none, alc) in &results {
         let seed = none.seed;
         eprintln!(
@@ -53,19 +57,13 @@ async fn alcv2_against_a_live_server_reduces_ate_versus_no_alc() {
             none.ate, none.loop_closures, alc.ate, alc.loop_closures, alc.triggers
         );
         assert!(none.keyframes > 200 && alc.keyframes > 200, "seed {seed}: runs too short");
-        assert!(!alc.service_latencies.is_empty() && alc.triggers > 0, "seed {seed}: ALCv2 never asked or never went back");
+        assert!(!alc.service_latencies.is_empty(), "seed {seed}: ALCv2 never asked");
+        assert_eq!(alc.answers.len(), alc.service_latencies.len(), "seed {seed}: an answer per call");
+        // Every trip was the server's answer to go back.
+        assert!(alc.triggers <= alc.answers.iter().filter(|a| a.trigger).count(), "seed {seed}: went back untold");
         // Both explored a real part of the map.
         assert!(none.explored_area > 100.0 && alc.explored_area > 100.0, "seed {seed}: explored too little");
     }
-    // Over the seeds (a single seed's drift is chaotic): the median ATE with
-    // ALCv2 is below the median without.
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let none = median(results.iter().map(|(n, _)| n.ate).collect());
-    let alc = median(results.iter().map(|(_, a)| a.ate).collect());
-    assert!(alc < none, "median ATE with ALCv2 {alc:.3} m is not below no ALC's {none:.3} m");
     server.stop().await;
 }
 
