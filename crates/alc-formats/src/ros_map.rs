@@ -32,7 +32,15 @@
 //!   level three times, so this is just the level). In `trinary` mode an
 //!   image that has an alpha channel also averages the alpha in (opaque = 1):
 //!   both ROS 1 and Nav2 do this "to preserve existing behavior", so an opaque
-//!   black RGBA pixel has `occ` 0.75, not 1.
+//!   black RGBA pixel has `occ` 0.75, not 1. **Except** when the alpha
+//!   channel is fully opaque over the whole image (an RGBA or grey+alpha
+//!   PNG saved by an editor that always writes alpha): then it is ignored,
+//!   as if the image had none. Averaged in, the opaque alpha would move every
+//!   grey towards white, and map_saver's unknown grey 205 (occ 50/255 ≈
+//!   0.196, just above `free_thresh` 0.196) to occ 150/1020 ≈ 0.147: free.
+//!   A real SLAM map stored that way (uos_maps' `cic.png`) would then be
+//!   free all around the building. This is a deliberate departure from
+//!   ROS 1's SDL loader, which averages any alpha channel in.
 //! * `occ = 1 - shade`, or `occ = shade` when `negate` is set. It is computed
 //!   as ROS 1 does, `(full - sum) / full` from the integer channel sum, so a
 //!   pixel whose occupancy equals a threshold's decimal value (grey 204 is
@@ -333,7 +341,9 @@ impl RosMapMetadata {
 
     /// The cells of a decoded image, grid row 0 being the image's bottom row.
     fn cells(&self, img: &DynamicImage, file: &str) -> Result<Vec<u8>, RosMapError> {
-        let has_alpha = img.color().has_alpha();
+        // An alpha channel that is opaque everywhere says nothing, and is
+        // not averaged in (see the module documentation).
+        let has_alpha = img.color().has_alpha() && !fully_opaque(img);
         let (w, h) = (img.width(), img.height());
         // Each pixel is handed on as (sum of R, G and B, alpha) in the
         // image's own depth, so 8-bit images are neither copied nor widened.
@@ -448,6 +458,19 @@ impl RosMapMetadata {
             ((occ - self.free_thresh) / (self.occupied_thresh - self.free_thresh) * 100.0).round_ties_even()
                 as u8
         })
+    }
+}
+
+/// Whether every pixel of `img` is fully opaque (true for an image without
+/// alpha).
+fn fully_opaque(img: &DynamicImage) -> bool {
+    match img {
+        DynamicImage::ImageLumaA8(b) => b.as_raw().chunks_exact(2).all(|p| p[1] == u8::MAX),
+        DynamicImage::ImageRgba8(b) => b.as_raw().chunks_exact(4).all(|p| p[3] == u8::MAX),
+        DynamicImage::ImageLumaA16(b) => b.as_raw().chunks_exact(2).all(|p| p[1] == u16::MAX),
+        DynamicImage::ImageRgba16(b) => b.as_raw().chunks_exact(4).all(|p| p[3] == u16::MAX),
+        other if other.color().has_alpha() => other.to_rgba16().as_raw().chunks_exact(4).all(|p| p[3] == u16::MAX),
+        _ => true,
     }
 }
 
@@ -875,6 +898,53 @@ mod tests {
         // Scale ignores alpha in the average but makes every pixel that is
         // not fully opaque unknown.
         assert_eq!(cells(&yaml("scale", "0", 0.65, 0.196), &img), [100, 0, U, U]);
+    }
+
+    #[test]
+    fn unknown_grey_stays_unknown_in_rgb_rgba_and_grey_alpha_pngs() {
+        use image::{GrayAlphaImage, ImageBuffer, LumaA, Rgb, RgbImage, Rgba, RgbaImage};
+        // map_saver's levels: 254 free, 205 unknown (occ 50/255 = 0.19608,
+        // just above free_thresh 0.196), 0 occupied; in every layout with
+        // equal channels and an opaque alpha, the cells are the same.
+        let y = yaml("trinary", "0", 0.65, 0.196);
+        let levels = [254u8, 205, 0, 206];
+        let want = [0, U, 100, 0];
+        assert_eq!(cells(&y, &p5(&[&levels])), want);
+        let rgb = RgbImage::from_fn(4, 1, |x, _| Rgb([levels[x as usize]; 3]));
+        assert_eq!(cells(&y, &png(DynamicImage::ImageRgb8(rgb))), want);
+        let rgba = RgbaImage::from_fn(4, 1, |x, _| {
+            let v = levels[x as usize];
+            Rgba([v, v, v, 255])
+        });
+        assert_eq!(cells(&y, &png(DynamicImage::ImageRgba8(rgba))), want, "opaque RGBA");
+        let la = GrayAlphaImage::from_fn(4, 1, |x, _| LumaA([levels[x as usize], 255]));
+        assert_eq!(cells(&y, &png(DynamicImage::ImageLumaA8(la))), want, "opaque grey+alpha");
+        let la16: ImageBuffer<LumaA<u16>, Vec<u16>> =
+            ImageBuffer::from_fn(4, 1, |x, _| LumaA([u16::from(levels[x as usize]) * 257, u16::MAX]));
+        assert_eq!(cells(&y, &png(DynamicImage::ImageLumaA16(la16))), want, "opaque 16-bit grey+alpha");
+        // One pixel not opaque: the alpha channel means something, and is
+        // averaged in as map_server does (205 with alpha 255 → occ 0.147,
+        // free; the transparent pixel → occ (1020 - 3·255) / 1020 = 0.25).
+        let mixed = RgbaImage::from_fn(5, 1, |x, _| match x {
+            4 => Rgba([255, 255, 255, 0]),
+            _ => {
+                let v = levels[x as usize];
+                Rgba([v, v, v, 255])
+            }
+        });
+        assert_eq!(cells(&y, &png(DynamicImage::ImageRgba8(mixed))), [0, 0, 100, 0, U]);
+        // Scale and raw modes are unchanged by an opaque alpha.
+        let rgba = RgbaImage::from_fn(4, 1, |x, _| {
+            let v = levels[x as usize];
+            Rgba([v, v, v, 255])
+        });
+        let img = png(DynamicImage::ImageRgba8(rgba));
+        assert_eq!(cells(&yaml("scale", "0", 0.65, 0.196), &img), [0, 0, 100, 0]);
+        let raw = RgbaImage::from_fn(3, 1, |x, _| {
+            let v = [0, 100, 255][x as usize];
+            Rgba([v, v, v, 255])
+        });
+        assert_eq!(cells(&yaml("raw", "0", 0.65, 0.196), &png(DynamicImage::ImageRgba8(raw))), [0, 100, U]);
     }
 
     #[test]
