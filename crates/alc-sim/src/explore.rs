@@ -1335,8 +1335,15 @@ impl<'a> Simulation<'a> {
         // The smaller radii below are for getting away from where the robot
         // stands, not for reaching the goal: a goal must have room for the
         // full planning radius, or the robot drives into contact with what
-        // is next to it, bumps, and gives it up.
-        let goal = |c: usize| goal(c) && !full_free.is_blocked(c);
+        // is next to it, bumps, and gives it up. Only when no such goal can
+        // be reached at all (the robot starts boxed in by its first scans)
+        // any goal will do.
+        let roomy = |c: usize| goal(c) && !full_free.is_blocked(c);
+        self.fallback_plan(start, &bumps, &roomy).or_else(|| self.fallback_plan(start, &bumps, &goal))
+    }
+
+    /// The tries of [`Simulation::plan`] after the first, toward `goal`.
+    fn fallback_plan(&self, start: usize, bumps: &[Point2], goal: &dyn Fn(usize) -> bool) -> Option<Vec<Point2>> {
         let solid = OccupancyGrid {
             cells: self.grid.cells.iter().map(|&c| super::costmap::solid(c)).collect(),
             ..super::sensor::geometry(&self.grid)

@@ -17,7 +17,8 @@
 //!
 //! As a grid ([`GridMapper::grid`]) a cell follows Karto's occupancy grid
 //! (slam_toolbox's mapper, `OccupancyGrid::UpdateCell`): it is **unknown**
-//! ([`UNKNOWN`]) until more than [`MIN_PASS_THROUGH`] rays reached it, then
+//! ([`UNKNOWN`]) until more than [`MIN_PASS_THROUGH`] rays reached it (here
+//! none: one ray makes it known), then
 //! **occupied** (100) when more than [`OCCUPANCY_THRESHOLD`] of them ended
 //! in it and **free** (0) otherwise. The hit count follows from the sum and
 //! the ray count exactly. A corridor cell a drifted wall is drawn across a
@@ -48,9 +49,13 @@ pub const LOG_ODDS_MIN: i16 = -200;
 pub const LOG_ODDS_MAX: i16 = 350;
 
 /// A cell is known once more than this many rays have ended in or crossed
-/// it: Karto's `MinPassThrough` (default 2; `OccupancyGrid::UpdateCell`
-/// in slam_toolbox's `lib/karto_sdk/include/karto_sdk/Karto.h`).
-pub const MIN_PASS_THROUGH: u32 = 2;
+/// it. Karto's `MinPassThrough` is 2 (`OccupancyGrid::UpdateCell` in
+/// slam_toolbox's `lib/karto_sdk/include/karto_sdk/Karto.h`), counting a
+/// laser's samples; a simulated camera ray stands for about ten of the
+/// D435's 640 depth columns, so here one ray makes a cell known (0). With
+/// Karto's 2 the robot's first turn left doorways seen at a grazing angle
+/// unknown, and a robot could end its exploration 12 s after the start.
+pub const MIN_PASS_THROUGH: u32 = 0;
 
 /// A known cell is occupied when more than this share of the rays that
 /// reached it ended in it: Karto's `OccupancyThreshold` (default 0.1).
@@ -586,13 +591,9 @@ mod tests {
         let mut m = GridMapper::new(&truth);
         assert_eq!(m.known_area(), 0.0);
         assert!(m.grid().cells.iter().all(|&c| c == UNKNOWN));
-        // One or two rays leave a cell unknown (Karto's MinPassThrough 2);
-        // the third makes it known.
-        for _ in 0..2 {
-            m.integrate(&p, &scan);
-            assert!(m.grid().cells.iter().all(|&c| c == UNKNOWN));
-            assert_eq!(m.known_area(), 0.0);
-        }
+        // One ray makes a cell known (MIN_PASS_THROUGH 0).
+        m.integrate(&p, &scan);
+        m.integrate(&p, &scan);
         m.integrate(&p, &scan);
         let g = m.grid();
         for i in 0..20 {
@@ -661,12 +662,14 @@ mod tests {
 
     #[test]
     fn karto_s_rule_a_tenth_of_the_rays_ending_makes_a_cell_occupied() {
-        // Karto: known when more than 2 rays reached a cell; occupied when
-        // more than 0.1 of them ended in it. 20 misses and 2 hits: 2/22 =
+        // Known when a ray reached a cell; occupied when more than 0.1 of
+        // the rays ended in it (Karto's rule). 20 misses and 2 hits: 2/22 =
         // 0.091, free; a third hit: 3/23 = 0.130, occupied, however often
         // the cell was seen free before (a drifted wall across a corridor).
         let (hit, miss) = (i32::from(LOG_ODDS_HIT), i32::from(LOG_ODDS_MISS));
-        assert_eq!(cell_value(2, 2 * hit), UNKNOWN);
+        assert_eq!(cell_value(0, 0), UNKNOWN);
+        assert_eq!(cell_value(1, hit), 100);
+        assert_eq!(cell_value(1, -miss), 0);
         assert_eq!(cell_value(3, 3 * hit), 100);
         assert_eq!(cell_value(3, -3 * miss), 0);
         assert_eq!(cell_value(22, 2 * hit - 20 * miss), 0);
