@@ -1482,10 +1482,10 @@ impl<'a> Simulation<'a> {
         }
     }
 
-    /// Gives up the current goal: the cells around it, and every frontier
-    /// (8-connected group of frontier cells) with a cell among them, as
-    /// explore_lite blacklists a frontier whose goal made no progress
-    /// (`explore.cpp`, `frontier_blacklist_`).
+    /// Gives up the current goal: the cells around it, and the goal itself
+    /// goes on the blacklist ([`BLACKLIST_CELLS`]), as explore_lite
+    /// blacklists a goal that made no progress (`explore.cpp`,
+    /// `frontier_blacklist_`).
     fn give_up_goal(&mut self) {
         let goal = match &self.mode {
             Mode::Explore { path, .. } | Mode::GoBack { path } => path.last().copied(),
@@ -1500,36 +1500,18 @@ impl<'a> Simulation<'a> {
             for di in -r..=r {
                 let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
                 if i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h {
-                    disk.push(j as usize * w + i as usize);
-                }
-            }
-        }
-        let mut stack: Vec<usize> = disk.iter().copied().filter(|&c| self.is_frontier(c)).collect();
-        let mut group = Vec::new();
-        while let Some(c) = stack.pop() {
-            if self.abandoned[c] {
-                continue;
-            }
-            self.abandoned[c] = true;
-            group.push(c);
-            let (i, j) = ((c % w) as i64, (c / w) as i64);
-            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-                let (ni, nj) = (i + di, j + dj);
-                if ni >= 0 && nj >= 0 && (ni as usize) < w && (nj as usize) < h {
-                    let n = nj as usize * w + ni as usize;
-                    if !self.abandoned[n] && self.is_frontier(n) {
-                        stack.push(n);
+                    let c = j as usize * w + i as usize;
+                    if !self.abandoned[c] {
+                        self.abandoned[c] = true;
+                        disk.push(c);
                     }
                 }
             }
         }
-        for &c in &disk {
-            self.abandoned[c] = true;
-        }
         // Abandoning a cell can only end its own frontier.
-        self.frontiers.update(&self.grid.cells, &self.abandoned, group.into_iter().chain(disk));
-        // The goal itself goes on the blacklist, in the frame of the last
-        // keyframe so that it moves with the map.
+        self.frontiers.update(&self.grid.cells, &self.abandoned, disk);
+        // The goal goes on the blacklist, in the frame of the last keyframe
+        // so that it moves with the map.
         let k = self.keyframes.len() - 1;
         self.blacklist.push((k, self.keyframes[k].estimate.inverse_transform_point(&goal)));
     }
@@ -2121,9 +2103,8 @@ mod tests {
         for y in [5.05, 5.45, 5.65, 6.05] {
             assert!(goals[cell(6.75, y)], "({}, {y}) is a goal", 6.75);
         }
-        // Given up at (6.75, 5.05): goals within 5 cells (0.5 m) in x and y
-        // of it are not goals; the frontier itself is given up as a whole,
-        // so restore it to see the blacklist alone.
+        // Blacklisted at (6.75, 5.05): goals within 5 cells (0.5 m) in x and
+        // y of it are not goals.
         sim.blacklist.push((0, sim.keyframes[0].estimate.inverse_transform_point(&Point2::new(6.75, 5.05))));
         let goals = sim.frontier_goals();
         assert!(!goals[cell(6.75, 5.05)] && !goals[cell(6.75, 5.45)] && !goals[cell(6.35, 4.65)]);
