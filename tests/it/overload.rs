@@ -35,7 +35,7 @@ async fn deadlines_cancel_planning_and_a_full_queue_sheds() {
     let light = alc_scenarios::fig1_loop();
 
     // Without a deadline the slow request runs for seconds (exhaustive
-    // search over 91 candidates, ~2.6 s in release): check it is slow
+    // search over the candidates of 6,000 keyframes, seconds in release): check it is slow
     // enough for what follows to mean anything.
     let server = TestServer::start_with(config(1, 0)).await;
     let mut client = server.client().await;

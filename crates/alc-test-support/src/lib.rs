@@ -120,7 +120,7 @@ pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeT
 pub fn slow_request() -> proto::ComputeTargetRequest {
     use alc_scenarios::exploration::{Exploration, ExplorationConfig};
     let grid = alc_formats::ros_map::read_ros_map(&repo_path("data/maps/warehouse.yaml")).expect("warehouse map");
-    let config = ExplorationConfig { target_keyframes: 2000, ..Default::default() };
+    let config = ExplorationConfig { target_keyframes: 6000, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
     let mut request = exploration.request(alc_formats::grid_to_proto(&grid));
     request.parameters.get_or_insert_with(Default::default).strategy = proto::SelectionStrategy::Exhaustive.into();
