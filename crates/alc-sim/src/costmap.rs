@@ -6,6 +6,12 @@
 //! [`TraversableGrid`] of the planning grid is blocked, 0 elsewhere), so
 //! that a plan reads it through a [`TraversableGrid`] that inflates
 //! nothing: the same blocked cells, without a distance transform per plan.
+//!
+//! The same machinery keeps the robot's clearance grid
+//! ([`Costmap::clearance`]): its grid with unknown space *free*, inflated
+//! by the robot's radius, the cells explore_lite's frontier search may
+//! cross (`frontier_search.cpp` searches from the robot through the
+//! costmap's cells of no cost, and unknown space has none).
 
 use alc_core::grid::{OccupancyGrid, Traversability, TraversableGrid, UNKNOWN};
 
@@ -16,11 +22,20 @@ pub(crate) fn solid(c: u8) -> u8 {
     if c == UNKNOWN { 100 } else { c }
 }
 
+/// What the clearance grid makes of a cell: unknown space is free.
+#[inline]
+fn open(c: u8) -> u8 {
+    if c == UNKNOWN { 0 } else { c }
+}
+
 /// The planning grid and its inflation, with dirty tiles.
 #[derive(Clone, Debug)]
 pub(crate) struct Costmap {
-    /// The robot's grid, unknown as 100, each bump's cell 100.
+    /// The robot's grid, unknown as 100 ([`solid`]; as 0 for a clearance
+    /// grid), each bump's cell 100.
     planning: OccupancyGrid,
+    /// How a cell of the robot's grid becomes one of `planning`.
+    value: fn(u8) -> u8,
     /// The cells set to 100 for bumps, sorted.
     bump_cells: Vec<usize>,
     /// 100 where the full-radius traversability of `planning` blocks, 0
@@ -40,7 +55,17 @@ impl Costmap {
     /// For the robot's `grid`, inflated by `full` (whose `robot_radius` is
     /// the planning radius); no bumps.
     pub(crate) fn new(grid: &OccupancyGrid, full: Traversability) -> Self {
-        let planning = OccupancyGrid { cells: grid.cells.iter().map(|&c| solid(c)).collect(), ..crate::sensor::geometry(grid) };
+        Self::with(grid, full, solid)
+    }
+
+    /// The clearance grid of the robot's `grid`: unknown space free, the
+    /// obstacles inflated by `radius` (metres), no bumps.
+    pub(crate) fn clearance(grid: &OccupancyGrid, radius: f64) -> Self {
+        Self::with(grid, Traversability { robot_radius: radius, ..Default::default() }, open)
+    }
+
+    fn with(grid: &OccupancyGrid, full: Traversability, value: fn(u8) -> u8) -> Self {
+        let planning = OccupancyGrid { cells: grid.cells.iter().map(|&c| value(c)).collect(), ..crate::sensor::geometry(grid) };
         let tile_shift = TraversableGrid::new(&planning, &full).tile_shift();
         let tile = 1usize << tile_shift;
         let (tiles_x, tiles_y) = (grid.width.div_ceil(tile), grid.height.div_ceil(tile));
@@ -48,6 +73,7 @@ impl Costmap {
         let inflated = OccupancyGrid { cells: vec![100; grid.cells.len()], ..crate::sensor::geometry(grid) };
         let mut costmap = Self {
             planning,
+            value,
             bump_cells: Vec::new(),
             inflated,
             full,
@@ -91,7 +117,7 @@ impl Costmap {
     /// The robot's `grid` changed in the `changed` cells.
     pub(crate) fn cells_changed(&mut self, grid: &OccupancyGrid, changed: &[usize]) {
         for &c in changed {
-            let v = if self.bump_cells.binary_search(&c).is_ok() { 100 } else { solid(grid.cells[c]) };
+            let v = if self.bump_cells.binary_search(&c).is_ok() { 100 } else { (self.value)(grid.cells[c]) };
             self.set(c, v);
         }
     }
@@ -106,7 +132,7 @@ impl Costmap {
         let old = std::mem::replace(&mut self.bump_cells, cells);
         for c in old {
             if self.bump_cells.binary_search(&c).is_err() {
-                self.set(c, solid(grid.cells[c]));
+                self.set(c, (self.value)(grid.cells[c]));
             }
         }
         for k in 0..self.bump_cells.len() {

@@ -693,6 +693,23 @@ fn bfs(
     None
 }
 
+/// The cells of `grid` within `cells` cells of point `p` in x and in y
+/// (explore_lite's `goalOnBlacklist` tolerance).
+fn cells_near(grid: &OccupancyGrid, p: Point2, cells: usize) -> impl Iterator<Item = usize> + '_ {
+    let tolerance = cells as f64 * grid.resolution;
+    let (gx, gy) = grid.to_grid(p);
+    let r = cells as i64 + 1;
+    let (ci, cj) = (gx.floor() as i64, gy.floor() as i64);
+    (-r..=r).flat_map(move |dj| (-r..=r).map(move |di| (ci + di, cj + dj))).filter_map(move |(i, j)| {
+        if i < 0 || j < 0 || i as usize >= grid.width || j as usize >= grid.height {
+            return None;
+        }
+        let c = j as usize * grid.width + i as usize;
+        let d = grid.cell_centre(c) - p;
+        (d.x.abs() <= tolerance && d.y.abs() <= tolerance).then_some(c)
+    })
+}
+
 /// Longest straight segment of a smoothed path, m.
 const MAX_SEGMENT: f64 = 2.0;
 
@@ -707,6 +724,13 @@ const BACK_UP: f64 = 0.15;
 /// is not chosen: explore_lite's tolerance (`goalOnBlacklist`, 5 costmap
 /// cells).
 const BLACKLIST_CELLS: usize = 5;
+
+/// The robot keeps its exploration goal while a goal cell lies within this
+/// many cells of it (in x and in y), as Yamauchi's frontier explorer
+/// drives to the frontier it chose until it gets there or gives it up
+/// (Yamauchi, "A frontier-based approach for autonomous exploration",
+/// CIRA 1997, Sec. 3): the same tolerance as the blacklist's.
+const GOAL_KEPT_CELLS: usize = BLACKLIST_CELLS;
 
 /// How far from the robot a frontier it arrived at is looked for, m.
 const LOOK_RADIUS: f64 = 1.5;
@@ -851,10 +875,17 @@ pub struct Simulation<'a> {
     /// The planning grid (unknown space and bumps solid) and its inflation
     /// by the planning radius, kept across plans.
     costmap: RefCell<Costmap>,
+    /// The robot's grid with unknown space free, inflated by the robot's
+    /// radius ([`Costmap::clearance`]): frontiers are reached through its
+    /// free cells.
+    clearance: Costmap,
     /// Goals given up, each in the frame of the keyframe the robot was last
     /// at when it gave up: no goal is chosen within [`BLACKLIST_CELLS`] of
     /// one (explore_lite's `frontier_blacklist_`).
     blacklist: Vec<(usize, Point2)>,
+    /// The exploration goal the robot drives to, in the frame of the
+    /// keyframe it was last at when it chose it ([`GOAL_KEPT_CELLS`]).
+    goal: Option<(usize, Point2)>,
     /// Where the robot bumped into something its grid did not show, as a
     /// point in the frame of the keyframe it was last at (so it moves with
     /// that keyframe when the graph is optimized, as the scans do). The
@@ -925,6 +956,7 @@ impl<'a> Simulation<'a> {
         let cells = width * height;
         let mapper = GridMapper::new(&frame);
         let costmap = Costmap::new(&frame, Traversability { robot_radius: config.planning_radius(), ..Default::default() });
+        let clearance = Costmap::clearance(&frame, config.robot_radius);
         Ok(Self {
             world,
             seen: vec![false; truth.width * truth.height],
@@ -967,7 +999,9 @@ impl<'a> Simulation<'a> {
             abandoned: vec![false; cells],
             frontiers: Frontiers::new(width, height),
             costmap: RefCell::new(costmap),
+            clearance,
             blacklist: Vec::new(),
+            goal: None,
             bumps: Vec::new(),
             bumps_here: 0,
             since_bump: 0.0,
@@ -1279,6 +1313,7 @@ impl<'a> Simulation<'a> {
         }
         self.frontiers.update(&self.grid.cells, &self.abandoned, changed.iter().copied());
         self.costmap.get_mut().cells_changed(&self.grid, &changed);
+        self.clearance.cells_changed(&self.grid, &changed);
     }
 
     /// Sets one cell of the robot's grid by hand (tests draw maps so),
@@ -1288,6 +1323,7 @@ impl<'a> Simulation<'a> {
         self.grid.cells[c] = value;
         self.frontiers.update(&self.grid.cells, &self.abandoned, [c]);
         self.costmap.get_mut().cells_changed(&self.grid, &[c]);
+        self.clearance.cells_changed(&self.grid, &[c]);
         // The next refresh from the mapper overwrites the edit.
         self.mapper.mark_changed([c]);
     }
@@ -1299,6 +1335,7 @@ impl<'a> Simulation<'a> {
         self.frontiers = Frontiers::new(self.grid.width, self.grid.height);
         self.frontiers.update(&self.grid.cells, &self.abandoned, 0..self.grid.cells.len());
         *self.costmap.get_mut() = Costmap::new(&self.grid, self.traversability());
+        self.clearance = Costmap::clearance(&self.grid, self.config.robot_radius);
         // The next refresh from the mapper overwrites the edits.
         self.mapper.mark_changed(0..self.grid.cells.len());
     }
@@ -1335,11 +1372,14 @@ impl<'a> Simulation<'a> {
         // The smaller radii below are for getting away from where the robot
         // stands, not for reaching the goal: a goal must have room for the
         // full planning radius, or the robot drives into contact with what
-        // is next to it, bumps, and gives it up. Only when no such goal can
-        // be reached at all (the robot starts boxed in by its first scans)
-        // any goal will do.
+        // is next to it, bumps, and gives it up (as move_base refuses a goal
+        // in the inflated zone of its costmap). Only when the robot's own
+        // cell lacks that room (it starts boxed in by its first scans, or
+        // stands in a narrow place) any goal will do: a goal with room may
+        // be beyond the next turn.
         let roomy = |c: usize| goal(c) && !full_free.is_blocked(c);
-        self.fallback_plan(start, &bumps, &roomy).or_else(|| self.fallback_plan(start, &bumps, &goal))
+        let boxed_in = full_free.is_blocked(start);
+        self.fallback_plan(start, &bumps, &roomy).or_else(|| if boxed_in { self.fallback_plan(start, &bumps, &goal) } else { None })
     }
 
     /// The tries of [`Simulation::plan`] after the first, toward `goal`.
@@ -1372,7 +1412,7 @@ impl<'a> Simulation<'a> {
                 std::borrow::Cow::Borrowed(&solid)
             } else {
                 let mut grid = solid.clone();
-                mark_disks(&mut grid, &bumps, disk);
+                mark_disks(&mut grid, bumps, disk);
                 std::borrow::Cow::Owned(grid)
             };
             let free = TraversableGrid::new(&grid, &t);
@@ -1412,15 +1452,26 @@ impl<'a> Simulation<'a> {
     /// cells (8-connected steps) from a frontier cell, so that a cell the
     /// robot can stand on (kept `planning_radius` from unknown space) is a
     /// goal when the frontier it looks at is within its sensor's range.
+    ///
+    /// The steps, and the frontier cells they start from, stay in the
+    /// robot's clearance ([`Costmap::clearance`]: at least the robot's
+    /// radius from what its grid shows occupied), as explore_lite finds
+    /// frontiers only through the costmap's cells of no cost. A gap the
+    /// robot does not fit through, which the sensor saw through into a room
+    /// it cannot enter, leaves a fan of free cells behind it whose edges
+    /// are frontier: no goal on the robot's side of the gap looks at them.
     fn frontier_goals(&mut self) -> Vec<bool> {
         let sources = self.frontier_cells();
+        let clear = self.clearance.traversable();
         let g = &self.grid;
         let reach = (self.config.planning_radius() / g.resolution).ceil() as u32 + 2;
         let mut steps = vec![u32::MAX; g.width * g.height];
         let mut queue = VecDeque::new();
         for c in sources {
-            steps[c] = 0;
-            queue.push_back(c);
+            if !clear.is_blocked(c) {
+                steps[c] = 0;
+                queue.push_back(c);
+            }
         }
         while let Some(c) = queue.pop_front() {
             if steps[c] >= reach {
@@ -1434,7 +1485,7 @@ impl<'a> Simulation<'a> {
                 }
                 let n = nj as usize * g.width + ni as usize;
                 let cell = g.cells[n];
-                if steps[n] == u32::MAX && cell != alc_core::grid::UNKNOWN && cell < 65 {
+                if steps[n] == u32::MAX && cell != alc_core::grid::UNKNOWN && cell < 65 && !clear.is_blocked_at(ni as usize, nj as usize) {
                     steps[n] = steps[c] + 1;
                     queue.push_back(n);
                 }
@@ -1444,23 +1495,9 @@ impl<'a> Simulation<'a> {
         // Goals on the blacklist are not goals: within BLACKLIST_CELLS cells
         // in x and y of a goal given up, as explore_lite's
         // `goalOnBlacklist`.
-        let tolerance = BLACKLIST_CELLS as f64 * g.resolution;
         for &(k, at) in &self.blacklist {
-            let p = self.keyframes[k].estimate * at;
-            let (gx, gy) = g.to_grid(p);
-            let r = BLACKLIST_CELLS as i64 + 1;
-            for dj in -r..=r {
-                for di in -r..=r {
-                    let (i, j) = (gx.floor() as i64 + di, gy.floor() as i64 + dj);
-                    if i < 0 || j < 0 || i as usize >= g.width || j as usize >= g.height {
-                        continue;
-                    }
-                    let c = j as usize * g.width + i as usize;
-                    let d = g.cell_centre(c) - p;
-                    if d.x.abs() <= tolerance && d.y.abs() <= tolerance {
-                        goals[c] = false;
-                    }
-                }
+            for c in cells_near(g, self.keyframes[k].estimate * at, BLACKLIST_CELLS) {
+                goals[c] = false;
             }
         }
         goals
@@ -1468,7 +1505,19 @@ impl<'a> Simulation<'a> {
 
     fn plan_exploration(&mut self) {
         let goals = self.frontier_goals();
-        let mut path = self.plan(|c| goals[c]);
+        // The goal the robot drives to holds while goal cells are left
+        // within GOAL_KEPT_CELLS of it; the plan goes to the nearest.
+        let mut path = None;
+        if let Some((k, at)) = self.goal {
+            let kept: Vec<usize> =
+                cells_near(&self.grid, self.keyframes[k].estimate * at, GOAL_KEPT_CELLS).filter(|&c| goals[c]).collect();
+            if !kept.is_empty() {
+                path = self.plan(|c| kept.contains(&c));
+            }
+        }
+        if path.is_none() {
+            path = self.plan(|c| goals[c]);
+        }
         if path.is_none() && !self.bumps.is_empty() && goals.iter().any(|&g| g) {
             // Frontiers are left but none can be reached: the bumps may wall
             // the robot in (drift moved them, or they closed a doorway).
@@ -1477,8 +1526,16 @@ impl<'a> Simulation<'a> {
             path = self.plan(|c| goals[c]);
         }
         match path {
-            Some(path) => self.mode = Mode::Explore { path, driven: 0.0 },
-            None => self.finished = true,
+            Some(path) => {
+                let goal = path.last().copied().unwrap_or_else(|| point(&self.est_pose));
+                let k = self.keyframes.len() - 1;
+                self.goal = Some((k, self.keyframes[k].estimate.inverse_transform_point(&goal)));
+                self.mode = Mode::Explore { path, driven: 0.0 };
+            }
+            None => {
+                self.goal = None;
+                self.finished = true;
+            }
         }
     }
 
@@ -1512,6 +1569,7 @@ impl<'a> Simulation<'a> {
         self.frontiers.update(&self.grid.cells, &self.abandoned, disk);
         // The goal goes on the blacklist, in the frame of the last keyframe
         // so that it moves with the map.
+        self.goal = None;
         let k = self.keyframes.len() - 1;
         self.blacklist.push((k, self.keyframes[k].estimate.inverse_transform_point(&goal)));
     }
@@ -1724,6 +1782,8 @@ impl<'a> Simulation<'a> {
         let k = self.keyframes.len() - 1;
         let at = self.keyframes[k].estimate.inverse_transform_point(&Point2::from(self.est_pose.translation.vector));
         self.trigger_points.push((k, at));
+        // Back from the trip, the robot chooses its frontier afresh.
+        self.goal = None;
         self.mode = Mode::GoBack { path: densify(&path, 0.5) };
     }
 
@@ -2080,6 +2140,112 @@ mod tests {
         sim.keyframes[0].estimate = shift * sim.keyframes[0].estimate;
         let (k, at) = sim.bumps[0];
         assert!((sim.keyframes[k].estimate * at - post).norm() > 0.2);
+    }
+
+    /// The cell of `sim`'s grid at (x, y).
+    fn cell_at(sim: &Simulation<'_>, x: f64, y: f64) -> usize {
+        let (i, j) = sim.grid.to_grid(Point2::new(x, y));
+        j.floor() as usize * sim.grid.width + i.floor() as usize
+    }
+
+    /// Draws on `sim`'s grid a wall at x = 6.05 with a gap of `gap` cells
+    /// from y = 5.0, unknown space beyond it, and a fan of free cells the
+    /// sensor saw through the gap: 3 cells wide, to x = 8.05.
+    fn draw_wall_with_a_fan(sim: &mut Simulation<'_>, gap: usize) {
+        let (w, h) = (sim.grid.width, sim.grid.height);
+        for c in 0..w * h {
+            let p = sim.grid.cell_centre(c);
+            let in_gap = p.y > 5.0 && p.y < 5.0 + 0.1 * gap as f64;
+            let in_fan = p.y > 5.0 && p.y < 5.3 && p.x < 8.1;
+            sim.grid.cells[c] = if (p.x - 6.05).abs() < 0.01 {
+                if in_gap { 0 } else { 100 }
+            } else if p.x > 6.1 && !in_fan {
+                alc_core::grid::UNKNOWN
+            } else {
+                0
+            };
+        }
+        sim.grid_edited();
+    }
+
+    #[test]
+    fn a_fan_seen_through_a_gap_the_robot_does_not_fit_through_gives_no_goal() {
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (3.0, 5.0, 0.0));
+        // A 0.3 m gap: narrower than the robot (0.5 m across). The fan's
+        // edges are frontier, but every cell in the gap is within the
+        // robot's radius of the wall, so no goal on the robot's side (or
+        // anywhere: the fan's own cells are kept from the unknown around
+        // them by the planner) can be reached.
+        draw_wall_with_a_fan(&mut sim, 3);
+        assert!(!sim.frontier_cells().is_empty(), "the fan's edges are frontier");
+        let goals = sim.frontier_goals();
+        let robot_side = (0..goals.len()).filter(|&c| goals[c] && sim.grid.cell_centre(c).x < 6.0).count();
+        assert_eq!(robot_side, 0);
+        sim.plan_exploration();
+        assert!(sim.finished, "nothing left that the robot can explore");
+        // A 1 m gap (a door): the robot's side of it has goals, and the
+        // robot drives to one.
+        let mut sim = placed(&world, &config, (3.0, 5.0, 0.0));
+        draw_wall_with_a_fan(&mut sim, 10);
+        let goals = sim.frontier_goals();
+        let robot_side = (0..goals.len()).filter(|&c| goals[c] && sim.grid.cell_centre(c).x < 6.0).count();
+        assert!(robot_side > 0);
+        sim.plan_exploration();
+        assert!(!sim.finished && matches!(&sim.mode, Mode::Explore { path, .. } if !path.is_empty()));
+    }
+
+    #[test]
+    fn the_robot_keeps_its_goal_until_it_is_explored() {
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (5.0, 5.0, 0.0));
+        let unknown_block = |sim: &mut Simulation<'_>, x0: f64, y0: f64, value: u8| {
+            for k in 0..100 {
+                let c = cell_at(sim, x0 + 0.1 * (k % 10) as f64, y0 + 0.1 * (k / 10) as f64);
+                sim.set_grid_cell(c, value);
+            }
+        };
+        let goal = |sim: &Simulation<'_>| match &sim.mode {
+            Mode::Explore { path, .. } => *path.last().expect("a path"),
+            _ => panic!("not exploring"),
+        };
+        // One frontier, 1 m × 1 m of unknown centred on (1.5, 8.5), 4.9 m
+        // away: the robot chooses it.
+        unknown_block(&mut sim, 1.05, 8.05, alc_core::grid::UNKNOWN);
+        sim.plan_exploration();
+        let (first, second) = (Point2::new(1.5, 8.5), Point2::new(8.0, 5.0));
+        assert!((goal(&sim) - first).norm() < 1.5, "{:?}", goal(&sim));
+        // A second one appears, centred on (8.0, 5.0), 3 m away: the robot
+        // keeps the first.
+        unknown_block(&mut sim, 7.55, 4.55, alc_core::grid::UNKNOWN);
+        sim.plan_exploration();
+        assert!((goal(&sim) - first).norm() < 1.5, "kept: {:?}", goal(&sim));
+        // The first is seen: the robot goes to the other.
+        unknown_block(&mut sim, 1.05, 8.05, 0);
+        sim.plan_exploration();
+        assert!((goal(&sim) - second).norm() < 1.5, "the other: {:?}", goal(&sim));
+        // A goal given up is not kept.
+        sim.give_up_goal();
+        assert!(sim.goal.is_none());
+    }
+
+    #[test]
+    fn a_goal_without_room_is_planned_to_only_from_a_place_without_room() {
+        let (world, config) = room(&[]);
+        // A wall at x = 7.05 in the all-free grid; the goal 0.2 m from it has
+        // room for half the planning radius (0.15 m), not for the robot.
+        let mut sim = placed(&world, &config, (3.0, 5.05, 0.0));
+        for y in 0..100 {
+            let c = cell_at(&sim, 7.05, 0.05 + 0.1 * y as f64);
+            sim.set_grid_cell(c, 100);
+        }
+        let target = cell_at(&sim, 6.85, 5.05);
+        assert!(sim.plan(|c| c == target).is_none(), "standing in the open");
+        // Standing 0.2 m from the wall itself, the robot may go there: the
+        // smaller radii get it out of where it stands.
+        sim.est_pose = Isometry2::new(Vector2::new(6.85, 3.05), 0.0);
+        let path = sim.plan(|c| c == target).expect("boxed in, any goal will do");
+        assert!((path.last().unwrap() - sim.grid.cell_centre(target)).norm() < 1e-9);
     }
 
     #[test]

@@ -67,6 +67,8 @@ pub const OCCUPANCY_THRESHOLD: f64 = 0.1;
 /// exactly: unknown while `n <= MIN_PASS_THROUGH`, occupied (100) when
 /// `h / n > OCCUPANCY_THRESHOLD`, free (0) otherwise. Order-independent:
 /// the counts are sums.
+// Karto's rule as written, whatever MIN_PASS_THROUGH is set to.
+#[allow(clippy::absurd_extreme_comparisons)]
 fn cell_value(n: u32, sum: i32) -> u8 {
     if n <= MIN_PASS_THROUGH {
         return UNKNOWN;

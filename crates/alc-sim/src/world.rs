@@ -562,6 +562,8 @@ mod tests {
         // same wall.
         let base = open_to_the_right();
         let reference = World::new(&base, 0.2, &WorldOptions::default()).unwrap();
+        // 3.14 as the YAMLs write it, not π.
+        #[allow(clippy::approx_constant)]
         for yaw in [std::f64::consts::FRAC_PI_2, 3.14, -2.0] {
             let map = OccupancyGrid { origin_x: 5.0, origin_y: -3.0, origin_yaw: yaw, ..base.clone() };
             let world = World::new(&map, 0.2, &WorldOptions::default()).unwrap();
