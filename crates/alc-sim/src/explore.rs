@@ -174,6 +174,13 @@ pub struct SimConfig {
     pub lighthouse_spacing: f64,
     /// The robot's grid resolution.
     pub map_resolution: f64,
+    /// After an optimization a scan is drawn again in the robot's grid
+    /// only when its keyframe moved so far that the end of one of its rays
+    /// moves by more than this many cells (see
+    /// [`GridMapper::rerender_within`]): half a cell, the grid's own
+    /// uncertainty about where a point lies. 0 draws again every scan whose
+    /// quantised pose changed, which is exactly a rebuild.
+    pub render_tolerance: f64,
     /// A run ends when no frontier is left or when its time budget is over:
     /// this many seconds, or the time [`SimConfig::time_per_area`] gives the
     /// world's reachable free area if that is longer ([`SimConfig::budget`]).
@@ -396,6 +403,7 @@ impl Default for SimConfig {
             lighthouse_min_score: 0.5,
             lighthouse_spacing: 8.0,
             map_resolution: 0.1,
+            render_tolerance: 0.5,
             time_budget: 900.0,
             time_per_area: 6.0,
             going_back_share: 1.0 / 3.0,
@@ -443,6 +451,9 @@ pub struct Keyframe {
     pub features: Vec<u32>,
     /// The scan's hit points, sensor frame.
     pub hits: Vec<Point2>,
+    /// Where the scan is drawn in the robot's grid: the estimate as it was
+    /// when the scan was last drawn ([`SimConfig::render_tolerance`]).
+    pub drawn: Isometry2<f64>,
 }
 
 impl Keyframe {
@@ -936,6 +947,9 @@ impl<'a> Simulation<'a> {
                 return Err(SimError::Config(format!("{name} must be > 0, got {v}")));
             }
         }
+        if !(config.render_tolerance.is_finite() && config.render_tolerance >= 0.0) {
+            return Err(SimError::Config(format!("render_tolerance must be >= 0, got {}", config.render_tolerance)));
+        }
         if !(config.trip_cost_factor.is_finite() && config.trip_cost_factor >= 0.0) {
             return Err(SimError::Config(format!("trip_cost_factor must be >= 0, got {}", config.trip_cost_factor)));
         }
@@ -1209,7 +1223,7 @@ impl<'a> Simulation<'a> {
             self.closure_edges.push(false);
         }
         self.mapper.integrate(&self.est_pose, &scan);
-        self.keyframes.push(Keyframe { estimate: self.est_pose, truth: self.true_pose, scan, view_score, features, hits });
+        self.keyframes.push(Keyframe { estimate: self.est_pose, truth: self.true_pose, scan, view_score, features, hits, drawn: self.est_pose });
         self.since_keyframe = (0.0, 0.0);
         if let Mode::Rotate { lighthouse: Some(members), .. } = &mut self.mode {
             members.push(k);
@@ -1276,8 +1290,7 @@ impl<'a> Simulation<'a> {
     /// Pose-graph optimization after a loop closure, then the grid rebuilt
     /// from the scans at the corrected poses.
     fn optimize_and_remap(&mut self) {
-        let before: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
-        let mut poses = before.clone();
+        let mut poses: Vec<Isometry2<f64>> = self.keyframes.iter().map(|k| k.estimate).collect();
         let options = OptimizeOptions::default();
         if optimize(&mut poses, &self.constraints, 0, &options).is_err() {
             // Keep the unoptimized estimate; the graph is always connected
@@ -1291,9 +1304,11 @@ impl<'a> Simulation<'a> {
         self.detector.moved(keyframes.len(), &|i| keyframes[i].view());
         // The robot stands at the newest keyframe.
         self.est_pose = self.keyframes.last().expect("a keyframe was just added").estimate;
-        // Only the scans whose render pose moved are drawn again: exactly
-        // the map a rebuild from all scans at the new poses gives.
-        self.mapper.rerender(before.iter().zip(&self.keyframes).map(|(old, k)| (old, &k.estimate, &k.scan)));
+        // Only the scans that moved by more than the render tolerance are
+        // drawn again: exactly the map a rebuild from all scans at the poses
+        // they are drawn at gives.
+        let tolerance = self.config.render_tolerance;
+        self.mapper.rerender_within(self.keyframes.iter_mut().map(|k| (&mut k.drawn, &k.estimate, &k.scan)), tolerance);
         self.refresh_grid();
         // The paths planned in the old estimate are stale.
         match &self.mode {

@@ -260,6 +260,42 @@ impl GridMapper {
         moved
     }
 
+    /// Moves scans integrated before, each only when it moved by more than
+    /// `tolerance` cells: for each `(drawn, new, scan)`, where `scan` is
+    /// drawn at `drawn`, it is taken out and added at `new`, and `drawn`
+    /// becomes `new`, when `|Δt| + |Δθ| · scan.max_range` exceeds
+    /// `tolerance` times the resolution (no end of a ray moves farther) and
+    /// their [`RenderPose`]s differ. The map is then exactly a
+    /// [`GridMapper::rebuild`] at the `drawn` poses, each of which puts
+    /// every ray's end within `tolerance` cells of where `new` puts it; a
+    /// tolerance of 0 is [`GridMapper::rerender`]. Returns how many scans
+    /// were drawn again.
+    pub fn rerender_within<'a>(
+        &mut self,
+        moves: impl IntoIterator<Item = (&'a mut Isometry2<f64>, &'a Isometry2<f64>, &'a Scan)>,
+        tolerance: f64,
+    ) -> usize {
+        let res = self.frame.resolution;
+        let bound = tolerance * res;
+        let mut moved = 0;
+        for (drawn, new, scan) in moves {
+            use std::f64::consts::{PI, TAU};
+            let turn = (new.rotation.angle() - drawn.rotation.angle() + PI).rem_euclid(TAU) - PI;
+            let shift = (new.translation.vector - drawn.translation.vector).norm() + turn.abs() * scan.max_range;
+            if shift <= bound {
+                continue;
+            }
+            let (from, to) = (RenderPose::new(drawn, res), RenderPose::new(new, res));
+            if from != to {
+                self.draw(from, scan, -1);
+                self.draw(to, scan, 1);
+                moved += 1;
+            }
+            *drawn = *new;
+        }
+        moved
+    }
+
     /// Forgets everything (every known cell is reported changed).
     pub fn clear(&mut self) {
         for idx in 0..self.cells.len() {
@@ -788,6 +824,58 @@ mod tests {
             assert!(incremental.cells.iter().all(|&c| c == UNKNOWN));
             assert!(incremental.sum.iter().all(|&s| s == 0));
             assert_eq!(incremental.known_area(), 0.0);
+        }
+    }
+
+    #[test]
+    fn rerender_within_a_tolerance_equals_rebuild_at_the_drawn_poses() {
+        let truth = read_ros_map(std::path::Path::new(DEPOT)).unwrap();
+        let res = truth.resolution;
+        for seed in 0..3u64 {
+            let kfs = scans(&truth, 120, 20 + seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut mapper = GridMapper::new(&truth);
+            for (p, s) in &kfs {
+                mapper.integrate(p, s);
+            }
+            let mut drawn: Vec<Isometry2<f64>> = kfs.iter().map(|(p, _)| *p).collect();
+            let tolerance = 0.5;
+            let mut redrawn_total = 0;
+            // Three optimizations in a row, each moving every pose by up to
+            // about a cell: small moves pile up until they pass the
+            // tolerance.
+            for _ in 0..3 {
+                let moved: Vec<Isometry2<f64>> = kfs
+                    .iter()
+                    .map(|(p, _)| {
+                        pose(
+                            p.translation.x + rng.random_range(-1.0..1.0) * res,
+                            p.translation.y + rng.random_range(-1.0..1.0) * res,
+                            p.rotation.angle() + rng.random_range(-0.01..0.01),
+                        )
+                    })
+                    .collect();
+                let redrawn = mapper.rerender_within(drawn.iter_mut().zip(&moved).zip(&kfs).map(|((d, q), (_, s))| (d, q, s)), tolerance);
+                redrawn_total += redrawn;
+                assert!(redrawn > 0 && redrawn < kfs.len(), "{redrawn}");
+                let mut rebuilt = GridMapper::new(&truth);
+                rebuilt.rebuild(drawn.iter().zip(&kfs).map(|(d, (_, s))| (d, s)));
+                assert_eq!(mapper.sum, rebuilt.sum);
+                assert_eq!(mapper.cells, rebuilt.cells);
+                for ((d, q), (_, s)) in drawn.iter().zip(&moved).zip(&kfs) {
+                    let turn = (q.rotation.angle() - d.rotation.angle()).abs();
+                    let shift = (q.translation.vector - d.translation.vector).norm() + turn * s.max_range;
+                    assert!(shift <= tolerance * res + 1e-12 || d == q, "{shift}");
+                }
+                assert_cells_consistent(&mapper);
+            }
+            assert!(redrawn_total > 0);
+            // A tolerance of 0 is the exact re-render.
+            let target: Vec<Isometry2<f64>> = kfs.iter().map(|(p, _)| pose(p.translation.x + 0.2, p.translation.y, p.rotation.angle())).collect();
+            mapper.rerender_within(drawn.iter_mut().zip(&target).zip(&kfs).map(|((d, q), (_, s))| (d, q, s)), 0.0);
+            let mut rebuilt = GridMapper::new(&truth);
+            rebuilt.rebuild(target.iter().zip(&kfs).map(|(q, (_, s))| (q, s)));
+            assert_eq!(mapper.cells, rebuilt.cells);
         }
     }
 

@@ -305,6 +305,12 @@ struct Common {
     /// service proposes.
     #[arg(long, default_value_t = SimConfig::default().overdue_acceptance)]
     overdue_acceptance: f64,
+    /// After a loop closure a scan is drawn again in the robot's grid only
+    /// when the end of one of its rays moved by more than this many cells
+    /// (default ½); 0 draws again every scan that moved at all, exactly
+    /// what rebuilding the grid from every scan gives, and is slower.
+    #[arg(long, default_value_t = SimConfig::default().render_tolerance)]
+    render_tolerance: f64,
 }
 
 /// The main experiment's strategies ([`Strategy::MAIN`]).
@@ -396,6 +402,10 @@ impl Common {
             return Err(format!("--overdue-acceptance must be in (0, 1), got {}", self.overdue_acceptance));
         }
         c.overdue_acceptance = self.overdue_acceptance;
+        if !(self.render_tolerance >= 0.0 && self.render_tolerance.is_finite()) {
+            return Err(format!("--render-tolerance must be >= 0 cells, got {}", self.render_tolerance));
+        }
+        c.render_tolerance = self.render_tolerance;
         Ok(c)
     }
 }
