@@ -221,13 +221,13 @@ impl LaserDetector {
         self.index.entry(c).or_default().push(k);
         let m = &self.model;
         let near = |v: View| (v.estimate.translation.vector - here.translation.vector).norm() <= m.search_distance;
-        // FindNearLinkedScans: through the graph, the scans within the link
-        // distance of this one.
+        // FindNearLinkedScans, as FindPossibleLoopClosure calls it: through
+        // the graph, the scans within the search distance of this one.
         let mut linked = HashSet::from([k]);
         let mut stack = vec![k];
         while let Some(a) = stack.pop() {
             for &b in &self.neighbours[a] {
-                let close = (views(b).estimate.translation.vector - here.translation.vector).norm() <= m.link_distance;
+                let close = (views(b).estimate.translation.vector - here.translation.vector).norm() <= m.search_distance;
                 if close && linked.insert(b) {
                     stack.push(b);
                 }
@@ -439,6 +439,31 @@ mod tests {
         // Estimated 3.5 m away: no candidate within 3 m.
         let mut d = Detector::new(ClosureModel::Laser(m));
         assert_eq!(run(&mut d, &corridor(pose(0.0, 8.0, 0.0))), vec![]);
+    }
+
+    #[test]
+    fn laser_skips_scans_linked_within_the_search_distance() {
+        let m = LaserClosure::SLAM_TOOLBOX;
+        let f = corridor(Isometry2::identity());
+        // Keyframe 24 is back at x = 3 m, where the 13 keyframes of the way
+        // out (x = 0 to 6 m) make a chain within 3 m.
+        let at_24 = |link: bool| {
+            let mut d = Detector::new(ClosureModel::Laser(m));
+            for k in 0..24 {
+                d.observe(k, &|i| f.view(i));
+            }
+            if link {
+                // A loop edge from keyframe 20 (x = 5 m, 2 m from 24) to
+                // the way out's keyframe 10 (x = 5 m).
+                d.linked(10, 20);
+            }
+            d.observe(24, &|i| f.view(i))
+        };
+        assert!(at_24(false).is_some(), "unlinked, the chain closes a loop");
+        // Linked through 23, 22, 21, 20 and 10, all within 3 m: the whole
+        // way out is near-linked (FindNearLinkedScans at
+        // loop_search_maximum_distance), so nothing is left to close with.
+        assert_eq!(at_24(true), None);
     }
 
     #[test]

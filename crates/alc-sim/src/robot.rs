@@ -160,11 +160,11 @@ impl VisualClosure {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LaserClosure {
     /// Candidates are scans whose *estimated* position is within this of
-    /// the current scan's: `loop_search_maximum_distance` 3.0 m.
+    /// the current scan's: `loop_search_maximum_distance` 3.0 m. Scans
+    /// linked to the current one through the graph within the same distance
+    /// are not candidates (`FindPossibleLoopClosure` calls
+    /// `FindNearLinkedScans` with it).
     pub search_distance: f64,
-    /// Scans linked to the current one through the graph within this
-    /// distance are not candidates: `link_scan_maximum_distance` 1.5 m.
-    pub link_distance: f64,
     /// Candidates come in chains of consecutive scans at least this long:
     /// `loop_match_minimum_chain_size` 10.
     pub min_chain: usize,
@@ -191,7 +191,6 @@ impl LaserClosure {
     /// slam_toolbox's defaults, as above.
     pub const SLAM_TOOLBOX: LaserClosure = LaserClosure {
         search_distance: 3.0,
-        link_distance: 1.5,
         min_chain: 10,
         window_half: 4.0,
         window_angle: 0.349,
