@@ -616,6 +616,21 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
         }
         Command::Experiment { maps, seeds, strategies, robots, drifts, out, jobs, common } => {
             let started = std::time::Instant::now();
+            // Every map is read before the first run, so that a bad file
+            // fails in a second rather than after the maps before it; and
+            // no two maps share a name (the name, the file's stem, labels
+            // a map's rows and plots).
+            let mut names: Vec<String> = Vec::new();
+            for path in &maps {
+                read_map(path)?;
+                let name = map_name(path);
+                if names.contains(&name) {
+                    return Err(format!(
+                        "--maps: two maps are called {name:?} (a map's rows and plots are named after its file, without .yaml); rename one"
+                    ));
+                }
+                names.push(name);
+            }
             let worlds: Vec<SimConfig> = robots.iter().flat_map(|&r| drifts.iter().map(move |&d| (r, d))).map(|(r, d)| common.config_of(r, d)).collect::<Result<_, _>>()?;
             std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
             let service = runtime.block_on(service(&common.server, common.queue))?;

@@ -165,3 +165,36 @@ fn slam_style_maps_are_covered() {
         }
     }
 }
+
+/// `alc-sim experiment` reads every map before its first run: a map whose
+/// image cannot be read, or two maps with the same name, fail at once
+/// with a message naming the problem, before any run or output.
+#[test]
+fn the_experiment_refuses_bad_maps_before_running() {
+    let dir = std::env::temp_dir().join(format!("alc-sim-bad-maps-{}", std::process::id()));
+    let maps = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/maps");
+    std::fs::create_dir_all(dir.join("b")).unwrap();
+    // An empty image, as a Git LFS checkout without its objects leaves.
+    std::fs::write(dir.join("empty.pgm"), b"").unwrap();
+    std::fs::write(dir.join("empty.yaml"), "image: empty.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n").unwrap();
+    let depot = std::fs::read_to_string(maps.join("depot.yaml")).unwrap().replace("image: depot.pgm", &format!("image: {}", maps.join("depot.pgm").display()));
+    std::fs::write(dir.join("b/depot.yaml"), depot).unwrap();
+    let experiment = |list: String| {
+        let out = dir.join("out");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_alc-sim"))
+            .args(["experiment", "--seeds", "1", "--strategies", "no-alc", "--maps", &list, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(o.stdout.is_empty(), "no run started: {}", String::from_utf8_lossy(&o.stdout));
+        assert!(!out.join("results.csv").exists());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    // The bad map is the last: it is found before the depot is run.
+    let err = experiment(format!("{},{}", maps.join("depot.yaml").display(), dir.join("empty.yaml").display()));
+    assert!(err.contains("empty.pgm"), "{err}");
+    let err = experiment(format!("{},{}", maps.join("depot.yaml").display(), dir.join("b/depot.yaml").display()));
+    assert!(err.contains("two maps are called \"depot\""), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
