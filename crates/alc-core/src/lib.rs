@@ -100,6 +100,7 @@
 
 pub mod cancel;
 pub mod consistency;
+pub mod calibration;
 pub mod candidates;
 pub mod covariance;
 pub mod d_optimality;
