@@ -11,6 +11,7 @@
 //! The renderer works on wire types alone: it must not depend on the
 //! planning core, so that what it draws is what the server sent.
 
+pub mod calibrate;
 pub mod fmt_number;
 pub mod labels;
 pub mod png;

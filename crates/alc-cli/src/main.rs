@@ -81,6 +81,28 @@ enum Command {
         #[arg(long, default_value_t = alc_cli::render::RenderOptions::default().max_side_px)]
         size: u32,
     },
+    /// Fit P_LC's parameters (c_v, c_l of Sec. V-B) to a robot's log of
+    /// active loop-closure attempts (JSON Lines, see docs/calibration.md),
+    /// print them with their intervals and diagnostics, and optionally draw
+    /// the reliability diagram.
+    Calibrate {
+        /// The attempt log: one `{"members": [{"view_score": …, "l_minus": …}, …], "closed": …}` per line.
+        attempts: PathBuf,
+        /// The prior's centre for c_v (the parameters in use; the
+        /// service's default).
+        #[arg(long, default_value_t = 2.0)]
+        view_score_gain: f64,
+        /// The prior's centre for c_l, metres.
+        #[arg(long, default_value_t = 30.0)]
+        length_scale: f64,
+        /// The prior's standard deviation of ln c_v and ln c_l.
+        #[arg(long, default_value_t = 1.0)]
+        log_sd: f64,
+        /// Write the reliability diagram here (SVG, or PNG by the `.png`
+        /// extension).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
     /// Optimize a pose graph file (Levenberg–Marquardt on SE(2) or SE(3),
     /// the first FIXed or lowest-id vertex held fixed) and write it in the
     /// same format: only the vertices' poses change.
@@ -574,6 +596,35 @@ async fn run(command: Command) -> Result<(), String> {
             bar.finish_and_clear();
             std::fs::write(&output, picture?).map_err(|e| format!("{}: cannot write: {e}", output.display()))?;
             eprintln!("alc: wrote {}", output.display());
+            Ok(())
+        }
+        Command::Calibrate { attempts, view_score_gain, length_scale, log_sd, plot } => {
+            use alc_cli::calibrate;
+            let size = std::fs::metadata(&attempts).map_err(|e| format!("{}: {e}", attempts.display()))?.len();
+            if size > calibrate::MAX_LOG_BYTES {
+                return Err(format!("{}: {size} bytes, more than the {} an attempt log may have", attempts.display(), calibrate::MAX_LOG_BYTES));
+            }
+            let text = std::fs::read_to_string(&attempts).map_err(|e| format!("{}: {e}", attempts.display()))?;
+            let log = calibrate::parse_attempts(&text).map_err(|e| format!("{}: {e}", attempts.display()))?;
+            let prior = alc_core::calibration::Prior { view_score_gain, length_scale, log_sd };
+            let fit = alc_core::calibration::fit(&log, &prior, &alc_core::Cancel::new()).map_err(|e| match e {
+                alc_core::calibration::CalibrationError::Invalid { field, message } => {
+                    format!("--{}: {message}", field.trim_start_matches("prior.").replace('_', "-"))
+                }
+                other => other.to_string(),
+            })?;
+            print!("{}", calibrate::report(&log, &prior, &fit));
+            if let Some(out) = plot {
+                let subtitle = format!("{} attempts; fitted c_v = {:.3}, c_l = {:.2} m", log.len(), fit.view_score_gain, fit.length_scale);
+                let svg = calibrate::reliability_svg(&fit, "P_LC reliability", &subtitle);
+                let bytes = if out.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
+                    alc_cli::png::Rasterizer::with_system_fonts().png(&svg).map_err(|e| format!("{}: {e}", out.display()))?
+                } else {
+                    svg.into_bytes()
+                };
+                std::fs::write(&out, bytes).map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
+                eprintln!("alc: wrote {}", out.display());
+            }
             Ok(())
         }
         Command::Optimize { graph, output, max_iterations } => {
