@@ -148,6 +148,20 @@ impl Row {
     }
 }
 
+/// The attempt log of `attempts` ([`RunResult::attempts`]) in the JSON
+/// Lines format `alc calibrate` reads (`docs/design/calibration.md`): one
+/// `{"members": [{"view_score": …, "l_minus": …}, …], "closed": …}` per
+/// attempt. Numbers are written in Rust's shortest round-trip form.
+pub fn attempt_log(attempts: &[alc_core::calibration::Attempt]) -> String {
+    let mut out = String::new();
+    for a in attempts {
+        let members: Vec<String> = a.members.iter().map(|(s, l)| format!(r#"{{"view_score": {s:?}, "l_minus": {l:?}}}"#)).collect();
+        out.push_str(&format!(r#"{{"members": [{}], "closed": {}}}"#, members.join(", "), a.closed));
+        out.push('\n');
+    }
+    out
+}
+
 /// The CSV header and one line per row ([`Row::line`]). `time_to_90_s` is
 /// empty for a run that never reached 90 % coverage (censored).
 /// `explored_per_duration_m2_per_min` is [`RunResult::speed`], the known
@@ -983,6 +997,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_attempt_log_is_the_documented_json_lines() {
+        use alc_core::calibration::Attempt;
+        let log = attempt_log(&[Attempt { members: vec![(0.5, 12.25), (1.0, 3.0)], closed: true }, Attempt { members: vec![(0.0, 1e-7)], closed: false }]);
+        assert_eq!(
+            log,
+            "{\"members\": [{\"view_score\": 0.5, \"l_minus\": 12.25}, {\"view_score\": 1.0, \"l_minus\": 3.0}], \"closed\": true}\n\
+             {\"members\": [{\"view_score\": 0.0, \"l_minus\": 1e-7}], \"closed\": false}\n"
+        );
+    }
+
+    #[test]
     fn map_pictures_are_cropped_to_what_is_known_and_the_path() {
         // 10 × 8 cells of 0.5 m, known cells at (3, 2) and (5, 4), a path
         // point in cell (8, 1); a margin of 1 m is 2 cells: columns 1..=9,
@@ -1047,6 +1072,7 @@ mod tests {
                 service_latencies: vec![0.0125, 0.25, 0.00375],
                 traffic: Vec::new(),
                 answers: Vec::new(),
+                attempts: Vec::new(),
                 keyframes: 42,
                 estimated_path: Vec::new(),
                 true_path: Vec::new(),

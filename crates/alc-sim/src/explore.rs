@@ -517,6 +517,12 @@ pub struct RunResult {
     /// Each `ShouldTrigger` answer, in order, with the wall times of its
     /// statistics zeroed: what the robot was told, to compare runs.
     pub answers: Vec<proto::ShouldTriggerResponse>,
+    /// The active loop-closure attempts to the service's targets (ALCv2's
+    /// trips), as an attempt log has them
+    /// ([`alc_core::calibration::Attempt`]): per member keyframe of the
+    /// target its view score and `l_-` when the robot set off, and whether
+    /// a loop closed before the robot finished its turn there.
+    pub attempts: Vec<alc_core::calibration::Attempt>,
     /// Keyframes at the end.
     pub keyframes: usize,
     /// Estimated keyframe positions (the estimate's frame).
@@ -857,6 +863,10 @@ pub struct Simulation<'a> {
     /// The target keyframe of the active loop closure under way, with the
     /// loop closure count when it began.
     alc_target: Option<(Point2, usize)>,
+    /// The attempt of the trip under way to a service target: its members
+    /// (view score, `l_-`), and the loop closures before it.
+    pending_attempt: Option<(Vec<(f64, f64)>, usize)>,
+    attempts: Vec<alc_core::calibration::Attempt>,
     /// Where targets were visited without closing a loop (drift put the
     /// robot out of sight of the place): targets within
     /// `closure_range` of one are not tried again until some loop closes,
@@ -1000,6 +1010,8 @@ impl<'a> Simulation<'a> {
             last_alc: 0.0,
             last_alc_done: 0.0,
             alc_target: None,
+            pending_attempt: None,
+            attempts: Vec::new(),
             failed_targets: Vec::new(),
             distance: 0.0,
             going_back_time: 0.0,
@@ -1621,6 +1633,9 @@ impl<'a> Simulation<'a> {
                 {
                     self.failed_targets.push(target);
                 }
+                if let Some((members, closures)) = self.pending_attempt.take() {
+                    self.attempts.push(alc_core::calibration::Attempt { members, closed: self.loop_closures() > closures });
+                }
                 self.plan_exploration()
             }
         }
@@ -1781,11 +1796,67 @@ impl<'a> Simulation<'a> {
                 let path: Vec<Point2> = plan.path.iter().map(|q| Point2::new(q.x, q.y)).collect();
                 if path.len() >= 2 {
                     self.alc_target = Some((at, self.loop_closures()));
+                    let members = self.attempt_members(&target.member_keyframe_ids, target.map_distance.unwrap_or(0.0));
+                    self.pending_attempt = Some((members, self.loop_closures()));
                     self.start_going_back(path[1..].to_vec());
                 }
                 Ok(())
             }
         }
+    }
+
+    /// The attempt-log members of a target: for each of `ids` (keyframe
+    /// indices) its view score and `l_- = l(p_r, p_v, G) + travel`
+    /// (Sec. V-B), the graph distance as the service computes it (Dijkstra
+    /// from the robot's keyframe over every edge, each as long as the
+    /// distance between its keyframes' estimates).
+    fn attempt_members(&self, ids: &[u64], travel: f64) -> Vec<(f64, f64)> {
+        let n = self.keyframes.len();
+        let mut adjacency: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
+        for c in &self.constraints {
+            let length = (self.keyframes[c.from].estimate.translation.vector - self.keyframes[c.to].estimate.translation.vector).norm();
+            adjacency[c.from].push((c.to, length));
+            adjacency[c.to].push((c.from, length));
+        }
+        /// A queue entry, the nearest first.
+        struct Near(f64, usize);
+        impl PartialEq for Near {
+            fn eq(&self, other: &Self) -> bool {
+                self.cmp(other).is_eq()
+            }
+        }
+        impl Eq for Near {}
+        impl PartialOrd for Near {
+            fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+                Some(self.cmp(other))
+            }
+        }
+        impl Ord for Near {
+            fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+                other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
+            }
+        }
+        let mut distance = vec![f64::INFINITY; n];
+        let mut heap = std::collections::BinaryHeap::new();
+        if let Some(robot) = n.checked_sub(1) {
+            distance[robot] = 0.0;
+            heap.push(Near(0.0, robot));
+        }
+        while let Some(Near(d, a)) = heap.pop() {
+            if d > distance[a] {
+                continue;
+            }
+            for &(b, l) in &adjacency[a] {
+                if d + l < distance[b] {
+                    distance[b] = d + l;
+                    heap.push(Near(d + l, b));
+                }
+            }
+        }
+        ids.iter()
+            .filter_map(|&id| usize::try_from(id).ok().filter(|&i| i < n && distance[i].is_finite()))
+            .map(|i| (self.keyframes[i].view_score.clamp(0.0, 1.0), distance[i] + travel))
+            .collect()
     }
 
     fn loop_closures(&self) -> usize {
@@ -1925,6 +1996,7 @@ impl<'a> Simulation<'a> {
             service_latencies: self.service_latencies,
             traffic: self.traffic,
             answers: self.answers,
+            attempts: self.attempts,
             keyframes: self.keyframes.len(),
             estimated_path,
             true_path,
@@ -2261,6 +2333,27 @@ mod tests {
         sim.est_pose = Isometry2::new(Vector2::new(6.85, 3.05), 0.0);
         let path = sim.plan(|c| c == target).expect("boxed in, any goal will do");
         assert!((path.last().unwrap() - sim.grid.cell_centre(target)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn attempt_members_carry_view_score_and_l_minus_by_hand() {
+        let (world, config) = room(&[]);
+        let mut sim = placed(&world, &config, (1.0, 1.0, 0.0));
+        // Keyframes at (1, 1), (4, 1), (4, 5); edges 0–1 (3 m), 1–2 (4 m)
+        // and a loop closure 0–2 (5 m); the robot at keyframe 2.
+        let k0 = sim.keyframes[0].clone();
+        for (x, y, score) in [(4.0, 1.0, 0.6), (4.0, 5.0, 0.9)] {
+            sim.keyframes.push(Keyframe { estimate: Isometry2::new(Vector2::new(x, y), 0.0), view_score: score, ..k0.clone() });
+        }
+        sim.keyframes[0].view_score = 0.3;
+        for (from, to) in [(0, 1), (1, 2), (0, 2)] {
+            sim.constraints.push(Constraint { from, to, measurement: Isometry2::identity(), information: Matrix3::identity() });
+        }
+        // l(p_r, p_v, G): keyframe 1 is 4 m away, keyframe 0 5 m (by the
+        // loop closure, not 7 m round); plus 2 m of travel. An id the graph
+        // does not have is left out.
+        let members = sim.attempt_members(&[0, 1, 99], 2.0);
+        assert_eq!(members, vec![(0.3, 7.0), (0.6, 6.0)]);
     }
 
     #[test]

@@ -37,6 +37,10 @@ enum Command {
         /// Write the final map with the trajectories (Fig. 3 style) here.
         #[arg(long, value_name = "FILE")]
         svg: Option<PathBuf>,
+        /// Write the run's active loop-closure attempts to the service's
+        /// targets here, as the JSON Lines log `alc calibrate` reads.
+        #[arg(long, value_name = "FILE")]
+        attempts: Option<PathBuf>,
         #[command(flatten)]
         common: Common,
     },
@@ -595,7 +599,7 @@ fn print_run(row: &Row) {
 fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String> {
     match command {
         Command::SlamStyle { map, seed, out, options } => write_slam_style(&map, seed, &out, &options.options()),
-        Command::Run { map, strategy, seed, svg, common } => {
+        Command::Run { map, strategy, seed, svg, attempts, common } => {
             let config = common.config()?;
             let truth = read_world(&map, &config)?;
             let service = runtime.block_on(service(&common.server, common.queue))?;
@@ -611,6 +615,10 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
             if let Some(path) = svg {
                 std::fs::write(&path, experiment::map_picture(&row.map, &row.result, &truth.grid)).map_err(|e| format!("{}: {e}", path.display()))?;
                 eprintln!("alc-sim: wrote {}", path.display());
+            }
+            if let Some(path) = attempts {
+                std::fs::write(&path, experiment::attempt_log(&row.result.attempts)).map_err(|e| format!("{}: {e}", path.display()))?;
+                eprintln!("alc-sim: wrote {} ({} attempts)", path.display(), row.result.attempts.len());
             }
             Ok(())
         }

@@ -63,6 +63,10 @@ async fn alcv2_against_a_live_server_asks_and_goes_back() {
         assert!(alc.triggers <= alc.answers.iter().filter(|a| a.trigger).count(), "seed {seed}: went back untold");
         // Both explored a real part of the map.
         assert!(none.explored_area > 100.0 && alc.explored_area > 100.0, "seed {seed}: explored too little");
+        // Each trip that ended is an attempt in the log, with valid fields.
+        assert!(alc.attempts.len() <= alc.triggers && alc.attempts.len() + 1 >= alc.triggers, "seed {seed}: {} attempts, {} trips", alc.attempts.len(), alc.triggers);
+        let prior = alc_core::calibration::Prior { view_score_gain: 2.0, length_scale: 30.0, log_sd: 1.0 };
+        alc_core::calibration::validate(&alc.attempts, &prior).unwrap();
     }
     server.stop().await;
 }
