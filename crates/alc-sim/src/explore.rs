@@ -722,9 +722,15 @@ fn cells_near(grid: &OccupancyGrid, p: Point2, cells: usize) -> impl Iterator<It
             return None;
         }
         let c = j as usize * grid.width + i as usize;
-        let d = grid.cell_centre(c) - p;
-        (d.x.abs() <= tolerance && d.y.abs() <= tolerance).then_some(c)
+        within_cells(grid, c, p, tolerance).then_some(c)
     })
+}
+
+/// Whether the centre of cell `c` of `grid` is within `tolerance` metres
+/// of `p` in x and in y.
+fn within_cells(grid: &OccupancyGrid, c: usize, p: Point2, tolerance: f64) -> bool {
+    let d = grid.cell_centre(c) - p;
+    d.x.abs() <= tolerance && d.y.abs() <= tolerance
 }
 
 /// Longest straight segment of a smoothed path, m.
@@ -1536,10 +1542,10 @@ impl<'a> Simulation<'a> {
         // within GOAL_KEPT_CELLS of it; the plan goes to the nearest.
         let mut path = None;
         if let Some((k, at)) = self.goal {
-            let kept: Vec<usize> =
-                cells_near(&self.grid, self.keyframes[k].estimate * at, GOAL_KEPT_CELLS).filter(|&c| goals[c]).collect();
-            if !kept.is_empty() {
-                path = self.plan(|c| kept.contains(&c));
+            let p = self.keyframes[k].estimate * at;
+            if cells_near(&self.grid, p, GOAL_KEPT_CELLS).any(|c| goals[c]) {
+                let tolerance = GOAL_KEPT_CELLS as f64 * self.grid.resolution;
+                path = self.plan(|c| goals[c] && within_cells(&self.grid, c, p, tolerance));
             }
         }
         if path.is_none() {

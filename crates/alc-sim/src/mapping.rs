@@ -247,17 +247,19 @@ impl GridMapper {
     /// is then exactly a [`GridMapper::rebuild`] at the new poses. Returns
     /// how many scans were drawn again.
     pub fn rerender<'a>(&mut self, moves: impl IntoIterator<Item = (&'a Isometry2<f64>, &'a Isometry2<f64>, &'a Scan)>) -> usize {
+        moves.into_iter().filter(|&(old, new, scan)| self.redraw(old, new, scan)).count()
+    }
+
+    /// Takes `scan` out at `old` and adds it at `new` when their
+    /// [`RenderPose`]s differ; whether it did.
+    fn redraw(&mut self, old: &Isometry2<f64>, new: &Isometry2<f64>, scan: &Scan) -> bool {
         let res = self.frame.resolution;
-        let mut moved = 0;
-        for (old, new, scan) in moves {
-            let (from, to) = (RenderPose::new(old, res), RenderPose::new(new, res));
-            if from != to {
-                self.draw(from, scan, -1);
-                self.draw(to, scan, 1);
-                moved += 1;
-            }
+        let (from, to) = (RenderPose::new(old, res), RenderPose::new(new, res));
+        if from != to {
+            self.draw(from, scan, -1);
+            self.draw(to, scan, 1);
         }
-        moved
+        from != to
     }
 
     /// Moves scans integrated before, each only when it moved by more than
@@ -275,8 +277,7 @@ impl GridMapper {
         moves: impl IntoIterator<Item = (&'a mut Isometry2<f64>, &'a Isometry2<f64>, &'a Scan)>,
         tolerance: f64,
     ) -> usize {
-        let res = self.frame.resolution;
-        let bound = tolerance * res;
+        let bound = tolerance * self.frame.resolution;
         let mut moved = 0;
         for (drawn, new, scan) in moves {
             use std::f64::consts::{PI, TAU};
@@ -285,12 +286,7 @@ impl GridMapper {
             if shift <= bound {
                 continue;
             }
-            let (from, to) = (RenderPose::new(drawn, res), RenderPose::new(new, res));
-            if from != to {
-                self.draw(from, scan, -1);
-                self.draw(to, scan, 1);
-                moved += 1;
-            }
+            moved += usize::from(self.redraw(drawn, new, scan));
             *drawn = *new;
         }
         moved
