@@ -433,6 +433,7 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
             "> 0",
             |v| v > 0.0,
         )?,
+        loop_closure_recalibration: None,
         travel_cost_weight: param(
             "travel_cost_weight",
             p.travel_cost_weight,

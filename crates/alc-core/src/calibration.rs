@@ -24,6 +24,16 @@
 //! `c_v` is `c_v · exp(±1.96 se)`. The diagnostics are the log-likelihood,
 //! the Brier score and a reliability table, all at the fitted parameters.
 //!
+//! **A still monotone alternative** ([`CalibrationModel::Recalibrated`]):
+//! the paper claims monotonicity (Sec. V-B: increasing in the view score,
+//! decreasing in the relative uncertainty), not the tanh·exp shape or the
+//! independence of Eq. 9's members. [`fit_recalibration`] fits a logistic
+//! map of Eq. 9's log-odds, `P' = σ(a + b · logit(P))` with `b > 0`
+//! ([`Recalibration`]): it keeps every monotonicity of `P`, so the
+//! planner's bounds stay valid. [`calibrate`] fits both and chooses the
+//! recalibrated model only when its [`FOLDS`]-fold held-out log-loss is
+//! lower.
+//!
 //! Cost: each evaluation of `E` and its gradient is one pass over every
 //! member of every attempt, `O(M)` for `M` members in all; a fit makes at
 //! most [`MAX_ITERATIONS`] Newton steps of at most 5 evaluations each plus
@@ -31,6 +41,7 @@
 //! the reliability table's 10 bins and the attempts it is given.
 
 use crate::cancel::Cancel;
+use crate::probability::{Recalibration, logit, sigmoid};
 
 /// One active loop-closure attempt.
 #[derive(Clone, Debug, PartialEq)]
@@ -205,16 +216,16 @@ fn objective(attempts: &[Attempt], prior: &Prior, theta: [f64; 2]) -> (f64, [f64
     (e, g)
 }
 
-/// The Hessian of `E` at `theta` by central differences of its gradient
-/// (symmetrised).
-fn hessian(attempts: &[Attempt], prior: &Prior, theta: [f64; 2]) -> [[f64; 2]; 2] {
+/// The Hessian of `f` at `theta` by central differences of its gradient
+/// (symmetrised): 4 evaluations.
+fn hessian(f: &dyn Fn([f64; 2]) -> (f64, [f64; 2]), theta: [f64; 2]) -> [[f64; 2]; 2] {
     let h = 1e-5;
     let mut m = [[0.0; 2]; 2];
     for c in 0..2 {
         let (mut up, mut down) = (theta, theta);
         up[c] += h;
         down[c] -= h;
-        let (gu, gd) = (objective(attempts, prior, up).1, objective(attempts, prior, down).1);
+        let (gu, gd) = (f(up).1, f(down).1);
         for r in 0..2 {
             m[r][c] = (gu[r] - gd[r]) / (2.0 * h);
         }
@@ -226,6 +237,72 @@ fn hessian(attempts: &[Attempt], prior: &Prior, theta: [f64; 2]) -> [[f64; 2]; 2
 fn inverse(m: [[f64; 2]; 2]) -> Option<[[f64; 2]; 2]> {
     let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
     (det.is_finite() && det > 0.0 && m[0][0] > 0.0).then(|| [[m[1][1] / det, -m[0][1] / det], [-m[1][0] / det, m[0][0] / det]])
+}
+
+/// Where Newton's method stopped.
+struct Minimum {
+    theta: [f64; 2],
+    /// Standard errors of the two coordinates and their correlation, from
+    /// the inverse Hessian at `theta`.
+    standard_errors: [f64; 2],
+    correlation: f64,
+    iterations: usize,
+    converged: bool,
+}
+
+/// Minimises `f` (value and gradient) from `start` by Newton's method with
+/// a backtracking line search: at most [`MAX_ITERATIONS`] steps of at most
+/// 5 evaluations plus 4 for the Hessian, the cancel token checked before
+/// each step. Where the Hessian is not positive definite the step is the
+/// steepest descent scaled by `prior_var` (the prior's curvature).
+fn minimise(f: &dyn Fn([f64; 2]) -> (f64, [f64; 2]), start: [f64; 2], prior_var: f64, cancel: &Cancel) -> Result<Minimum, CalibrationError> {
+    let mut theta = start;
+    let (mut e, mut g) = f(theta);
+    let mut iterations = 0;
+    let mut converged = false;
+    while iterations < MAX_ITERATIONS {
+        if cancel.is_cancelled() {
+            return Err(CalibrationError::Cancelled);
+        }
+        if g[0].hypot(g[1]) < TOLERANCE {
+            converged = true;
+            break;
+        }
+        iterations += 1;
+        let step = match inverse(hessian(f, theta)) {
+            Some(inv) => [-(inv[0][0] * g[0] + inv[0][1] * g[1]), -(inv[1][0] * g[0] + inv[1][1] * g[1])],
+            None => [-prior_var * g[0], -prior_var * g[1]],
+        };
+        // Backtracking: halve until E falls (at most 5 tries), and keep
+        // each step within one unit per coordinate.
+        let scale = 1.0f64.min(1.0 / step[0].abs().max(step[1].abs()).max(1e-300));
+        let mut t = scale;
+        let mut moved = false;
+        for _ in 0..5 {
+            let next = [theta[0] + t * step[0], theta[1] + t * step[1]];
+            let (en, gn) = f(next);
+            if en.is_finite() && en <= e {
+                theta = next;
+                e = en;
+                g = gn;
+                moved = true;
+                break;
+            }
+            t *= 0.5;
+        }
+        if !moved {
+            // No descent along the step: the optimum to within rounding.
+            converged = g[0].hypot(g[1]) < 1e-4;
+            break;
+        }
+    }
+    if cancel.is_cancelled() {
+        return Err(CalibrationError::Cancelled);
+    }
+    let cov = inverse(hessian(f, theta)).unwrap_or([[f64::INFINITY, 0.0], [0.0, f64::INFINITY]]);
+    let standard_errors = [cov[0][0].sqrt(), cov[1][1].sqrt()];
+    let correlation = if standard_errors.iter().all(|s| s.is_finite()) { cov[0][1] / (standard_errors[0] * standard_errors[1]) } else { 0.0 };
+    Ok(Minimum { theta, standard_errors, correlation, iterations, converged })
 }
 
 /// The maximum a posteriori `c_v`, `c_l` of the paper's family given
@@ -249,90 +326,237 @@ fn inverse(m: [[f64; 2]; 2]) -> Option<[[f64; 2]; 2]> {
 /// ```
 pub fn fit(attempts: &[Attempt], prior: &Prior, cancel: &Cancel) -> Result<Fit, CalibrationError> {
     validate(attempts, prior)?;
-    let mut theta = [prior.view_score_gain.ln(), prior.length_scale.ln()];
-    let (mut e, mut g) = objective(attempts, prior, theta);
-    let mut iterations = 0;
-    let mut converged = false;
-    while iterations < MAX_ITERATIONS {
-        if cancel.is_cancelled() {
-            return Err(CalibrationError::Cancelled);
-        }
-        if g[0].hypot(g[1]) < TOLERANCE {
-            converged = true;
-            break;
-        }
-        iterations += 1;
-        // Newton's step where the Hessian is positive definite, else the
-        // steepest descent scaled by the prior's curvature.
-        let step = match inverse(hessian(attempts, prior, theta)) {
-            Some(inv) => [-(inv[0][0] * g[0] + inv[0][1] * g[1]), -(inv[1][0] * g[0] + inv[1][1] * g[1])],
-            None => {
-                let var = prior.log_sd * prior.log_sd;
-                [-var * g[0], -var * g[1]]
-            }
-        };
-        // Backtracking: halve until E falls (at most 5 tries), and keep
-        // each step within a factor of e.
-        let scale = 1.0f64.min(1.0 / step[0].abs().max(step[1].abs()).max(1e-300));
-        let mut t = scale;
-        let mut moved = false;
-        for _ in 0..5 {
-            let next = [theta[0] + t * step[0], theta[1] + t * step[1]];
-            let (en, gn) = objective(attempts, prior, next);
-            if en.is_finite() && en <= e {
-                theta = next;
-                e = en;
-                g = gn;
-                moved = true;
-                break;
-            }
-            t *= 0.5;
-        }
-        if !moved {
-            // No descent along the step: the optimum to within rounding.
-            converged = g[0].hypot(g[1]) < 1e-4;
-            break;
-        }
-    }
-    if cancel.is_cancelled() {
-        return Err(CalibrationError::Cancelled);
-    }
-    let (cv, cl) = (theta[0].exp(), theta[1].exp());
-    let cov = inverse(hessian(attempts, prior, theta)).unwrap_or([[f64::INFINITY, 0.0], [0.0, f64::INFINITY]]);
-    let se = [cov[0][0].sqrt(), cov[1][1].sqrt()];
-    let correlation = if se[0].is_finite() && se[1].is_finite() { cov[0][1] / (se[0] * se[1]) } else { 0.0 };
+    let f = |theta: [f64; 2]| objective(attempts, prior, theta);
+    let m = minimise(&f, [prior.view_score_gain.ln(), prior.length_scale.ln()], prior.log_sd * prior.log_sd, cancel)?;
+    let (cv, cl) = (m.theta[0].exp(), m.theta[1].exp());
     let (log_likelihood, brier, reliability) = diagnostics(attempts, cv, cl);
     Ok(Fit {
         view_score_gain: cv,
         length_scale: cl,
-        log_standard_errors: se,
-        correlation,
+        log_standard_errors: m.standard_errors,
+        correlation: m.correlation,
         log_likelihood,
         brier,
         reliability,
-        iterations,
-        converged,
+        iterations: m.iterations,
+        converged: m.converged,
+    })
+}
+
+/// `ln(1 + e^x)` without overflow.
+fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// The negative log posterior of a [`Recalibration`] in `θ = (a, ln b)`
+/// on the log-odds `z_k = logit(P_k)` of Eq. 9 and the outcomes, with the
+/// prior `a ~ N(0, σ²)`, `ln b ~ N(0, σ²)` centred on the identity:
+/// `E = Σ_k [softplus(u_k) − y_k u_k] + (a² + (ln b)²) / (2σ²)`,
+/// `u_k = a + b z_k`; `∂E/∂a = Σ (p_k − y_k) + a/σ²`,
+/// `∂E/∂ln b = Σ (p_k − y_k) b z_k + ln b / σ²`, `p_k = σ(u_k)`.
+fn recalibration_objective(points: &[(f64, bool)], log_sd: f64, theta: [f64; 2]) -> (f64, [f64; 2]) {
+    let (a, b) = (theta[0], theta[1].exp());
+    let var = log_sd * log_sd;
+    let mut e = (theta[0] * theta[0] + theta[1] * theta[1]) / (2.0 * var);
+    let mut g = [theta[0] / var, theta[1] / var];
+    for &(z, closed) in points {
+        let u = a + b * z;
+        let y = if closed { 1.0 } else { 0.0 };
+        e += softplus(u) - y * u;
+        let r = sigmoid(u) - y;
+        g[0] += r;
+        g[1] += r * b * z;
+    }
+    (e, g)
+}
+
+/// The result of [`fit_recalibration`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecalibrationFit {
+    /// The maximum a posteriori `a`, `b`.
+    pub recalibration: Recalibration,
+    /// Standard errors of `a` and of `ln b`.
+    pub standard_errors: [f64; 2],
+    /// Log-likelihood of the attempts under the recalibrated model (nats).
+    pub log_likelihood: f64,
+    /// Its Brier score.
+    pub brier: f64,
+    /// Its reliability table.
+    pub reliability: Vec<ReliabilityBin>,
+    /// Newton steps taken.
+    pub iterations: usize,
+    /// Whether the gradient fell below the tolerance.
+    pub converged: bool,
+}
+
+/// The maximum a posteriori [`Recalibration`] of the paper's family at
+/// `c_v`, `c_l` on `attempts` (prior: `a`, `ln b` each normal around the
+/// identity with standard deviation `log_sd`). Cost: one pass over the
+/// members, then `O(n)` per evaluation for `n` attempts.
+pub fn fit_recalibration(attempts: &[Attempt], view_score_gain: f64, length_scale: f64, log_sd: f64, cancel: &Cancel) -> Result<RecalibrationFit, CalibrationError> {
+    let points: Vec<(f64, bool)> = attempts.iter().map(|a| (logit(attempt_probability(&a.members, view_score_gain, length_scale).0), a.closed)).collect();
+    let f = |theta: [f64; 2]| recalibration_objective(&points, log_sd, theta);
+    let m = minimise(&f, [0.0, 0.0], log_sd * log_sd, cancel)?;
+    let recalibration = Recalibration { intercept: m.theta[0], slope: m.theta[1].exp() };
+    let (log_likelihood, brier, reliability) = score(points.iter().map(|&(z, y)| (recalibration.apply(sigmoid(z)), y)));
+    Ok(RecalibrationFit { recalibration, standard_errors: m.standard_errors, log_likelihood, brier, reliability, iterations: m.iterations, converged: m.converged })
+}
+
+/// The model a calibration chose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CalibrationModel {
+    /// The paper's family at the fitted `c_v`, `c_l`.
+    Paper,
+    /// The paper's family followed by the fitted [`Recalibration`].
+    Recalibrated,
+}
+
+/// Held-out scores of both models.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CrossValidation {
+    /// Folds: attempt `k` is held out in fold `k mod folds`.
+    pub folds: usize,
+    /// Mean held-out log-loss per attempt of the paper's family, nats.
+    pub paper_log_loss: f64,
+    /// The same for the recalibrated family.
+    pub recalibrated_log_loss: f64,
+    /// Mean held-out Brier score of the paper's family.
+    pub paper_brier: f64,
+    /// The same for the recalibrated family.
+    pub recalibrated_brier: f64,
+    /// The standard error of `paper_log_loss − recalibrated_log_loss`,
+    /// from the spread of the per-attempt differences.
+    pub difference_standard_error: f64,
+}
+
+impl CrossValidation {
+    /// Whether the recalibrated model predicts better held out: its mean
+    /// log-loss is lower by more than [`SIGNIFICANT`] standard errors of
+    /// the paired per-attempt difference.
+    pub fn recalibration_wins(&self) -> bool {
+        self.paper_log_loss - self.recalibrated_log_loss > SIGNIFICANT * self.difference_standard_error
+    }
+}
+
+/// How many standard errors a held-out improvement must exceed for
+/// [`calibrate`] to choose the recalibrated model: about a one-sided 2.5 %
+/// chance of choosing it when it does not predict better.
+pub const SIGNIFICANT: f64 = 2.0;
+
+/// The result of [`calibrate`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Calibration {
+    /// The paper's family on every attempt.
+    pub fit: Fit,
+    /// Its recalibration on every attempt.
+    pub recalibrated: RecalibrationFit,
+    /// Held-out scores; none with fewer than [`MIN_CROSS_VALIDATION`]
+    /// attempts.
+    pub cross_validation: Option<CrossValidation>,
+    /// [`CalibrationModel::Recalibrated`] only when its held-out log-loss
+    /// is lower than the paper's family's
+    /// ([`CrossValidation::recalibration_wins`]).
+    pub model: CalibrationModel,
+}
+
+impl Calibration {
+    /// The recalibration to use, if the chosen model has one.
+    pub fn recalibration(&self) -> Option<Recalibration> {
+        (self.model == CalibrationModel::Recalibrated).then_some(self.recalibrated.recalibration)
+    }
+
+    /// The chosen model's probability for an attempt's members.
+    pub fn probability(&self, members: &[(f64, f64)]) -> f64 {
+        let p = attempt_probability(members, self.fit.view_score_gain, self.fit.length_scale).0;
+        self.recalibration().map_or(p, |r| r.apply(p))
+    }
+}
+
+/// Folds of the cross-validation.
+pub const FOLDS: usize = 5;
+
+/// Attempts at least, for a cross-validation (two per fold).
+pub const MIN_CROSS_VALIDATION: usize = 2 * FOLDS;
+
+/// Fits the paper's family ([`fit`]) and its recalibration
+/// ([`fit_recalibration`]) on `attempts`, scores both by
+/// [`FOLDS`]-fold cross-validation (each fold fits both on the other
+/// folds and scores the held-out attempts) and chooses the recalibrated
+/// model only when its held-out log-loss is lower by more than
+/// [`SIGNIFICANT`] standard errors. Cost: `2 (FOLDS + 1)`
+/// fits, each bounded as [`fit`] is.
+pub fn calibrate(attempts: &[Attempt], prior: &Prior, cancel: &Cancel) -> Result<Calibration, CalibrationError> {
+    let full = fit(attempts, prior, cancel)?;
+    let recalibrated = fit_recalibration(attempts, full.view_score_gain, full.length_scale, prior.log_sd, cancel)?;
+    let cross_validation = if attempts.len() >= MIN_CROSS_VALIDATION { Some(cross_validate(attempts, prior, cancel)?) } else { None };
+    let model = match cross_validation {
+        Some(cv) if cv.recalibration_wins() => CalibrationModel::Recalibrated,
+        _ => CalibrationModel::Paper,
+    };
+    Ok(Calibration { fit: full, recalibrated, cross_validation, model })
+}
+
+fn cross_validate(attempts: &[Attempt], prior: &Prior, cancel: &Cancel) -> Result<CrossValidation, CalibrationError> {
+    let mut loss = [0.0f64; 2];
+    let mut brier = [0.0f64; 2];
+    // Σ d and Σ d² of the per-attempt differences d = loss_paper − loss_recalibrated.
+    let (mut sum_d, mut sum_d2) = (0.0f64, 0.0f64);
+    for fold in 0..FOLDS {
+        let (train, test): (Vec<(usize, &Attempt)>, Vec<(usize, &Attempt)>) = attempts.iter().enumerate().partition(|(k, _)| k % FOLDS != fold);
+        let train: Vec<Attempt> = train.into_iter().map(|(_, a)| a.clone()).collect();
+        let f = fit(&train, prior, cancel)?;
+        let r = fit_recalibration(&train, f.view_score_gain, f.length_scale, prior.log_sd, cancel)?.recalibration;
+        for (_, a) in test {
+            let p = attempt_probability(&a.members, f.view_score_gain, f.length_scale).0;
+            let y = if a.closed { 1.0 } else { 0.0 };
+            let mut each = [0.0f64; 2];
+            for (m, q) in [p, r.apply(p)].into_iter().enumerate() {
+                let qc = q.clamp(EPS, 1.0 - EPS);
+                each[m] = -if a.closed { qc.ln() } else { (1.0 - qc).ln() };
+                loss[m] += each[m];
+                brier[m] += (q - y) * (q - y);
+            }
+            sum_d += each[0] - each[1];
+            sum_d2 += (each[0] - each[1]).powi(2);
+        }
+    }
+    let n = attempts.len() as f64;
+    let mean_d = sum_d / n;
+    let var_d = ((sum_d2 - n * mean_d * mean_d) / (n - 1.0)).max(0.0);
+    Ok(CrossValidation {
+        folds: FOLDS,
+        paper_log_loss: loss[0] / n,
+        recalibrated_log_loss: loss[1] / n,
+        paper_brier: brier[0] / n,
+        recalibrated_brier: brier[1] / n,
+        difference_standard_error: (var_d / n).sqrt(),
     })
 }
 
 /// The log-likelihood, the Brier score and the reliability table of
 /// `attempts` under the paper's family at `c_v`, `c_l`.
 pub fn diagnostics(attempts: &[Attempt], view_score_gain: f64, length_scale: f64) -> (f64, f64, Vec<ReliabilityBin>) {
+    score(attempts.iter().map(|a| (attempt_probability(&a.members, view_score_gain, length_scale).0, a.closed)))
+}
+
+/// The log-likelihood, the Brier score and the reliability table of
+/// predicted probabilities and outcomes.
+pub fn score(predictions: impl IntoIterator<Item = (f64, bool)>) -> (f64, f64, Vec<ReliabilityBin>) {
     let mut ll = 0.0;
     let mut brier = 0.0;
+    let mut n = 0usize;
     let mut bins: Vec<(usize, f64, usize)> = vec![(0, 0.0, 0); 10];
-    for a in attempts {
-        let p = attempt_probability(&a.members, view_score_gain, length_scale).0;
-        let y = if a.closed { 1.0 } else { 0.0 };
+    for (p, closed) in predictions {
+        let y = if closed { 1.0 } else { 0.0 };
         let pc = p.clamp(EPS, 1.0 - EPS);
-        ll += if a.closed { pc.ln() } else { (1.0 - pc).ln() };
+        ll += if closed { pc.ln() } else { (1.0 - pc).ln() };
         brier += (p - y) * (p - y);
         let b = ((p * 10.0).floor() as usize).min(9);
         bins[b].0 += 1;
         bins[b].1 += p;
-        bins[b].2 += usize::from(a.closed);
+        bins[b].2 += usize::from(closed);
+        n += 1;
     }
-    let n = attempts.len();
     let reliability = bins
         .into_iter()
         .enumerate()
@@ -416,6 +640,89 @@ mod tests {
         assert_eq!((bins[2].attempts, bins[2].observed), (1, 0.0));
         assert!((bins[2].mean_predicted - p2).abs() < 1e-15);
         assert_eq!(bins.iter().map(|b| b.attempts).sum::<usize>(), 2);
+    }
+
+    #[test]
+    fn softplus_by_hand() {
+        // ln(1 + e^0) = ln 2; ln(1 + e^2) = 2.1269280110429727;
+        // ln(1 + e^−3) = 0.04858735157374206; no overflow at ±800.
+        assert!((softplus(0.0) - 2f64.ln()).abs() < 1e-15);
+        assert!((softplus(2.0) - 2.126_928_011_042_972_7).abs() < 1e-14);
+        assert!((softplus(-3.0) - 0.048_587_351_573_742_06).abs() < 1e-15);
+        assert_eq!(softplus(800.0), 800.0);
+        assert_eq!(softplus(-800.0), 0.0);
+    }
+
+    #[test]
+    fn the_recalibration_gradient_is_the_derivative() {
+        let points = [(-2.0, false), (0.3, true), (4.0, true), (1.0, false)];
+        for theta in [[0.0, 0.0], [0.7, -0.4], [-1.5, 0.9]] {
+            let (_, g) = recalibration_objective(&points, 1.0, theta);
+            for c in 0..2 {
+                let (mut up, mut down) = (theta, theta);
+                up[c] += 1e-6;
+                down[c] -= 1e-6;
+                let num = (recalibration_objective(&points, 1.0, up).0 - recalibration_objective(&points, 1.0, down).0) / 2e-6;
+                assert!((g[c] - num).abs() < 1e-6, "{c}: {} vs {num}", g[c]);
+            }
+        }
+        // By hand at the identity, one point z = 0, closed: u = 0, p = ½:
+        // E = ln 2 − 0 + 0; ∂E/∂a = ½ − 1 = −½; ∂E/∂ln b = −½ · 1 · 0 = 0.
+        let (e, g) = recalibration_objective(&[(0.0, true)], 1.0, [0.0, 0.0]);
+        assert!((e - 2f64.ln()).abs() < 1e-15 && (g[0] + 0.5).abs() < 1e-15 && g[1] == 0.0);
+    }
+
+    /// Attempts whose truth is the paper's family at `cv`, `cl`
+    /// recalibrated by `truth`.
+    fn synthetic_recalibrated(n: usize, cv: f64, cl: f64, truth: Recalibration, seed: u64) -> Vec<Attempt> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let members: Vec<(f64, f64)> = (0..rng.random_range(1..=5)).map(|_| (rng.random::<f64>(), 40.0 * rng.random::<f64>())).collect();
+                let p = truth.apply(attempt_probability(&members, cv, cl).0);
+                Attempt { closed: rng.random::<f64>() < p, members }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_miscalibrated_family_chooses_the_recalibration() {
+        // Truth: the family at (0.8, 12 m) with its log-odds halved and
+        // shifted by +1 (loops close more often than Eq. 9 says where it
+        // is pessimistic, less where it is sure).
+        let truth = Recalibration { intercept: 1.0, slope: 0.5 };
+        let attempts = synthetic_recalibrated(600, 0.8, 12.0, truth, 3);
+        let c = calibrate(&attempts, &PRIOR, &Cancel::new()).unwrap();
+        let cv = c.cross_validation.unwrap();
+        assert_eq!(c.model, CalibrationModel::Recalibrated, "{cv:?}");
+        assert!(cv.recalibration_wins() && cv.recalibrated_brier < cv.paper_brier, "{cv:?}");
+        assert!(c.recalibrated.log_likelihood > c.fit.log_likelihood);
+        assert!(c.recalibrated.converged && c.recalibrated.recalibration.slope < 1.0, "{:?}", c.recalibrated);
+        // The chosen model's probability is the recalibrated one.
+        let members = [(0.5, 10.0)];
+        let p = attempt_probability(&members, c.fit.view_score_gain, c.fit.length_scale).0;
+        assert_eq!(c.probability(&members), c.recalibrated.recalibration.apply(p));
+    }
+
+    #[test]
+    fn the_paper_s_family_keeps_itself() {
+        // Data from the family: the recalibration stays near the identity
+        // and does not predict better held out.
+        let attempts = synthetic(600, 0.8, 12.0, 11);
+        let c = calibrate(&attempts, &PRIOR, &Cancel::new()).unwrap();
+        let cv = c.cross_validation.unwrap();
+        assert_eq!(c.model, CalibrationModel::Paper, "{cv:?}");
+        assert!(!cv.recalibration_wins() && cv.difference_standard_error > 0.0);
+        assert_eq!(c.recalibration(), None);
+        let r = c.recalibrated.recalibration;
+        assert!(r.intercept.abs() < 0.3 && r.slope.ln().abs() < 0.3, "{r:?}");
+        // Too few attempts: no cross-validation, the paper's family.
+        let few = calibrate(&attempts[..MIN_CROSS_VALIDATION - 1], &PRIOR, &Cancel::new()).unwrap();
+        assert_eq!((few.cross_validation, few.model), (None, CalibrationModel::Paper));
+        assert!(calibrate(&attempts[..MIN_CROSS_VALIDATION], &PRIOR, &Cancel::new()).unwrap().cross_validation.is_some());
+        let cancel = Cancel::new();
+        cancel.cancel();
+        assert_eq!(calibrate(&attempts, &PRIOR, &cancel), Err(CalibrationError::Cancelled));
     }
 
     #[test]

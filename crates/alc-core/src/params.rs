@@ -41,6 +41,9 @@ pub struct PlannerParams {
     pub view_score_gain: f64,
     /// `c_l`, metres.
     pub loop_closure_length_scale: f64,
+    /// A recalibration of Eq. 9's cluster probability learned from the
+    /// robot's attempts ([`crate::calibration`]); none: Eq. 9 as is.
+    pub loop_closure_recalibration: Option<crate::probability::Recalibration>,
     /// `c_t`, units of ΔU per metre.
     pub travel_cost_weight: f64,
     /// How τ* is found.
@@ -190,6 +193,7 @@ impl Default for PlannerParams {
             cluster_radius: 1.0,
             view_score_gain: 2.0,
             loop_closure_length_scale: 30.0,
+            loop_closure_recalibration: None,
             travel_cost_weight: 0.1,
             strategy: SelectionStrategy::IncrementalBranchAndBound,
             trigger_schedule: ThresholdSchedule::default(),

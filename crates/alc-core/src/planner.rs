@@ -11,7 +11,7 @@ use crate::graph::PoseGraph;
 use crate::grid::{OccupancyGrid, TileCache, TraversableGrid, Traversability};
 use crate::map_distance::{Anchor, GridPath, MapDistance, Reach, STEP_STRAIGHT};
 use crate::params::PlannerParams;
-use crate::probability::{LoopClosureModel, TanhExpModel};
+use crate::probability::{LoopClosureModel, RecalibratedModel, TanhExpModel};
 use crate::reward::{Score, Scorer};
 use crate::selection::{
     CandidateOutcome, Evaluation, Probe, Selection, SelectionStrategy, SweepEvent, refutes, select, select_by_sweep,
@@ -475,7 +475,12 @@ impl Prepared<'_> {
             view_score_gain: params.view_score_gain,
             length_scale: params.loop_closure_length_scale,
         };
-        let model = planner.model.unwrap_or(&paper_model);
+        let recalibrated = params.loop_closure_recalibration.map(|recalibration| RecalibratedModel { model: paper_model, recalibration });
+        let model: &dyn LoopClosureModel = match (&planner.model, &recalibrated) {
+            (Some(m), _) => *m,
+            (None, Some(r)) => r,
+            (None, None) => &paper_model,
+        };
         if cancel.is_cancelled() {
             return Err(PlanError::Cancelled);
         }

@@ -9,6 +9,84 @@ pub trait LoopClosureModel: Send + Sync {
     /// `P_LC` for a keyframe with view score `view_score` whose relative
     /// uncertainty to the robot's future pose is `l_minus` metres.
     fn keyframe_probability(&self, view_score: f64, l_minus: f64) -> f64;
+
+    /// The cluster's `P_LC` from Eq. 9's value `eq9`: the identity, or a
+    /// [`Recalibration`]. It must be non-decreasing and map [0, 1] into
+    /// [0, 1], so that the cluster's `P_LC` keeps both properties above.
+    fn cluster(&self, eq9: f64) -> f64 {
+        eq9
+    }
+}
+
+/// A monotone recalibration of Eq. 9's cluster probability, learned from a
+/// robot's attempts ([`crate::calibration`]): logistic in the log-odds,
+/// `P' = σ(a + b · logit(P))` with `b > 0`, so `P'` rises with `P` and
+/// hence, like `P`, with every member's view score and falls with its
+/// `l_-`. `P` is kept in `[10⁻¹², 1 − 10⁻¹²]` before the logit.
+/// `a = 0, b = 1` is the identity.
+///
+/// ```
+/// use alc_core::probability::Recalibration;
+///
+/// let r = Recalibration { intercept: 0.5, slope: 2.0 };
+/// // logit(0.25) = ln(1/3); σ(0.5 + 2 ln(1/3)) = 0.15482809896025465.
+/// assert!((r.apply(0.25) - 0.15482809896025465).abs() < 1e-15);
+/// assert!(r.apply(0.2) < r.apply(0.3));
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Recalibration {
+    /// `a`, in log-odds.
+    pub intercept: f64,
+    /// `b`, > 0.
+    pub slope: f64,
+}
+
+/// Eq. 9's probabilities are kept this far from 0 and 1 before a logit.
+pub const LOGIT_EPS: f64 = 1e-12;
+
+/// `ln(p / (1 − p))` with `p` kept in `[LOGIT_EPS, 1 − LOGIT_EPS]`.
+pub fn logit(p: f64) -> f64 {
+    let p = p.clamp(LOGIT_EPS, 1.0 - LOGIT_EPS);
+    (p / (1.0 - p)).ln()
+}
+
+/// `1 / (1 + e^{−u})`, without overflow for large `|u|`.
+pub fn sigmoid(u: f64) -> f64 {
+    if u >= 0.0 {
+        1.0 / (1.0 + (-u).exp())
+    } else {
+        let e = u.exp();
+        e / (1.0 + e)
+    }
+}
+
+impl Recalibration {
+    /// The identity.
+    pub const IDENTITY: Recalibration = Recalibration { intercept: 0.0, slope: 1.0 };
+
+    /// `σ(a + b · logit(p))`.
+    pub fn apply(&self, p: f64) -> f64 {
+        sigmoid(self.intercept + self.slope * logit(p)).clamp(0.0, 1.0)
+    }
+}
+
+/// The paper's model with a [`Recalibration`] of Eq. 9's value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RecalibratedModel {
+    /// The per-keyframe model.
+    pub model: TanhExpModel,
+    /// Applied to Eq. 9's cluster probability.
+    pub recalibration: Recalibration,
+}
+
+impl LoopClosureModel for RecalibratedModel {
+    fn keyframe_probability(&self, view_score: f64, l_minus: f64) -> f64 {
+        self.model.keyframe_probability(view_score, l_minus)
+    }
+
+    fn cluster(&self, eq9: f64) -> f64 {
+        self.recalibration.apply(eq9)
+    }
 }
 
 /// The paper's model (Sec. V-B, the formula before Eq. 9):
@@ -75,7 +153,7 @@ pub fn cluster_probability(
         .into_iter()
         .map(|(s, l_g)| 1.0 - model.keyframe_probability(s, l_minus(l_g, travel)))
         .product();
-    (1.0 - miss).clamp(0.0, 1.0)
+    model.cluster((1.0 - miss).clamp(0.0, 1.0))
 }
 
 #[cfg(test)]
@@ -112,6 +190,31 @@ mod tests {
     fn empty_cluster_and_zero_view_score_give_zero() {
         assert_eq!(cluster_probability(&MODEL, [], 1.0), 0.0);
         assert_eq!(MODEL.keyframe_probability(0.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn recalibrated_eq9_by_hand() {
+        // The cluster of `cluster_probability_eq9_by_hand`, P = 0.9701430138,
+        // recalibrated with a = −1, b = 0.5:
+        // logit(P) = ln(0.9701430 / 0.0298570) = 3.4810246;
+        // u = −1 + 0.5 · 3.4810246 = 0.7405123; σ(u) = 0.6771079.
+        let model = RecalibratedModel { model: MODEL, recalibration: Recalibration { intercept: -1.0, slope: 0.5 } };
+        let p = cluster_probability(&model, [(1.0, 0.0), (0.25, 10.0)], 0.0);
+        assert!((p - 0.677_107_876_6).abs() < 1e-9, "{p}");
+        // The identity changes nothing; a recalibration keeps P in [0, 1]
+        // and non-decreasing, at the ends too.
+        let identity = RecalibratedModel { model: MODEL, recalibration: Recalibration::IDENTITY };
+        let plain = cluster_probability(&MODEL, [(1.0, 0.0), (0.25, 10.0)], 0.0);
+        assert!((cluster_probability(&identity, [(1.0, 0.0), (0.25, 10.0)], 0.0) - plain).abs() < 1e-12);
+        let r = Recalibration { intercept: 40.0, slope: 30.0 };
+        let mut last = 0.0;
+        for k in 0..=100 {
+            let q = r.apply(k as f64 / 100.0);
+            assert!((0.0..=1.0).contains(&q) && q >= last, "{k}: {q}");
+            last = q;
+        }
+        assert_eq!(sigmoid(-800.0), 0.0);
+        assert_eq!(sigmoid(800.0), 1.0);
     }
 
     #[test]
