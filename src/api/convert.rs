@@ -433,7 +433,7 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
             "> 0",
             |v| v > 0.0,
         )?,
-        loop_closure_recalibration: None,
+        loop_closure_recalibration: p.loop_closure_recalibration.map(|r| recalibration(&r)).transpose().map_err(|e| e.within("loop_closure_recalibration"))?,
         travel_cost_weight: param(
             "travel_cost_weight",
             p.travel_cost_weight,
@@ -454,6 +454,21 @@ pub(crate) fn parameters(p: proto::PlannerParameters) -> Checked<PlannerParams> 
         closure_noise: closure_noise(p.closure_noise.unwrap_or_default()).map_err(|e| e.within("closure_noise"))?,
         marginals: alc_core::params::MarginalPolicy::Auto,
     })
+}
+
+/// A recalibration of Eq. 9: intercept in [-100, 100], slope in (0, 100]
+/// (a slope of 0 would make `P_LC` constant, losing Sec. V-B's
+/// monotonicity in the members).
+pub(crate) fn recalibration(r: &proto::LoopClosureRecalibration) -> Checked<alc_core::probability::Recalibration> {
+    let intercept = finite("intercept", r.intercept)?;
+    if !(-100.0..=100.0).contains(&intercept) {
+        return Err(FieldError::new("intercept", format!("must be in [-100, 100] (log-odds), got {}", num(intercept))));
+    }
+    let slope = finite("slope", r.slope)?;
+    if !(slope > 0.0 && slope <= 100.0) {
+        return Err(FieldError::new("slope", format!("must be in (0, 100], got {}", num(slope))));
+    }
+    Ok(alc_core::probability::Recalibration { intercept, slope })
 }
 
 /// The closure noise of Eq. 4, each variance bounded so that

@@ -36,13 +36,19 @@ pub struct Limits {
     /// Largest response, bytes: a request whose response could be larger
     /// is refused before the search.
     pub max_response_bytes: usize,
+    /// Most attempts a `CalibrateLoopClosure` request may carry.
+    pub max_attempts: usize,
+    /// Most members over all of its attempts: each costs one term in every
+    /// evaluation of the fit.
+    pub max_attempt_members: usize,
 }
 
 impl Default for Limits {
     /// 4096 × 4096 cells, 200,000 keyframes, 1,000,000 edges, 10,000
     /// lighthouses of up to 1,000 keyframes, 100,000 map update
     /// rectangles, 100,000 candidates holding
-    /// 16,777,216 members, 1,000 member ids per candidate, 64 MiB responses:
+    /// 16,777,216 members, 1,000 member ids per candidate, 64 MiB responses,
+    /// 20,000 calibration attempts holding 500,000 members:
     /// far beyond a building, well within the default message size.
     fn default() -> Self {
         let work = WorkLimits::default();
@@ -57,11 +63,32 @@ impl Default for Limits {
             max_cluster_members: work.max_cluster_members,
             max_member_ids: 1_000,
             max_response_bytes: alc_wire::MAX_MESSAGE_BYTES,
+            max_attempts: 20_000,
+            max_attempt_members: 500_000,
         }
     }
 }
 
 impl Limits {
+    /// Why a `CalibrateLoopClosure` request of `attempts` attempts holding
+    /// `members` members in all is refused (`RESOURCE_EXHAUSTED`, naming
+    /// the field and the flag), or `None`.
+    pub fn attempts_refusal(&self, attempts: usize, members: usize) -> Option<String> {
+        if attempts > self.max_attempts {
+            return Some(format!(
+                "attempts: {attempts} attempts is more than this server accepts ({}, set by --max-attempts)",
+                self.max_attempts
+            ));
+        }
+        if members > self.max_attempt_members {
+            return Some(format!(
+                "attempts: {members} members in all is more than this server accepts ({}, set by --max-attempt-members)",
+                self.max_attempt_members
+            ));
+        }
+        None
+    }
+
     /// The limits of candidate construction.
     pub fn work(&self) -> WorkLimits {
         WorkLimits { max_candidates: self.max_candidates, max_cluster_members: self.max_cluster_members }

@@ -13,9 +13,11 @@
 //! | [`resolve`] | from a request to a planning problem: the one path |
 //! | [`convert`] | validation of every field, and conversion into core types |
 //! | [`response`] | decisions as responses, and their size bound |
+//! | [`calibrate`] | `CalibrateLoopClosure`: attempts in, the fitted `P_LC` out |
 //! | [`service`] | the tonic service |
 
 pub mod admission;
+pub mod calibrate;
 pub mod call;
 pub mod convert;
 pub mod error;

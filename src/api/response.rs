@@ -23,6 +23,11 @@ fn reported(c: &Candidate, cap: usize) -> impl Iterator<Item = usize> + '_ {
     c.members.keyframes().take(cap)
 }
 
+/// Most bytes one reported member adds besides its id: its `members`
+/// entry (`AttemptMember`, two doubles with tags 18, length 1, field 16's
+/// two-byte tag 2).
+const MEMBER_BYTES: usize = 21;
+
 /// The two digests (`map_digest`, `graph_digest`): key, length and 71
 /// characters each.
 const DIGEST_BYTES: usize = 2 * (1 + 1 + 71);
@@ -39,7 +44,7 @@ const LEVEL_BYTES: usize = 2 + 2 * 9 + 1 + 10;
 pub fn size_bound(graph: &PoseGraph, graph_distance: &[f64], set: &CandidateSet, max_member_ids: usize) -> usize {
     let kfs = graph.keyframes();
     let entry = |c: &Candidate| {
-        CANDIDATE_BYTES + reported(c, max_member_ids).map(|k| encoded_len_varint(kfs[k].id)).sum::<usize>()
+        CANDIDATE_BYTES + reported(c, max_member_ids).map(|k| encoded_len_varint(kfs[k].id) + MEMBER_BYTES).sum::<usize>()
     };
     let entries: Vec<usize> = set.candidates.iter().map(entry).collect();
     // τ* is sent twice: as the target and in the list.
@@ -195,6 +200,16 @@ fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport, max_member_id
         representative_pose: Some(proto::Pose2D { x: c.position.x, y: c.position.y, yaw: c.yaw }),
         member_keyframe_ids: reported(c, max_member_ids).map(|k| kfs[k].id).collect(),
         member_count: c.members.len() as u32,
+        // Sec. V-B: l_- = l(p_r, p_v, G) + l_M, the inputs of Eq. 9.
+        members: evaluated
+            .map(|e| {
+                c.members
+                    .iter()
+                    .take(max_member_ids)
+                    .map(|m| proto::AttemptMember { view_score: m.view_score, l_minus: alc_core::probability::l_minus(m.graph_distance, e.map_distance) })
+                    .collect()
+            })
+            .unwrap_or_default(),
         map_distance: evaluated.map(|e| e.map_distance),
         graph_distance: c.graph_distance,
         euclidean_distance: c.euclidean_distance,

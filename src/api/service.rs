@@ -11,7 +11,7 @@ use crate::api::limits::{Limits, RequestCounts};
 use crate::api::resolve::{CachedBases, Parts, Resolved, Rpc, resolve};
 use crate::api::state::{StateCache, Tenant};
 use crate::api::status::{exhausted, plan_failed, rejected};
-use crate::api::{MemoryBudget, response};
+use crate::api::{FieldError, MemoryBudget, calibrate, response};
 use crate::metrics::Metrics;
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use std::sync::Arc;
@@ -212,5 +212,57 @@ impl ActiveLoopClosure for AlcService {
             Answer::ShouldTrigger(r) => Ok(Response::new(r)),
             Answer::ComputeTarget(_) => Err(Status::internal("planning answered another RPC")),
         }
+    }
+
+    async fn calibrate_loop_closure(
+        &self,
+        request: Request<proto::CalibrateLoopClosureRequest>,
+    ) -> Result<Response<proto::CalibrateLoopClosureResponse>, Status> {
+        let deadline = deadline_of(&request);
+        Ok(Response::new(self.calibrate(deadline, request.into_inner()).await?))
+    }
+}
+
+impl AlcService {
+    /// The limits on attempts and members, admission with the memory they
+    /// need ([`calibrate::memory_of`]), then on the blocking pool:
+    /// validation and the fit ([`alc_core::calibration::calibrate`]),
+    /// stopped at its next check when the call's future is dropped.
+    async fn calibrate(&self, deadline: Option<std::time::Instant>, request: proto::CalibrateLoopClosureRequest) -> Result<proto::CalibrateLoopClosureResponse, Status> {
+        const METHOD: &str = "CalibrateLoopClosure";
+        let attempts = request.attempts.len();
+        let members: usize = request.attempts.iter().map(|a| a.members.len()).sum();
+        let span = tracing::info_span!("request", method = METHOD, attempts, members);
+        let call = Call::new(METHOD, span.clone(), deadline);
+        let admitted = async {
+            if let Some(message) = self.limits.attempts_refusal(attempts, members) {
+                return Err(exhausted(message));
+            }
+            self.resources.admit(calibrate::memory_of(attempts, members)).await
+        }
+        .await
+        .inspect_err(|st| call.failed(st))?;
+        let (job, _cancel_on_drop) = admitted;
+        let reply = admission::run(job, &self.metrics, move |job| {
+            let _in_span = span.enter();
+            let cancel = job.cancel().clone();
+            let (attempts, prior) = calibrate::attempts_and_prior(&request).inspect_err(|e| rejected(METHOD, e))?;
+            drop(request);
+            match alc_core::calibration::calibrate(&attempts, &prior, &cancel) {
+                Ok(c) => {
+                    tracing::info!(model = ?c.model, view_score_gain = c.fit.view_score_gain, length_scale = c.fit.length_scale, "calibrated");
+                    Ok(calibrate::response(&c))
+                }
+                Err(alc_core::calibration::CalibrationError::Cancelled) => {
+                    Err(Status::cancelled("calibration stopped: the deadline expired or the client cancelled"))
+                }
+                // Validated above: a field the core still refuses is named as it names it.
+                Err(alc_core::calibration::CalibrationError::Invalid { field, message }) => Err(FieldError::new(field, message).into()),
+            }
+        })
+        .await
+        .inspect_err(|st| call.failed(st))?;
+        call.ok();
+        Ok(reply)
     }
 }

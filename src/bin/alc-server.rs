@@ -91,6 +91,16 @@ struct Args {
     #[arg(long, env = "ALC_MAX_MEMBER_IDS", default_value_t = alc::api::Limits::default().max_member_ids)]
     max_member_ids: usize,
 
+    /// Most attempts a CalibrateLoopClosure request may carry; more is
+    /// refused (RESOURCE_EXHAUSTED) before any work.
+    #[arg(long, env = "ALC_MAX_ATTEMPTS", default_value_t = alc::api::Limits::default().max_attempts)]
+    max_attempts: usize,
+
+    /// Most members over all attempts of a CalibrateLoopClosure request
+    /// (each costs one term in every step of the fit).
+    #[arg(long, env = "ALC_MAX_ATTEMPT_MEMBERS", default_value_t = alc::api::Limits::default().max_attempt_members)]
+    max_attempt_members: usize,
+
     /// Working memory that the requests in flight may reserve together
     /// (bytes, or with a KiB/MiB/GiB suffix). A request waits while others
     /// hold the budget, and is refused (RESOURCE_EXHAUSTED) if its estimate
@@ -281,6 +291,8 @@ fn main() -> ExitCode {
             max_cluster_members: args.max_cluster_members,
             max_member_ids: args.max_member_ids,
             max_response_bytes: args.max_message_bytes as usize,
+            max_attempts: args.max_attempts,
+            max_attempt_members: args.max_attempt_members,
         },
         max_memory: args.max_memory.unwrap_or_else(alc::api::MemoryBudget::default_bytes),
         map_cache_bytes: args.map_cache_bytes.unwrap_or_else(alc::api::state::StateCache::default_bytes),

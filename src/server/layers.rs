@@ -16,6 +16,7 @@ pub(super) fn method_of(path: &str) -> &'static str {
     match path.strip_prefix("/alc.v1.ActiveLoopClosure/") {
         Some("ComputeTarget") => "ComputeTarget",
         Some("ShouldTrigger") => "ShouldTrigger",
+        Some("CalibrateLoopClosure") => "CalibrateLoopClosure",
         _ => "unknown",
     }
 }

@@ -126,6 +126,10 @@ impl proto::active_loop_closure_server::ActiveLoopClosure for Fake {
         self.0.lock().unwrap().response_bytes += response.encoded_len() as u64;
         Ok(Response::new(response))
     }
+
+    async fn calibrate_loop_closure(&self, _: Request<proto::CalibrateLoopClosureRequest>) -> Result<Response<proto::CalibrateLoopClosureResponse>, Status> {
+        Err(Status::unimplemented("the fake server only plans"))
+    }
 }
 
 /// A fake server on a free port of 127.0.0.1.
