@@ -1073,6 +1073,8 @@ mod tests {
                 traffic: Vec::new(),
                 answers: Vec::new(),
                 attempts: Vec::new(),
+                attempt_records: Vec::new(),
+                learned: None,
                 keyframes: 42,
                 estimated_path: Vec::new(),
                 true_path: Vec::new(),

@@ -419,6 +419,88 @@ impl Default for SimConfig {
     }
 }
 
+/// After how many of its own attempts the learning robot refits `P_LC`
+/// ([`Learning::every`]'s default): the cross-validation that chooses the
+/// recalibrated model needs ten attempts
+/// ([`alc_core::calibration::MIN_CROSS_VALIDATION`]).
+pub const REFIT_EVERY: usize = 10;
+
+/// The `P_LC` parameters a robot sends: the fit of
+/// [`alc_core::calibration::calibrate`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LearnedModel {
+    /// `c_v`.
+    pub view_score_gain: f64,
+    /// `c_l`, metres.
+    pub length_scale: f64,
+    /// The recalibration, when the calibration chose it.
+    pub recalibration: Option<alc_core::probability::Recalibration>,
+}
+
+impl LearnedModel {
+    /// The service's defaults (`c_v` = 2, `c_l` = 30 m, Eq. 9 as is).
+    pub fn defaults() -> Self {
+        let d = alc_core::PlannerParams::default();
+        Self { view_score_gain: d.view_score_gain, length_scale: d.loop_closure_length_scale, recalibration: None }
+    }
+
+    /// The model's `P_LC` for an attempt's members (Eq. 9, recalibrated).
+    pub fn probability(&self, members: &[(f64, f64)]) -> f64 {
+        let p = alc_core::calibration::attempt_probability(members, self.view_score_gain, self.length_scale).0;
+        self.recalibration.map_or(p, |r| r.apply(p))
+    }
+}
+
+/// How a robot learns `P_LC` from its own attempts (the paper's future
+/// work, Sec. VIII): it starts from `start` (the service's defaults when
+/// unset), and after every `every` attempts of its own refits on `pool`
+/// and its attempts so far, with the prior centred on the service's
+/// defaults; it sends the fit in every later request.
+#[derive(Clone, Debug, Default)]
+pub struct Learning {
+    /// Refit after every this many attempts of the run; 0: never (the
+    /// robot keeps `start`).
+    pub every: usize,
+    /// Attempts that robots of the same kind logged before this run
+    /// (a fleet's pooled log), oldest first.
+    pub pool: Vec<alc_core::calibration::Attempt>,
+    /// The model to start from, fitted on `pool`; none: the defaults.
+    pub start: Option<LearnedModel>,
+    /// Replays of each trip from its start with independent noise, to
+    /// estimate the world's probability that it closes a loop
+    /// ([`AttemptRecord::replays_closed`]); 0: none.
+    pub truth_replays: usize,
+}
+
+/// What the robot knew and the world did on one attempt.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AttemptRecord {
+    /// `P_LC` of the attempt under the service's defaults.
+    pub predicted_defaults: f64,
+    /// Under the model the robot sent ([`LearnedModel::probability`]).
+    pub predicted: f64,
+    /// What the service answered for the target
+    /// (`Candidate.loop_closure_probability`).
+    pub service_predicted: f64,
+    /// Attempts the model in use was fitted on (0 for the defaults).
+    pub fitted_on: usize,
+    /// Of [`Learning::truth_replays`] replays of the trip, how many closed a
+    /// loop.
+    pub replays_closed: usize,
+    /// Replays run.
+    pub replays: usize,
+}
+
+/// A planner for replays: a trip never asks the service, so a call is a
+/// bug.
+struct NoPlanner;
+
+impl Planner for NoPlanner {
+    fn should_trigger(&mut self, _: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, String> {
+        Err("a replayed trip asked the service".to_string())
+    }
+}
+
 /// What the simulator asks the service. [`GrpcPlanner`](super::GrpcPlanner)
 /// calls a server over gRPC; tests may call the service in process.
 pub trait Planner {
@@ -523,6 +605,10 @@ pub struct RunResult {
     /// target its view score and `l_-` when the robot set off, and whether
     /// a loop closed before the robot finished its turn there.
     pub attempts: Vec<alc_core::calibration::Attempt>,
+    /// For each of `attempts`: the predictions and the replays.
+    pub attempt_records: Vec<AttemptRecord>,
+    /// The model the robot sent at the end, if it learned one.
+    pub learned: Option<LearnedModel>,
     /// Keyframes at the end.
     pub keyframes: usize,
     /// Estimated keyframe positions (the estimate's frame).
@@ -826,6 +912,7 @@ enum Mode {
 }
 
 /// The simulation of one robot.
+#[derive(Clone)]
 pub struct Simulation<'a> {
     config: SimConfig,
     world: &'a World,
@@ -871,8 +958,14 @@ pub struct Simulation<'a> {
     alc_target: Option<(Point2, usize)>,
     /// The attempt of the trip under way to a service target: its members
     /// (view score, `l_-`), and the loop closures before it.
-    pending_attempt: Option<(Vec<(f64, f64)>, usize)>,
+    pending_attempt: Option<(Vec<(f64, f64)>, usize, AttemptRecord)>,
     attempts: Vec<alc_core::calibration::Attempt>,
+    records: Vec<AttemptRecord>,
+    learning: Learning,
+    /// The `P_LC` model the robot sends; none: the service's defaults.
+    model: Option<LearnedModel>,
+    /// Attempts `model` was fitted on.
+    fitted_on: usize,
     /// Where targets were visited without closing a loop (drift put the
     /// robot out of sight of the place): targets within
     /// `closure_range` of one are not tried again until some loop closes,
@@ -1018,6 +1111,10 @@ impl<'a> Simulation<'a> {
             alc_target: None,
             pending_attempt: None,
             attempts: Vec::new(),
+            records: Vec::new(),
+            learning: Learning::default(),
+            model: None,
+            fitted_on: 0,
             failed_targets: Vec::new(),
             distance: 0.0,
             going_back_time: 0.0,
@@ -1042,6 +1139,14 @@ impl<'a> Simulation<'a> {
             finished: false,
             config,
         })
+    }
+
+    /// The robot learns `P_LC` as `learning` says.
+    pub fn with_learning(mut self, learning: Learning) -> Self {
+        self.model = learning.start;
+        self.fitted_on = if learning.start.is_some() { learning.pool.len() } else { 0 };
+        self.learning = learning;
+        self
     }
 
     /// Runs until no frontier is left or the time budget is over.
@@ -1639,8 +1744,10 @@ impl<'a> Simulation<'a> {
                 {
                     self.failed_targets.push(target);
                 }
-                if let Some((members, closures)) = self.pending_attempt.take() {
+                if let Some((members, closures, record)) = self.pending_attempt.take() {
                     self.attempts.push(alc_core::calibration::Attempt { members, closed: self.loop_closures() > closures });
+                    self.records.push(record);
+                    self.refit();
                 }
                 self.plan_exploration()
             }
@@ -1802,67 +1909,87 @@ impl<'a> Simulation<'a> {
                 let path: Vec<Point2> = plan.path.iter().map(|q| Point2::new(q.x, q.y)).collect();
                 if path.len() >= 2 {
                     self.alc_target = Some((at, self.loop_closures()));
-                    let members = self.attempt_members(&target.member_keyframe_ids, target.map_distance.unwrap_or(0.0));
-                    self.pending_attempt = Some((members, self.loop_closures()));
+                    // The attempt as the service described it: each
+                    // member's view score and l_- (Sec. V-B).
+                    let members: Vec<(f64, f64)> = target.members.iter().map(|m| (m.view_score, m.l_minus)).collect();
+                    let model = self.model.unwrap_or_else(LearnedModel::defaults);
+                    let record = AttemptRecord {
+                        predicted_defaults: LearnedModel::defaults().probability(&members),
+                        predicted: model.probability(&members),
+                        service_predicted: target.loop_closure_probability.unwrap_or(0.0),
+                        fitted_on: if self.model.is_some() { self.fitted_on } else { 0 },
+                        replays_closed: 0,
+                        replays: 0,
+                    };
+                    self.pending_attempt = Some((members, self.loop_closures(), record));
                     self.start_going_back(path[1..].to_vec());
+                    if self.learning.truth_replays > 0 {
+                        let closed = self.replay_trip(self.learning.truth_replays)?;
+                        if let Some((_, _, record)) = self.pending_attempt.as_mut() {
+                            record.replays_closed = closed;
+                            record.replays = self.learning.truth_replays;
+                        }
+                    }
                 }
                 Ok(())
             }
         }
     }
 
-    /// The attempt-log members of a target: for each of `ids` (keyframe
-    /// indices) its view score and `l_- = l(p_r, p_v, G) + travel`
-    /// (Sec. V-B), the graph distance as the service computes it (Dijkstra
-    /// from the robot's keyframe over every edge, each as long as the
-    /// distance between its keyframes' estimates).
-    fn attempt_members(&self, ids: &[u64], travel: f64) -> Vec<(f64, f64)> {
-        let n = self.keyframes.len();
-        let mut adjacency: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
-        for c in &self.constraints {
-            let length = (self.keyframes[c.from].estimate.translation.vector - self.keyframes[c.to].estimate.translation.vector).norm();
-            adjacency[c.from].push((c.to, length));
-            adjacency[c.to].push((c.from, length));
-        }
-        /// A queue entry, the nearest first.
-        struct Near(f64, usize);
-        impl PartialEq for Near {
-            fn eq(&self, other: &Self) -> bool {
-                self.cmp(other).is_eq()
-            }
-        }
-        impl Eq for Near {}
-        impl PartialOrd for Near {
-            fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
-                Some(self.cmp(other))
-            }
-        }
-        impl Ord for Near {
-            fn cmp(&self, other: &Self) -> std::cmp::Ordering {
-                other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
-            }
-        }
-        let mut distance = vec![f64::INFINITY; n];
-        let mut heap = std::collections::BinaryHeap::new();
-        if let Some(robot) = n.checked_sub(1) {
-            distance[robot] = 0.0;
-            heap.push(Near(0.0, robot));
-        }
-        while let Some(Near(d, a)) = heap.pop() {
-            if d > distance[a] {
-                continue;
-            }
-            for &(b, l) in &adjacency[a] {
-                if d + l < distance[b] {
-                    distance[b] = d + l;
-                    heap.push(Near(d + l, b));
+    /// Replays the trip just started `replays` times from here, each with
+    /// its own noise (odometry, sensor) and the same world, until the robot
+    /// has turned at the target; returns how many closed a loop. The run
+    /// itself is untouched: each replay drives a copy. Cost per replay: a
+    /// copy of the simulation and the trip's steps.
+    fn replay_trip(&mut self, replays: usize) -> Result<usize, SimError> {
+        // What a replay does not need stays out of the copies.
+        let answers = std::mem::take(&mut self.answers);
+        let traffic = std::mem::take(&mut self.traffic);
+        let latencies = std::mem::take(&mut self.service_latencies);
+        let learning = std::mem::take(&mut self.learning);
+        let budget = self.config.budget(self.world);
+        let mut closed = 0;
+        let mut outcome = Ok(());
+        for r in 0..replays {
+            let mut copy = self.clone();
+            // A stream of its own for each (run, attempt, replay).
+            let stream = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((self.attempts.len() as u64) << 20) ^ r as u64;
+            copy.rng = ChaCha8Rng::seed_from_u64(stream ^ 0x5EED_0F_7E1A_u64);
+            let before = copy.attempts.len();
+            while copy.pending_attempt.is_some() && !copy.finished && copy.time < budget {
+                if let Err(e) = copy.step(&mut NoPlanner) {
+                    outcome = Err(e);
+                    break;
                 }
             }
+            if outcome.is_err() {
+                break;
+            }
+            closed += usize::from(copy.attempts.get(before).is_some_and(|a| a.closed));
         }
-        ids.iter()
-            .filter_map(|&id| usize::try_from(id).ok().filter(|&i| i < n && distance[i].is_finite()))
-            .map(|i| (self.keyframes[i].view_score.clamp(0.0, 1.0), distance[i] + travel))
-            .collect()
+        self.answers = answers;
+        self.traffic = traffic;
+        self.service_latencies = latencies;
+        self.learning = learning;
+        outcome.map(|()| closed)
+    }
+
+    /// After every [`Learning::every`] attempts: the calibration on the
+    /// pool and the run's attempts becomes the model the robot sends.
+    fn refit(&mut self) {
+        let every = self.learning.every;
+        if every == 0 || self.attempts.len() % every != 0 {
+            return;
+        }
+        let all: Vec<alc_core::calibration::Attempt> = self.learning.pool.iter().chain(&self.attempts).cloned().collect();
+        let d = LearnedModel::defaults();
+        let prior = alc_core::calibration::Prior { view_score_gain: d.view_score_gain, length_scale: d.length_scale, log_sd: 1.0 };
+        // The attempts come from the service's own answers, which are
+        // valid: a fit that fails keeps the model in use.
+        if let Ok(c) = alc_core::calibration::calibrate(&all, &prior, &alc_core::Cancel::new()) {
+            self.model = Some(LearnedModel { view_score_gain: c.fit.view_score_gain, length_scale: c.fit.length_scale, recalibration: c.recalibration() });
+            self.fitted_on = all.len();
+        }
     }
 
     fn loop_closures(&self) -> usize {
@@ -1945,8 +2072,15 @@ impl<'a> Simulation<'a> {
                 metric: metric as i32,
                 trigger_schedule,
                 closure_noise,
-                // P_LC's `c_l` and `c_v` are the service's defaults: the
-                // robot does not know the world's loop-closure law.
+                // P_LC's `c_l` and `c_v` are the service's defaults unless
+                // the robot learned them from its own attempts: it does not
+                // know the world's loop-closure law.
+                view_score_gain: self.model.map(|m| m.view_score_gain),
+                loop_closure_length_scale: self.model.map(|m| m.length_scale),
+                loop_closure_recalibration: self
+                    .model
+                    .and_then(|m| m.recalibration)
+                    .map(|r| proto::LoopClosureRecalibration { intercept: r.intercept, slope: r.slope }),
                 ..Default::default()
             }),
             // The threshold falls with the time since the last active loop
@@ -2003,6 +2137,8 @@ impl<'a> Simulation<'a> {
             traffic: self.traffic,
             answers: self.answers,
             attempts: self.attempts,
+            attempt_records: self.records,
+            learned: self.model,
             keyframes: self.keyframes.len(),
             estimated_path,
             true_path,
@@ -2339,27 +2475,6 @@ mod tests {
         sim.est_pose = Isometry2::new(Vector2::new(6.85, 3.05), 0.0);
         let path = sim.plan(|c| c == target).expect("boxed in, any goal will do");
         assert!((path.last().unwrap() - sim.grid.cell_centre(target)).norm() < 1e-9);
-    }
-
-    #[test]
-    fn attempt_members_carry_view_score_and_l_minus_by_hand() {
-        let (world, config) = room(&[]);
-        let mut sim = placed(&world, &config, (1.0, 1.0, 0.0));
-        // Keyframes at (1, 1), (4, 1), (4, 5); edges 0–1 (3 m), 1–2 (4 m)
-        // and a loop closure 0–2 (5 m); the robot at keyframe 2.
-        let k0 = sim.keyframes[0].clone();
-        for (x, y, score) in [(4.0, 1.0, 0.6), (4.0, 5.0, 0.9)] {
-            sim.keyframes.push(Keyframe { estimate: Isometry2::new(Vector2::new(x, y), 0.0), view_score: score, ..k0.clone() });
-        }
-        sim.keyframes[0].view_score = 0.3;
-        for (from, to) in [(0, 1), (1, 2), (0, 2)] {
-            sim.constraints.push(Constraint { from, to, measurement: Isometry2::identity(), information: Matrix3::identity() });
-        }
-        // l(p_r, p_v, G): keyframe 1 is 4 m away, keyframe 0 5 m (by the
-        // loop closure, not 7 m round); plus 2 m of travel. An id the graph
-        // does not have is left out.
-        let members = sim.attempt_members(&[0, 1, 99], 2.0);
-        assert_eq!(members, vec![(0.3, 7.0), (0.6, 6.0)]);
     }
 
     #[test]

@@ -202,3 +202,46 @@ fn the_experiment_refuses_bad_maps_before_running() {
     assert!(err.contains("two maps are called \"depot\""), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learning_robot_sends_its_fit_and_replays_leave_the_run_alone() {
+    use alc_sim::explore::Learning;
+    let server = support::TestServer::start().await;
+    let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
+    let handle = tokio::runtime::Handle::current();
+    let (plain, replayed, learning) = tokio::task::spawn_blocking(move || {
+        let truth = depot();
+        let mut planner = GrpcPlanner::new(handle, client);
+        let config = SimConfig { time_budget: 400.0, time_per_area: 0.0, ..SimConfig::default() };
+        let go = |learning: Learning, planner: &mut GrpcPlanner| {
+            Simulation::new(&truth, config.clone(), Strategy::AlcV2Distance, 2).unwrap().with_learning(learning).run(planner).unwrap()
+        };
+        let plain = go(Learning::default(), &mut planner);
+        let replayed = go(Learning { truth_replays: 2, ..Learning::default() }, &mut planner);
+        let learning = go(Learning { every: 2, truth_replays: 1, ..Learning::default() }, &mut planner);
+        (plain, replayed, learning)
+    })
+    .await
+    .unwrap();
+    assert!(plain.attempts.len() >= 3, "too few attempts to test: {}", plain.attempts.len());
+    // Replays drive copies: the run is the run without them.
+    assert_eq!(plain.true_path, replayed.true_path);
+    assert_eq!(plain.attempts, replayed.attempts);
+    assert_eq!(replayed.attempt_records.len(), replayed.attempts.len());
+    for r in &replayed.attempt_records {
+        assert!(r.replays == 2 && r.replays_closed <= 2, "{r:?}");
+        // The service's P_LC for the target is Eq. 9 over the members it
+        // listed, at the defaults the robot sent.
+        assert!((r.service_predicted - r.predicted_defaults).abs() < 1e-9 && r.predicted == r.predicted_defaults, "{r:?}");
+    }
+    // The learning robot refits every 2 attempts and sends the fit: the
+    // service's P_LC is then the learned model's.
+    assert!(learning.learned.is_some());
+    let fitted: Vec<_> = learning.attempt_records.iter().filter(|r| r.fitted_on > 0).collect();
+    assert!(!fitted.is_empty(), "{:?}", learning.attempt_records);
+    for r in &learning.attempt_records {
+        assert!((r.service_predicted - r.predicted).abs() < 1e-9, "{r:?}");
+        assert!(r.fitted_on % 2 == 0 && r.replays == 1);
+    }
+    server.stop().await;
+}
