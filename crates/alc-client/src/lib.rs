@@ -71,14 +71,70 @@
 //! * [`Session::stats`] counts calls, references, misses and the bytes
 //!   sent and received.
 //!
+//! # Calibrating P_LC from the robot's own trips
+//!
+//! Each target the service proposes carries its member keyframes' view
+//! scores and `l_-` (`Candidate.members`) and the `P_LC` it predicted. An
+//! [`AttemptLog`] keeps them while the robot drives there and records
+//! whether a loop closed; it appends each finished trip to a JSON Lines
+//! file (the format `alc calibrate` reads, docs/design/calibration.md) and
+//! turns the log into a `CalibrateLoopClosure` request, whose fitted
+//! parameters [`apply_calibration`] puts into the robot's.
+//!
+//! ```
+//! # #[tokio::main(flavor = "current_thread")]
+//! # async fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! # let server = alc_test_support::TestServer::start().await;
+//! # let url = format!("http://{}", server.addr);
+//! # let dir = std::env::temp_dir().join(format!("alc-client-doctest-{}", std::process::id()));
+//! # std::fs::create_dir_all(&dir)?;
+//! # let path = dir.join("attempts.jsonl");
+//! # let drive_and_ask_the_slam = |_: &[alc_client::proto::Point2D]| true;
+//! use alc_client::{AttemptLog, Client, ClientConfig, apply_calibration, proto};
+//! use proto::compute_target_response::Outcome;
+//! let mut client = Client::connect(ClientConfig::new(url)).await?;
+//! let mut parameters = proto::PlannerParameters::default(); // what the robot plans with
+//! let mut log = AttemptLog::open(&path)?; // earlier runs' trips, or none yet
+//! for _trip in 0..3 {
+//!     let request = proto::ComputeTargetRequest { parameters: Some(parameters), ..alc_scenarios::fig1_loop() };
+//!     let plan = client.compute_target(request).await?;
+//!     let Some(Outcome::Target(target)) = &plan.outcome else { continue };
+//!     let ticket = log.propose(target)?; // setting off
+//!     let closed = drive_and_ask_the_slam(&plan.path); // there: did a loop close?
+//!     log.resolve(ticket, closed)?;
+//!     log.append(&path)?; // one line per trip, synced
+//! }
+//! let calibration = client.calibrate_loop_closure(log.calibrate_request(Some(&parameters))).await?;
+//! apply_calibration(&mut parameters, calibration.parameters.as_ref().expect("always set"));
+//! assert!(parameters.view_score_gain.is_some() && parameters.loop_closure_length_scale.is_some());
+//! // The next plans use the fitted P_LC; the file keeps the trips for the next fit.
+//! assert_eq!(AttemptLog::load(&path)?.len(), 3);
+//! # std::fs::remove_dir_all(&dir)?;
+//! # Ok(()) }
+//! ```
+//!
+//! * Only an EVALUATED candidate (a response's target) has members:
+//!   [`AttemptLog::propose`] refuses others. A trip that ends without an
+//!   outcome (cancelled, another target chosen) is
+//!   [abandoned](AttemptLog::abandon), not resolved; trips under way are
+//!   never written.
+//! * The attempts' members do not depend on `c_v` and `c_l`, so old
+//!   attempts stay valid after a new fit; the prior is centred on the
+//!   parameters in use. Logs of robots of the same kind pool
+//!   ([`AttemptLog::merge`]); [`AttemptLog::calibrate_request_newest`]
+//!   keeps a large log within the server's `--max-attempts` and
+//!   `--max-attempt-members`.
+//!
 //! It must not depend on the server, the planning core, the simulator,
 //! the renderer or the file formats: only the wire types, tonic's channel,
-//! prost and tokio's timer.
+//! prost, tokio's timer and serde_json (for the attempt log).
 
 pub use alc_wire as proto;
 
+mod attempts;
 mod diff;
 mod session;
+pub use attempts::{Attempt, AttemptError, AttemptLog, LogError, SERVER_MAX_ATTEMPT_MEMBERS, SERVER_MAX_ATTEMPTS, Ticket, apply_calibration};
 pub use diff::{DIFF_BAND_ROWS, MERGE_CELLS, graph_update, map_update};
 pub use session::{Session, SessionStats};
 
@@ -124,7 +180,7 @@ impl std::fmt::Debug for ClientTls {
 /// When and how often a failed call is tried again: exponential backoff
 /// from `initial_backoff`, doubling up to `max_backoff`, for at most
 /// `max_attempts` tries in all. Only [`retryable`] failures are retried;
-/// both planning RPCs are idempotent, so a retry is always safe.
+/// every RPC of the service is idempotent, so a retry is always safe.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RetryPolicy {
     /// Tries in all, including the first (1: never retry).
@@ -480,6 +536,18 @@ impl Client {
     /// `ShouldTrigger`, with retries.
     pub async fn should_trigger(&mut self, request: proto::ShouldTriggerRequest) -> Result<proto::ShouldTriggerResponse, tonic::Status> {
         self.should_trigger_ref(&request).await
+    }
+
+    /// `CalibrateLoopClosure`, with retries: `P_LC`'s parameters fitted to
+    /// the robot's attempts, e.g. [`AttemptLog::calibrate_request`]; put
+    /// the response's `parameters` into the robot's with
+    /// [`apply_calibration`]. Stateless on the server (no session, no
+    /// references), so any replica answers.
+    pub async fn calibrate_loop_closure(
+        &mut self,
+        request: proto::CalibrateLoopClosureRequest,
+    ) -> Result<proto::CalibrateLoopClosureResponse, tonic::Status> {
+        self.with_retries(&request, |mut c, r| async move { c.calibrate_loop_closure(r).await }).await
     }
 
     /// `ComputeTarget` of a request the caller keeps (each try sends a

@@ -213,6 +213,17 @@ impl Session {
         self.call(full).await
     }
 
+    /// `CalibrateLoopClosure` through the session's client, as
+    /// [`Client::calibrate_loop_closure`]: it carries no state, so nothing
+    /// goes by reference, and it is not counted in [`Session::stats`]
+    /// (which counts planning calls).
+    pub async fn calibrate_loop_closure(
+        &mut self,
+        request: proto::CalibrateLoopClosureRequest,
+    ) -> Result<proto::CalibrateLoopClosureResponse, Status> {
+        self.client.calibrate_loop_closure(request).await
+    }
+
     async fn call<R: Rpc>(&mut self, mut request: R) -> Result<R::Response, Status> {
         self.stats.calls += 1;
         // The full parts replaced by updates, kept for a resend and then

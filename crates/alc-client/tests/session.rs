@@ -4,7 +4,7 @@
 //! refuses unknown digests with FAILED_PRECONDITION and the ErrorInfo
 //! reason, and can be told to forget or to fail.
 
-use alc_client::{Client, ClientConfig, RetryPolicy, Session, SessionStats, proto};
+use alc_client::{AttemptLog, Client, ClientConfig, RetryPolicy, Session, SessionStats, apply_calibration, proto};
 use prost::Message;
 use std::collections::HashMap;
 use std::hash::{DefaultHasher, Hash, Hasher};
@@ -39,6 +39,8 @@ struct State {
     fail: std::collections::VecDeque<Option<Status>>,
     /// Answer without digests, as a server that keeps no states.
     no_digests: bool,
+    /// Every CalibrateLoopClosure request answered.
+    calibrations: Vec<proto::CalibrateLoopClosureRequest>,
 }
 
 #[derive(Clone, Default)]
@@ -127,8 +129,26 @@ impl proto::active_loop_closure_server::ActiveLoopClosure for Fake {
         Ok(Response::new(response))
     }
 
-    async fn calibrate_loop_closure(&self, _: Request<proto::CalibrateLoopClosureRequest>) -> Result<Response<proto::CalibrateLoopClosureResponse>, Status> {
-        Err(Status::unimplemented("the fake server only plans"))
+    /// Fails as told, else answers deterministically: c_v the number of
+    /// attempts, c_l the prior's centre.
+    async fn calibrate_loop_closure(&self, request: Request<proto::CalibrateLoopClosureRequest>) -> Result<Response<proto::CalibrateLoopClosureResponse>, Status> {
+        let r = request.into_inner();
+        let mut s = self.0.lock().unwrap();
+        s.requests += 1;
+        if let Some(status) = s.fail.pop_front().flatten() {
+            return Err(status);
+        }
+        let parameters = proto::PlannerParameters {
+            view_score_gain: Some(r.attempts.len() as f64),
+            loop_closure_length_scale: Some(r.prior_loop_closure_length_scale.unwrap_or(30.0)),
+            ..Default::default()
+        };
+        s.calibrations.push(r);
+        Ok(Response::new(proto::CalibrateLoopClosureResponse {
+            parameters: Some(parameters),
+            model: proto::CalibrationModel::Paper.into(),
+            ..Default::default()
+        }))
     }
 }
 
@@ -401,4 +421,77 @@ async fn session_calls_can_be_spawned() {
     let (_, mut session) = start(true).await;
     send(session.compute_target(full_request(0)));
     send(session.should_trigger(full_request(0).should_trigger_request(1.0)));
+}
+
+/// An attempt log goes out as the request, retried like a planning call,
+/// and through a session without touching its state or counters.
+#[tokio::test]
+async fn calibrate_loop_closure_sends_the_log_with_retries() {
+    let (fake, mut session) = start(true).await;
+    let log = AttemptLog::from_jsonl(
+        "{\"members\": [{\"view_score\": 0.5, \"l_minus\": 12.25}, {\"view_score\": 1.0, \"l_minus\": 3.0}], \"closed\": true, \"predicted\": 0.6}\n\
+         {\"members\": [{\"view_score\": 0.0, \"l_minus\": 1e-7}], \"closed\": false}\n",
+    )
+    .unwrap();
+    let in_use = proto::PlannerParameters { view_score_gain: Some(0.8), loop_closure_length_scale: Some(12.0), ..Default::default() };
+    let request = log.calibrate_request(Some(&in_use));
+    fake.0.lock().unwrap().fail = [Some(Status::unavailable("restarting"))].into();
+    let response = session.calibrate_loop_closure(request.clone()).await.unwrap();
+    assert_eq!(fake.0.lock().unwrap().requests, 2, "UNAVAILABLE, then answered");
+    assert_eq!(fake.0.lock().unwrap().calibrations, std::slice::from_ref(&request));
+    assert_eq!(
+        request.attempts[0],
+        proto::LoopClosureAttempt {
+            members: vec![proto::AttemptMember { view_score: 0.5, l_minus: 12.25 }, proto::AttemptMember { view_score: 1.0, l_minus: 3.0 }],
+            closed: true
+        }
+    );
+    assert_eq!((request.prior_view_score_gain, request.prior_loop_closure_length_scale), (Some(0.8), Some(12.0)));
+    let mut parameters = in_use;
+    apply_calibration(&mut parameters, response.parameters.as_ref().unwrap());
+    assert_eq!((parameters.view_score_gain, parameters.loop_closure_length_scale), (Some(2.0), Some(12.0)));
+    assert_eq!(session.stats(), SessionStats::default(), "no planning call counted");
+
+    // An argument error is not retried.
+    fake.0.lock().unwrap().fail = [Some(Status::invalid_argument("attempts[0].members: must hold at least one member"))].into();
+    let error = session.client().calibrate_loop_closure(request).await.unwrap_err();
+    assert_eq!(error.code(), Code::InvalidArgument);
+    assert_eq!(fake.0.lock().unwrap().requests, 3);
+}
+
+/// The whole loop on the real server: plan, propose the target, resolve
+/// it, persist, read back, calibrate, plan with the fitted parameters.
+#[tokio::test]
+async fn trips_to_real_targets_calibrate_on_the_real_server() {
+    let server = alc_test_support::TestServer::start().await;
+    let mut client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
+    let mut log = AttemptLog::new();
+    for closed in [true, false, true] {
+        let plan = client.compute_target(alc_scenarios::fig1_loop()).await.unwrap();
+        let target = alc_test_support::target(&plan);
+        assert!(!target.members.is_empty() && target.members.len() == target.member_keyframe_ids.len());
+        let ticket = log.propose(target).unwrap();
+        let attempt = log.resolve(ticket, closed).unwrap();
+        assert_eq!(attempt.members, target.members);
+        assert_eq!(attempt.predicted, target.loop_closure_probability);
+    }
+    // A candidate the search did not evaluate is no attempt.
+    let plan = client.compute_target(alc_scenarios::fig1_loop()).await.unwrap();
+    if let Some(other) = plan.candidates.iter().find(|c| c.status != proto::CandidateStatus::Evaluated as i32) {
+        assert!(log.propose(other).is_err(), "{other:?}");
+    }
+    let log = AttemptLog::from_jsonl(&log.to_jsonl()).unwrap();
+    assert_eq!(log.len(), 3);
+    let response = client.calibrate_loop_closure(log.calibrate_request(None)).await.unwrap();
+    let fitted = response.parameters.expect("parameters");
+    let (c_v, c_l) = (fitted.view_score_gain.unwrap(), fitted.loop_closure_length_scale.unwrap());
+    assert!(c_v.is_finite() && c_v > 0.0 && c_l.is_finite() && c_l > 0.0, "{fitted:?}");
+    assert_eq!(response.model, proto::CalibrationModel::Paper as i32, "below 10 attempts: the paper's family");
+
+    let mut request = alc_scenarios::fig1_loop();
+    let parameters = request.parameters.get_or_insert_default();
+    apply_calibration(parameters, &fitted);
+    assert_eq!((parameters.view_score_gain, parameters.loop_closure_length_scale), (Some(c_v), Some(c_l)));
+    let plan = client.compute_target(request).await.unwrap();
+    assert!(alc_test_support::target(&plan).loop_closure_probability.is_some());
 }
