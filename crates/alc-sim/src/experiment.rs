@@ -993,7 +993,7 @@ fn crop_to_known(grid: &OccupancyGrid, path: &[Point2], margin: f64) -> Occupanc
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -1044,7 +1044,7 @@ mod tests {
     }
 
     /// A run with every measure set, the values chosen to show each one's rounding.
-    fn sample(finished: bool) -> Row {
+    pub(crate) fn sample(finished: bool) -> Row {
         let grid = OccupancyGrid { resolution: 0.05, origin_x: 0.0, origin_y: 0.0, origin_yaw: 0.0, width: 0, height: 0, cells: Vec::new() };
         Row {
             map: "depot".to_string(),

@@ -17,6 +17,8 @@
 //! * [`explore`] — one robot: drift, SLAM, frontier exploration, the
 //!   strategies.
 //! * [`experiment`] — many runs: CSV, plots, summary.
+//! * [`learning`] — robots that learn `P_LC` from their attempts against
+//!   the service's defaults, paired by map and seed.
 //! * [`plots`] — SVG box plots and maps.
 //! * [`stats`] — median, bootstrap interval and Wilcoxon test of paired differences.
 //! * [`slam_style`] — SLAM-style variants of a ground-truth map: walls as
@@ -42,6 +44,7 @@ pub mod closure;
 pub mod experiment;
 pub mod experiments;
 pub mod explore;
+pub mod learning;
 mod costmap;
 mod frontier;
 pub mod mapping;

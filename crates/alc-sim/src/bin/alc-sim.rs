@@ -75,6 +75,34 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
+    /// Robots that learn P_LC from their own attempts against the same
+    /// robots with the service's defaults, paired by map and seed: on each
+    /// map the seeds run in order, the learning robot pooling the attempts
+    /// of its earlier runs there and refitting every 10 of its own; each
+    /// trip is replayed to estimate the world's probability of a loop
+    /// closure. Writes summary.md (Brier scores, paired differences),
+    /// attempts.csv, learning.jsonl (the pooled attempt log) and the runs
+    /// of both arms as CSV.
+    Calibration {
+        /// Ground-truth ROS maps (YAML), comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = CALIBRATION_MAPS)]
+        maps: Vec<PathBuf>,
+        /// Seeds 1..=N on every map, in order.
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+        seeds: u64,
+        #[arg(long, default_value = "alcv2-distance", value_parser = strategy)]
+        strategy: Strategy,
+        /// Replays of each trip of the learning robot (at least 2).
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(2..=1_000))]
+        replays: u64,
+        #[arg(long, default_value = "sim-calibration")]
+        out: PathBuf,
+        /// Maps at a time. Default: the number of CPUs.
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[command(flatten)]
+        common: Common,
+    },
     /// Several robots at once, each in its own copy of the world, against
     /// one server: the service under a fleet's load.
     Fleet {
@@ -319,6 +347,11 @@ struct Common {
 
 /// The main experiment's strategies ([`Strategy::MAIN`]).
 const MAIN_STRATEGIES: &str = "no-alc,alcv1,alcv2-distance,alcv2-neighbor,alcv2-rule-distance";
+
+/// The calibration experiment's maps: the main experiment's without the
+/// two Willow maps (each takes longer than the other eight together).
+const CALIBRATION_MAPS: &str = "data/maps/warehouse.yaml,data/maps/depot.yaml,data/maps/small_house.yaml,data/maps/bookstore.yaml,\
+data/maps/slam/warehouse_slam.yaml,data/maps/slam/depot_slam.yaml,data/maps/slam/small_house_slam.yaml,data/maps/slam/bookstore_slam.yaml";
 
 fn robot(s: &str) -> Result<RobotKind, String> {
     RobotKind::from_name(s).ok_or_else(|| format!("unknown robot {s:?}; one of visual, laser"))
@@ -674,6 +707,69 @@ fn run(command: Command, runtime: &tokio::runtime::Runtime) -> Result<(), String
                 std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
             }
             println!("wrote {}, summary.md, paired.md and {} plots in {}", csv.display(), plots.len(), out.display());
+            println!("wall time {}", minutes(started.elapsed().as_secs_f64()));
+            Ok(())
+        }
+        Command::Calibration { maps, seeds, strategy, replays, out, jobs, common } => {
+            let started = std::time::Instant::now();
+            let config = common.config()?;
+            let mut worlds = Vec::new();
+            for path in &maps {
+                let name = map_name(path);
+                if worlds.iter().any(|(n, _): &(String, World)| *n == name) {
+                    return Err(format!("--maps: two maps are called {name:?}; rename one"));
+                }
+                worlds.push((name, read_world(path, &config)?));
+            }
+            std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+            let service = runtime.block_on(service(&common.server, common.queue))?;
+            let factory = planner_factory(runtime, &service.url, common.protocol, common.compression)?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let seeds: Vec<u64> = (1..=seeds).collect();
+            let total = 2 * worlds.len() * seeds.len();
+            let done = std::sync::atomic::AtomicUsize::new(0);
+            let progress = |row: &Row| {
+                let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                print_run(row);
+                eprintln!("{}", progress_bar(n, total, started.elapsed().as_secs_f64()));
+            };
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let results = std::sync::Mutex::new(Vec::new());
+            std::thread::scope(|scope| {
+                for _ in 0..jobs.max(1).min(worlds.len()) {
+                    scope.spawn(|| {
+                        let mut planner = factory();
+                        loop {
+                            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            let Some((name, truth)) = worlds.get(k) else { break };
+                            let pairs = alc_sim::learning::fleet(name, truth, &config, strategy, &seeds, replays as usize, planner.as_mut(), &progress);
+                            results.lock().expect("no panics while holding the lock").push((k, pairs));
+                        }
+                    });
+                }
+            });
+            let mut results = results.into_inner().expect("no panics while holding the lock");
+            results.sort_by_key(|(k, _)| *k);
+            let mut pairs = Vec::new();
+            for (_, r) in results {
+                pairs.extend(r.map_err(|e| e.to_string())?);
+            }
+            let table = alc_sim::learning::markdown(&pairs);
+            let attempts_csv = alc_sim::learning::attempts_csv(&pairs);
+            let log: Vec<alc_core::calibration::Attempt> = pairs.iter().flat_map(|p| p.learning.result.attempts.iter().cloned()).collect();
+            let (defaults, learning): (Vec<Row>, Vec<Row>) = pairs.into_iter().map(|p| (p.defaults, p.learning)).unzip();
+            for (file, text) in [
+                ("summary.md", table.clone()),
+                ("attempts.csv", attempts_csv),
+                ("learning.jsonl", experiment::attempt_log(&log)),
+                ("defaults.csv", experiment::csv(&defaults)),
+                ("learning.csv", experiment::csv(&learning)),
+            ] {
+                let path = out.join(file);
+                std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+            }
+            println!("\n{table}");
+            println!("wrote summary.md, attempts.csv, learning.jsonl, defaults.csv and learning.csv in {}", out.display());
             println!("wall time {}", minutes(started.elapsed().as_secs_f64()));
             Ok(())
         }
