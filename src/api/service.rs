@@ -227,12 +227,16 @@ impl AlcService {
     /// The limits on attempts and members, admission with the memory they
     /// need ([`calibrate::memory_of`]), then on the blocking pool:
     /// validation and the fit ([`alc_core::calibration::calibrate`]),
-    /// stopped at its next check when the call's future is dropped.
+    /// stopped at its next check when the call's future is dropped. The
+    /// server refuses the same oversized requests, with the same words,
+    /// from the wire bytes before decoding
+    /// ([`crate::server::wire::scan_attempts`]); the check here stays for
+    /// in-process callers.
     async fn calibrate(&self, deadline: Option<std::time::Instant>, request: proto::CalibrateLoopClosureRequest) -> Result<proto::CalibrateLoopClosureResponse, Status> {
         const METHOD: &str = "CalibrateLoopClosure";
         let attempts = request.attempts.len();
         let members: usize = request.attempts.iter().map(|a| a.members.len()).sum();
-        let span = tracing::info_span!("request", method = METHOD, attempts, members);
+        let span = tracing::info_span!("request", method = METHOD, attempts, members, outcome = tracing::field::Empty);
         let call = Call::new(METHOD, span.clone(), deadline);
         let admitted = async {
             if let Some(message) = self.limits.attempts_refusal(attempts, members) {

@@ -8,7 +8,9 @@
 //! counting what [`Limits`] bound without decoding any of it; a request
 //! over a limit is refused with the same RESOURCE_EXHAUSTED that the
 //! service's own check gives ([`Limits::refusal`]), and any other is passed
-//! on, its bytes untouched.
+//! on, its bytes untouched. `CalibrateLoopClosure` is walked the same way
+//! for its attempts and their members ([`scan_attempts`],
+//! [`Limits::attempts_refusal`]).
 
 use super::{HttpRequest, HttpResponse};
 use crate::api::limits::{Limits, RequestCounts};
@@ -209,6 +211,62 @@ fn lighthouse_ids(message: &[u8]) -> Option<usize> {
     Some(ids)
 }
 
+/// The attempts of an encoded `CalibrateLoopClosureRequest` (`attempts` =
+/// 1, repeated `LoopClosureAttempt`) and their members in all (`members` =
+/// 1 inside each, repeated `AttemptMember`), as prost would decode them:
+/// every occurrence of a repeated message field is one more element, so a
+/// request sent in pieces adds up; members are counted without being
+/// walked. Malformed bytes end the walk as in [`scan`]: the counts are
+/// those of the bytes before the fault.
+pub fn scan_attempts(message: &[u8]) -> AttemptCounts {
+    let mut counts = AttemptCounts::default();
+    let _ = calibrate_request(message, &mut counts);
+    counts
+}
+
+/// What [`scan_attempts`] counts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct AttemptCounts {
+    /// `attempts` entries.
+    pub attempts: usize,
+    /// `members` entries over all attempts.
+    pub members: usize,
+}
+
+/// `CalibrateLoopClosureRequest`: attempts = 1; the prior's fields
+/// (2 to 4, doubles) and unknown fields are skipped.
+fn calibrate_request(message: &[u8], c: &mut AttemptCounts) -> Option<()> {
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (1, LEN) => {
+                let attempt = r.bytes()?;
+                c.attempts += 1;
+                attempt_members(attempt, c)?;
+            }
+            (1, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(())
+}
+
+/// `LoopClosureAttempt`: members = 1, counted without being walked.
+fn attempt_members(message: &[u8], c: &mut AttemptCounts) -> Option<()> {
+    let mut r = Reader(message);
+    while !r.0.is_empty() {
+        match r.key()? {
+            (1, LEN) => {
+                r.bytes()?;
+                c.members += 1;
+            }
+            (1, _) => return None,
+            (field, wire) => r.skip(field, wire, 0)?,
+        }
+    }
+    Some(())
+}
+
 /// The unread rest of a message; every read is `None` where prost would
 /// fail to decode.
 struct Reader<'a>(&'a [u8]);
@@ -273,20 +331,45 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Whether a path is one of the planning calls, whose requests the limits
-/// bound.
-fn is_planning(path: &str) -> bool {
-    matches!(path, "/alc.v1.ActiveLoopClosure/ComputeTarget" | "/alc.v1.ActiveLoopClosure/ShouldTrigger")
+/// The calls whose requests the limits bound, by what is counted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Scanned {
+    /// `ComputeTarget`, `ShouldTrigger`: [`scan`].
+    Planning,
+    /// `CalibrateLoopClosure`: [`scan_attempts`].
+    Calibration,
+}
+
+impl Scanned {
+    fn of(path: &str) -> Option<Self> {
+        match path {
+            "/alc.v1.ActiveLoopClosure/ComputeTarget" | "/alc.v1.ActiveLoopClosure/ShouldTrigger" => Some(Self::Planning),
+            "/alc.v1.ActiveLoopClosure/CalibrateLoopClosure" => Some(Self::Calibration),
+            _ => None,
+        }
+    }
+
+    /// Why `message` is refused, in the words of the service's own check.
+    fn refusal(self, message: &[u8], limits: &Limits) -> Option<String> {
+        match self {
+            Self::Planning => limits.refusal(&scan(message, limits.max_lighthouse_keyframes)),
+            Self::Calibration => {
+                let c = scan_attempts(message);
+                limits.attempts_refusal(c.attempts, c.members)
+            }
+        }
+    }
 }
 
 /// The gRPC message prefix: the compressed flag and the length (big endian).
 const PREFIX: usize = 5;
 
 /// In front of the generated planning server (after authentication and
-/// admission, see `serve_with_health`): collects a planning call's first
-/// message, up to `max_message_bytes`, refuses it when [`scan`] finds it
-/// over a limit, and otherwise passes the call on with a body that replays
-/// the collected bytes and then the rest of the original.
+/// admission, see `serve_with_health`): collects a call's first message,
+/// up to `max_message_bytes`, refuses it when [`scan`] (a planning call)
+/// or [`scan_attempts`] (`CalibrateLoopClosure`) finds it over a limit,
+/// and otherwise passes the call on with a body that replays the
+/// collected bytes and then the rest of the original.
 ///
 /// A message compressed with gzip or zstd (`grpc-encoding`) is
 /// decompressed here, on the blocking pool and at most `max_message_bytes`
@@ -327,11 +410,11 @@ where
     }
 
     fn call(&mut self, request: HttpRequest) -> Self::Future {
-        if !is_planning(request.uri().path()) {
+        let Some(scanned) = Scanned::of(request.uri().path()) else {
             return Box::pin(self.inner.call(request));
-        }
-        // Called once a planning worker slot is free (inside the
-        // concurrency limit): the call's wait in the queue ends here, and
+        };
+        // Called once a worker slot is free (inside the concurrency
+        // limit): the call's wait in the queue ends here, and
         // its decoding (reading, decompressing, scanning) begins.
         let record = request.extensions().get::<std::sync::Arc<crate::metrics::CallRecord>>().cloned();
         if let Some(record) = &record {
@@ -373,8 +456,7 @@ where
                     None => None,
                 };
                 let bytes = plain.as_deref().map_or(&replay.head[PREFIX..PREFIX + length], |framed| &framed[PREFIX..]);
-                let counts = scan(bytes, limits.max_lighthouse_keyframes);
-                if let Some(why) = limits.refusal(&counts) {
+                if let Some(why) = scanned.refusal(bytes, &limits) {
                     tracing::info!(method, "refused before decoding: {why}");
                     return Ok(tonic::Status::resource_exhausted(why).into_http());
                 }
@@ -660,6 +742,121 @@ mod tests {
         assert_eq!(Reader(&[0x80]).varint(), None);
         assert_eq!(Reader(&[0x00]).key(), None, "field number 0");
         assert_eq!(Reader(&[0x0e]).key(), None, "wire type 6");
+    }
+
+    /// Seven attempts of one to three members each, with a prior.
+    fn calibration() -> proto::CalibrateLoopClosureRequest {
+        proto::CalibrateLoopClosureRequest {
+            attempts: (0..7)
+                .map(|k| proto::LoopClosureAttempt {
+                    members: (0..k % 3 + 1).map(|i| proto::AttemptMember { view_score: 0.25 * i as f64, l_minus: k as f64 }).collect(),
+                    closed: k % 2 == 0,
+                })
+                .collect(),
+            prior_view_score_gain: Some(2.0),
+            prior_loop_closure_length_scale: Some(30.0),
+            prior_log_sd: Some(1.0),
+        }
+    }
+
+    /// The counts of the service's own check on the decoded request.
+    fn decoded_attempts(r: &proto::CalibrateLoopClosureRequest) -> AttemptCounts {
+        AttemptCounts { attempts: r.attempts.len(), members: r.attempts.iter().map(|a| a.members.len()).sum() }
+    }
+
+    #[test]
+    fn the_attempt_scan_counts_what_prost_decodes() {
+        let r = calibration();
+        let bytes = r.encode_to_vec();
+        assert_eq!(scan_attempts(&bytes), decoded_attempts(&r));
+        assert_eq!(scan_attempts(&bytes), AttemptCounts { attempts: 7, members: 1 + 2 + 3 + 1 + 2 + 3 + 1 });
+        // A member of zeros and an attempt of none are empty messages on
+        // the wire: each still counts as one.
+        let empty = proto::CalibrateLoopClosureRequest {
+            attempts: vec![proto::LoopClosureAttempt { members: vec![proto::AttemptMember::default()], closed: false }, proto::LoopClosureAttempt::default()],
+            ..Default::default()
+        };
+        let bytes = empty.encode_to_vec();
+        assert_eq!(bytes, [0x0a, 0x02, 0x0a, 0x00, 0x0a, 0x00]);
+        assert_eq!(scan_attempts(&bytes), AttemptCounts { attempts: 2, members: 1 });
+        assert_eq!(scan_attempts(&[]), AttemptCounts::default());
+    }
+
+    /// A request sent in pieces adds up (every occurrence of a repeated
+    /// message is one more element), an attempt's members sent in two
+    /// runs around its `closed` count together, and unknown fields of
+    /// every wire type are skipped at both levels.
+    #[test]
+    fn attempts_in_pieces_and_unknown_fields_count_as_prost_decodes_them() {
+        let r = calibration();
+        let mut bytes = r.encode_to_vec();
+        let mut attempt = proto::LoopClosureAttempt { members: vec![proto::AttemptMember { view_score: 0.5, l_minus: 1.0 }; 2], closed: true }.encode_to_vec();
+        attempt.extend(proto::LoopClosureAttempt { members: vec![proto::AttemptMember { view_score: 0.5, l_minus: 2.0 }; 3], closed: false }.encode_to_vec());
+        // Unknown fields inside the attempt: 5 varint, 6 group holding a
+        // fixed32, 7 bytes.
+        attempt.extend([5 << 3, 0x01, (6 << 3) | 3, (1 << 3) | 5, 1, 2, 3, 4, (6 << 3) | 4, (7 << 3) | 2, 1, 0]);
+        bytes.extend(field(1, &attempt));
+        // Unknown fields of the request: 9 fixed64, 10 bytes; the prior
+        // again (fixed64), which prost takes as the last value.
+        bytes.extend([(9 << 3) | 1, 0, 0, 0, 0, 0, 0, 0, 0, (10 << 3) | 2, 2, 9, 9]);
+        bytes.extend(proto::CalibrateLoopClosureRequest { prior_log_sd: Some(2.0), ..calibration() }.encode_to_vec());
+        let merged = proto::CalibrateLoopClosureRequest::decode(&bytes[..]).expect("prost decodes it");
+        assert_eq!(merged.attempts.len(), 7 + 1 + 7);
+        assert_eq!(merged.attempts[7].members.len(), 5);
+        assert_eq!(merged.prior_log_sd, Some(2.0));
+        assert_eq!(scan_attempts(&bytes), decoded_attempts(&merged));
+    }
+
+    /// Malformed bytes stop the count where prost too stops decoding.
+    #[test]
+    fn malformed_attempts_count_up_to_the_fault() {
+        let r = calibration();
+        let good = r.encode_to_vec();
+        let counts = decoded_attempts(&r);
+        // Garbage; a length past the end; a stray end of group; attempts
+        // as a varint; an attempt whose members are a varint.
+        for tail in [&[0x0f_u8, 0xff][..], &[(1 << 3) | 2, 100], &[(15 << 3) | 4], &[1 << 3, 1], &[(1 << 3) | 2, 2, 1 << 3, 1]] {
+            let mut bytes = good.clone();
+            bytes.extend(tail);
+            assert!(proto::CalibrateLoopClosureRequest::decode(&bytes[..]).is_err(), "{tail:?}");
+            let c = scan_attempts(&bytes);
+            assert!(c.attempts >= counts.attempts && c.members == counts.members, "{tail:?}: {c:?}");
+        }
+        // Truncated inside the last attempt (no prior after it): the
+        // attempts before it count.
+        let attempts_only = proto::CalibrateLoopClosureRequest { attempts: r.attempts.clone(), ..Default::default() }.encode_to_vec();
+        let c = scan_attempts(&attempts_only[..attempts_only.len() - 1]);
+        assert_eq!(c.attempts, counts.attempts - 1);
+        assert_eq!(c.members, counts.members - r.attempts.last().unwrap().members.len());
+    }
+
+    #[test]
+    fn the_attempt_refusal_is_the_services_own() {
+        let r = calibration();
+        let bytes = r.encode_to_vec();
+        let c = decoded_attempts(&r);
+        let calibration = Scanned::of("/alc.v1.ActiveLoopClosure/CalibrateLoopClosure").unwrap();
+        assert_eq!(calibration, Scanned::Calibration);
+        assert_eq!(Scanned::of("/alc.v1.ActiveLoopClosure/ComputeTarget"), Some(Scanned::Planning));
+        assert_eq!(Scanned::of("/alc.v1.ActiveLoopClosure/Nope"), None);
+        for limits in [
+            Limits { max_attempts: c.attempts - 1, ..Limits::default() },
+            Limits { max_attempt_members: c.members - 1, ..Limits::default() },
+        ] {
+            let why = calibration.refusal(&bytes, &limits).expect("over a limit");
+            assert_eq!(Some(why.clone()), limits.attempts_refusal(c.attempts, c.members));
+            assert!(why.starts_with("attempts: "), "{why}");
+        }
+        let at = Limits { max_attempts: c.attempts, max_attempt_members: c.members, ..Limits::default() };
+        assert_eq!(calibration.refusal(&bytes, &at), None);
+    }
+
+    /// `field` (a length-delimited field number) holding `payload`.
+    fn field(number: u8, payload: &[u8]) -> Vec<u8> {
+        let mut out = vec![(number << 3) | 2];
+        prost::encoding::encode_varint(payload.len() as u64, &mut out);
+        out.extend(payload);
+        out
     }
 
     #[test]

@@ -7,6 +7,7 @@
 
 mod adversarial;
 mod binary;
+mod calibrate;
 mod compression;
 mod deployment_files;
 mod e2e;
