@@ -9,6 +9,9 @@
 //! And the pile-up: slow calls with short deadlines on a server with two
 //! job slots never run more than two jobs at once, because the slots are
 //! held by the planning work itself, not by the calls that gave up.
+//!
+//! And the densest `CalibrateLoopClosure` the default limits accept, under
+//! an address-space limit, answered and stopped by deadlines.
 
 use alc_test_support::adversarial;
 use alc_test_support::framed;
@@ -235,4 +238,109 @@ async fn a_flood_of_distinct_states_stays_within_the_cache_budget() {
         limit >> 20
     );
     assert!(server.stop().is_none(), "the server exited");
+}
+
+/// `attempts` attempts of `members` members each, deterministic: view
+/// scores and `l_-` spread over [0, 1] and [0, 60] m, about a third closed.
+fn dense_calibration(attempts: usize, members: usize) -> alc::proto::CalibrateLoopClosureRequest {
+    use alc::proto;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        // xorshift64*: a fixed sequence, no dependency on a generator's version.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        (state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    proto::CalibrateLoopClosureRequest {
+        attempts: (0..attempts)
+            .map(|_| proto::LoopClosureAttempt {
+                members: (0..members).map(|_| proto::AttemptMember { view_score: next(), l_minus: 60.0 * next() }).collect(),
+                closed: next() < 0.35,
+            })
+            .collect(),
+        ..Default::default()
+    }
+}
+
+/// The largest calibration the default limits accept (20,000 attempts of
+/// 25 members: 500,000 members, `--max-attempt-members`) is answered by
+/// the binary under an address-space limit sized for its bytes, within
+/// the resident memory the planning shapes may take; one member more is
+/// refused before any work. The same request with a tiny deadline ends
+/// with DEADLINE_EXCEEDED (or the tonic client's own CANCELLED), its job
+/// slot comes free, and the server keeps serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_densest_calibration_is_answered_within_bounded_memory_and_a_deadline_stops_it() {
+    use alc::api::Limits;
+    let defaults = Limits::default();
+    let request = dense_calibration(defaults.max_attempts, defaults.max_attempt_members / defaults.max_attempts);
+    let bytes = prost::Message::encoded_len(&request);
+    let limit = adversarial::as_limit(bytes);
+    let mut server = adversarial::Server::start(&[], Some(limit));
+    let mut client = server.client().await;
+    let (idle, _, _) = server.memory();
+
+    let started = std::time::Instant::now();
+    let mut call = tonic::Request::new(request.clone());
+    call.set_timeout(Duration::from_secs(600));
+    let answer = client.calibrate_loop_closure(call).await.unwrap_or_else(|s| panic!("{s:?}: {:?}", server.log.lock().unwrap())).into_inner();
+    let elapsed = started.elapsed();
+    let paper = answer.paper.as_ref().expect("diagnostics");
+    assert_eq!(paper.reliability.iter().map(|b| u64::from(b.attempts)).sum::<u64>(), defaults.max_attempts as u64);
+    let p = answer.parameters.as_ref().expect("parameters");
+    assert!(p.view_score_gain.unwrap().is_finite() && p.loop_closure_length_scale.unwrap().is_finite(), "{p:?}");
+    let (peak_rss, _, peak_as) = server.memory();
+    let rss_bound = adversarial::RSS_BASE + adversarial::AS_PER_REQUEST_BYTE * bytes as u64;
+    eprintln!(
+        "calibration of {} attempts, {} members ({bytes} bytes): {} Newton steps, answered in {} ms; server peak RSS {} MiB (idle {} MiB), peak address space {} MiB, under prlimit --as {} MiB; memory_of {} MiB",
+        defaults.max_attempts,
+        defaults.max_attempt_members,
+        paper.iterations,
+        elapsed.as_millis(),
+        adversarial::mib(peak_rss),
+        adversarial::mib(idle),
+        adversarial::mib(peak_as),
+        adversarial::mib(limit),
+        adversarial::mib(alc::api::calibrate::memory_of(defaults.max_attempts, defaults.max_attempt_members)),
+    );
+    assert!(peak_rss <= rss_bound, "peak RSS {} over {}", adversarial::mib(peak_rss), adversarial::mib(rss_bound));
+
+    let mut over = request.clone();
+    over.attempts[0].members.push(alc::proto::AttemptMember::default());
+    let status = client.calibrate_loop_closure(over).await.expect_err("one member over the limit");
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("--max-attempt-members"), "{}", status.message());
+
+    // A deadline that falls inside the fit (a third of the time the
+    // answer took), and one that falls before it even starts: both end
+    // the call, and the fit, at once.
+    let mut ran = 0;
+    for timeout in [elapsed / 3, Duration::from_millis(100)] {
+        let poller = adversarial::JobsPoller::start(&server.metrics, Duration::from_millis(2));
+        let mut call = tonic::Request::new(request.clone());
+        call.set_timeout(timeout);
+        let started = std::time::Instant::now();
+        let status = client.calibrate_loop_closure(call).await.expect_err("a deadline shorter than the fit");
+        let ended = std::time::Instant::now();
+        let deadline = status.code() == Code::DeadlineExceeded || (status.code() == Code::Cancelled && status.message().contains("Timeout"));
+        assert!(deadline, "{status:?}");
+        let free = poller.zero_after(ended, Duration::from_secs(30));
+        let most = poller.max();
+        poller.finish();
+        eprintln!(
+            "with a {} ms deadline: {:?} after {} ms; job slots free {} ms after that (at most {most} running)",
+            timeout.as_millis(),
+            status.code(),
+            (ended - started).as_millis(),
+            free.map_or(-1.0, |d| d.as_secs_f64() * 1e3)
+        );
+        assert!(ended - started < timeout + Duration::from_secs(2), "the call outlived its deadline by {:?}", ended - started - timeout);
+        let free = free.expect("alc_jobs_running did not come back to 0 after the deadline");
+        assert!(free < Duration::from_secs(2), "the fit ran on {free:?} after its deadline");
+        ran += most;
+    }
+    assert!(ran >= 1, "the fit never ran under the longer deadline: the test does not test stopping it");
+    assert!(server.healthy().await, "the server stopped answering: {:?}", server.log.lock().unwrap());
+    assert!(server.stop().is_none(), "the server died");
 }
