@@ -38,3 +38,25 @@ async fn committed_should_trigger_json_triggers() {
     assert!(response.trigger, "{response:?}");
     server.stop().await;
 }
+
+/// The committed attempts are the first 30 of the design page's example
+/// log, and the server fits them.
+#[tokio::test]
+async fn committed_calibrate_json_is_the_example_log_and_is_fitted() {
+    let request: proto::CalibrateLoopClosureRequest = from_json("alc.v1.CalibrateLoopClosureRequest", "examples/requests/calibrate.json");
+    let log = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/design/calibration-example.jsonl")).unwrap();
+    assert_eq!(request.attempts.len(), 30);
+    for (a, line) in request.attempts.iter().zip(log.lines()) {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(a.closed, v["closed"].as_bool().unwrap());
+        let members: Vec<(f64, f64)> = v["members"].as_array().unwrap().iter().map(|m| (m["view_score"].as_f64().unwrap(), m["l_minus"].as_f64().unwrap())).collect();
+        assert_eq!(a.members.iter().map(|m| (m.view_score, m.l_minus)).collect::<Vec<_>>(), members);
+    }
+    let server = TestServer::start().await;
+    let response = server.client().await.calibrate_loop_closure(request).await.unwrap().into_inner();
+    let p = response.parameters.unwrap();
+    // 30 attempts from c_v = 0.8, c_l = 12 m move the defaults (2, 30 m) towards them.
+    assert!(p.view_score_gain.unwrap() < 2.0 && p.loop_closure_length_scale.unwrap() < 30.0, "{p:?}");
+    assert!(response.cross_validation.is_some());
+    server.stop().await;
+}
