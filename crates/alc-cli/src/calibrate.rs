@@ -21,7 +21,7 @@
 //! [`MAX_MEMBERS`] members per attempt; a log over them is refused before
 //! any fitting.
 
-use alc_core::calibration::{Attempt, Fit, Prior, diagnostics};
+use alc_core::calibration::{Attempt, Calibration, CalibrationModel, Prior, ReliabilityBin, diagnostics};
 use std::fmt::Write;
 
 /// The largest attempt log read, bytes.
@@ -70,9 +70,11 @@ pub fn parse_attempts(text: &str) -> Result<Vec<Attempt>, String> {
 }
 
 /// What `alc calibrate` prints: the fit with its 95 % intervals, the
-/// parameters to put into `PlannerParameters`, and the diagnostics at the
-/// fit and at the prior's centre.
-pub fn report(attempts: &[Attempt], prior: &Prior, fit: &Fit) -> String {
+/// recalibration, the held-out comparison of the two models and the one
+/// chosen, the parameters to put into `PlannerParameters`, and the
+/// diagnostics at the fit and at the prior's centre.
+pub fn report(attempts: &[Attempt], prior: &Prior, calibration: &Calibration) -> String {
+    let fit = &calibration.fit;
     let closed = attempts.iter().filter(|a| a.closed).count();
     let interval = |c: f64, se: f64| (c * (-1.96 * se).exp(), c * (1.96 * se).exp());
     let (v_lo, v_hi) = interval(fit.view_score_gain, fit.log_standard_errors[0]);
@@ -95,10 +97,52 @@ pub fn report(attempts: &[Attempt], prior: &Prior, fit: &Fit) -> String {
         fit.iterations
     );
     let _ = writeln!(out, "log-likelihood {:.3} nats (prior's centre: {:.3}); Brier score {:.4} ({:.4})", fit.log_likelihood, ll0, fit.brier, brier0);
-    let _ = writeln!(out, "PlannerParameters: {{\"viewScoreGain\": {:.6}, \"loopClosureLengthScale\": {:.6}}}", fit.view_score_gain, fit.length_scale);
-    let _ = writeln!(out, "reliability (predicted P_LC of the attempt, by tenths):");
+    let r = &calibration.recalibrated;
+    let _ = writeln!(
+        out,
+        "recalibration P' = sigmoid(a + b logit P): a = {:.4} (se {:.4}), b = {:.4} (se of ln b {:.4}); log-likelihood {:.3} nats, Brier score {:.4}",
+        r.recalibration.intercept, r.standard_errors[0], r.recalibration.slope, r.standard_errors[1], r.log_likelihood, r.brier
+    );
+    match &calibration.cross_validation {
+        Some(cv) => {
+            let _ = writeln!(
+                out,
+                "held out ({} folds): log-loss {:.4} nats per attempt (paper's family) vs {:.4} (recalibrated), difference {:+.4} ± {:.4} (se); Brier {:.4} vs {:.4}",
+                cv.folds,
+                cv.paper_log_loss,
+                cv.recalibrated_log_loss,
+                cv.paper_log_loss - cv.recalibrated_log_loss,
+                cv.difference_standard_error,
+                cv.paper_brier,
+                cv.recalibrated_brier
+            );
+        }
+        None => {
+            let _ = writeln!(out, "held out: not scored (fewer than {} attempts)", alc_core::calibration::MIN_CROSS_VALIDATION);
+        }
+    }
+    let recalibration = match calibration.model {
+        CalibrationModel::Paper => {
+            let _ = writeln!(out, "model: the paper's family (the recalibration does not predict better held out by 2 standard errors)");
+            String::new()
+        }
+        CalibrationModel::Recalibrated => {
+            let _ = writeln!(out, "model: recalibrated (it predicts better held out by more than 2 standard errors)");
+            format!(", \"loopClosureRecalibration\": {{\"intercept\": {:.6}, \"slope\": {:.6}}}", r.recalibration.intercept, r.recalibration.slope)
+        }
+    };
+    let _ = writeln!(
+        out,
+        "PlannerParameters: {{\"viewScoreGain\": {:.6}, \"loopClosureLengthScale\": {:.6}{recalibration}}}",
+        fit.view_score_gain, fit.length_scale
+    );
+    let _ = writeln!(out, "reliability of the chosen model (predicted P_LC of the attempt, by tenths):");
     let _ = writeln!(out, "  bin        attempts  mean predicted  observed");
-    for b in &fit.reliability {
+    let bins = match calibration.model {
+        CalibrationModel::Paper => &fit.reliability,
+        CalibrationModel::Recalibrated => &r.reliability,
+    };
+    for b in bins {
         if b.attempts > 0 {
             let _ = writeln!(out, "  [{:.1}, {:.1})  {:>8}  {:>14.3}  {:>8.3}", b.lower, b.upper, b.attempts, b.mean_predicted, b.observed);
         }
@@ -107,13 +151,13 @@ pub fn report(attempts: &[Attempt], prior: &Prior, fit: &Fit) -> String {
 }
 
 /// The reliability diagram as SVG: observed against predicted frequency
-/// per bin of the fit (a dot per non-empty bin, its area by its attempts),
-/// with the diagonal of a calibrated model, under a bold `title` and a
-/// `subtitle`.
-pub fn reliability_svg(fit: &Fit, title: &str, subtitle: &str) -> String {
+/// per bin (a dot per non-empty bin, its area by its attempts) of each
+/// `(label, bins)` series in its own colour, with the diagonal of a
+/// calibrated model, under a bold `title` and a `subtitle`.
+pub fn reliability_svg(series: &[(&str, &[ReliabilityBin])], title: &str, subtitle: &str) -> String {
     let (left, top, side) = (70.0, 64.0, 400.0);
     let px = |p: f64, q: f64| (left + p * side, top + (1.0 - q) * side);
-    let most = fit.reliability.iter().map(|b| b.attempts).max().unwrap_or(0).max(1) as f64;
+    let most = series.iter().flat_map(|(_, bins)| bins.iter()).map(|b| b.attempts).max().unwrap_or(0).max(1) as f64;
     let mut s = String::new();
     let _ = write!(
         s,
@@ -139,22 +183,30 @@ pub fn reliability_svg(fit: &Fit, title: &str, subtitle: &str) -> String {
     }
     let ((x0, y0), (x1, y1)) = (px(0.0, 0.0), px(1.0, 1.0));
     let _ = writeln!(s, r##"<line x1="{x0}" y1="{y0}" x2="{x1}" y2="{y1}" stroke="#444" stroke-dasharray="5 4"/>"##);
-    let points: Vec<(f64, f64, f64)> = fit.reliability.iter().filter(|b| b.attempts > 0).map(|b| (b.mean_predicted, b.observed, b.attempts as f64)).collect();
-    if points.len() > 1 {
-        let d: Vec<String> = points.iter().map(|&(p, q, _)| {
+    const COLOURS: [&str; 3] = ["#1f77b4", "#d95f02", "#1b9e77"];
+    for (k, (label, bins)) in series.iter().enumerate() {
+        let colour = COLOURS[k % COLOURS.len()];
+        let points: Vec<(f64, f64, f64)> = bins.iter().filter(|b| b.attempts > 0).map(|b| (b.mean_predicted, b.observed, b.attempts as f64)).collect();
+        if points.len() > 1 {
+            let d: Vec<String> = points
+                .iter()
+                .map(|&(p, q, _)| {
+                    let (x, y) = px(p, q);
+                    format!("{x:.1},{y:.1}")
+                })
+                .collect();
+            let _ = writeln!(s, r##"<polyline points="{}" fill="none" stroke="{colour}" stroke-width="1.5"/>"##, d.join(" "));
+        }
+        for &(p, q, n) in &points {
             let (x, y) = px(p, q);
-            format!("{x:.1},{y:.1}")
-        }).collect();
-        let _ = writeln!(s, r##"<polyline points="{}" fill="none" stroke="#1f77b4" stroke-width="1.5"/>"##, d.join(" "));
-    }
-    for &(p, q, n) in &points {
-        let (x, y) = px(p, q);
-        let r = 3.0 + 9.0 * (n / most).sqrt();
-        let _ = writeln!(s, r##"<circle cx="{x:.1}" cy="{y:.1}" r="{r:.1}" fill="#1f77b4" fill-opacity="0.6" stroke="#1f77b4"/>"##);
+            let r = 3.0 + 9.0 * (n / most).sqrt();
+            let _ = writeln!(s, r##"<circle cx="{x:.1}" cy="{y:.1}" r="{r:.1}" fill="{colour}" fill-opacity="0.6" stroke="{colour}"/>"##);
+        }
+        let _ = writeln!(s, r##"<text x="{}" y="{}" fill="{colour}">{}</text>"##, left + 10.0, top + 40.0 + 18.0 * k as f64, alc_svg::Esc(label));
     }
     let _ = write!(
         s,
-        r##"<text x="{}" y="{}" text-anchor="middle">predicted P_LC (the fit, per tenth)</text>
+        r##"<text x="{}" y="{}" text-anchor="middle">predicted P_LC (per tenth)</text>
 <text transform="translate(18 {}) rotate(-90)" text-anchor="middle">observed frequency of a loop closure</text>
 <text x="{}" y="{}" fill="#444">dashed: calibrated</text>
 </svg>
@@ -191,12 +243,15 @@ mod tests {
     fn the_report_and_the_diagram_show_the_fit() {
         let attempts: Vec<Attempt> = (0..60).map(|k| Attempt { members: vec![(0.2 + 0.013 * k as f64, (k % 7) as f64 * 6.0)], closed: k % 3 != 0 }).collect();
         let prior = Prior { view_score_gain: 2.0, length_scale: 30.0, log_sd: 1.0 };
-        let fit = alc_core::calibration::fit(&attempts, &prior, &Cancel::new()).unwrap();
-        let text = report(&attempts, &prior, &fit);
+        let calibration = alc_core::calibration::calibrate(&attempts, &prior, &Cancel::new()).unwrap();
+        let fit = &calibration.fit;
+        let text = report(&attempts, &prior, &calibration);
         assert!(text.starts_with("60 attempts, 40 closed a loop\n"), "{text}");
         assert!(text.contains(&format!("c_v = {:.4}", fit.view_score_gain)));
         assert!(text.contains("\"loopClosureLengthScale\""));
-        let svg = reliability_svg(&fit, "test <log>", "a & b");
+        assert!(text.contains("held out (5 folds)") && text.contains("model: "), "{text}");
+        assert_eq!(text.contains("loopClosureRecalibration"), calibration.model == CalibrationModel::Recalibrated);
+        let svg = reliability_svg(&[("fit", &fit.reliability)], "test <log>", "a & b");
         assert!(svg.contains("test &lt;log&gt;") && svg.contains("a &amp; b"));
         // The diagonal, and a dot per non-empty bin.
         assert!(svg.contains("stroke-dasharray"));

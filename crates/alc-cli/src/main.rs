@@ -607,16 +607,20 @@ async fn run(command: Command) -> Result<(), String> {
             let text = std::fs::read_to_string(&attempts).map_err(|e| format!("{}: {e}", attempts.display()))?;
             let log = calibrate::parse_attempts(&text).map_err(|e| format!("{}: {e}", attempts.display()))?;
             let prior = alc_core::calibration::Prior { view_score_gain, length_scale, log_sd };
-            let fit = alc_core::calibration::fit(&log, &prior, &alc_core::Cancel::new()).map_err(|e| match e {
+            let calibration = alc_core::calibration::calibrate(&log, &prior, &alc_core::Cancel::new()).map_err(|e| match e {
                 alc_core::calibration::CalibrationError::Invalid { field, message } => {
                     format!("--{}: {message}", field.trim_start_matches("prior.").replace('_', "-"))
                 }
                 other => other.to_string(),
             })?;
-            print!("{}", calibrate::report(&log, &prior, &fit));
+            print!("{}", calibrate::report(&log, &prior, &calibration));
             if let Some(out) = plot {
+                let fit = &calibration.fit;
                 let subtitle = format!("{} attempts; fitted c_v = {:.3}, c_l = {:.2} m", log.len(), fit.view_score_gain, fit.length_scale);
-                let svg = calibrate::reliability_svg(&fit, "P_LC reliability", &subtitle);
+                let r = &calibration.recalibrated;
+                let recalibrated = format!("recalibrated (a = {:.2}, b = {:.2}){}", r.recalibration.intercept, r.recalibration.slope, if calibration.model == alc_core::calibration::CalibrationModel::Recalibrated { ", chosen" } else { "" });
+                let series: Vec<(&str, &[alc_core::calibration::ReliabilityBin])> = vec![("paper's family at the fit", &fit.reliability), (&recalibrated, &r.reliability)];
+                let svg = calibrate::reliability_svg(&series, "P_LC reliability", &subtitle);
                 let bytes = if out.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
                     alc_cli::png::Rasterizer::with_system_fonts().png(&svg).map_err(|e| format!("{}: {e}", out.display()))?
                 } else {
