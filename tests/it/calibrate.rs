@@ -3,8 +3,9 @@
 //! and its `parameters` plan as they are; bad attempts and priors get
 //! INVALID_ARGUMENT naming the field, too many attempts or members
 //! RESOURCE_EXHAUSTED before any work; a recalibration in a planning
-//! request changes `P_LC` exactly as `Recalibration::apply` says; and the
-//! candidates' `members` are the attempts a robot logs.
+//! request changes `P_LC` exactly as `Recalibration::apply` says; the
+//! candidates' `members` are the attempts a robot logs; and calibrations
+//! count in the metrics under their own method.
 
 use alc_test_support as support;
 
@@ -413,4 +414,34 @@ async fn candidate_members_are_parallel_to_their_ids_and_make_attempts() {
         assert_eq!(got.paper.unwrap().reliability.iter().map(|b| b.attempts as usize).sum::<usize>(), n);
         server.stop().await;
     }
+}
+
+/// Calibrations count in the metrics under their own method, refused ones
+/// included, with their queue and decode times.
+#[tokio::test]
+async fn calibrations_count_in_the_metrics_under_their_method() {
+    let limits = Limits { max_attempts: 3, ..Limits::default() };
+    let server = TestServer::start_with(ServerConfig { limits, ..Default::default() }).await;
+    let mut client = server.client().await;
+    let attempts = draw(3, 0.8, 12.0, Recalibration::IDENTITY, 1);
+    client.calibrate_loop_closure(request(attempts.clone())).await.expect("calibrated");
+    let mut bad = request(attempts.clone());
+    bad.prior_log_sd = Some(0.0);
+    client.calibrate_loop_closure(bad).await.expect_err("invalid");
+    client.calibrate_loop_closure(request([attempts.clone(), attempts].concat())).await.expect_err("over --max-attempts");
+    let lines = [
+        r#"alc_requests_total{method="CalibrateLoopClosure",code="OK"} 1"#,
+        r#"alc_requests_total{method="CalibrateLoopClosure",code="INVALID_ARGUMENT"} 1"#,
+        r#"alc_requests_total{method="CalibrateLoopClosure",code="RESOURCE_EXHAUSTED"} 1"#,
+        r#"alc_request_duration_seconds_count{method="CalibrateLoopClosure"} 3"#,
+        r#"alc_request_queue_seconds_count{method="CalibrateLoopClosure"} 3"#,
+        r#"alc_request_decode_seconds_count{method="CalibrateLoopClosure"} 2"#,
+    ];
+    // Each call counts once its answer's status has been sent.
+    support::eventually(5.0, || lines.iter().all(|l| server.metrics.render().contains(l))).await;
+    let text = server.metrics.render();
+    for line in lines {
+        assert!(text.contains(line), "missing {line:?} in\n{text}");
+    }
+    server.stop().await;
 }
