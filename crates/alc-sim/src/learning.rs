@@ -167,6 +167,9 @@ pub fn differences(pairs: &[&Pair]) -> (Vec<f64>, Vec<f64>) {
 
 /// The results in Markdown: per map and pooled, the Brier scores and the
 /// paired exploration differences with their 95 % bootstrap intervals.
+/// "learned vs defaults" is `1 − learned / defaults` (positive: better)
+/// and "learned vs truth" `learned / truth − 1`, each as the difference of
+/// the scores instead where the reference is below 0.005.
 pub fn markdown(pairs: &[Pair]) -> String {
     let mut maps: Vec<&str> = Vec::new();
     for p in pairs {
@@ -193,9 +196,13 @@ pub fn markdown(pairs: &[Pair]) -> String {
                 format!("{:.3}", b.defaults),
                 format!("{:.3}", b.learned),
                 format!("{:.3}", b.truth),
-                format!("{:+.0} % {}", (1.0 - b.learned / b.defaults) * 100.0, fmt_ci(b.improvement_ci, 100.0, 0).replace(", ", " %, ").replace(']', " %]")),
-                // Relative to a truth score of about 0 (every outcome
-                // certain) a ratio says nothing: the difference instead.
+                // A ratio to a score of about 0 says nothing: the
+                // difference instead.
+                if b.defaults > 0.005 {
+                    format!("{:+.0} % {}", (1.0 - b.learned / b.defaults) * 100.0, fmt_ci(b.improvement_ci, 100.0, 0).replace(", ", " %, ").replace(']', " %]"))
+                } else {
+                    format!("{:+.3}", b.defaults - b.learned)
+                },
                 if b.truth > 0.005 { format!("{:+.0} %", (b.learned / b.truth - 1.0) * 100.0) } else { format!("{:+.3}", b.learned - b.truth) },
             ),
             None => ("0".into(), "–".into(), "–".into(), "–".into(), "–".into(), "–".into()),
