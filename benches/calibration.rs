@@ -10,20 +10,31 @@
 //! draws whose nominal 95 % interval (`c · exp(±1.96 se)`) covers the
 //! truth, and the median time of a fit.
 //!
+//! Then the model choice of `alc_core::calibration::calibrate`: how often
+//! it chooses the recalibrated model, on attempts from the paper's family
+//! (where it should not: the rule allows about 2.5 %) and on attempts from
+//! the family whose log-odds are recalibrated by `a = 1, b = 0.5` (where it
+//! should), with the median time of a calibration (12 fits).
+//!
 //! `cargo bench --bench calibration`. `ALC_DRAWS` changes the number of
 //! draws (default 200).
 
 use alc_core::Cancel;
-use alc_core::calibration::{Attempt, Prior, attempt_probability, fit};
+use alc_core::calibration::{Attempt, CalibrationModel, Prior, attempt_probability, calibrate, fit};
+use alc_core::probability::Recalibration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
 
 fn synthetic(rng: &mut ChaCha8Rng, n: usize, cv: f64, cl: f64) -> Vec<Attempt> {
+    synthetic_recalibrated(rng, n, cv, cl, Recalibration::IDENTITY)
+}
+
+fn synthetic_recalibrated(rng: &mut ChaCha8Rng, n: usize, cv: f64, cl: f64, truth: Recalibration) -> Vec<Attempt> {
     (0..n)
         .map(|_| {
             let members: Vec<(f64, f64)> = (0..rng.random_range(1..=5)).map(|_| (rng.random::<f64>(), 40.0 * rng.random::<f64>())).collect();
-            let p = attempt_probability(&members, cv, cl).0;
+            let p = truth.apply(attempt_probability(&members, cv, cl).0);
             Attempt { closed: rng.random::<f64>() < p, members }
         })
         .collect()
@@ -72,6 +83,23 @@ fn main() {
                 converged,
                 median(ms)
             );
+        }
+    }
+    println!();
+    println!("model choice: {draws} draws per row, c_v = 0.8, c_l = 12 m");
+    println!("{:>26} {:>9} | {:>13} {:>12}", "truth", "attempts", "recalibrated", "calibrate ms");
+    for (name, truth) in [("paper's family", Recalibration::IDENTITY), ("recalibrated a=1, b=0.5", Recalibration { intercept: 1.0, slope: 0.5 })] {
+        for n in [30, 100, 500] {
+            let mut rng = ChaCha8Rng::seed_from_u64(7_000 + n as u64);
+            let (mut chosen, mut ms) = (0, Vec::new());
+            for _ in 0..draws {
+                let attempts = synthetic_recalibrated(&mut rng, n, 0.8, 12.0, truth);
+                let t = Instant::now();
+                let c = calibrate(&attempts, &prior, &Cancel::new()).expect("valid attempts");
+                ms.push(t.elapsed().as_secs_f64() * 1e3);
+                chosen += usize::from(c.model == CalibrationModel::Recalibrated);
+            }
+            println!("{:>26} {:>9} | {:>12.1}% {:>12.3}", name, n, 100.0 * chosen as f64 / draws as f64, median(ms));
         }
     }
 }

@@ -44,11 +44,13 @@ fn the_wire_types_link_no_core_or_transport() {
 
 #[test]
 fn the_client_a_robot_links_is_lean() {
+    // serde_json is allowed: the attempt log (`alc_client::AttemptLog`) is
+    // JSON Lines, read and written through it without derive macros.
     assert_none(
         "alc-client",
         &[
             "alc", "alc-core", "alc-formats", "alc-scenarios", "alc-sim", "alc-cli", "faer", "nalgebra", "image", "axum", "prometheus-client",
-            "tonic-health", "tonic-reflection", "tracing-subscriber", "clap", "indicatif", "pathfinding", "prost-reflect", "serde_json",
+            "tonic-health", "tonic-reflection", "tracing-subscriber", "clap", "indicatif", "pathfinding", "prost-reflect",
         ],
     );
 }
