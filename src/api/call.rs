@@ -14,8 +14,8 @@ pub(crate) fn request_span(method: &'static str, c: &RequestCounts, p: &Parts) -
     tracing::info_span!(
         "request",
         method,
-        keyframes = c.keyframes,
-        edges = c.edges,
+        keyframes = c.keyframes + c.update_keyframes,
+        edges = c.edges + c.update_edges,
         cells = c.map.map_or(0, |m| m.2),
         map_update = p.map_update.is_some(),
         graph_update = p.graph_update.is_some(),

@@ -103,10 +103,19 @@ pub struct RequestCounts {
     /// The map's `width`, `height` and the cells actually sent (the length
     /// of `data`), when the request has a map.
     pub map: Option<(u32, u32, u64)>,
-    /// Keyframes of the graph.
+    /// Keyframes of the request's `graph`.
     pub keyframes: usize,
-    /// Edges of the graph.
+    /// Edges of the request's `graph`.
     pub edges: usize,
+    /// Keyframe entries of the request's `graph_update`: added, updated
+    /// and moved. A valid update names each base keyframe at most once,
+    /// so they are at most the keyframes of the state it makes.
+    pub update_keyframes: usize,
+    /// Edges the request's `graph_update` adds.
+    pub update_edges: usize,
+    /// The graph a `graph_update` makes with its base, once the base is
+    /// known ([`RequestCounts::of_state`]).
+    pub updated: Option<UpdatedGraph>,
     /// Lighthouses.
     pub lighthouses: usize,
     /// The first lighthouse naming more than
@@ -116,11 +125,29 @@ pub struct RequestCounts {
     pub patches: usize,
 }
 
+/// The size of the graph a `graph_update` makes: its base's keyframes and
+/// edges and those it adds. Updated and moved keyframes replace the base's
+/// own, so the state has exactly `base + added` keyframes, as the same
+/// graph sent in full has.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UpdatedGraph {
+    /// Keyframes of the base graph.
+    pub base_keyframes: usize,
+    /// Keyframes the update adds.
+    pub added_keyframes: usize,
+    /// Edges of the base graph.
+    pub base_edges: usize,
+    /// Edges the update adds.
+    pub added_edges: usize,
+}
+
 impl Limits {
     /// Why a request of these counts is refused (the message of its
-    /// `RESOURCE_EXHAUSTED`, naming the field and the flag), or `None`
-    /// within the limits. The first limit passed, in a fixed order: map,
-    /// keyframes, edges, lighthouses, one lighthouse's ids.
+    /// `RESOURCE_EXHAUSTED`, naming the field the request carried and the
+    /// flag), or `None` within the limits. The first limit passed, in a
+    /// fixed order: map, keyframes (the graph's, the update's entries, the
+    /// updated graph's), edges (likewise), lighthouses, one lighthouse's
+    /// ids.
     pub fn refusal(&self, c: &RequestCounts) -> Option<String> {
         // The cells actually sent: a width × height that does not match
         // them is malformed, and validation says so (INVALID_ARGUMENT).
@@ -138,10 +165,46 @@ impl Limits {
                 c.keyframes, self.max_keyframes
             ));
         }
+        if c.update_keyframes > self.max_keyframes {
+            return Some(format!(
+                "graph_update: {} keyframes added, updated or moved is more than this server accepts ({}, set by --max-keyframes)",
+                c.update_keyframes, self.max_keyframes
+            ));
+        }
+        if let Some(u) = c.updated
+            && u.base_keyframes + u.added_keyframes > self.max_keyframes
+        {
+            return Some(format!(
+                "graph_update.added_keyframes: the graph this update makes has {} keyframes ({} of its base and {} added; \
+                 updated and moved ones replace theirs), more than this server accepts ({}, set by --max-keyframes)",
+                u.base_keyframes + u.added_keyframes,
+                u.base_keyframes,
+                u.added_keyframes,
+                self.max_keyframes
+            ));
+        }
         if c.edges > self.max_edges {
             return Some(format!(
                 "graph.edges: {} edges is more than this server accepts ({}, set by --max-edges)",
                 c.edges, self.max_edges
+            ));
+        }
+        if c.update_edges > self.max_edges {
+            return Some(format!(
+                "graph_update.added_edges: {} edges is more than this server accepts ({}, set by --max-edges)",
+                c.update_edges, self.max_edges
+            ));
+        }
+        if let Some(u) = c.updated
+            && u.base_edges + u.added_edges > self.max_edges
+        {
+            return Some(format!(
+                "graph_update.added_edges: the graph this update makes has {} edges ({} of its base and {} added), \
+                 more than this server accepts ({}, set by --max-edges)",
+                u.base_edges + u.added_edges,
+                u.base_edges,
+                u.added_edges,
+                self.max_edges
             ));
         }
         if c.lighthouses > self.max_lighthouses {
@@ -179,9 +242,11 @@ impl RequestCounts {
         let all_lighthouses = this.lighthouses.iter().chain(added_lighthouses);
         Self {
             map: this.map.as_ref().map(|m| (m.width, m.height, m.data.len() as u64)),
-            keyframes: g.map_or(0, |g| g.keyframes.len())
-                + u.map_or(0, |u| u.added_keyframes.len() + u.updated_keyframes.len() + moves(u)),
-            edges: g.map_or(0, |g| g.edges.len()) + u.map_or(0, |u| u.added_edges.len()),
+            keyframes: g.map_or(0, |g| g.keyframes.len()),
+            edges: g.map_or(0, |g| g.edges.len()),
+            update_keyframes: u.map_or(0, |u| u.added_keyframes.len() + u.updated_keyframes.len() + moves(u)),
+            update_edges: u.map_or(0, |u| u.added_edges.len()),
+            updated: None,
             lighthouses: this.lighthouses.len() + added_lighthouses.len(),
             long_lighthouse: all_lighthouses
                 .enumerate()
@@ -207,15 +272,25 @@ impl RequestCounts {
         }
         let mut ids: usize = p.lighthouses.iter().map(|l| l.keyframe_ids.len()).sum();
         let mut information: usize = p.graph.as_ref().map_or(0, |g| g.edges.iter().map(|e| e.information.len()).sum());
+        // The keyframes and edges the working memory is for: the request's
+        // graph, or the updated graph with the update's entries (decoded
+        // beside it while the update is applied).
+        let (mut keyframes, mut edges) = (carried.keyframes, carried.edges);
         if let (Some(b), Some(u)) = (&bases.graph, &p.graph_update) {
             let (k, e, l) = b.updated_counts(u);
-            c.keyframes = k + u.updated_keyframes.len() + moves(u);
-            c.edges = e;
+            c.updated = Some(UpdatedGraph {
+                base_keyframes: k - u.added_keyframes.len(),
+                added_keyframes: u.added_keyframes.len(),
+                base_edges: e - u.added_edges.len(),
+                added_edges: u.added_edges.len(),
+            });
+            keyframes = k + u.updated_keyframes.len() + moves(u);
+            edges = e;
             c.lighthouses = l;
             ids = b.lighthouse_keyframe_ids() + u.added_lighthouses.iter().map(|l| l.keyframe_ids.len()).sum::<usize>();
             information = b.information_values() + u.added_edges.iter().map(|e| e.information.len()).sum::<usize>();
         }
-        let memory = crate::api::admission::estimate_memory_of(c.keyframes, c.edges, cells, ids, information);
+        let memory = crate::api::admission::estimate_memory_of(keyframes, edges, cells, ids, information);
         (c, memory)
     }
 }

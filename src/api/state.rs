@@ -616,8 +616,17 @@ impl GraphState {
                     })),
                     view_score: keyframes[k].view_score,
                 };
-                // Checked as the same keyframe sent whole would be.
-                let new = convert::keyframe(&sent).map_err(|e| at(e.within(format_args!("[{i}]"))))?;
+                // Checked as the same keyframe sent whole would be, the
+                // error naming the column that made the bad coordinate.
+                let new = convert::keyframe(&sent).map_err(|e| {
+                    let column = match e.path.as_str() {
+                        "planar.x" => "x_xor",
+                        "planar.y" => "y_xor",
+                        "planar.yaw" => "yaw_xor",
+                        _ => "ids",
+                    };
+                    at(FieldError::new(format!("{column}[{i}]"), format!("the moved {}: {}", e.path.trim_start_matches("planar."), e.problem)))
+                })?;
                 moved[k] = !same_pose_bits(&keyframes[k].pose, &new.pose);
                 if let Some(proto::keyframe::Pose::Planar(p)) = &sent.pose {
                     yaws[k] = p.yaw;
@@ -1038,7 +1047,7 @@ mod tests {
         assert_eq!(err(proto::PlanarMoves { ids: vec![7, 7, 299], ..moves.clone() }), "graph_update.moved_planar.ids[1]");
         // A move to a non-finite coordinate is refused as the full pose would be.
         let nan = proto::PlanarMoves { x_xor: vec![0x7ff8_0000_0000_0000 ^ 7f64.to_bits(), 0, 0], ..moves.clone() };
-        assert_eq!(err(nan), "graph_update.moved_planar[0].planar.x");
+        assert_eq!(err(nan), "graph_update.moved_planar.x_xor[0]");
         let both = proto::GraphUpdate { updated_keyframes: vec![kf(100, 1.0)], moved_planar: Some(moves), ..u };
         assert_eq!(base.update(&both, &Cancel::new()).unwrap_err().path, "graph_update.moved_planar.ids[1]");
     }

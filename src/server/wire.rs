@@ -77,20 +77,21 @@ fn request(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option<()> 
     Some(())
 }
 
-/// `GraphUpdate`: added_keyframes = 2 and updated_keyframes = 4 count as
-/// keyframes, added_edges = 3 as edges, added_lighthouses = 5 as
-/// lighthouses (numbered after the request's own).
+/// `GraphUpdate`: added_keyframes = 2, updated_keyframes = 4 and the
+/// entries of moved_planar = 7 count as its keyframe entries, added_edges
+/// = 3 as its edges, added_lighthouses = 5 as lighthouses (numbered after
+/// the request's own).
 fn graph_update(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option<()> {
     let mut r = Reader(message);
     while !r.0.is_empty() {
         match r.key()? {
             (2 | 4, LEN) => {
                 r.bytes()?;
-                c.keyframes += 1;
+                c.update_keyframes += 1;
             }
             (3, LEN) => {
                 r.bytes()?;
-                c.edges += 1;
+                c.update_edges += 1;
             }
             (5, LEN) => {
                 let index = c.lighthouses;
@@ -100,7 +101,7 @@ fn graph_update(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option
                     c.long_lighthouse = Some((index, ids));
                 }
             }
-            (7, LEN) => c.keyframes += planar_moves(r.bytes()?)?,
+            (7, LEN) => c.update_keyframes += planar_moves(r.bytes()?)?,
             (2..=5 | 7, _) => return None,
             (field, wire) => r.skip(field, wire, 0)?,
         }
@@ -671,7 +672,9 @@ mod tests {
             assert_eq!(scan(&bytes, max_ids), decoded(&r, max_ids), "max ids {max_ids}");
         }
         let c = scan(&bytes, 8);
-        assert_eq!((c.keyframes, c.edges, c.lighthouses, c.patches, c.long_lighthouse), (5 + 3, g.edges.len(), 2, 5, Some((1, 9))));
+        // 3 added, 2 updated and 3 moved (the longest column).
+        assert_eq!((c.keyframes, c.edges, c.update_keyframes, c.update_edges), (0, 0, 3 + 2 + 3, g.edges.len()));
+        assert_eq!((c.lighthouses, c.patches, c.long_lighthouse), (2, 5, Some((1, 9))));
     }
 
     #[test]

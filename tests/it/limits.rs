@@ -215,3 +215,65 @@ fn validation_stops_when_cancelled() {
     let (parts, rpc) = alc::api::Parts::from_should_trigger(request.should_trigger_request(1.0));
     assert!(parts.into_problem(rpc, &cancel).is_err());
 }
+
+/// `crowded(m)` with its first `moved` keyframes moved 1 cm along x, and
+/// `extra` more keyframes (each with its edge) stacked on the first.
+fn moved_and_grown(m: usize, extra: usize, moved: usize) -> proto::ComputeTargetRequest {
+    let mut r = crowded(m + extra);
+    for k in r.graph.as_mut().unwrap().keyframes.iter_mut().take(moved) {
+        if let Some(proto::keyframe::Pose::Planar(p)) = k.pose.as_mut() {
+            p.x += 0.01;
+        }
+    }
+    r
+}
+
+#[tokio::test]
+async fn an_update_counts_the_graph_it_makes_as_the_same_graph_sent_in_full() {
+    // A base of n keyframes and e edges; limits of n + 1 and e + 1. The
+    // next state moves keyframes (a re-optimisation: all of them, then
+    // half) and adds one or two: the update's moved keyframes replace
+    // theirs, so the state has n + 1 or n + 2 keyframes, whether it comes
+    // in full or by update.
+    let base = crowded(40);
+    let g = base.graph.clone().unwrap();
+    let (n, e) = (g.keyframes.len(), g.edges.len());
+    let server = TestServer::start_with(config(Limits { max_keyframes: n + 1, max_edges: e + 1, ..Default::default() })).await;
+    let mut client = server.client().await;
+    let held = client.compute_target(base.clone()).await.expect("the base, within the limits").into_inner();
+    for (extra, moving) in [(1, n), (2, n / 2)] {
+        let full = moved_and_grown(40, extra, moving);
+        let mut update = full.clone();
+        update.graph = None;
+        update.lighthouses.clear();
+        update.graph_update = alc_client::graph_update(&g, &base.lighthouses, &held.graph_digest, full.graph.as_ref().unwrap(), &full.lighthouses);
+        let u = update.graph_update.as_ref().expect("an update");
+        let moved = u.moved_planar.as_ref().map_or(0, |m| m.ids.len()) + u.updated_keyframes.len();
+        assert!(moved + 1 >= moving && u.added_keyframes.len() == extra, "{moved} moved, {} added", u.added_keyframes.len());
+        let (a, b) = (client.compute_target(full).await, client.compute_target(update.clone()).await);
+        if extra == 1 {
+            // At the limits: both answered, alike.
+            let (a, b) = (a.expect("full, at the limit").into_inner(), b.expect("by update, at the limit").into_inner());
+            assert_eq!((a.outcome, a.graph_digest), (b.outcome, b.graph_digest));
+        } else {
+            // One over: both refused, each naming the field it carried.
+            let (a, b) = (err(a), err(b));
+            refused(&a, "graph.keyframes: ", "--max-keyframes");
+            refused(&b, "graph_update.added_keyframes: ", "--max-keyframes");
+            assert!(b.message().contains(&format!("has {} keyframes ({n} of its base and 2 added", n + 2)), "{}", b.message());
+        }
+    }
+    // An update carrying more entries than the limit is refused before its
+    // base is looked up, naming graph_update.
+    let mut long = base.clone();
+    long.graph = None;
+    long.lighthouses.clear();
+    let kf = g.keyframes[0];
+    long.graph_update = Some(proto::GraphUpdate {
+        base_digest: held.graph_digest.clone(),
+        added_keyframes: (0..n as u64 + 2).map(|k| proto::Keyframe { id: 1 << 40 | k, ..kf }).collect(),
+        ..Default::default()
+    });
+    refused(&err(client.compute_target(long).await), "graph_update: ", "--max-keyframes");
+    server.stop().await;
+}
