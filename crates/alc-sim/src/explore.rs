@@ -452,7 +452,8 @@ impl LearnedModel {
 }
 
 /// How a robot learns `P_LC` from its own attempts (the paper's future
-/// work, Sec. VIII): it starts from `start` (the service's defaults when
+/// work, Sec. VIII): it starts from a fit of `pool` when that holds at
+/// least `every` attempts, else from `start` (the service's defaults when
 /// unset), and after every `every` attempts of its own refits on `pool`
 /// and its attempts so far, with the prior centred on the service's
 /// defaults; it sends the fit in every later request.
@@ -1141,11 +1142,17 @@ impl<'a> Simulation<'a> {
         })
     }
 
-    /// The robot learns `P_LC` as `learning` says.
+    /// The robot learns `P_LC` as `learning` says: when it refits at all
+    /// (`every > 0`) and its fleet's pool holds at least `every` attempts,
+    /// it starts from a fit of the pool.
     pub fn with_learning(mut self, learning: Learning) -> Self {
         self.model = learning.start;
         self.fitted_on = if learning.start.is_some() { learning.pool.len() } else { 0 };
+        let fit_pool = learning.every > 0 && learning.pool.len() >= learning.every;
         self.learning = learning;
+        if fit_pool {
+            self.fit();
+        }
         self
     }
 
@@ -1974,13 +1981,18 @@ impl<'a> Simulation<'a> {
         outcome.map(|()| closed)
     }
 
-    /// After every [`Learning::every`] attempts: the calibration on the
-    /// pool and the run's attempts becomes the model the robot sends.
+    /// After every [`Learning::every`] attempts of the run: [`Self::fit`].
     fn refit(&mut self) {
         let every = self.learning.every;
         if every == 0 || self.attempts.len() % every != 0 {
             return;
         }
+        self.fit();
+    }
+
+    /// The calibration on the pool and the run's attempts becomes the
+    /// model the robot sends.
+    fn fit(&mut self) {
         let all: Vec<alc_core::calibration::Attempt> = self.learning.pool.iter().chain(&self.attempts).cloned().collect();
         let d = LearnedModel::defaults();
         let prior = alc_core::calibration::Prior { view_score_gain: d.view_score_gain, length_scale: d.length_scale, log_sd: 1.0 };

@@ -209,7 +209,7 @@ async fn a_learning_robot_sends_its_fit_and_replays_leave_the_run_alone() {
     let server = support::TestServer::start().await;
     let client = Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap();
     let handle = tokio::runtime::Handle::current();
-    let (plain, replayed, learning) = tokio::task::spawn_blocking(move || {
+    let (plain, replayed, learning, pooled) = tokio::task::spawn_blocking(move || {
         let truth = depot();
         let mut planner = GrpcPlanner::new(handle, client);
         let config = SimConfig { time_budget: 400.0, time_per_area: 0.0, ..SimConfig::default() };
@@ -219,7 +219,9 @@ async fn a_learning_robot_sends_its_fit_and_replays_leave_the_run_alone() {
         let plain = go(Learning::default(), &mut planner);
         let replayed = go(Learning { truth_replays: 2, ..Learning::default() }, &mut planner);
         let learning = go(Learning { every: 2, truth_replays: 1, ..Learning::default() }, &mut planner);
-        (plain, replayed, learning)
+        // The next run of the fleet starts from a fit of the pool.
+        let pooled = go(Learning { every: 2, pool: learning.attempts.clone(), ..Learning::default() }, &mut planner);
+        (plain, replayed, learning, pooled)
     })
     .await
     .unwrap();
@@ -243,5 +245,8 @@ async fn a_learning_robot_sends_its_fit_and_replays_leave_the_run_alone() {
         assert!((r.service_predicted - r.predicted).abs() < 1e-9, "{r:?}");
         assert!(r.fitted_on % 2 == 0 && r.replays == 1);
     }
+    let first = pooled.attempt_records.first().expect("the pooled run goes back");
+    assert_eq!(first.fitted_on, learning.attempts.len(), "the first trip is predicted by the pool's fit");
+    assert!((first.service_predicted - first.predicted).abs() < 1e-9 && first.predicted != first.predicted_defaults, "{first:?}");
     server.stop().await;
 }
