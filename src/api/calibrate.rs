@@ -79,6 +79,11 @@ fn bins(bins: &[ReliabilityBin]) -> Vec<proto::ReliabilityBin> {
         .collect()
 }
 
+/// One model's diagnostics.
+fn diagnostics(log_likelihood: f64, brier: f64, reliability: &[ReliabilityBin], iterations: usize, converged: bool) -> proto::CalibrationDiagnostics {
+    proto::CalibrationDiagnostics { log_likelihood, brier, reliability: bins(reliability), iterations: u32::try_from(iterations).unwrap_or(u32::MAX), converged }
+}
+
 /// The response of a calibration.
 pub fn response(c: &Calibration) -> proto::CalibrateLoopClosureResponse {
     let recalibration = |r: alc_core::probability::Recalibration| proto::LoopClosureRecalibration { intercept: r.intercept, slope: r.slope };
@@ -99,23 +104,11 @@ pub fn response(c: &Calibration) -> proto::CalibrateLoopClosureResponse {
         view_score_gain_log_standard_error: f.log_standard_errors[0],
         loop_closure_length_scale_log_standard_error: f.log_standard_errors[1],
         correlation: f.correlation,
-        paper: Some(proto::CalibrationDiagnostics {
-            log_likelihood: f.log_likelihood,
-            brier: f.brier,
-            reliability: bins(&f.reliability),
-            iterations: f.iterations as u32,
-            converged: f.converged,
-        }),
+        paper: Some(diagnostics(f.log_likelihood, f.brier, &f.reliability, f.iterations, f.converged)),
         recalibration: Some(recalibration(r.recalibration)),
         recalibration_intercept_standard_error: r.standard_errors[0],
         recalibration_log_slope_standard_error: r.standard_errors[1],
-        recalibrated: Some(proto::CalibrationDiagnostics {
-            log_likelihood: r.log_likelihood,
-            brier: r.brier,
-            reliability: bins(&r.reliability),
-            iterations: r.iterations as u32,
-            converged: r.converged,
-        }),
+        recalibrated: Some(diagnostics(r.log_likelihood, r.brier, &r.reliability, r.iterations, r.converged)),
         cross_validation: c.cross_validation.map(|v| proto::CrossValidation {
             folds: v.folds as u32,
             paper_log_loss: v.paper_log_loss,
