@@ -198,7 +198,7 @@ fn run_row(args: &Args, size: usize) -> Row {
     reps.sort_unstable();
     reps.dedup();
     let t = Instant::now();
-    let paths = path_covariances_of(&problem.graph, &f.lin, &in_component, &reps, &Cancel::new());
+    let paths = path_covariances_of(&problem.graph, f.lin.dim, f.lin.scale_exponent, &in_component, &reps, &Cancel::new());
     row.path_ms = t.elapsed().as_secs_f64() * 1e3;
     drop(paths);
     let component = in_component.iter().filter(|&&c| c).count();

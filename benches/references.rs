@@ -5,8 +5,10 @@
 //!
 //! * full, to a server that has not seen the state;
 //! * +1 keyframe: an update of the state without the last keyframe (which
-//!   the server holds) adding that keyframe and its edges: a new state,
-//!   linearized and factored again;
+//!   the server holds, with its factorization) adding that keyframe with
+//!   its odometry edge only, or with its odometry and its loop closure to
+//!   the previous ring: a new state whose factorization extends the
+//!   base's (answers within the tolerance of an extension);
 //! * full, to a server that holds the state (it is recognized by its
 //!   digest, with the linearization and factorization a call kept);
 //! * reference: the held state by digest;
@@ -34,6 +36,13 @@ fn median(mut xs: Vec<f64>) -> f64 {
     xs[xs.len() / 2]
 }
 
+/// The answer with its wall times zeroed and, against `expected`, its
+/// `ΔU` and rewards taken where they agree within the tolerance an
+/// extended factorization keeps (every other field must be equal).
+fn agreeing(expected: &proto::ShouldTriggerResponse, got: proto::ShouldTriggerResponse) -> proto::ShouldTriggerResponse {
+    alc_test_support::tolerance::trigger_within(expected, untimed(got), alc_test_support::tolerance::EXTENDED_FACTORIZATION)
+}
+
 fn untimed(mut r: proto::ShouldTriggerResponse) -> proto::ShouldTriggerResponse {
     if let Some(s) = r.plan.as_mut().and_then(|p| p.statistics.as_mut()) {
         s.compute_seconds = 0.0;
@@ -52,6 +61,10 @@ fn main() {
     // plus what the update adds, in order.
     let (mut edges, touching): (Vec<_>, Vec<_>) = graph.edges.drain(..).partition(|e| e.from_id != last && e.to_id != last);
     let added_edges = touching.clone();
+    // The odometry edge alone (from the keyframe before), without the
+    // loop closure to the previous ring.
+    let odometry_only: Vec<_> = touching.iter().filter(|e| e.from_id + 1 == last || e.to_id + 1 == last).cloned().collect();
+    assert_eq!((odometry_only.len(), added_edges.len()), (1, 2), "sphere2500's last keyframe: odometry and one loop closure");
     edges.extend(touching);
     graph.edges = edges;
     let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
@@ -100,6 +113,12 @@ fn main() {
             }
         };
         let (_, first) = call(full.clone()).await;
+        let mut odometry_full = full.clone();
+        {
+            let g = odometry_full.graph.as_mut().unwrap();
+            g.edges.retain(|e| !added_edges.contains(e) || odometry_only.contains(e));
+        }
+        let odometry_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(odometry_full)).await.expect("odometry only").into_inner());
         let moved_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(moved_full.clone())).await.expect("moved").into_inner());
         let plan = first.plan.clone().unwrap();
         let held = service
@@ -121,9 +140,10 @@ fn main() {
         );
         println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
         // Each row: a server holding what the row says, then the timed call.
-        let rows: [(&str, u8); 5] = [
+        let rows: [(&str, u8); 6] = [
             ("full, state new to the server", 0),
-            ("+1 keyframe, new state (base held)", 1),
+            ("+1 keyframe, odometry (base held)", 5),
+            ("+1 keyframe, odometry + loop closure", 1),
             ("full, state held", 2),
             ("reference, state held", 3),
             ("800 keyframes moved, new state (base held)", 4),
@@ -139,15 +159,15 @@ fn main() {
                 let fresh = AlcService::default();
                 let request = match kind {
                     0 => full.clone(),
-                    1 => {
+                    1 | 5 => {
                         let b = fresh.should_trigger(tonic::Request::new(base.clone())).await.expect("base").into_inner();
                         proto::ShouldTriggerRequest {
                             graph: None,
                             map: None,
                             graph_update: Some(proto::GraphUpdate {
                                 base_digest: b.plan.as_ref().unwrap().graph_digest.clone(),
-                                added_keyframes: vec![added_keyframe],
-                                added_edges: added_edges.clone(),
+                                added_keyframes: vec![added_keyframe.clone()],
+                                added_edges: if kind == 5 { odometry_only.clone() } else { added_edges.clone() },
                                 robot_keyframe_id: Some(last),
                                 ..Default::default()
                             }),
@@ -179,8 +199,12 @@ fn main() {
                 let t = Instant::now();
                 let out = s.should_trigger(tonic::Request::new(request)).await.expect("ShouldTrigger").into_inner();
                 wall[row].push(t.elapsed().as_secs_f64());
-                let expected = if kind == 4 { moved_answer.clone() } else { untimed(first.clone()) };
-                assert_eq!(untimed(out.clone()), expected, "{name}: another answer");
+                let expected = match kind {
+                    4 => moved_answer.clone(),
+                    5 => odometry_answer.clone(),
+                    _ => untimed(first.clone()),
+                };
+                assert_eq!(agreeing(&expected, out.clone()), expected, "{name}: another answer");
                 core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
             }
         }

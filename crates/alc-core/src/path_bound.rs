@@ -56,16 +56,19 @@ use std::collections::BinaryHeap;
 /// after `cancel` is set (checked every 1,024 keyframes settled).
 pub fn path_covariances(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<DMatrix<f64>>>> {
     let all: Vec<usize> = (0..graph.keyframes().len()).collect();
-    path_covariances_of(graph, lin, in_component, &all, cancel)
+    path_covariances_of(graph, lin.dim, lin.scale_exponent, in_component, &all, cancel)
 }
 
-/// [`path_covariances`] of `targets` only (in that order). Memory: the
+/// [`path_covariances`] of `targets` only (in that order), for a system of
+/// tangent dimension `dim` scaled by `2^scale_exponent`
+/// ([`Linearization::scale_exponent`]). Memory: the
 /// adjacency (`32` bytes per between edge), `21` bytes per keyframe, and one
 /// `d × d` matrix per target and per keyframe on the search's frontier (a
 /// settled keyframe that is no target gives its matrix back).
 pub fn path_covariances_of(
     graph: &PoseGraph,
-    lin: &Linearization,
+    dim: usize,
+    scale_exponent: i32,
     in_component: &[bool],
     targets: &[usize],
     cancel: &Cancel,
@@ -82,9 +85,9 @@ pub fn path_covariances_of(
             *k = true;
         }
     }
-    match lin.dim {
-        3 => tree::<3>(graph, lin, in_component, &keep, cancel).map(|t| pick(t, targets)),
-        6 => tree::<6>(graph, lin, in_component, &keep, cancel).map(|t| pick(t, targets)),
+    match dim {
+        3 => tree::<3>(graph, scale_exponent / 2, in_component, &keep, cancel).map(|t| pick(t, targets)),
+        6 => tree::<6>(graph, scale_exponent / 2, in_component, &keep, cancel).map(|t| pick(t, targets)),
         _ => Some(vec![None; targets.len()]),
     }
 }
@@ -107,7 +110,7 @@ impl<const D: usize> Tree<D> {
 
 fn tree<const D: usize>(
     graph: &PoseGraph,
-    lin: &Linearization,
+    half: i32,
     in_component: &[bool],
     keep: &[bool],
     cancel: &Cancel,
@@ -142,7 +145,6 @@ fn tree<const D: usize>(
         }
     }
 
-    let half = lin.scale_exponent / 2;
     let mut tree = Tree::<D> { slot: vec![NONE; n], arena: Vec::new() };
     let mut free: Vec<u32> = Vec::new();
     let mut key = vec![f64::INFINITY; n];

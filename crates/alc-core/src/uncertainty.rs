@@ -3,7 +3,9 @@
 
 use crate::cancel::Cancel;
 use crate::candidates::Candidate;
-use crate::covariance::{ClosureNoise, CovarianceError, FactorCache, Factored, RelativeSolver, ldexp, log_reduction_scaled};
+use crate::covariance::{
+    ClosureNoise, CovarianceError, ExtendedSolver, FactorCache, Factorization, RelativeSolver, ldexp, log_reduction_scaled,
+};
 use crate::path_bound::{LocalSubgraph, local_size, path_covariances_of};
 use crate::graph::PoseGraph;
 
@@ -126,14 +128,14 @@ impl UncertaintyMetric for DistanceMetric {
 /// `reduction` is the bound's.
 pub struct NeighborDOptimality<'g> {
     graph: &'g PoseGraph,
-    factored: std::sync::Arc<Factored>,
+    factored: Factorization,
     /// Slot of each representative keyframe in `exact` and `bounds`.
     slot: std::collections::HashMap<usize, usize>,
     exact: Vec<std::sync::OnceLock<Relative>>,
     /// `P_v` and its `log ΔU` at zero travel, per slot; empty when every
     /// slot was refined up front.
     bounds: Vec<Bound>,
-    solver: std::sync::Mutex<Option<RelativeSolver>>,
+    solver: std::sync::Mutex<Option<Solver>>,
     refined: std::sync::atomic::AtomicUsize,
     /// The factored local subgraph (lazy marginals on large graphs).
     local: Option<LocalSubgraph>,
@@ -154,6 +156,12 @@ impl std::fmt::Debug for NeighborDOptimality<'_> {
             .field("scale", &self.scale)
             .finish_non_exhaustive()
     }
+}
+
+/// The marginal solver of the factorization a metric holds.
+enum Solver {
+    Full(RelativeSolver),
+    Extended(ExtendedSolver),
 }
 
 /// What is kept per representative keyframe once refined.
@@ -254,7 +262,7 @@ impl<'g> NeighborDOptimality<'g> {
         let mut metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
         let reps = metric.reps();
         let k = metric.scale_exponent;
-        let paths = path_covariances_of(graph, &metric.factored.lin, in_component, &reps, cancel)
+        let paths = path_covariances_of(graph, metric.dim, k, in_component, &reps, cancel)
             .ok_or(CovarianceError::Cancelled)?;
         let graph_distance = graph.distances_from_robot_cancellable(cancel).ok_or(CovarianceError::Cancelled)?;
         let component = in_component.iter().filter(|&&c| c).count();
@@ -280,7 +288,7 @@ impl<'g> NeighborDOptimality<'g> {
     ) -> Result<Self, CovarianceError> {
         let factored = match cache {
             Some(c) => c.get_or_compute(graph, in_component, cancel)?,
-            None => std::sync::Arc::new(crate::covariance::factored(graph, in_component, cancel)?),
+            None => Factorization::Full(std::sync::Arc::new(crate::covariance::factored(graph, in_component, cancel)?)),
         };
         if cancel.is_cancelled() {
             return Err(CovarianceError::Cancelled);
@@ -289,7 +297,7 @@ impl<'g> NeighborDOptimality<'g> {
         reps.sort_unstable();
         reps.dedup();
         let slot = reps.iter().enumerate().map(|(i, &v)| (v, i)).collect();
-        let (dim, scale_exponent) = (factored.lin.dim, factored.lin.scale_exponent);
+        let (dim, scale_exponent) = (factored.dim(), factored.scale_exponent());
         Ok(Self {
             graph,
             factored,
@@ -328,11 +336,17 @@ impl<'g> NeighborDOptimality<'g> {
         if cancel.is_cancelled() {
             return Err(CovarianceError::Cancelled);
         }
-        let (lin, factor) = (&self.factored.lin, &self.factored.factor);
         let scaled = {
             let mut solver = self.solver.lock().unwrap_or_else(|e| e.into_inner());
-            let solver = solver.get_or_insert_with(|| RelativeSolver::new(self.graph, lin, factor));
-            solver.relative_scaled(self.graph, lin, factor, v)
+            let solver = solver.get_or_insert_with(|| match &self.factored {
+                Factorization::Full(f) => Solver::Full(RelativeSolver::new(self.graph, &f.lin, &f.factor)),
+                Factorization::Extended(x) => Solver::Extended(ExtendedSolver::new(x.clone(), self.graph)),
+            });
+            match (solver, &self.factored) {
+                (Solver::Full(s), Factorization::Full(f)) => s.relative_scaled(self.graph, &f.lin, &f.factor, v),
+                (Solver::Extended(s), _) => s.relative_scaled(self.graph, v),
+                (Solver::Full(_), Factorization::Extended(_)) => unreachable!("the solver is made for the factorization"),
+            }
         };
         let k = self.scale_exponent;
         let log_at_zero = log_reduction_scaled(&scaled, k, &self.noise.diagonal(self.dim, 0.0));

@@ -10,6 +10,8 @@
 //!   graphs by reference;
 //! * [`apply`] — the reference semantics of `MapUpdate` and `GraphUpdate`;
 //! * [`load`] — a bounded load generator;
+//! * [`tolerance`] — answers by update against full ones when a held
+//!   factorization was extended;
 //! * [`venv`] — the Python venvs with grpcio and real grpcurl.
 
 pub mod adversarial;
@@ -17,6 +19,7 @@ pub mod apply;
 pub mod exploration;
 pub mod framed;
 pub mod load;
+pub mod tolerance;
 pub mod venv;
 
 use alc::proto::{self, active_loop_closure_client::ActiveLoopClosureClient, compute_target_response::Outcome};

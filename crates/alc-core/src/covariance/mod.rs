@@ -39,12 +39,15 @@
 //! `linearize` (the factors and `Λ`), `metis` (the nested-dissection
 //! ordering of large systems), `cholesky` (the sparse factorization and its
 //! reusable analysis), `forward` (forward solves along the elimination
-//! tree), `marginals` (`Σ_-` from those solves), `reduction` (`ΔU`) and
-//! `cache` (a graph's factorization kept across requests).
+//! tree), `marginals` (`Σ_-` from those solves), `reduction` (`ΔU`),
+//! `cache` (a graph's factorization kept across requests) and
+//! `incremental` (a kept factorization extended by appended keyframes and
+//! edges).
 
 mod cache;
 mod cholesky;
 mod forward;
+pub mod incremental;
 mod lie;
 mod linearize;
 mod marginals;
@@ -54,7 +57,8 @@ mod scale;
 #[cfg(test)]
 mod test_support;
 
-pub use cache::{FactorCache, Factored, factored};
+pub use cache::{FactorCache, Factored, Factorization, factored};
+pub use incremental::{Extended, ExtendedSolver, Refactor};
 pub use cholesky::{CholeskyAnalysis, FactorError, SparseCholesky};
 pub use forward::{EliminationTree, ForwardWorkspace, SparseColumns};
 pub use lie::{
