@@ -61,7 +61,9 @@ proptest! {
     /// Neighbor D-optimality): the answer to each
     /// request sent as an update of the previous one is the answer to the
     /// same state sent in full, field by field and bit for bit (digests
-    /// included), and the updates do go by reference.
+    /// included; with Neighbor D-optimality, `ΔU` and the rewards within the
+    /// tolerance of an extended factorization), and the updates do go by
+    /// reference.
     #[test]
     fn updates_get_the_answers_of_the_full_state(seed in 1u64..1000, steps in 3usize..7, moves in any::<bool>(), dopt in any::<bool>()) {
         let mut run = run(seed, steps, moves);
@@ -86,7 +88,10 @@ proptest! {
                 };
                 updates += usize::from(request.map_update.is_some()) + usize::from(request.graph_update.is_some());
                 let got = answer(&by_reference, request).await.expect("update");
-                prop_assert_eq!(untimed(got.clone()), untimed(expected.clone()));
+                // An update of a held Neighbor D-optimality state extends its
+                // factorization: ΔU within the protocol's tolerance.
+                let tolerance = if dopt { support::tolerance::EXTENDED_FACTORIZATION } else { 0.0 };
+                prop_assert_eq!(support::tolerance::within(&untimed(expected.clone()), untimed(got.clone()), tolerance), untimed(expected.clone()));
                 last = Some((full.clone(), got));
             }
             prop_assert!(updates >= 2 * (run.requests.len() - 1), "every later request went by reference: {}", updates);
