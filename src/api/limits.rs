@@ -295,7 +295,15 @@ impl RequestCounts {
     }
 }
 
-/// Entries of an update's `moved_planar`: its longest column.
+/// Entries of an update's `moved_planar` and `moved_spatial`: the longest
+/// column of each (what decoding them costs per entry), added up.
 fn moves(u: &proto::GraphUpdate) -> usize {
-    u.moved_planar.as_ref().map_or(0, |m| m.ids.len().max(m.x_xor.len()).max(m.y_xor.len()).max(m.yaw_xor.len()))
+    let planar = u.moved_planar.as_ref().map_or(0, |m| [m.ids.len(), m.x_xor.len(), m.y_xor.len(), m.yaw_xor.len()].into_iter().max().unwrap_or(0));
+    let spatial = u.moved_spatial.as_ref().map_or(0, |m| {
+        [m.ids.len(), m.x_xor.len(), m.y_xor.len(), m.z_xor.len(), m.qx_xor.len(), m.qy_xor.len(), m.qz_xor.len(), m.qw_xor.len()]
+            .into_iter()
+            .max()
+            .unwrap_or(0)
+    });
+    planar + spatial
 }

@@ -233,8 +233,11 @@ impl<T> Source<T> {
 
 /// Whether a graph update changes nothing (it only names the robot).
 fn graph_unchanged(u: &proto::GraphUpdate) -> bool {
-    let moves = u.moved_planar.as_ref().is_none_or(|m| m.ids.is_empty() && m.x_xor.is_empty() && m.y_xor.is_empty() && m.yaw_xor.is_empty());
-    u.added_keyframes.is_empty() && u.added_edges.is_empty() && u.updated_keyframes.is_empty() && u.added_lighthouses.is_empty() && moves
+    let planar = u.moved_planar.as_ref().is_none_or(|m| m.ids.is_empty() && m.x_xor.is_empty() && m.y_xor.is_empty() && m.yaw_xor.is_empty());
+    let spatial = u.moved_spatial.as_ref().is_none_or(|m| {
+        [&m.ids, &m.x_xor, &m.y_xor, &m.z_xor, &m.qx_xor, &m.qy_xor, &m.qz_xor, &m.qw_xor].iter().all(|c| c.is_empty())
+    });
+    u.added_keyframes.is_empty() && u.added_edges.is_empty() && u.updated_keyframes.is_empty() && u.added_lighthouses.is_empty() && planar && spatial
 }
 
 /// The request's state, validated and built from its full parts or its

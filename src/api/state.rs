@@ -8,8 +8,9 @@
 //!   contiguous run per band); the root hashes `"alc.v1.map"`, the
 //!   resolution, the origin (x, y, yaw, as IEEE 754 bits), width, height
 //!   and the leaves in row order;
-//! * a graph state: the leaves hash runs of 256 keyframes (id, pose kind
-//!   and the pose's stored components, view score), of 256 edges (the ids of
+//! * a graph state: the leaves hash runs of 256 keyframes (id, pose kind,
+//!   the position and the rotation as sent: yaw, or quaternion x, y, z, w
+//!   before normalization; view score), of 256 edges (the ids of
 //!   their ends, kind, measurement, the information's upper triangle) and
 //!   of 64 lighthouses (id, keyframe ids); the root hashes `"alc.v1.graph"`
 //!   with each list's length and leaves. The robot's keyframe is not part
@@ -336,9 +337,9 @@ pub struct GraphState {
     /// take it with their own ([`PoseGraph::with_robot`], no copy).
     pub graph: PoseGraph,
     ids: IdIndex,
-    /// Each planar keyframe's yaw as it was sent (the pose keeps its
-    /// rotation as cos and sin): what `moved_planar` XORs.
-    yaws: Vec<f64>,
+    /// Each keyframe's rotation as it was sent: what the digest hashes and
+    /// what `moved_planar` and `moved_spatial` XOR.
+    rotations: SentRotations,
     /// The lighthouses.
     pub lighthouses: Vec<Lighthouse>,
     lighthouse_ids: HashMap<u64, usize>,
@@ -378,14 +379,99 @@ fn put_pose(buf: &mut Vec<u8>, p: &Pose) {
     }
 }
 
-/// The yaw of each planar keyframe as sent (NaN for a spatial one).
-fn sent_yaws(kfs: &[proto::Keyframe]) -> Vec<f64> {
-    kfs.iter()
-        .map(|k| match &k.pose {
-            Some(proto::keyframe::Pose::Planar(p)) => p.yaw,
-            _ => f64::NAN,
-        })
-        .collect()
+/// The rotations of a state's keyframes as they were sent. A pose keeps
+/// its rotation normalized (cos and sin of the yaw, a unit quaternion), so
+/// these are kept beside it: the bits a move XORs, and the ones the digest
+/// covers, so that one digest names one set of sent bits. A graph's
+/// keyframes are all of one kind (validation checks it before any entry is
+/// set or pushed), so one list holds them.
+#[derive(Clone, Debug)]
+enum SentRotations {
+    /// A planar graph's yaws.
+    Yaws(Vec<f64>),
+    /// A spatial graph's quaternions (x, y, z, w), not normalized.
+    Quaternions(Vec<[f64; 4]>),
+}
+
+impl SentRotations {
+    /// The rotations of `kfs` as sent (NaN where a keyframe has none of
+    /// the first one's kind: such a graph fails validation).
+    fn of(kfs: &[proto::Keyframe]) -> Self {
+        let mut s = if kfs.first().is_some_and(is_spatial) {
+            Self::Quaternions(Vec::with_capacity(kfs.len()))
+        } else {
+            Self::Yaws(Vec::with_capacity(kfs.len()))
+        };
+        for k in kfs {
+            s.push(k);
+        }
+        s
+    }
+
+    /// Appends `kf`'s rotation; an empty list takes its kind.
+    fn push(&mut self, kf: &proto::Keyframe) {
+        match self {
+            Self::Yaws(v) if v.is_empty() && is_spatial(kf) => *self = Self::Quaternions(Vec::new()),
+            Self::Quaternions(v) if v.is_empty() && !is_spatial(kf) => *self = Self::Yaws(Vec::new()),
+            _ => {}
+        }
+        match self {
+            Self::Yaws(v) => v.push(sent_yaw(kf)),
+            Self::Quaternions(v) => v.push(sent_quaternion(kf)),
+        }
+    }
+
+    /// Keyframe `k` is now `kf` (validated, of the graph's kind).
+    fn set(&mut self, k: usize, kf: &proto::Keyframe) {
+        match self {
+            Self::Yaws(v) => v[k] = sent_yaw(kf),
+            Self::Quaternions(v) => v[k] = sent_quaternion(kf),
+        }
+    }
+
+    /// Keyframe `k`'s yaw as sent (NaN in a spatial graph).
+    fn yaw(&self, k: usize) -> f64 {
+        match self {
+            Self::Yaws(v) => v[k],
+            Self::Quaternions(_) => f64::NAN,
+        }
+    }
+
+    /// Keyframe `k`'s quaternion as sent (NaN in a planar graph).
+    fn quaternion(&self, k: usize) -> [f64; 4] {
+        match self {
+            Self::Yaws(_) => [f64::NAN; 4],
+            Self::Quaternions(v) => v[k],
+        }
+    }
+
+    /// Bytes held: 8 per planar keyframe, 32 per spatial one.
+    fn bytes(&self) -> u64 {
+        match self {
+            Self::Yaws(v) => 8 * v.len() as u64,
+            Self::Quaternions(v) => 32 * v.len() as u64,
+        }
+    }
+}
+
+fn is_spatial(kf: &proto::Keyframe) -> bool {
+    matches!(kf.pose, Some(proto::keyframe::Pose::Spatial(_)))
+}
+
+/// A planar keyframe's yaw as sent (NaN for another one).
+fn sent_yaw(kf: &proto::Keyframe) -> f64 {
+    match &kf.pose {
+        Some(proto::keyframe::Pose::Planar(p)) => p.yaw,
+        _ => f64::NAN,
+    }
+}
+
+/// A spatial keyframe's quaternion as sent (NaN for another one).
+fn sent_quaternion(kf: &proto::Keyframe) -> [f64; 4] {
+    match &kf.pose {
+        Some(proto::keyframe::Pose::Spatial(proto::Pose3D { orientation: Some(q), .. })) => [q.x, q.y, q.z, q.w],
+        _ => [f64::NAN; 4],
+    }
 }
 
 /// Whether two poses are the same bit for bit (so that what was derived
@@ -397,11 +483,29 @@ fn same_pose_bits(a: &Pose, b: &Pose) -> bool {
     x == y
 }
 
-fn keyframes_leaf(kfs: &[Keyframe]) -> [u8; 32] {
+/// The leaf of keyframes `kfs`, the first of which is the state's keyframe
+/// `from`: each one's position and its rotation as sent (`rotations`).
+fn keyframes_leaf(kfs: &[Keyframe], rotations: &SentRotations, from: usize) -> [u8; 32] {
     let mut buf = Vec::with_capacity(kfs.len() * 74);
-    for k in kfs {
+    for (i, k) in kfs.iter().enumerate() {
         buf.extend_from_slice(&k.id.to_le_bytes());
-        put_pose(&mut buf, &k.pose);
+        match &k.pose {
+            Pose::Planar(p) => {
+                buf.push(1);
+                for v in [p.translation.x, p.translation.y, rotations.yaw(from + i)] {
+                    put(&mut buf, v);
+                }
+            }
+            Pose::Spatial(p) => {
+                buf.push(2);
+                for v in [p.translation.x, p.translation.y, p.translation.z] {
+                    put(&mut buf, v);
+                }
+                for v in rotations.quaternion(from + i) {
+                    put(&mut buf, v);
+                }
+            }
+        }
         put(&mut buf, k.view_score);
     }
     *blake3::hash(&buf).as_bytes()
@@ -453,10 +557,12 @@ fn lighthouses_leaf(ls: &[Lighthouse], kfs: &[Keyframe]) -> [u8; 32] {
 }
 
 /// Leaves of `items` in chunks of `n`, those from chunk `from` on hashed
-/// again, those before kept from `old`.
-fn leaves_from<T>(old: &[[u8; 32]], items: &[T], n: usize, from: usize, leaf: impl Fn(&[T]) -> [u8; 32]) -> Vec<[u8; 32]> {
+/// again (`leaf` gets a chunk and the index of its first item), those
+/// before kept from `old`.
+fn leaves_from<T>(old: &[[u8; 32]], items: &[T], n: usize, from: usize, leaf: impl Fn(&[T], usize) -> [u8; 32]) -> Vec<[u8; 32]> {
     let mut out: Vec<[u8; 32]> = old[..from.min(old.len())].to_vec();
-    out.extend(items.chunks(n).skip(out.len()).map(leaf));
+    let kept = out.len();
+    out.extend(items.chunks(n).enumerate().skip(kept).map(|(c, chunk)| leaf(chunk, c * n)));
     out
 }
 
@@ -474,31 +580,32 @@ impl GraphState {
     /// The state of a full graph and its lighthouses, validated as a
     /// request's `graph` and `lighthouses` (errors name those fields).
     pub fn new(graph: proto::PoseGraph, lighthouses: &[proto::Lighthouse], cancel: &Cancel) -> Checked<Self> {
-        let yaws = sent_yaws(&graph.keyframes);
+        let rotations = SentRotations::of(&graph.keyframes);
         let (graph, ids) = convert::pose_graph(graph, cancel).map_err(|e| e.within("graph"))?;
         let lighthouses = convert::lighthouses(lighthouses, &ids, cancel)?;
         let lighthouse_ids = lighthouses.iter().enumerate().map(|(i, l)| (l.id, i)).collect();
         let kfs = graph.keyframes();
         let leaves = [
-            kfs.chunks(GRAPH_CHUNK).map(keyframes_leaf).collect(),
+            kfs.chunks(GRAPH_CHUNK).enumerate().map(|(c, chunk)| keyframes_leaf(chunk, &rotations, c * GRAPH_CHUNK)).collect(),
             graph.edges().chunks(GRAPH_CHUNK).map(|c| edges_leaf(c, kfs)).collect(),
             lighthouses.chunks(LIGHTHOUSE_CHUNK).map(|c| lighthouses_leaf(c, kfs)).collect(),
         ];
         let digest = graph_root(&leaves, [kfs.len(), graph.edges().len(), lighthouses.len()]);
         let factors = Arc::new(FactorCache::new(FACTOR_MAX_BYTES));
-        Ok(Self { graph, ids, yaws, lighthouses, lighthouse_ids, leaves, digest, factors })
+        Ok(Self { graph, ids, rotations, lighthouses, lighthouse_ids, leaves, digest, factors })
     }
 
     /// Bytes it holds, as the cache counts them (an upper estimate of the
-    /// keyframes, edges with their information, adjacency, id index,
-    /// remembered graph distances and lighthouses).
+    /// keyframes, their rotations as sent, edges with their information,
+    /// adjacency, id index, remembered graph distances and lighthouses).
     pub fn bytes(&self) -> u64 {
         let kfs = self.graph.keyframes().len() as u64;
         let edges = self.graph.edges();
         let info: u64 = edges.iter().map(|e| if matches!(e.information, Some(Information::Spatial(_))) { 304 } else { 0 }).sum();
         let ids: u64 = self.lighthouses.iter().map(|l| 8 * l.keyframes.len() as u64 + 64).sum();
         let leaves: u64 = self.leaves.iter().map(|l| 32 * l.len() as u64).sum();
-        1024 + kfs * (std::mem::size_of::<Keyframe>() as u64 + 8 + 8 + 8 + 48)
+        1024 + kfs * (std::mem::size_of::<Keyframe>() as u64 + 8 + 8 + 48)
+            + self.rotations.bytes()
             + edges.len() as u64 * (std::mem::size_of::<GraphEdge>() as u64 + 32)
             + info
             + ids
@@ -558,7 +665,7 @@ impl GraphState {
         };
         let mut dirty_chunk = usize::MAX;
         let mut moved = vec![false; n_base];
-        let mut yaws = self.yaws.clone();
+        let mut rotations = self.rotations.clone();
         let mut updated: HashMap<u64, usize> = HashMap::with_capacity(u.updated_keyframes.len());
         for (i, kf) in u.updated_keyframes.iter().enumerate() {
             if i.is_multiple_of(4096) && cancel.is_cancelled() {
@@ -577,9 +684,11 @@ impl GraphState {
             }
             moved[k] = !same_pose_bits(&keyframes[k].pose, &new.pose);
             keyframes[k] = new;
-            yaws[k] = sent_yaws(std::slice::from_ref(kf))[0];
+            rotations.set(k, kf);
             dirty_chunk = dirty_chunk.min(k / GRAPH_CHUNK);
         }
+        let xor = |v: f64, x: u64| f64::from_bits(v.to_bits() ^ x);
+        let mut moved_planar: HashMap<u64, usize> = HashMap::new();
         if let Some(m) = &u.moved_planar {
             let at = |e: FieldError| e.within("moved_planar");
             let n = m.ids.len();
@@ -588,7 +697,8 @@ impl GraphState {
                     return Err(at(FieldError::new(name, format!("must have as many entries as ids ({n}), got {len}"))));
                 }
             }
-            let mut seen: HashMap<u64, usize> = HashMap::with_capacity(n);
+            let seen = &mut moved_planar;
+            seen.reserve(n);
             for (i, &id) in m.ids.iter().enumerate() {
                 if i.is_multiple_of(4096) && cancel.is_cancelled() {
                     return Err(stopped());
@@ -604,15 +714,14 @@ impl GraphState {
                     return Err(at(FieldError::new(field(), format!("keyframe {id} moves twice (also ids[{j}])"))));
                 }
                 let Pose::Planar(p) = &keyframes[k].pose else {
-                    return Err(at(FieldError::new(field(), format!("keyframe {id} is spatial: send its new pose in updated_keyframes"))));
+                    return Err(at(FieldError::new(field(), format!("keyframe {id} is spatial: send its move in moved_spatial"))));
                 };
-                let xor = |v: f64, x: u64| f64::from_bits(v.to_bits() ^ x);
                 let sent = proto::Keyframe {
                     id,
                     pose: Some(proto::keyframe::Pose::Planar(proto::Pose2D {
                         x: xor(p.translation.x, m.x_xor[i]),
                         y: xor(p.translation.y, m.y_xor[i]),
-                        yaw: xor(yaws[k], m.yaw_xor[i]),
+                        yaw: xor(rotations.yaw(k), m.yaw_xor[i]),
                     })),
                     view_score: keyframes[k].view_score,
                 };
@@ -628,9 +737,82 @@ impl GraphState {
                     at(FieldError::new(format!("{column}[{i}]"), format!("the moved {}: {}", e.path.trim_start_matches("planar."), e.problem)))
                 })?;
                 moved[k] = !same_pose_bits(&keyframes[k].pose, &new.pose);
-                if let Some(proto::keyframe::Pose::Planar(p)) = &sent.pose {
-                    yaws[k] = p.yaw;
+                rotations.set(k, &sent);
+                keyframes[k] = new;
+                dirty_chunk = dirty_chunk.min(k / GRAPH_CHUNK);
+            }
+        }
+        if let Some(m) = &u.moved_spatial {
+            let at = |e: FieldError| e.within("moved_spatial");
+            let n = m.ids.len();
+            let columns = [
+                ("x_xor", &m.x_xor),
+                ("y_xor", &m.y_xor),
+                ("z_xor", &m.z_xor),
+                ("qx_xor", &m.qx_xor),
+                ("qy_xor", &m.qy_xor),
+                ("qz_xor", &m.qz_xor),
+                ("qw_xor", &m.qw_xor),
+            ];
+            for (name, column) in columns {
+                if column.len() != n {
+                    return Err(at(FieldError::new(name, format!("must have as many entries as ids ({n}), got {}", column.len()))));
                 }
+            }
+            let mut seen: HashMap<u64, usize> = HashMap::with_capacity(n);
+            for (i, &id) in m.ids.iter().enumerate() {
+                if i.is_multiple_of(4096) && cancel.is_cancelled() {
+                    return Err(stopped());
+                }
+                let field = || format!("ids[{i}]");
+                let Some(&k) = self.ids.get(&id) else {
+                    return Err(at(FieldError::new(field(), format!("unknown keyframe {id}: a move must name a keyframe of the base state"))));
+                };
+                if let Some(j) = updated.get(&id) {
+                    return Err(at(FieldError::new(field(), format!("keyframe {id} is also in updated_keyframes[{j}]"))));
+                }
+                if let Some(j) = moved_planar.get(&id) {
+                    return Err(at(FieldError::new(field(), format!("keyframe {id} is also in moved_planar.ids[{j}]"))));
+                }
+                if let Some(j) = seen.insert(id, i) {
+                    return Err(at(FieldError::new(field(), format!("keyframe {id} moves twice (also ids[{j}])"))));
+                }
+                let Pose::Spatial(p) = &keyframes[k].pose else {
+                    return Err(at(FieldError::new(field(), format!("keyframe {id} is planar: send its move in moved_planar"))));
+                };
+                let t = &p.translation;
+                let q = rotations.quaternion(k);
+                let sent = proto::Keyframe {
+                    id,
+                    pose: Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+                        position: Some(proto::Vector3 { x: xor(t.x, m.x_xor[i]), y: xor(t.y, m.y_xor[i]), z: xor(t.z, m.z_xor[i]) }),
+                        orientation: Some(proto::Quaternion {
+                            x: xor(q[0], m.qx_xor[i]),
+                            y: xor(q[1], m.qy_xor[i]),
+                            z: xor(q[2], m.qz_xor[i]),
+                            w: xor(q[3], m.qw_xor[i]),
+                        }),
+                    })),
+                    view_score: keyframes[k].view_score,
+                };
+                // Checked as the same keyframe sent whole would be, the
+                // error naming the column that made the bad value (a
+                // quaternion that is not unit: qw_xor).
+                let new = convert::keyframe(&sent).map_err(|e| {
+                    let column = match e.path.as_str() {
+                        "spatial.position.x" => "x_xor",
+                        "spatial.position.y" => "y_xor",
+                        "spatial.position.z" => "z_xor",
+                        "spatial.orientation.x" => "qx_xor",
+                        "spatial.orientation.y" => "qy_xor",
+                        "spatial.orientation.z" => "qz_xor",
+                        "spatial.orientation.w" | "spatial.orientation" => "qw_xor",
+                        _ => "ids",
+                    };
+                    at(FieldError::new(format!("{column}[{i}]"), format!("the moved {}: {}", e.path.trim_start_matches("spatial."), e.problem)))
+                })?;
+                moved[k] = !same_pose_bits(&keyframes[k].pose, &new.pose);
+                rotations.set(k, &sent);
                 keyframes[k] = new;
                 dirty_chunk = dirty_chunk.min(k / GRAPH_CHUNK);
             }
@@ -658,7 +840,7 @@ impl GraphState {
                 Some(_) => {}
             }
             keyframes.push(new);
-            yaws.push(sent_yaws(std::slice::from_ref(kf))[0]);
+            rotations.push(kf);
         }
         let spatial = spatial.unwrap_or(false);
         let mut edges = base.edges().to_vec();
@@ -690,13 +872,13 @@ impl GraphState {
         let graph = PoseGraph::new(keyframes, edges, robot).map_err(|e| FieldError::new("", format!("inconsistent graph: {e}")))?;
         let kfs = graph.keyframes();
         let leaves = [
-            leaves_from(&self.leaves[0], kfs, GRAPH_CHUNK, dirty_chunk.min(n_base / GRAPH_CHUNK), keyframes_leaf),
-            leaves_from(&self.leaves[1], graph.edges(), GRAPH_CHUNK, e_base / GRAPH_CHUNK, |c| edges_leaf(c, kfs)),
-            leaves_from(&self.leaves[2], &lighthouses, LIGHTHOUSE_CHUNK, l_base / LIGHTHOUSE_CHUNK, |c| lighthouses_leaf(c, kfs)),
+            leaves_from(&self.leaves[0], kfs, GRAPH_CHUNK, dirty_chunk.min(n_base / GRAPH_CHUNK), |c, from| keyframes_leaf(c, &rotations, from)),
+            leaves_from(&self.leaves[1], graph.edges(), GRAPH_CHUNK, e_base / GRAPH_CHUNK, |c, _| edges_leaf(c, kfs)),
+            leaves_from(&self.leaves[2], &lighthouses, LIGHTHOUSE_CHUNK, l_base / LIGHTHOUSE_CHUNK, |c, _| lighthouses_leaf(c, kfs)),
         ];
         let digest = graph_root(&leaves, [kfs.len(), graph.edges().len(), lighthouses.len()]);
         let factors = Arc::new(FactorCache::updated_from(FACTOR_MAX_BYTES, &self.factors, moved, e_base));
-        Ok(GraphState { graph, ids, yaws, lighthouses, lighthouse_ids, leaves, digest, factors })
+        Ok(GraphState { graph, ids, rotations, lighthouses, lighthouse_ids, leaves, digest, factors })
     }
 }
 
@@ -994,6 +1176,7 @@ mod tests {
             added_lighthouses: vec![lh(2, 601)],
             robot_keyframe_id: Some(601),
             moved_planar: None,
+            moved_spatial: None,
         };
         let updated = base.update(&u, &Cancel::new()).unwrap();
         let mut whole = chain(602);
@@ -1037,7 +1220,8 @@ mod tests {
         let sent = GraphState::new(whole, &[], &Cancel::new()).unwrap();
         assert!(moved.graph.keyframes() == sent.graph.keyframes());
         assert_eq!(moved.digest, sent.digest);
-        assert_eq!(moved.yaws.iter().map(|y| y.to_bits()).collect::<Vec<_>>(), sent.yaws.iter().map(|y| y.to_bits()).collect::<Vec<_>>());
+        let yaws = |s: &GraphState| (0..300).map(|k| s.rotations.yaw(k).to_bits()).collect::<Vec<_>>();
+        assert_eq!(yaws(&moved), yaws(&sent));
         // Moving again from the moved state XORs against the new yaws.
         let back = moved.update(&u, &Cancel::new()).unwrap();
         assert_eq!(back.digest, base.digest, "the same XORs again restore the base");
@@ -1050,6 +1234,143 @@ mod tests {
         assert_eq!(err(nan), "graph_update.moved_planar.x_xor[0]");
         let both = proto::GraphUpdate { updated_keyframes: vec![kf(100, 1.0)], moved_planar: Some(moves), ..u };
         assert_eq!(base.update(&both, &Cancel::new()).unwrap_err().path, "graph_update.moved_planar.ids[1]");
+    }
+
+    /// A spatial keyframe at `x` whose quaternion is sent 3e-6 off unit
+    /// length, as a robot's float32 pipeline might send it.
+    fn kf3(id: u64, x: f64) -> proto::Keyframe {
+        let q = nalgebra::UnitQuaternion::from_euler_angles(0.1, -0.2, 0.01 * x).into_inner() * (1.0 + 3e-6);
+        proto::Keyframe {
+            id,
+            pose: Some(proto::keyframe::Pose::Spatial(proto::Pose3D {
+                position: Some(proto::Vector3 { x, y: 0.5, z: 0.1 }),
+                orientation: Some(proto::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+            })),
+            view_score: 0.5,
+        }
+    }
+
+    fn spatial_chain(n: u64) -> proto::PoseGraph {
+        proto::PoseGraph { keyframes: (0..n).map(|i| kf3(i, i as f64)).collect(), ..chain(n) }
+    }
+
+    fn spatial_parts(kf: &mut proto::Keyframe) -> (&mut proto::Vector3, &mut proto::Quaternion) {
+        let Some(proto::keyframe::Pose::Spatial(proto::Pose3D { position: Some(p), orientation: Some(q) })) = kf.pose.as_mut() else { unreachable!() };
+        (p, q)
+    }
+
+    fn parts_of(kf: &proto::Keyframe) -> (proto::Vector3, proto::Quaternion) {
+        let mut kf = *kf;
+        let (p, q) = spatial_parts(&mut kf);
+        (*p, *q)
+    }
+
+    /// The XORs that move `old` to `new`, as one row of `m`.
+    fn push_move(m: &mut proto::SpatialMoves, id: u64, old: &mut proto::Keyframe, new: &mut proto::Keyframe) {
+        let ((p, q), (np, nq)) = (spatial_parts(old), spatial_parts(new));
+        m.ids.push(id);
+        m.x_xor.push(p.x.to_bits() ^ np.x.to_bits());
+        m.y_xor.push(p.y.to_bits() ^ np.y.to_bits());
+        m.z_xor.push(p.z.to_bits() ^ np.z.to_bits());
+        m.qx_xor.push(q.x.to_bits() ^ nq.x.to_bits());
+        m.qy_xor.push(q.y.to_bits() ^ nq.y.to_bits());
+        m.qz_xor.push(q.z.to_bits() ^ nq.z.to_bits());
+        m.qw_xor.push(q.w.to_bits() ^ nq.w.to_bits());
+    }
+
+    #[test]
+    fn spatial_moves_reconstruct_the_poses_bit_for_bit_and_bad_ones_are_refused() {
+        let g = spatial_chain(300);
+        let base = GraphState::new(g.clone(), &[], &Cancel::new()).unwrap();
+        let mut whole = g.clone();
+        let mut moves = proto::SpatialMoves::default();
+        for k in [7usize, 100, 299] {
+            let mut old = g.keyframes[k];
+            let (p, q) = spatial_parts(&mut whole.keyframes[k]);
+            p.x += 1e-4;
+            p.z = -0.0;
+            // Turned a little and scaled, still within 1e-5 of unit length.
+            (q.x, q.y, q.z, q.w) = (q.x + 2e-6, q.y - 1e-6, q.z, q.w * (1.0 - 2e-6));
+            push_move(&mut moves, k as u64, &mut old, &mut whole.keyframes[k]);
+        }
+        let u = proto::GraphUpdate { moved_spatial: Some(moves.clone()), robot_keyframe_id: Some(299), ..Default::default() };
+        let moved = base.update(&u, &Cancel::new()).unwrap();
+        let sent = GraphState::new(whole, &[], &Cancel::new()).unwrap();
+        assert!(moved.graph.keyframes() == sent.graph.keyframes());
+        assert_eq!(moved.digest, sent.digest);
+        let quaternions = |s: &GraphState| (0..300).map(|k| s.rotations.quaternion(k).map(f64::to_bits)).collect::<Vec<_>>();
+        assert_eq!(quaternions(&moved), quaternions(&sent), "the quaternions as sent, not normalized");
+        assert_eq!(moved.bytes(), sent.bytes());
+        assert_eq!(base.bytes(), GraphState::new(chain(300), &[], &Cancel::new()).unwrap().bytes() + 300 * 24, "32 bytes of rotation per keyframe, 8 for a yaw");
+        // Moving again from the moved state XORs against the new bits.
+        let back = moved.update(&u, &Cancel::new()).unwrap();
+        assert_eq!(back.digest, base.digest, "the same XORs again restore the base");
+
+        let err = |m: proto::SpatialMoves| base.update(&proto::GraphUpdate { moved_spatial: Some(m), ..u.clone() }, &Cancel::new()).unwrap_err();
+        let path = |m: proto::SpatialMoves| err(m).path;
+        assert_eq!(path(proto::SpatialMoves { qz_xor: vec![0], ..moves.clone() }), "graph_update.moved_spatial.qz_xor");
+        assert_eq!(path(proto::SpatialMoves { ids: vec![7, 9999, 299], ..moves.clone() }), "graph_update.moved_spatial.ids[1]");
+        assert_eq!(path(proto::SpatialMoves { ids: vec![7, 299, 299], ..moves.clone() }), "graph_update.moved_spatial.ids[2]");
+        // Each bad value is refused as the full pose would be, naming its column.
+        let at = |column: fn(&mut proto::SpatialMoves) -> &mut Vec<u64>, i: usize, to: f64, from: f64| {
+            let mut m = moves.clone();
+            column(&mut m)[i] = to.to_bits() ^ from.to_bits();
+            err(m)
+        };
+        let (p0, q0) = parts_of(&g.keyframes[7]);
+        assert_eq!(at(|m| &mut m.x_xor, 0, f64::NAN, p0.x).path, "graph_update.moved_spatial.x_xor[0]");
+        assert_eq!(at(|m| &mut m.y_xor, 0, 2e9, p0.y).path, "graph_update.moved_spatial.y_xor[0]");
+        assert_eq!(at(|m| &mut m.z_xor, 0, f64::INFINITY, p0.z).path, "graph_update.moved_spatial.z_xor[0]");
+        assert_eq!(at(|m| &mut m.qx_xor, 0, f64::NAN, q0.x).path, "graph_update.moved_spatial.qx_xor[0]");
+        assert_eq!(at(|m| &mut m.qy_xor, 0, f64::NEG_INFINITY, q0.y).path, "graph_update.moved_spatial.qy_xor[0]");
+        assert_eq!(at(|m| &mut m.qz_xor, 0, f64::NAN, q0.z).path, "graph_update.moved_spatial.qz_xor[0]");
+        let (_, q2) = parts_of(&g.keyframes[299]);
+        assert_eq!(at(|m| &mut m.qw_xor, 2, f64::NAN, q2.w).path, "graph_update.moved_spatial.qw_xor[2]");
+        let not_unit = at(|m| &mut m.qx_xor, 2, q2.x + 0.01, q2.x);
+        assert_eq!(not_unit.path, "graph_update.moved_spatial.qw_xor[2]", "a quaternion that is not unit names qw_xor");
+        assert!(not_unit.problem.starts_with("the moved orientation: must be a unit quaternion"), "{}", not_unit.problem);
+        // Named elsewhere in the update, or of the other kind.
+        let both = proto::GraphUpdate { updated_keyframes: vec![kf3(100, 1.0)], moved_spatial: Some(moves.clone()), ..u.clone() };
+        assert_eq!(base.update(&both, &Cancel::new()).unwrap_err().path, "graph_update.moved_spatial.ids[1]");
+        let planar = proto::PlanarMoves { ids: vec![100], x_xor: vec![1], y_xor: vec![0], yaw_xor: vec![0] };
+        let e = base.update(&proto::GraphUpdate { moved_planar: Some(planar.clone()), ..u.clone() }, &Cancel::new()).unwrap_err();
+        assert_eq!(e.path, "graph_update.moved_planar.ids[0]", "a spatial keyframe in moved_planar");
+        assert!(e.problem.contains("moved_spatial"), "{}", e.problem);
+        let planar_base = GraphState::new(chain(300), &[], &Cancel::new()).unwrap();
+        let e = planar_base.update(&u, &Cancel::new()).unwrap_err();
+        assert_eq!(e.path, "graph_update.moved_spatial.ids[0]", "a planar keyframe in moved_spatial");
+        assert!(e.problem.contains("moved_planar"), "{}", e.problem);
+        let twice = proto::GraphUpdate { moved_planar: Some(proto::PlanarMoves { ids: vec![7], ..planar }), ..u.clone() };
+        let e = planar_base.update(&twice, &Cancel::new()).unwrap_err();
+        assert_eq!(e.path, "graph_update.moved_spatial.ids[0]");
+        assert!(e.problem.contains("also in moved_planar.ids[0]"), "{}", e.problem);
+    }
+
+    /// The digest covers the quaternions as sent: one that normalizes to
+    /// the same unit quaternion but was sent otherwise is another state, so
+    /// a held state never answers for bits a client's moves would XOR
+    /// against wrongly.
+    #[test]
+    fn the_digest_covers_the_quaternions_as_sent() {
+        let g = spatial_chain(4);
+        let base = GraphState::new(g.clone(), &[], &Cancel::new()).unwrap();
+        let (_, q) = parts_of(&g.keyframes[2]);
+        let renormalized = (1..1000).find_map(|j| {
+            let mut other = g.clone();
+            let scale = 1.0 + f64::from(j) * f64::EPSILON;
+            *spatial_parts(&mut other.keyframes[2]).1 = proto::Quaternion { x: q.x * scale, y: q.y * scale, z: q.z * scale, w: q.w * scale };
+            let state = GraphState::new(other.clone(), &[], &Cancel::new()).unwrap();
+            (state.graph.keyframes() == base.graph.keyframes()).then_some((other, state))
+        });
+        let (other, state) = renormalized.expect("a quaternion sent otherwise that normalizes to the same bits");
+        assert_ne!(state.digest, base.digest);
+        // Reached by a move, it is that state, bits as sent included.
+        let mut m = proto::SpatialMoves::default();
+        push_move(&mut m, 2, &mut g.keyframes[2].clone(), &mut other.keyframes[2].clone());
+        let u = proto::GraphUpdate { moved_spatial: Some(m), robot_keyframe_id: Some(3), ..Default::default() };
+        let moved = base.update(&u, &Cancel::new()).unwrap();
+        assert_eq!(moved.digest, state.digest);
+        assert_eq!(moved.rotations.quaternion(2).map(f64::to_bits), state.rotations.quaternion(2).map(f64::to_bits));
     }
 
     #[test]

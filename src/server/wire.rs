@@ -78,9 +78,9 @@ fn request(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option<()> 
 }
 
 /// `GraphUpdate`: added_keyframes = 2, updated_keyframes = 4 and the
-/// entries of moved_planar = 7 count as its keyframe entries, added_edges
-/// = 3 as its edges, added_lighthouses = 5 as lighthouses (numbered after
-/// the request's own).
+/// entries of moved_planar = 7 and moved_spatial = 8 count as its keyframe
+/// entries, added_edges = 3 as its edges, added_lighthouses = 5 as
+/// lighthouses (numbered after the request's own).
 fn graph_update(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option<()> {
     let mut r = Reader(message);
     while !r.0.is_empty() {
@@ -101,33 +101,35 @@ fn graph_update(message: &[u8], max_ids: usize, c: &mut RequestCounts) -> Option
                     c.long_lighthouse = Some((index, ids));
                 }
             }
-            (7, LEN) => c.update_keyframes += planar_moves(r.bytes()?)?,
-            (2..=5 | 7, _) => return None,
+            (7, LEN) => c.update_keyframes += moves(r.bytes()?, 4)?,
+            (8, LEN) => c.update_keyframes += moves(r.bytes()?, 8)?,
+            (2..=5 | 7 | 8, _) => return None,
             (field, wire) => r.skip(field, wire, 0)?,
         }
     }
     Some(())
 }
 
-/// `PlanarMoves`: the longest of its four columns (packed or not), which
-/// is what decoding them costs per entry, counted as keyframes.
-fn planar_moves(message: &[u8]) -> Option<usize> {
-    let mut counts = [0usize; 4];
+/// `PlanarMoves` (`columns` = 4) or `SpatialMoves` (8): the longest of its
+/// columns, fields 1 to `columns` (packed or not), which is what decoding
+/// them costs per entry, counted as keyframes.
+fn moves(message: &[u8], columns: u32) -> Option<usize> {
+    let mut counts = [0usize; 8];
     let mut r = Reader(message);
     while !r.0.is_empty() {
         match r.key()? {
-            (f @ 1..=4, LEN) => {
+            (f, LEN) if (1..=columns).contains(&f) => {
                 let mut packed = Reader(r.bytes()?);
                 while !packed.0.is_empty() {
                     packed.varint()?;
                     counts[f as usize - 1] += 1;
                 }
             }
-            (f @ 1..=4, VARINT) => {
+            (f, VARINT) if (1..=columns).contains(&f) => {
                 r.varint()?;
                 counts[f as usize - 1] += 1;
             }
-            (1..=4, _) => return None,
+            (f, _) if (1..=columns).contains(&f) => return None,
             (field, wire) => r.skip(field, wire, 0)?,
         }
     }
@@ -660,6 +662,7 @@ mod tests {
             added_lighthouses: vec![proto::Lighthouse { id: 7, keyframe_ids: vec![1; 9] }],
             robot_keyframe_id: Some(1),
             moved_planar: Some(proto::PlanarMoves { ids: vec![1, 2], x_xor: vec![1 << 40, 3, 0], y_xor: vec![], yaw_xor: vec![7] }),
+            moved_spatial: Some(proto::SpatialMoves { ids: vec![3], qw_xor: vec![1, 2, 3, 4], ..Default::default() }),
         });
         r.map = None;
         r.map_update = Some(proto::MapUpdate {
@@ -672,8 +675,9 @@ mod tests {
             assert_eq!(scan(&bytes, max_ids), decoded(&r, max_ids), "max ids {max_ids}");
         }
         let c = scan(&bytes, 8);
-        // 3 added, 2 updated and 3 moved (the longest column).
-        assert_eq!((c.keyframes, c.edges, c.update_keyframes, c.update_edges), (0, 0, 3 + 2 + 3, g.edges.len()));
+        // 3 added, 2 updated, 3 moved in the plane and 4 in 3D (the
+        // longest columns).
+        assert_eq!((c.keyframes, c.edges, c.update_keyframes, c.update_edges), (0, 0, 3 + 2 + 3 + 4, g.edges.len()));
         assert_eq!((c.lighthouses, c.patches, c.long_lighthouse), (2, 5, Some((1, 9))));
     }
 

@@ -253,10 +253,15 @@ impl Layout<'_> {
 /// robot's keyframe; the caller then sends the full graph.
 ///
 /// The update appends the keyframes, edges and lighthouses after those
-/// prefixes and lists as updated every base keyframe whose pose (its kind
-/// or any number of it, bit for bit: -0.0 is not 0.0) or view score
-/// changed, so the state it reconstructs is the new one exactly. The
-/// robot's keyframe comes from `new_graph`; it is not part of the digest.
+/// prefixes and names every base keyframe whose pose (its kind or any
+/// number of it, bit for bit: -0.0 is not 0.0) or view score changed, so
+/// the state it reconstructs is the new one exactly: a keyframe that only
+/// moved, keeping its kind and view score, goes in `moved_planar` or
+/// `moved_spatial` as the XORs of its numbers' bits with the base's (a
+/// quaternion's as given, not normalized); any other change goes whole in
+/// `updated_keyframes` (so does a 3D pose without a position or an
+/// orientation, which the server then refuses by name). The robot's
+/// keyframe comes from `new_graph`; it is not part of the digest.
 pub fn graph_update(
     base_graph: &proto::PoseGraph,
     base_lighthouses: &[proto::Lighthouse],
@@ -272,6 +277,7 @@ pub fn graph_update(
     }
     let mut updated_keyframes = Vec::new();
     let mut moves = proto::PlanarMoves::default();
+    let mut spatial_moves = proto::SpatialMoves::default();
     for (old, new) in base_keyframes.iter().zip(new_keyframes) {
         if old.id != new.id {
             return None;
@@ -285,6 +291,22 @@ pub fn graph_update(
                     moves.x_xor.push(a.x.to_bits() ^ b.x.to_bits());
                     moves.y_xor.push(a.y.to_bits() ^ b.y.to_bits());
                     moves.yaw_xor.push(a.yaw.to_bits() ^ b.yaw.to_bits());
+                }
+                // A spatial one likewise, its quaternion's bits as sent.
+                (Some(Pose::Spatial(a)), Some(Pose::Spatial(b))) if same_f64(old.view_score, new.view_score) => {
+                    let (Some(pa), Some(qa), Some(pb), Some(qb)) = (a.position, a.orientation, b.position, b.orientation) else {
+                        updated_keyframes.push(*new);
+                        continue;
+                    };
+                    let m = &mut spatial_moves;
+                    m.ids.push(new.id);
+                    m.x_xor.push(pa.x.to_bits() ^ pb.x.to_bits());
+                    m.y_xor.push(pa.y.to_bits() ^ pb.y.to_bits());
+                    m.z_xor.push(pa.z.to_bits() ^ pb.z.to_bits());
+                    m.qx_xor.push(qa.x.to_bits() ^ qb.x.to_bits());
+                    m.qy_xor.push(qa.y.to_bits() ^ qb.y.to_bits());
+                    m.qz_xor.push(qa.z.to_bits() ^ qb.z.to_bits());
+                    m.qw_xor.push(qa.w.to_bits() ^ qb.w.to_bits());
                 }
                 _ => updated_keyframes.push(*new),
             }
@@ -301,6 +323,7 @@ pub fn graph_update(
         added_lighthouses: new_lighthouses[base_lighthouses.len()..].to_vec(),
         robot_keyframe_id: Some(robot_keyframe_id),
         moved_planar: (!moves.ids.is_empty()).then_some(moves),
+        moved_spatial: (!spatial_moves.ids.is_empty()).then_some(spatial_moves),
     })
 }
 
@@ -637,6 +660,30 @@ mod tests {
     }
 
     #[test]
+    fn a_moved_spatial_keyframe_goes_as_xors_of_its_bits() {
+        let keyframes: Vec<Keyframe> = (0..4).map(|i| keyframe(i, true, [i as f64, 1.0, 0.5, 0.25])).collect();
+        let base = PoseGraph { keyframes, edges: vec![], robot_keyframe_id: Some(3) };
+        let mut new = base.clone();
+        let Some(proto::keyframe::Pose::Spatial(old)) = base.keyframes[1].pose else { unreachable!() };
+        let (mut position, mut q) = (old.position.unwrap(), old.orientation.unwrap());
+        position.z = -0.5;
+        q.w *= 1.0 + 1e-6; // not unit, as a client may send it
+        let moved = proto::Pose3D { position: Some(position), orientation: Some(q) };
+        new.keyframes[1].pose = Some(proto::keyframe::Pose::Spatial(moved));
+        new.keyframes[2].pose = Some(proto::keyframe::Pose::Spatial(proto::Pose3D { orientation: None, ..old }));
+        let update = graph_update(&base, &[], "d", &new, &[]).expect("an update");
+        let m = update.moved_spatial.clone().expect("a spatial move");
+        assert_eq!(m.ids, [1]);
+        assert_eq!((m.x_xor[0], m.y_xor[0], m.z_xor[0]), (0, 0, 1 << 63), "only the sign bit of z");
+        let w = old.orientation.unwrap().w;
+        assert_eq!((m.qx_xor[0], m.qy_xor[0], m.qz_xor[0], m.qw_xor[0]), (0, 0, 0, w.to_bits() ^ q.w.to_bits()));
+        assert_eq!(update.updated_keyframes, [new.keyframes[2]], "a pose without an orientation goes whole");
+        assert!(update.moved_planar.is_none());
+        let (graph, _) = apply_graph_update(&base, &[], &update).expect("applies");
+        assert_eq!(graph.encode_to_vec(), new.encode_to_vec());
+    }
+
+    #[test]
     fn graphs_that_are_no_update_of_the_base_give_none() {
         let (base, lighthouses) = small_graph();
         let none = |graph: &PoseGraph, lh: &[Lighthouse], why: &str| assert_eq!(graph_update(&base, &lighthouses, "d", graph, lh), None, "{why}");
@@ -709,7 +756,12 @@ mod tests {
                 let mut new = base.clone();
                 for (k, m) in new.keyframes.iter_mut().zip(moves) {
                     if let Some((other_kind, v)) = m {
+                        let score = k.view_score;
                         *k = keyframe(k.id, spatial ^ other_kind, v);
+                        // Half the poses of the same kind only move.
+                        if !other_kind && v[1] > 0.0 {
+                            k.view_score = score;
+                        }
                     }
                 }
                 for (j, (_, v)) in added.iter().enumerate() {
@@ -736,10 +788,18 @@ mod tests {
             let update = graph_update(&base, &base_lh, "d", &new, &new_lh).expect("an update");
             let (graph, lh) = apply_graph_update(&base, &base_lh, &update).expect("the update applies");
             prop_assert_eq!(state_bytes(&graph, &lh), state_bytes(&new, &new_lh));
-            // Only what changed is listed.
+            // Only what changed is listed, and what only moved as a move.
+            let old = |id: u64| base.keyframes.iter().find(|b| b.id == id).unwrap();
             for k in &update.updated_keyframes {
-                let old = base.keyframes.iter().find(|b| b.id == k.id).unwrap();
-                prop_assert!(!same_keyframe(old, k));
+                prop_assert!(!same_keyframe(old(k.id), k));
+                let new = new.keyframes.iter().find(|n| n.id == k.id).unwrap();
+                let same_kind = old(k.id).pose.as_ref().map(std::mem::discriminant) == new.pose.as_ref().map(std::mem::discriminant);
+                prop_assert!(!same_kind || !same_f64(old(k.id).view_score, new.view_score), "a move sent whole");
+            }
+            let planar = update.moved_planar.iter().flat_map(|m| m.ids.clone());
+            let spatial = update.moved_spatial.iter().flat_map(|m| m.ids.clone());
+            for (id, is_spatial) in planar.map(|id| (id, false)).chain(spatial.map(|id| (id, true))) {
+                prop_assert_eq!(matches!(old(id).pose, Some(proto::keyframe::Pose::Spatial(_))), is_spatial);
             }
             prop_assert_eq!(update.added_keyframes.len(), new.keyframes.len() - base.keyframes.len());
         }

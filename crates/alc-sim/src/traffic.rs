@@ -108,7 +108,8 @@ impl SessionPlanner {
             && let Some(u) = alc_client::graph_update(base, lighthouses, digest, new, &request.lighthouses)
         {
             parts.graph_bytes = u.encoded_len() as u64;
-            parts.moved_keyframes = (u.updated_keyframes.len() + u.moved_planar.as_ref().map_or(0, |m| m.ids.len())) as u64;
+            let moved = u.moved_planar.as_ref().map_or(0, |m| m.ids.len()) + u.moved_spatial.as_ref().map_or(0, |m| m.ids.len());
+            parts.moved_keyframes = (u.updated_keyframes.len() + moved) as u64;
         }
         parts
     }

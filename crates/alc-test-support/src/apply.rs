@@ -56,7 +56,9 @@ pub fn apply_map_update(base: &proto::OccupancyGrid, update: &proto::MapUpdate) 
 }
 
 /// The graph and lighthouses `update` makes of the base: keyframes updated
-/// in place by id, then keyframes, edges and lighthouses appended.
+/// in place by id or moved by the XORs of `moved_planar` and
+/// `moved_spatial` (against the bits of the base's pose as sent), then
+/// keyframes, edges and lighthouses appended.
 pub fn apply_graph_update(
     base_graph: &proto::PoseGraph,
     base_lighthouses: &[proto::Lighthouse],
@@ -71,9 +73,25 @@ pub fn apply_graph_update(
     }
     let mut moves = std::collections::HashMap::new();
     if let Some(m) = &update.moved_planar {
+        if [m.x_xor.len(), m.y_xor.len(), m.yaw_xor.len()].iter().any(|&n| n != m.ids.len()) {
+            return Err("moved_planar: columns of different lengths".into());
+        }
         for (i, &id) in m.ids.iter().enumerate() {
             if updates.contains_key(&id) || moves.insert(id, (m.x_xor[i], m.y_xor[i], m.yaw_xor[i])).is_some() {
                 return Err(format!("moved_planar: {id} twice"));
+            }
+        }
+    }
+    let mut spatial_moves = std::collections::HashMap::new();
+    if let Some(m) = &update.moved_spatial {
+        let columns = [&m.x_xor, &m.y_xor, &m.z_xor, &m.qx_xor, &m.qy_xor, &m.qz_xor, &m.qw_xor];
+        if columns.iter().any(|c| c.len() != m.ids.len()) {
+            return Err("moved_spatial: columns of different lengths".into());
+        }
+        for (i, &id) in m.ids.iter().enumerate() {
+            let row = columns.map(|c| c[i]);
+            if updates.contains_key(&id) || moves.contains_key(&id) || spatial_moves.insert(id, row).is_some() {
+                return Err(format!("moved_spatial: {id} twice"));
             }
         }
     }
@@ -86,10 +104,26 @@ pub fn apply_graph_update(
             p.y = f64::from_bits(p.y.to_bits() ^ y);
             p.yaw = f64::from_bits(p.yaw.to_bits() ^ yaw);
         }
+        if let Some([x, y, z, qx, qy, qz, qw]) = spatial_moves.remove(&k.id) {
+            let Some(proto::keyframe::Pose::Spatial(proto::Pose3D { position: Some(p), orientation: Some(q) })) = k.pose.as_mut() else {
+                return Err(format!("moved_spatial: {} is not spatial with a position and an orientation", k.id));
+            };
+            let xor = |v: &mut f64, bits: u64| *v = f64::from_bits(v.to_bits() ^ bits);
+            xor(&mut p.x, x);
+            xor(&mut p.y, y);
+            xor(&mut p.z, z);
+            xor(&mut q.x, qx);
+            xor(&mut q.y, qy);
+            xor(&mut q.z, qz);
+            xor(&mut q.w, qw);
+        }
         keyframes.push(k);
     }
     if let Some(id) = moves.keys().next() {
         return Err(format!("moved_planar: no keyframe {id} in the base"));
+    }
+    if let Some(id) = spatial_moves.keys().next() {
+        return Err(format!("moved_spatial: no keyframe {id} in the base"));
     }
     if let Some(id) = updates.keys().next() {
         return Err(format!("updated_keyframes: no keyframe {id} in the base"));
