@@ -1,7 +1,10 @@
 //! What a call by reference saves on the server, in process (no transport):
-//! `ShouldTrigger` with `NEIGHBOR_D_OPT` on `data/graphs/sphere2500.g2o`
-//! (3D, 2,500 keyframes, 4,949 edges with information) over an all-free
-//! map, robot at the last keyframe, three ways to send the same state:
+//! `ShouldTrigger` with `NEIGHBOR_D_OPT`, robot at the last keyframe, on two
+//! graphs: `data/graphs/sphere2500.g2o` (3D, 2,500 keyframes, 4,949 edges
+//! with information) over an all-free map, and a 10,000-keyframe
+//! exploration of `data/maps/warehouse.yaml` (2D, [`Exploration`], cut at
+//! its last keyframe with a loop closure) over that map. The ways to send
+//! the same state:
 //!
 //! * full, to a server that has not seen the state;
 //! * +1 keyframe: an update of the state without the last keyframe (which
@@ -12,7 +15,7 @@
 //! * full, to a server that holds the state (it is recognized by its
 //!   digest, with the linearization and factorization a call kept);
 //! * reference: the held state by digest;
-//! * 800 keyframes moved by 1 mm (what a SLAM's re-optimization sends, no
+//! * 800 keyframes moved by 1 mm along x (what a SLAM's re-optimization sends, no
 //!   new edge): a new state whose `Λ` keeps its pattern, so the base's
 //!   symbolic analysis of the Cholesky factorization is reused with the
 //!   factors of the edges that did not move (its answer is checked against
@@ -28,6 +31,7 @@
 //! ```
 
 use alc::api::AlcService;
+use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use alc::proto::{self, active_loop_closure_server::ActiveLoopClosure};
 use std::time::Instant;
 
@@ -51,22 +55,28 @@ fn untimed(mut r: proto::ShouldTriggerResponse) -> proto::ShouldTriggerResponse 
     r
 }
 
-fn main() {
-    let runs: usize = std::env::var("ALC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(21);
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let file = alc_formats::read_graph(&root.join("data/graphs/sphere2500.g2o")).expect("sphere2500");
-    let last = file.vertices.iter().map(|v| v.id).max().expect("vertices");
-    let mut graph = file.to_proto_graph(last, |_| 0.5);
-    // The last keyframe's edges last, so that the full graph is the base's
-    // plus what the update adds, in order.
+/// One graph's rows: `full` is the state with the robot at its last
+/// keyframe `last`, whose edges come last in `full`'s edge list.
+struct Case {
+    name: String,
+    full: proto::ShouldTriggerRequest,
+    last: u64,
+}
+
+/// `request` with its edges touching `last` moved to the end.
+fn edges_of_last_at_the_end(mut request: proto::ShouldTriggerRequest, last: u64) -> proto::ShouldTriggerRequest {
+    let graph = request.graph.as_mut().unwrap();
     let (mut edges, touching): (Vec<_>, Vec<_>) = graph.edges.drain(..).partition(|e| e.from_id != last && e.to_id != last);
-    let added_edges = touching.clone();
-    // The odometry edge alone (from the keyframe before), without the
-    // loop closure to the previous ring.
-    let odometry_only: Vec<_> = touching.iter().filter(|e| e.from_id + 1 == last || e.to_id + 1 == last).cloned().collect();
-    assert_eq!((odometry_only.len(), added_edges.len()), (1, 2), "sphere2500's last keyframe: odometry and one loop closure");
     edges.extend(touching);
     graph.edges = edges;
+    graph.robot_keyframe_id = Some(last);
+    request
+}
+
+fn sphere(root: &std::path::Path, parameters: Option<proto::PlannerParameters>) -> Case {
+    let file = alc_formats::read_graph(&root.join("data/graphs/sphere2500.g2o")).expect("sphere2500");
+    let last = file.vertices.iter().map(|v| v.id).max().expect("vertices");
+    let graph = file.to_proto_graph(last, |_| 0.5);
     let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
     for k in &graph.keyframes {
         if let Some(proto::keyframe::Pose::Spatial(p)) = &k.pose {
@@ -83,135 +93,188 @@ fn main() {
         height: h,
         data: vec![0; (w * h) as usize],
     };
+    let full = proto::ShouldTriggerRequest { graph: Some(graph), map: Some(map), parameters, seconds_since_last_loop_closure: 60.0, ..Default::default() };
+    Case { name: "sphere2500 (3D, 2,500 keyframes)".into(), full: edges_of_last_at_the_end(full, last), last }
+}
+
+fn warehouse(root: &std::path::Path, parameters: Option<proto::PlannerParameters>) -> Case {
+    let grid = alc_formats::ros_map::read_ros_map(&root.join("data/maps/warehouse.yaml")).expect("warehouse");
+    let config = ExplorationConfig { target_keyframes: 10_000, ..Default::default() };
+    let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
+    let map = alc_formats::grid_to_proto(&grid);
+    let whole = exploration.request(map.clone());
+    let g = whole.graph.as_ref().unwrap();
+    // The last keyframe with odometry and a loop closure to an older one.
+    let index: std::collections::HashMap<u64, usize> = g.keyframes.iter().enumerate().map(|(i, k)| (k.id, i)).collect();
+    let closes = |i: usize| {
+        let id = g.keyframes[i].id;
+        let touching: Vec<_> = g.edges.iter().filter(|e| e.from_id == id || e.to_id == id).filter(|e| index[&e.from_id].max(index[&e.to_id]) == i).collect();
+        touching.len() >= 2 && touching.iter().any(|e| index[&e.from_id].min(index[&e.to_id]) + 1 == i)
+    };
+    let cut = (0..g.keyframes.len()).rev().find(|&i| closes(i)).expect("a loop closure");
+    let request = exploration.request_at(map, cut + 1);
+    let last = request.graph.as_ref().unwrap().keyframes[cut].id;
+    let full = proto::ShouldTriggerRequest {
+        graph: request.graph,
+        map: request.map,
+        lighthouses: request.lighthouses,
+        parameters,
+        seconds_since_last_loop_closure: 60.0,
+        ..Default::default()
+    };
+    Case { name: format!("warehouse exploration (2D, {} keyframes)", cut + 1), full: edges_of_last_at_the_end(full, last), last }
+}
+
+fn main() {
+    let runs: usize = std::env::var("ALC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(21);
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let parameters = Some(proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt as i32, ..Default::default() });
-    let full = proto::ShouldTriggerRequest { graph: Some(graph.clone()), map: Some(map), parameters, seconds_since_last_loop_closure: 60.0, ..Default::default() };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    for case in [sphere(root, parameters), warehouse(root, parameters)] {
+        runtime.block_on(rows(case, runs));
+    }
+}
+
+async fn rows(case: Case, runs: usize) {
+    let Case { name: graph_name, full, last } = case;
+    let graph = full.graph.clone().unwrap();
+    let touching: Vec<proto::Edge> = graph.edges.iter().filter(|e| e.from_id == last || e.to_id == last).cloned().collect();
+    let added_edges = touching.clone();
+    let index: std::collections::HashMap<u64, usize> = graph.keyframes.iter().enumerate().map(|(i, k)| (k.id, i)).collect();
+    let at = index[&last];
+    // The odometry edge alone (from the keyframe before), without the
+    // loop closures.
+    let odometry_only: Vec<_> = touching.iter().filter(|e| index[&e.from_id].min(index[&e.to_id]) + 1 == at).cloned().collect();
+    assert!(odometry_only.len() == 1 && added_edges.len() >= 2, "{graph_name}: the last keyframe has odometry and a loop closure");
     let mut base = full.clone();
     let g = base.graph.as_mut().unwrap();
-    let added_keyframe = g.keyframes.iter().position(|k| k.id == last).map(|i| g.keyframes.remove(i)).unwrap();
+    let added_keyframe = g.keyframes.remove(at);
     g.edges.truncate(g.edges.len() - added_edges.len());
-    g.robot_keyframe_id = g.keyframes.iter().map(|k| k.id).max();
+    g.robot_keyframe_id = Some(g.keyframes[at - 1].id);
 
     // The SLAM moved the first 800 keyframes by 1 mm along x.
     let mut moved_keyframes = full.graph.as_ref().unwrap().keyframes[..800].to_vec();
     for k in &mut moved_keyframes {
-        if let Some(proto::keyframe::Pose::Spatial(p)) = &mut k.pose {
-            p.position.as_mut().unwrap().x += 1e-3;
+        match &mut k.pose {
+            Some(proto::keyframe::Pose::Spatial(p)) => p.position.as_mut().unwrap().x += 1e-3,
+            Some(proto::keyframe::Pose::Planar(p)) => p.x += 1e-3,
+            None => {}
         }
     }
     let mut moved_full = full.clone();
     moved_full.graph.as_mut().unwrap().keyframes[..800].clone_from_slice(&moved_keyframes);
 
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    runtime.block_on(async {
-        let service = AlcService::default();
-        let call = |r: proto::ShouldTriggerRequest| {
-            let s = service.clone();
-            async move {
-                let t = Instant::now();
-                let out = s.should_trigger(tonic::Request::new(r)).await.expect("ShouldTrigger").into_inner();
-                (t.elapsed().as_secs_f64(), out)
-            }
-        };
-        let (_, first) = call(full.clone()).await;
-        let mut odometry_full = full.clone();
-        {
-            let g = odometry_full.graph.as_mut().unwrap();
-            g.edges.retain(|e| !added_edges.contains(e) || odometry_only.contains(e));
+    let service = AlcService::default();
+    let call = |r: proto::ShouldTriggerRequest| {
+        let s = service.clone();
+        async move {
+            let t = Instant::now();
+            let out = s.should_trigger(tonic::Request::new(r)).await.expect("ShouldTrigger").into_inner();
+            (t.elapsed().as_secs_f64(), out)
         }
-        let odometry_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(odometry_full)).await.expect("odometry only").into_inner());
-        let moved_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(moved_full.clone())).await.expect("moved").into_inner());
-        let plan = first.plan.clone().unwrap();
-        let held = service
-            .cache()
-            .graphs
-            .get(alc::api::state::Tenant::ANONYMOUS, alc::api::state::Digest::parse("", &plan.graph_digest).unwrap())
-            .expect("the state is held");
-        println!("factorization kept with the state: {:?} bytes", held.factors.held_bytes());
-        let reference = proto::ShouldTriggerRequest {
-            graph: None,
-            map: None,
-            graph_update: Some(proto::GraphUpdate { base_digest: plan.graph_digest.clone(), robot_keyframe_id: Some(last), ..Default::default() }),
-            map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
-            ..full.clone()
-        };
+    };
+    let (_, first) = call(full.clone()).await;
+    let mut odometry_full = full.clone();
+    odometry_full.graph.as_mut().unwrap().edges.retain(|e| !added_edges.contains(e) || odometry_only.contains(e));
+    let odometry_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(odometry_full)).await.expect("odometry only").into_inner());
+    let moved_answer = untimed(AlcService::default().should_trigger(tonic::Request::new(moved_full.clone())).await.expect("moved").into_inner());
+    let plan = first.plan.clone().unwrap();
+    let held = service
+        .cache()
+        .graphs
+        .get(alc::api::state::Tenant::ANONYMOUS, alc::api::state::Digest::parse("", &plan.graph_digest).unwrap())
+        .expect("the state is held");
+    println!("factorization kept with the state: {:?} bytes", held.factors.held_bytes());
+    let reference = proto::ShouldTriggerRequest {
+        graph: None,
+        map: None,
+        graph_update: Some(proto::GraphUpdate { base_digest: plan.graph_digest.clone(), robot_keyframe_id: Some(last), ..Default::default() }),
+        map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
+        lighthouses: Vec::new(),
+        ..full.clone()
+    };
+    println!("ShouldTrigger, NEIGHBOR_D_OPT, {graph_name}, {} edges, in process, median of {runs}", graph.edges.len());
+    println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
+    // Each row: a server holding what the row says, then the timed call.
+    let rows: [(&str, u8); 6] = [
+        ("full, state new to the server", 0),
+        ("+1 keyframe, odometry (base held)", 5),
+        ("+1 keyframe, odometry + loop closure", 1),
+        ("full, state held", 2),
+        ("reference, state held", 3),
+        ("800 keyframes moved, new state (base held)", 4),
+    ];
+    // The rows take turns, run after run, so that whatever else the
+    // machine does falls on all of them alike.
+    let mut wall = vec![Vec::new(); rows.len()];
+    let mut core = vec![Vec::new(); rows.len()];
+    let mut bytes = vec![0; rows.len()];
+    for _ in 0..runs {
+        for (row, (name, kind)) in rows.iter().copied().enumerate() {
+            use prost::Message;
+            let fresh = AlcService::default();
+            let request = match kind {
+                0 => full.clone(),
+                1 | 5 => {
+                    let b = fresh.should_trigger(tonic::Request::new(base.clone())).await.expect("base").into_inner();
+                    proto::ShouldTriggerRequest {
+                        graph: None,
+                        map: None,
+                        lighthouses: Vec::new(),
+                        graph_update: Some(proto::GraphUpdate {
+                            base_digest: b.plan.as_ref().unwrap().graph_digest.clone(),
+                            added_keyframes: vec![added_keyframe.clone()],
+                            added_edges: if kind == 5 { odometry_only.clone() } else { added_edges.clone() },
+                            robot_keyframe_id: Some(last),
+                            ..Default::default()
+                        }),
+                        map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
+                        ..full.clone()
+                    }
+                }
+                2 => full.clone(),
+                3 => reference.clone(),
+                _ => {
+                    // The base is held with the factorization its call made.
+                    fresh.should_trigger(tonic::Request::new(full.clone())).await.expect("base");
+                    proto::ShouldTriggerRequest {
+                        graph: None,
+                        map: None,
+                        lighthouses: Vec::new(),
+                        graph_update: Some(proto::GraphUpdate {
+                            base_digest: plan.graph_digest.clone(),
+                            updated_keyframes: moved_keyframes.clone(),
+                            robot_keyframe_id: Some(last),
+                            ..Default::default()
+                        }),
+                        map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
+                        ..full.clone()
+                    }
+                }
+            };
+            let s = if kind == 2 || kind == 3 { service.clone() } else { fresh };
+            bytes[row] = request.encoded_len();
+            let t = Instant::now();
+            let out = s.should_trigger(tonic::Request::new(request)).await.expect("ShouldTrigger").into_inner();
+            wall[row].push(t.elapsed().as_secs_f64());
+            let expected = match kind {
+                4 => moved_answer.clone(),
+                5 => odometry_answer.clone(),
+                _ => untimed(first.clone()),
+            };
+            assert_eq!(agreeing(&expected, out.clone()), expected, "{name}: another answer");
+            core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
+        }
+    }
+    let (cold, cold_core) = (median(wall[0].clone()) * 1e3, median(core[0].clone()) * 1e3);
+    for (row, (name, _)) in rows.iter().enumerate() {
+        let (w, c) = (median(wall[row].clone()) * 1e3, median(core[row].clone()) * 1e3);
         println!(
-            "ShouldTrigger, NEIGHBOR_D_OPT, sphere2500 (2,500 keyframes, {} edges), in process, median of {runs}",
-            graph.edges.len()
+            "{name:<40} {:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row, core {:.1} % of the first row's",
+            bytes[row],
+            cold / w,
+            100.0 * c / cold_core
         );
-        println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
-        // Each row: a server holding what the row says, then the timed call.
-        let rows: [(&str, u8); 6] = [
-            ("full, state new to the server", 0),
-            ("+1 keyframe, odometry (base held)", 5),
-            ("+1 keyframe, odometry + loop closure", 1),
-            ("full, state held", 2),
-            ("reference, state held", 3),
-            ("800 keyframes moved, new state (base held)", 4),
-        ];
-        // The rows take turns, run after run, so that whatever else the
-        // machine does falls on all of them alike.
-        let mut wall = vec![Vec::new(); rows.len()];
-        let mut core = vec![Vec::new(); rows.len()];
-        let mut bytes = vec![0; rows.len()];
-        for _ in 0..runs {
-            for (row, (name, kind)) in rows.iter().copied().enumerate() {
-                use prost::Message;
-                let fresh = AlcService::default();
-                let request = match kind {
-                    0 => full.clone(),
-                    1 | 5 => {
-                        let b = fresh.should_trigger(tonic::Request::new(base.clone())).await.expect("base").into_inner();
-                        proto::ShouldTriggerRequest {
-                            graph: None,
-                            map: None,
-                            graph_update: Some(proto::GraphUpdate {
-                                base_digest: b.plan.as_ref().unwrap().graph_digest.clone(),
-                                added_keyframes: vec![added_keyframe.clone()],
-                                added_edges: if kind == 5 { odometry_only.clone() } else { added_edges.clone() },
-                                robot_keyframe_id: Some(last),
-                                ..Default::default()
-                            }),
-                            map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
-                            ..full.clone()
-                        }
-                    }
-                    2 => full.clone(),
-                    3 => reference.clone(),
-                    _ => {
-                        // The base is held with the factorization its call made.
-                        fresh.should_trigger(tonic::Request::new(full.clone())).await.expect("base");
-                        proto::ShouldTriggerRequest {
-                            graph: None,
-                            map: None,
-                            graph_update: Some(proto::GraphUpdate {
-                                base_digest: plan.graph_digest.clone(),
-                                updated_keyframes: moved_keyframes.clone(),
-                                robot_keyframe_id: Some(last),
-                                ..Default::default()
-                            }),
-                            map_update: Some(proto::MapUpdate { base_digest: plan.map_digest.clone(), ..Default::default() }),
-                            ..full.clone()
-                        }
-                    }
-                };
-                let s = if kind == 2 || kind == 3 { service.clone() } else { fresh };
-                bytes[row] = request.encoded_len();
-                let t = Instant::now();
-                let out = s.should_trigger(tonic::Request::new(request)).await.expect("ShouldTrigger").into_inner();
-                wall[row].push(t.elapsed().as_secs_f64());
-                let expected = match kind {
-                    4 => moved_answer.clone(),
-                    5 => odometry_answer.clone(),
-                    _ => untimed(first.clone()),
-                };
-                assert_eq!(agreeing(&expected, out.clone()), expected, "{name}: another answer");
-                core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
-            }
-        }
-        let cold = median(wall[0].clone()) * 1e3;
-        for (row, (name, _)) in rows.iter().enumerate() {
-            let (w, c) = (median(wall[row].clone()) * 1e3, median(core[row].clone()) * 1e3);
-            println!("{name:<40} {:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row", bytes[row], cold / w);
-        }
-    });
+    }
+    println!();
 }
