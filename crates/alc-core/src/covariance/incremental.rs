@@ -694,11 +694,11 @@ mod tests {
         assert!(refactored >= 2, "{refactored} refactored");
     }
 
-    /// What the policy refactors: a moved keyframe of the root's component,
-    /// a new prior, and a new keyframe the appended edges do not tie to the
-    /// base.
+    /// What the policy refactors: a new prior, a new anchor, a loop closure
+    /// whose correction is ill-conditioned, and a moved keyframe of the
+    /// root's component.
     #[test]
-    fn moves_priors_and_untied_keyframes_refactor() {
+    fn priors_anchors_conditioning_and_moves_refactor() {
         let cancel = Cancel::new();
         let mut rng = Rng(5);
         let kfs: Vec<Keyframe> = (0..6).map(|i| keyframe(&mut rng, 10 + i, false)).collect();
@@ -726,6 +726,18 @@ mod tests {
         older[6].id = 1;
         let g = PoseGraph::new(older, appended.clone(), 6).unwrap();
         assert_eq!(Extended::new(&root, 6, 5, &g, &[true; 7], &cancel).err(), Some(Ok(Refactor::Gauge)));
+        // A loop closure between two base keyframes, 1e8 times stronger
+        // than the odometry it closes, would cancel most digits of Z: κ
+        // above the bound. (Through an appended keyframe, it would be
+        // throttled by that keyframe's odometry.)
+        let mut strong = appended.clone();
+        let mut lc = edge(&mut rng, &more, 5, 1, EdgeKind::LoopClosure);
+        if let Some(Information::Planar(m)) = &mut lc.information {
+            *m *= 1e8;
+        }
+        strong.push(lc);
+        let g = PoseGraph::new(more.clone(), strong, 6).unwrap();
+        assert_eq!(Extended::new(&root, 6, 5, &g, &[true; 7], &cancel).err(), Some(Ok(Refactor::Conditioning)));
         // Through the cache, a moved base keyframe refactors.
         let base = FactorCache::new(usize::MAX);
         base.get_or_compute(&graph, &[true; 6], &cancel).unwrap();
