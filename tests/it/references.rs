@@ -22,6 +22,19 @@ fn run(seed: u64, steps: usize, moves: bool) -> Run {
     Run { requests: exploration::requests(seed, steps, moves) }
 }
 
+/// The same exploration in 3D, as [`exploration::spatial_requests`].
+fn spatial_run(seed: u64, steps: usize, moves: bool) -> Run {
+    Run { requests: exploration::spatial_requests(seed, steps, moves) }
+}
+
+/// The keyframes an update moves: in `moved_planar` and in `moved_spatial`.
+fn moved(r: &proto::ComputeTargetRequest) -> (usize, usize) {
+    let u = r.graph_update.as_ref();
+    let planar = u.and_then(|u| u.moved_planar.as_ref()).map_or(0, |m| m.ids.len());
+    let spatial = u.and_then(|u| u.moved_spatial.as_ref()).map_or(0, |m| m.ids.len());
+    (planar, spatial)
+}
+
 /// The same request as an update of `base` (the last request the service
 /// answered, with its response's digests).
 fn as_update(base: &(proto::ComputeTargetRequest, proto::ComputeTargetResponse), full: &proto::ComputeTargetRequest) -> proto::ComputeTargetRequest {
@@ -57,16 +70,23 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 40, .. ProptestConfig::default() })]
 
     /// Exploration-like sequences (maps that grow in what was seen, graphs
-    /// that grow, loop closures that move poses; the distance metric or
-    /// Neighbor D-optimality): the answer to each
+    /// that grow, loop closures that move poses; in 2D or in 3D; the
+    /// distance metric or Neighbor D-optimality): the answer to each
     /// request sent as an update of the previous one is the answer to the
     /// same state sent in full, field by field and bit for bit (digests
     /// included; with Neighbor D-optimality, `ΔU` and the rewards within the
     /// tolerance of an extended factorization), and the updates do go by
-    /// reference.
+    /// reference, moved keyframes as moves of their kind (`moved_planar`,
+    /// `moved_spatial`).
     #[test]
-    fn updates_get_the_answers_of_the_full_state(seed in 1u64..1000, steps in 3usize..7, moves in any::<bool>(), dopt in any::<bool>()) {
-        let mut run = run(seed, steps, moves);
+    fn updates_get_the_answers_of_the_full_state(
+        seed in 1u64..1000,
+        steps in 3usize..7,
+        moves in any::<bool>(),
+        dopt in any::<bool>(),
+        spatial in any::<bool>(),
+    ) {
+        let mut run = if spatial { spatial_run(seed, steps, moves) } else { run(seed, steps, moves) };
         if dopt {
             // Neighbor D-optimality: a held state's factorization, and an
             // update's factors copied from its base's, must change nothing.
@@ -79,6 +99,7 @@ proptest! {
             let by_reference = AlcService::default();
             let mut last: Option<(proto::ComputeTargetRequest, proto::ComputeTargetResponse)> = None;
             let mut updates = 0;
+            let (mut planar_moves, mut spatial_moves) = (0, 0);
             for full in &run.requests {
                 // A fresh server each time for the full answer: no cache.
                 let expected = answer(&AlcService::default(), full.clone()).await.expect("full request");
@@ -87,6 +108,8 @@ proptest! {
                     None => full.clone(),
                 };
                 updates += usize::from(request.map_update.is_some()) + usize::from(request.graph_update.is_some());
+                let (p, s) = moved(&request);
+                (planar_moves, spatial_moves) = (planar_moves + p, spatial_moves + s);
                 let got = answer(&by_reference, request).await.expect("update");
                 // An update of a held Neighbor D-optimality state extends its
                 // factorization: ΔU within the protocol's tolerance.
@@ -95,6 +118,10 @@ proptest! {
                 last = Some((full.clone(), got));
             }
             prop_assert!(updates >= 2 * (run.requests.len() - 1), "every later request went by reference: {}", updates);
+            // A loop closure moves keyframes at the third call.
+            let (ours, others) = if spatial { (spatial_moves, planar_moves) } else { (planar_moves, spatial_moves) };
+            prop_assert_eq!(others, 0);
+            prop_assert_eq!(ours > 0, moves, "{} keyframes moved", ours);
             Ok(())
         })?;
     }
@@ -127,23 +154,24 @@ fn a_zero_byte_cache_answers_every_call_right_by_resending() {
 }
 
 /// The session's stats and the server's own count of hits agree, over a
-/// live server with zstd.
+/// live server with zstd, in 2D and in 3D (moves as `moved_spatial`).
 #[test]
 fn a_session_refers_to_what_the_server_holds() {
     runtime().block_on(async {
         let server = support::TestServer::start().await;
-        let hits_before = server.metrics.cache_lookups("map", true);
-        let mut s = Session::new(Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap());
-        let requests = run(11, 6, true).requests;
-        for full in &requests {
-            let got = s.compute_target(full.clone()).await.expect("session call");
-            let want = answer(&AlcService::default().with_cache(StateCache::new(0, 0)), full.clone()).await.unwrap();
-            assert_eq!(untimed(got), untimed(want));
+        for requests in [run(11, 6, true).requests, spatial_run(11, 6, true).requests] {
+            let hits_before = server.metrics.cache_lookups("map", true);
+            let mut s = Session::new(Client::connect(ClientConfig::new(format!("http://{}", server.addr))).await.unwrap());
+            for full in &requests {
+                let got = s.compute_target(full.clone()).await.expect("session call");
+                let want = answer(&AlcService::default().with_cache(StateCache::new(0, 0)), full.clone()).await.unwrap();
+                assert_eq!(untimed(got), untimed(want));
+            }
+            let st = s.stats();
+            assert_eq!((st.calls, st.misses), (requests.len() as u64, 0), "{st:?}");
+            assert_eq!(st.map_references, requests.len() as u64 - 1);
+            assert!(server.metrics.cache_lookups("map", true) >= hits_before + st.map_references);
         }
-        let st = s.stats();
-        assert_eq!((st.calls, st.misses), (requests.len() as u64, 0), "{st:?}");
-        assert_eq!(st.map_references, requests.len() as u64 - 1);
-        assert!(server.metrics.cache_lookups("map", true) >= hits_before + st.map_references);
     });
 }
 
@@ -309,14 +337,15 @@ fn a_second_call_on_a_map_reuses_its_inflated_tiles() {
     });
 }
 
-/// The sequences above are not trivial: their requests have targets.
+/// The sequences above are not trivial: their requests have targets, in
+/// 2D and in 3D.
 #[test]
 fn the_sequences_have_targets() {
     runtime().block_on(async {
         let mut targets = 0;
         let mut calls = 0;
         for seed in 1..6 {
-            for r in run(seed, 5, true).requests {
+            for r in run(seed, 5, true).requests.into_iter().chain(spatial_run(seed, 5, true).requests) {
                 calls += 1;
                 let a = answer(&AlcService::default(), r).await.unwrap();
                 targets += usize::from(matches!(a.outcome, Some(proto::compute_target_response::Outcome::Target(_))));
