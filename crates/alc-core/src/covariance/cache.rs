@@ -5,22 +5,11 @@
 //! the factors of the edges that did not move.
 
 use super::CovarianceError;
-use super::cholesky::SparseCholesky;
+use super::factored::{Factored, factored, factored_reusing};
 use super::incremental::{Extended, Refactor};
-use super::linearize::Linearization;
 use crate::cancel::Cancel;
 use crate::graph::PoseGraph;
 use std::sync::Arc;
-
-/// The linearization of a graph and its factorization, for the component
-/// they were made for.
-pub struct Factored {
-    pub(super) in_component: Vec<bool>,
-    /// The linearized system.
-    pub lin: Linearization,
-    /// Its factor.
-    pub factor: SparseCholesky,
-}
 
 /// A graph's factorization as a cache holds it: its own, or an extension
 /// of an earlier graph's ([`Extended`]).
@@ -74,11 +63,6 @@ impl Factorization {
     }
 }
 
-impl std::fmt::Debug for Factored {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Factored").field("lin", &self.lin).field("factor", &self.factor).finish_non_exhaustive()
-    }
-}
 
 /// The linearization and factorization of one graph, kept across requests
 /// on it (a server keeps one per cached graph state): a second Neighbor
@@ -110,12 +94,6 @@ struct Seed {
     edges: usize,
 }
 
-impl Factored {
-    /// Bytes it holds: the factor and the linearization.
-    pub fn bytes(&self) -> usize {
-        self.factor.bytes() + self.lin.bytes()
-    }
-}
 
 impl std::fmt::Debug for FactorCache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -214,32 +192,6 @@ fn extend(
         return Err(Ok(Refactor::Relinearized));
     }
     Extended::new(root, seed.moved.len(), seed.edges, graph, in_component, cancel)
-}
-
-/// Linearizes and factors, checking `cancel` in between.
-pub fn factored(graph: &PoseGraph, in_component: &[bool], cancel: &Cancel) -> Result<Factored, CovarianceError> {
-    factored_reusing(graph, in_component, None, cancel)
-}
-
-/// A previous linearization, which of its edges are unchanged, and its
-/// factor.
-type Previous<'a> = (&'a Linearization, &'a dyn Fn(usize) -> bool, &'a SparseCholesky);
-
-/// [`factored`] with [`Linearization::new_reusing`].
-/// When `previous` is given, its unchanged edges' factors are copied and,
-/// when `Λ` keeps its pattern, its factor's analysis is reused.
-fn factored_reusing(
-    graph: &PoseGraph,
-    in_component: &[bool],
-    previous: Option<Previous<'_>>,
-    cancel: &Cancel,
-) -> Result<Factored, CovarianceError> {
-    let lin = Linearization::new_reusing(graph, in_component, previous.map(|(l, u, _)| (l, u)))?;
-    if cancel.is_cancelled() {
-        return Err(CovarianceError::Cancelled);
-    }
-    let factor = lin.factor_cancellable(previous.map(|(_, _, f)| f.analysis().clone()), cancel)?;
-    Ok(Factored { in_component: in_component.to_vec(), lin, factor })
 }
 
 #[cfg(test)]

@@ -46,8 +46,11 @@
 
 mod cache;
 mod cholesky;
+mod factored;
 mod forward;
 pub mod incremental;
+#[cfg(test)]
+mod incremental_tests;
 mod lie;
 mod linearize;
 mod marginals;
@@ -57,7 +60,8 @@ mod scale;
 #[cfg(test)]
 mod test_support;
 
-pub use cache::{FactorCache, Factored, Factorization, factored};
+pub use cache::{FactorCache, Factorization};
+pub use factored::{Factored, factored};
 pub use incremental::{Extended, ExtendedSolver, Refactor};
 pub use cholesky::{CholeskyAnalysis, FactorError, SparseCholesky};
 pub use forward::{EliminationTree, ForwardWorkspace, SparseColumns};
