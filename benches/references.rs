@@ -21,6 +21,15 @@
 //!   factors of the edges that did not move (its answer is checked against
 //!   a fresh server's answer to the moved state in full).
 //!
+//! **ISAM2 column.** For the two +1 keyframe rows, the bench also runs
+//! `scripts/gtsam_isam2.py` on the same graph (written as g2o): GTSAM's
+//! ISAM2 holding the base, timed over one `update` adding the keyframe and
+//! its edges and `marginalCovariance` of it, with relinearization off and
+//! with GTSAM's defaults (see the script). It uses `ALC_PYTHON`, else
+//! `target/gtsam-venv/bin/python` (which `scripts/bench-marginals.sh`
+//! makes), else `python3`; without gtsam the column says why it is empty.
+//! `ALC_BENCH_SKIP_GTSAM=1` skips it.
+//!
 //! Each is timed as the median of N calls (`ALC_BENCH_RUNS`, default 21)
 //! of the service's handler, from the decoded request to the response;
 //! the responses must agree (the bench panics otherwise). Nothing is
@@ -33,7 +42,45 @@
 use alc::api::AlcService;
 use alc_scenarios::exploration::{Exploration, ExplorationConfig};
 use alc::proto::{self, active_loop_closure_server::ActiveLoopClosure};
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Instant;
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("ALC_PYTHON") {
+        return p.into();
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/gtsam-venv/bin/python");
+    if venv.exists() { venv } else { "python3".into() }
+}
+
+/// ISAM2's times for the graph `graph` (robot at `last`, odometry from
+/// `from`): `key → seconds` as the script prints them, or why not.
+fn isam2(graph: &proto::PoseGraph, last: u64, from: u64) -> Result<std::collections::HashMap<String, String>, String> {
+    if std::env::var_os("ALC_BENCH_SKIP_GTSAM").is_some() {
+        return Err("skipped (ALC_BENCH_SKIP_GTSAM)".into());
+    }
+    let text = alc_formats::write_g2o(graph).map_err(|e| format!("g2o: {e}"))?;
+    let path = std::env::temp_dir().join(format!("alc-references-{}-{last}.g2o", std::process::id()));
+    std::fs::write(&path, text).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/gtsam_isam2.py");
+    let py = python();
+    let out = Command::new(&py)
+        .arg(&script)
+        .arg(&path)
+        .args(["--last", &last.to_string(), "--odometry-from", &from.to_string(), "--repeats", "5"])
+        .output();
+    let _ = std::fs::remove_file(&path);
+    let out = out.map_err(|e| format!("cannot run {}: {e}", py.display()))?;
+    if !out.status.success() {
+        return Err(format!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    Ok(String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_once(' '))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect())
+}
 
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
@@ -130,8 +177,14 @@ fn main() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let parameters = Some(proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt as i32, ..Default::default() });
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    for case in [sphere(root, parameters), warehouse(root, parameters)] {
-        runtime.block_on(rows(case, runs));
+    // ALC_BENCH_CASE=sphere or warehouse runs one graph only.
+    let only = std::env::var("ALC_BENCH_CASE").ok();
+    let wanted = |name: &str| only.as_deref().is_none_or(|o| o == name);
+    if wanted("sphere") {
+        runtime.block_on(rows(sphere(root, parameters), runs));
+    }
+    if wanted("warehouse") {
+        runtime.block_on(rows(warehouse(root, parameters), runs));
     }
 }
 
@@ -193,6 +246,11 @@ async fn rows(case: Case, runs: usize) {
         lighthouses: Vec::new(),
         ..full.clone()
     };
+    let from = {
+        let e = &odometry_only[0];
+        if e.from_id == last { e.to_id } else { e.from_id }
+    };
+    let gtsam = isam2(&graph, last, from);
     println!("ShouldTrigger, NEIGHBOR_D_OPT, {graph_name}, {} edges, in process, median of {runs}", graph.edges.len());
     println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
     // Each row: a server holding what the row says, then the timed call.
@@ -275,6 +333,24 @@ async fn rows(case: Case, runs: usize) {
             cold / w,
             100.0 * c / cold_core
         );
+    }
+    match &gtsam {
+        Ok(t) => {
+            let ms = |k: &str| t.get(k).and_then(|s| s.parse::<f64>().ok()).map_or(f64::NAN, |s| s * 1e3);
+            for (row, key) in [("+1 keyframe, odometry", "odometry"), ("+1 keyframe, odometry + loop closure", "closure")] {
+                println!(
+                    "ISAM2 {row:<36} update {:>7.2} ms + marginal {:>6.2} ms (relinearizing: {:.2} + {:.2} ms), {:.1}x ours",
+                    ms(&format!("{key}_update_seconds")),
+                    ms(&format!("{key}_marginal_seconds")),
+                    ms(&format!("relinearizing_{key}_update_seconds")),
+                    ms(&format!("relinearizing_{key}_marginal_seconds")),
+                    (ms(&format!("{key}_update_seconds")) + ms(&format!("{key}_marginal_seconds")))
+                        / (median(core[if key == "odometry" { 1 } else { 2 }].clone()) * 1e3),
+                );
+            }
+            println!("ISAM2: GTSAM {} (Python), one CPU, median of 5 fresh bases", t.get("gtsam_version").map_or("?", |v| v.as_str()));
+        }
+        Err(why) => println!("ISAM2 column: none ({why})"),
     }
     println!();
 }
