@@ -343,7 +343,7 @@ impl<'g> NeighborDOptimality<'g> {
                 Factorization::Extended(x) => Solver::Extended(ExtendedSolver::new(x.clone(), self.graph)),
             });
             match (solver, &self.factored) {
-                (Solver::Full(s), Factorization::Full(f)) => s.relative_scaled(self.graph, &f.lin, &f.factor, v),
+                (Solver::Full(s), Factorization::Full(f)) => s.relative_scaled_kept(self.graph, f, v),
                 (Solver::Extended(s), _) => s.relative_scaled(self.graph, v),
                 (Solver::Full(_), Factorization::Extended(_)) => unreachable!("the solver is made for the factorization"),
             }

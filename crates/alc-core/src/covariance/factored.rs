@@ -3,6 +3,7 @@
 
 use super::CovarianceError;
 use super::cholesky::SparseCholesky;
+use super::forward::{EliminationTree, ForwardWorkspace, SparseColumns};
 use super::linearize::Linearization;
 use crate::cancel::Cancel;
 use crate::graph::PoseGraph;
@@ -15,6 +16,16 @@ pub struct Factored {
     pub lin: Linearization,
     /// Its factor.
     pub factor: SparseCholesky,
+    /// `Y_b = L⁻¹ P E_b` of the variable blocks solves needed, kept while
+    /// they total at most [`Factored::column_budget`] bytes: later calls on
+    /// this factorization, and on extensions of it, reuse them.
+    columns: std::sync::Mutex<Columns>,
+}
+
+#[derive(Default)]
+struct Columns {
+    held: std::collections::HashMap<usize, std::sync::Arc<SparseColumns>>,
+    bytes: usize,
 }
 
 impl std::fmt::Debug for Factored {
@@ -24,9 +35,33 @@ impl std::fmt::Debug for Factored {
 }
 
 impl Factored {
-    /// Bytes it holds: the factor and the linearization.
+    /// Bytes it holds, an upper bound: the factor, the linearization and
+    /// the budget of its kept columns.
     pub fn bytes(&self) -> usize {
-        self.factor.bytes() + self.lin.bytes()
+        self.factor.bytes() + self.lin.bytes() + self.column_budget()
+    }
+
+    /// Bytes of forward-solved columns it keeps at most: half the factor's.
+    pub fn column_budget(&self) -> usize {
+        self.factor.bytes() / 2
+    }
+
+    /// `Y_b = L⁻¹ P E_b` of variable block `b` (`tree` and `ws` of this
+    /// factor): the kept one, else solved (and kept within the budget).
+    pub(super) fn block_columns(&self, tree: &EliminationTree, b: usize, ws: &mut ForwardWorkspace) -> std::sync::Arc<SparseColumns> {
+        if let Some(y) = self.columns.lock().unwrap_or_else(|e| e.into_inner()).held.get(&b) {
+            return y.clone();
+        }
+        let d = self.lin.dim;
+        let columns: Vec<usize> = (b * d..(b + 1) * d).collect();
+        let y = std::sync::Arc::new(self.factor.forward_columns(tree, &columns, ws));
+        let size = 8 * (y.rows.len() + y.values.len()) + 64;
+        let mut kept = self.columns.lock().unwrap_or_else(|e| e.into_inner());
+        if kept.bytes + size <= self.column_budget() && !kept.held.contains_key(&b) {
+            kept.bytes += size;
+            kept.held.insert(b, y.clone());
+        }
+        y
     }
 }
 
@@ -53,5 +88,5 @@ pub(super) fn factored_reusing(
         return Err(CovarianceError::Cancelled);
     }
     let factor = lin.factor_cancellable(previous.map(|(_, _, f)| f.analysis().clone()), cancel)?;
-    Ok(Factored { in_component: in_component.to_vec(), lin, factor })
+    Ok(Factored { in_component: in_component.to_vec(), lin, factor, columns: Default::default() })
 }

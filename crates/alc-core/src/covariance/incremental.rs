@@ -504,7 +504,7 @@ impl ExtendedSolver {
                 (symmetric(vv), vr)
             }
             Some(b) => {
-                let y = ext.root.factor.forward_columns(&ext.tree, &block_columns(&[b], d), &mut self.ws);
+                let y = ext.root.block_columns(&ext.tree, b, &mut self.ws);
                 // Z_vv and Z_{v T}.
                 let z_vt = ext.y_t.dots(&y);
                 let b_v = &ext.w * z_vt.transpose();

@@ -4,7 +4,8 @@
 
 use super::CovarianceError;
 use super::cholesky::SparseCholesky;
-use super::forward::{EliminationTree, ForwardWorkspace};
+use super::factored::Factored;
+use super::forward::{EliminationTree, ForwardWorkspace, SparseColumns};
 use super::lie::relative_jacobian;
 use super::linearize::Linearization;
 use super::scale::ldexp;
@@ -137,13 +138,33 @@ impl RelativeSolver {
     /// `2^-k Σ_-` between the robot and keyframe `v` (in the robot's
     /// component): `Σ_- = J Σ_rr Jᵀ + J Σ_rv + Σ_vr Jᵀ + Σ_vv`.
     pub fn relative_scaled(&mut self, graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky, v: usize) -> DMatrix<f64> {
+        self.relative_with(graph, lin, v, |tree, b, ws| {
+            let d = lin.dim;
+            let columns: Vec<usize> = (0..d).map(|k| b * d + k).collect();
+            std::sync::Arc::new(factor.forward_columns(tree, &columns, ws))
+        })
+    }
+
+    /// [`RelativeSolver::relative_scaled`] on a kept factorization: `v`'s
+    /// forward solve is the one it keeps, when it does, and is kept for
+    /// later calls otherwise.
+    pub fn relative_scaled_kept(&mut self, graph: &PoseGraph, factored: &Factored, v: usize) -> DMatrix<f64> {
+        self.relative_with(graph, &factored.lin, v, |tree, b, ws| factored.block_columns(tree, b, ws))
+    }
+
+    fn relative_with(
+        &mut self,
+        graph: &PoseGraph,
+        lin: &Linearization,
+        v: usize,
+        solve: impl FnOnce(&EliminationTree, usize, &mut ForwardWorkspace) -> std::sync::Arc<SparseColumns>,
+    ) -> DMatrix<f64> {
         let d = lin.dim;
         let kfs = graph.keyframes();
         let zero = DMatrix::<f64>::zeros(d, d);
         let (sigma_vv, sigma_vr) = match lin.variable[v] {
             Some(b) => {
-                let columns: Vec<usize> = (0..d).map(|k| b * d + k).collect();
-                let y = factor.forward_columns(&self.tree, &columns, &mut self.ws);
+                let y = solve(&self.tree, b, &mut self.ws);
                 let vr = if self.robot {
                     let len = y.rows.len();
                     let dense = &self.robot_dense;
