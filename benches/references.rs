@@ -28,7 +28,9 @@
 //! with GTSAM's defaults (see the script). It uses `ALC_PYTHON`, else
 //! `target/gtsam-venv/bin/python` (which `scripts/bench-marginals.sh`
 //! makes), else `python3`; without gtsam the column says why it is empty.
-//! `ALC_BENCH_SKIP_GTSAM=1` skips it.
+//! `ALC_BENCH_SKIP_GTSAM=1` skips it. `ALC_BENCH_CASE=sphere` (or
+//! `warehouse`) runs one graph, `ALC_BENCH_ROWS=1,2` some rows (for a
+//! profile).
 //!
 //! Each is timed as the median of N calls (`ALC_BENCH_RUNS`, default 21)
 //! of the service's handler, from the decoded request to the response;
@@ -188,6 +190,12 @@ fn main() {
     }
 }
 
+/// `ALC_BENCH_ROWS=0,2` runs those rows only (0 is the first); the
+/// shares are then of the first row when it ran.
+fn wanted_row(row: usize) -> bool {
+    std::env::var("ALC_BENCH_ROWS").map_or(true, |v| v.split(',').any(|r| r.trim().parse() == Ok(row)))
+}
+
 async fn rows(case: Case, runs: usize) {
     let Case { name: graph_name, full, last } = case;
     let graph = full.graph.clone().unwrap();
@@ -270,6 +278,9 @@ async fn rows(case: Case, runs: usize) {
     for _ in 0..runs {
         for (row, (name, kind)) in rows.iter().copied().enumerate() {
             use prost::Message;
+            if !wanted_row(row) {
+                continue;
+            }
             let fresh = AlcService::default();
             let request = match kind {
                 0 => full.clone(),
@@ -324,8 +335,9 @@ async fn rows(case: Case, runs: usize) {
             core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
         }
     }
-    let (cold, cold_core) = (median(wall[0].clone()) * 1e3, median(core[0].clone()) * 1e3);
-    for (row, (name, _)) in rows.iter().enumerate() {
+    let first_row = |v: &Vec<f64>| if v.is_empty() { f64::NAN } else { median(v.clone()) * 1e3 };
+    let (cold, cold_core) = (first_row(&wall[0]), first_row(&core[0]));
+    for (row, (name, _)) in rows.iter().enumerate().filter(|(row, _)| wall[*row].len() == runs) {
         let (w, c) = (median(wall[row].clone()) * 1e3, median(core[row].clone()) * 1e3);
         println!(
             "{name:<40} {:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row, core {:.1} % of the first row's",
@@ -345,7 +357,7 @@ async fn rows(case: Case, runs: usize) {
                     ms(&format!("relinearizing_{key}_update_seconds")),
                     ms(&format!("relinearizing_{key}_marginal_seconds")),
                     (ms(&format!("{key}_update_seconds")) + ms(&format!("{key}_marginal_seconds")))
-                        / (median(core[if key == "odometry" { 1 } else { 2 }].clone()) * 1e3),
+                        / first_row(&core[if key == "odometry" { 1 } else { 2 }]),
                 );
             }
             println!("ISAM2: GTSAM {} (Python), one CPU, median of 5 fresh bases", t.get("gtsam_version").map_or("?", |v| v.as_str()));
