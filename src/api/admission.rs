@@ -31,9 +31,16 @@ impl Resources {
     /// the blocking pool ([`run`]), and the guard that cancels it: keep the
     /// guard in the call's future.
     pub(crate) async fn admit(&self, bytes: u64) -> Result<(Job, CancelOnDrop), Status> {
-        let memory = self.memory.reserve(bytes).await?;
+        let memory = Arc::new(std::sync::Mutex::new(self.memory.reserve(bytes).await?));
         let slot = self.jobs.clone().acquire_owned().await.map_err(|_| Status::unavailable("the server is shutting down"))?;
-        let cancel = Cancel::new();
+        // What the planning core learns it needs once it has started (a
+        // sparse factor's size after its symbolic analysis) joins the
+        // reservation through the token, without waiting.
+        let budget = Arc::downgrade(&memory);
+        let cancel = Cancel::with_budget(move |more| match budget.upgrade() {
+            Some(r) => r.lock().unwrap_or_else(|e| e.into_inner()).grow(more, "its sparse factor").map_err(|st| st.message().to_string()),
+            None => Err("the request has ended".to_string()),
+        });
         let large = bytes >= TRIM_AFTER_BYTES;
         let job = Job { permits: Permits { _slot: slot, memory }, trim: TrimIfCancelled { large, cancel: cancel.clone() }, cancel: cancel.clone() };
         Ok((job, CancelOnDrop(cancel)))
@@ -62,7 +69,7 @@ impl Job {
     /// each other): `RESOURCE_EXHAUSTED` when the budget has not that much
     /// free.
     pub(crate) fn grow_memory(&mut self, bytes: u64) -> Result<(), Status> {
-        self.permits.memory.grow(bytes)
+        self.permits.memory.lock().unwrap_or_else(|e| e.into_inner()).grow(bytes, "its clusters")
     }
 }
 
@@ -104,7 +111,9 @@ pub(crate) async fn run<T: Send + 'static>(
 #[derive(Debug)]
 struct Permits {
     _slot: OwnedSemaphorePermit,
-    memory: Reservation,
+    /// Shared with the job's cancel token, which grows it
+    /// ([`Cancel::reserve`]) and holds it weakly.
+    memory: Arc<std::sync::Mutex<Reservation>>,
 }
 
 /// Runs [`release_free_memory`] when dropped, for a large call that was
@@ -244,15 +253,22 @@ impl Reservation {
     /// Adds `bytes` to the reservation without waiting (the job already
     /// holds a job slot, and waiting here could deadlock jobs on each
     /// other): `RESOURCE_EXHAUSTED` when the budget has not that much free.
-    fn grow(&mut self, bytes: u64) -> Result<(), Status> {
+    /// `what` names what needs it, for the refusal's message ("its
+    /// clusters").
+    fn grow(&mut self, bytes: u64, what: &str) -> Result<(), Status> {
         let units = MemoryBudget::units(bytes);
         let total = self.bytes + bytes;
         if MemoryBudget::units(total) > u64::from(self.budget.total_units) {
-            return Err(self.budget.refused(total));
+            return Err(Status::resource_exhausted(format!(
+                "the request needs about {} MiB of working memory with {what}, more than this server's memory budget \
+                 ({} MiB, set by --max-memory)",
+                total.div_ceil(1 << 20),
+                self.budget.bytes() >> 20
+            )));
         }
         let more = self.budget.permits.clone().try_acquire_many_owned(units as u32).map_err(|_| {
             Status::resource_exhausted(format!(
-                "the request's clusters need {} MiB more working memory and the server's memory budget ({} MiB, \
+                "the request needs {} MiB more working memory for {what} and the server's memory budget ({} MiB, \
                  --max-memory) is in use by other requests; retry with backoff",
                 bytes.div_ceil(1 << 20),
                 self.budget.bytes() >> 20

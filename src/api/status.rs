@@ -64,6 +64,10 @@ pub(crate) fn plan_failed(method: &'static str, p: &alc_core::PlanningProblem, e
         CovarianceError::Cancelled => {
             return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }
+        CovarianceError::OutOfMemory(s) => {
+            tracing::info!(method, error = %s, "factor refused by the memory budget");
+            return Status::resource_exhausted(s);
+        }
         CovarianceError::Factorization(s) => {
             tracing::error!(method, error = %s, "covariance recovery failed");
             return Status::internal(format!("covariance recovery failed: {s}"));

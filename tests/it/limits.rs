@@ -169,6 +169,32 @@ async fn the_memory_budget_refuses_what_it_cannot_hold() {
     server.stop().await;
 }
 
+/// A Neighbor D-optimality call reserves its sparse factor's memory once
+/// the symbolic analysis knows it: sphere2500 under a budget that admits
+/// the request's up-front estimate but not the factor as well is refused
+/// with RESOURCE_EXHAUSTED naming the factor and --max-memory; with room
+/// for both it is answered.
+#[tokio::test]
+async fn a_sparse_factor_is_reserved_from_the_memory_budget() {
+    let file = alc_formats::read_graph(&support::repo_path("data/graphs/sphere2500.g2o")).expect("sphere2500");
+    let last = file.vertices.iter().map(|v| v.id).max().unwrap();
+    let mut request = alc_scenarios::fig1_loop();
+    request.graph = Some(file.to_proto_graph(last, |_| 0.5));
+    request.lighthouses.clear();
+    request.parameters = Some(proto::PlannerParameters { metric: proto::UncertaintyMetric::NeighborDOpt as i32, ..Default::default() });
+    let mut answers = Vec::new();
+    // The estimate is about 21 MiB, the factor about 18 MiB more.
+    for mib in [30u64, 512] {
+        let server = TestServer::start_with(ServerConfig { max_memory: mib << 20, ..Default::default() }).await;
+        answers.push(server.client().await.compute_target(request.clone()).await);
+        server.stop().await;
+    }
+    let status = answers[0].as_ref().expect_err("the factor does not fit in 30 MiB besides the estimate");
+    assert_eq!(status.code(), Code::ResourceExhausted, "{}", status.message());
+    assert!(status.message().contains("with its sparse factor") && status.message().contains("--max-memory"), "{}", status.message());
+    answers[1].as_ref().expect("512 MiB holds both");
+}
+
 /// The response bound checked before the search is an upper bound on the
 /// encoded response, for both RPCs and any cap, once the path is added.
 #[test]

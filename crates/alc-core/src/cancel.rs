@@ -1,8 +1,12 @@
-//! Cooperative cancellation of a planning computation.
+//! Cooperative cancellation of a planning computation, and the working
+//! memory it may take.
 //!
 //! The service sets the flag when a request's deadline expires or its
 //! client goes away; the searches check it at every expansion (one relaxed
-//! atomic load) and stop, so the worker is free for the next request.
+//! atomic load) and stop, so the worker is free for the next request. A
+//! token may also carry the caller's memory budget: a phase whose size is
+//! known only once it has started (a sparse factor, after its symbolic
+//! analysis) reserves it there before allocating it.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,24 +26,55 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// A [`Planner`](crate::Planner) given a token stops with
 /// [`PlanError::Cancelled`](crate::planner::PlanError::Cancelled) soon after
 /// it is set.
-#[derive(Clone, Debug, Default)]
-pub struct Cancel(Arc<AtomicBool>);
+#[derive(Clone, Default)]
+pub struct Cancel(Arc<Inner>);
+
+/// What reserves working memory: `Err` (a message for the client) when
+/// the budget refuses.
+type Reserve = dyn Fn(u64) -> Result<(), String> + Send + Sync;
+
+#[derive(Default)]
+struct Inner {
+    flag: AtomicBool,
+    reserve: Option<Box<Reserve>>,
+}
+
+impl std::fmt::Debug for Cancel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Cancel").field("cancelled", &self.is_cancelled()).field("budget", &self.0.reserve.is_some()).finish()
+    }
+}
 
 impl Cancel {
-    /// A flag that is not set.
+    /// A flag that is not set, without a memory budget.
     pub fn new() -> Self {
         Self::default()
     }
 
+    /// A flag that is not set, whose [`Cancel::reserve`] asks `reserve`.
+    pub fn with_budget(reserve: impl Fn(u64) -> Result<(), String> + Send + Sync + 'static) -> Self {
+        Self(Arc::new(Inner { flag: AtomicBool::new(false), reserve: Some(Box::new(reserve)) }))
+    }
+
     /// Asks every holder to stop.
     pub fn cancel(&self) {
-        self.0.store(true, Ordering::Relaxed);
+        self.0.flag.store(true, Ordering::Relaxed);
     }
 
     /// Whether [`Cancel::cancel`] was called on any clone.
     #[inline]
     pub fn is_cancelled(&self) -> bool {
-        self.0.load(Ordering::Relaxed)
+        self.0.flag.load(Ordering::Relaxed)
+    }
+
+    /// Reserves `bytes` more working memory from the caller's budget before
+    /// they are allocated: `Err` with the budget's message when it refuses;
+    /// always `Ok` without a budget.
+    pub fn reserve(&self, bytes: u64) -> Result<(), String> {
+        match &self.0.reserve {
+            Some(r) => r(bytes),
+            None => Ok(()),
+        }
     }
 }
 
@@ -65,5 +100,20 @@ mod tests {
         assert!(!seen.is_cancelled());
         drop(CancelOnDrop(c));
         assert!(seen.is_cancelled());
+    }
+
+    #[test]
+    fn a_budget_is_asked_and_its_refusal_passed_on() {
+        let asked = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let seen = asked.clone();
+        let c = Cancel::with_budget(move |b| {
+            let total = seen.fetch_add(b, Ordering::Relaxed) + b;
+            if total > 100 { Err(format!("{total} bytes")) } else { Ok(()) }
+        });
+        let clone = c.clone();
+        assert_eq!(clone.reserve(60), Ok(()));
+        assert_eq!(c.reserve(60), Err("120 bytes".to_string()));
+        assert_eq!(asked.load(Ordering::Relaxed), 120);
+        assert_eq!(Cancel::new().reserve(u64::MAX), Ok(()));
     }
 }

@@ -405,7 +405,7 @@ impl<const D: usize> NormalEquations<D> {
             FactorError::NotPositiveDefinite { column } => {
                 OptimizeError::NotPositiveDefinite { pose: self.owner.get(column / D).copied().unwrap_or(column / D) }
             }
-            FactorError::Other(s) => OptimizeError::Factorization(s),
+            FactorError::Other(s) | FactorError::Refused(s) => OptimizeError::Factorization(s),
         })
     }
 }

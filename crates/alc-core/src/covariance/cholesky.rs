@@ -67,6 +67,13 @@ impl CholeskyAnalysis {
             && s.row_idx() == self.row_idx.as_slice()
     }
 
+    /// Bytes a numeric factorization with it allocates: the factor's values
+    /// and faer's scratch.
+    pub fn numeric_bytes(&self) -> u64 {
+        let scratch = self.symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default());
+        8 * self.symbolic.len_val() as u64 + scratch.size_bytes() as u64
+    }
+
     /// Bytes it holds: the pattern, twice the permutation and at most as
     /// many row indices as the factor has values.
     pub fn bytes(&self) -> usize {
@@ -99,7 +106,20 @@ impl SparseCholesky {
     /// one when `upper` has its pattern ([`CholeskyAnalysis::fits`]), else a
     /// new one. The factor is the same either way.
     pub fn factor_with(upper: &SparseColMat<usize, f64>, analysis: std::sync::Arc<CholeskyAnalysis>) -> Result<Self, FactorError> {
+        Self::factor_reserving(upper, analysis, &|_| Ok(()))
+    }
+
+    /// [`SparseCholesky::factor_with`] that first asks `reserve` for the
+    /// bytes the numeric factorization allocates (its values and scratch,
+    /// [`CholeskyAnalysis::numeric_bytes`]): [`FactorError::Refused`] when
+    /// it refuses.
+    pub fn factor_reserving(
+        upper: &SparseColMat<usize, f64>,
+        analysis: std::sync::Arc<CholeskyAnalysis>,
+        reserve: &dyn Fn(u64) -> Result<(), String>,
+    ) -> Result<Self, FactorError> {
         let analysis = if analysis.fits(upper) { analysis } else { std::sync::Arc::new(CholeskyAnalysis::new(upper)?) };
+        reserve(analysis.numeric_bytes()).map_err(FactorError::Refused)?;
         let symbolic = &analysis.symbolic;
         let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
@@ -250,6 +270,8 @@ pub enum FactorError {
         /// Column of the matrix.
         column: usize,
     },
+    /// The caller's memory budget refused the factor's memory.
+    Refused(String),
     /// Anything else (memory).
     Other(String),
 }

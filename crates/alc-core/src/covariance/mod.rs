@@ -111,4 +111,8 @@ pub enum CovarianceError {
     /// The cancel token was set between two steps of the recovery.
     #[error("cancelled")]
     Cancelled,
+    /// The caller's memory budget ([`crate::Cancel::reserve`]) refused the
+    /// factor's memory, known once its symbolic analysis is done.
+    #[error("the sparse factor's working memory was refused: {0}")]
+    OutOfMemory(String),
 }
