@@ -3,6 +3,7 @@
 use alc_core::planner::{CandidateReport, Decision, NoTargetReason, TriggerDecision};
 use alc_core::{CandidateOutcome, CandidateSource, PoseGraph};
 use alc_core::candidates::{Candidate, CandidateSet};
+use crate::api::state::{Digest, Tenant};
 use crate::proto;
 use prost::Message;
 use prost::encoding::encoded_len_varint;
@@ -66,8 +67,11 @@ pub fn size_bound(graph: &PoseGraph, graph_distance: &[f64], set: &CandidateSet,
 /// bool 2, tag and length 2), and the field's own tag and length 3.
 const CONSISTENCY_BYTES: usize = 2 * 44 + 44 + 3;
 
-/// The graph's edge residuals ([`alc_core::consistency`]), O(edges).
-fn consistency(graph: &PoseGraph) -> proto::GraphConsistency {
+/// The graph's edge residuals ([`alc_core::consistency`]), O(edges): the
+/// response's `consistency`. It depends only on the keyframes' poses and
+/// the edges, which a graph state's digest covers, so the service computes
+/// it once per state ([`compute_target_response_with`]).
+pub fn consistency(graph: &PoseGraph) -> proto::GraphConsistency {
     let c = alc_core::consistency::consistency(graph);
     let stats = |s: &alc_core::consistency::ResidualStats| proto::EdgeResiduals {
         count: u32::try_from(s.count).unwrap_or(u32::MAX),
@@ -93,6 +97,40 @@ fn consistency(graph: &PoseGraph) -> proto::GraphConsistency {
     }
 }
 
+/// The [`consistency`] of recent graph states, by tenant and digest: a call
+/// on a state the server holds (a reference, or the same graph sent again)
+/// takes it from here instead of going over every edge again. The digest
+/// covers every pose and edge the consistency is made of, so a held entry
+/// is the one the graph would give; entries are small (about 250 bytes),
+/// and the least recently used goes first.
+#[derive(Debug)]
+pub(crate) struct ConsistencyMemo(std::sync::Mutex<lru::LruCache<(Tenant, Digest), proto::GraphConsistency>>);
+
+/// Graph states whose consistency the memo keeps.
+const CONSISTENCY_MEMO_ENTRIES: usize = 1024;
+
+impl Default for ConsistencyMemo {
+    fn default() -> Self {
+        let entries = std::num::NonZeroUsize::new(CONSISTENCY_MEMO_ENTRIES).unwrap_or(std::num::NonZeroUsize::MIN);
+        Self(std::sync::Mutex::new(lru::LruCache::new(entries)))
+    }
+}
+
+impl ConsistencyMemo {
+    /// The consistency of `graph`, the graph of the state with `digest`:
+    /// the memo's, or computed and kept.
+    pub(crate) fn of(&self, tenant: Tenant, digest: Digest, graph: &PoseGraph) -> proto::GraphConsistency {
+        let lock = || self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(c) = lock().get(&(tenant, digest)) {
+            return c.clone();
+        }
+        // Computed outside the lock: calls on other states do not wait.
+        let c = consistency(graph);
+        lock().put((tenant, digest), c.clone());
+        c
+    }
+}
+
 /// RESOURCE_EXHAUSTED for a response over the limit. Only the path can
 /// make one once [`size_bound`] passed.
 fn check_size(bytes: usize, limit: usize) -> Result<(), tonic::Status> {
@@ -114,12 +152,24 @@ pub fn compute_target_response(
     max_member_ids: usize,
     max_bytes: usize,
 ) -> Result<proto::ComputeTargetResponse, tonic::Status> {
-    let r = build(graph, d, max_member_ids);
+    compute_target_response_with(graph, d, consistency(graph), max_member_ids, max_bytes)
+}
+
+/// [`compute_target_response`] with the graph's [`consistency`] already
+/// computed.
+pub fn compute_target_response_with(
+    graph: &PoseGraph,
+    d: &Decision,
+    consistency: proto::GraphConsistency,
+    max_member_ids: usize,
+    max_bytes: usize,
+) -> Result<proto::ComputeTargetResponse, tonic::Status> {
+    let r = build(graph, d, consistency, max_member_ids);
     check_size(r.encoded_len(), max_bytes)?;
     Ok(r)
 }
 
-fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::ComputeTargetResponse {
+fn build(graph: &PoseGraph, d: &Decision, consistency: proto::GraphConsistency, max_member_ids: usize) -> proto::ComputeTargetResponse {
     let kfs = graph.keyframes();
     let candidates: Vec<proto::Candidate> =
         d.candidates.iter().enumerate().map(|(i, c)| candidate(graph, i, c, max_member_ids)).collect();
@@ -157,7 +207,7 @@ fn build(graph: &PoseGraph, d: &Decision, max_member_ids: usize) -> proto::Compu
         level: d.level.map(|(min_z, max_z)| proto::HeightBand { min_z, max_z }),
         other_level_keyframe_count: d.other_level_keyframes as u64,
         other_level_lighthouse_ids: d.other_level_lighthouses.clone(),
-        consistency: Some(consistency(graph)),
+        consistency: Some(consistency),
     }
 }
 
@@ -168,11 +218,23 @@ pub fn should_trigger_response(
     max_member_ids: usize,
     max_bytes: usize,
 ) -> Result<proto::ShouldTriggerResponse, tonic::Status> {
+    should_trigger_response_with(graph, t, consistency(graph), max_member_ids, max_bytes)
+}
+
+/// [`should_trigger_response`] with the graph's [`consistency`] already
+/// computed.
+pub fn should_trigger_response_with(
+    graph: &PoseGraph,
+    t: &TriggerDecision,
+    consistency: proto::GraphConsistency,
+    max_member_ids: usize,
+    max_bytes: usize,
+) -> Result<proto::ShouldTriggerResponse, tonic::Status> {
     let r = proto::ShouldTriggerResponse {
         trigger: t.trigger,
         threshold: t.threshold,
         uncertainty_reduction: t.reduction,
-        plan: Some(build(graph, &t.decision, max_member_ids)),
+        plan: Some(build(graph, &t.decision, consistency, max_member_ids)),
     };
     check_size(r.encoded_len(), max_bytes)?;
     Ok(r)
@@ -218,5 +280,26 @@ fn candidate(graph: &PoseGraph, index: usize, r: &CandidateReport, max_member_id
         reward: evaluated.map(|e| e.score.reward),
         reward_upper_bound: r.upper_bound.reward,
         status: status.into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The memo gives what the graph gives, by tenant and state.
+    #[test]
+    fn the_memo_keeps_each_states_consistency() {
+        let problem = crate::api::compute_target_problem(alc_scenarios::fig1_loop()).unwrap();
+        let graph = &problem.graph;
+        let memo = ConsistencyMemo::default();
+        let (t, d) = (Tenant::ANONYMOUS, Digest([7; 32]));
+        assert_eq!(memo.of(t, d, graph), consistency(graph));
+        assert_eq!(memo.0.lock().unwrap().len(), 1);
+        assert_eq!(memo.of(t, d, graph), consistency(graph), "held");
+        assert_eq!(memo.0.lock().unwrap().len(), 1);
+        memo.of(Tenant::of(Some(b"token"), None), d, graph);
+        memo.of(t, Digest([8; 32]), graph);
+        assert_eq!(memo.0.lock().unwrap().len(), 3, "one entry per tenant and state");
     }
 }

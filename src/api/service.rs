@@ -20,12 +20,14 @@ use tonic::{Request, Response, Status};
 /// The `alc.v1.ActiveLoopClosure` service. Every request carries its
 /// state in full or as updates of states in the cache ([`StateCache`]),
 /// which only saves work: the answers never depend on it. Clones share the
-/// job slots, the memory budget, the cache and the metrics.
+/// job slots, the memory budget, the cache, the graph states' consistency
+/// ([`response::ConsistencyMemo`]) and the metrics.
 #[derive(Clone, Debug)]
 pub struct AlcService {
     limits: Limits,
     resources: Resources,
     cache: Arc<StateCache>,
+    consistency: Arc<response::ConsistencyMemo>,
     metrics: Metrics,
 }
 
@@ -52,7 +54,13 @@ impl AlcService {
     /// The service with `jobs` planning jobs at once and `memory_bytes` of
     /// working memory shared by the requests in flight.
     pub fn with_resources(limits: Limits, jobs: usize, memory_bytes: u64) -> Self {
-        Self { limits, resources: Resources::new(jobs, memory_bytes), cache: Arc::new(StateCache::default()), metrics: Metrics::new() }
+        Self {
+            limits,
+            resources: Resources::new(jobs, memory_bytes),
+            cache: Arc::new(StateCache::default()),
+            consistency: Arc::default(),
+            metrics: Metrics::new(),
+        }
     }
 
     /// The service counting its running jobs in `metrics` (its cache
@@ -109,7 +117,7 @@ impl AlcService {
         // Dropping this future (deadline, disconnect) drops the guard, which
         // stops the job at its next check of its token.
         let ((job, _cancel_on_drop), bases) = admitted;
-        let (limits, cache) = (self.limits, self.cache.clone());
+        let (limits, cache, consistency) = (self.limits, self.cache.clone(), self.consistency.clone());
         let reply = admission::run(job, &self.metrics, move |job| {
             let _in_span = span.enter();
             let started = std::time::Instant::now();
@@ -156,9 +164,10 @@ impl AlcService {
             let decision = decision?;
             planned(method, &problem, &decision);
             let (max_ids, max_bytes) = (limits.max_member_ids, limits.max_response_bytes);
+            let consistency = consistency.of(tenant, digests.graph_key, &problem.graph);
             match rpc {
                 Rpc::ComputeTarget => {
-                    let mut r = response::compute_target_response(&problem.graph, &decision, max_ids, max_bytes)?;
+                    let mut r = response::compute_target_response_with(&problem.graph, &decision, consistency, max_ids, max_bytes)?;
                     r.map_digest = digests.map;
                     r.graph_digest = digests.graph;
                     Ok(Answer::ComputeTarget(r))
@@ -167,7 +176,7 @@ impl AlcService {
                     let decision = alc_core::planner::trigger_decision(&problem, seconds_since_last_loop_closure, decision)
                         .map_err(|e| plan_failed(method, &problem, e))?;
                     tracing::info!(trigger = decision.trigger, threshold = decision.threshold, "trigger decision");
-                    let mut r = response::should_trigger_response(&problem.graph, &decision, max_ids, max_bytes)?;
+                    let mut r = response::should_trigger_response_with(&problem.graph, &decision, consistency, max_ids, max_bytes)?;
                     if let Some(plan) = r.plan.as_mut() {
                         plan.map_digest = digests.map;
                         plan.graph_digest = digests.graph;
