@@ -9,9 +9,11 @@
 //! when every job slot is busy and the queue full), `WireLimits`
 //! (RESOURCE_EXHAUSTED for a request over the per-request limits, from its
 //! wire bytes, before prost decodes and allocates it), `LogRefusals`
-//! (logs what tonic refuses before the handler), and the
-//! generated server with the handler.
+//! (logs what tonic refuses before the handler), `CompressResponses`
+//! (compresses the answer as the client's `grpc-accept-encoding` asks), and
+//! the generated server with the handler.
 
+mod compress;
 mod drain;
 mod layers;
 pub mod observe;
@@ -311,15 +313,16 @@ pub async fn serve_with_health(
         .with_cache(crate::api::state::StateCache::counted_in(config.map_cache_bytes, config.graph_cache_bytes, &config.metrics))
         .with_metrics(config.metrics.clone());
     // gzip and zstd both ways: requests so compressed are decompressed
-    // (bounded) by the wire scan in front; responses are compressed when
-    // the client's grpc-accept-encoding asks for one of them.
+    // (bounded) by the wire scan in front; responses are compressed, when
+    // the client's grpc-accept-encoding asks for one of them, by the layer
+    // around the generated server (with a zstd context per thread, where
+    // tonic would make one per message).
     let planner = ActiveLoopClosureServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes)
         .accept_compressed(CompressionEncoding::Zstd)
-        .accept_compressed(CompressionEncoding::Gzip)
-        .send_compressed(CompressionEncoding::Zstd)
-        .send_compressed(CompressionEncoding::Gzip);
+        .accept_compressed(CompressionEncoding::Gzip);
+    let planner = compress::CompressResponses::new(planner, config.max_message_bytes);
     let planner = layers::LogRefusals(planner);
     // The wire scan sits inside admission, where tonic would read the
     // body anyway: the request bytes buffered at once stay bounded by the

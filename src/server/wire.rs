@@ -367,6 +367,11 @@ impl Scanned {
 /// The gRPC message prefix: the compressed flag and the length (big endian).
 const PREFIX: usize = 5;
 
+/// Compressed requests of at most this many bytes, that inflate to at most
+/// as many, are decompressed on the I/O thread that read them (tens of
+/// microseconds at most); larger ones on the blocking pool.
+const INLINE_BYTES: usize = 64 * 1024;
+
 /// In front of the generated planning server (after authentication and
 /// admission, see `serve_with_health`): collects a call's first message,
 /// up to `max_message_bytes`, refuses it when [`scan`] (a planning call)
@@ -437,8 +442,17 @@ where
                 let compressed = replay.head[0] != 0;
                 let plain = match encoding.filter(|_| compressed) {
                     Some(encoding) => {
-                        let data = replay.head[PREFIX..PREFIX + length].to_vec();
-                        let inflated = tokio::task::spawn_blocking(move || encoding.decompress(&data, max)).await;
+                        let data = &replay.head[PREFIX..PREFIX + length];
+                        // A small message here, without a hand-off; a
+                        // larger one, or one that inflates further, on the
+                        // blocking pool.
+                        let inflated = match encoding.decompress_small(data, max) {
+                            Some(answer) => Ok(answer),
+                            None => {
+                                let data = data.to_vec();
+                                tokio::task::spawn_blocking(move || encoding.decompress(&data, max)).await
+                            }
+                        };
                         match inflated {
                             Ok(Ok(framed)) => {
                                 if let Some(record) = &record {
@@ -505,25 +519,51 @@ impl Encoding {
     /// `max` plus the decoder's window), and corrupt data is INTERNAL, as
     /// tonic answers it.
     fn decompress(self, data: &[u8], max: usize) -> Result<Vec<u8>, tonic::Status> {
+        self.answer(data, max, self.inflate(data, max))
+    }
+
+    /// [`Encoding::decompress`] of a message of at most [`INLINE_BYTES`]
+    /// that inflates to at most as many (cheap enough for an I/O thread);
+    /// `None` for a larger one, which goes to the blocking pool.
+    fn decompress_small(self, data: &[u8], max: usize) -> Option<Result<Vec<u8>, tonic::Status>> {
+        if data.len() > INLINE_BYTES {
+            return None;
+        }
+        let limit = INLINE_BYTES.min(max);
+        match self.inflate(data, limit) {
+            Ok(None) if limit < max => None,
+            inflated => Some(self.answer(data, max, inflated)),
+        }
+    }
+
+    /// `data` decompressed into a frame, `None` when it inflates past
+    /// `limit` (it stops there).
+    fn inflate(self, data: &[u8], limit: usize) -> std::io::Result<Option<Vec<u8>>> {
         use std::io::Read;
-        let mut out = Vec::with_capacity(PREFIX + data.len().saturating_mul(4).min(max));
+        let mut out = Vec::with_capacity(PREFIX + data.len().saturating_mul(4).min(limit));
         out.resize(PREFIX, 0);
-        let limit = max as u64 + 1;
-        let read = match self {
-            Self::Gzip => flate2::read::GzDecoder::new(data).take(limit).read_to_end(&mut out),
-            Self::Zstd => zstd::stream::read::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
+        let most = limit as u64 + 1;
+        match self {
+            Self::Gzip => flate2::read::GzDecoder::new(data).take(most).read_to_end(&mut out)?,
+            // The thread's decoder, kept from message to message.
+            Self::Zstd => super::compress::with_decoder(|c| zstd::stream::read::Decoder::with_context(data, c).take(most).read_to_end(&mut out))?,
         };
-        let plain = out.len() - PREFIX;
-        match read {
+        Ok((out.len() - PREFIX <= limit).then_some(out))
+    }
+
+    /// The answer to a decompression of `data`: the frame, or why not.
+    fn answer(self, data: &[u8], max: usize, inflated: std::io::Result<Option<Vec<u8>>>) -> Result<Vec<u8>, tonic::Status> {
+        match inflated {
             Err(e) => Err(tonic::Status::internal(format!("request: not valid {} data: {e}", self.name()))),
-            Ok(_) if plain > max => Err(tonic::Status::resource_exhausted(format!(
+            Ok(None) => Err(tonic::Status::resource_exhausted(format!(
                 "request: more than {max} bytes once decompressed from {} ({} bytes sent); the limit is --max-message-bytes",
                 self.name(),
                 data.len()
             ))),
-            Ok(_) => {
+            Ok(Some(mut out)) => {
                 // plain <= max <= 2 GiB (--max-message-bytes), so the
                 // frame's u32 length holds it.
+                let plain = out.len() - PREFIX;
                 out[1..PREFIX].copy_from_slice(&(plain as u32).to_be_bytes());
                 Ok(out)
             }
