@@ -105,6 +105,42 @@ struct Families {
     admitted: Arc<AtomicUsize>,
     /// Planning jobs running now, on the blocking pool.
     running_jobs: Arc<AtomicUsize>,
+    /// The series every call counts in, by method and code.
+    handles: Handles,
+}
+
+/// The methods the server labels calls with (`method_of` in the server's
+/// layers), in the order of [`Handles`]' arrays.
+const METHODS: [&str; 4] = ["ComputeTarget", "ShouldTrigger", "CalibrateLoopClosure", "unknown"];
+
+/// The request encodings, in the order of [`Handles::compressed`].
+const ENCODINGS: [&str; 2] = ["gzip", "zstd"];
+
+/// Handles of the series every call counts in, each taken from its family
+/// the first time a call counts in it and kept: a call then looks up no
+/// labels (a hash and a lock per series). Taken on first use, as the
+/// family itself creates a series, so `/metrics` lists the same series.
+#[derive(Default)]
+struct Handles {
+    requests: [[OnceLock<Counter>; 17]; METHODS.len()],
+    durations: [OnceLock<Histogram>; METHODS.len()],
+    queue_waits: [OnceLock<Histogram>; METHODS.len()],
+    decodes: [OnceLock<Histogram>; METHODS.len()],
+    /// Requests, bytes sent and bytes decompressed, by encoding.
+    compressed: [[OnceLock<Counter>; 3]; ENCODINGS.len()],
+}
+
+/// The handle in `slot`, taken from `family` under `labels` on first use.
+fn handle<'a, L: Clone + std::hash::Hash + Eq, M: Clone, C: prometheus_client::metrics::family::MetricConstructor<M>>(
+    slot: Option<&'a OnceLock<M>>,
+    family: &Family<L, M, C>,
+    labels: L,
+) -> std::borrow::Cow<'a, M> {
+    match slot {
+        Some(slot) => std::borrow::Cow::Borrowed(slot.get_or_init(|| family.get_or_create(&labels).clone())),
+        // A label outside the arrays: looked up.
+        None => std::borrow::Cow::Owned(family.get_or_create(&labels).clone()),
+    }
 }
 
 /// One server's metrics: a `prometheus-client` registry with the families
@@ -195,6 +231,7 @@ impl Metrics {
             evictions,
             admitted: Arc::default(),
             running_jobs: Arc::default(),
+            handles: Handles::default(),
         }))
     }
 }
@@ -299,13 +336,17 @@ impl CallRecord {
             return true;
         }
         let m = &self.metrics.0;
-        let method = MethodLabels { method: self.method };
-        m.requests.get_or_create(&CallLabels { method: self.method, code: code_name(code) }).inc();
-        m.durations.get_or_create(&method).observe(self.seconds());
+        let (h, method) = (&m.handles, MethodLabels { method: self.method });
+        let at = METHODS.iter().position(|&n| n == self.method);
+        let series = at.and_then(|i| h.requests[i].get(code as usize));
+        handle(series, &m.requests, CallLabels { method: self.method, code: code_name(code) }).inc();
+        handle(at.map(|i| &h.durations[i]), &m.durations, method.clone()).observe(self.seconds());
         if let Some(&left) = self.left_queue.get() {
-            m.queue_waits.get_or_create(&method).observe(left.saturating_duration_since(self.arrived).as_secs_f64());
+            let queued = left.saturating_duration_since(self.arrived).as_secs_f64();
+            handle(at.map(|i| &h.queue_waits[i]), &m.queue_waits, method.clone()).observe(queued);
             if let Some((_, started)) = *self.handled.lock().unwrap_or_else(|e| e.into_inner()) {
-                m.decodes.get_or_create(&method).observe(started.saturating_duration_since(left).as_secs_f64());
+                let decoding = started.saturating_duration_since(left).as_secs_f64();
+                handle(at.map(|i| &h.decodes[i]), &m.decodes, method).observe(decoding);
             }
         }
         true
@@ -348,10 +389,11 @@ impl Metrics {
     /// Records a planning request received compressed with `encoding`:
     /// `sent` bytes on the wire, `plain` once decompressed.
     pub(crate) fn request_decompressed(&self, encoding: &'static str, sent: usize, plain: usize) {
-        let labels = EncodingLabels { encoding };
-        self.0.compressed.get_or_create(&labels).inc();
-        self.0.compressed_bytes.get_or_create(&labels).inc_by(sent as u64);
-        self.0.decompressed_bytes.get_or_create(&labels).inc_by(plain as u64);
+        let (m, labels) = (&self.0, EncodingLabels { encoding });
+        let slots = ENCODINGS.iter().position(|&n| n == encoding).map(|i| &m.handles.compressed[i]);
+        handle(slots.map(|s| &s[0]), &m.compressed, labels.clone()).inc();
+        handle(slots.map(|s| &s[1]), &m.compressed_bytes, labels.clone()).inc_by(sent as u64);
+        handle(slots.map(|s| &s[2]), &m.decompressed_bytes, labels).inc_by(plain as u64);
     }
 
     /// Planning requests received compressed with `encoding` so far.

@@ -51,8 +51,8 @@ impl Call {
             return;
         }
         crate::metrics::call_finished(self.method, code, self.started.elapsed().as_secs_f64());
-        let code = format!("{code:?}");
-        self.span.record("outcome", code.as_str());
+        let code = outcome_name(code);
+        self.span.record("outcome", code);
         match error {
             Some(error) => tracing::info!(parent: &self.span, outcome = code, error, "finished"),
             None => tracing::info!(parent: &self.span, outcome = code, "finished"),
@@ -65,6 +65,31 @@ impl Call {
 
     pub(crate) fn ok(&self) {
         self.finish(tonic::Code::Ok, None);
+    }
+}
+
+/// A status code as the `outcome` field spells it: tonic's name of it (its
+/// `Debug`), without formatting one per call.
+fn outcome_name(code: tonic::Code) -> &'static str {
+    use tonic::Code::*;
+    match code {
+        Ok => "Ok",
+        Cancelled => "Cancelled",
+        Unknown => "Unknown",
+        InvalidArgument => "InvalidArgument",
+        DeadlineExceeded => "DeadlineExceeded",
+        NotFound => "NotFound",
+        AlreadyExists => "AlreadyExists",
+        PermissionDenied => "PermissionDenied",
+        ResourceExhausted => "ResourceExhausted",
+        FailedPrecondition => "FailedPrecondition",
+        Aborted => "Aborted",
+        OutOfRange => "OutOfRange",
+        Unimplemented => "Unimplemented",
+        Internal => "Internal",
+        Unavailable => "Unavailable",
+        DataLoss => "DataLoss",
+        Unauthenticated => "Unauthenticated",
     }
 }
 
@@ -103,4 +128,14 @@ pub(crate) fn tenant_of<T>(r: &Request<T>) -> Tenant {
     let certs = r.peer_certs();
     let cert = certs.as_ref().and_then(|c| c.first()).map(|c| c.as_ref());
     Tenant::of(token, cert)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn outcome_names_are_tonics_debug_names() {
+        for code in (0..=16).map(tonic::Code::from_i32) {
+            assert_eq!(super::outcome_name(code), format!("{code:?}"));
+        }
+    }
 }
