@@ -92,6 +92,19 @@
 //! Last, one line per strategy says whether the share outside the core is
 //! within the project's floor of 15 % (by both measures).
 //!
+//! Then the same request (default strategy) on one server, side by side:
+//! compressed each way, and by reference with zstd, as a robot sends it
+//! once the server holds its state: `reference, unchanged` names the map
+//! and graph state of the first call (only the robot keyframe), `update,
+//! +1 keyframe` adds the last keyframe and its edges to a state without
+//! them, and `trigger, reference` is the unchanged reference as a
+//! `ShouldTrigger` call (120 s since the last loop closure). `empty call`
+//! is a `grpc.health.v1` Check on the same server: the fixed cost of a
+//! call. For each by-reference row, `rtt - empty call` (medians) is what
+//! the call costs beyond an empty one, against its core time; the floor
+//! for it is `rtt - empty call - core <= 0.3 ms` (p50), and a line per row
+//! says whether it holds.
+//!
 //! The runtime is a multi-threaded tokio runtime built here with one worker
 //! per core: client and server share it, as they would share a robot's
 //! machine; the planning runs on tokio's blocking pool as in production.
@@ -109,6 +122,10 @@ use tonic::transport::Channel;
 /// The project's floor for the share of the round trip spent outside the
 /// planning core.
 const OUTSIDE_CORE_FLOOR: f64 = 0.15;
+
+/// The project's floor for a by-reference call: its round trip, less an
+/// empty call's and its core time (medians), seconds.
+const REFERENCE_OVERHEAD_FLOOR: f64 = 0.3e-3;
 
 /// `ComputeTarget` over gRPC on loopback vs. the planning core alone.
 #[derive(Debug, Parser)]
@@ -303,6 +320,41 @@ async fn run_grpc(
     out
 }
 
+/// [`run_grpc`] for `ShouldTrigger`: its plan's target is checked, its
+/// plan's statistics give the core time.
+async fn run_trigger(
+    client: &mut ActiveLoopClosureClient<Channel>,
+    request: &proto::ShouldTriggerRequest,
+    args: &Args,
+    expected: &Decided,
+) -> Grpc {
+    let plan = |r: proto::ShouldTriggerResponse| {
+        let plan = r.plan.expect("ShouldTrigger without a plan");
+        assert_eq!(&decided(&plan), expected, "trigger: target differs from ComputeTarget's");
+        plan
+    };
+    for _ in 0..args.warmup {
+        plan(client.should_trigger(request.clone()).await.expect("ShouldTrigger").into_inner());
+    }
+    let n = args.iterations as usize;
+    let mut out = Grpc { rtt: Vec::with_capacity(n), core: Vec::with_capacity(n), response_bytes: 0, astar_calls: 0, candidates: 0 };
+    for _ in 0..n {
+        let r = request.clone();
+        let t0 = Instant::now();
+        let response = client.should_trigger(r).await;
+        let rtt = t0.elapsed().as_secs_f64();
+        let response = response.expect("ShouldTrigger").into_inner();
+        out.response_bytes = response.encoded_len();
+        let plan = plan(response);
+        let stats = plan.statistics.expect("statistics");
+        out.rtt.push(rtt);
+        out.core.push(stats.compute_seconds);
+        out.astar_calls = stats.astar_calls;
+        out.candidates = stats.candidate_count;
+    }
+    out
+}
+
 fn request_pieces(request: &proto::ComputeTargetRequest, n: u32) -> RequestPieces {
     let bytes = request.encode_to_vec();
     RequestPieces {
@@ -463,6 +515,12 @@ fn main() {
             }
             None => eprintln!("grpc_e2e: the last keyframe's edges are not the graph's last ({n} keyframes): no update row"),
         }
+        eprintln!("grpc_e2e: gRPC ShouldTrigger by reference ...");
+        let trigger = unchanged.should_trigger_request(120.0);
+        let sent_before = metrics.compressed_request_bytes("zstd");
+        let g = run_trigger(&mut c, &trigger, &args, expected.as_ref().expect("a target")).await;
+        let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
+        referenced.push(("trigger, reference", trigger.encoded_len(), sent, g));
         // The cost of a call that does no work: grpc.health.v1 Check on the
         // same server (uncompressed: its messages are a few bytes, and the
         // health service takes no compressed calls).
@@ -656,6 +714,15 @@ fn main() {
             ms(rtt - empty),
             ms(median(&g.core)),
             (rtt - empty) / median(&g.core)
+        );
+    }
+    for (name, _, _, g) in &referenced {
+        let over = median(&g.rtt) - empty - median(&g.core);
+        let verdict = if over <= REFERENCE_OVERHEAD_FLOOR { "HOLDS" } else { "DOES NOT HOLD" };
+        println!(
+            "{name}: rtt - empty call - core = {:.3} ms -> floor <= {:.3} ms {verdict}",
+            ms(over),
+            ms(REFERENCE_OVERHEAD_FLOOR)
         );
     }
 }
