@@ -10,10 +10,13 @@
 //! `C = A_nᵀA_n` (positive definite when every new keyframe is tied to the
 //! base by new factors), eliminating `n` first gives the marginal
 //! information of `o`, `S = Λ₀ + A_oᵀ Q A_o` with the projector
-//! `Q = I − A_n C⁻¹ A_nᵀ = U Uᵀ` (`U` an orthonormal basis of its range, of
-//! rank `w = m − dim n`): `S = Λ₀ + WᵀW` with `W = Uᵀ A_o`. A keyframe
-//! appended with only its odometry has `w = 0`: the base's marginals do not
-//! change. Each loop closure adds its `d` rows to `W`. Then, with
+//! `Q = I − A_n C⁻¹ A_nᵀ`. With `H = AᵀA` over `(T, n)`,
+//! `A_oᵀ Q A_o = H_oo − H_on C⁻¹ H_no` (a `|T| d` square, never a matrix
+//! with a row per appended factor), positive semidefinite, of rank at most
+//! `m − dim n`: `S = Λ₀ + WᵀW` with `W = diag(√λ) Vᵀ` over its positive
+//! eigenvalues. A keyframe appended with only its odometry gives `W`
+//! empty: the base's marginals do not change. Each loop closure adds at
+//! most `d` rows to `W`. Then, with
 //! `Z = Λ₀⁻¹` (solved from the root's factor, never formed):
 //!
 //! * `Σ_oo = S⁻¹ = Z − Z Wᵀ K⁻¹ W Z`, `K = I + W Z Wᵀ` (Woodbury; `K` is
@@ -288,37 +291,42 @@ impl Extended {
         let mut ws = ForwardWorkspace::new(root.lin.blocks * d);
         let y_t = Indexed::new(root.factor.forward_columns(&tree, &block_columns(&touched, d), &mut ws), root.lin.blocks * d);
         let z_tt = y_t.y.gram();
-        // A = [A_o A_n].
-        let m = factors.len() * d;
-        let mut a_o = DMatrix::zeros(m, td);
-        let mut a_n = DMatrix::zeros(m, nd);
-        for (f, blocks) in factors.iter().enumerate() {
-            for (b, jac) in blocks {
-                let mut target = if *b < root_blocks {
-                    a_o.view_mut((f * d, position[b] * d), (d, d))
-                } else {
-                    a_n.view_mut((f * d, (b - root_blocks) * d), (d, d))
-                };
-                target += jac;
+        // H = AᵀA over (T, n), from each factor's blocks: O(factors · d³),
+        // never a matrix with a row per appended factor.
+        let size = td + nd;
+        let column = |b: usize| if b < root_blocks { position[&b] * d } else { td + (b - root_blocks) * d };
+        let mut h = DMatrix::<f64>::zeros(size, size);
+        for blocks in &factors {
+            for (a, ja) in blocks {
+                for (b, jb) in blocks {
+                    let mut target = h.view_mut((column(*a), column(*b)), (d, d));
+                    target += ja.transpose() * jb;
+                }
             }
         }
-        let c = a_n.transpose() * &a_n;
-        let Some(c_chol) = c.cholesky() else { return Err(Ok(Refactor::Unconstrained)) };
-        let c_inv = c_chol.inverse();
-        let c_inv = (&c_inv + c_inv.transpose()) * 0.5;
-        // Q = I − A_n C⁻¹ A_nᵀ, a projector of rank m − nd; U its basis.
-        let q = DMatrix::identity(m, m) - &a_n * &c_inv * a_n.transpose();
-        let q = (&q + q.transpose()) * 0.5;
-        let eig = q.symmetric_eigen();
-        let basis: Vec<usize> = (0..m).filter(|&i| eig.eigenvalues[i] > 0.5).collect();
-        if basis.len() + nd != m {
-            return Err(Ok(Refactor::Unconstrained));
+        let h = symmetric(h);
+        let (h_oo, h_on, c) = (h.view((0, 0), (td, td)), h.view((0, td), (td, nd)), h.view((td, td), (nd, nd)).into_owned());
+        let c_inv = if nd == 0 {
+            DMatrix::zeros(0, 0)
+        } else {
+            let Some(c_chol) = c.cholesky() else { return Err(Ok(Refactor::Unconstrained)) };
+            symmetric(c_chol.inverse())
+        };
+        let g = -(&c_inv * h_on.transpose());
+        // S − Λ₀ = A_oᵀ Q A_o = H_oo − H_on C⁻¹ H_no, positive semidefinite,
+        // = WᵀW with W = diag(√λ) Vᵀ over its positive eigenvalues (zero,
+        // up to rounding, for keyframes appended with their odometry only).
+        let schur = symmetric(h_oo + h_on * &g);
+        let scale = h_oo.abs().max();
+        let eig = schur.symmetric_eigen();
+        let kept: Vec<usize> = (0..td).filter(|&i| eig.eigenvalues[i] > 1e-13 * scale).collect();
+        let mut w = DMatrix::zeros(kept.len(), td);
+        for (r, &i) in kept.iter().enumerate() {
+            let root_lambda = eig.eigenvalues[i].sqrt();
+            for c in 0..td {
+                w[(r, c)] = root_lambda * eig.eigenvectors[(c, i)];
+            }
         }
-        let mut u = DMatrix::zeros(m, basis.len());
-        for (j, &i) in basis.iter().enumerate() {
-            u.set_column(j, &eig.eigenvectors.column(i));
-        }
-        let w = u.transpose() * &a_o;
         let p = &w * &z_tt;
         let k = DMatrix::identity(w.nrows(), w.nrows()) + &p * w.transpose();
         let k = (&k + k.transpose()) * 0.5;
@@ -331,7 +339,6 @@ impl Extended {
         let k_inv = (&k_inv + k_inv.transpose()) * 0.5;
         let s_tt = &z_tt - p.transpose() * &k_inv * &p;
         let s_tt = (&s_tt + s_tt.transpose()) * 0.5;
-        let g = -(&c_inv * a_n.transpose() * &a_o);
         Ok(Self {
             root: root.clone(),
             in_component: in_component.to_vec(),

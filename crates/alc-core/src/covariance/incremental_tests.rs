@@ -209,3 +209,44 @@ fn priors_anchors_conditioning_and_moves_refactor() {
     let next = FactorCache::updated_from(usize::MAX, &base, moved, 5);
     assert!(matches!(next.get_or_compute(&PoseGraph::new(more, appended, 6).unwrap(), &[true; 7], &cancel).unwrap(), Factorization::Full(_)));
 }
+
+/// An update dense in appended edges (60 keyframes, 6,000 edges among them
+/// and to 15 base keyframes besides the one it continues from) extends within the documented bounds: the
+/// extension holds O((|T| d + new · d)²) besides its root, whatever the
+/// number of appended edges, and still answers the fresh factorization's
+/// `Σ_-`.
+#[test]
+fn an_update_dense_in_edges_stays_within_the_extension_bounds() {
+    let cancel = Cancel::new();
+    let mut rng = Rng(77);
+    let mut kfs: Vec<Keyframe> = (0..40).map(|i| keyframe(&mut rng, 10 + i, true)).collect();
+    let mut edges: Vec<GraphEdge> = (0..39).map(|i| edge(&mut rng, &kfs, i, i + 1, EdgeKind::Odometry)).collect();
+    let graph = PoseGraph::new(kfs.clone(), edges.clone(), 39).unwrap();
+    let root = match FactorCache::new(usize::MAX).get_or_compute(&graph, &[true; 40], &cancel).unwrap() {
+        Factorization::Full(f) => f,
+        Factorization::Extended(_) => unreachable!(),
+    };
+    for i in 40..100 {
+        kfs.push(keyframe(&mut rng, 10 + i as u64, true));
+        edges.push(edge(&mut rng, &kfs, i - 1, i, EdgeKind::Odometry));
+    }
+    for k in 0..6000 {
+        let from = 40 + rng.below(60);
+        let to = if k % 3 == 0 { 20 + rng.below(15) } else { 40 + rng.below(60) };
+        if from != to {
+            edges.push(edge(&mut rng, &kfs, from, to, EdgeKind::LoopClosure));
+        }
+    }
+    let g = PoseGraph::new(kfs, edges, 99).unwrap();
+    let x = std::sync::Arc::new(Extended::new(&root, 40, 39, &g, &[true; 100], &cancel).expect("within the bounds"));
+    // Dense blocks of at most (16·6 + 60·6)² doubles, a few times over.
+    let own = x.bytes() - root.bytes();
+    assert!(own < 8 * 6 * (456 * 456), "{own} bytes besides the root");
+    let expected = fresh(&g);
+    let mut solver = ExtendedSolver::new(x, &g);
+    for v in [0, 25, 50, 98] {
+        let s = solver.relative_scaled(&g, v);
+        let m = &expected[v].0;
+        assert!((&s - m).abs().max() <= 1e-9 * m.abs().max(), "v {v}:\n{s}\n{m}");
+    }
+}
