@@ -1,13 +1,13 @@
 //! Covariance recovery at scale, against GTSAM.
 //!
-//! On `data/graphs/intel.g2o` (2D, 1,728 keyframes) and
+//! By default on `data/graphs/intel.g2o` (2D, 1,728 keyframes) and
 //! `data/graphs/sphere2500.g2o` (3D, 2,500), with the robot at the last
 //! keyframe and 50 candidates evenly spaced over the other keyframes that
 //! carry a variable (the oldest one is anchored to fix the gauge: these
 //! files have no prior), it times producing all 50 relative covariances
 //! `Σ_-` (Sec. IV-A) the way the planner does, from the validated core
 //! graph: `Linearization::new` + `factor` + `relative_covariances`, and
-//! reports the split.
+//! reports the split and linearization's share of the total.
 //!
 //! In the same run it writes the *same linear system* — the whitened
 //! factors `lin.factors` (zero right-hand side), the robot's and the
@@ -30,7 +30,11 @@
 //!   `target/gtsam-venv/bin/python` if present, else `python3`);
 //! * `ALC_BENCH_SKIP_GTSAM=1` — skip the comparison;
 //! * `ALC_BENCH_RUNS=N` — timed runs of our side, median reported (default
-//!   11); `ALC_GTSAM_REPEATS=N` — of GTSAM's (default 3).
+//!   11); `ALC_GTSAM_REPEATS=N` — of GTSAM's (default 3);
+//! * `ALC_BENCH_GRAPHS=a,b,…` — the graphs, comma-separated: a file name in
+//!   `data/graphs/` or a path to any `.g2o` file (default
+//!   `intel.g2o,sphere2500.g2o`). A graph given by path is read at run time
+//!   only; nothing outside `data/graphs/` is part of the repository.
 //!
 //! Without a usable gtsam the bench still runs our side and says why the
 //! comparison was skipped. Nothing is asserted about time; the bench fails
@@ -46,9 +50,21 @@ use std::time::{Duration, Instant};
 
 const CANDIDATES: usize = 50;
 
-fn load(name: &str) -> PoseGraph {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/graphs").join(name);
-    let file = alc_formats::read_graph(&path).unwrap_or_else(|e| panic!("{e}"));
+const DEFAULT_GRAPHS: &str = "intel.g2o,sphere2500.g2o";
+
+/// A graph named by `ALC_BENCH_GRAPHS`: a path if it names an existing file
+/// or contains a separator, else a file in `data/graphs/`.
+fn graph_path(name: &str) -> PathBuf {
+    let given = Path::new(name);
+    if given.is_file() || name.contains(std::path::MAIN_SEPARATOR) {
+        given.to_path_buf()
+    } else {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("data/graphs").join(name)
+    }
+}
+
+fn load(path: &Path) -> PoseGraph {
+    let file = alc_formats::read_graph(path).unwrap_or_else(|e| panic!("{e}"));
     let last = file.vertices.last().expect("vertices").id;
     alc::api::convert::pose_graph_from_proto(file.to_proto_graph(last, |_| 1.0)).expect("valid graph")
 }
@@ -214,8 +230,13 @@ fn main() {
     let mut notes = Vec::new();
     let mut failures = Vec::new();
     let mut verdicts = Vec::new();
-    for name in ["intel.g2o", "sphere2500.g2o"] {
-        let graph = load(name);
+    let graphs = std::env::var("ALC_BENCH_GRAPHS").ok().filter(|s| !s.trim().is_empty());
+    let graphs = graphs.as_deref().unwrap_or(DEFAULT_GRAPHS);
+    for spec in graphs.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let path = graph_path(spec);
+        let name = path.file_name().map_or_else(|| spec.to_owned(), |f| f.to_string_lossy().into_owned());
+        let name = name.as_str();
+        let graph = load(&path);
         let in_component: Vec<bool> = graph.distances_from_robot().iter().map(|d| d.is_finite()).collect();
         let probe = Linearization::new(&graph, &in_component).expect("linearize");
         let targets = candidates(&graph, &probe);
@@ -244,11 +265,14 @@ fn main() {
                 ("—".into(), "—".into(), "—".into())
             }
         };
+        let share = ours.linearize.as_secs_f64() / ours.total.as_secs_f64();
         if let Ok(g) = &gtsam {
             let ratio = g.marginals.as_secs_f64() / ours.total.as_secs_f64();
+            // In 3D the floor also bounds linearization's share of our time.
+            let share_ok = ours.lin.dim != 6 || share <= 0.25;
             verdicts.push(format!(
                 "{name}: {}",
-                if ratio >= 10.0 && g.max_rel_diff <= 1e-6 { "met" } else { "NOT met" }
+                if ratio >= 10.0 && g.max_rel_diff <= 1e-6 && share_ok { "met" } else { "NOT met" }
             ));
             notes.push(format!(
                 "{name}: GTSAM {} (Python), median of {} runs of Marginals(GaussianFactorGraph, VectorValues) + {} jointMarginalCovariance([r, v])",
@@ -256,7 +280,7 @@ fn main() {
             ));
         }
         rows.push(format!(
-            "| {name} | {} | {} | {} | {:.2} ms | {:.2} / {:.2} / {:.2} ms | {g_time} | {ratio} | {diff} |",
+            "| {name} | {} | {} | {} | {:.2} ms | {:.2} / {:.2} / {:.2} ms | {:.0} % | {g_time} | {ratio} | {diff} |",
             graph.keyframes().len(),
             ours.lin.factors.len(),
             n,
@@ -264,15 +288,16 @@ fn main() {
             ms(ours.linearize),
             ms(ours.factor),
             ms(ours.solve),
+            100.0 * share,
         ));
     }
     println!();
     println!("Σ_- for the robot (last keyframe) and {CANDIDATES} candidates, single core; ours: median of {runs} runs");
     println!();
     println!(
-        "| graph | keyframes | factors | unknowns | ours: all {CANDIDATES} Σ_- | linearize / factor / solve | GTSAM: Marginals + {CANDIDATES} joint | GTSAM / ours | max ‖ΔΣ‖_max/‖Σ‖_max |"
+        "| graph | keyframes | factors | unknowns | ours: all {CANDIDATES} Σ_- | linearize / factor / solve | linearize share | GTSAM: Marginals + {CANDIDATES} joint | GTSAM / ours | max ‖ΔΣ‖_max/‖Σ‖_max |"
     );
-    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {
         println!("{r}");
     }
@@ -281,7 +306,7 @@ fn main() {
         println!("{n}");
     }
     println!(
-        "team floor: ≥ 10× faster than GTSAM on both graphs, agreement to 1e-6: {}",
+        "team floor: ≥ 10× faster than GTSAM on every graph, agreement to 1e-6, on 3D graphs linearize ≤ 25 % of ours: {}",
         if verdicts.is_empty() { "not checked (no GTSAM)".to_owned() } else { verdicts.join(", ") }
     );
     assert!(failures.is_empty(), "{}", failures.join("\n"));

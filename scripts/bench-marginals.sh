@@ -5,11 +5,14 @@
 # Extra arguments go to cargo bench.
 #
 #   scripts/bench-marginals.sh
+#   ALC_BENCH_GRAPHS=sphere2500.g2o,/path/to/parking-garage.g2o scripts/bench-marginals.sh
 #
 # Environment: ALC_PYTHON (use this interpreter, install nothing),
 # ALC_GTSAM_VENV (venv directory, default target/gtsam-venv),
 # ALC_GTSAM_SPEC (pip requirement, default gtsam==4.3.0), and the bench's own
-# ALC_BENCH_RUNS, ALC_GTSAM_REPEATS, ALC_BENCH_SKIP_GTSAM.
+# ALC_BENCH_RUNS, ALC_GTSAM_REPEATS, ALC_BENCH_SKIP_GTSAM and ALC_BENCH_GRAPHS
+# (a file in data/graphs/ or a path, comma-separated; default intel and
+# sphere2500).
 # If gtsam cannot be installed the bench still runs and says why it skipped
 # the comparison.
 set -euo pipefail

@@ -4,7 +4,7 @@
 //! over these coordinates.
 
 use crate::graph::{Information, Pose};
-use nalgebra::{DMatrix, Isometry2, Isometry3, Matrix2, Matrix3, Matrix6, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, Isometry2, Isometry3, Matrix2, Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
 
 /// Dimension of the tangent space of a pose kind.
 pub(super) fn tangent_dim(pose: &Pose) -> usize {
@@ -42,100 +42,159 @@ pub struct BetweenJacobians {
     pub to: DMatrix<f64>,
 }
 
+/// [`BetweenJacobians`] as fixed-size `D × D` matrices (`D` = 3 in 2D, 6 in
+/// 3D), on the stack.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct FixedJacobians<const D: usize> {
+    /// `∂e/∂δ_i`.
+    pub(crate) from: SMatrix<f64, D, D>,
+    /// `∂e/∂δ_j`.
+    pub(crate) to: SMatrix<f64, D, D>,
+}
+
+fn heap<const D: usize>(m: &SMatrix<f64, D, D>) -> DMatrix<f64> {
+    DMatrix::from_column_slice(D, D, m.as_slice())
+}
+
 /// Jacobians of the between-factor residual `e = split(Z⁻¹ X_i⁻¹ X_j)` with
 /// respect to right perturbations of `X_i` and `X_j`, at the current
 /// estimate. `measurement = None` means `Z = X_i⁻¹ X_j` (zero residual).
+///
+/// The entries are those of [`between_jacobians_planar`] and
+/// [`between_jacobians_spatial`], bit for bit, copied to the heap.
 pub fn between_jacobians(xi: &Pose, xj: &Pose, measurement: Option<&Pose>) -> BetweenJacobians {
     match (xi, xj) {
         (Pose::Planar(a), Pose::Planar(b)) => {
-            let ri = a.rotation.to_rotation_matrix().into_inner();
-            let rj = b.rotation.to_rotation_matrix().into_inner();
-            let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
-            let rz = match measurement {
-                Some(Pose::Planar(z)) => z.rotation.to_rotation_matrix().into_inner(),
-                _ => ri.transpose() * rj,
+            let z = match measurement {
+                Some(Pose::Planar(z)) => Some(z),
+                _ => None,
             };
-            let rzt = rz.transpose();
-            // J = [[0, -1], [1, 0]]: ∂(R(φ)ᵀ v)/∂φ = -J v.
-            let jdt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * dt;
-            let mut from = DMatrix::zeros(3, 3);
-            from.view_mut((0, 0), (2, 2)).copy_from(&(-rzt));
-            from.view_mut((0, 2), (2, 1)).copy_from(&(-rzt * jdt));
-            from[(2, 2)] = -1.0;
-            let mut to = DMatrix::zeros(3, 3);
-            to.view_mut((0, 0), (2, 2)).copy_from(&(rzt * ri.transpose() * rj));
-            to[(2, 2)] = 1.0;
-            BetweenJacobians { from, to }
+            let j = between_jacobians_planar(a, b, z);
+            BetweenJacobians { from: heap(&j.from), to: heap(&j.to) }
         }
         (Pose::Spatial(a), Pose::Spatial(b)) => {
-            let ri = a.rotation.to_rotation_matrix().into_inner();
-            let rj = b.rotation.to_rotation_matrix().into_inner();
-            let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
-            let qz = match measurement {
-                Some(Pose::Spatial(z)) => z.rotation,
-                _ => a.rotation.inverse() * b.rotation,
+            let z = match measurement {
+                Some(Pose::Spatial(z)) => Some(z),
+                _ => None,
             };
-            let rzt = qz.to_rotation_matrix().into_inner().transpose();
-            let re: UnitQuaternion<f64> = qz.inverse() * a.rotation.inverse() * b.rotation;
-            let jinv = so3_right_jacobian_inverse(&re.scaled_axis());
-            let mut from = DMatrix::zeros(6, 6);
-            from.view_mut((0, 0), (3, 3)).copy_from(&(-rzt));
-            from.view_mut((0, 3), (3, 3)).copy_from(&(rzt * skew(&dt)));
-            from.view_mut((3, 3), (3, 3)).copy_from(&(-jinv * rj.transpose() * ri));
-            let mut to = DMatrix::zeros(6, 6);
-            to.view_mut((0, 0), (3, 3)).copy_from(&(rzt * ri.transpose() * rj));
-            to.view_mut((3, 3), (3, 3)).copy_from(&jinv);
-            BetweenJacobians { from, to }
+            let j = between_jacobians_spatial(a, b, z);
+            BetweenJacobians { from: heap(&j.from), to: heap(&j.to) }
         }
         // Validated graphs never mix kinds; answer something harmless.
         _ => BetweenJacobians { from: DMatrix::zeros(3, 3), to: DMatrix::zeros(3, 3) },
     }
 }
 
+/// [`between_jacobians`] for planar poses, as fixed-size matrices.
+pub(crate) fn between_jacobians_planar(a: &Isometry2<f64>, b: &Isometry2<f64>, measurement: Option<&Isometry2<f64>>) -> FixedJacobians<3> {
+    let ri = a.rotation.to_rotation_matrix().into_inner();
+    let rj = b.rotation.to_rotation_matrix().into_inner();
+    let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
+    let rz = match measurement {
+        Some(z) => z.rotation.to_rotation_matrix().into_inner(),
+        None => ri.transpose() * rj,
+    };
+    let rzt = rz.transpose();
+    // J = [[0, -1], [1, 0]]: ∂(R(φ)ᵀ v)/∂φ = -J v.
+    let jdt = Matrix2::new(0.0, -1.0, 1.0, 0.0) * dt;
+    let mut from = Matrix3::zeros();
+    from.fixed_view_mut::<2, 2>(0, 0).copy_from(&(-rzt));
+    from.fixed_view_mut::<2, 1>(0, 2).copy_from(&(-rzt * jdt));
+    from[(2, 2)] = -1.0;
+    let mut to = Matrix3::zeros();
+    to.fixed_view_mut::<2, 2>(0, 0).copy_from(&(rzt * ri.transpose() * rj));
+    to[(2, 2)] = 1.0;
+    FixedJacobians { from, to }
+}
+
+/// [`between_jacobians`] for spatial poses, as fixed-size matrices.
+pub(crate) fn between_jacobians_spatial(a: &Isometry3<f64>, b: &Isometry3<f64>, measurement: Option<&Isometry3<f64>>) -> FixedJacobians<6> {
+    let ri = a.rotation.to_rotation_matrix().into_inner();
+    let rj = b.rotation.to_rotation_matrix().into_inner();
+    let dt = ri.transpose() * (b.translation.vector - a.translation.vector);
+    let qz = match measurement {
+        Some(z) => z.rotation,
+        None => a.rotation.inverse() * b.rotation,
+    };
+    let rzt = qz.to_rotation_matrix().into_inner().transpose();
+    let re: UnitQuaternion<f64> = qz.inverse() * a.rotation.inverse() * b.rotation;
+    let jinv = so3_right_jacobian_inverse(&re.scaled_axis());
+    let mut from = Matrix6::zeros();
+    from.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rzt));
+    from.fixed_view_mut::<3, 3>(0, 3).copy_from(&(rzt * skew(&dt)));
+    from.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-jinv * rj.transpose() * ri));
+    let mut to = Matrix6::zeros();
+    to.fixed_view_mut::<3, 3>(0, 0).copy_from(&(rzt * ri.transpose() * rj));
+    to.fixed_view_mut::<3, 3>(3, 3).copy_from(&jinv);
+    FixedJacobians { from, to }
+}
+
 /// Jacobian of a prior's residual `e = split(Z⁻¹ X_i)` with respect to a
-/// right perturbation of `X_i`.
+/// right perturbation of `X_i`: [`prior_jacobian_planar`] or
+/// [`prior_jacobian_spatial`], copied to the heap.
 pub fn prior_jacobian(xi: &Pose, measurement: Option<&Pose>) -> DMatrix<f64> {
     match xi {
         Pose::Planar(a) => {
-            let ri = a.rotation.to_rotation_matrix().into_inner();
-            let rz = match measurement {
-                Some(Pose::Planar(z)) => z.rotation.to_rotation_matrix().into_inner(),
-                _ => ri,
+            let z = match measurement {
+                Some(Pose::Planar(z)) => Some(z),
+                _ => None,
             };
-            let mut j = DMatrix::zeros(3, 3);
-            j.view_mut((0, 0), (2, 2)).copy_from(&(rz.transpose() * ri));
-            j[(2, 2)] = 1.0;
-            j
+            heap(&prior_jacobian_planar(a, z))
         }
         Pose::Spatial(a) => {
-            let qz = match measurement {
-                Some(Pose::Spatial(z)) => z.rotation,
-                _ => a.rotation,
+            let z = match measurement {
+                Some(Pose::Spatial(z)) => Some(z),
+                _ => None,
             };
-            let ri = a.rotation.to_rotation_matrix().into_inner();
-            let re = qz.inverse() * a.rotation;
-            let mut j = DMatrix::zeros(6, 6);
-            j.view_mut((0, 0), (3, 3)).copy_from(&(qz.to_rotation_matrix().into_inner().transpose() * ri));
-            j.view_mut((3, 3), (3, 3)).copy_from(&so3_right_jacobian_inverse(&re.scaled_axis()));
-            j
+            heap(&prior_jacobian_spatial(a, z))
         }
     }
+}
+
+/// [`prior_jacobian`] for a planar pose, as a fixed-size matrix.
+pub(crate) fn prior_jacobian_planar(a: &Isometry2<f64>, measurement: Option<&Isometry2<f64>>) -> Matrix3<f64> {
+    let ri = a.rotation.to_rotation_matrix().into_inner();
+    let rz = match measurement {
+        Some(z) => z.rotation.to_rotation_matrix().into_inner(),
+        None => ri,
+    };
+    let mut j = Matrix3::zeros();
+    j.fixed_view_mut::<2, 2>(0, 0).copy_from(&(rz.transpose() * ri));
+    j[(2, 2)] = 1.0;
+    j
+}
+
+/// [`prior_jacobian`] for a spatial pose, as a fixed-size matrix.
+pub(crate) fn prior_jacobian_spatial(a: &Isometry3<f64>, measurement: Option<&Isometry3<f64>>) -> Matrix6<f64> {
+    let qz = match measurement {
+        Some(z) => z.rotation,
+        None => a.rotation,
+    };
+    let ri = a.rotation.to_rotation_matrix().into_inner();
+    let re = qz.inverse() * a.rotation;
+    let mut j = Matrix6::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(qz.to_rotation_matrix().into_inner().transpose() * ri));
+    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&so3_right_jacobian_inverse(&re.scaled_axis()));
+    j
 }
 
 /// The information matrix over this module's tangent coordinates: as is in
 /// 2D; in 3D the g2o quaternion-vector rows and columns are halved.
 pub fn tangent_information(info: &Information) -> DMatrix<f64> {
     match info {
-        Information::Planar(m) => DMatrix::from_column_slice(3, 3, m.as_slice()),
-        Information::Spatial(m) => {
-            let mut d = DMatrix::from_column_slice(6, 6, m.as_slice());
-            for k in 3..6 {
-                d.row_mut(k).scale_mut(0.5);
-                d.column_mut(k).scale_mut(0.5);
-            }
-            d
-        }
+        Information::Planar(m) => heap(m),
+        Information::Spatial(m) => heap(&tangent_information_spatial(m)),
     }
+}
+
+/// [`tangent_information`] of a 3D edge, as a fixed-size matrix.
+pub(crate) fn tangent_information_spatial(m: &Matrix6<f64>) -> Matrix6<f64> {
+    let mut d = *m;
+    for k in 3..6 {
+        d.row_mut(k).scale_mut(0.5);
+        d.column_mut(k).scale_mut(0.5);
+    }
+    d
 }
 
 /// `J` of the relative pose `T = X_r⁻¹ X_v` with respect to `δ_r`

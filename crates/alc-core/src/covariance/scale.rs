@@ -3,7 +3,7 @@
 //! exponent chosen when the information lies outside
 //! [`UNSCALED_INFORMATION`].
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, SMatrix};
 
 /// `x · 2^e`. Exact whenever the result is a normal number (a power of two
 /// only changes the exponent); applied in steps so that no intermediate
@@ -77,6 +77,42 @@ pub(crate) fn whitener(omega: &DMatrix<f64>, half_exponent: i32) -> DMatrix<f64>
         // Validated information passes the same test; keep the factor out
         // rather than fail if it somehow does not.
         None => DMatrix::zeros(omega.nrows(), omega.ncols()),
+    }
+}
+
+/// [`equilibrated_cholesky`] of a fixed-size `D × D` matrix, on the stack:
+/// the same arithmetic (the same Cholesky, over entries scaled by the same
+/// powers of two), so the same factor and exponents, bit for bit.
+pub(crate) fn equilibrated_cholesky_fixed<const D: usize>(
+    m: &SMatrix<f64, D, D>,
+) -> Option<(SMatrix<f64, D, D>, [i32; D])> {
+    let mut e = [0i32; D];
+    for (i, ei) in e.iter_mut().enumerate() {
+        let d = m[(i, i)];
+        if !(d.is_finite() && d > 0.0) {
+            return None;
+        }
+        *ei = log2_floor(d).div_euclid(2);
+    }
+    let scaled = SMatrix::<f64, D, D>::from_fn(|r, c| ldexp(m[(r, c)], -e[r] - e[c]));
+    let chol = scaled.cholesky()?;
+    Some((chol.l(), e))
+}
+
+/// [`whitener`] of a fixed-size information matrix, on the stack: the same
+/// entries, bit for bit.
+pub(crate) fn whitener_fixed<const D: usize>(omega: &SMatrix<f64, D, D>, half_exponent: i32) -> SMatrix<f64, D, D> {
+    match equilibrated_cholesky_fixed(omega) {
+        Some((l, e)) => {
+            let mut w = l.transpose();
+            for (j, &ej) in e.iter().enumerate() {
+                for x in w.column_mut(j).iter_mut() {
+                    *x = ldexp(*x, ej + half_exponent);
+                }
+            }
+            w
+        }
+        None => SMatrix::zeros(),
     }
 }
 
