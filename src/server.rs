@@ -28,7 +28,7 @@ use std::task::{Context, Poll};
 use std::time::Duration;
 use tonic::codegen::{BoxFuture, http};
 use tonic::server::NamedService;
-use tower::{BoxError, Service, ServiceBuilder};
+use tower::{BoxError, Service};
 use crate::proto::{self, active_loop_closure_server::ActiveLoopClosureServer};
 use tonic::codec::CompressionEncoding;
 use std::future::Future;
@@ -179,10 +179,9 @@ pub async fn serve(listener: TcpListener, shutdown: impl Future<Output = ()> + S
     serve_with(listener, &ServerConfig::default(), shutdown).await
 }
 
-/// The planning service behind tower's load shedding: requests beyond the
-/// workers wait in a bounded queue ([`tower::buffer`]), at most
-/// `max_concurrent_jobs` run ([`tower::limit`]), and when the queue is full
-/// a request is refused at once ([`tower::load_shed`]) with
+/// The planning service behind load shedding: requests beyond the workers
+/// wait in a bounded queue ([`Queue`]), at most `max_concurrent_jobs` run,
+/// and when the queue is full a request is refused at once with
 /// RESOURCE_EXHAUSTED instead of growing memory and latency. Health and
 /// reflection are not behind it, so probes answer under any load.
 #[derive(Clone)]
@@ -233,6 +232,57 @@ where
             let answer = response.await;
             drop(admitted);
             Ok(answer.unwrap_or_else(|e| overload_status(&metrics, &*e).into_http()))
+        })
+    }
+}
+
+/// Admission to the planning service: at most `jobs + queue` calls at
+/// once, each holding its place until its response is ready or it is
+/// dropped; beyond, a call is refused at once (tower's `Overloaded`, which
+/// [`Shed`] answers). Of the admitted calls `jobs` go on, the others wait
+/// in the order they came for one of the `jobs` slots. The wait is in the
+/// call's own future (its deadline covers it, dropping it leaves the
+/// queue), with no task of its own between the call and the service, as a
+/// `tower::buffer` would put there (one more hand-off per call).
+#[derive(Clone)]
+struct Queue<S> {
+    inner: S,
+    admitted: std::sync::Arc<tokio::sync::Semaphore>,
+    jobs: std::sync::Arc<tokio::sync::Semaphore>,
+}
+
+impl<S> Queue<S> {
+    fn new(inner: S, jobs: usize, queue: usize) -> Self {
+        let semaphore = |n: usize| std::sync::Arc::new(tokio::sync::Semaphore::new(n));
+        Self { inner, admitted: semaphore(jobs + queue), jobs: semaphore(jobs) }
+    }
+}
+
+impl<S> Service<HttpRequest> for Queue<S>
+where
+    S: Service<HttpRequest, Response = HttpResponse, Error = Infallible> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+{
+    type Response = HttpResponse;
+    type Error = BoxError;
+    type Future = BoxFuture<HttpResponse, BoxError>;
+
+    /// Always ready: whether there is room is decided per call.
+    fn poll_ready(&mut self, _cx: &mut Context<'_>) -> Poll<Result<(), BoxError>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, request: HttpRequest) -> Self::Future {
+        let Ok(admitted) = self.admitted.clone().try_acquire_owned() else {
+            return Box::pin(async { Err(BoxError::from(tower::load_shed::error::Overloaded::new())) });
+        };
+        let (jobs, inner) = (self.jobs.clone(), self.inner.clone());
+        Box::pin(async move {
+            // Fair: the waiting calls get the slots in the order they came.
+            let slot = jobs.acquire_owned().await.map_err(BoxError::from)?;
+            let response = tower::ServiceExt::oneshot(inner, request).await.map_err(BoxError::from)?;
+            drop((slot, admitted));
+            Ok(response)
         })
     }
 }
@@ -332,26 +382,10 @@ pub async fn serve_with_health(
     // message, unbounded by any slot.
     let planner = wire::WireLimits::new(planner, limits, config.max_message_bytes);
     let jobs = config.max_concurrent_jobs.max(1);
-    let limited = ServiceBuilder::new().concurrency_limit(jobs).service(planner);
     // A queue of 0 means no waiting at all: shed whenever every worker is
-    // busy (tower's buffer needs room for at least one request).
-    let planner = if config.queue == 0 {
-        Shed {
-            inner: tower::util::BoxCloneSyncService::new(ServiceBuilder::new().load_shed().map_err(BoxError::from).service(limited)),
-            metrics: config.metrics.clone(),
-            broken: None,
-        }
-    } else {
-        // Admission is exact at the outer limit (jobs + queue requests in
-        // the system, each holding a permit until its response is done or
-        // dropped); the buffer moves the wait for one of the `jobs` inner
-        // permits into the request's future, and never fills, since the
-        // outer limit admits no more than its bound.
-        let admitted = jobs + config.queue;
-        let queued = tower::buffer::Buffer::new(limited, admitted);
-        let svc = ServiceBuilder::new().load_shed().concurrency_limit(admitted).service(queued);
-        Shed { inner: tower::util::BoxCloneSyncService::new(svc), metrics: config.metrics.clone(), broken: None }
-    };
+    // busy.
+    let queued = Queue::new(planner, jobs, config.queue);
+    let planner = Shed { inner: tower::util::BoxCloneSyncService::new(queued), metrics: config.metrics.clone(), broken: None };
     // The token is checked before admission: a call without it never
     // takes a job or queue slot.
     let planner = layers::Authenticated::new(planner, config.auth_token.as_deref());
@@ -455,6 +489,33 @@ mod tests {
 
     fn status_of(r: &HttpResponse) -> tonic::Status {
         tonic::Status::from_header_map(r.headers()).expect("a trailers-only response")
+    }
+
+    /// With one job slot and one place in the queue: the first call runs,
+    /// the second waits (the service does not see it), the third is
+    /// refused at once; a waiting call that is dropped leaves its place,
+    /// and each answer lets the next one in.
+    #[tokio::test]
+    async fn the_queue_runs_jobs_lets_queue_wait_and_refuses_the_rest() {
+        let (mock, mut handle) = tower_test::mock::pair::<HttpRequest, HttpResponse>();
+        let mut queue = Queue::new(mock.map_err(|e| -> Infallible { panic!("the mock failed: {e}") }), 1, 1);
+        let ok = || tonic::Status::ok("").into_http();
+        let first = tokio::spawn(queue.call(request()));
+        let (_, reply) = handle.next_request().await.expect("the first call runs");
+        let second = tokio::spawn(queue.call(request()));
+        let refused = queue.call(request()).await.expect_err("no room");
+        assert!(refused.is::<tower::load_shed::error::Overloaded>(), "{refused}");
+        let waits = tokio::time::timeout(std::time::Duration::from_millis(20), handle.next_request()).await;
+        assert!(waits.is_err(), "the second call did not wait for the job slot");
+        // Dropped while waiting: its place is free again.
+        second.abort();
+        let _ = second.await;
+        let third = tokio::spawn(queue.call(request()));
+        reply.send_response(ok());
+        assert_eq!(status_of(&first.await.unwrap().unwrap()).code(), tonic::Code::Ok);
+        let (_, reply) = handle.next_request().await.expect("the waiting call runs once the slot is free");
+        reply.send_response(ok());
+        assert_eq!(status_of(&third.await.unwrap().unwrap()).code(), tonic::Code::Ok);
     }
 
     /// Load shedding as a client sees it: tower's `Overloaded` becomes
