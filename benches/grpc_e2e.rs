@@ -97,13 +97,19 @@
 //! once the server holds its state: `reference, unchanged` names the map
 //! and graph state of the first call (only the robot keyframe), `update,
 //! +1 keyframe` adds the last keyframe and its edges to a state without
-//! them, and `trigger, reference` is the unchanged reference as a
-//! `ShouldTrigger` call (120 s since the last loop closure). `empty call`
+//! them, `trigger, reference` is the unchanged reference as a
+//! `ShouldTrigger` call (120 s since the last loop closure), and
+//! `reference, plain` the unchanged reference uncompressed both ways
+//! (without the client's own cost of compressing and decompressing, which
+//! a tonic client pays per message). `empty call`
 //! is a `grpc.health.v1` Check on the same server: the fixed cost of a
-//! call. For each by-reference row, `rtt - empty call` (medians) is what
-//! the call costs beyond an empty one, against its core time; the floor
-//! for it is `rtt - empty call - core <= 0.3 ms` (p50), and a line per row
-//! says whether it holds.
+//! call, made after each timed by-reference call (so that both see the same
+//! load) and as many times on its own at the end (the `empty call` row). For
+//! each by-reference row, `rtt - empty call` (medians, against the row of
+//! empty calls) is what the call costs beyond an empty one, against its core
+//! time; the floor for it is `rtt - empty call - core <= 0.3 ms` (p50),
+//! and a line per row says whether it holds, and what the difference is
+//! against the empty calls made alongside.
 //!
 //! The runtime is a multi-threaded tokio runtime built here with one worker
 //! per core: client and server share it, as they would share a robot's
@@ -181,6 +187,9 @@ fn decided(r: &proto::ComputeTargetResponse) -> Decided {
 struct Grpc {
     rtt: Vec<f64>,
     core: Vec<f64>,
+    /// Empty calls made alongside, one after each timed call (by-reference
+    /// rows only).
+    empty: Vec<f64>,
     response_bytes: usize,
     astar_calls: u32,
     candidates: u32,
@@ -264,6 +273,9 @@ fn with_strategy(
     r
 }
 
+/// A health client on the server: the empty call.
+type Health = tonic_health::pb::health_client::HealthClient<Channel>;
+
 /// The compressions compared, with their `grpc-encoding` names.
 const COMPRESSIONS: [(Option<CompressionEncoding>, &str); 3] =
     [(None, "none"), (Some(CompressionEncoding::Gzip), "gzip"), (Some(CompressionEncoding::Zstd), "zstd")];
@@ -281,6 +293,7 @@ async fn run_grpc(
     args: &Args,
     expected: &mut Option<Decided>,
     name: &str,
+    mut health: Option<&mut Health>,
 ) -> Grpc {
     let mut check = |r: &proto::ComputeTargetResponse| {
         let d = decided(r);
@@ -297,6 +310,7 @@ async fn run_grpc(
     let mut out = Grpc {
         rtt: Vec::with_capacity(n),
         core: Vec::with_capacity(n),
+        empty: Vec::new(),
         response_bytes: 0,
         astar_calls: 0,
         candidates: 0,
@@ -316,8 +330,18 @@ async fn run_grpc(
         out.response_bytes = response.encoded_len();
         out.astar_calls = stats.astar_calls;
         out.candidates = stats.candidate_count;
+        if let Some(h) = health.as_deref_mut() {
+            out.empty.push(empty_call(h).await);
+        }
     }
     out
+}
+
+/// A `grpc.health.v1` Check's round trip, seconds.
+async fn empty_call(health: &mut Health) -> f64 {
+    let t = Instant::now();
+    health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("Check");
+    t.elapsed().as_secs_f64()
 }
 
 /// [`run_grpc`] for `ShouldTrigger`: its plan's target is checked, its
@@ -327,6 +351,7 @@ async fn run_trigger(
     request: &proto::ShouldTriggerRequest,
     args: &Args,
     expected: &Decided,
+    health: &mut Health,
 ) -> Grpc {
     let plan = |r: proto::ShouldTriggerResponse| {
         let plan = r.plan.expect("ShouldTrigger without a plan");
@@ -337,7 +362,8 @@ async fn run_trigger(
         plan(client.should_trigger(request.clone()).await.expect("ShouldTrigger").into_inner());
     }
     let n = args.iterations as usize;
-    let mut out = Grpc { rtt: Vec::with_capacity(n), core: Vec::with_capacity(n), response_bytes: 0, astar_calls: 0, candidates: 0 };
+    let mut out =
+        Grpc { rtt: Vec::with_capacity(n), core: Vec::with_capacity(n), empty: Vec::new(), response_bytes: 0, astar_calls: 0, candidates: 0 };
     for _ in 0..n {
         let r = request.clone();
         let t0 = Instant::now();
@@ -351,6 +377,7 @@ async fn run_trigger(
         out.core.push(stats.compute_seconds);
         out.astar_calls = stats.astar_calls;
         out.candidates = stats.candidate_count;
+        out.empty.push(empty_call(health).await);
     }
     out
 }
@@ -439,7 +466,7 @@ fn main() {
         let mut out = Vec::new();
         for (&s, request) in strategies.iter().zip(&requests) {
             eprintln!("grpc_e2e: gRPC {} ...", label(s));
-            out.push(run_grpc(&mut client, request, &args, &mut expected, label(s)).await);
+            out.push(run_grpc(&mut client, request, &args, &mut expected, label(s), None).await);
         }
         drop(client);
         // The default strategy again, compressed each way, side by side.
@@ -451,7 +478,7 @@ fn main() {
             }
             let sent_before = metrics.compressed_request_bytes(name);
             let calls = u64::from(args.warmup + args.iterations);
-            let g = run_grpc(&mut c, &requests[0], &args, &mut expected, name).await;
+            let g = run_grpc(&mut c, &requests[0], &args, &mut expected, name, None).await;
             let sent = (metrics.compressed_request_bytes(name) - sent_before) / calls.max(1);
             compressed.push((name, sent, g));
         }
@@ -500,16 +527,22 @@ fn main() {
             map_update: Some(proto::MapUpdate { base_digest: base.map_digest.clone(), ..Default::default() }),
             ..full.clone()
         });
+        // The cost of a call that does no work: grpc.health.v1 Check on the
+        // same server (uncompressed: its messages are a few bytes, and the
+        // health service takes no compressed calls), made alongside each
+        // by-reference call and on its own at the end.
+        let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
         eprintln!("grpc_e2e: gRPC by reference ...");
         let sent_before = metrics.compressed_request_bytes("zstd");
         let calls = u64::from(args.warmup + args.iterations);
-        let g = run_grpc(&mut c, &unchanged, &args, &mut expected, "reference").await;
+        let g = run_grpc(&mut c, &unchanged, &args, &mut expected, "reference", Some(&mut health)).await;
         let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
         referenced.push(("reference, unchanged", unchanged.encoded_len(), sent, g));
         match update {
             Some(update) => {
                 let sent_before = metrics.compressed_request_bytes("zstd");
-                let g = run_grpc(&mut c, &update, &args, &mut expected, "update").await;
+                let g = run_grpc(&mut c, &update, &args, &mut expected, "update", Some(&mut health)).await;
                 let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
                 referenced.push(("update, +1 keyframe", update.encoded_len(), sent, g));
             }
@@ -518,19 +551,19 @@ fn main() {
         eprintln!("grpc_e2e: gRPC ShouldTrigger by reference ...");
         let trigger = unchanged.should_trigger_request(120.0);
         let sent_before = metrics.compressed_request_bytes("zstd");
-        let g = run_trigger(&mut c, &trigger, &args, expected.as_ref().expect("a target")).await;
+        let g = run_trigger(&mut c, &trigger, &args, expected.as_ref().expect("a target"), &mut health).await;
         let sent = (metrics.compressed_request_bytes("zstd") - sent_before) / calls.max(1);
         referenced.push(("trigger, reference", trigger.encoded_len(), sent, g));
-        // The cost of a call that does no work: grpc.health.v1 Check on the
-        // same server (uncompressed: its messages are a few bytes, and the
-        // health service takes no compressed calls).
-        let channel = Channel::from_shared(format!("http://{addr}")).expect("uri").connect().await.expect("connect");
-        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        // The unchanged reference again, uncompressed both ways: what the
+        // call costs without the client's compression contexts.
+        eprintln!("grpc_e2e: gRPC by reference, uncompressed ...");
+        let mut plain = crate::client(addr).await;
+        let g = run_grpc(&mut plain, &unchanged, &args, &mut expected, "reference, uncompressed", Some(&mut health)).await;
+        referenced.push(("reference, plain", unchanged.encoded_len(), unchanged.encoded_len() as u64, g));
         for i in 0..args.warmup + args.iterations {
-            let t = Instant::now();
-            health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("Check");
+            let t = crate::empty_call(&mut health).await;
             if i >= args.warmup {
-                empty_call.push(t.elapsed().as_secs_f64());
+                empty_call.push(t);
             }
         }
         let _ = stop.send(());
@@ -678,7 +711,7 @@ fn main() {
     }
 
     println!();
-    println!("by reference (default strategy, zstd, same server): request bytes per call, round trip vs core, ms");
+    println!("by reference (default strategy, zstd but the plain row, same server): request bytes per call, round trip vs core, ms");
     println!(
         "{:<22} {:>10} {:>10} {:>9} {:>9} {:>9} {:>9} {:>10}",
         "request", "enc bytes", "wire bytes", "rtt p50", "rtt p99", "core p50", "rtt/core", "vs full"
@@ -716,13 +749,19 @@ fn main() {
             (rtt - empty) / median(&g.core)
         );
     }
+    // The floor against the row of empty calls; in parentheses against
+    // the empty calls made alongside, which saw the row's load (and follow
+    // a planning call, so they are slower than back to back).
     for (name, _, _, g) in &referenced {
         let over = median(&g.rtt) - empty - median(&g.core);
+        let alongside = median(&g.empty);
         let verdict = if over <= REFERENCE_OVERHEAD_FLOOR { "HOLDS" } else { "DOES NOT HOLD" };
         println!(
-            "{name}: rtt - empty call - core = {:.3} ms -> floor <= {:.3} ms {verdict}",
+            "{name}: rtt - empty call - core = {:.3} ms -> floor <= {:.3} ms {verdict} (against the empty calls alongside, {:.3} ms: {:.3} ms)",
             ms(over),
-            ms(REFERENCE_OVERHEAD_FLOOR)
+            ms(REFERENCE_OVERHEAD_FLOOR),
+            ms(alongside),
+            ms(median(&g.rtt) - alongside - median(&g.core)),
         );
     }
 }
