@@ -82,12 +82,15 @@ fn zstd_compress(message: &[u8], out: &mut Vec<u8>) -> std::io::Result<()> {
         // A context left mid-frame by a failed call starts afresh.
         c.reset(zstd_safe::ResetDirective::SessionAndParameters).map_err(io)?;
         c.set_parameter(zstd_safe::CParameter::CompressionLevel(ZSTD_LEVEL)).map_err(io)?;
-        let start = out.len();
-        out.resize(start + zstd_safe::compress_bound(message.len()), 0);
+        out.reserve(zstd_safe::compress_bound(message.len()));
+        // After what `out` holds, into its spare room (not zeroed first).
+        let start = out.len() as u64;
+        let mut cursor = std::io::Cursor::new(std::mem::take(out));
+        cursor.set_position(start);
         // The whole message at once: zstd knows its length and sizes its
         // tables and window for it.
-        let written = c.compress2(&mut out[start..], message).map_err(io);
-        out.truncate(start + *written.as_ref().unwrap_or(&0));
+        let written = c.compress2(&mut cursor, message).map_err(io);
+        *out = cursor.into_inner();
         written.map(drop)
     })
 }
