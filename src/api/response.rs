@@ -122,11 +122,11 @@ impl ConsistencyMemo {
     pub(crate) fn of(&self, tenant: Tenant, digest: Digest, graph: &PoseGraph) -> proto::GraphConsistency {
         let lock = || self.0.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(c) = lock().get(&(tenant, digest)) {
-            return c.clone();
+            return *c;
         }
         // Computed outside the lock: calls on other states do not wait.
         let c = consistency(graph);
-        lock().put((tenant, digest), c.clone());
+        lock().put((tenant, digest), c);
         c
     }
 }
