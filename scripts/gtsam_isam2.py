@@ -40,15 +40,9 @@ import sys
 import time
 
 
-def pin_to_one_cpu():
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
-        os.environ.setdefault(name, "1")
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[0]})
-        return cpus[0]
-    except (AttributeError, OSError):
-        return None
+# The same pinning as the marginals comparison (this directory is on the
+# path when the script runs).
+from gtsam_marginals import pin_to_one_cpu  # noqa: E402
 
 
 def main(argv):
