@@ -14,6 +14,7 @@
 //! cargo bench --bench adversarial
 //! cargo bench --bench adversarial -- --scale 0.1 --shape maze
 //! cargo bench --bench adversarial -- --no-prlimit --shape edges
+//! cargo bench --bench adversarial -- --shape neighbor --deadline 5    # the shape given time
 //! ALC_SERVER_BIN=path/to/alc-server cargo bench --bench adversarial   # another build, same shapes
 //! ```
 
@@ -29,6 +30,11 @@ struct Args {
     /// Only the shapes whose name contains this.
     #[arg(long)]
     shape: Option<String>,
+    /// The client's deadline of every shape, in seconds, instead of the
+    /// shape's own (1 s; 10 s for the refusals): a longer one shows what a
+    /// shape refused for its deadline answers given the time.
+    #[arg(long)]
+    deadline: Option<f64>,
     /// Run the servers without the address-space limit, to see what the
     /// shapes cost unbounded.
     #[arg(long)]
@@ -44,6 +50,7 @@ fn main() -> std::process::ExitCode {
     let shapes: Vec<_> = adversarial::shapes()
         .into_iter()
         .filter(|s| args.shape.as_deref().is_none_or(|f| s.name.contains(f)))
+        .map(|s| adversarial::Shape { deadline: args.deadline.map_or(s.deadline, std::time::Duration::from_secs_f64), ..s })
         .collect();
     println!(
         "adversarial: scale {}, server --max-jobs 2 under prlimit --as = {} × request bytes + {} MiB; \

@@ -29,18 +29,23 @@ impl Resources {
     /// them in the budget, then for a job slot (both waits end when the
     /// call's deadline drops this future). Returns the job, to move onto
     /// the blocking pool ([`run`]), and the guard that cancels it: keep the
-    /// guard in the call's future.
-    pub(crate) async fn admit(&self, bytes: u64) -> Result<(Job, CancelOnDrop), Status> {
+    /// guard in the call's future. The job's token carries `deadline`, so
+    /// that a step which cannot be interrupted and would end after it is
+    /// not started.
+    pub(crate) async fn admit(&self, bytes: u64, deadline: Option<std::time::Instant>) -> Result<(Job, CancelOnDrop), Status> {
         let memory = Arc::new(std::sync::Mutex::new(self.memory.reserve(bytes).await?));
         let slot = self.jobs.clone().acquire_owned().await.map_err(|_| Status::unavailable("the server is shutting down"))?;
         // What the planning core learns it needs once it has started (a
         // sparse factor's size after its symbolic analysis) joins the
         // reservation through the token, without waiting.
         let budget = Arc::downgrade(&memory);
-        let cancel = Cancel::with_budget(move |more| match budget.upgrade() {
-            Some(r) => r.lock().unwrap_or_else(|e| e.into_inner()).grow(more, "its sparse factor").map_err(|st| st.message().to_string()),
-            None => Err("the request has ended".to_string()),
-        });
+        let cancel = Cancel::with_budget_and_deadline(
+            move |more| match budget.upgrade() {
+                Some(r) => r.lock().unwrap_or_else(|e| e.into_inner()).grow(more, "its sparse factor").map_err(|st| st.message().to_string()),
+                None => Err("the request has ended".to_string()),
+            },
+            deadline,
+        );
         let large = bytes >= TRIM_AFTER_BYTES;
         let job = Job { permits: Permits { _slot: slot, memory }, trim: TrimIfCancelled { large, cancel: cancel.clone() }, cancel: cancel.clone() };
         Ok((job, CancelOnDrop(cancel)))

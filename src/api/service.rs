@@ -110,7 +110,7 @@ impl AlcService {
             let bases = CachedBases::look_up(&self.cache, tenant, &parts)?;
             let (state, memory) = RequestCounts::of_state(&parts, &bases, &carried);
             self.check_limits(&state)?;
-            Ok::<_, Status>((self.resources.admit(memory).await?, bases))
+            Ok::<_, Status>((self.resources.admit(memory, deadline).await?, bases))
         }
         .await
         .inspect_err(|st| call.failed(st))?;
@@ -251,7 +251,7 @@ impl AlcService {
             if let Some(message) = self.limits.attempts_refusal(attempts, members) {
                 return Err(exhausted(message));
             }
-            self.resources.admit(calibrate::memory_of(attempts, members)).await
+            self.resources.admit(calibrate::memory_of(attempts, members), deadline).await
         }
         .await
         .inspect_err(|st| call.failed(st))?;

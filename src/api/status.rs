@@ -64,6 +64,18 @@ pub(crate) fn plan_failed(method: &'static str, p: &alc_core::PlanningProblem, e
         CovarianceError::Cancelled => {
             return Status::cancelled("planning stopped: the deadline expired or the client cancelled");
         }
+        CovarianceError::WouldOverrun { step, predicted, left, variables } => {
+            let message = format!(
+                "planning stopped before {} of the information matrix ({variables} variables): at this server's pace it \
+                 would take about {:.2} s, more than the {:.2} s left before the deadline; set a longer deadline \
+                 (grpc-timeout) or send a smaller graph",
+                step.name(),
+                predicted.as_secs_f64(),
+                left.as_secs_f64()
+            );
+            tracing::info!(method, error = %message, "refused: would overrun its deadline");
+            return Status::deadline_exceeded(message);
+        }
         CovarianceError::OutOfMemory(s) => {
             tracing::info!(method, error = %s, "factor refused by the memory budget");
             return Status::resource_exhausted(s);

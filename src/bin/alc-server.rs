@@ -302,6 +302,14 @@ fn main() -> ExitCode {
     if args.health_check {
         return runtime.block_on(health_check(args.health_listen.unwrap_or(args.listen), args.health_listen.is_none() && args.tls_cert.is_some()));
     }
+    // This machine's pace of the factorization steps that cannot be
+    // interrupted, timed before the server listens (a fraction of a
+    // second), so that a step which would end after its call's deadline is
+    // refused before it starts, from the first call on.
+    {
+        use alc_core::covariance::{pace::Pace, pace_calibration};
+        pace_calibration::calibrate(Pace::global());
+    }
     runtime.block_on(run(args, config))
 }
 

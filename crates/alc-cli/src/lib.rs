@@ -4,7 +4,7 @@
 //! ([`svg`]: the map-to-pixel frame, escaping, grid cells merged into
 //! rectangles), placed without overlapping labels ([`labels`]) and
 //! rasterised to PNG ([`png`]); both write numbers with one formatter
-//! ([`fmt_number`]). The binary (`src/main.rs`) builds requests from
+//! ([`fmt_number`]). The command line ([`cli`], the binary's `main`) builds requests from
 //! files with `alc-formats`, asks a server through `alc-client`, or plans
 //! in process with the server's service (`--local`).
 //!
@@ -12,6 +12,7 @@
 //! planning core, so that what it draws is what the server sent.
 
 pub mod calibrate;
+pub mod cli;
 pub mod fmt_number;
 pub mod labels;
 pub mod png;

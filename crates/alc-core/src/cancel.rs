@@ -6,10 +6,13 @@
 //! atomic load) and stop, so the worker is free for the next request. A
 //! token may also carry the caller's memory budget: a phase whose size is
 //! known only once it has started (a sparse factor, after its symbolic
-//! analysis) reserves it there before allocating it.
+//! analysis) reserves it there before allocating it. And it may carry the
+//! caller's deadline, so that a step that cannot be interrupted (a sparse
+//! factorization's) is refused up front when it would not end in time.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 /// A shared cancellation flag. Clones share the flag.
 ///
@@ -37,11 +40,16 @@ type Reserve = dyn Fn(u64) -> Result<(), String> + Send + Sync;
 struct Inner {
     flag: AtomicBool,
     reserve: Option<Box<Reserve>>,
+    deadline: Option<Instant>,
 }
 
 impl std::fmt::Debug for Cancel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Cancel").field("cancelled", &self.is_cancelled()).field("budget", &self.0.reserve.is_some()).finish()
+        f.debug_struct("Cancel")
+            .field("cancelled", &self.is_cancelled())
+            .field("budget", &self.0.reserve.is_some())
+            .field("deadline", &self.0.deadline)
+            .finish()
     }
 }
 
@@ -53,7 +61,28 @@ impl Cancel {
 
     /// A flag that is not set, whose [`Cancel::reserve`] asks `reserve`.
     pub fn with_budget(reserve: impl Fn(u64) -> Result<(), String> + Send + Sync + 'static) -> Self {
-        Self(Arc::new(Inner { flag: AtomicBool::new(false), reserve: Some(Box::new(reserve)) }))
+        Self::with_budget_and_deadline(reserve, None)
+    }
+
+    /// [`Cancel::with_budget`] that also carries the caller's deadline
+    /// ([`Cancel::time_left`]). The deadline does not set the flag: the
+    /// caller still cancels when it expires.
+    pub fn with_budget_and_deadline(
+        reserve: impl Fn(u64) -> Result<(), String> + Send + Sync + 'static,
+        deadline: Option<Instant>,
+    ) -> Self {
+        Self(Arc::new(Inner { flag: AtomicBool::new(false), reserve: Some(Box::new(reserve)), deadline }))
+    }
+
+    /// A flag that is not set, without a memory budget, with `deadline`.
+    pub fn with_deadline(deadline: Instant) -> Self {
+        Self(Arc::new(Inner { flag: AtomicBool::new(false), reserve: None, deadline: Some(deadline) }))
+    }
+
+    /// The time left before the caller's deadline (zero once it passed),
+    /// `None` without one.
+    pub fn time_left(&self) -> Option<Duration> {
+        self.0.deadline.map(|d| d.saturating_duration_since(Instant::now()))
     }
 
     /// Asks every holder to stop.
@@ -115,5 +144,16 @@ mod tests {
         assert_eq!(c.reserve(60), Err("120 bytes".to_string()));
         assert_eq!(asked.load(Ordering::Relaxed), 120);
         assert_eq!(Cancel::new().reserve(u64::MAX), Ok(()));
+    }
+
+    #[test]
+    fn a_deadline_gives_the_time_left_and_does_not_cancel() {
+        assert_eq!(Cancel::new().time_left(), None);
+        let c = Cancel::with_deadline(Instant::now() + Duration::from_secs(60));
+        let left = c.clone().time_left().unwrap();
+        assert!(left > Duration::from_secs(59) && left <= Duration::from_secs(60), "{left:?}");
+        let past = Cancel::with_budget_and_deadline(|_| Ok(()), Some(Instant::now() - Duration::from_secs(1)));
+        assert_eq!(past.time_left(), Some(Duration::ZERO));
+        assert!(!past.is_cancelled(), "a deadline alone does not set the flag");
     }
 }

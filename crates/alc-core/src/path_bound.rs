@@ -43,7 +43,7 @@
 //! is computed ([`crate::uncertainty::NeighborDOptimality::new_lazy`]).
 
 use crate::cancel::Cancel;
-use crate::covariance::{Linearization, between_jacobians, tangent_information, whitener};
+use crate::covariance::{CovarianceError, Linearization, between_jacobians, tangent_information, whitener};
 use crate::graph::{EdgeKind, PoseGraph};
 use nalgebra::{DMatrix, SMatrix};
 use std::cmp::Reverse;
@@ -323,11 +323,20 @@ impl LocalSubgraph {
             return None;
         }
         let connected: Vec<bool> = sub.distances_from_robot().iter().map(|d| d.is_finite()).collect();
-        let Ok(lin) = Linearization::new(&sub, &connected) else { return Some(None) };
-        if cancel.is_cancelled() {
-            return None;
-        }
-        let Ok(factor) = lin.factor() else { return Some(None) };
+        let lin = match Linearization::new_cancellable(&sub, &connected, None, cancel) {
+            Ok(lin) => lin,
+            Err(CovarianceError::Cancelled) => return None,
+            Err(_) => return Some(None),
+        };
+        // Under the call's deadline and memory budget like the whole
+        // graph's: a factor that would end after the deadline, or that the
+        // budget refuses, leaves the bounds without the local one (valid,
+        // only looser).
+        let factor = match lin.factor_cancellable(None, cancel) {
+            Ok(f) => f,
+            Err(CovarianceError::Cancelled) => return None,
+            Err(_) => return Some(None),
+        };
         let solver = std::sync::Mutex::new(crate::covariance::RelativeSolver::new(&sub, &lin, &factor));
         Some(Some(Self { sub, index, connected, lin, factor, solver }))
     }

@@ -806,6 +806,9 @@ fn plan_candidates(
                 // before its A* (never with exact bounds: the order already
                 // stops at the first bound below R(τ*)).
                 select_refining(&bounds.keys, |i, best| {
+                    if cancel.is_cancelled() {
+                        return Probe::Unreachable;
+                    }
                     let d = set.candidates[i].euclidean_distance;
                     if best.is_some() && cheap_refutes(&bounds, tight_scorer.as_ref(), &set.candidates, i, d, best) {
                         return Probe::Refuted;
@@ -896,6 +899,11 @@ fn incremental_selection(cx: &Context) -> Selection<Evaluated, GridPath> {
     let (search, start, candidates, scorer) = (cx.search, cx.start, cx.candidates, cx.scorer);
     let mut tree = search.tree(start);
     let selection = select_refining(&cx.bounds.keys, |i, best| {
+        // A cancelled call's selection is discarded: no more bounds (each a
+        // solve on the local factor) for the candidates left.
+        if cx.cancel.is_cancelled() {
+            return Probe::Unreachable;
+        }
         let candidate = &candidates[i];
         let Some(goal) = search.anchor(candidate.position) else { return Probe::Unreachable };
         let d = candidate.euclidean_distance;

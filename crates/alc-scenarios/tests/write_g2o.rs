@@ -1,5 +1,6 @@
 //! `write_g2o` on the graphs the scenario generator makes: what it writes
-//! reads back as the same graph.
+//! reads back as the same graph. And the JSON `alc-scenario` writes reads
+//! back as the same request.
 
 use alc_formats::write_g2o;
 use alc_wire::{self as proto, edge::Measurement, keyframe::Pose};
@@ -61,4 +62,20 @@ fn unrepresentable_graphs_name_the_element() {
     assert_eq!(write_g2o(&graph).unwrap_err().to_string(), "edges[1].information: has 4 entries, expected 6");
     graph.keyframes[2].pose = None;
     assert_eq!(write_g2o(&graph).unwrap_err().to_string(), "keyframes[2]: has no pose");
+}
+
+/// What `alc-scenario` writes: a generated exploration's request as proto3
+/// JSON.
+#[test]
+fn json_reads_back_as_the_same_request() {
+    use alc_wire::json;
+    let map = alc_scenarios::walled_grid(8.0, 5.0, 0.05, &[(3.9, 0.0, 4.1, 3.0)]);
+    let grid = alc_formats::grid_from_proto(map.clone());
+    let config = alc_scenarios::exploration::ExplorationConfig { target_keyframes: 300, ..Default::default() };
+    let request = alc_scenarios::exploration::Exploration::generate(&grid, &config, 3).unwrap().request(map);
+    let json = json::to_json(&request, "alc.v1.ComputeTargetRequest");
+    assert!(json.contains("\"robotKeyframeId\":\"299\"") && json.contains("EDGE_KIND_ODOMETRY"));
+    let back: alc_wire::ComputeTargetRequest = alc_formats::requests::from_json(&json, "alc.v1.ComputeTargetRequest", "r.json").unwrap();
+    // Exact, floats too: serde_json is built with `float_roundtrip`.
+    assert_eq!(back, request);
 }

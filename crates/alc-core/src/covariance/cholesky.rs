@@ -74,11 +74,56 @@ impl CholeskyAnalysis {
         8 * self.symbolic.len_val() as u64 + scratch.size_bytes() as u64
     }
 
+    /// What a numeric factorization with it costs, counted from the
+    /// factor's pattern ([`FactorCost`]).
+    pub fn cost(&self) -> FactorCost {
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => FactorCost {
+                values: s.len_val(),
+                flops: s.col_ptr().windows(2).map(|w| ((w[1] - w[0]) as f64).powi(2)).sum(),
+                supernodes: s.ncols(),
+                supernodal: false,
+            },
+            SymbolicCholeskyRaw::Supernodal(s) => FactorCost {
+                values: s.len_val(),
+                flops: (0..s.n_supernodes())
+                    .map(|k| {
+                        let w = (s.supernode_end()[k] - s.supernode_begin()[k]) as f64;
+                        let r = s.supernode(k).pattern().len() as f64;
+                        w * w * w / 3.0 + w * w * r + w * r * r
+                    })
+                    .sum(),
+                supernodes: s.n_supernodes(),
+                supernodal: true,
+            },
+        }
+    }
+
     /// Bytes it holds: the pattern, twice the permutation and at most as
     /// many row indices as the factor has values.
     pub fn bytes(&self) -> usize {
         8 * (self.col_ptr.len() + self.row_idx.len() + 2 * self.symbolic.nrows() + self.symbolic.len_val())
     }
+}
+
+/// The size of a numeric factorization, from its symbolic analysis: what
+/// its time is predicted from ([`pace`](super::pace)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FactorCost {
+    /// Values of the factor `L`.
+    pub values: usize,
+    /// Floating-point multiply-adds: for a simplicial factor `Σ_j c_j²`
+    /// over its columns' counts `c_j` (the diagonal included); for a
+    /// supernodal one `Σ_s (w³/3 + w² r + w r²)` over its supernodes of
+    /// `w` columns and `r` rows below their diagonal block (the dense
+    /// Cholesky of the diagonal block, the triangular solve below it, the
+    /// update it sends to its ancestors).
+    pub flops: f64,
+    /// Supernodes (columns, for a simplicial factor).
+    pub supernodes: usize,
+    /// Whether faer factors it by supernodes (dense kernels) rather than
+    /// column by column.
+    pub supernodal: bool,
 }
 
 /// A sparse symmetric positive definite matrix factored as `P Λ Pᵀ = L Lᵀ`

@@ -83,7 +83,7 @@ pub(super) fn factored_reusing(
     previous: Option<Previous<'_>>,
     cancel: &Cancel,
 ) -> Result<Factored, CovarianceError> {
-    let lin = Linearization::new_reusing(graph, in_component, previous.map(|(l, u, _)| (l, u)))?;
+    let lin = Linearization::new_cancellable(graph, in_component, previous.map(|(l, u, _)| (l, u)), cancel)?;
     if cancel.is_cancelled() {
         return Err(CovarianceError::Cancelled);
     }

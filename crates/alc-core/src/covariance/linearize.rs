@@ -9,11 +9,13 @@ use super::lie::{
     tangent_information_spatial,
 };
 use super::metis::{self, NESTED_DISSECTION_FROM_BLOCKS};
+use super::pace::{Pace, Step};
 use super::scale::{scale_exponent, whitener_fixed};
 use crate::cancel::Cancel;
 use crate::graph::{EdgeKind, GraphEdge, Information, Pose, PoseGraph};
 use faer::sparse::{SparseColMat, SymbolicSparseColMat};
 use nalgebra::{DMatrix, SMatrix};
+use std::time::Instant;
 
 /// One linearized, whitened factor: its residual is `Σ_k A_k δ_k` over the
 /// variable blocks it touches, and it adds `Aᵀ A` to `Λ`. `A_k = Cᵀ J_k`
@@ -67,11 +69,18 @@ impl Linearization {
     /// inverse)` with `forward[new] = old`. `None` when METIS fails or the
     /// graph is too large for its 32-bit indices.
     pub fn nested_dissection(&self) -> Option<(Vec<usize>, Vec<usize>)> {
+        metis::nested_dissection(self.blocks, self.dim, self.block_neighbours())
+    }
+
+    /// The graph of the variable blocks: for each, the blocks a factor
+    /// shares with it (with repeats). Empty lists when it is too large for
+    /// METIS's 32-bit indices.
+    pub(super) fn block_neighbours(&self) -> Vec<Vec<i32>> {
         let n = self.blocks;
-        if n == 0 || n >= i32::MAX as usize / 2 {
-            return None;
-        }
         let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
+        if n >= i32::MAX as usize / 2 {
+            return neighbours;
+        }
         for f in &self.factors {
             for (x, (a, _)) in f.blocks.iter().enumerate() {
                 for (b, _) in &f.blocks[x + 1..] {
@@ -82,7 +91,7 @@ impl Linearization {
                 }
             }
         }
-        metis::nested_dissection(n, self.dim, neighbours)
+        neighbours
     }
 }
 
@@ -107,6 +116,18 @@ impl Linearization {
         graph: &PoseGraph,
         in_component: &[bool],
         previous: Option<(&Linearization, &dyn Fn(usize) -> bool)>,
+    ) -> Result<Self, CovarianceError> {
+        Self::new_cancellable(graph, in_component, previous, &Cancel::new())
+    }
+
+    /// [`Linearization::new_reusing`] that stops with
+    /// [`CovarianceError::Cancelled`] when `cancel` is set, checked every
+    /// [`EDGES_PER_CHECK`] edges.
+    pub fn new_cancellable(
+        graph: &PoseGraph,
+        in_component: &[bool],
+        previous: Option<(&Linearization, &dyn Fn(usize) -> bool)>,
+        cancel: &Cancel,
     ) -> Result<Self, CovarianceError> {
         let kfs = graph.keyframes();
         let dim = tangent_dim(&kfs[graph.robot()].pose);
@@ -149,6 +170,9 @@ impl Linearization {
         let mut factors = Vec::with_capacity(graph.edges().len());
         let mut edge_factor = vec![None; graph.edges().len()];
         for (k, e) in graph.edges().iter().enumerate() {
+            if k.is_multiple_of(EDGES_PER_CHECK) && cancel.is_cancelled() {
+                return Err(CovarianceError::Cancelled);
+            }
             if !in_component[e.from] || !in_component[e.to] {
                 continue;
             }
@@ -212,7 +236,10 @@ impl Linearization {
     /// [`CovarianceError::Cancelled`] when `cancel` is set between its
     /// steps, none of which can be interrupted: the nested-dissection
     /// ordering (METIS), the symbolic analysis, the numeric factorization.
-    /// Before the numeric factorization, the factor's bytes
+    /// When `cancel` carries a deadline, a step that the process's
+    /// [`Pace`] predicts would not end before it is not started:
+    /// [`CovarianceError::WouldOverrun`]. Before the numeric
+    /// factorization, the factor's bytes
     /// ([`CholeskyAnalysis::numeric_bytes`]) are reserved through
     /// [`Cancel::reserve`]: [`CovarianceError::OutOfMemory`] when refused.
     pub fn factor_cancellable(
@@ -220,28 +247,74 @@ impl Linearization {
         analysis: Option<std::sync::Arc<CholeskyAnalysis>>,
         cancel: &Cancel,
     ) -> Result<SparseCholesky, CovarianceError> {
-        let stopped = || if cancel.is_cancelled() { Err(CovarianceError::Cancelled) } else { Ok(()) };
+        self.factor_paced(analysis, cancel, Pace::global())
+    }
+
+    /// [`Linearization::factor_cancellable`] predicting with, and teaching,
+    /// `pace`.
+    pub fn factor_paced(
+        &self,
+        analysis: Option<std::sync::Arc<CholeskyAnalysis>>,
+        cancel: &Cancel,
+        pace: &Pace,
+    ) -> Result<SparseCholesky, CovarianceError> {
+        let admit = |step, units| {
+            if cancel.is_cancelled() {
+                return Err(CovarianceError::Cancelled);
+            }
+            pace.admit(step, units, cancel.time_left()).map_err(|o| CovarianceError::WouldOverrun {
+                step: o.step,
+                predicted: o.predicted,
+                left: o.left,
+                variables: self.upper.ncols(),
+            })
+        };
+        let timed = |step, units, start: Instant| pace.observe(step, units, start.elapsed());
         let analysis = match analysis.filter(|a| a.fits(&self.upper)) {
             Some(a) => a,
             None => {
+                let analysis_units = Step::analysis_units(self.upper.compute_nnz(), self.upper.ncols());
                 let ordered = if self.blocks >= NESTED_DISSECTION_FROM_BLOCKS {
-                    let ordering = self.nested_dissection();
-                    stopped()?;
-                    ordering.and_then(|(forward, inverse)| CholeskyAnalysis::with_ordering(&self.upper, &forward, &inverse).ok())
+                    let neighbours = self.block_neighbours();
+                    let ordering_units = Step::ordering_units(self.blocks, neighbours.iter().map(Vec::len).sum());
+                    admit(Step::Ordering, ordering_units)?;
+                    let start = Instant::now();
+                    let ordering = metis::nested_dissection(self.blocks, self.dim, neighbours);
+                    timed(Step::Ordering, ordering_units, start);
+                    admit(Step::Analysis, analysis_units)?;
+                    let start = Instant::now();
+                    let a = ordering.and_then(|(forward, inverse)| CholeskyAnalysis::with_ordering(&self.upper, &forward, &inverse).ok());
+                    if a.is_some() {
+                        timed(Step::Analysis, analysis_units, start);
+                    }
+                    a
                 } else {
                     None
                 };
                 let a = match ordered {
                     Some(a) => a,
-                    None => CholeskyAnalysis::new(&self.upper).map_err(|e| self.factor_error(e))?,
+                    None => {
+                        // faer's AMD ordering and its analysis: the same
+                        // units, at about the same pace.
+                        admit(Step::Analysis, analysis_units)?;
+                        let start = Instant::now();
+                        let a = CholeskyAnalysis::new(&self.upper).map_err(|e| self.factor_error(e))?;
+                        timed(Step::Analysis, analysis_units, start);
+                        a
+                    }
                 };
-                stopped()?;
                 std::sync::Arc::new(a)
             }
         };
+        let (numeric, numeric_units) = Step::numeric(&analysis.cost());
+        admit(numeric, numeric_units)?;
         // The factor's size is known now: reserved from the caller's budget
         // before it is allocated.
-        SparseCholesky::factor_reserving(&self.upper, analysis, &|bytes| cancel.reserve(bytes)).map_err(|e| self.factor_error(e))
+        let start = Instant::now();
+        let factor = SparseCholesky::factor_reserving(&self.upper, analysis, &|bytes| cancel.reserve(bytes))
+            .map_err(|e| self.factor_error(e))?;
+        timed(numeric, numeric_units, start);
+        Ok(factor)
     }
 
     fn factor_error(&self, e: FactorError) -> CovarianceError {
@@ -262,6 +335,10 @@ impl Linearization {
         }
     }
 }
+
+/// Edges [`Linearization::new_cancellable`] linearizes between two checks
+/// of its cancel token.
+pub(super) const EDGES_PER_CHECK: usize = 4096;
 
 /// The largest diagonal entry of an edge's information in tangent
 /// coordinates ([`tangent_information`](super::tangent_information)'s).

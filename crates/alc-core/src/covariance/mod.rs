@@ -55,6 +55,8 @@ mod lie;
 mod linearize;
 mod marginals;
 mod metis;
+pub mod pace;
+pub mod pace_calibration;
 mod reduction;
 mod scale;
 #[cfg(test)]
@@ -63,7 +65,7 @@ mod test_support;
 pub use cache::{FactorCache, Factorization};
 pub use factored::{Factored, factored};
 pub use incremental::{Extended, ExtendedSolver, Refactor};
-pub use cholesky::{CholeskyAnalysis, FactorError, SparseCholesky};
+pub use cholesky::{CholeskyAnalysis, FactorCost, FactorError, SparseCholesky};
 pub use forward::{EliminationTree, ForwardWorkspace, SparseColumns};
 pub use lie::{
     BetweenJacobians, between_jacobians, prior_jacobian, relative_jacobian, relative_jacobian_planar,
@@ -111,6 +113,20 @@ pub enum CovarianceError {
     /// The cancel token was set between two steps of the recovery.
     #[error("cancelled")]
     Cancelled,
+    /// A step of the factorization that cannot be interrupted was not
+    /// started: the process's [`pace::Pace`] predicted it would end after
+    /// the caller's deadline ([`crate::Cancel::time_left`]).
+    #[error("{} of Λ ({variables} variables) would take about {predicted:?}, more than the {left:?} left before the deadline", step.name())]
+    WouldOverrun {
+        /// The step not started.
+        step: pace::Step,
+        /// Its predicted time.
+        predicted: std::time::Duration,
+        /// The time left when it was predicted.
+        left: std::time::Duration,
+        /// Columns of `Λ`.
+        variables: usize,
+    },
     /// The caller's memory budget ([`crate::Cancel::reserve`]) refused the
     /// factor's memory, known once its symbolic analysis is done.
     #[error("the sparse factor's working memory was refused: {0}")]

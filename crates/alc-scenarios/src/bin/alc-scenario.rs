@@ -141,21 +141,3 @@ fn run(args: &Args) -> Result<(), String> {
     );
     Ok(())
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn json_reads_back_as_the_same_request() {
-        let map = alc_scenarios::walled_grid(8.0, 5.0, 0.05, &[(3.9, 0.0, 4.1, 3.0)]);
-        let grid = alc_formats::grid_from_proto(map.clone());
-        let config = ExplorationConfig { target_keyframes: 300, ..ExplorationConfig::default() };
-        let request = Exploration::generate(&grid, &config, 3).unwrap().request(map);
-        let json = json::to_json(&request, "alc.v1.ComputeTargetRequest");
-        assert!(json.contains("\"robotKeyframeId\":\"299\"") && json.contains("EDGE_KIND_ODOMETRY"));
-        let back: alc_wire::ComputeTargetRequest = files::from_json(&json, "alc.v1.ComputeTargetRequest", "r.json").unwrap();
-        // Exact, floats too: serde_json is built with `float_roundtrip`.
-        assert_eq!(back, request);
-    }
-}
