@@ -314,7 +314,7 @@ async fn sigterm_refuses_new_calls_at_once_and_lets_the_call_in_flight_finish() 
     assert_eq!(watch.message().await.unwrap().map(|r| r.status), Some(ServingStatus::Serving as i32));
     let in_flight = {
         let mut c = ActiveLoopClosureClient::new(lazy()).max_encoding_message_size(alc::server::MAX_MESSAGE_BYTES);
-        let slow = support::slow_request();
+        let slow = support::in_flight_request();
         tokio::spawn(async move {
             let r = c.compute_target(slow).await;
             (r, std::time::Instant::now())

@@ -155,7 +155,7 @@ async fn shutdown_drains_in_flight_requests_and_refuses_new_ones() {
     let mut watch = HealthClient::new(before.clone()).watch(health_request()).await.expect("watch").into_inner();
     assert_eq!(watch.message().await.unwrap().map(|r| r.status), Some(ServingStatus::Serving as i32));
     // Seconds of planning: certainly still in flight when shutdown begins.
-    let slow = slow_request();
+    let slow = alc_test_support::in_flight_request();
     let in_flight = {
         let mut c = server.client().await;
         tokio::spawn(async move { c.compute_target(slow).await })

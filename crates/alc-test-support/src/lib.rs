@@ -119,11 +119,23 @@ pub fn to_spatial(mut r: proto::ComputeTargetRequest, z: f64) -> proto::ComputeT
 }
 
 /// A request that takes seconds to plan: exhaustive search (an A* to each
-/// of 91 candidates) on the warehouse map at 2,000 keyframes.
+/// candidate) on the warehouse map at 6,000 keyframes. For calls that
+/// deadlines or cancellation stop.
 pub fn slow_request() -> proto::ComputeTargetRequest {
+    exhaustive_warehouse(6000)
+}
+
+/// A request still planning a second after it started, which a test waits
+/// for to complete (a shutdown's drain): [`slow_request`]'s at 2,000
+/// keyframes.
+pub fn in_flight_request() -> proto::ComputeTargetRequest {
+    exhaustive_warehouse(2000)
+}
+
+fn exhaustive_warehouse(keyframes: usize) -> proto::ComputeTargetRequest {
     use alc_scenarios::exploration::{Exploration, ExplorationConfig};
     let grid = alc_formats::ros_map::read_ros_map(&repo_path("data/maps/warehouse.yaml")).expect("warehouse map");
-    let config = ExplorationConfig { target_keyframes: 6000, ..Default::default() };
+    let config = ExplorationConfig { target_keyframes: keyframes, ..Default::default() };
     let exploration = Exploration::generate(&grid, &config, 1).expect("exploration");
     let mut request = exploration.request(alc_formats::grid_to_proto(&grid));
     request.parameters.get_or_insert_with(Default::default).strategy = proto::SelectionStrategy::Exhaustive.into();
