@@ -32,6 +32,8 @@
 //! `warehouse`) runs one graph, `ALC_BENCH_ROWS=1,2` some rows (for a
 //! profile).
 //!
+//! The `exact Σ` column is the call's `exact_marginals` out of its
+//! `candidate_count` (the candidates whose exact `Σ_-` it recovered).
 //! Each is timed as the median of N calls (`ALC_BENCH_RUNS`, default 21)
 //! of the service's handler, from the decoded request to the response;
 //! the responses must agree (the bench panics otherwise). Nothing is
@@ -260,7 +262,7 @@ async fn rows(case: Case, runs: usize) {
     };
     let gtsam = isam2(&graph, last, from);
     println!("ShouldTrigger, NEIGHBOR_D_OPT, {graph_name}, {} edges, in process, median of {runs}", graph.edges.len());
-    println!("{:<40} {:>10} {:>10} {:>10}", "request", "bytes", "call ms", "core ms");
+    println!("{:<40} {:>10} {:>10} {:>10} {:>9}", "request", "bytes", "call ms", "core ms", "exact Σ");
     // Each row: a server holding what the row says, then the timed call.
     let rows: [(&str, u8); 6] = [
         ("full, state new to the server", 0),
@@ -275,6 +277,7 @@ async fn rows(case: Case, runs: usize) {
     let mut wall = vec![Vec::new(); rows.len()];
     let mut core = vec![Vec::new(); rows.len()];
     let mut bytes = vec![0; rows.len()];
+    let mut exact = vec![(0, 0); rows.len()];
     for _ in 0..runs {
         for (row, (name, kind)) in rows.iter().copied().enumerate() {
             use prost::Message;
@@ -332,7 +335,9 @@ async fn rows(case: Case, runs: usize) {
                 _ => untimed(first.clone()),
             };
             assert_eq!(agreeing(&expected, out.clone()), expected, "{name}: another answer");
-            core[row].push(out.plan.unwrap().statistics.unwrap().compute_seconds);
+            let stats = out.plan.unwrap().statistics.unwrap();
+            core[row].push(stats.compute_seconds);
+            exact[row] = (stats.exact_marginals, stats.candidate_count);
         }
     }
     let first_row = |v: &Vec<f64>| if v.is_empty() { f64::NAN } else { median(v.clone()) * 1e3 };
@@ -340,8 +345,10 @@ async fn rows(case: Case, runs: usize) {
     for (row, (name, _)) in rows.iter().enumerate().filter(|(row, _)| wall[*row].len() == runs) {
         let (w, c) = (median(wall[row].clone()) * 1e3, median(core[row].clone()) * 1e3);
         println!(
-            "{name:<40} {:>10} {w:>10.2} {c:>10.2}   {:.2}x faster than the first row, core {:.1} % of the first row's",
+            "{name:<40} {:>10} {w:>10.2} {c:>10.2} {:>4}/{:<4}   {:.2}x faster than the first row, core {:.1} % of the first row's",
             bytes[row],
+            exact[row].0,
+            exact[row].1,
             cold / w,
             100.0 * c / cold_core
         );

@@ -191,8 +191,10 @@ async fn a_request_whose_decoding_would_exhaust_memory_is_refused_and_the_server
 /// What the scan and the gathering of the body cost, next to prost
 /// decoding the same bytes: a 16 MB map request (4096 × 4096 cells) and
 /// the 50 MB request of 8,390,000 edges. Printed for the record
-/// (`--nocapture`).
+/// (`--ignored --nocapture`). A measurement, not a check: ignored so
+/// that the test command does not spend its seconds.
 #[test]
+#[ignore = "a measurement that checks nothing: run with --ignored --nocapture"]
 fn the_cost_of_the_scan() {
     let mut map = base();
     let side = 4096;

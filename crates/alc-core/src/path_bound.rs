@@ -43,7 +43,7 @@
 //! is computed ([`crate::uncertainty::NeighborDOptimality::new_lazy`]).
 
 use crate::cancel::Cancel;
-use crate::covariance::{CovarianceError, Linearization, between_jacobians, tangent_information, whitener};
+use crate::covariance::{CovarianceError, Linearization, whitened_blocks};
 use crate::graph::{EdgeKind, PoseGraph};
 use nalgebra::{DMatrix, SMatrix};
 use std::cmp::Reverse;
@@ -178,10 +178,9 @@ fn tree<const D: usize>(
                 continue;
             }
             let Some(info) = &e.information else { continue };
-            let jac = between_jacobians(&kfs[e.from].pose, &kfs[e.to].pose, e.measurement.as_ref());
-            let w = whitener(&tangent_information(info), half);
-            let (a, b) = if e.from == p { (&w * &jac.from, &w * &jac.to) } else { (&w * &jac.to, &w * &jac.from) };
-            let (Some(a), Some(b)) = (fixed::<D>(&a), fixed::<D>(&b)) else { continue };
+            // `W J` of both ends, on the stack (the factor's own blocks).
+            let Some([wf, wt]) = whitened_blocks::<D>(e, info, &kfs[e.from].pose, &kfs[e.to].pose, half) else { continue };
+            let (a, b) = if e.from == p { (wf, wt) } else { (wt, wf) };
             let Some(b_inv) = b.try_inverse() else { continue };
             let m = b_inv * a;
             let pc = m * pp * m.transpose() + b_inv * b_inv.transpose();
@@ -354,10 +353,6 @@ impl LocalSubgraph {
         let s = if shift == 0 { s } else { s.map(|x| crate::covariance::ldexp(x, shift)) };
         s.iter().all(|x| x.is_finite()).then_some(s)
     }
-}
-
-fn fixed<const D: usize>(m: &DMatrix<f64>) -> Option<SMatrix<f64, D, D>> {
-    (m.nrows() == D && m.ncols() == D).then(|| SMatrix::<f64, D, D>::from_column_slice(m.as_slice()))
 }
 
 #[cfg(test)]

@@ -410,6 +410,24 @@ impl Whitened {
     }
 }
 
+/// A between or prior edge's whitened Jacobians `[A_from, A_to]` as `D × D`
+/// matrices on the stack (a prior's in `A_from`): those of the
+/// linearization's factor, bit for bit. `None` when the edge's kind is not
+/// of dimension `D`.
+pub(crate) fn whitened_blocks<const D: usize>(
+    e: &GraphEdge,
+    info: &Information,
+    xi: &Pose,
+    xj: &Pose,
+    half_exponent: i32,
+) -> Option<[SMatrix<f64, D, D>; 2]> {
+    match Whitened::of(e, info, xi, xj, half_exponent) {
+        Whitened::Planar(m) if D == 3 => Some(m.map(|b| SMatrix::from_column_slice(b.as_slice()))),
+        Whitened::Spatial(m) if D == 6 => Some(m.map(|b| SMatrix::from_column_slice(b.as_slice()))),
+        _ => None,
+    }
+}
+
 /// `Aᵀ B` of two column-major `rows × dim` blocks into `out` (column-major
 /// `dim × dim`): entry `(r, c)` is `Σ_k A[k, r] B[k, c]` summed in order of
 /// `k`, as nalgebra's product of small matrices sums it.

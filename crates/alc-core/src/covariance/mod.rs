@@ -72,13 +72,13 @@ pub use lie::{
     relative_jacobian_spatial, so3_right_jacobian_inverse, tangent_information,
 };
 pub use linearize::{LinearFactor, Linearization, assemble};
+pub(crate) use linearize::whitened_blocks;
 pub use marginals::{
     MarginalOptions, RelativeSolver, relative_covariances, relative_covariances_with, relative_from_blocks,
     relative_from_blocks_fixed,
 };
 pub use metis::NESTED_DISSECTION_FROM_BLOCKS;
 pub use reduction::{ClosureNoise, log_reduction, log_reduction_fixed, log_reduction_scaled};
-pub(crate) use scale::whitener;
 pub use scale::{UNSCALED_INFORMATION, equilibrated_cholesky, ldexp};
 
 /// Why covariances could not be recovered.
