@@ -4,7 +4,6 @@
 use crate::cancel::Cancel;
 use crate::Point2;
 use nalgebra::{Isometry2, Isometry3, Matrix3, Matrix6, Point3};
-use ordered_float::OrderedFloat;
 
 /// A keyframe pose `p_v` in the map frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -282,18 +281,39 @@ impl PoseGraph {
         Some(dist)
     }
 
+    /// Dijkstra from the robot over the adjacency's edge lengths, with the
+    /// distances in a `Vec` indexed by keyframe and a binary heap keyed by
+    /// their bits (non-negative doubles sort as their bits do): each
+    /// distance is the least `d(p) + w` over the neighbours settled before
+    /// it, the value any correct Dijkstra finds. `pathfinding`'s
+    /// `dijkstra_reach`, which this replaces, keeps its nodes in a hash map,
+    /// most of the cost on a graph of integer nodes.
     fn dijkstra(&self, cancel: &Cancel) -> Option<Vec<f64>> {
-        let reached = pathfinding::directed::dijkstra::dijkstra_reach(&self.robot, |&n| {
-            self.neighbours(n).iter().map(|&(m, w)| (m, OrderedFloat(w)))
-        });
-        let mut dist = vec![f64::INFINITY; self.data.keyframes.len()];
-        for (k, item) in reached.enumerate() {
-            if k.is_multiple_of(1024) && cancel.is_cancelled() {
+        use std::cmp::Reverse;
+        let n = self.data.keyframes.len();
+        let mut dist = vec![f64::INFINITY; n];
+        let mut done = vec![false; n];
+        let mut heap = std::collections::BinaryHeap::new();
+        dist[self.robot] = 0.0;
+        heap.push(Reverse((0u64, self.robot)));
+        let mut settled = 0usize;
+        while let Some(Reverse((bits, p))) = heap.pop() {
+            if done[p] || bits != dist[p].to_bits() {
+                continue;
+            }
+            done[p] = true;
+            if settled.is_multiple_of(1024) && cancel.is_cancelled() {
                 return None;
             }
-            dist[item.node] = item.total_cost.0;
+            settled += 1;
+            for &(c, w) in self.neighbours(p) {
+                let d = dist[p] + w;
+                if d < dist[c] {
+                    dist[c] = d;
+                    heap.push(Reverse((d.to_bits(), c)));
+                }
+            }
         }
-        dist[self.robot] = 0.0;
         Some(dist)
     }
 }

@@ -56,7 +56,24 @@ use std::collections::BinaryHeap;
 /// after `cancel` is set (checked every 1,024 keyframes settled).
 pub fn path_covariances(graph: &PoseGraph, lin: &Linearization, in_component: &[bool], cancel: &Cancel) -> Option<Vec<Option<DMatrix<f64>>>> {
     let all: Vec<usize> = (0..graph.keyframes().len()).collect();
-    path_covariances_of(graph, lin.dim, lin.scale_exponent, in_component, &all, cancel)
+    path_covariances_reusing(graph, lin, lin.edge_factor.len(), in_component, &all, cancel)
+}
+
+/// [`path_covariances_of`] in the system of `lin`, a linearization of this
+/// graph's first `lin_edges` edges at the graph's poses (the whole graph's,
+/// or the root of an extension that appended the rest): those edges'
+/// whitened Jacobians are read from `lin`'s factors rather than computed
+/// again (the same bits: both come from the linearization's fixed-size
+/// code), the others computed.
+pub fn path_covariances_reusing(
+    graph: &PoseGraph,
+    lin: &Linearization,
+    lin_edges: usize,
+    in_component: &[bool],
+    targets: &[usize],
+    cancel: &Cancel,
+) -> Option<Vec<Option<DMatrix<f64>>>> {
+    paths(graph, lin.dim, lin.scale_exponent, Some((lin, lin_edges)), in_component, targets, cancel)
 }
 
 /// [`path_covariances`] of `targets` only (in that order), for a system of
@@ -69,6 +86,18 @@ pub fn path_covariances_of(
     graph: &PoseGraph,
     dim: usize,
     scale_exponent: i32,
+    in_component: &[bool],
+    targets: &[usize],
+    cancel: &Cancel,
+) -> Option<Vec<Option<DMatrix<f64>>>> {
+    paths(graph, dim, scale_exponent, None, in_component, targets, cancel)
+}
+
+fn paths(
+    graph: &PoseGraph,
+    dim: usize,
+    scale_exponent: i32,
+    held: Option<(&Linearization, usize)>,
     in_component: &[bool],
     targets: &[usize],
     cancel: &Cancel,
@@ -86,8 +115,8 @@ pub fn path_covariances_of(
         }
     }
     match dim {
-        3 => tree::<3>(graph, scale_exponent / 2, in_component, &keep, cancel).map(|t| pick(t, targets)),
-        6 => tree::<6>(graph, scale_exponent / 2, in_component, &keep, cancel).map(|t| pick(t, targets)),
+        3 => tree::<3>(graph, scale_exponent / 2, held, in_component, &keep, cancel).map(|t| pick(t, targets)),
+        6 => tree::<6>(graph, scale_exponent / 2, held, in_component, &keep, cancel).map(|t| pick(t, targets)),
         _ => Some(vec![None; targets.len()]),
     }
 }
@@ -108,9 +137,27 @@ impl<const D: usize> Tree<D> {
     }
 }
 
+/// The whitened Jacobians `[A_from, A_to]` of edge `k` held in `lin`'s
+/// factors (`k` among its first `lin_edges` edges), when both ends are
+/// variables of a system of dimension `D` whitened at half-exponent `half`.
+fn held_blocks<const D: usize>(held: Option<(&Linearization, usize)>, half: i32, k: usize) -> Option<[SMatrix<f64, D, D>; 2]> {
+    let (lin, lin_edges) = held?;
+    if k >= lin_edges || lin.dim != D || lin.scale_exponent / 2 != half {
+        return None;
+    }
+    let f = (*lin.edge_factor.get(k)?)?;
+    match lin.factors.get(f)?.blocks.as_slice() {
+        [(_, a), (_, b)] if a.len() == D * D && b.len() == D * D => {
+            Some([SMatrix::from_column_slice(a.as_slice()), SMatrix::from_column_slice(b.as_slice())])
+        }
+        _ => None,
+    }
+}
+
 fn tree<const D: usize>(
     graph: &PoseGraph,
     half: i32,
+    held: Option<(&Linearization, usize)>,
     in_component: &[bool],
     keep: &[bool],
     cancel: &Cancel,
@@ -178,8 +225,11 @@ fn tree<const D: usize>(
                 continue;
             }
             let Some(info) = &e.information else { continue };
-            // `W J` of both ends, on the stack (the factor's own blocks).
-            let Some([wf, wt]) = whitened_blocks::<D>(e, info, &kfs[e.from].pose, &kfs[e.to].pose, half) else { continue };
+            // `W J` of both ends, on the stack: the held factor's blocks,
+            // else computed by the same code.
+            let blocks = held_blocks::<D>(held, half, k as usize)
+                .or_else(|| whitened_blocks::<D>(e, info, &kfs[e.from].pose, &kfs[e.to].pose, half));
+            let Some([wf, wt]) = blocks else { continue };
             let (a, b) = if e.from == p { (wf, wt) } else { (wt, wf) };
             let Some(b_inv) = b.try_inverse() else { continue };
             let m = b_inv * a;
@@ -449,5 +499,99 @@ mod tests {
             assert!(min_eig >= -1e-15, "keyframe {v}: P - Σ_- has eigenvalue {min_eig}");
         }
         assert!(exact[2].trace() < p[2].as_ref().unwrap().trace() - 1e-6, "the loop helps the far corner");
+    }
+
+    /// A random graph of `n` keyframes (a chain with a loop closure every
+    /// 7th), planar or spatial, with random information; a prior with
+    /// information on keyframe 0 when `prior`, else the oldest anchored.
+    fn random_graph(seed: u64, n: usize, spatial: bool, prior: bool) -> PoseGraph {
+        use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion};
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let kfs: Vec<Keyframe> = (0..n)
+            .map(|i| {
+                let (x, y, t) = (i as f64 + rng.random_range(-0.3..0.3), rng.random_range(-2.0..2.0), rng.random_range(-3.0..3.0));
+                let pose = if spatial {
+                    let q = UnitQuaternion::from_euler_angles(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), t);
+                    Pose::Spatial(Isometry3::from_parts(Translation3::new(x, y, rng.random_range(-1.0..1.0)), q))
+                } else {
+                    Pose::Planar(Isometry2::new(nalgebra::Vector2::new(x, y), t))
+                };
+                Keyframe { id: i as u64, pose, view_score: 1.0 }
+            })
+            .collect();
+        let info = |rng: &mut rand_chacha::ChaCha8Rng| {
+            if spatial {
+                let a = Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0));
+                Information::Spatial(Box::new(a * a.transpose() + Matrix6::from_diagonal_element(rng.random_range(5.0..500.0))))
+            } else {
+                let a = Matrix3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+                Information::Planar(a * a.transpose() + Matrix3::from_diagonal_element(rng.random_range(5.0..500.0)))
+            }
+        };
+        let mut edges = Vec::new();
+        for i in 1..n {
+            let mut e = GraphEdge::new(i - 1, i, EdgeKind::Odometry);
+            e.information = Some(info(&mut rng));
+            edges.push(e);
+            if i % 7 == 0 {
+                let mut c = GraphEdge::new(i, i / 2, EdgeKind::LoopClosure);
+                c.information = Some(info(&mut rng));
+                c.measurement = Some(kfs[i / 2].pose.clone());
+                edges.push(c);
+            }
+        }
+        if prior {
+            let mut p = GraphEdge::new(0, 0, EdgeKind::Prior);
+            p.information = Some(info(&mut rng));
+            edges.push(p);
+        }
+        PoseGraph::new(kfs, edges, n - 1).unwrap()
+    }
+
+    /// The path bound that reads the held linearization's blocks is the
+    /// one that computes them, bit for bit, in 2D and 3D, with the gauge
+    /// fixed by a prior or by anchoring the oldest keyframe (whose edges'
+    /// factors have one block: computed); an extension's root covers only
+    /// the first edges (the others computed).
+    #[test]
+    fn the_held_blocks_give_the_computed_bound_bit_for_bit() {
+        for (seed, spatial, prior) in [(1, false, false), (2, false, true), (3, true, false), (4, true, true)] {
+            let graph = random_graph(seed, 60, spatial, prior);
+            let in_component = vec![true; 60];
+            let lin = Linearization::new(&graph, &in_component).unwrap();
+            let all: Vec<usize> = (0..60).collect();
+            let computed = path_covariances_of(&graph, lin.dim, lin.scale_exponent, &in_component, &all, &Cancel::new()).unwrap();
+            let mut read = 0;
+            for k in 0..graph.edges().len() {
+                if let Some(b) = held_blocks::<3>(Some((&lin, graph.edges().len())), lin.scale_exponent / 2, k)
+                    .map(|[a, b]| [a.as_slice().to_vec(), b.as_slice().to_vec()])
+                    .or_else(|| {
+                        held_blocks::<6>(Some((&lin, graph.edges().len())), lin.scale_exponent / 2, k)
+                            .map(|[a, b]| [a.as_slice().to_vec(), b.as_slice().to_vec()])
+                    })
+                {
+                    read += 1;
+                    let e = &graph.edges()[k];
+                    let (xi, xj) = (&graph.keyframes()[e.from].pose, &graph.keyframes()[e.to].pose);
+                    let info = e.information.as_ref().unwrap();
+                    let fresh = if spatial {
+                        whitened_blocks::<6>(e, info, xi, xj, lin.scale_exponent / 2).map(|[a, b]| [a.as_slice().to_vec(), b.as_slice().to_vec()])
+                    } else {
+                        whitened_blocks::<3>(e, info, xi, xj, lin.scale_exponent / 2).map(|[a, b]| [a.as_slice().to_vec(), b.as_slice().to_vec()])
+                    };
+                    assert_eq!(Some(b), fresh, "seed {seed}, edge {k}");
+                }
+            }
+            assert!(read > 60, "seed {seed}: the held blocks were read ({read})");
+            for covered in [graph.edges().len(), graph.edges().len() / 2] {
+                let held = path_covariances_reusing(&graph, &lin, covered, &in_component, &all, &Cancel::new()).unwrap();
+                for v in 0..60 {
+                    let (h, c) = (held[v].as_ref().map(|m| m.as_slice().to_vec()), computed[v].as_ref().map(|m| m.as_slice().to_vec()));
+                    assert_eq!(h, c, "seed {seed}, {covered} edges held, keyframe {v}");
+                }
+                assert!(held.iter().filter(|p| p.is_some()).count() == 60, "seed {seed}: every keyframe bounded");
+            }
+        }
     }
 }

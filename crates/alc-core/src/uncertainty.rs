@@ -6,7 +6,7 @@ use crate::candidates::Candidate;
 use crate::covariance::{
     ClosureNoise, CovarianceError, ExtendedSolver, FactorCache, Factorization, RelativeSolver, ldexp, log_reduction_scaled,
 };
-use crate::path_bound::{LocalSubgraph, local_size, path_covariances_of};
+use crate::path_bound::{LocalSubgraph, local_size, path_covariances_of, path_covariances_reusing};
 use crate::graph::PoseGraph;
 
 /// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
@@ -262,8 +262,13 @@ impl<'g> NeighborDOptimality<'g> {
         let mut metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
         let reps = metric.reps();
         let k = metric.scale_exponent;
-        let paths = path_covariances_of(graph, metric.dim, k, in_component, &reps, cancel)
-            .ok_or(CovarianceError::Cancelled)?;
+        let (lin, lin_edges) = metric.factored.linearization();
+        let paths = if lin.dim == metric.dim && lin.scale_exponent == k {
+            path_covariances_reusing(graph, lin, lin_edges, in_component, &reps, cancel)
+        } else {
+            path_covariances_of(graph, metric.dim, k, in_component, &reps, cancel)
+        }
+        .ok_or(CovarianceError::Cancelled)?;
         let graph_distance = graph.distances_from_robot_cancellable(cancel).ok_or(CovarianceError::Cancelled)?;
         let component = in_component.iter().filter(|&&c| c).count();
         metric.local = LocalSubgraph::new(graph, &graph_distance, local_size(component), cancel).ok_or(CovarianceError::Cancelled)?;
@@ -339,7 +344,7 @@ impl<'g> NeighborDOptimality<'g> {
         let scaled = {
             let mut solver = self.solver.lock().unwrap_or_else(|e| e.into_inner());
             let solver = solver.get_or_insert_with(|| match &self.factored {
-                Factorization::Full(f) => Solver::Full(RelativeSolver::new(self.graph, &f.lin, &f.factor)),
+                Factorization::Full(f) => Solver::Full(RelativeSolver::with_tree(self.graph, &f.lin, &f.factor, f.elimination_tree())),
                 Factorization::Extended(x) => Solver::Extended(ExtendedSolver::new(x.clone(), self.graph)),
             });
             match (solver, &self.factored) {

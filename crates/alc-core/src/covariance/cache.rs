@@ -7,6 +7,7 @@
 use super::CovarianceError;
 use super::factored::{Factored, factored, factored_reusing};
 use super::incremental::{Extended, Refactor};
+use super::linearize::Linearization;
 use crate::cancel::Cancel;
 use crate::graph::PoseGraph;
 use std::sync::Arc;
@@ -35,6 +36,16 @@ impl Factorization {
         match self {
             Factorization::Full(f) => f.bytes(),
             Factorization::Extended(x) => x.bytes(),
+        }
+    }
+
+    /// The linearization it holds and how many of the graph's first edges
+    /// it covers, at the graph's poses: a full factorization's own (every
+    /// edge), an extension's root's (the edges the root had).
+    pub fn linearization(&self) -> (&Linearization, usize) {
+        match self {
+            Factorization::Full(f) => (&f.lin, f.lin.edge_factor.len()),
+            Factorization::Extended(x) => (&x.root.lin, x.root_edges.min(x.root.lin.edge_factor.len())),
         }
     }
 

@@ -20,6 +20,9 @@ pub struct Factored {
     /// they total at most [`Factored::column_budget`] bytes: later calls on
     /// this factorization, and on extensions of it, reuse them.
     columns: std::sync::Mutex<Columns>,
+    /// The factor's elimination tree, made by the first call that needs it
+    /// and shared by the later ones and by extensions.
+    tree: std::sync::OnceLock<std::sync::Arc<EliminationTree>>,
 }
 
 #[derive(Default)]
@@ -38,7 +41,14 @@ impl Factored {
     /// Bytes it holds, an upper bound: the factor, the linearization and
     /// the budget of its kept columns.
     pub fn bytes(&self) -> usize {
-        self.factor.bytes() + self.lin.bytes() + self.column_budget()
+        // The elimination tree: two words per node at most.
+        self.factor.bytes() + self.lin.bytes() + self.column_budget() + 16 * self.lin.blocks * self.lin.dim
+    }
+
+    /// The factor's elimination tree ([`SparseCholesky::elimination_tree`]),
+    /// made once: `O(nnz(L))` the first time, a reference count after.
+    pub fn elimination_tree(&self) -> std::sync::Arc<EliminationTree> {
+        self.tree.get_or_init(|| std::sync::Arc::new(self.factor.elimination_tree())).clone()
     }
 
     /// Bytes of forward-solved columns it keeps at most: half the factor's.
@@ -88,5 +98,5 @@ pub(super) fn factored_reusing(
         return Err(CovarianceError::Cancelled);
     }
     let factor = lin.factor_cancellable(previous.map(|(_, _, f)| f.analysis().clone()), cancel)?;
-    Ok(Factored { in_component: in_component.to_vec(), lin, factor, columns: Default::default() })
+    Ok(Factored { in_component: in_component.to_vec(), lin, factor, columns: Default::default(), tree: Default::default() })
 }

@@ -84,7 +84,7 @@ pub struct Extended {
     /// `Y_T = L⁻¹ P E_T` on its rows.
     y_t: Indexed,
     /// The root's elimination tree.
-    tree: EliminationTree,
+    tree: std::sync::Arc<EliminationTree>,
     /// `Z_TT`, `W` (`w × |T|d`), `P = W Z_TT`, `K⁻¹`.
     z_tt: DMatrix<f64>,
     w: DMatrix<f64>,
@@ -287,7 +287,7 @@ impl Extended {
         let td = touched.len() * d;
         let nd = new_blocks * d;
         // X = Z E_T, one solve.
-        let tree = root.factor.elimination_tree();
+        let tree = root.elimination_tree();
         let mut ws = ForwardWorkspace::new(root.lin.blocks * d);
         let y_t = Indexed::new(root.factor.forward_columns(&tree, &block_columns(&touched, d), &mut ws), root.lin.blocks * d);
         let z_tt = y_t.y.gram();

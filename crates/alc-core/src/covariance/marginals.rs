@@ -95,7 +95,7 @@ pub fn relative_covariances_with(
 /// and `O(|path(v)| · d²)` for its `Σ_vr`, `Σ_vv` and `Σ_-`: never a column
 /// of `Λ⁻¹`, never the factor again.
 pub struct RelativeSolver {
-    tree: EliminationTree,
+    tree: std::sync::Arc<EliminationTree>,
     ws: ForwardWorkspace,
     robot: bool,
     robot_dense: Vec<f64>,
@@ -111,9 +111,14 @@ impl std::fmt::Debug for RelativeSolver {
 impl RelativeSolver {
     /// The solver for `factor`, the factorization of `lin` (of `graph`).
     pub fn new(graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky) -> Self {
+        Self::with_tree(graph, lin, factor, std::sync::Arc::new(factor.elimination_tree()))
+    }
+
+    /// [`RelativeSolver::new`] with `factor`'s elimination tree made
+    /// before ([`Factored::elimination_tree`]).
+    pub fn with_tree(graph: &PoseGraph, lin: &Linearization, factor: &SparseCholesky, tree: std::sync::Arc<EliminationTree>) -> Self {
         let d = lin.dim;
         let n = lin.blocks * d;
-        let tree = factor.elimination_tree();
         let mut ws = ForwardWorkspace::new(n);
         let columns: Vec<usize> = lin.variable[graph.robot()].map_or_else(Vec::new, |b| (0..d).map(|k| b * d + k).collect());
         // Y_r, scattered densely over the (permuted) rows for the Σ_vr dots.
