@@ -285,9 +285,9 @@ impl PoseGraph {
     /// distances in a `Vec` indexed by keyframe and a binary heap keyed by
     /// their bits (non-negative doubles sort as their bits do): each
     /// distance is the least `d(p) + w` over the neighbours settled before
-    /// it, the value any correct Dijkstra finds. `pathfinding`'s
-    /// `dijkstra_reach`, which this replaces, keeps its nodes in a hash map,
-    /// most of the cost on a graph of integer nodes.
+    /// it, the value any correct Dijkstra finds. Written here rather than
+    /// with `pathfinding`'s `dijkstra_reach`, which keeps its nodes in a
+    /// hash map: most of its cost on a graph of integer nodes.
     fn dijkstra(&self, cancel: &Cancel) -> Option<Vec<f64>> {
         use std::cmp::Reverse;
         let n = self.data.keyframes.len();
