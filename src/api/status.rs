@@ -113,3 +113,47 @@ pub(crate) fn exhausted(message: String) -> Status {
 pub(crate) fn rejected(method: &'static str, e: &crate::api::FieldError) {
     tracing::info!(method, error = %e, "rejected: invalid argument");
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alc_core::covariance::{CovarianceError, pace::Step};
+    use alc_core::planner::PlanError;
+    use alc_core::{EdgeKind, GraphEdge, Keyframe, PlannerParams, PlanningProblem, Pose, PoseGraph, Traversability};
+    use std::time::Duration;
+
+    /// A factorization the pace refused is DEADLINE_EXCEEDED at once, with
+    /// the step, the prediction and the time left in seconds and what the
+    /// client can do; not CANCELLED, not INTERNAL.
+    #[test]
+    fn a_step_refused_for_its_deadline_is_deadline_exceeded_with_what_to_do() {
+        let keyframes = (0..2)
+            .map(|k| Keyframe { id: k, pose: Pose::Planar(nalgebra::Isometry2::new(nalgebra::Vector2::new(k as f64, 0.0), 0.0)), view_score: 1.0 })
+            .collect();
+        let graph = PoseGraph::new(keyframes, vec![GraphEdge::new(0, 1, EdgeKind::Odometry)], 1).unwrap();
+        let problem = PlanningProblem {
+            graph,
+            grid: None,
+            tiles: None,
+            factors: None,
+            traversability: Traversability::default(),
+            lighthouses: Vec::new(),
+            params: PlannerParams::default(),
+            excluded: Vec::new(),
+        };
+        let e = CovarianceError::WouldOverrun {
+            step: Step::Simplicial,
+            predicted: Duration::from_millis(2500),
+            left: Duration::from_millis(400),
+            variables: 29_997,
+        };
+        let status = plan_failed("ShouldTrigger", &problem, PlanError::Covariance(e));
+        assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
+        assert_eq!(
+            status.message(),
+            "planning stopped before the numeric factorization of the information matrix (29997 variables): at this \
+             server's pace it would take about 2.50 s, more than the 0.40 s left before the deadline; set a longer \
+             deadline (grpc-timeout) or send a smaller graph"
+        );
+    }
+}

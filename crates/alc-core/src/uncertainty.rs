@@ -6,7 +6,7 @@ use crate::candidates::Candidate;
 use crate::covariance::{
     ClosureNoise, CovarianceError, ExtendedSolver, FactorCache, Factorization, RelativeSolver, ldexp, log_reduction_scaled,
 };
-use crate::path_bound::{LocalSubgraph, local_size, path_covariances_of, path_covariances_reusing};
+use crate::path_bound::{LocalSubgraph, local_size, path_covariances_reusing};
 use crate::graph::PoseGraph;
 
 /// A predicted uncertainty reduction `ΔU(p_τ)` (Sec. IV).
@@ -262,13 +262,9 @@ impl<'g> NeighborDOptimality<'g> {
         let mut metric = Self::unrefined(graph, in_component, representatives, noise, cancel, cache)?;
         let reps = metric.reps();
         let k = metric.scale_exponent;
+        // In the factorization's own system (its dimension and scale).
         let (lin, lin_edges) = metric.factored.linearization();
-        let paths = if lin.dim == metric.dim && lin.scale_exponent == k {
-            path_covariances_reusing(graph, lin, lin_edges, in_component, &reps, cancel)
-        } else {
-            path_covariances_of(graph, metric.dim, k, in_component, &reps, cancel)
-        }
-        .ok_or(CovarianceError::Cancelled)?;
+        let paths = path_covariances_reusing(graph, lin, lin_edges, in_component, &reps, cancel).ok_or(CovarianceError::Cancelled)?;
         let graph_distance = graph.distances_from_robot_cancellable(cancel).ok_or(CovarianceError::Cancelled)?;
         let component = in_component.iter().filter(|&&c| c).count();
         metric.local = LocalSubgraph::new(graph, &graph_distance, local_size(component), cancel).ok_or(CovarianceError::Cancelled)?;

@@ -73,14 +73,14 @@ impl Linearization {
     }
 
     /// The graph of the variable blocks: for each, the blocks a factor
-    /// shares with it (with repeats). Empty lists when it is too large for
-    /// METIS's 32-bit indices.
+    /// shares with it (with repeats). Empty (no list at all, which METIS's
+    /// wrapper refuses) when it is too large for METIS's 32-bit indices.
     pub(super) fn block_neighbours(&self) -> Vec<Vec<i32>> {
         let n = self.blocks;
-        let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
         if n >= i32::MAX as usize / 2 {
-            return neighbours;
+            return Vec::new();
         }
+        let mut neighbours: Vec<Vec<i32>> = vec![Vec::new(); n];
         for f in &self.factors {
             for (x, (a, _)) in f.blocks.iter().enumerate() {
                 for (b, _) in &f.blocks[x + 1..] {
